@@ -1,0 +1,184 @@
+"""The simulated radio: relays each vehicle's state to the agents that hear it.
+
+One concern: neighbour-state delivery with seeded loss and fixed latency. Each control period
+the fdm encodes every vehicle's GLOBAL_POSITION_INT once (`encode_global_positions`), hands the
+packets to `Radio.submit`, and sends whatever `Radio.due` returns to agent i's link.
+
+Interface:
+    radio_edges(scenario) -> list[tuple[int, int]]        # (i, j): i hears j
+    encode_global_positions(sysids, t_s, lat_deg, lon_deg, alt_msl_m, relative_alt_m,
+                            velocity_ned_mps, heading_rad) -> dict[int, bytes]
+    Radio(edges, loss, latency_s, seed)
+        .submit(t_s, packets_by_sysid) -> None
+        .due(t_s) -> list[tuple[int, bytes]]               # (to_sysid i, packet of j)
+        .stats -> RadioStats(submitted, delivered, dropped)
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
+
+from scenarios.links import VEHICLE_COMPID
+
+FloatArray = npt.NDArray[np.float64]
+
+# Deliveries due "at" t_s are those stamped no later than t_s; the slack absorbs float error
+# in sums of CONTROL_PERIOD_S so a 100 ms latency lands exactly two 50 ms periods later.
+_TIME_SLACK_S = 1e-6
+
+
+class _HasNeighbours(Protocol):
+    """The part of scenarios.Scenario the radio needs (keeps this module importable alone)."""
+
+    @property
+    def drone_ids(self) -> list[int]: ...
+
+    def neighbours(self, i: int) -> list[int]: ...
+
+
+def radio_edges(scenario: _HasNeighbours) -> list[tuple[int, int]]:
+    """Every directed edge (i, j) of the topology: agent i hears vehicle j."""
+    return [(i, j) for i in scenario.drone_ids for j in scenario.neighbours(i)]
+
+
+class _Encoders:
+    """One pymavlink encoder per sysid so each relayed source keeps its own sequence."""
+
+    def __init__(self) -> None:
+        self._by_sysid: dict[int, mavlink2.MAVLink] = {}
+
+    def pack(self, sysid: int, msg: mavlink2.MAVLink_message) -> bytes:
+        mav = self._by_sysid.get(sysid)
+        if mav is None:
+            mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
+            self._by_sysid[sysid] = mav
+        packet = bytes(msg.pack(mav))
+        mav.seq = (mav.seq + 1) % 256  # pack() does not advance the sequence; send() would
+        return packet
+
+
+_ENCODERS = _Encoders()
+
+
+def encode_global_positions(
+    sysids: Sequence[int],
+    t_s: float,
+    lat_deg: FloatArray,
+    lon_deg: FloatArray,
+    alt_msl_m: FloatArray,
+    relative_alt_m: FloatArray,
+    velocity_ned_mps: FloatArray,
+    heading_rad: FloatArray,
+) -> dict[int, bytes]:
+    """GLOBAL_POSITION_INT of every vehicle at sim time t_s, keyed by sysid (srcSystem).
+
+    Arrays are over aircraft in the order of `sysids`; velocity_ned_mps is (N, 3). Unit
+    conversion is vectorized; only the packing is per packet.
+    """
+    n = len(sysids)
+    vel = np.asarray(velocity_ned_mps, dtype=np.float64).reshape(n, 3)
+    lat_e7 = np.round(np.asarray(lat_deg, dtype=np.float64) * 1e7).astype(np.int64)
+    lon_e7 = np.round(np.asarray(lon_deg, dtype=np.float64) * 1e7).astype(np.int64)
+    alt_mm = np.round(np.asarray(alt_msl_m, dtype=np.float64) * 1e3).astype(np.int64)
+    rel_mm = np.round(np.asarray(relative_alt_m, dtype=np.float64) * 1e3).astype(np.int64)
+    vel_cms = np.clip(np.round(vel * 100.0), -32768, 32767).astype(np.int64)
+    # hdg is centidegrees 0..35999 (UINT16_MAX means unknown, never sent here)
+    hdg_cdeg = np.round(np.degrees(np.mod(heading_rad, 2.0 * math.pi)) * 100.0).astype(np.int64)
+    hdg_cdeg = np.mod(hdg_cdeg, 36000)
+    time_boot_ms = round(t_s * 1000.0) & 0xFFFFFFFF
+    packets: dict[int, bytes] = {}
+    for k, sysid in enumerate(sysids):
+        msg = mavlink2.MAVLink_global_position_int_message(
+            time_boot_ms,
+            int(lat_e7[k]),
+            int(lon_e7[k]),
+            int(alt_mm[k]),
+            int(rel_mm[k]),
+            int(vel_cms[k, 0]),
+            int(vel_cms[k, 1]),
+            int(vel_cms[k, 2]),
+            int(hdg_cdeg[k]),
+        )
+        packets[int(sysid)] = _ENCODERS.pack(int(sysid), msg)
+    return packets
+
+
+@dataclass
+class RadioStats:
+    """Counters over edges: submitted = delivered + dropped + still in flight."""
+
+    submitted: int = 0
+    delivered: int = 0
+    dropped: int = 0
+
+
+@dataclass(frozen=True)
+class _InFlight:
+    deliver_at_s: float
+    to_sysid: int
+    packet: bytes
+
+
+@dataclass
+class Radio:
+    """Relays vehicle j's packet to agent i for each edge (i, j), with loss and latency.
+
+    Loss draws come from numpy's default_rng(seed), one draw per edge per submit in edge
+    order (drawn whether or not the packet is present), so a run is reproducible.
+    """
+
+    edges: list[tuple[int, int]]
+    loss: float
+    latency_s: float
+    seed: int
+    stats: RadioStats = field(default_factory=RadioStats)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.loss <= 1.0 or math.isnan(self.loss):
+            raise ValueError(f"radio loss must be in [0, 1], got {self.loss}")
+        if not self.latency_s >= 0.0 or math.isinf(self.latency_s):
+            raise ValueError(f"radio latency must be finite and >= 0 s, got {self.latency_s}")
+        self.edges = [(int(i), int(j)) for i, j in self.edges]
+        self._to = np.array([i for i, _ in self.edges], dtype=np.int64)
+        self._from = np.array([j for _, j in self.edges], dtype=np.int64)
+        self._rng = np.random.default_rng(self.seed)
+        # latency is constant, so submission order is delivery order: a FIFO suffices
+        self._queue: deque[_InFlight] = deque()
+
+    def submit(self, t_s: float, packets_by_sysid: Mapping[int, bytes]) -> None:
+        """Queue this period's packets on every edge whose source sent one."""
+        n_edges = len(self.edges)
+        if n_edges == 0:
+            return
+        kept = self._rng.random(n_edges) >= self.loss
+        present = np.fromiter(
+            (int(j) in packets_by_sysid for j in self._from), dtype=bool, count=n_edges
+        )
+        self.stats.submitted += int(present.sum())
+        self.stats.dropped += int((present & ~kept).sum())
+        deliver_at_s = t_s + self.latency_s
+        for k in np.flatnonzero(present & kept):
+            self._queue.append(
+                _InFlight(deliver_at_s, int(self._to[k]), packets_by_sysid[int(self._from[k])])
+            )
+
+    def due(self, t_s: float) -> list[tuple[int, bytes]]:
+        """Pop every packet deliverable at t_s, as (to_sysid, packet), in submission order."""
+        out: list[tuple[int, bytes]] = []
+        while self._queue and self._queue[0].deliver_at_s <= t_s + _TIME_SLACK_S:
+            item = self._queue.popleft()
+            out.append((item.to_sysid, item.packet))
+        self.stats.delivered += len(out)
+        return out
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._queue)
