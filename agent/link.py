@@ -1,0 +1,148 @@
+"""The agent's MAVLink I/O: one UDP socket, the vehicle's messages in, commands and setpoints out.
+
+Speaks only standard MAVLink 2 (common dialect), so the same agent can sit behind PX4 SITL,
+ArduPlane or the fsitl fdm. The agent identifies itself as the vehicle's onboard computer:
+sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
+
+Interface: ``AgentLink(sysid, listen_host, port)``; ``receive(timeout_s) -> list[message]``;
+``send_*`` helpers; ``vehicle_addr`` is learnt from the first packet of the vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from scenarios.links import AGENT_COMPID, VEHICLE_COMPID
+
+# SET_POSITION_TARGET_LOCAL_NED: track velocity only (position, acceleration, yaw ignored).
+VELOCITY_TYPE_MASK = (
+    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
+# SET_ATTITUDE_TARGET: attitude and thrust only, body rates ignored.
+ATTITUDE_TYPE_MASK = (
+    mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+)
+
+
+@dataclass
+class LinkStats:
+    received: int = 0
+    sent: int = 0
+    parse_errors: int = 0
+
+
+def euler_to_quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
+    """ZYX (yaw, pitch, roll) Euler angles to a MAVLink [w, x, y, z] quaternion."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+
+
+class AgentLink:
+    def __init__(self, sysid: int, listen_host: str, port: int) -> None:
+        self.sysid = sysid
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind((listen_host, port))
+        self.sock.setblocking(False)
+        self.vehicle_addr: tuple[str, int] | None = None
+        self._rx = mavlink.MAVLink(None)
+        self._rx.robust_parsing = True
+        self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=AGENT_COMPID)
+        self.stats = LinkStats()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def receive(self, timeout_s: float) -> list[mavlink.MAVLink_message]:
+        """Every message waiting, or those that arrive within timeout_s if none is waiting."""
+        out: list[mavlink.MAVLink_message] = []
+        ready, _, _ = select.select([self.sock], [], [], timeout_s)
+        if not ready:
+            return out
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break  # ICMP unreachable bounced from an earlier send: not fatal
+            try:
+                msgs = self._rx.parse_buffer(data) or []
+            except mavlink.MAVError:
+                self.stats.parse_errors += 1
+                continue
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA":
+                    self.stats.parse_errors += 1
+                    continue
+                if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == VEHICLE_COMPID:
+                    self.vehicle_addr = addr
+                self.stats.received += 1
+                out.append(msg)
+        return out
+
+    def _send(self, msg: mavlink.MAVLink_message) -> None:
+        if self.vehicle_addr is None:
+            return
+        try:
+            self.sock.sendto(msg.pack(self._tx), self.vehicle_addr)
+            self.stats.sent += 1
+        except OSError:
+            pass  # the vehicle is gone; the heartbeat watchdog ends the agent
+
+    def send_heartbeat(self) -> None:
+        self._send(
+            self._tx.heartbeat_encode(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                mavlink.MAV_STATE_ACTIVE,
+            )
+        )
+
+    def send_command(self, command: int, *params: float) -> None:
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self._send(
+            self._tx.command_long_encode(self.sysid, VEHICLE_COMPID, command, 0, *p)
+        )
+
+    def request_param(self, name: str) -> None:
+        self._send(self._tx.param_request_read_encode(self.sysid, VEHICLE_COMPID,
+                                                       name.encode(), -1))
+
+    def send_velocity(self, time_boot_ms: int, v_ned_mps: tuple[float, float, float]) -> None:
+        self._send(
+            self._tx.set_position_target_local_ned_encode(
+                time_boot_ms, self.sysid, VEHICLE_COMPID, mavlink.MAV_FRAME_LOCAL_NED,
+                VELOCITY_TYPE_MASK, 0.0, 0.0, 0.0, *v_ned_mps, 0.0, 0.0, 0.0, 0.0, 0.0,
+            )
+        )
+
+    def send_attitude(self, time_boot_ms: int, roll_rad: float, pitch_rad: float,
+                      yaw_rad: float, thrust: float) -> None:
+        q = euler_to_quaternion(roll_rad, pitch_rad, yaw_rad)
+        self._send(
+            self._tx.set_attitude_target_encode(
+                time_boot_ms, self.sysid, VEHICLE_COMPID, ATTITUDE_TYPE_MASK, q,
+                0.0, 0.0, 0.0, thrust,
+            )
+        )
