@@ -1,0 +1,367 @@
+"""The improved-APF field math: pair field, its potential, obstacle field (pure numpy).
+
+Interface
+---------
+- ``PairFieldParams``, ``k_balance(d_m, p)``, ``equilibrium_distance(k, p)``,
+  ``restoring_stiffness(r_m, k, p)``
+- ``pair_speed(r, k, p)`` signed magnitude f(r); ``pair_potential(r, k, p)`` J(r), -dJ/dr = f
+- ``pair_corrections(own_pos, nbr_pos, weights, k, p, own_id=, nbr_ids=)`` -> (3,)
+- ``batch_pair_corrections(pos, weights, k, p, ids=, use_kdtree=)`` -> (N, 3)
+- ``ObstacleFieldParams``, ``closing_speed_mps``, ``obstacle_factor``,
+  ``obstacle_corrections(...)`` -> (3,), ``batch_obstacle_corrections(...)`` -> (N, 3)
+
+The pair field along rho_ij = rho_i - rho_j, r = |rho_ij|, on D = (r_min, r_max]:
+
+    f(r) = -k r + (b/c) e^(r/c) / (e^(r/c) - e^(r_min/c))^2,   v_i += a_ij f(r) rho_ij / r
+
+Mended defects of the article (see docs/architecture.md and the brief):
+- r <= r_min: the article returns 0 (no repulsion when drones are closest). Here f is
+  ``max_separation_speed_mps`` there. The unsaturated f diverges at r_min+, so the saturation
+  is reached just above r_min and the field is finite, continuous and strongly separating.
+- r > r_max: 0 (the article's choice). The jump at r_max is f(r_max) ~ -k r_max, e.g.
+  -0.061 m/s for Table 1: small next to cruise speed.
+- Coincident drones (r ~ 0) get a deterministic horizontal direction derived from the pair's
+  ids, signed so the two drones push opposite ways; never NaN.
+- Exponentials are evaluated in the log domain, g = (b/c) e^(-r/c) / (1 - e^(-(r-r_min)/c))^2,
+  so small c never overflows.
+
+Table 1 figures (b = c = 1, r_min = 2, d = 4): k_balance = 0.0061238 (rounded 0.0061 in the
+article); with the ROUNDED k = 0.0061 the equilibrium is 4.0026 m; restoring stiffness
+f'(4 m) = -0.0383 1/s (per neighbour, times a_ij), i.e. a time constant of ~26 s, not the
+article's 0.5 s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import brentq
+from scipy.spatial import cKDTree
+
+FloatArray = NDArray[np.float64]
+
+_LOG_CAP = 700.0  # exp(700) ~ 1e304: finite, and far above any saturation value
+_COINCIDENT_M = 1e-9  # closer than this, the pair direction is undefined
+KDTREE_MIN_AGENTS = 64  # batch size from which the O(N log N) neighbour search pays off
+
+
+@dataclass(frozen=True)
+class PairFieldParams:
+    """Inter-drone field constants (Table 1) and the separating-speed saturation."""
+
+    r_min_m: float
+    r_max_m: float
+    b: float
+    c: float
+    max_separation_speed_mps: float
+
+    def __post_init__(self) -> None:
+        _check_common(self.r_min_m, self.r_max_m, self.b, self.c, "pair field")
+        if not self.max_separation_speed_mps > 0.0:
+            raise ValueError("pair field: max_separation_speed_mps must be > 0")
+
+
+@dataclass(frozen=True)
+class ObstacleFieldParams:
+    """Obstacle field constants; distances are to the obstacle's surface.
+
+    ``max_repulsion_mps`` saturates the base repulsion as for the pair field (the agent fills
+    it from apf.max_separation_speed_mps); the [1 + k(V_o)] factor then multiplies it.
+    """
+
+    r_min_m: float
+    r_max_m: float
+    b: float
+    c: float
+    k_factor_max: float
+    max_repulsion_mps: float = 5.0
+
+    def __post_init__(self) -> None:
+        _check_common(self.r_min_m, self.r_max_m, self.b, self.c, "obstacle field")
+        if not self.k_factor_max >= 0.0:
+            raise ValueError("obstacle field: k_factor_max must be >= 0")
+        if not self.max_repulsion_mps > 0.0:
+            raise ValueError("obstacle field: max_repulsion_mps must be > 0")
+
+
+def _check_common(r_min: float, r_max: float, b: float, c: float, what: str) -> None:
+    if not 0.0 <= r_min < r_max:
+        raise ValueError(f"{what}: need 0 <= r_min_m < r_max_m, got {r_min}, {r_max}")
+    if not b > 0.0:
+        raise ValueError(f"{what}: b must be > 0, got {b}")
+    if not c > 0.0:
+        raise ValueError(f"{what}: c must be > 0, got {c}")
+
+
+def _log_repulsion(r: FloatArray, r_min: float, b: float, c: float) -> FloatArray:
+    """log of (b/c) e^(r/c) / (e^(r/c) - e^(r_min/c))^2 for r > r_min (exponent-shifted)."""
+    u = (r - r_min) / c
+    result: FloatArray = math.log(b / c) - r / c - 2.0 * np.log(-np.expm1(-u))
+    return result
+
+
+def _repulsion(r: FloatArray, r_min: float, b: float, c: float) -> FloatArray:
+    """The repulsive term on r > r_min, capped below overflow; the caller masks r <= r_min."""
+    safe_r = np.where(r > r_min, r, r_min + 1.0)  # keeps the log finite where masked out
+    return np.exp(np.minimum(_log_repulsion(safe_r, r_min, b, c), _LOG_CAP))
+
+
+def k_balance(d_m: float, params: PairFieldParams) -> float:
+    """Attraction constant k that makes f(d) = 0 (the article's balance condition)."""
+    if not params.r_min_m < d_m:
+        raise ValueError(f"desired distance {d_m} m must exceed r_min_m = {params.r_min_m} m")
+    log_g = _log_repulsion(np.array([d_m]), params.r_min_m, params.b, params.c)[0]
+    return float(math.exp(min(float(log_g), _LOG_CAP)) / d_m)
+
+
+def equilibrium_distance(k: float, params: PairFieldParams) -> float:
+    """The root of the unsaturated f in D (f is strictly decreasing there, so it is unique)."""
+    if not k > 0.0:
+        raise ValueError(f"k must be > 0 for an equilibrium, got {k}")
+
+    def f(r: float) -> float:
+        g = float(_repulsion(np.array([r]), params.r_min_m, params.b, params.c)[0])
+        return -k * r + g
+
+    hi = params.r_max_m
+    if f(hi) > 0.0:
+        raise ValueError(f"k = {k} too small: no equilibrium inside r_max_m = {hi} m")
+    lo = params.r_min_m + params.c * 1e-9  # f -> +inf at r_min+
+    return float(brentq(f, lo, hi, xtol=1e-12, rtol=1e-14))
+
+
+def restoring_stiffness(r_m: float, k: float, params: PairFieldParams) -> float:
+    """Analytic f'(r) of the unsaturated field, 1/s (negative: restoring)."""
+    b, c, r_min = params.b, params.c, params.r_min_m
+    u = (r_m - r_min) / c  # exponent-shifted form: e^(-r/c), e^(-u) cannot overflow
+    shape = math.exp(-r_m / c) * (1.0 + math.exp(-u)) / (-math.expm1(-u)) ** 3
+    return -k - (b / c**2) * shape
+
+
+def pair_speed(r: ArrayLike, k: ArrayLike, params: PairFieldParams) -> FloatArray:
+    """Signed field magnitude f(r) (m/s, > 0 separates), mended below r_min; see module doc."""
+    r_arr = np.asarray(r, dtype=np.float64)
+    k_arr = np.asarray(k, dtype=np.float64)
+    sat = params.max_separation_speed_mps
+    f = -k_arr * r_arr + _repulsion(r_arr, params.r_min_m, params.b, params.c)
+    f = np.minimum(f, sat)
+    f = np.where(r_arr <= params.r_min_m, sat, f)
+    result: FloatArray = np.where(r_arr > params.r_max_m, 0.0, f)
+    return result
+
+
+def pair_potential(r: ArrayLike, k: ArrayLike, params: PairFieldParams) -> FloatArray:
+    """J(r) = k r^2 / 2 + b / (e^(r/c) - e^(r_min/c)) on D; 0 beyond r_max; +inf at r <= r_min.
+
+    -dJ/dr equals ``pair_speed`` wherever the latter is not saturated.
+    """
+    r_arr = np.asarray(r, dtype=np.float64)
+    k_arr = np.asarray(k, dtype=np.float64)
+    r_min, b, c = params.r_min_m, params.b, params.c
+    safe_r = np.where(r_arr > r_min, r_arr, r_min + 1.0)
+    log_rep = math.log(b) - safe_r / c - np.log(-np.expm1(-(safe_r - r_min) / c))
+    j = 0.5 * k_arr * r_arr**2 + np.exp(np.minimum(log_rep, _LOG_CAP))
+    j = np.where(r_arr <= r_min, np.inf, j)
+    result: FloatArray = np.where(r_arr > params.r_max_m, 0.0, j)
+    return result
+
+
+def coincident_direction(own_ids: ArrayLike, nbr_ids: ArrayLike) -> FloatArray:
+    """Unit horizontal NED directions for coincident pairs (P,) -> (P, 3).
+
+    The angle depends on the unordered pair only; the sign on which id is smaller, so the
+    two drones of a pair are pushed exactly opposite ways.
+    """
+    a = np.asarray(own_ids, dtype=np.int64)
+    b = np.asarray(nbr_ids, dtype=np.int64)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    angle = ((lo * 40503 + hi * 9973) % 65536) / 65536.0 * 2.0 * np.pi
+    sign = np.where(a < b, 1.0, -1.0)
+    out: FloatArray = np.stack(
+        [sign * np.cos(angle), sign * np.sin(angle), np.zeros_like(angle)], axis=-1
+    )
+    return out
+
+
+def _pair_vectors(
+    diff: FloatArray,
+    weights: FloatArray,
+    k: FloatArray,
+    params: PairFieldParams,
+    own_ids: NDArray[np.int64],
+    nbr_ids: NDArray[np.int64],
+) -> FloatArray:
+    """a_ij f(r_ij) rho_ij / r_ij for P pairs given rho_ij (P, 3) -> (P, 3)."""
+    r = np.sqrt(np.einsum("pi,pi->p", diff, diff))
+    coincident = r < _COINCIDENT_M
+    unit = diff / np.where(coincident, 1.0, r)[:, None]
+    if np.any(coincident):
+        unit[coincident] = coincident_direction(own_ids[coincident], nbr_ids[coincident])
+    out: FloatArray = (weights * pair_speed(r, k, params))[:, None] * unit
+    return out
+
+
+def pair_corrections(
+    own_pos: ArrayLike,
+    nbr_pos: ArrayLike,
+    weights: ArrayLike,
+    k: ArrayLike,
+    params: PairFieldParams,
+    *,
+    own_id: int,
+    nbr_ids: ArrayLike,
+) -> FloatArray:
+    """Sum over neighbours of a_ij f(r_ij) rho_ij / r_ij: own (3,), neighbours (M, 3) -> (3,)."""
+    own = np.asarray(own_pos, dtype=np.float64).reshape(3)
+    nbr = np.asarray(nbr_pos, dtype=np.float64).reshape(-1, 3)
+    m = nbr.shape[0]
+    w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (m,))
+    kk = np.broadcast_to(np.asarray(k, dtype=np.float64), (m,))
+    ids = np.asarray(nbr_ids, dtype=np.int64).reshape(m)
+    if m == 0:
+        return np.zeros(3)
+    own_ids = np.full(m, own_id, dtype=np.int64)
+    vec = _pair_vectors(own[None, :] - nbr, w, kk, params, own_ids, ids)
+    result: FloatArray = vec.sum(axis=0)
+    return result
+
+
+def batch_pair_corrections(
+    pos: ArrayLike,
+    weights: ArrayLike,
+    k: ArrayLike,
+    params: PairFieldParams,
+    *,
+    ids: ArrayLike | None = None,
+    use_kdtree: bool | None = None,
+) -> FloatArray:
+    """Pair corrections of N agents at once: pos (N, 3), weights a_ij (N, N), k_ij (N, N).
+
+    ``weights[i, j]`` is what agent i applies to neighbour j (0: i does not hear j); ``ids``
+    (default 1..N) orient coincident pairs. Two paths with the same numbers:
+    - dense numpy over all N^2 ordered pairs (small N);
+    - scipy cKDTree ``query_pairs(r_max)``: O(N log N) to find the P pairs inside r_max (the
+      field is 0 beyond), then O(P) field math and a bincount scatter. Chosen automatically
+      from ``KDTREE_MIN_AGENTS`` agents unless ``use_kdtree`` says otherwise.
+    """
+    p = np.asarray(pos, dtype=np.float64).reshape(-1, 3)
+    n = p.shape[0]
+    w = np.asarray(weights, dtype=np.float64)
+    kk = np.broadcast_to(np.asarray(k, dtype=np.float64), (n, n))
+    if w.shape != (n, n):
+        raise ValueError(f"weights must be ({n}, {n}), got {w.shape}")
+    id_arr = (np.arange(1, n + 1) if ids is None else np.asarray(ids)).astype(np.int64)
+    if use_kdtree is None:
+        use_kdtree = n >= KDTREE_MIN_AGENTS
+    if use_kdtree:
+        pairs = cKDTree(p).query_pairs(params.r_max_m, output_type="ndarray")
+        hearer = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        source = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    else:
+        hearer, source = np.nonzero(~np.eye(n, dtype=bool))
+    heard = w[hearer, source] != 0.0
+    hearer, source = hearer[heard], source[heard]
+    vec = _pair_vectors(
+        p[hearer] - p[source],
+        w[hearer, source],
+        kk[hearer, source],
+        params,
+        id_arr[hearer],
+        id_arr[source],
+    )
+    out: FloatArray = np.stack(
+        [np.bincount(hearer, weights=vec[:, a], minlength=n) for a in range(3)], axis=1
+    )
+    return out
+
+
+def obstacle_repulsion(s_m: ArrayLike, params: ObstacleFieldParams) -> FloatArray:
+    """Base repulsion (m/s) at surface distance s: saturated, max inside r_min, 0 beyond r_max."""
+    s = np.asarray(s_m, dtype=np.float64)
+    sat = params.max_repulsion_mps
+    g = np.minimum(_repulsion(s, params.r_min_m, params.b, params.c), sat)
+    g = np.where(s <= params.r_min_m, sat, g)
+    result: FloatArray = np.where(s > params.r_max_m, 0.0, g)
+    return result
+
+
+def obstacle_factor(closing_speed_mps: ArrayLike, params: ObstacleFieldParams) -> FloatArray:
+    """1 + k(V_o), k = e^-1 V_o for closing V_o > 0, 0 when receding, k <= k_factor_max."""
+    v = np.asarray(closing_speed_mps, dtype=np.float64)
+    k = np.clip(v * math.exp(-1.0), 0.0, params.k_factor_max)
+    result: FloatArray = 1.0 + k
+    return result
+
+
+def closing_speed_mps(
+    rel_pos: ArrayLike, drone_vel: ArrayLike, obstacle_vel: ArrayLike
+) -> FloatArray:
+    """-(d/dt)|rho_io| for rho_io = drone - obstacle (..., 3): > 0 when they close in."""
+    rel = np.asarray(rel_pos, dtype=np.float64)
+    rel_vel = np.asarray(drone_vel, dtype=np.float64) - np.asarray(obstacle_vel, dtype=np.float64)
+    dist = np.sqrt(np.sum(rel * rel, axis=-1))
+    rate = np.sum(rel * rel_vel, axis=-1) / np.where(dist < _COINCIDENT_M, 1.0, dist)
+    result: FloatArray = np.where(dist < _COINCIDENT_M, 0.0, -rate)
+    return result
+
+
+def batch_obstacle_corrections(
+    pos: ArrayLike,
+    vel: ArrayLike,
+    centers: ArrayLike,
+    radii: ArrayLike,
+    obstacle_vel: ArrayLike,
+    params: ObstacleFieldParams,
+    use_velocity_term: bool,
+) -> FloatArray:
+    """Obstacle corrections for N drones and K spheres -> (N, 3), vectorized over both."""
+    p = np.asarray(pos, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(vel, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    kk = c.shape[0]
+    rad = np.broadcast_to(np.asarray(radii, dtype=np.float64), (kk,))
+    ov = np.broadcast_to(np.asarray(obstacle_vel, dtype=np.float64), (kk, 3))
+    if kk == 0:
+        return np.zeros_like(p)
+    rel = p[:, None, :] - c[None, :, :]  # (N, K, 3)
+    dist = np.sqrt(np.sum(rel * rel, axis=-1))
+    at_centre = dist < _COINCIDENT_M
+    # At the very centre there is no radial direction: climb (NED up), always available.
+    unit = np.where(
+        at_centre[..., None],
+        np.array([0.0, 0.0, -1.0]),
+        rel / np.where(at_centre, 1.0, dist)[..., None],
+    )
+    s = dist - rad[None, :]
+    mag = obstacle_repulsion(s, params)
+    if use_velocity_term:
+        closing = closing_speed_mps(rel, v[:, None, :], ov[None, :, :])
+        mag = mag * np.where(s > params.r_max_m, 1.0, obstacle_factor(closing, params))
+    result: FloatArray = np.sum(mag[..., None] * unit, axis=1)
+    return result
+
+
+def obstacle_corrections(
+    own_pos: ArrayLike,
+    own_vel: ArrayLike,
+    centers: ArrayLike,
+    radii: ArrayLike,
+    obstacle_vel: ArrayLike,
+    params: ObstacleFieldParams,
+    use_velocity_term: bool,
+) -> FloatArray:
+    """Sum over K spheres of [1 + k(V_o)] g_o(|rho_io| - radius) rho_io / |rho_io| -> (3,)."""
+    out = batch_obstacle_corrections(
+        np.asarray(own_pos, dtype=np.float64).reshape(1, 3),
+        np.asarray(own_vel, dtype=np.float64).reshape(1, 3),
+        centers,
+        radii,
+        obstacle_vel,
+        params,
+        use_velocity_term,
+    )
+    result: FloatArray = out[0]
+    return result
