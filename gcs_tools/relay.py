@@ -1,0 +1,103 @@
+"""The GCS-link relay of ``fsitl run``: records every datagram to a tlog and forwards it.
+
+The fdm sends its GCS link to the relay's private port; the relay writes each packet to
+``flight.tlog`` stamped with simulation time (SIM_EPOCH_US + the newest time_boot_ms seen,
+so two lockstep runs give identical logs) and, when a ground station address is given,
+forwards it there and relays the ground station's replies back to the vehicles. A private
+port means parallel runs never fight over 14550, yet QGC / MAVProxy still see the flight.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import threading
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools.tlog import TlogWriter, split_packets
+from scenarios.links import sim_time_us
+
+
+class GcsRelay:
+    def __init__(self, tlog_path: Path, host: str = "127.0.0.1",
+                 forward_to: tuple[str, int] | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 24)
+        self.sock.bind((host, 0))
+        self.port = int(self.sock.getsockname()[1])
+        self.forward_to = forward_to
+        self._gcs_sock: socket.socket | None = None
+        if forward_to is not None:
+            self._gcs_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._gcs_sock.bind((host, 0))
+        self.writer = TlogWriter(tlog_path)
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._sim_ms = 0
+        self._vehicle_addrs: dict[tuple[str, int], None] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="gcs-relay", daemon=True)
+        self.packets = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Drain what is queued, then close the tlog (nothing half-written)."""
+        self._stop.set()
+        self._thread.join(timeout=10)
+        self.writer.close()
+        self.sock.close()
+        if self._gcs_sock is not None:
+            self._gcs_sock.close()
+
+    def _stamp(self, packet: bytes) -> int:
+        try:
+            msg = self._parser.decode(bytearray(packet))
+        except Exception:  # pymavlink raises several unrelated types on bad bytes
+            msg = None
+        t_ms = getattr(msg, "time_boot_ms", None)
+        if isinstance(t_ms, int) and t_ms > self._sim_ms:
+            self._sim_ms = t_ms
+        return sim_time_us(self._sim_ms * 1e-3)
+
+    def _loop(self) -> None:
+        socks = [self.sock] + ([self._gcs_sock] if self._gcs_sock is not None else [])
+        while True:
+            ready, _, _ = select.select(socks, [], [], 0.05)
+            if not ready:
+                self.writer.poll()
+                if self._stop.is_set():
+                    return
+                continue
+            for s in ready:
+                self._drain(s)
+
+    def _drain(self, s: socket.socket) -> None:
+        while True:
+            try:
+                data, addr = s.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            finally:
+                s.setblocking(False)
+            if s is self.sock:
+                self._vehicle_addrs[addr] = None
+                for packet in split_packets(data):
+                    self.writer.write(self._stamp(packet), packet)
+                    self.packets += 1
+                if self._gcs_sock is not None and self.forward_to is not None:
+                    try:
+                        self._gcs_sock.sendto(data, self.forward_to)
+                    except OSError:
+                        pass  # no ground station listening: recording goes on
+            else:
+                for vehicle in self._vehicle_addrs:
+                    try:
+                        self.sock.sendto(data, vehicle)
+                    except OSError:
+                        pass

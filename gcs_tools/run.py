@@ -1,0 +1,292 @@
+"""`fsitl run`: fly a scenario closed loop — the fdm, one agent process per drone, the recorder.
+
+Wires the processes together over loopback UDP (free ports chosen at run time, so runs can
+go in parallel), records the GCS link to ``DIR/flight.tlog``, stops everything at the
+scenario's end or on Ctrl-C with no process left behind, then writes the report and plots
+and prints a short summary. Interface for other tools: ``RunConfig`` and ``fly(cfg)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import datetime as dt
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from gcs_tools.ports import free_udp_block
+from gcs_tools.relay import GcsRelay
+from scenarios import Scenario, ScenarioError, load_scenario
+from scenarios.loader import DEFAULT_SCENARIO
+
+METHOD_CHOICES = ("improved", "traditional", "no-weights", "no-velocity-term")
+
+
+@dataclass
+class RunConfig:
+    scenario: Scenario
+    out_dir: Path
+    method: str = "improved"
+    output: str = "velocity"
+    clock: str = "lockstep"  # lockstep | realtime | speedup
+    speedup: float = 1.0
+    duration_s: float | None = None
+    gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
+    quiet: bool = False
+    make_outputs: bool = True
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    tlog: Path
+    returncodes: dict[str, int] = field(default_factory=dict)
+    failed: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.interrupted
+
+
+def _die_with_parent() -> None:
+    """Children get SIGTERM if `fsitl run` itself dies, so none is left behind."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    os.setpgrp()  # our own group: a terminal's Ctrl-C reaches `run`, which stops them in order
+
+
+def effective_scenario(scenario: Scenario, *, seed: int | None = None,
+                       loss: float | None = None, latency_ms: float | None = None,
+                       duration_s: float | None = None) -> Scenario:
+    """The scenario with command-line overrides applied (validated like a file)."""
+    data = scenario.model_dump(mode="json", exclude_none=True)
+    if seed is not None:
+        data["seed"] = seed
+    if duration_s is not None:
+        data["duration_s"] = duration_s
+    radio = data.setdefault("radio", {})
+    if loss is not None:
+        radio["loss"] = loss
+    if latency_ms is not None:
+        radio["latency_ms"] = latency_ms
+    from scenarios.loader import parse_scenario
+
+    return parse_scenario(data, source="command line")
+
+
+def write_scenario(scenario: Scenario, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(yaml.safe_dump(scenario.model_dump(mode="json", exclude_none=True),
+                                  sort_keys=False))
+    tmp.replace(path)
+
+
+def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    log = open(log_path, "wb")  # noqa: SIM115 - closed by the child's exit
+    try:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+    finally:
+        log.close()
+
+
+def _stop_all(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.0) -> None:
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for p in procs.values():
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def fly(cfg: RunConfig) -> RunResult:
+    out = cfg.out_dir
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    scenario_path = out / "scenario.yaml"
+    write_scenario(cfg.scenario, scenario_path)
+    result = RunResult(out_dir=out, tlog=out / "flight.tlog")
+    ids = cfg.scenario.drone_ids
+    base = free_udp_block(max(ids))
+    relay = GcsRelay(result.tlog, forward_to=cfg.gcs)
+    relay.start()
+    py = sys.executable
+    clock_args = {"lockstep": ["--lockstep"], "realtime": [],
+                  "speedup": ["--speedup", f"{cfg.speedup:g}"]}[cfg.clock]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    started = time.monotonic()
+    try:
+        # Agents first: in lockstep the fdm's first tick marker must find them listening.
+        for s in ids:
+            procs[f"agent{s}"] = _spawn(
+                [py, "-m", "agent", str(scenario_path), "--id", str(s), "--method", cfg.method,
+                 "--output", cfg.output, "--base-port", str(base),
+                 *(["--lockstep"] if cfg.clock == "lockstep" else [])],
+                out / "logs" / f"agent{s}.log")
+        fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
+                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
+        if cfg.duration_s is not None:
+            fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
+        procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log")
+        fdm = procs["fdm"]
+        while fdm.poll() is None:
+            for name, p in procs.items():
+                if name != "fdm" and p.poll() is not None:
+                    result.failed.append(name)
+            if result.failed:
+                break
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        result.interrupted = True
+    finally:
+        _stop_all(procs)
+        relay.stop()
+    result.wall_s = time.monotonic() - started
+    for name, p in procs.items():
+        result.returncodes[name] = p.returncode
+    fdm_rc = result.returncodes.get("fdm")
+    if fdm_rc not in (0, None) and "fdm" not in result.failed and not result.interrupted:
+        result.failed.append("fdm")
+    # Agents we stopped with SIGTERM exit 0; any other code is a failure of theirs.
+    for name, rc in result.returncodes.items():
+        if name != "fdm" and rc not in (0, -signal.SIGTERM) and name not in result.failed:
+            result.failed.append(name)
+    return result
+
+
+def _parse_hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"loss must be in [0, 1), got {value}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if value < 0 or value != value:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default=None,
+                        help="scenario file or shipped name (default: paper_three_drones)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output directory (default runs/<scenario>-<UTC time>)")
+    parser.add_argument("--method", default="improved", choices=METHOD_CHOICES)
+    parser.add_argument("--output", default="velocity", choices=("velocity", "attitude"),
+                        help="setpoint type the agents send")
+    clock = parser.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true",
+                       help="deterministic, as fast as the agents answer (default)")
+    clock.add_argument("--realtime", action="store_true", help="real time, to watch in a GCS")
+    clock.add_argument("--speedup", type=_positive, default=None, metavar="K",
+                       help="K times real time")
+    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+                        help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--loss", type=_probability, default=None, metavar="P",
+                        help="radio loss probability")
+    parser.add_argument("--latency-ms", type=_non_negative, default=None, metavar="L",
+                        help="radio latency")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="radio seed")
+    parser.add_argument("--gcs", type=_parse_hostport, default=None, metavar="HOST:PORT",
+                        help="forward the GCS link to a ground station (default with "
+                             "--realtime/--speedup: 127.0.0.1:14550)")
+    parser.add_argument("--no-report", action="store_true", help="skip report and plots")
+
+
+def default_out_dir(scenario: Scenario) -> Path:
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path("runs") / f"{scenario.name}-{stamp}"
+
+
+def _summary(cfg: RunConfig, result: RunResult) -> int:
+    from gcs_tools.metrics import flight_summary
+
+    try:
+        lines = flight_summary(result.tlog, cfg.scenario)
+    except Exception as err:  # a broken or empty log must still end with a clear message
+        print(f"could not summarise {result.tlog}: {err}", file=sys.stderr)
+        return 1
+    for line in lines:
+        print(line)
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    name = args.scenario or DEFAULT_SCENARIO
+    try:
+        scenario = effective_scenario(load_scenario(name), seed=args.seed, loss=args.loss,
+                                      latency_ms=args.latency_ms, duration_s=args.duration)
+    except ScenarioError as err:
+        for line in err.errors:
+            print(f"{name}: {line}", file=sys.stderr)
+        return 2
+    clock = "realtime" if args.realtime else "speedup" if args.speedup else "lockstep"
+    gcs = args.gcs
+    if gcs is None and clock != "lockstep":
+        gcs = ("127.0.0.1", 14550)
+    cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
+                    method=args.method, output=args.output, clock=clock,
+                    speedup=args.speedup or 1.0, gcs=gcs)
+    try:
+        cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"--out {cfg.out_dir}: {err}", file=sys.stderr)
+        return 2
+    print(f"fsitl run: {scenario.name}, method {cfg.method}, {clock}, "
+          f"{scenario.duration_s:g} s simulated -> {cfg.out_dir}", flush=True)
+    result = fly(cfg)
+    print(f"flown in {result.wall_s:.1f} s wall; tlog {result.tlog} "
+          f"({result.tlog.stat().st_size if result.tlog.exists() else 0} bytes)")
+    for name_ in result.failed:
+        log = cfg.out_dir / "logs" / f"{name_}.log"
+        tail = log.read_text(errors="replace").splitlines()[-5:] if log.exists() else []
+        print(f"{name_} failed (exit {result.returncodes.get(name_)}); last lines of {log}:",
+              file=sys.stderr)
+        for line in tail:
+            print(f"  {line}", file=sys.stderr)
+    rc = _summary(cfg, result)
+    if not args.no_report and result.tlog.exists():
+        from gcs_tools.report import write_flight_outputs
+
+        write_flight_outputs(result.tlog, scenario, cfg.out_dir, cfg.method, scenario.seed)
+        print(f"report: {cfg.out_dir / 'report.md'}, plots in {cfg.out_dir}")
+    if result.interrupted:
+        return 130
+    return 1 if result.failed else rc
