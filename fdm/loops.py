@@ -1,0 +1,189 @@
+"""Inner loops of every aircraft: speed / pitch / yaw PIDs and a roll PD loop -> actuators.
+
+Interface: ``PidGains``, ``LoopGains``, ``TABLE2_GAINS``, ``TUNED_GAINS``, ``Commands``,
+``InnerLoops(n, gains, airframe)`` with ``update(state, cmd, dt_s) -> Actuators``,
+``reset(mask)``, and the last commands actually flown (``last_roll_cmd_rad``,
+``last_pitch_cmd_rad``, ``last_heading_cmd_rad``, ``last_airspeed_cmd_mps``) for
+NAV_CONTROLLER_OUTPUT. ``gains`` and ``airframe`` are live: fdm.params may mutate
+``loops.gains.speed.kp`` or assign a new ``loops.airframe``; the next update uses them.
+
+Velocity mode (attitude_mode False): airspeed PID -> throttle around trim(V_cmd)
+(feed-forward), pitch PID -> elevator, yaw PID -> bank command (within the roll limit) -> roll
+PD -> aileron. Attitude mode: roll target -> roll PD, pitch target -> pitch PID, throttle
+passed through; the speed and yaw PIDs are held reset so a return to velocity mode starts clean.
+Commanded airspeed is clamped to [airspeed_min, airspeed_max], pitch to the pitch limit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fdm.airframe import DEFAULT_AIRFRAME, Airframe
+from fdm.model import Actuators, FleetState, trim_throttle
+from fdm.pid import VectorPid
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass
+class PidGains:
+    kp: float
+    ki: float
+    kd: float
+
+
+@dataclass
+class LoopGains:
+    """Speed: throttle per m/s; pitch: elevator per rad; yaw: bank rad per rad of heading.
+
+    roll_kp: aileron per rad of bank error; roll_kd: aileron per rad/s of roll rate.
+    """
+
+    speed: PidGains
+    pitch: PidGains
+    yaw: PidGains
+    roll_kp: float
+    roll_kd: float
+    deriv_tau_s: float
+
+    def copy(self) -> LoopGains:
+        return LoopGains(
+            speed=PidGains(self.speed.kp, self.speed.ki, self.speed.kd),
+            pitch=PidGains(self.pitch.kp, self.pitch.ki, self.pitch.kd),
+            yaw=PidGains(self.yaw.kp, self.yaw.ki, self.yaw.kd),
+            roll_kp=self.roll_kp,
+            roll_kd=self.roll_kd,
+            deriv_tau_s=self.deriv_tau_s,
+        )
+
+
+# Article Table 2: longitudinal (speed and pitch) 1.5 / 0.1 / 0.8, lateral (yaw) 1.2 / 0.05 /
+# 0.6. The article has no roll loop; roll_kp / roll_kd place the closed roll loop at
+# wn ~ 4.5 rad/s, zeta ~ 0.86 on DEFAULT_AIRFRAME (see fdm.analysis). tau = 0.05 s filters
+# the derivative well above every loop's crossover.
+TABLE2_GAINS = LoopGains(
+    speed=PidGains(1.5, 0.1, 0.8),
+    pitch=PidGains(1.5, 0.1, 0.8),
+    yaw=PidGains(1.2, 0.05, 0.6),
+    roll_kp=1.0,
+    roll_kd=0.05,
+    deriv_tau_s=0.05,
+)
+
+# Filled in from fdm.analysis figures; see the note there.
+TUNED_GAINS = LoopGains(
+    speed=PidGains(1.5, 0.1, 0.8),
+    pitch=PidGains(1.5, 0.1, 0.8),
+    yaw=PidGains(1.2, 0.05, 0.6),
+    roll_kp=1.0,
+    roll_kd=0.05,
+    deriv_tau_s=0.05,
+)
+
+
+@dataclass
+class Commands:
+    """Per-aircraft targets, arrays (N,).
+
+    attitude_mode True: fly roll_rad / pitch_rad / throttle (SET_ATTITUDE_TARGET);
+    False: fly airspeed_mps / pitch_rad / heading_rad (velocity setpoints).
+    """
+
+    attitude_mode: BoolArray
+    airspeed_mps: FloatArray
+    pitch_rad: FloatArray
+    heading_rad: FloatArray
+    roll_rad: FloatArray
+    throttle: FloatArray
+
+    @staticmethod
+    def hold(state: FleetState, airspeed_mps: float) -> Commands:
+        """Velocity-mode commands that keep each aircraft's current heading, level, at a speed."""
+        n = state.n
+        return Commands(
+            attitude_mode=np.zeros(n, dtype=np.bool_),
+            airspeed_mps=np.full(n, float(airspeed_mps)),
+            pitch_rad=np.zeros(n),
+            heading_rad=state.heading_rad.copy(),
+            roll_rad=np.zeros(n),
+            throttle=state.throttle.copy(),
+        )
+
+
+@dataclass
+class InnerLoops:
+    n: int
+    gains: LoopGains = field(default_factory=TABLE2_GAINS.copy)
+    airframe: Airframe = DEFAULT_AIRFRAME
+
+    def __post_init__(self) -> None:
+        if self.n < 1:
+            raise ValueError(f"InnerLoops needs n >= 1, got {self.n}")
+        g = self.gains
+        self._speed = VectorPid(self.n, g.speed.kp, g.speed.ki, g.speed.kd, g.deriv_tau_s)
+        self._pitch = VectorPid(self.n, g.pitch.kp, g.pitch.ki, g.pitch.kd, g.deriv_tau_s,
+                                -1.0, 1.0)
+        self._yaw = VectorPid(self.n, g.yaw.kp, g.yaw.ki, g.yaw.kd, g.deriv_tau_s,
+                              wrap_error=True)
+        self.last_roll_cmd_rad = np.zeros(self.n)
+        self.last_pitch_cmd_rad = np.zeros(self.n)
+        self.last_heading_cmd_rad = np.zeros(self.n)
+        self.last_airspeed_cmd_mps = np.full(self.n, self.airframe.airspeed_cruise_mps)
+
+    def _sync_gains(self) -> None:
+        g = self.gains
+        for pid, pg in ((self._speed, g.speed), (self._pitch, g.pitch), (self._yaw, g.yaw)):
+            pid.kp, pid.ki, pid.kd = pg.kp, pg.ki, pg.kd
+            pid.deriv_tau_s = g.deriv_tau_s
+
+    def reset(self, mask: NDArray[np.bool_] | None = None) -> None:
+        """Clear the PID memories of the aircraft in mask (all if None)."""
+        for pid in (self._speed, self._pitch, self._yaw):
+            pid.reset(mask)
+
+    def update(self, state: FleetState, cmd: Commands, dt_s: float) -> Actuators:
+        self._sync_gains()
+        af = self.airframe
+        att = np.asarray(cmd.attitude_mode, dtype=np.bool_)
+        vel = ~att
+
+        v_cmd = np.clip(cmd.airspeed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+        theta_cmd = np.clip(cmd.pitch_rad, -af.pitch_limit_rad, af.pitch_limit_rad)
+
+        # Speed: feed-forward the level trim of the target speed, PID the remainder.
+        thr_pid = self._speed.update(
+            v_cmd, state.airspeed_mps, dt_s, feedforward=trim_throttle(v_cmd, af),
+            out_min=af.throttle_min, out_max=af.throttle_max,
+        )
+        bank_pid = self._yaw.update(
+            cmd.heading_rad, state.heading_rad, dt_s,
+            out_min=-af.roll_limit_rad, out_max=af.roll_limit_rad,
+        )
+        elevator = self._pitch.update(theta_cmd, state.pitch_rad, dt_s)
+        # Loops not flown in attitude mode keep no memory (no windup while unused).
+        if att.any():
+            self._speed.reset(att)
+            self._yaw.reset(att)
+
+        roll_cmd = np.where(
+            vel, bank_pid, np.clip(cmd.roll_rad, -af.roll_limit_rad, af.roll_limit_rad)
+        )
+        aileron = self.gains.roll_kp * (roll_cmd - state.roll_rad) \
+            - self.gains.roll_kd * state.roll_rate_rps
+        throttle = np.where(
+            vel, thr_pid, np.clip(cmd.throttle, af.throttle_min, af.throttle_max)
+        )
+
+        self.last_roll_cmd_rad = roll_cmd
+        self.last_pitch_cmd_rad = theta_cmd
+        self.last_heading_cmd_rad = np.where(vel, cmd.heading_rad, state.heading_rad)
+        self.last_airspeed_cmd_mps = np.where(vel, v_cmd, state.airspeed_mps)
+        return Actuators(
+            aileron=np.clip(aileron, -1.0, 1.0),
+            elevator=elevator,
+            throttle=throttle,
+        )
