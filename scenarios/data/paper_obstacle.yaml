@@ -1,0 +1,26 @@
+# The article's obstacle case: the paper formation meets a static spherical obstacle sitting
+# on the planned path. Local metres about home: x north, y east, alt up.
+name: paper_obstacle
+description: >-
+  Paper formation and route; a static sphere of radius 6 m centred on the route 600 m
+  ahead of the leader's start (reached after about 33 s at 18 m/s); 120 s.
+duration_s: 120
+seed: 0
+home: {lat_deg: 30.0, lon_deg: 120.0, alt_m: 0.0}
+cruise_speed_mps: 18.0
+drones:  # the article's start; weights default to leader 2, followers 1
+  - {id: 1, role: leader, start: {x_m: 1037.5, y_m: 4263.4, alt_m: 499.0}}
+  - {id: 2, role: follower, start: {x_m: 1035.6, y_m: 4262.9, alt_m: 497.0}}
+  - {id: 3, role: follower, start: {x_m: 1037.0, y_m: 4261.5, alt_m: 497.0}}
+route:  # A -> B at heading 45 deg, as in paper_three_drones
+  - {x_m: 1037.5, y_m: 4263.4, alt_m: 499.0}
+  - {x_m: 7755.0, y_m: 10980.9, alt_m: 499.0}
+apf: {r_min_m: 2.0, r_max_m: 10.0, desired_distance_m: 4.0, b: 1.0, c: 1.0}
+# Obstacle distances are to the sphere's surface: repulsion starts 30 m out.
+obstacle_field: {r_min_m: 1.0, r_max_m: 30.0, b: 5.0, c: 3.0, k_factor_max: 5.0}
+topology: {edges: null}  # complete digraph, as in the article
+obstacles:
+  - id: sphere-1
+    # A + 600 m along the route (cos 45 deg = 0.7071), at the leader's altitude: dead ahead.
+    center: {x_m: 1461.76, y_m: 4687.66, alt_m: 499.0}
+    radius_m: 6.0

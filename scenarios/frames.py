@@ -1,0 +1,77 @@
+"""Frame conversions, the only place they live: local (x north, y east, alt up) <-> NED <-> WGS84.
+
+Interface (every function takes arrays of points, shape (..., 3), and returns float64 arrays
+of the same shape): ``local_to_ned``, ``ned_to_local``, ``ned_to_geodetic(ned, home)``,
+``geodetic_to_ned(lla, home)``, ``local_to_geodetic(local, home)``,
+``geodetic_to_local(lla, home)``. Geodetic points are (lat_deg, lon_deg, alt_m) on WGS84;
+``home`` is anything with ``lat_deg``, ``lon_deg``, ``alt_m`` (e.g. ``schema.Home``).
+NED and local are about home, alt measured from home's altitude along home's vertical: the
+local frame is home's tangent plane, so a point at local alt h, r metres away, is about
+r^2 / (2 R_earth) higher above the ellipsoid than h + home.alt_m (1.5 m at the paper's 4.4 km).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+import pymap3d
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class HomeLike(Protocol):
+    @property
+    def lat_deg(self) -> float: ...
+
+    @property
+    def lon_deg(self) -> float: ...
+
+    @property
+    def alt_m(self) -> float: ...
+
+
+def _points(p: npt.ArrayLike) -> FloatArray:
+    a = np.asarray(p, dtype=np.float64)
+    if a.shape[-1:] != (3,):
+        raise ValueError(f"points must have shape (..., 3), got {a.shape}")
+    return a
+
+
+def local_to_ned(local: npt.ArrayLike) -> FloatArray:
+    """(x north, y east, alt up) -> (north, east, down)."""
+    a = _points(local)
+    out: FloatArray = a * np.array([1.0, 1.0, -1.0])
+    return out
+
+
+def ned_to_local(ned: npt.ArrayLike) -> FloatArray:
+    """(north, east, down) -> (x north, y east, alt up); the same flip of the last axis."""
+    return local_to_ned(ned)
+
+
+def ned_to_geodetic(ned: npt.ArrayLike, home: HomeLike) -> FloatArray:
+    a = _points(ned)
+    lat, lon, alt = pymap3d.ned2geodetic(
+        a[..., 0], a[..., 1], a[..., 2], home.lat_deg, home.lon_deg, home.alt_m
+    )
+    return np.stack([np.asarray(lat), np.asarray(lon), np.asarray(alt)], axis=-1).astype(
+        np.float64
+    )
+
+
+def geodetic_to_ned(lla: npt.ArrayLike, home: HomeLike) -> FloatArray:
+    a = _points(lla)
+    n, e, d = pymap3d.geodetic2ned(
+        a[..., 0], a[..., 1], a[..., 2], home.lat_deg, home.lon_deg, home.alt_m
+    )
+    return np.stack([np.asarray(n), np.asarray(e), np.asarray(d)], axis=-1).astype(np.float64)
+
+
+def local_to_geodetic(local: npt.ArrayLike, home: HomeLike) -> FloatArray:
+    return ned_to_geodetic(local_to_ned(local), home)
+
+
+def geodetic_to_local(lla: npt.ArrayLike, home: HomeLike) -> FloatArray:
+    return ned_to_local(geodetic_to_ned(lla, home))
