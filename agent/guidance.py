@@ -1,0 +1,214 @@
+"""Guidance: the formation's navigation velocity, and velocity -> (V, heading, pitch) commands.
+
+Interface
+---------
+- ``GuidanceConfig``: carrot look-ahead, altitude gain and climb bound, optional slot keeping.
+- ``route_velocity(pos_ned, route_ned, cruise_mps, cfg) -> (3,)``: the leader's path A -> B.
+- ``consensus_velocity(own, nbrs, row, fallback) -> (3,)``: a follower's a_ij-weighted mean.
+- ``navigation_velocity(scenario, own, nbrs, row, cfg=GuidanceConfig()) -> (3,)``: either of
+  the above by role (the field's correction is added on top by the caller).
+- ``Limits`` (from ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG) and
+  ``commands_from_velocity(v_ned, limits) -> Commands(airspeed_mps, heading_rad, pitch_rad)``.
+
+Commands: V = |v|, heading = atan2(v_east, v_north), pitch = atan2(v_up, |v_horizontal|). The
+article's arctan(Vy/Vx) is wrong for Vx <= 0 (it folds a southbound velocity onto the
+northbound half-plane and divides by zero at Vx = 0); atan2 covers all four quadrants.
+A fixed-wing cannot stop: V below ASPD_MIN (the airframe's stall-margin speed) is clamped up
+to it, keeping the direction, and a zero velocity keeps the fallback heading. The roll limit
+does not change these commands (the heading loop banks within it); ``max_turn_rate_radps``
+gives the turn rate it allows.
+
+Leader: a carrot ``lookahead_m`` ahead along the route polyline from the closest point (so a
+displaced leader returns to the line and corners are cut smoothly); past the last point the
+last leg is extended, holding its direction. Route altitude error feeds v_up, bounded by
+``max_climb_mps``; the horizontal speed is reduced so |v| stays at cruise.
+Followers: the a_ij-weighted mean of the fresh neighbours' velocities, so the formation moves
+as one; with nobody fresh they hold their own velocity (or, not yet moving, the route's first
+leg at cruise). Slot keeping toward the leader is available but off by default
+(``slot_gain_per_s = 0``): the field's desired distances already give the shape.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from agent.methods import NeighbourStates, OwnState
+from agent.topology import TopologyRow
+from scenarios import Scenario
+from scenarios.frames import local_to_ned
+
+FloatArray = NDArray[np.float64]
+GRAVITY_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    lookahead_m: float = 60.0  # ~3 s at cruise: gentle return to the line
+    altitude_gain_per_s: float = 0.3  # v_up per metre of route altitude error
+    max_climb_mps: float = 3.0
+    slot_gain_per_s: float = 0.0  # off: the field's desired distances give the shape
+    max_slot_speed_mps: float = 3.0
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Airframe limits the agent reads from the vehicle's parameters."""
+
+    airspeed_min_mps: float  # ASPD_MIN: stall speed plus margin
+    airspeed_max_mps: float  # ASPD_MAX
+    pitch_limit_rad: float  # LIM_PTCH_DEG
+    roll_limit_rad: float  # LIM_ROLL_DEG
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.airspeed_min_mps < self.airspeed_max_mps:
+            raise ValueError(
+                f"limits: need 0 < airspeed_min_mps < airspeed_max_mps, got "
+                f"{self.airspeed_min_mps}, {self.airspeed_max_mps}"
+            )
+        if not 0.0 < self.pitch_limit_rad < math.pi / 2:
+            raise ValueError(f"limits: pitch_limit_rad must be in (0, pi/2), got "
+                             f"{self.pitch_limit_rad}")
+        if not 0.0 < self.roll_limit_rad < math.pi / 2:
+            raise ValueError(f"limits: roll_limit_rad must be in (0, pi/2), got "
+                             f"{self.roll_limit_rad}")
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, float]) -> Limits:
+        """From the vehicle's parameter table (ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG)."""
+        missing = [n for n in ("ASPD_MIN", "ASPD_MAX", "LIM_PTCH_DEG", "LIM_ROLL_DEG")
+                   if n not in params]
+        if missing:
+            raise ValueError(f"limits: missing parameter(s) {', '.join(missing)}")
+        return cls(
+            airspeed_min_mps=float(params["ASPD_MIN"]),
+            airspeed_max_mps=float(params["ASPD_MAX"]),
+            pitch_limit_rad=math.radians(params["LIM_PTCH_DEG"]),
+            roll_limit_rad=math.radians(params["LIM_ROLL_DEG"]),
+        )
+
+
+class Commands(NamedTuple):
+    airspeed_mps: float
+    heading_rad: float
+    pitch_rad: float
+
+
+def commands_from_velocity(
+    v_ned: ArrayLike, limits: Limits, fallback_heading_rad: float = 0.0
+) -> Commands:
+    """Desired NED velocity -> saturated (airspeed, heading in (-pi, pi], pitch)."""
+    v = np.asarray(v_ned, dtype=np.float64).reshape(3)
+    north, east, up = float(v[0]), float(v[1]), -float(v[2])
+    horizontal = math.hypot(north, east)
+    heading = math.atan2(east, north) if horizontal > 1e-9 else fallback_heading_rad
+    pitch = math.atan2(up, horizontal) if math.hypot(horizontal, up) > 1e-9 else 0.0
+    pitch = min(max(pitch, -limits.pitch_limit_rad), limits.pitch_limit_rad)
+    speed = math.sqrt(north * north + east * east + up * up)
+    speed = min(max(speed, limits.airspeed_min_mps), limits.airspeed_max_mps)
+    return Commands(speed, heading, pitch)
+
+
+def max_turn_rate_radps(airspeed_mps: float, limits: Limits) -> float:
+    """Coordinated-turn rate at the bank limit: g tan(phi_max) / V."""
+    return GRAVITY_MPS2 * math.tan(limits.roll_limit_rad) / max(airspeed_mps, 1e-6)
+
+
+def _unit(v: FloatArray) -> FloatArray | None:
+    n = float(np.linalg.norm(v))
+    return None if n < 1e-9 else v / n
+
+
+def route_velocity(
+    pos_ned_m: ArrayLike, route_ned_m: ArrayLike, cruise_speed_mps: float, cfg: GuidanceConfig
+) -> FloatArray:
+    """Leader velocity along the route polyline (P >= 2 points, NED), see module doc."""
+    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
+    route = np.asarray(route_ned_m, dtype=np.float64).reshape(-1, 3)
+    a, b = route[:-1, :2], route[1:, :2]
+    seg = b - a
+    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    t = np.einsum("li,li->l", p[:2] - a, seg) / length**2
+    lo = np.zeros_like(t)
+    hi = np.ones_like(t)
+    lo[0], hi[-1] = -np.inf, np.inf  # the first leg extends back, the last leg forward
+    t = np.clip(t, lo, hi)
+    dist = np.linalg.norm(a + t[:, None] * seg - p[:2], axis=1)
+    leg = len(t) - 1 - int(np.argmin(dist[::-1]))  # ties -> the later leg
+    s_closest = cum[leg] + t[leg] * length[leg]
+
+    # Carrot: arc length s + lookahead along the polyline, the last leg extended.
+    s_carrot = s_closest + cfg.lookahead_m
+    k = int(np.clip(np.searchsorted(cum, s_carrot, side="right") - 1, 0, len(length) - 1))
+    carrot = a[k] + (s_carrot - cum[k]) / length[k] * seg[k]
+    direction = _unit(carrot - p[:2])
+    if direction is None:
+        direction = seg[leg] / length[leg]
+
+    alt_route = float(np.interp(s_closest, cum, -route[:, 2]))  # ends hold their altitude
+    climb_max = min(cfg.max_climb_mps, 0.5 * cruise_speed_mps)
+    v_up = float(np.clip(cfg.altitude_gain_per_s * (alt_route + p[2]), -climb_max, climb_max))
+    v_h = math.sqrt(cruise_speed_mps**2 - v_up**2)
+    return np.array([v_h * direction[0], v_h * direction[1], -v_up])
+
+
+def consensus_velocity(
+    own: OwnState, nbrs: NeighbourStates, row: TopologyRow, fallback_ned_mps: FloatArray
+) -> FloatArray:
+    """a_ij-weighted mean of the heard neighbours' velocities; own velocity if none heard."""
+    idx = row.index_of(nbrs.ids)
+    heard = idx >= 0
+    w = row.weights[idx[heard]]
+    if w.size and float(w.sum()) > 0.0:
+        result: FloatArray = (w[:, None] * nbrs.vel_ned_mps[heard]).sum(axis=0) / w.sum()
+        return result
+    own_vel = np.asarray(own.vel_ned_mps, dtype=np.float64)
+    return own_vel if _unit(own_vel) is not None else fallback_ned_mps
+
+
+def _slot_term(
+    scenario: Scenario, own: OwnState, nbrs: NeighbourStates, cfg: GuidanceConfig
+) -> FloatArray:
+    """Weak pull to the slot about the leader; slot x is along the leader's track."""
+    slots = scenario.formation.slots
+    leader = scenario.leader_id
+    hit = np.nonzero(nbrs.ids == leader)[0]
+    if cfg.slot_gain_per_s <= 0.0 or slots is None or hit.size == 0:
+        return np.zeros(3)
+    j = int(hit[0])
+    offset = local_to_ned(slots[own.id].as_array() - slots[leader].as_array()).reshape(3)
+    track = _unit(nbrs.vel_ned_mps[j, :2])
+    c, s = (1.0, 0.0) if track is None else (float(track[0]), float(track[1]))
+    rotated = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1], offset[2]])
+    error = nbrs.pos_ned_m[j] + rotated - np.asarray(own.pos_ned_m, dtype=np.float64)
+    v = cfg.slot_gain_per_s * error
+    n = float(np.linalg.norm(v))
+    result: FloatArray = v if n <= cfg.max_slot_speed_mps else v * (cfg.max_slot_speed_mps / n)
+    return result
+
+
+def navigation_velocity(
+    scenario: Scenario,
+    own: OwnState,
+    nbrs: NeighbourStates,
+    row: TopologyRow,
+    cfg: GuidanceConfig | None = None,
+) -> FloatArray:
+    """The formation's velocity for ``own`` before the field's correction (NED, m/s)."""
+    cfg = cfg or GuidanceConfig()
+    route = local_to_ned(np.array([pt.as_array() for pt in scenario.route]))
+    if row.is_leader:
+        return route_velocity(own.pos_ned_m, route, scenario.cruise_speed_mps, cfg)
+    first_leg = _unit(route[1] - route[0])
+    assert first_leg is not None  # the schema requires a horizontal first leg
+    fallback = scenario.cruise_speed_mps * first_leg
+    v = consensus_velocity(own, nbrs, row, fallback)
+    if cfg.slot_gain_per_s > 0.0:
+        v = v + _slot_term(scenario, own, nbrs, cfg)
+    return v
