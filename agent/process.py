@@ -31,7 +31,7 @@ from agent.link import AgentLink
 from agent.methods import NeighbourStates, Obstacles, OwnState, get_method
 from agent.topology import topology_for
 from scenarios import Scenario
-from scenarios.frames import geodetic_to_ned
+from scenarios.frames import geodetic_to_ned, local_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
 
 LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG")
@@ -90,8 +90,7 @@ class NeighbourTable:
     def fresh(self, now_s: float, timeout_s: float, allowed: set[int]) -> NeighbourStates:
         ids = sorted(i for i, t in self.t_s.items() if i in allowed and now_s - t <= timeout_s)
         if not ids:
-            return NeighbourStates(np.zeros(0, dtype=np.int64), np.zeros((0, 3)),
-                                   np.zeros((0, 3)))
+            return NeighbourStates.empty()
         return NeighbourStates(
             np.array(ids, dtype=np.int64),
             np.array([self.pos_ned_m[i] for i in ids]),
@@ -101,8 +100,7 @@ class NeighbourTable:
 
 def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) -> tuple[
         NDArray[np.float64], NDArray[np.float64]]:
-    pos = geodetic_to_ned(scenario.home, np.array([msg.lat * 1e-7]), np.array([msg.lon * 1e-7]),
-                          np.array([msg.alt * 1e-3]))[0]
+    pos = geodetic_to_ned((msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3), scenario.home)
     vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) * 0.01
     return np.asarray(pos, dtype=np.float64), vel
 
@@ -181,11 +179,7 @@ class Agent:
         if missing:
             return False
         p = self.params
-        self.limits = Limits(
-            airspeed_min_mps=p["ASPD_MIN"], airspeed_max_mps=p["ASPD_MAX"],
-            pitch_limit_rad=math.radians(p["LIM_PTCH_DEG"]),
-            roll_limit_rad=math.radians(p["LIM_ROLL_DEG"]),
-        )
+        self.limits = Limits.from_params(p)
         if self.cfg.output == "attitude":
             self.attitude = AttitudeController.from_params(p, self.limits.roll_limit_rad)
         return True
@@ -247,7 +241,8 @@ class Agent:
         v_nav = navigation_velocity(self.scenario, own, nbrs, self.row)
         v_corr = self.method.correction(own, nbrs, obstacles, self.row)
         v_cmd = np.asarray(v_nav, dtype=np.float64) + np.asarray(v_corr, dtype=np.float64)
-        airspeed, heading, pitch = commands_from_velocity(v_cmd, self.limits)
+        airspeed, heading, pitch = commands_from_velocity(v_cmd, self.limits,
+                                                          fallback_heading_rad=self.own.yaw_rad)
         if self.cfg.output == "velocity":
             horizontal = airspeed * math.cos(pitch)
             return (horizontal * math.cos(heading), horizontal * math.sin(heading),
@@ -258,15 +253,15 @@ class Agent:
         return (out.roll_rad, out.pitch_rad, out.yaw_rad, out.thrust)
 
     def _obstacles(self, t_s: float) -> Obstacles:
+        """Obstacles are known from the scenario, as if sensed perfectly (positions at t)."""
         obs = self.scenario.obstacles or []
         if not obs:
-            return Obstacles(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
-        centers = np.array([self.scenario.obstacle_center_at(o, t_s) for o in obs])
+            return Obstacles.empty()
+        centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
         radii = np.array([o.radius_m for o in obs])
-        vel = np.array([
-            [o.velocity.north_mps, o.velocity.east_mps, -o.velocity.up_mps]
-            if o.velocity is not None else [0.0, 0.0, 0.0] for o in obs
-        ])
+        vel = local_to_ned(np.array([
+            o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
+        ]))
         return Obstacles(centers, radii, vel)
 
     def _send(self, time_boot_ms: int, values: tuple[float, ...]) -> None:

@@ -9,6 +9,7 @@ port means parallel runs never fight over 14550, yet QGC / MAVProxy still see th
 
 from __future__ import annotations
 
+import contextlib
 import select
 import socket
 import threading
@@ -97,7 +98,5 @@ class GcsRelay:
                         pass  # no ground station listening: recording goes on
             else:
                 for vehicle in self._vehicle_addrs:
-                    try:
+                    with contextlib.suppress(OSError):
                         self.sock.sendto(data, vehicle)
-                    except OSError:
-                        pass
