@@ -6,6 +6,9 @@ packets to `Radio.submit`, and sends whatever `Radio.due` returns to agent i's l
 
 Interface:
     radio_edges(scenario) -> list[tuple[int, int]]        # (i, j): i hears j
+    radio_for(scenario, loss=None, latency_ms=None) -> Radio   # scenario `radio` + overrides
+    packets_from_telemetry(sysids, tel: FleetTelemetry) -> dict[int, bytes]
+        # reuses fdm.telemetry's GLOBAL_POSITION_INT builder (the vehicle's own fields)
     encode_global_positions(sysids, t_s, lat_deg, lon_deg, alt_msl_m, relative_alt_m,
                             velocity_ned_mps, heading_rad) -> dict[int, bytes]
     Radio(edges, loss, latency_s, seed)
@@ -20,13 +23,14 @@ import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm import telemetry as tm
 from scenarios.links import VEHICLE_COMPID
+from scenarios.schema import Scenario
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -35,18 +39,21 @@ FloatArray = npt.NDArray[np.float64]
 _TIME_SLACK_S = 1e-6
 
 
-class _HasNeighbours(Protocol):
-    """The part of scenarios.Scenario the radio needs (keeps this module importable alone)."""
-
-    @property
-    def drone_ids(self) -> list[int]: ...
-
-    def neighbours(self, i: int) -> list[int]: ...
-
-
-def radio_edges(scenario: _HasNeighbours) -> list[tuple[int, int]]:
+def radio_edges(scenario: Scenario) -> list[tuple[int, int]]:
     """Every directed edge (i, j) of the topology: agent i hears vehicle j."""
     return [(i, j) for i in scenario.drone_ids for j in scenario.neighbours(i)]
+
+
+def radio_for(
+    scenario: Scenario, loss: float | None = None, latency_ms: float | None = None
+) -> Radio:
+    """The scenario's radio (its topology, `radio` section and seed), with CLI overrides."""
+    return Radio(
+        radio_edges(scenario),
+        loss=scenario.radio.loss if loss is None else loss,
+        latency_s=(scenario.radio.latency_ms if latency_ms is None else latency_ms) / 1000.0,
+        seed=scenario.seed,
+    )
 
 
 class _Encoders:
@@ -107,6 +114,22 @@ def encode_global_positions(
             int(vel_cms[k, 2]),
             int(hdg_cdeg[k]),
         )
+        packets[int(sysid)] = _ENCODERS.pack(int(sysid), msg)
+    return packets
+
+
+def packets_from_telemetry(sysids: Sequence[int], tel: tm.FleetTelemetry) -> dict[int, bytes]:
+    """GLOBAL_POSITION_INT of every vehicle, built by the vehicle's own telemetry code.
+
+    Same fields as the vehicle streams on its links, so an agent cannot tell a relayed
+    neighbour state from a direct one; rows of `tel` are in the order of `sysids`.
+    """
+    packets: dict[int, bytes] = {}
+    for k, sysid in enumerate(sysids):
+        # GLOBAL_POSITION_INT uses no discrete status; build() requires one
+        st = tm.VehicleStatus(int(sysid), 0, False, 0, 0, 0)
+        msg = tm.build(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, tel, k, st)
+        assert msg is not None  # GLOBAL_POSITION_INT is always a telemetry message
         packets[int(sysid)] = _ENCODERS.pack(int(sysid), msg)
     return packets
 

@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import fields
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from fdm.radio import Radio, encode_global_positions, radio_edges
+from fdm import telemetry as tm
+from fdm.radio import (
+    Radio,
+    encode_global_positions,
+    packets_from_telemetry,
+    radio_edges,
+    radio_for,
+)
+from scenarios import load_scenario
 from scenarios.links import CONTROL_PERIOD_S
 
 COMPLETE_3 = [(i, j) for i in (1, 2, 3) for j in (1, 2, 3) if i != j]
@@ -137,19 +145,40 @@ def test_rejects_bad_parameters(loss: float, latency_s: float) -> None:
         Radio(COMPLETE_3, loss=loss, latency_s=latency_s, seed=0)
 
 
-@dataclass
-class _FakeScenario:
-    ids: list[int]
-    hears: dict[int, list[int]]
-
-    @property
-    def drone_ids(self) -> list[int]:
-        return self.ids
-
-    def neighbours(self, i: int) -> list[int]:
-        return self.hears[i]
+def test_radio_edges_follow_the_scenario_topology() -> None:
+    scen = load_scenario("paper_three_drones")
+    assert sorted(radio_edges(scen)) == sorted(COMPLETE_3)
+    radio = radio_for(scen)
+    assert (radio.loss, radio.latency_s, radio.seed) == (0.0, 0.0, scen.seed)
+    overridden = radio_for(scen, loss=0.25, latency_ms=150.0)
+    assert (overridden.loss, overridden.latency_s) == (0.25, 0.15)
 
 
-def test_radio_edges_follow_neighbours() -> None:
-    scen = _FakeScenario([1, 2, 3], {1: [], 2: [1], 3: [1, 2]})
-    assert radio_edges(scen) == [(2, 1), (3, 1), (3, 2)]
+def _telemetry(n: int) -> tm.FleetTelemetry:
+    """A FleetTelemetry of n aircraft: zeros everywhere but a few position fields."""
+    values: dict[str, object] = {}
+    for f in fields(tm.FleetTelemetry):
+        if f.type in ("int", int):
+            values[f.name] = 0
+        elif f.name in ("pos_ned_m", "vel_ned_mps", "vel_cms", "servo_us"):
+            values[f.name] = np.zeros((n, 3), dtype=np.int64 if "_cms" in f.name else float)
+        else:
+            values[f.name] = np.zeros(n, dtype=np.int64 if "Int" in str(f.type) else float)
+    tel = tm.FleetTelemetry(**values)  # type: ignore[arg-type]
+    tel.time_boot_ms = 4250
+    tel.lat_e7 = np.array([300_000_000 + k for k in range(n)], dtype=np.int64)
+    tel.lon_e7 = np.full(n, 1_200_000_000, dtype=np.int64)
+    tel.rel_alt_mm = np.full(n, 499_000, dtype=np.int64)
+    tel.vel_cms = np.tile(np.array([1270, 1270, 0], dtype=np.int64), (n, 1))
+    tel.hdg_cdeg = np.full(n, 4500, dtype=np.int64)
+    return tel
+
+
+def test_packets_from_telemetry_match_the_vehicle_fields() -> None:
+    packets = packets_from_telemetry([1, 2, 3], _telemetry(3))
+    for k, sysid in enumerate([1, 2, 3]):
+        msg = _decode(packets[sysid])
+        assert msg.get_type() == "GLOBAL_POSITION_INT"
+        assert (msg.get_srcSystem(), msg.get_srcComponent()) == (sysid, 1)
+        assert (msg.time_boot_ms, msg.lat, msg.relative_alt) == (4250, 300_000_000 + k, 499_000)
+        assert (msg.vx, msg.vy, msg.hdg) == (1270, 1270, 4500)
