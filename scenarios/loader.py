@@ -1,7 +1,7 @@
 """Reading scenario files: YAML -> validated ``Scenario``, or a ``ScenarioError`` listing why not.
 
 Interface: ``load_scenario(path_or_name) -> Scenario``, ``parse_scenario(data, source)``,
-``resolve_scenario_path(path_or_name) -> Path``, ``shipped_scenarios() -> list[str]``,
+``shipped_scenarios() -> list[str]``,
 ``DEFAULT_SCENARIO``, ``ScenarioError`` (``.errors``: one "field.path: message" per problem,
 ``.source``: the file). A bare name (``paper_three_drones`` or ``paper_three_drones.yaml``)
 that is not an existing file resolves to the shipped copy in scenarios/data.
