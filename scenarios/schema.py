@@ -21,7 +21,15 @@ from typing import Annotated, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictInt,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 RULE_ERROR_TYPE = "scenario_rule"
@@ -38,6 +46,16 @@ Edge = Annotated[tuple[StrictInt, StrictInt], Strict(False)]
 EdgeWeight = Annotated[tuple[StrictInt, StrictInt, float], Strict(False)]
 
 Issue = tuple[str, str]
+
+
+def _digit_key(value: object) -> object:
+    """JSON object keys are strings: accept "3" for slot key 3 so a json dump loads back."""
+    if isinstance(value, str) and value.isdecimal():
+        return int(value)
+    return value
+
+
+SlotKey = Annotated[DroneId, BeforeValidator(_digit_key)]
 
 
 def _raise_issues(issues: list[Issue]) -> None:
@@ -136,7 +154,7 @@ class Topology(_Model):
 
 
 class Formation(_Model):
-    slots: dict[DroneId, Position] | None = None  # offsets; pair distance = |slot_i - slot_j|
+    slots: dict[SlotKey, Position] | None = None  # offsets; pair distance = |slot_i - slot_j|
 
 
 class Obstacle(_Model):

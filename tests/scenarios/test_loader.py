@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 import yaml
 
-from scenarios import DEFAULT_SCENARIO, ScenarioError, load_scenario, shipped_scenarios
+from scenarios import (
+    DEFAULT_SCENARIO,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+    shipped_scenarios,
+)
 
 SHIPPED = ["dense_ten", "intruder", "paper_obstacle", "paper_three_drones", "swarm_50"]
 
@@ -195,3 +202,19 @@ def test_local_file_wins_over_shipped_name(tmp_path: Path, monkeypatch: pytest.M
     monkeypatch.chdir(tmp_path)
     assert load_scenario("paper_three_drones.yaml").name == "local copy"
     assert load_scenario("paper_three_drones").name == "paper_three_drones"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("mode", ["python", "json"])
+def test_dump_round_trips(name: str, mode: str) -> None:
+    s = load_scenario(name)
+    data = json.loads(s.model_dump_json()) if mode == "json" else s.model_dump()
+    assert parse_scenario(data, source="dump") == s
+
+
+def test_slot_key_must_be_an_id(tmp_path: Path) -> None:
+    data = base_data()
+    slot = {"x_m": 0, "y_m": 0, "alt_m": 0}
+    data["formation"] = {"slots": {1: slot, 2: slot, "three": slot}}
+    errors = errors_of(write(tmp_path, data))
+    assert any(e.startswith("formation.slots.three.[key]: ") for e in errors), errors
