@@ -1,0 +1,146 @@
+"""`fsitl fdm` / `python -m fdm`: arguments, scenario loading, signals, then the sim loop.
+
+Interface: ``configure(parser)``, ``run(args) -> int`` (gcs_tools.cli command protocol).
+Exit codes: 0 at the end of the run or on SIGINT / SIGTERM; 1 on a lockstep timeout or a
+runtime failure; 2 on bad input (scenario errors one per line, bad flag values).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+from types import FrameType
+
+from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, GCS_PORT
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    try:
+        value = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"port must be an integer in {text!r}") from None
+    if not 0 < value < 65536:
+        raise argparse.ArgumentTypeError(f"port {value} out of range 1..65535")
+    return host, value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer port, got {text!r}") from None
+    if not 0 < value < 65536:
+        raise argparse.ArgumentTypeError(f"port {value} out of range 1..65535")
+    return value
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default=None,
+                        help="scenario file or shipped name (default: paper_three_drones)")
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--speedup", type=_positive, default=None, metavar="K",
+                      help="run K times faster than real time")
+    pace.add_argument("--lockstep", action="store_true",
+                      help="advance a control period only when every agent has answered it")
+    parser.add_argument("--gcs", type=_address, default=(DEFAULT_HOST, GCS_PORT),
+                        metavar="HOST:PORT", help=f"GCS link address (default "
+                        f"{DEFAULT_HOST}:{GCS_PORT})")
+    parser.add_argument("--agent-host", default=DEFAULT_HOST, metavar="HOST",
+                        help="host of the agents (default 127.0.0.1)")
+    parser.add_argument("--agent-base-port", type=_port, default=AGENT_BASE_PORT, metavar="P",
+                        help=f"agent of sysid s listens on P + s - 1 (default {AGENT_BASE_PORT})")
+    parser.add_argument("--bind", default=DEFAULT_HOST, metavar="HOST",
+                        help="local address of the vehicles' sockets (default 127.0.0.1)")
+    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+                        help="simulation seconds to run (default: the scenario's duration_s)")
+    parser.add_argument("--loss", type=float, default=None, metavar="P",
+                        help="radio loss probability 0..1 (default: the scenario's)")
+    parser.add_argument("--latency-ms", type=float, default=None, metavar="L",
+                        help="radio latency in ms (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=None, metavar="N",
+                        help="radio seed (default: the scenario's)")
+    parser.add_argument("--gains", choices=("table2", "tuned"), default="table2",
+                        help="inner-loop gains: the article's Table 2 or the tuned set")
+    parser.add_argument("--lockstep-timeout", type=_positive, default=30.0, metavar="S",
+                        help="wall seconds to wait for the agents in lockstep (default 30)")
+
+
+def _fail(message: str) -> int:
+    print(f"fsitl fdm: {message}", file=sys.stderr)
+    return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    from scenarios import ScenarioError, load_scenario
+    from scenarios.loader import DEFAULT_SCENARIO
+
+    name = args.scenario or DEFAULT_SCENARIO
+    try:
+        scenario = load_scenario(name)
+    except ScenarioError as err:
+        for line in err.errors:
+            print(f"{err.source or name}: {line}", file=sys.stderr)
+        return 2
+    if args.loss is not None and not 0.0 <= args.loss <= 1.0:
+        return _fail(f"--loss must be in [0, 1], got {args.loss}")
+    if args.latency_ms is not None and not (
+        args.latency_ms >= 0.0 and math.isfinite(args.latency_ms)
+    ):
+        return _fail(f"--latency-ms must be a finite number >= 0, got {args.latency_ms}")
+    top_port = args.agent_base_port + max(scenario.drone_ids) - 1
+    if top_port > 65535:
+        return _fail(f"--agent-base-port {args.agent_base_port}: sysid "
+                     f"{max(scenario.drone_ids)} would need port {top_port} > 65535")
+
+    from fdm.sim import LockstepTimeoutError, Sim, SimConfig
+
+    mode = "lockstep" if args.lockstep else ("speedup" if args.speedup else "realtime")
+    config = SimConfig(
+        scenario=scenario, clock_mode=mode, speedup=args.speedup or 1.0, gcs=args.gcs,
+        agent_host=args.agent_host, agent_base_port=args.agent_base_port,
+        bind_host=args.bind, duration_s=args.duration, loss=args.loss,
+        latency_ms=args.latency_ms, seed=args.seed, gains=args.gains,
+        lockstep_timeout_s=args.lockstep_timeout,
+    )  # fmt: skip
+    try:
+        sim = Sim(config)
+    except OSError as err:
+        return _fail(f"cannot open the vehicles' sockets on {args.bind}: {err}")
+    except ValueError as err:
+        return _fail(str(err))
+
+    stopping = False
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        nonlocal stopping
+        stopping = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sim.run(stop=lambda: stopping)
+    except LockstepTimeoutError as err:
+        print(f"fsitl fdm: {err}", file=sys.stderr)
+        return 1
+    except FloatingPointError as err:
+        print(f"fsitl fdm: simulation failed: {err}", file=sys.stderr)
+        return 1
+    finally:
+        sim.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
