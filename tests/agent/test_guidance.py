@@ -1,0 +1,125 @@
+"""Guidance: commands from a velocity (all quadrants, saturation) and navigation velocities."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.guidance import (
+    GuidanceConfig,
+    Limits,
+    commands_from_velocity,
+    max_turn_rate_radps,
+    navigation_velocity,
+    route_velocity,
+)
+from agent.methods import NeighbourStates, OwnState
+from agent.topology import topology_for
+
+from .test_methods import scenario
+
+LIMITS = Limits(airspeed_min_mps=12.0, airspeed_max_mps=30.0,
+                pitch_limit_rad=math.radians(20.0), roll_limit_rad=math.radians(45.0))
+CFG = GuidanceConfig()
+
+
+def test_commands_for_negative_north_component() -> None:
+    # South-west at 20 m/s: arctan(Vy/Vx) = arctan(1) = +45 deg, pointing north-east: wrong.
+    cmd = commands_from_velocity([-10.0 * math.sqrt(2), -10.0 * math.sqrt(2), 0.0], LIMITS)
+    assert cmd.airspeed_mps == pytest.approx(20.0)
+    assert cmd.heading_rad == pytest.approx(-3.0 * math.pi / 4.0)
+    assert math.atan(1.0) != pytest.approx(cmd.heading_rad)
+    # Due south, climbing: pitch must be positive (arctan(Vz/Vx) would give negative).
+    _, heading, pitch = commands_from_velocity([-20.0, 0.0, -2.0], LIMITS)
+    assert abs(heading) == pytest.approx(math.pi)
+    assert pitch == pytest.approx(math.atan2(2.0, 20.0))
+    # Due east (Vx = 0): arctan(Vy/Vx) divides by zero.
+    assert commands_from_velocity([0.0, 15.0, 0.0], LIMITS).heading_rad == pytest.approx(
+        math.pi / 2)
+
+
+def test_commands_saturate_to_airframe() -> None:
+    slow = commands_from_velocity([3.0, 0.0, 0.0], LIMITS)
+    assert slow.airspeed_mps == LIMITS.airspeed_min_mps  # cannot stop: clamped up
+    assert commands_from_velocity([50.0, 0, 0], LIMITS).airspeed_mps == LIMITS.airspeed_max_mps
+    steep = commands_from_velocity([10.0, 0.0, -20.0], LIMITS)
+    assert steep.pitch_rad == pytest.approx(LIMITS.pitch_limit_rad)
+    still = commands_from_velocity(np.zeros(3), LIMITS, fallback_heading_rad=1.0)
+    assert still == (LIMITS.airspeed_min_mps, 1.0, 0.0)
+    level = commands_from_velocity([18.0, 0.0, 1e-4], LIMITS)
+    assert abs(level.pitch_rad) < 1e-4  # v_up ~ 0 keeps altitude
+    assert max_turn_rate_radps(18.0, LIMITS) == pytest.approx(9.80665 / 18.0)
+
+
+def test_limits_from_params_and_errors() -> None:
+    lim = Limits.from_params({"ASPD_MIN": 12.0, "ASPD_MAX": 30.0, "LIM_PTCH_DEG": 20.0,
+                              "LIM_ROLL_DEG": 45.0})
+    assert lim == LIMITS
+    with pytest.raises(ValueError, match="LIM_ROLL_DEG"):
+        Limits.from_params({"ASPD_MIN": 12.0, "ASPD_MAX": 30.0, "LIM_PTCH_DEG": 20.0})
+    with pytest.raises(ValueError, match="airspeed_min_mps < airspeed_max_mps"):
+        Limits(30.0, 12.0, 0.3, 0.7)
+
+
+ROUTE = np.array([[0.0, 0.0, -100.0], [1000.0, 0.0, -100.0], [1000.0, 1000.0, -100.0]])
+
+
+def test_leader_on_line_flies_the_leg_at_cruise() -> None:
+    v = route_velocity([100.0, 0.0, -100.0], ROUTE, 18.0, CFG)
+    np.testing.assert_allclose(v, [18.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_leader_displaced_returns_to_line() -> None:
+    v = route_velocity([100.0, 50.0, -100.0], ROUTE, 18.0, CFG)  # 50 m east of leg 1
+    assert v[0] > 0.0 and v[1] < 0.0
+    assert float(np.linalg.norm(v)) == pytest.approx(18.0)
+
+
+def test_leader_turns_onto_next_leg_and_holds_last_direction() -> None:
+    near_corner = route_velocity([990.0, 0.0, -100.0], ROUTE, 18.0, CFG)
+    assert near_corner[1] > 0.0  # the carrot is already on leg 2
+    past_end = route_velocity([1000.0, 3000.0, -100.0], ROUTE, 18.0, CFG)
+    np.testing.assert_allclose(past_end, [0.0, 18.0, 0.0], atol=1e-12)
+
+
+def test_leader_altitude_error_feeds_bounded_climb() -> None:
+    low = route_velocity([100.0, 0.0, -90.0], ROUTE, 18.0, CFG)  # 10 m below the route
+    assert -low[2] == pytest.approx(CFG.max_climb_mps)
+    slightly_high = route_velocity([100.0, 0.0, -101.0], ROUTE, 18.0, CFG)
+    assert -slightly_high[2] == pytest.approx(-CFG.altitude_gain_per_s)
+    assert float(np.linalg.norm(low)) == pytest.approx(18.0)
+
+
+def test_navigation_by_role() -> None:
+    s = scenario()
+    topo = topology_for(s, "improved")
+    leader = OwnState(1, np.array([10.0, 0.0, -100.0]), np.array([18.0, 0.0, 0.0]))
+    v1 = navigation_velocity(s, leader, NeighbourStates.empty(), topo.row(1))
+    np.testing.assert_allclose(v1, [18.0, 0.0, 0.0], atol=1e-12)
+    follower = OwnState(2, np.array([-3.0, 0.0, -100.0]), np.array([15.0, 1.0, 0.0]))
+    nbrs = NeighbourStates(np.array([3, 1]), np.zeros((2, 3)),
+                           np.array([[12.0, 3.0, 0.0], [18.0, 0.0, 0.0]]))
+    v2 = navigation_velocity(s, follower, nbrs, topo.row(2))
+    np.testing.assert_allclose(v2, (2 * np.array([18.0, 0, 0]) + [12.0, 3.0, 0.0]) / 3)
+    alone = navigation_velocity(s, follower, NeighbourStates.empty(), topo.row(2))
+    np.testing.assert_allclose(alone, follower.vel_ned_mps)
+    parked = OwnState(2, follower.pos_ned_m, np.zeros(3))
+    start = navigation_velocity(s, parked, NeighbourStates.empty(), topo.row(2))
+    np.testing.assert_allclose(start, [s.cruise_speed_mps, 0.0, 0.0])
+
+
+def test_optional_slot_keeping_pulls_toward_slot() -> None:
+    slots = {1: {"x_m": 0.0, "y_m": 0.0, "alt_m": 0.0}, 2: {"x_m": -5.0, "y_m": 0.0, "alt_m": 0.0},
+             3: {"x_m": 0.0, "y_m": -5.0, "alt_m": 0.0}}
+    s = scenario(formation={"slots": slots})
+    row = topology_for(s, "improved").row(2)
+    # Leader flying east: slot 2 (5 m behind) is 5 m west of it; drone 2 sits 10 m west.
+    nbrs = NeighbourStates(np.array([1]), np.array([[0.0, 0.0, -100.0]]),
+                           np.array([[0.0, 18.0, 0.0]]))
+    own = OwnState(2, np.array([0.0, -10.0, -100.0]), np.array([0.0, 18.0, 0.0]))
+    off = navigation_velocity(s, own, nbrs, row)
+    on = navigation_velocity(s, own, nbrs, row, GuidanceConfig(slot_gain_per_s=0.2))
+    np.testing.assert_allclose(off, [0.0, 18.0, 0.0])
+    np.testing.assert_allclose(on, [0.0, 19.0, 0.0], atol=1e-12)
