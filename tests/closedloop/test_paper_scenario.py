@@ -1,0 +1,79 @@
+"""The article's scenario flown closed loop: fdm + three agent processes over loopback UDP.
+
+Lockstep, so every figure here is reproducible: the same run twice gives identical tlogs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_tools.metrics import MetricContext, compute_report, fleet_track, pair_distances
+from gcs_tools.run import RunConfig, RunResult, effective_scenario, fly
+from gcs_tools.tlog import FlightLog
+from scenarios import load_scenario
+
+pytestmark = pytest.mark.closedloop
+
+DURATION_S = 90.0
+# Measured with `fsitl run --duration 90` (lockstep): the pairs settle inside 4 +- 0.4 m well
+# before this; the test states the bound it holds the method to.
+CONVERGED_BY_S = 60.0
+
+
+def _fly(tmp_path: Path, name: str, output: str = "velocity",
+         method: str = "improved") -> tuple[RunResult, FlightLog]:
+    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=DURATION_S)
+    result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / name, method=method,
+                           output=output, make_outputs=False))
+    assert result.ok, f"processes failed: {result.failed} {result.returncodes}"
+    return result, FlightLog.load(result.tlog, scenario.home)
+
+
+@pytest.fixture(scope="module")
+def velocity_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunResult, FlightLog]:
+    return _fly(tmp_path_factory.mktemp("paper"), "velocity")
+
+
+def _check_formation(flight: FlightLog) -> None:
+    scenario = load_scenario("paper_three_drones")
+    from fdm.airframe import DEFAULT_AIRFRAME
+
+    track = fleet_track(flight, 1)
+    assert track.sysids == (1, 2, 3)
+    assert track.time_s[-1] >= DURATION_S - 1.0
+    ii, jj = [0, 0, 1], [1, 2, 2]
+    d = pair_distances(track.positions_m, ii, jj)
+    # The start is the article's: 2.80, 2.80, 1.98 m.
+    np.testing.assert_allclose(d[0], [2.80, 2.80, 1.98], atol=0.05)
+    # Never closer than the airframe's collision radius.
+    assert d.min() > DEFAULT_AIRFRAME.collision_radius_m
+    # Every pair within 4 +- 0.4 m from CONVERGED_BY_S on, to the end.
+    late = track.time_s >= CONVERGED_BY_S
+    assert np.all(np.abs(d[late] - 4.0) <= 0.4), (d[late].min(axis=0), d[late].max(axis=0))
+    # The leader (weight 2) yields less: its deviation from its nominal track is smaller.
+    ctx = MetricContext.from_scenario(scenario, DEFAULT_AIRFRAME.collision_radius_m)
+    report = compute_report(flight, ctx, "improved", 0)
+    assert report.leader_deviation_m is not None
+    for sysid, dev in report.follower_deviation_m.items():
+        assert report.leader_deviation_m < dev, (sysid, report.leader_deviation_m, dev)
+    assert report.collisions == 0
+    assert report.convergence_time_s is not None and report.convergence_time_s <= CONVERGED_BY_S
+
+
+def test_paper_scenario_velocity_output(velocity_run: tuple[RunResult, FlightLog]) -> None:
+    _check_formation(velocity_run[1])
+
+
+def test_paper_scenario_attitude_output(tmp_path: Path) -> None:
+    _check_formation(_fly(tmp_path, "attitude", output="attitude")[1])
+
+
+def test_lockstep_runs_are_identical(velocity_run: tuple[RunResult, FlightLog],
+                                     tmp_path: Path) -> None:
+    again, _ = _fly(tmp_path, "again")
+    first = velocity_run[0].tlog.read_bytes()
+    assert len(first) > 100_000
+    assert again.tlog.read_bytes() == first
