@@ -122,7 +122,7 @@ def split_packets(datagram: bytes) -> list[bytes]:
     return out
 
 
-class _Decoder:
+class PacketDecoder:
     """Stateless decoding of single packets (no sequence tracking, any sysid)."""
 
     def __init__(self) -> None:
@@ -141,7 +141,7 @@ def read_tlog(path: str | os.PathLike[str]) -> Iterator[tuple[int, Any]]:
     ends the iteration; a record that fails its checksum is skipped; unframed bytes are
     skipped one at a time until a record header with a MAVLink start byte is found."""
     data = Path(path).read_bytes()
-    decoder = _Decoder()
+    decoder = PacketDecoder()
     offset = 0
     end = len(data)
     while offset + _TS.size < end:
