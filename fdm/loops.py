@@ -74,11 +74,16 @@ TABLE2_GAINS = LoopGains(
     deriv_tau_s=0.05,
 )
 
-# Filled in from fdm.analysis figures; see the note there.
+# Table 2 is stable with wide margins on DEFAULT_AIRFRAME but slow: its large Kd on the
+# measured speed / pitch rate over-damps and its Ki leaves a slow integral tail (closed-loop
+# poles at -0.07 1/s), so 2 % settling is speed 15.4 s, pitch 19.5 s, yaw 37.7 s (`fsitl loops`).
+# TUNED_GAINS (grid search over the same linear plants, GM >= 10 dB, PM >= 45 deg, overshoot
+# <= 5 %, then backed off to keep the actuators out of saturation for ordinary steps) settles
+# speed 1.1 s, pitch 0.9 s, yaw 3.2 s with PM >= 73 deg and GM >= 22 dB. Table 2 stays default.
 TUNED_GAINS = LoopGains(
-    speed=PidGains(1.5, 0.1, 0.8),
-    pitch=PidGains(1.5, 0.1, 0.8),
-    yaw=PidGains(1.2, 0.05, 0.6),
+    speed=PidGains(1.0, 0.05, 0.05),
+    pitch=PidGains(2.5, 0.1, 0.3),
+    yaw=PidGains(1.6, 0.01, 0.1),
     roll_kp=1.0,
     roll_kd=0.05,
     deriv_tau_s=0.05,
