@@ -37,7 +37,7 @@ from fdm.clock import Clock
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops
 from fdm.model import Actuators, FleetState, initial_state, step
 from fdm.params import ParamSpec, ParamTable
-from fdm.radio import Radio, encode_global_positions, radio_edges
+from fdm.radio import Radio, packets_from_telemetry, radio_edges
 from fdm.vehicle import FleetControl, Link, Vehicle, VehicleContext
 from scenarios import Scenario, frames
 from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, PHYSICS_DT_S, SIM_EPOCH_US
@@ -312,11 +312,7 @@ class Sim:
         if self._intruders and t_us >= self._next_adsb_us:
             self._next_adsb_us = t_us + ADSB_INTERVAL_US
             self.vehicles[0].send_adsb(self._intruder_messages(t_s))
-        packets = encode_global_positions(
-            self.sysids, t_s, tel.lat_deg, tel.lon_deg, tel.alt_msl_m, tel.rel_alt_m,
-            tel.vel_ned_mps, tel.yaw_rad,
-        )  # fmt: skip
-        self.radio.submit(t_s, packets)
+        self.radio.submit(t_s, packets_from_telemetry(self.sysids, tel))
         for to_sysid, packet in self.radio.due(t_s):
             k = self._index_of.get(to_sysid)
             if k is not None:

@@ -271,8 +271,12 @@ class Vehicle:
                 msgs = link.parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises assorted errors on hostile input
                 self.ctx.control.parse_errors[self.index] += 1
-                link.parser.buf = bytearray()
-                continue
+                msgs = []
+            if link.parser.buf_len() > 0:
+                # UDP never splits a MAVLink packet across datagrams: a leftover is a
+                # truncated packet, and keeping it would swallow the next good one
+                self.ctx.control.parse_errors[self.index] += 1
+                _reset_parser(link.parser)
             link.note_sender((str(addr[0]), int(addr[1])))
             for msg in msgs:
                 try:
@@ -500,3 +504,10 @@ class Vehicle:
 def _param_name(raw: str | bytes) -> str:
     text = raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)
     return text.split("\x00", 1)[0]
+
+
+def _reset_parser(parser: mavlink2.MAVLink) -> None:
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = M.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
