@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from dataclasses import fields
 
 import numpy as np
@@ -182,3 +188,68 @@ def test_packets_from_telemetry_match_the_vehicle_fields() -> None:
         assert (msg.get_srcSystem(), msg.get_srcComponent()) == (sysid, 1)
         assert (msg.time_boot_ms, msg.lat, msg.relative_alt) == (4250, 300_000_000 + k, 499_000)
         assert (msg.vx, msg.vy, msg.hdg) == (1270, 1270, 4500)
+
+
+def _agent_sockets(n: int) -> tuple[int, list[socket.socket]]:
+    """n consecutive bound loopback UDP ports (agent of sysid s listens on base + s - 1)."""
+    for _ in range(50):
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        base = probe.getsockname()[1]
+        socks = [probe]
+        try:
+            for k in range(1, n):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(sock)
+                sock.bind(("127.0.0.1", base + k))
+        except OSError:
+            for sock in socks:
+                sock.close()
+            continue
+        return base, socks
+    raise RuntimeError("no block of free UDP ports")
+
+
+def test_fdm_relays_every_neighbour_state_each_period_to_agent_links() -> None:
+    """End to end through the real fdm: agent 1's link gets 2's and 3's state every 50 ms."""
+    base, socks = _agent_sockets(3)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.bind(("127.0.0.1", 0))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fdm", "paper_three_drones", "--speedup", "4",
+             "--gcs", f"127.0.0.1:{gcs.getsockname()[1]}", "--agent-base-port", str(base),
+             "--loss", "0"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        )  # fmt: skip
+        try:
+            relayed: dict[int, list[int]] = {2: [], 3: []}
+            parser = mavlink2.MAVLink(None)
+            sock = socks[0]
+            sock.settimeout(0.2)
+            deadline = time.monotonic() + 20
+            # until 2 s of simulation time has been relayed from both neighbours
+            while min((v[-1] if v else 0) for v in relayed.values()) < 2000:
+                assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+                assert time.monotonic() < deadline, "no relayed states on agent 1's link"
+                try:
+                    data = sock.recv(65535)
+                except TimeoutError:
+                    continue
+                for msg in parser.parse_buffer(data) or []:
+                    if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() != 1:
+                        relayed[msg.get_srcSystem()].append(msg.time_boot_ms)
+        finally:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5)
+            for s in socks:
+                s.close()
+    period_ms = round(CONTROL_PERIOD_S * 1000)
+    for j, times in relayed.items():
+        # one per control period, no gaps (loss 0), no repeats, stamped on the period grid
+        assert all(t % period_ms == 0 for t in times), (j, times[:10])
+        steps = np.diff(times)
+        assert steps.size > 30 and np.all(steps == period_ms), (j, sorted(set(steps.tolist())))
