@@ -123,6 +123,7 @@ class Agent:
         self.attitude: AttitudeController | None = None
         self.next_due_s = 0.0
         self.last_answered_ms = -1
+        self.pending_marker_ms: int | None = None  # a tick marker seen before we were ready
         self.last_setpoint: tuple[int, tuple[float, ...]] | None = None
         self.setpoints_sent = 0
         self._last_retry_wall = -math.inf
@@ -156,6 +157,8 @@ class Agent:
         elif kind == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
             self.params[name.rstrip("\x00")] = float(msg.param_value)
+            if self.pending_marker_ms is not None and self.ready():
+                self._tick(self.pending_marker_ms)  # answer now rather than at the resend
         elif kind == "SYSTEM_TIME":
             self._clock(msg.time_boot_ms)
             if self.cfg.lockstep:
@@ -222,7 +225,9 @@ class Agent:
 
     def _tick(self, time_boot_ms: int) -> None:
         if self.own.pos_ned_m is None or not self.ready():
+            self.pending_marker_ms = time_boot_ms if self.cfg.lockstep else None
             return
+        self.pending_marker_ms = None
         if time_boot_ms == self.last_answered_ms and self.last_setpoint is not None:
             self._send(*self.last_setpoint)  # the marker was resent: answer it again
             return

@@ -13,6 +13,7 @@ import ctypes
 import datetime as dt
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -55,6 +56,10 @@ class RunResult:
     @property
     def ok(self) -> bool:
         return not self.failed and not self.interrupted
+
+
+class _Abort(Exception):
+    """A process failed before the flight could start."""
 
 
 def _die_with_parent() -> None:
@@ -115,6 +120,25 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.0) -
             p.wait()
 
 
+def _wait_listening(ports: list[int], procs: dict[str, subprocess.Popen[bytes]],
+                    timeout_s: float = 60.0) -> bool:
+    """True once every agent has bound its port (a port we can no longer bind is taken)."""
+    pending = set(ports)
+    deadline = time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline:
+        for port in list(pending):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    pending.discard(port)
+        if any(p.poll() is not None for p in procs.values()):
+            return False
+        if pending:
+            time.sleep(0.05)
+    return not pending
+
+
 def fly(cfg: RunConfig) -> RunResult:
     out = cfg.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -138,6 +162,9 @@ def fly(cfg: RunConfig) -> RunResult:
                  "--output", cfg.output, "--base-port", str(base),
                  *(["--lockstep"] if cfg.clock == "lockstep" else [])],
                 out / "logs" / f"agent{s}.log")
+        if not _wait_listening([base + s - 1 for s in ids], procs):
+            result.failed.extend(n for n, p in procs.items() if p.poll() is not None)
+            raise _Abort
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
                    "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
         if cfg.duration_s is not None:
@@ -153,6 +180,8 @@ def fly(cfg: RunConfig) -> RunResult:
             time.sleep(0.1)
     except KeyboardInterrupt:
         result.interrupted = True
+    except _Abort:
+        pass
     finally:
         _stop_all(procs)
         relay.stop()
@@ -235,11 +264,41 @@ def default_out_dir(scenario: Scenario) -> Path:
     return Path("runs") / f"{scenario.name}-{stamp}"
 
 
-def _summary(cfg: RunConfig, result: RunResult) -> int:
-    from gcs_tools.metrics import flight_summary
+def summary_lines(tlog: Path, scenario: Scenario) -> list[str]:
+    """Minimum separation, final pair distances, collisions: what a run prints at its end."""
+    from fdm.airframe import DEFAULT_AIRFRAME
+    from gcs_tools.metrics import MetricContext, compute_report, fleet_track, pair_distances
+    from gcs_tools.tlog import FlightLog
 
+    flight = FlightLog.load(tlog, scenario.home)
+    ctx = MetricContext.from_scenario(scenario, DEFAULT_AIRFRAME.collision_radius_m)
+    report = compute_report(flight, ctx)
+    track = fleet_track(flight, scenario.leader_id)
+    lines = [
+        f"simulated {report.duration_s:.1f} s, {len(track.sysids)} vehicles",
+        f"minimum separation {report.min_separation_m:.3f} m "
+        f"(r_min {scenario.apf.r_min_m:g} m, {report.time_below_rmin_s:.2f} s below it)",
+        f"collisions (closer than 2 x {DEFAULT_AIRFRAME.collision_radius_m:g} m): "
+        f"{report.collisions}",
+        "convergence (all formation pairs within +-10 %): "
+        + (f"{report.convergence_time_s:.1f} s" if report.convergence_time_s is not None
+           else "never"),
+    ]
+    pairs = ctx.pairs if len(ctx.pairs) <= 10 else ctx.pairs[:10]
+    if len(track.time_s):
+        idx = {s: k for k, s in enumerate(track.sysids)}
+        known = [p for p in pairs if p[0] in idx and p[1] in idx]
+        d = pair_distances(track.positions_m[-1:], [idx[p[0]] for p in known],
+                           [idx[p[1]] for p in known])[0]
+        finals = ", ".join(f"{p[0]}-{p[1]} {dist:.2f} m" for p, dist in zip(known, d, strict=True))
+        more = f" (first 10 of {len(ctx.pairs)})" if len(ctx.pairs) > 10 else ""
+        lines.append(f"final pair distances{more}: {finals}")
+    return lines
+
+
+def _summary(cfg: RunConfig, result: RunResult) -> int:
     try:
-        lines = flight_summary(result.tlog, cfg.scenario)
+        lines = summary_lines(result.tlog, cfg.scenario)
     except Exception as err:  # a broken or empty log must still end with a clear message
         print(f"could not summarise {result.tlog}: {err}", file=sys.stderr)
         return 1
