@@ -15,7 +15,11 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import numpy as np
 import pytest
+
+from scenarios import load_scenario
+from scenarios.frames import local_to_geodetic
 
 from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, free_udp_port, wait_until
 
@@ -112,8 +116,24 @@ def test_mavsdk_discovers_three_vehicles_and_reads_position_attitude(
             + abs(att.pitch_deg - math.degrees(a.msg.pitch))
             for a in atts
         ) < 1.0
-        # the paper's drones start at 497-499 m about a home at 0 m (scenario start)
-        assert 480.0 < pos.relative_altitude_m < 520.0, pos
+        # and where the scenario starts it: at most cruise speed x elapsed sim time away
+        scenario = load_scenario("paper_three_drones")
+        start = scenario.drone(sysid).start
+        lat0, lon0, _ = local_to_geodetic(
+            np.array([start.x_m, start.y_m, start.alt_m]), scenario.home
+        )
+        matched = min(
+            gpis,
+            key=lambda g: _horizontal_m(
+                pos.latitude_deg, pos.longitude_deg, g.msg.lat / 1e7, g.msg.lon / 1e7
+            ),
+        )
+        sim_t_s = matched.msg.time_boot_ms / 1000.0
+        from_start_m = _horizontal_m(lat0, lon0, pos.latitude_deg, pos.longitude_deg)
+        assert from_start_m < 5.0 + 1.2 * scenario.cruise_speed_mps * sim_t_s, (
+            f"sysid {sysid}: {from_start_m:.1f} m from its scenario start after {sim_t_s} s"
+        )
+        assert abs(pos.relative_altitude_m - start.alt_m) < 5.0 + 3.0 * sim_t_s, pos
         # a few seconds after start, with no agent, the vehicle holds course and altitude
         elapsed_s = time.monotonic() - t_start
         if elapsed_s < 15.0:
