@@ -147,7 +147,7 @@ def _report(lp: _Loop) -> LoopReport:
     gm_db = 20.0 * math.log10(gm) if gm is not None and np.isfinite(gm) and gm > 0 else math.inf
     if stable:
         t_end = min(600.0, max(20.0, 10.0 / -max_real))
-        t = np.linspace(0.0, t_end, 20001)
+        t = np.linspace(0.0, t_end, 8001)
         info = control.step_info(reference, T=t, SettlingTimeThreshold=0.02)
         rise, settle, over = info["RiseTime"], info["SettlingTime"], info["Overshoot"]
     else:
