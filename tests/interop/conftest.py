@@ -6,6 +6,7 @@ owns, and tear it down (process group, by pid) in the fixture finalizer. Interfa
     start_fdm(scenario="paper_three_drones", *extra_args) -> FdmProcess   (fixture, factory)
     GcsRelay(fdm_facing_port, client_port)   # fdm <-> third-party client, records every datagram
     wait_until(predicate, timeout_s, what, fdm=None)
+Env FSITL_INTEROP_FDM_CMD replaces `python3 -m fdm` (e.g. an installed `fsitl fdm`).
 
 The relay is how a test compares what a client (MAVSDK, MAVProxy) shows with what the fdm
 actually sent: both ends are real, the relay only forwards and keeps the last 20 messages of
