@@ -1,0 +1,141 @@
+"""`fsitl report`: the metrics of one flight (docs/metrics.md) as Markdown or JSON.
+
+Interface:
+- ``compute(tlog_path, scenario, method, seed) -> Report`` / ``build_report(...) -> dict``
+  (the JSON object, exactly the keys of ``metrics.Report``).
+- ``render_markdown(report) -> str``.
+- ``write_flight_outputs(tlog_path, scenario, out_dir, method, seed) -> Report``: report.json,
+  report.md and the plots, each written to a temp file then renamed (readers never see a
+  half-written file).
+- ``configure(parser)`` / ``run(args)``:
+  ``fsitl report TLOG [--scenario S] [--method M] [--seed N] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from gcs_tools.metrics import Report, compute_report, context_for
+from gcs_tools.tlog import FlightLog
+from scenarios import Scenario, ScenarioError, load_scenario
+
+
+def compute(tlog_path: str | os.PathLike[str], scenario: Scenario | None,
+            method: str = "unknown", seed: int = 0) -> Report:
+    flight = FlightLog.load(tlog_path, scenario.home if scenario is not None else None)
+    return compute_report(flight, context_for(scenario, flight), method, seed)
+
+
+def build_report(tlog_path: str | os.PathLike[str], scenario: Scenario | None,
+                 method: str = "unknown", seed: int = 0) -> dict[str, Any]:
+    return compute(tlog_path, scenario, method, seed).to_json_dict()
+
+
+def to_json(report: Report) -> str:
+    return json.dumps(report.to_json_dict(), indent=2, allow_nan=False) + "\n"
+
+
+def _num(x: float | None, unit: str = "", spec: str = ".3f") -> str:
+    return "n/a" if x is None else f"{x:{spec}}{(' ' + unit) if unit else ''}"
+
+
+def render_markdown(report: Report) -> str:
+    r = report
+    lines = [
+        f"# Flight report: {r.scenario}",
+        "",
+        f"Method **{r.method}**, seed **{r.seed}**, {r.duration_s:.1f} s of flight. "
+        "Definitions: docs/metrics.md.",
+        "",
+        "| metric | value |",
+        "|---|---|",
+        f"| convergence time | {_num(r.convergence_time_s, 's', '.2f') if r.convergence_time_s is not None else 'never'} |",  # noqa: E501
+        f"| min separation | {_num(r.min_separation_m, 'm')} |",
+        f"| time below r_min | {_num(r.time_below_rmin_s, 's', '.2f')} |",
+        f"| collisions | {r.collisions} |",
+        f"| leader deviation (mean) | {_num(r.leader_deviation_m, 'm')} |",
+        f"| obstacle clearance (min) | {_num(r.obstacle_clearance_m, 'm')} |",
+        "",
+        "| drone | control effort | propulsive energy (J) | follower deviation (m) "
+        "| messages/s |",
+        "|---|---|---|---|---|",
+    ]
+    for s in sorted(r.control_effort, key=int):
+        lines.append(
+            f"| {s} | {r.control_effort[s]:.3f} | {r.propulsive_energy_j.get(s, 0.0):.1f} "
+            f"| {_num(r.follower_deviation_m.get(s))} "
+            f"| {r.messages_per_s_per_agent.get(s, 0.0):.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_flight_outputs(tlog_path: str | os.PathLike[str], scenario: Scenario | None,
+                         out_dir: str | os.PathLike[str], method: str = "unknown",
+                         seed: int = 0) -> Report:
+    from gcs_tools.plot import write_plots  # matplotlib only when figures are wanted
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    flight = FlightLog.load(tlog_path, scenario.home if scenario is not None else None)
+    ctx = context_for(scenario, flight)
+    report = compute_report(flight, ctx, method, seed)
+    _atomic_write(out / "report.json", to_json(report))
+    _atomic_write(out / "report.md", render_markdown(report))
+    write_plots(flight, ctx, out, method, seed)
+    return report
+
+
+def load_inputs(tlog: Path, scenario_arg: str | None, prog: str) -> tuple[
+        FlightLog, Scenario | None] | int:
+    """Shared by plot and report: the flight and scenario, or an exit code 2 after printing
+    what is wrong."""
+    scenario: Scenario | None = None
+    if scenario_arg is not None:
+        try:
+            scenario = load_scenario(scenario_arg)
+        except ScenarioError as err:
+            for line in err.errors:
+                print(f"{prog}: {scenario_arg}: {line}", file=sys.stderr)
+            return 2
+    if not tlog.is_file():
+        print(f"{prog}: {tlog}: no such file", file=sys.stderr)
+        return 2
+    flight = FlightLog.load(tlog, scenario.home if scenario is not None else None)
+    if not flight.vehicles:
+        print(f"{prog}: {tlog}: no vehicle positions (GLOBAL_POSITION_INT) in this log",
+              file=sys.stderr)
+        return 2
+    return flight, scenario
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("tlog", type=Path, metavar="TLOG")
+    parser.add_argument("--scenario", default=None,
+                        help="scenario file or shipped name (without: every pair at 4 m, "
+                             "no route, no obstacles)")
+    parser.add_argument("--method", default="unknown", help="method that flew (default unknown)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the run (default: the scenario's, else 0)")
+    parser.add_argument("--json", action="store_true", help="JSON instead of Markdown")
+
+
+def run(args: argparse.Namespace) -> int:
+    loaded = load_inputs(args.tlog, args.scenario, "fsitl report")
+    if isinstance(loaded, int):
+        return loaded
+    flight, scenario = loaded
+    seed = args.seed if args.seed is not None else (scenario.seed if scenario else 0)
+    report = compute_report(flight, context_for(scenario, flight), args.method, seed)
+    print(to_json(report) if args.json else render_markdown(report), end="")
+    return 0

@@ -1,0 +1,108 @@
+"""fsitl report / plot: CLI output, JSON keys, atomic outputs, PNGs, bad input, 50 drones."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from conftest import HOME, scenario_dict
+from gcs_synth import SynthState, write_synthetic_tlog
+from test_metrics import REPORT_KEYS
+
+from gcs_tools.cli import main
+from gcs_tools.report import build_report, write_flight_outputs
+from scenarios import Scenario, parse_scenario
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_json_cli(known_tlog: Path, scenario_file: Path,
+                         capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["report", str(known_tlog), "--scenario", str(scenario_file), "--method",
+               "traditional", "--seed", "3", "--json"])
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out)
+    assert list(r) == REPORT_KEYS
+    assert r["method"] == "traditional" and r["seed"] == 3 and r["collisions"] == 2
+
+
+def test_report_markdown_cli(known_tlog: Path, scenario_file: Path,
+                             capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["report", str(known_tlog), "--scenario", str(scenario_file)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("# Flight report: synthetic_three")
+    assert "| collisions | 2 |" in out and "| 3 | 6.000 |" in out
+
+
+def test_report_without_scenario_defaults(known_tlog: Path) -> None:
+    r = build_report(known_tlog, None)
+    assert r["scenario"] == "unknown" and r["method"] == "unknown" and r["seed"] == 0
+    assert r["leader_deviation_m"] is None and r["obstacle_clearance_m"] is None
+    assert r["convergence_time_s"] is None  # every pair at 4 m: 2-3 sits at 8 m
+    assert r["min_separation_m"] == pytest.approx(1.0, abs=0.02)
+
+
+def test_write_flight_outputs(known_tlog: Path, scenario: Scenario, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    rep = write_flight_outputs(known_tlog, scenario, out, "improved", 1)
+    assert json.loads((out / "report.json").read_text()) == rep.to_json_dict()
+    assert "Method **improved**, seed **1**" in (out / "report.md").read_text()
+    for name in ("trajectories", "pair_distances", "tracking", "obstacle_distance"):
+        data = (out / f"{name}.png").read_bytes()
+        assert data.startswith(PNG) and len(data) > 10_000
+    assert not list(out.glob(".*tmp*"))  # no temp files left behind
+
+
+def test_plot_cli_no_obstacles(known_tlog: Path, tmp_path: Path,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    scen = tmp_path / "s.yaml"
+    scen.write_text(yaml.safe_dump(scenario_dict(obstacles=False)))
+    assert main(["plot", str(known_tlog), "--scenario", str(scen), "--out",
+                 str(tmp_path / "p")]) == 0
+    names = sorted(p.name for p in (tmp_path / "p").glob("*.png"))
+    assert names == ["pair_distances.png", "tracking.png", "trajectories.png"]
+    assert capsys.readouterr().out.count(".png") == 3
+
+
+@pytest.mark.parametrize("cmd", ["report", "plot"])
+def test_bad_inputs_exit_2(cmd: str, tmp_path: Path, known_tlog: Path,
+                           capsys: pytest.CaptureFixture[str]) -> None:
+    extra = ["--out", str(tmp_path / "o")] if cmd == "plot" else []
+    assert main([cmd, str(tmp_path / "missing.tlog"), *extra]) == 2
+    assert "no such file" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nduration_s: -1\n")
+    assert main([cmd, str(known_tlog), "--scenario", str(bad), *extra]) == 2
+    assert "duration_s" in capsys.readouterr().err
+    empty = tmp_path / "empty.tlog"
+    empty.write_bytes(b"")
+    assert main([cmd, str(empty), *extra]) == 2
+    assert "no vehicle positions" in capsys.readouterr().err
+
+
+def test_fifty_drones_envelope(tmp_path: Path) -> None:
+    n = 50
+    ring = {s: (20.0 * math.cos(2 * math.pi * s / n), 20.0 * math.sin(2 * math.pi * s / n))
+            for s in range(1, n + 1)}
+    d = scenario_dict(obstacles=False)
+    d["drones"] = [{"id": s, "role": "leader" if s == 1 else "follower",
+                    "start": {"x_m": ring[s][0], "y_m": ring[s][1], "alt_m": 100.0}}
+                   for s in range(1, n + 1)]
+    d["formation"] = {"slots": {s: {"x_m": ring[s][0], "y_m": ring[s][1], "alt_m": 0.0}
+                                for s in range(1, n + 1)}}
+    scen = parse_scenario(d)
+    tlog = tmp_path / "fifty.tlog"
+
+    def state(s: int, k: int) -> SynthState:
+        return SynthState(x_m=1.8 * k + ring[s][0], y_m=ring[s][1], alt_m=100.0)
+
+    write_synthetic_tlog(tlog, HOME, range(1, n + 1), 21, state)
+    rep = write_flight_outputs(tlog, scen, tmp_path / "o", "improved", 0)
+    chord = 2 * 20.0 * math.sin(math.pi / n)
+    assert rep.min_separation_m == pytest.approx(chord, abs=0.03)
+    assert rep.convergence_time_s == 0.0 and len(rep.control_effort) == n
+    assert (tmp_path / "o" / "pair_distances.png").read_bytes().startswith(PNG)
