@@ -140,6 +140,8 @@ class Agent:
             if src == self.cfg.sysid:
                 self.own.pos_ned_m, self.own.vel_ned_mps = pos, vel
                 self._clock(msg.time_boot_ms)
+                if self.pending_marker_ms is not None and self.ready():
+                    self._tick(self.pending_marker_ms)
             else:
                 self.neighbours.update(src, msg.time_boot_ms * 1e-3, pos, vel)
             return
@@ -221,11 +223,18 @@ class Agent:
         if self.cfg.lockstep or self.own.t_s < self.next_due_s:
             return
         self._tick(round(self.own.t_s * 1000))
-        self.next_due_s = (math.floor(self.own.t_s / CONTROL_PERIOD_S + 1e-9) + 1) * CONTROL_PERIOD_S
+        periods = math.floor(self.own.t_s / CONTROL_PERIOD_S + 1e-9) + 1
+        self.next_due_s = periods * CONTROL_PERIOD_S
 
     def _tick(self, time_boot_ms: int) -> None:
         if self.own.pos_ned_m is None or not self.ready():
             self.pending_marker_ms = time_boot_ms if self.cfg.lockstep else None
+            if self.own.pos_ned_m is None and self.cfg.lockstep:
+                # Started after the vehicle's burst for this tick: ask for the state again
+                # (standard MAV_CMD_REQUEST_MESSAGE) instead of waiting for a tick that
+                # cannot come until we answer.
+                self.link.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                       mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
             return
         self.pending_marker_ms = None
         if time_boot_ms == self.last_answered_ms and self.last_setpoint is not None:

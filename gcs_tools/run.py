@@ -58,7 +58,7 @@ class RunResult:
         return not self.failed and not self.interrupted
 
 
-class _Abort(Exception):
+class _AbortError(Exception):
     """A process failed before the flight could start."""
 
 
@@ -164,7 +164,7 @@ def fly(cfg: RunConfig) -> RunResult:
                 out / "logs" / f"agent{s}.log")
         if not _wait_listening([base + s - 1 for s in ids], procs):
             result.failed.extend(n for n, p in procs.items() if p.poll() is not None)
-            raise _Abort
+            raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
                    "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
         if cfg.duration_s is not None:
@@ -180,7 +180,7 @@ def fly(cfg: RunConfig) -> RunResult:
             time.sleep(0.1)
     except KeyboardInterrupt:
         result.interrupted = True
-    except _Abort:
+    except _AbortError:
         pass
     finally:
         _stop_all(procs)
