@@ -410,6 +410,7 @@ class Sim:
                 self._wait_lockstep()
             else:
                 self.clock.sleep_until_next(CONTROL_PERIOD_S)
+                self.serve(0.0)  # behind schedule the clock does not sleep: still read input
             if stop():
                 break
             self._apply_failsafe()
