@@ -53,6 +53,7 @@ def test_record_udp_sim_stamps_and_gcs_heartbeat(tmp_path: Path) -> None:
         ready, _, _ = select.select([tx], [], [], 5.0)  # the recorder's GCS heartbeat
         assert ready
         reply = tx.recv(1024)
+    _wait_for(lambda: writer.records >= 3)
     stop.set()
     th.join(5)
     writer.close()
