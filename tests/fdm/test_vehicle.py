@@ -208,3 +208,19 @@ def test_bad_scenario_exits_2(tmp_path: object, fdm: Start) -> None:
     res = subprocess.run([sys.executable, "-m", "fdm", "--speedup", "-3"], capture_output=True,
                          text=True, timeout=30)
     assert res.returncode == 2 and "Traceback" not in res.stderr
+
+
+def test_moving_intruder_as_adsb_vehicle(fdm: Start) -> None:
+    h = fdm("intruder")
+    sc = load_scenario("intruder")
+    a = h.gcs.wait_type("ADSB_VEHICLE", 1)
+    b = h.gcs.wait_type("ADSB_VEHICLE", 1)
+    assert a.ICAO_address == 0xF00000  # obstacle index 0
+    assert a.callsign == "intruder"  # the id, cut to ADSB's 8 characters
+    assert a.flags & M.ADSB_FLAGS_VALID_COORDS
+    assert abs(a.hor_velocity - 2500) <= 1 and abs(a.heading - 22500) <= 1
+    lla = np.array([a.lat / 1e7, a.lon / 1e7, a.altitude / 1e3])
+    ned = frames.geodetic_to_ned(lla, sc.home)
+    c0 = frames.local_to_ned(sc.obstacle_center_at(0.0))[0]
+    assert np.linalg.norm(ned[:2] - c0[:2]) < 25.0 * 30  # where the scenario puts it
+    assert (b.lat, b.lon) != (a.lat, a.lon)  # and it moves
