@@ -352,6 +352,11 @@ class _VehicleBuilder:
                 self.servo_wraps += 1  # uint32 microseconds wrap every 71.6 min
             self.servo_last_us = us
             t = (us + self.servo_wraps * (1 << 32)) * 1e-6
+            est = self._estimate(ts_us)
+            # time_usec is "since boot" for most autopilots, but some senders fill it with a
+            # truncated Unix time: trust it only when it agrees with time_boot_ms.
+            if est is not None and abs(t - est) > 1.0:
+                t = est
         else:
             t = self._estimate(ts_us)
         if t is None:

@@ -91,3 +91,26 @@ def test_gcs_heartbeats_are_not_vehicles(tmp_path: Path) -> None:
     flight = FlightLog.load(p)
     assert flight.sysids == [4]
     assert flight.home.lat_deg == pytest.approx(30.0)
+
+
+def test_servo_time_usec_not_since_boot_falls_back(tmp_path: Path) -> None:
+    """A sender that fills time_usec with truncated Unix time still lands on sim time."""
+    p = tmp_path / "s.tlog"
+    with TlogWriter(p) as w:
+        for k in range(3):
+            t_ms = 1000 + 100 * k
+            stamp = SIM_EPOCH_US + t_ms * 1000
+            w.write(stamp, _gpi(t_ms))
+            w.write(stamp, _servo(stamp % (1 << 32)))
+    servo = FlightLog.load(p).vehicles[1].servo
+    np.testing.assert_allclose(servo.time_s, [1.0, 1.1, 1.2])
+
+
+def _gpi(t_ms: int) -> bytes:
+    return pack(1, lambda m: m.global_position_int_encode(t_ms, 300000000, 1200000000, 0, 0,
+                                                           0, 0, 0, 0))
+
+
+def _servo(time_usec: int) -> bytes:
+    return pack(1, lambda m: m.servo_output_raw_encode(time_usec, 0, 1500, 1500, 1500, 0, 0,
+                                                        0, 0, 0))
