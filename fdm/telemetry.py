@@ -227,7 +227,7 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
     if msgid == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
         s = tel.servo_us[i]
         return M.MAVLink_servo_output_raw_message(
-            tel.time_usec & 0xFFFFFFFF, 0, int(s[0]), int(s[1]), int(s[2]), 0, 0, 0, 0, 0
+            (tel.time_boot_ms * 1000) & 0xFFFFFFFF, 0, int(s[0]), int(s[1]), int(s[2]), 0, 0, 0, 0, 0
         )
     if msgid == M.MAVLINK_MSG_ID_BATTERY_STATUS:
         return M.MAVLink_battery_status_message(
