@@ -13,20 +13,7 @@ import signal
 import sys
 from types import FrameType
 
-from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, GCS_PORT
-
-
-def _address(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    try:
-        value = int(port)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"port must be an integer in {text!r}") from None
-    if not 0 < value < 65536:
-        raise argparse.ArgumentTypeError(f"port {value} out of range 1..65535")
-    return host, value
+from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, GCS_PORT, address_arg, port_arg
 
 
 def _positive(text: str) -> float:
@@ -39,16 +26,6 @@ def _positive(text: str) -> float:
     return value
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer port, got {text!r}") from None
-    if not 0 < value < 65536:
-        raise argparse.ArgumentTypeError(f"port {value} out of range 1..65535")
-    return value
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario file or shipped name (default: paper_three_drones)")
@@ -57,12 +34,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       help="run K times faster than real time")
     pace.add_argument("--lockstep", action="store_true",
                       help="advance a control period only when every agent has answered it")
-    parser.add_argument("--gcs", type=_address, default=(DEFAULT_HOST, GCS_PORT),
+    parser.add_argument("--gcs", type=address_arg, default=(DEFAULT_HOST, GCS_PORT),
                         metavar="HOST:PORT", help=f"GCS link address (default "
                         f"{DEFAULT_HOST}:{GCS_PORT})")
     parser.add_argument("--agent-host", default=DEFAULT_HOST, metavar="HOST",
                         help="host of the agents (default 127.0.0.1)")
-    parser.add_argument("--agent-base-port", type=_port, default=AGENT_BASE_PORT, metavar="P",
+    parser.add_argument("--agent-base-port", type=port_arg, default=AGENT_BASE_PORT, metavar="P",
                         help=f"agent of sysid s listens on P + s - 1 (default {AGENT_BASE_PORT})")
     parser.add_argument("--bind", default=DEFAULT_HOST, metavar="HOST",
                         help="local address of the vehicles' sockets (default 127.0.0.1)")
@@ -86,15 +63,10 @@ def _fail(message: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scenarios import ScenarioError, load_scenario
-    from scenarios.loader import DEFAULT_SCENARIO
+    from scenarios.loader import load_or_report
 
-    name = args.scenario or DEFAULT_SCENARIO
-    try:
-        scenario = load_scenario(name)
-    except ScenarioError as err:
-        for line in err.errors:
-            print(f"{err.source or name}: {line}", file=sys.stderr)
+    scenario = load_or_report(args.scenario)
+    if scenario is None:
         return 2
     if args.loss is not None and not 0.0 <= args.loss <= 1.0:
         return _fail(f"--loss must be in [0, 1], got {args.loss}")

@@ -226,8 +226,9 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
         )  # fmt: skip
     if msgid == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
         s = tel.servo_us[i]
+        time_usec = (tel.time_boot_ms * 1000) & 0xFFFFFFFF  # uint32 field: wraps after 71 min
         return M.MAVLink_servo_output_raw_message(
-            (tel.time_boot_ms * 1000) & 0xFFFFFFFF, 0, int(s[0]), int(s[1]), int(s[2]), 0, 0, 0, 0, 0
+            time_usec, 0, int(s[0]), int(s[1]), int(s[2]), 0, 0, 0, 0, 0
         )
     if msgid == M.MAVLINK_MSG_ID_BATTERY_STATUS:
         return M.MAVLink_battery_status_message(

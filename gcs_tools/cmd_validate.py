@@ -8,9 +8,8 @@ are valid, else 2.
 from __future__ import annotations
 
 import argparse
-import sys
 
-from scenarios.loader import DEFAULT_SCENARIO, ScenarioError, load_scenario, shipped_scenarios
+from scenarios.loader import DEFAULT_SCENARIO, load_or_report, shipped_scenarios
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -33,13 +32,9 @@ def run(args: argparse.Namespace) -> int:
         targets += [n for n in shipped_scenarios() if n not in targets]
     failed = False
     for target in targets:
-        try:
-            scenario = load_scenario(target)
-        except ScenarioError as exc:
+        scenario = load_or_report(target)
+        if scenario is None:
             failed = True
-            source = exc.source or target
-            for error in exc.errors:
-                print(f"{source}: {error}", file=sys.stderr)
             continue
         print(f"OK {target} ({scenario.name}: {len(scenario.drones)} drones, "
               f"{scenario.duration_s:g} s)")

@@ -29,10 +29,10 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from gcs_tools.record import gcs_heartbeat, parse_host_port
+from gcs_tools.record import gcs_heartbeat
 from gcs_tools.tlog import MAV_STATE_CRITICAL, MAV_TYPE_GCS, PacketDecoder, split_packets
 from scenarios import frames
-from scenarios.links import DEFAULT_HOST, GCS_PORT, MODE_FAILSAFE, MODE_NAMES
+from scenarios.links import DEFAULT_HOST, GCS_PORT, MODE_FAILSAFE, MODE_NAMES, listen_arg
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
@@ -190,7 +190,8 @@ def listen(
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", default=f"{DEFAULT_HOST}:{GCS_PORT}", metavar="HOST:PORT",
+    parser.add_argument("--listen", type=listen_arg, default=(DEFAULT_HOST, GCS_PORT),
+                        metavar="HOST:PORT",
                         help=f"address to bind (default {DEFAULT_HOST}:{GCS_PORT})")
     parser.add_argument("--once", type=float, default=None, metavar="SECONDS",
                         help="listen SECONDS, print the table once and exit")
@@ -199,11 +200,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        host, port = parse_host_port(args.listen)
-    except ValueError as err:
-        print(f"fsitl monitor: --listen: {err}", file=sys.stderr)
-        return 2
+    host, port = args.listen
     if args.once is not None and not (args.once > 0 and math.isfinite(args.once)):
         print(f"fsitl monitor: --once must be a positive number of seconds, got {args.once}",
               file=sys.stderr)

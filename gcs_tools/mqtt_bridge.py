@@ -22,7 +22,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from scenarios.links import DEFAULT_HOST, GCS_PORT
+from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg
 
 
 @dataclass
@@ -113,17 +113,10 @@ async def bridge(listen: tuple[str, int], broker: tuple[str, int], prefix: str,
     return stats
 
 
-def _hostport(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host, int(port)
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", type=_hostport, default=(DEFAULT_HOST, GCS_PORT),
+    parser.add_argument("--listen", type=listen_arg, default=(DEFAULT_HOST, GCS_PORT),
                         metavar="HOST:PORT", help="GCS-link UDP address to listen on")
-    parser.add_argument("--broker", type=_hostport, default=(DEFAULT_HOST, 1883),
+    parser.add_argument("--broker", type=address_arg, default=(DEFAULT_HOST, 1883),
                         metavar="HOST:PORT", help="MQTT broker (default 127.0.0.1:1883)")
     parser.add_argument("--prefix", default="fsitl", help="topic prefix (default fsitl)")
     parser.add_argument("--types", default=None,

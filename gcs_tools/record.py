@@ -6,7 +6,6 @@ Interface:
   "wall" (Unix time now), "sim" (SIM_EPOCH_US + the newest time_boot_ms seen, see
   ``SimStamp``) or a callable packet -> microseconds. Every ``heartbeat_s`` it sends a GCS
   HEARTBEAT (sysid 255) to each address it has heard, so vehicles keep streaming.
-- ``parse_host_port(text) -> (host, port)``: "HOST:PORT" with a clear ValueError.
 - ``configure(parser)`` / ``run(args)``: the command. Ctrl-C / SIGTERM close the file cleanly;
   a SIGKILL loses at most the last second (TlogWriter syncs every second).
 """
@@ -29,7 +28,7 @@ from typing import Literal
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_tools.tlog import TlogWriter, split_packets
-from scenarios.links import DEFAULT_HOST, GCS_PORT, GCS_SYSID, sim_time_us
+from scenarios.links import DEFAULT_HOST, GCS_PORT, GCS_SYSID, listen_arg, sim_time_us
 
 Stamp = Literal["wall", "sim"] | Callable[[bytes], int]
 MAV_COMP_ID_MISSIONPLANNER = 190
@@ -136,23 +135,10 @@ def record_udp(
     return stats
 
 
-def parse_host_port(text: str) -> tuple[str, int]:
-    host, sep, port_s = text.rpartition(":")
-    if not sep or not host:
-        raise ValueError(f"expected HOST:PORT, got {text!r}")
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise ValueError(f"port must be an integer in {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise ValueError(f"port must be 0..65535 in {text!r}")
-    return host, port
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT.tlog", type=Path, help="tlog file to write")
     parser.add_argument(
-        "--listen", default=f"{DEFAULT_HOST}:{GCS_PORT}", metavar="HOST:PORT",
+        "--listen", type=listen_arg, default=(DEFAULT_HOST, GCS_PORT), metavar="HOST:PORT",
         help=f"address to bind (default {DEFAULT_HOST}:{GCS_PORT}; port 0 = any free port)",
     )
     parser.add_argument("--no-heartbeat", action="store_true",
@@ -160,11 +146,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        host, port = parse_host_port(args.listen)
-    except ValueError as err:
-        print(f"fsitl record: --listen: {err}", file=sys.stderr)
-        return 2
+    host, port = args.listen
     out: Path = args.out
     if not out.parent.is_dir():
         print(f"fsitl record: {out}: directory {out.parent} does not exist", file=sys.stderr)

@@ -22,7 +22,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -161,19 +161,6 @@ def read_tlog(path: str | os.PathLike[str]) -> Iterator[tuple[int, Any]]:
         offset = start + n
 
 
-class HomeLike(Protocol):
-    """Scenario.home or anything with the same three fields."""
-
-    @property
-    def lat_deg(self) -> float: ...
-
-    @property
-    def lon_deg(self) -> float: ...
-
-    @property
-    def alt_m(self) -> float: ...
-
-
 @dataclass(frozen=True)
 class Home:
     lat_deg: float
@@ -276,7 +263,7 @@ class FlightLog:
         return sorted(self.vehicles)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str], home: HomeLike | None = None) -> FlightLog:
+    def load(cls, path: str | os.PathLike[str], home: frames.HomeLike | None = None) -> FlightLog:
         """Parse a tlog once. Vehicles are the sysids that sent GLOBAL_POSITION_INT.
         Without ``home`` the first position of the lowest such sysid is the origin."""
         builders: dict[int, _VehicleBuilder] = {}

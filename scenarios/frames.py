@@ -22,6 +22,8 @@ FloatArray = npt.NDArray[np.float64]
 
 
 class HomeLike(Protocol):
+    """Scenario.home or anything with the same three fields (lat, lon in degrees, alt WGS84)."""
+
     @property
     def lat_deg(self) -> float: ...
 

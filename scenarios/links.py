@@ -1,10 +1,13 @@
 """Constants both ends of a MAVLink link agree on: ports, clock, modes, parameter names.
 
-fdm and agent never import each other; what they must agree on lives here.
+fdm and agent never import each other; what they must agree on lives here, with the one
+HOST:PORT parser every command uses (``parse_host_port``; argparse types ``address_arg``,
+``listen_arg``, ``port_arg``).
 """
 
 from __future__ import annotations
 
+import argparse
 from typing import Final
 
 DEFAULT_HOST: Final = "127.0.0.1"
@@ -44,3 +47,60 @@ def agent_port(sysid: int, base: int = AGENT_BASE_PORT) -> int:
 def sim_time_us(t_s: float) -> int:
     """Unix microseconds of a simulation time: the fixed epoch plus t."""
     return SIM_EPOCH_US + round(t_s * 1e6)
+
+
+def parse_port(text: str, *, allow_any: bool = False) -> int:
+    """A UDP port from text; 0 (bind any free port) only with ``allow_any``.
+
+    Raises ValueError naming what is wrong.
+    """
+    try:
+        port = int(text)
+    except ValueError:
+        raise ValueError(f"port must be an integer, got {text!r}") from None
+    low = 0 if allow_any else 1
+    if not low <= port <= 65535:
+        raise ValueError(f"port {port} out of range {low}..65535")
+    return port
+
+
+def parse_host_port(text: str, *, allow_any: bool = False) -> tuple[str, int]:
+    """``"HOST:PORT"`` (IPv6 as ``"[::1]:14550"``) -> (host, port); ValueError naming why not.
+
+    ``allow_any`` admits port 0, for addresses to bind (the OS picks a free port).
+    """
+    host, sep, port_text = text.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not sep or not host or (":" in host and not text.startswith("[")):
+        raise ValueError(f"expected HOST:PORT, got {text!r}")
+    try:
+        return host, parse_port(port_text, allow_any=allow_any)
+    except ValueError as err:
+        raise ValueError(f"{err} in {text!r}") from None
+
+
+# argparse ``type=`` callables: ArgumentTypeError keeps the message in argparse's exit-2 error
+# (a plain ValueError would be reported as "invalid ... value" without the reason).
+def address_arg(text: str) -> tuple[str, int]:
+    """argparse type: an address to send to (port 1..65535)."""
+    try:
+        return parse_host_port(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def listen_arg(text: str) -> tuple[str, int]:
+    """argparse type: an address to bind (port 0 = any free port)."""
+    try:
+        return parse_host_port(text, allow_any=True)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def port_arg(text: str) -> int:
+    """argparse type: a port 1..65535."""
+    try:
+        return parse_port(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None

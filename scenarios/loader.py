@@ -1,7 +1,8 @@
 """Reading scenario files: YAML -> validated ``Scenario``, or a ``ScenarioError`` listing why not.
 
 Interface: ``load_scenario(path_or_name) -> Scenario``, ``parse_scenario(data, source)``,
-``shipped_scenarios() -> list[str]``,
+``shipped_scenarios() -> list[str]``, ``load_or_report(path_or_name, prog) -> Scenario | None``
+(for commands: errors printed, None returned),
 ``DEFAULT_SCENARIO``, ``ScenarioError`` (``.errors``: one "field.path: message" per problem,
 ``.source``: the file). A bare name (``paper_three_drones`` or ``paper_three_drones.yaml``)
 that is not an existing file resolves to the shipped copy in scenarios/data.
@@ -10,6 +11,7 @@ that is not an existing file resolves to the shipped copy in scenarios/data.
 from __future__ import annotations
 
 import importlib.resources
+import sys
 from collections.abc import Hashable, Sequence
 from pathlib import Path
 from typing import Any
@@ -141,3 +143,16 @@ def load_scenario(path_or_name: str | Path = DEFAULT_SCENARIO) -> Scenario:
         problem = getattr(exc, "problem", None) or str(exc)
         raise ScenarioError([f"{where}YAML syntax error: {problem}"], source) from None
     return parse_scenario(data, source)
+
+
+def load_or_report(path_or_name: str | Path | None, prog: str = "") -> Scenario | None:
+    """``load_scenario`` for commands: on error print one "[prog: ]source: field.path: message"
+    line per problem on stderr and return None (the caller exits 2)."""
+    target = DEFAULT_SCENARIO if path_or_name is None else path_or_name
+    try:
+        return load_scenario(target)
+    except ScenarioError as err:
+        prefix = f"{prog}: " if prog else ""
+        for line in err.errors:
+            print(f"{prefix}{err.source or target}: {line}", file=sys.stderr)
+        return None

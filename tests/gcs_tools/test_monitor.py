@@ -14,10 +14,9 @@ from gcs_synth import SynthHome, heartbeat, pack
 from rich.console import Console
 
 from gcs_tools.monitor import MonitorState, build_table
-from gcs_tools.record import parse_host_port
 from gcs_tools.tlog import PacketDecoder
 from scenarios import frames
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED
+from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, parse_host_port
 
 REPO = Path(__file__).resolve().parents[2]
 HOME = SynthHome()

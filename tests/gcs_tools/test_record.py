@@ -17,9 +17,9 @@ import pytest
 from gcs_synth import heartbeat, pack
 from pymavlink import mavutil
 
-from gcs_tools.record import SimStamp, parse_host_port, record_udp
+from gcs_tools.record import SimStamp, record_udp
 from gcs_tools.tlog import TlogWriter, read_tlog
-from scenarios.links import GCS_SYSID, sim_time_us
+from scenarios.links import GCS_SYSID, parse_host_port, sim_time_us
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -69,13 +69,6 @@ def test_sim_stamp_keeps_newest_time() -> None:
     assert s(_position(1, 2000)) == sim_time_us(2.0)
     assert s(_position(2, 1000)) == sim_time_us(2.0)  # never goes backwards
     assert s(b"garbage") == sim_time_us(2.0)
-
-
-def test_parse_host_port() -> None:
-    assert parse_host_port("0.0.0.0:14550") == ("0.0.0.0", 14550)
-    for bad in ("14550", "host:", "h:99999", "h:x"):
-        with pytest.raises(ValueError):
-            parse_host_port(bad)
 
 
 def _spawn(*args: str) -> subprocess.Popen[str]:
