@@ -137,27 +137,43 @@ def airspeed_rate_mps2(
     )
 
 
+def _cruise_ratio(airspeed_mps: ArrayLike, airframe: Airframe) -> FloatArray:
+    """V / V_cruise, floored so the coefficients stay positive at (near) zero airspeed."""
+    return np.maximum(_f64(airspeed_mps), _MIN_AIRSPEED_MPS) / airframe.airspeed_cruise_mps
+
+
+def _rate_coefficients(
+    ratio: FloatArray, tau_s: float, rate_max_rps: float
+) -> tuple[FloatArray, FloatArray]:
+    # Damping scales with V, control power with dynamic pressure (V^2); at cruise the rate
+    # settles to rate_max for a full deflection with time constant tau.
+    a0 = 1.0 / tau_s
+    return a0 * ratio, a0 * rate_max_rps * ratio**2
+
+
 def roll_coefficients(
     airspeed_mps: ArrayLike, airframe: Airframe = DEFAULT_AIRFRAME
 ) -> tuple[FloatArray, FloatArray]:
     """(a_p, b_p) of p' = -a_p p + b_p aileron; a ~ V (roll damping), b ~ V^2 (dyn. pressure)."""
-    ratio = np.maximum(_f64(airspeed_mps), _MIN_AIRSPEED_MPS) / airframe.airspeed_cruise_mps
-    a0 = 1.0 / airframe.roll_rate_tau_s
-    return a0 * ratio, a0 * airframe.roll_rate_max_rps * ratio**2
+    return _rate_coefficients(
+        _cruise_ratio(airspeed_mps, airframe), airframe.roll_rate_tau_s, airframe.roll_rate_max_rps
+    )
 
 
 def pitch_coefficients(
     airspeed_mps: ArrayLike, airframe: Airframe = DEFAULT_AIRFRAME
 ) -> tuple[FloatArray, FloatArray]:
     """(a_q, b_q) of q' = -a_q q + b_q elevator, scaled with airspeed like the roll pair."""
-    ratio = np.maximum(_f64(airspeed_mps), _MIN_AIRSPEED_MPS) / airframe.airspeed_cruise_mps
-    a0 = 1.0 / airframe.pitch_rate_tau_s
-    return a0 * ratio, a0 * airframe.pitch_rate_max_rps * ratio**2
+    return _rate_coefficients(
+        _cruise_ratio(airspeed_mps, airframe),
+        airframe.pitch_rate_tau_s,
+        airframe.pitch_rate_max_rps,
+    )
 
 
 def flight_path_gain(airspeed_mps: ArrayLike, airframe: Airframe = DEFAULT_AIRFRAME) -> FloatArray:
     """1/tau of gamma' = (theta - gamma) / tau: lift-curve response grows with airspeed."""
-    ratio = np.maximum(_f64(airspeed_mps), _MIN_AIRSPEED_MPS) / airframe.airspeed_cruise_mps
+    ratio = _cruise_ratio(airspeed_mps, airframe)
     return np.asarray(ratio / airframe.flight_path_tau_s, dtype=np.float64)
 
 

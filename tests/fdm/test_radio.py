@@ -26,6 +26,8 @@ from fdm.radio import (
 from scenarios import load_scenario
 from scenarios.links import CONTROL_PERIOD_S
 
+from .conftest import bind_block
+
 COMPLETE_3 = [(i, j) for i in (1, 2, 3) for j in (1, 2, 3) if i != j]
 
 
@@ -190,29 +192,9 @@ def test_packets_from_telemetry_match_the_vehicle_fields() -> None:
         assert (msg.vx, msg.vy, msg.hdg) == (1270, 1270, 4500)
 
 
-def _agent_sockets(n: int) -> tuple[int, list[socket.socket]]:
-    """n consecutive bound loopback UDP ports (agent of sysid s listens on base + s - 1)."""
-    for _ in range(50):
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        probe.bind(("127.0.0.1", 0))
-        base = probe.getsockname()[1]
-        socks = [probe]
-        try:
-            for k in range(1, n):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(sock)
-                sock.bind(("127.0.0.1", base + k))
-        except OSError:
-            for sock in socks:
-                sock.close()
-            continue
-        return base, socks
-    raise RuntimeError("no block of free UDP ports")
-
-
 def test_fdm_relays_every_neighbour_state_each_period_to_agent_links() -> None:
     """End to end through the real fdm: agent 1's link gets 2's and 3's state every 50 ms."""
-    base, socks = _agent_sockets(3)
+    base, socks = bind_block(3)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
         gcs.bind(("127.0.0.1", 0))
         proc = subprocess.Popen(

@@ -151,28 +151,23 @@ def test_set_gain_changes_behaviour(fdm: Start) -> None:
     set_guided(agent, 1)
     heading = math.radians(45.0 + 90.0)
 
-    def sp(t: int) -> object:
-        return velocity_setpoint(1, t, 18 * math.cos(heading), 18 * math.sin(heading), 0.0)
+    def max_bank_deg(seconds: float) -> float:
+        """Stream the 135 deg heading setpoint for ``seconds`` of sim time; the largest bank."""
+        bank = 0.0
+        t_end = agent.sim_time_s + seconds
+        while agent.sim_time_s < t_end:
+            msg = agent.wait(lambda m: m.get_type() in ("GLOBAL_POSITION_INT", "ATTITUDE"), 10.0)
+            if msg.get_type() == "ATTITUDE":
+                bank = max(bank, abs(math.degrees(msg.roll)))
+            else:
+                v_n, v_e = 18 * math.cos(heading), 18 * math.sin(heading)
+                agent.send(velocity_setpoint(1, msg.time_boot_ms, v_n, v_e, 0.0), 1)
+        return bank
 
-    max_bank = 0.0
-    t_end = agent.sim_time_s + 3.0
-    while agent.sim_time_s < t_end:
-        msg = agent.wait(lambda m: m.get_type() in ("GLOBAL_POSITION_INT", "ATTITUDE"), 10.0)
-        if msg.get_type() == "ATTITUDE":
-            max_bank = max(max_bank, abs(math.degrees(msg.roll)))
-        else:
-            agent.send(sp(msg.time_boot_ms), 1)
-    assert max_bank < 1.0  # yaw loop off: a heading error commands no bank
+    assert max_bank_deg(3.0) < 1.0  # yaw loop off: a heading error commands no bank
     agent.send(M.MAVLink_param_set_message(1, 1, b"YAW_KP", 1.2, M.MAV_PARAM_TYPE_REAL32), 1)
     agent.wait_type("PARAM_VALUE", 1)
-    t_end = agent.sim_time_s + 3.0
-    while agent.sim_time_s < t_end:
-        msg = agent.wait(lambda m: m.get_type() in ("GLOBAL_POSITION_INT", "ATTITUDE"), 10.0)
-        if msg.get_type() == "ATTITUDE":
-            max_bank = max(max_bank, abs(math.degrees(msg.roll)))
-        else:
-            agent.send(sp(msg.time_boot_ms), 1)
-    assert max_bank > 20.0  # gain restored: the same error banks it hard
+    assert max_bank_deg(3.0) > 20.0  # gain restored: the same error banks it hard
 
 
 def test_failsafe_and_recovery(fdm: Start) -> None:

@@ -2,7 +2,7 @@
 
 One concern: run `python3 -m fdm <scenario>` with its GCS link pointed at a port the test
 owns, and tear it down (process group, by pid) in the fixture finalizer. Interface:
-    free_udp_port() -> int
+    free_udp_port() -> int   (gcs_tools.ports; bind_block from tests.fdm.conftest)
     start_fdm(scenario="paper_three_drones", *extra_args) -> FdmProcess   (fixture, factory)
     GcsRelay(fdm_facing_port, client_port)   # fdm <-> third-party client, records every datagram
     wait_until(predicate, timeout_s, what, fdm=None)
@@ -32,6 +32,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from gcs_tools.ports import free_udp_port
+from tests.fdm.conftest import bind_block
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PAPER_SCENARIO = "paper_three_drones"
 PAPER_SYSIDS = (1, 2, 3)
@@ -39,32 +42,6 @@ PAPER_SYSIDS = (1, 2, 3)
 # command line follows the contract in docs/architecture.md.
 FDM_CMD_ENV = "FSITL_INTEROP_FDM_CMD"
 STARTUP_TIMEOUT_S = 20.0
-
-
-def free_udp_port() -> int:
-    """A UDP port free right now on loopback (bind port 0, read it, close)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def _bind_block(n: int) -> tuple[int, list[socket.socket]]:
-    """n consecutive bound UDP sockets (agent ports are base + sysid - 1)."""
-    for _ in range(50):
-        base = free_udp_port()
-        socks: list[socket.socket] = []
-        try:
-            for k in range(n):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(sock)
-                sock.bind(("127.0.0.1", base + k))
-        except OSError:
-            for sock in socks:
-                sock.close()
-            continue
-        return base, socks
-    raise RuntimeError(f"no block of {n} consecutive free UDP ports found")
 
 
 @dataclass
@@ -120,7 +97,7 @@ def start_fdm(tmp_path: Path) -> Iterator[Callable[..., FdmProcess]]:
         gcs = gcs_port if gcs_port is not None else free_udp_port()
         # the agent links get sockets that stay bound and silent: no agent runs here, and
         # a bound port keeps ICMP "port unreachable" out of the fdm's sends
-        agent_base, agent_socks = _bind_block(len(PAPER_SYSIDS))
+        agent_base, agent_socks = bind_block(len(PAPER_SYSIDS))
         sinks.extend(agent_socks)
         base_cmd = shlex.split(os.environ.get(FDM_CMD_ENV, "")) or [sys.executable, "-m", "fdm"]
         cmd = [
