@@ -1,4 +1,8 @@
-"""`fsitl agent` / `python -m agent`: arguments, scenario loading, then the agent loop."""
+"""`fsitl agent` / `python -m agent`: arguments, scenario loading, then the agent loop.
+
+``--id S`` flies one drone; ``--ids SPEC`` (``1-50``, ``1,3,5``, ``1-3,7``) flies several from
+this one process, each on its own port base + s - 1 (see ``agent.process.run_agents``).
+"""
 
 from __future__ import annotations
 
@@ -7,14 +11,55 @@ import sys
 
 from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, agent_port
 
+MAX_SYSID = 255
+
+
+def parse_ids(spec: str) -> list[int]:
+    """``1-50`` / ``1,3,5`` / ``1-3,7`` -> sorted sysids; ArgumentTypeError names the fault."""
+    ids: list[int] = []
+    for part in spec.split(","):
+        text = part.strip()
+        lo_text, dash, hi_text = text.partition("-")
+        try:
+            lo = int(lo_text)
+            hi = int(hi_text) if dash else lo
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"bad id list {spec!r}: {text!r} is not an id or a range like 1-50") from None
+        if lo > hi:
+            raise argparse.ArgumentTypeError(f"bad id list {spec!r}: empty range {text!r}")
+        if lo < 1 or hi > MAX_SYSID:
+            raise argparse.ArgumentTypeError(
+                f"bad id list {spec!r}: ids must be 1..{MAX_SYSID}, got {text!r}")
+        ids.extend(range(lo, hi + 1))
+    duplicates = sorted({i for i in ids if ids.count(i) > 1})
+    if duplicates:
+        raise argparse.ArgumentTypeError(
+            f"bad id list {spec!r}: repeated id(s) {', '.join(map(str, duplicates))}")
+    return sorted(ids)
+
+
+def _sysid(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an id: {text!r}") from None
+    if not 1 <= value <= MAX_SYSID:
+        raise argparse.ArgumentTypeError(f"ids are 1..{MAX_SYSID}, got {value}")
+    return value
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     from agent.methods import METHODS
 
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario file or shipped name (default: paper_three_drones)")
-    parser.add_argument("--id", type=int, required=True, dest="sysid",
-                        help="the sysid of the drone this agent flies")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--id", type=_sysid, dest="sysid",
+                       help="the sysid of the drone this agent flies")
+    which.add_argument("--ids", type=parse_ids, default=None, metavar="SPEC",
+                       help="fly several drones from one process, e.g. 1-50 or 1,3,5 "
+                            "(each listens on base + id - 1)")
     parser.add_argument("--method", default="improved", choices=sorted(METHODS),
                         help="avoidance method (default: improved)")
     parser.add_argument("--output", default="velocity", choices=("velocity", "attitude"),
@@ -26,9 +71,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", default=DEFAULT_HOST, metavar="HOST",
                         help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=None,
-                        help=f"UDP port to listen on (default {AGENT_BASE_PORT} + id - 1)")
+                        help=f"UDP port to listen on, with --id only (default {AGENT_BASE_PORT} "
+                             "+ id - 1)")
     parser.add_argument("--base-port", type=int, default=AGENT_BASE_PORT,
-                        help="the first agent port; this agent listens on base + id - 1")
+                        help="the first agent port; agent s listens on base + s - 1")
     parser.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
                         help="exit when the vehicle's heartbeat is lost this long (wall s)")
     parser.add_argument("--wait-first", type=float, default=60.0, metavar="S",
@@ -36,35 +82,45 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.process import Agent, AgentConfig
+    from agent.process import AgentBindError, AgentConfig, build_agents, run_agents
     from scenarios import ScenarioError, load_scenario
     from scenarios.loader import DEFAULT_SCENARIO
 
+    ids: list[int] = args.ids if args.ids is not None else [args.sysid]
+    flag = "--ids" if args.ids is not None else "--id"
+    if args.ids is not None and args.port is not None:
+        print("--port applies to --id only; with --ids each agent listens on "
+              "--base-port + id - 1", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario or DEFAULT_SCENARIO)
     except ScenarioError as err:
         for line in err.errors:
             print(f"{args.scenario or DEFAULT_SCENARIO}: {line}", file=sys.stderr)
         return 2
-    if args.sysid not in scenario.drone_ids:
-        print(f"--id {args.sysid}: no such drone in scenario {scenario.name} "
-              f"(ids: {', '.join(map(str, scenario.drone_ids))})", file=sys.stderr)
-        return 2
-    port = args.port if args.port is not None else agent_port(args.sysid, args.base_port)
-    cfg = AgentConfig(scenario=scenario, sysid=args.sysid, method=args.method,
-                      output=args.output, lockstep=args.lockstep, listen_host=args.listen,
-                      port=port, heartbeat_timeout_s=args.heartbeat_timeout)
-    try:
-        agent = Agent(cfg)
-    except OSError as err:
-        print(f"agent {args.sysid}: cannot listen on {args.listen}:{port}: {err}",
+    unknown = [s for s in ids if s not in scenario.drone_ids]
+    if unknown:
+        print(f"{flag} {', '.join(map(str, unknown))}: no such drone in scenario "
+              f"{scenario.name} (ids: {', '.join(map(str, scenario.drone_ids))})",
               file=sys.stderr)
         return 2
-    return agent.run(wait_first_s=args.wait_first)
+    cfgs = [
+        AgentConfig(scenario=scenario, sysid=s, method=args.method, output=args.output,
+                    lockstep=args.lockstep, listen_host=args.listen,
+                    port=args.port if args.port is not None else agent_port(s, args.base_port),
+                    heartbeat_timeout_s=args.heartbeat_timeout)
+        for s in ids
+    ]
+    try:
+        agents = build_agents(cfgs)
+    except AgentBindError as err:
+        print(err, file=sys.stderr)
+        return 2
+    return run_agents(agents, wait_first_s=args.wait_first)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agent",
-                                     description="one formation agent against its vehicle")
+                                     description="formation agents against their vehicles")
     configure(parser)
     return run(parser.parse_args(argv))

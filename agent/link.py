@@ -5,6 +5,7 @@ ArduPlane or the fsitl fdm. The agent identifies itself as the vehicle's onboard
 sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 
 Interface: ``AgentLink(sysid, listen_host, port)``; ``receive(timeout_s) -> list[message]``;
+``drain() -> list[message]`` (no wait; ``fileno()`` lets a host select over many links);
 ``send_*`` helpers; ``vehicle_addr`` is learnt from the first packet of the vehicle.
 """
 
@@ -74,13 +75,23 @@ class AgentLink:
     def close(self) -> None:
         self.sock.close()
 
+    def fileno(self) -> int:
+        """The socket's descriptor, so a host can select() over many links at once."""
+        return self.sock.fileno()
+
     def receive(self, timeout_s: float) -> list[mavlink.MAVLink_message]:
         """Every message waiting, or those that arrive within timeout_s if none is waiting."""
-        out: list[mavlink.MAVLink_message] = []
         ready, _, _ = select.select([self.sock], [], [], timeout_s)
-        if not ready:
-            return out
-        while True:
+        return self.drain() if ready else []
+
+    def drain(self, max_datagrams: int = 4096) -> list[mavlink.MAVLink_message]:
+        """Every message already queued on the socket, without waiting.
+
+        ``max_datagrams`` bounds one call so a flooded link cannot starve the other links
+        of a host; what is left stays queued for the next call.
+        """
+        out: list[mavlink.MAVLink_message] = []
+        for _ in range(max_datagrams):
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):

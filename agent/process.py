@@ -10,16 +10,25 @@ period (20 Hz of the vehicle's simulation time, or one lockstep tick marker) it
 
 All timing is simulation time from the vehicle's messages; only the heartbeat watchdog
 uses the wall clock (a vanished vehicle stops sending simulation time).
+
+One process may carry many agents (``run_agents``): one select() over all their links, each
+agent independent (own link, state and setpoints), so the bytes each vehicle receives are the
+same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one loop
+pass drains, over all agents, go through one vectorized frame conversion.
 """
 
 from __future__ import annotations
 
 import math
+import select
 import signal
 import sys
+import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import FrameType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,9 +38,9 @@ from agent.attitude import AttitudeController
 from agent.guidance import Limits, commands_from_velocity, navigation_velocity
 from agent.link import AgentLink
 from agent.methods import NeighbourStates, Obstacles, OwnState, get_method
-from agent.topology import topology_for
+from agent.topology import Topology, topology_for
 from scenarios import Scenario
-from scenarios.frames import geodetic_to_ned, local_to_ned
+from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
 
 LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG")
@@ -98,24 +107,43 @@ class NeighbourTable:
         )
 
 
-def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) -> tuple[
+# GLOBAL_POSITION_INT integer units -> degrees, degrees, metres; velocity cm/s -> m/s.
+_GPI_LLA_SCALE = np.array([1e-7, 1e-7, 1e-3])
+_GPI_VEL_SCALE = 0.01
+StateNed = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+
+def global_positions_to_ned(msgs: Sequence[mavlink.MAVLink_message], home: HomeLike) -> tuple[
         NDArray[np.float64], NDArray[np.float64]]:
-    pos = geodetic_to_ned((msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3), scenario.home)
-    vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64) * 0.01
-    return np.asarray(pos, dtype=np.float64), vel
+    """NED positions and velocities (n, 3) of GLOBAL_POSITION_INT messages, in one conversion.
+
+    pymap3d costs ~70 us a call whatever the size, so a host converts a whole batch at once;
+    element by element the result is bit-identical to converting one message at a time.
+    """
+    raw = np.array([(m.lat, m.lon, m.alt, m.vx, m.vy, m.vz) for m in msgs],
+                   dtype=np.float64).reshape(-1, 6)
+    pos = geodetic_to_ned(raw[:, :3] * _GPI_LLA_SCALE, home)
+    return pos, raw[:, 3:] * _GPI_VEL_SCALE
+
+
+def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) -> StateNed:
+    pos, vel = global_positions_to_ned([msg], scenario.home)
+    return pos[0], vel[0]
 
 
 class Agent:
     """Wires link, vehicle view, neighbours, method and guidance for one drone."""
 
-    def __init__(self, cfg: AgentConfig) -> None:
+    def __init__(self, cfg: AgentConfig, topology: Topology | None = None) -> None:
+        """``topology``: the method's rows for this scenario, when a host shares one."""
         self.cfg = cfg
         self.scenario = cfg.scenario
+        self.method = get_method(cfg.method)
+        self.topology = topology if topology is not None else topology_for(self.scenario,
+                                                                           self.method)
         self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port)
         self.own = OwnView()
         self.neighbours = NeighbourTable()
-        self.method = get_method(cfg.method)
-        self.topology = topology_for(self.scenario, self.method)
         self.row = self.topology.row(cfg.sysid)
         self.hears = set(int(i) for i in self.row.ids)
         self.params: dict[str, float] = {}
@@ -132,11 +160,13 @@ class Agent:
         self.stop_reason: str | None = None
 
     # -- inputs -------------------------------------------------------------------------
-    def handle(self, msg: mavlink.MAVLink_message) -> None:
+    def handle(self, msg: mavlink.MAVLink_message, state_ned: StateNed | None = None) -> None:
+        """One message from the link; ``state_ned``: a GLOBAL_POSITION_INT already converted."""
         src = msg.get_srcSystem()
         kind = msg.get_type()
         if kind == "GLOBAL_POSITION_INT":
-            pos, vel = _global_position_to_ned(self.scenario, msg)
+            pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
+                self.scenario, msg)
             if src == self.cfg.sysid:
                 self.own.pos_ned_m, self.own.vel_ned_mps = pos, vel
                 self._clock(msg.time_boot_ms)
@@ -290,35 +320,123 @@ class Agent:
         hb = self.own.last_heartbeat_wall
         return hb is not None and time.monotonic() - hb > self.cfg.heartbeat_timeout_s
 
+    def check_stop(self, started_wall: float, wait_first_s: float) -> int | None:
+        """The agent's exit code once it must stop (message on stderr), else None."""
+        if self.heartbeat_lost():
+            self.stop_reason = (f"agent {self.cfg.sysid}: vehicle heartbeat lost for "
+                                f"{self.cfg.heartbeat_timeout_s:g} s, exiting")
+            print(self.stop_reason, file=sys.stderr, flush=True)
+            return 0
+        if self.own.last_heartbeat_wall is None and time.monotonic() - started_wall > wait_first_s:
+            self.stop_reason = (f"agent {self.cfg.sysid}: no heartbeat from vehicle "
+                                f"{self.cfg.sysid} on port {self.cfg.port} within "
+                                f"{wait_first_s:g} s")
+            print(self.stop_reason, file=sys.stderr, flush=True)
+            return 1
+        return None
+
     def run(self, wait_first_s: float = 60.0) -> int:
-        started = time.monotonic()
-        stop = False
+        """Fly until the vehicle is gone or a signal: 0, or 1 if no vehicle was ever heard."""
+        return run_agents([self], wait_first_s)
 
-        def _stop(_sig: int, _frame: FrameType | None) -> None:
-            nonlocal stop
-            stop = True
 
-        signal.signal(signal.SIGTERM, _stop)
-        signal.signal(signal.SIGINT, _stop)
+class AgentBindError(Exception):
+    """An agent's link could not listen on its address."""
+
+    def __init__(self, cfg: AgentConfig, err: OSError) -> None:
+        super().__init__(f"agent {cfg.sysid}: cannot listen on {cfg.listen_host}:{cfg.port}: "
+                         f"{err.strerror or err}")
+        self.cfg = cfg
+
+
+def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
+    """Agents for ``cfgs``, sharing one topology per (scenario, method).
+
+    A port that cannot be bound raises AgentBindError after closing the links already bound.
+    """
+    topologies: dict[tuple[int, str], Topology] = {}
+    agents: list[Agent] = []
+    for cfg in cfgs:
+        key = (id(cfg.scenario), cfg.method)
+        if key not in topologies:
+            topologies[key] = topology_for(cfg.scenario, get_method(cfg.method))
         try:
-            while not stop:
-                for msg in self.link.receive(0.1):
-                    self.handle(msg)
-                self.housekeeping()
-                self.poll_free_running()
-                if self.heartbeat_lost():
-                    self.stop_reason = (f"agent {self.cfg.sysid}: vehicle heartbeat lost for "
-                                        f"{self.cfg.heartbeat_timeout_s:g} s, exiting")
-                    break
-                if (self.own.last_heartbeat_wall is None
-                        and time.monotonic() - started > wait_first_s):
-                    self.stop_reason = (f"agent {self.cfg.sysid}: no heartbeat from vehicle "
-                                        f"{self.cfg.sysid} on port {self.cfg.port} within "
-                                        f"{wait_first_s:g} s")
-                    print(self.stop_reason, file=sys.stderr)
-                    return 1
-        finally:
-            self.link.close()
-        if self.stop_reason:
-            print(self.stop_reason, file=sys.stderr)
-        return 0
+            agents.append(Agent(cfg, topologies[key]))
+        except OSError as err:
+            for agent in agents:
+                agent.link.close()
+            raise AgentBindError(cfg, err) from err
+    return agents
+
+
+def _convert_positions(inbox: Sequence[tuple[Agent, list[mavlink.MAVLink_message]]]) -> dict[
+        tuple[int, int], StateNed]:
+    """States of every GLOBAL_POSITION_INT in ``inbox`` keyed by (agent index, message index),
+    converted in one call per home (agents of one host normally share a scenario)."""
+    groups: dict[int, tuple[HomeLike, list[tuple[int, int]], list[mavlink.MAVLink_message]]] = {}
+    for a, (agent, msgs) in enumerate(inbox):
+        for m, msg in enumerate(msgs):
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                home = agent.scenario.home
+                group = groups.setdefault(id(home), (home, [], []))
+                group[1].append((a, m))
+                group[2].append(msg)
+    out: dict[tuple[int, int], StateNed] = {}
+    for group_home, where, group_msgs in groups.values():
+        pos, vel = global_positions_to_ned(group_msgs, group_home)
+        for k, key in enumerate(where):
+            out[key] = (pos[k], vel[k])
+    return out
+
+
+def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
+    """Fly several independent agents from this process, one select() over all their links.
+
+    Each pass drains every ready link, converts all positions drained at once, then hands
+    each agent its own messages in arrival order and runs its housekeeping and watchdog
+    exactly as a process of its own would. An agent that must stop closes its link; the
+    others fly on. Returns when all have stopped or on SIGTERM / SIGINT: 1 if an agent never
+    heard its vehicle, else 0.
+    """
+    started = time.monotonic()
+    stop = False
+
+    def _stop(_sig: int, _frame: FrameType | None) -> None:
+        nonlocal stop
+        stop = True
+
+    previous: dict[signal.Signals, Callable[[int, FrameType | None], Any] | int | None] = {}
+    if threading.current_thread() is threading.main_thread():  # signal() works only there
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            previous[signum] = signal.signal(signum, _stop)
+    active = list(agents)
+    rc = 0
+    try:
+        while active and not stop:
+            by_sock = {agent.link.sock: agent for agent in active}
+            try:
+                ready, _, _ = select.select(list(by_sock), [], [], 0.1)
+            except InterruptedError:
+                ready = []
+            inbox = [(by_sock[sock], by_sock[sock].link.drain()) for sock in ready]
+            states = _convert_positions(inbox)
+            for a, (agent, msgs) in enumerate(inbox):
+                for m, msg in enumerate(msgs):
+                    agent.handle(msg, states.get((a, m)))
+            still: list[Agent] = []
+            for agent in active:
+                agent.housekeeping()
+                agent.poll_free_running()
+                code = agent.check_stop(started, wait_first_s)
+                if code is None:
+                    still.append(agent)
+                else:
+                    rc = max(rc, code)
+                    agent.link.close()
+            active = still
+    finally:
+        for agent in agents:
+            agent.link.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return rc

@@ -1,9 +1,11 @@
-"""`fsitl run`: fly a scenario closed loop — the fdm, one agent process per drone, the recorder.
+"""`fsitl run`: fly a scenario closed loop — the fdm, the agent processes, the recorder.
 
 Wires the processes together over loopback UDP (free ports chosen at run time, so runs can
 go in parallel), records the GCS link to ``DIR/flight.tlog``, stops everything at the
 scenario's end or on Ctrl-C with no process left behind, then writes the report and plots
-and prints a short summary. Interface for other tools: ``RunConfig`` and ``fly(cfg)``.
+and prints a short summary (the tlog is parsed once for both). Agents run one per process up
+to 10 drones, else K per host process (``--agents-per-process``; default about two host
+processes per core). Interface for other tools: ``RunConfig`` and ``fly(cfg)``.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import datetime as dt
+import math
 import os
 import signal
 import socket
@@ -19,6 +22,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import yaml
 
@@ -27,7 +31,15 @@ from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.loader import DEFAULT_SCENARIO
 
+if TYPE_CHECKING:
+    from gcs_tools.metrics import MetricContext, Report
+    from gcs_tools.tlog import FlightLog
+
 METHOD_CHOICES = ("improved", "traditional", "no-weights", "no-velocity-term")
+# Up to this many drones every agent gets its own process (the DESIGN default).
+ONE_PER_PROCESS_MAX = 10
+HOSTS_PER_CORE = 2
+LISTEN_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -42,6 +54,7 @@ class RunConfig:
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
     quiet: bool = False
     make_outputs: bool = True
+    agents_per_process: int | None = None  # None: default_agents_per_process(N)
 
 
 @dataclass
@@ -50,8 +63,10 @@ class RunResult:
     tlog: Path
     returncodes: dict[str, int] = field(default_factory=dict)
     failed: list[str] = field(default_factory=list)
+    reasons: dict[str, str] = field(default_factory=dict)  # why a failed process failed
     interrupted: bool = False
     wall_s: float = 0.0
+    hosts: dict[str, list[int]] = field(default_factory=dict)  # agent process -> its sysids
 
     @property
     def ok(self) -> bool:
@@ -120,10 +135,11 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.0) -
             p.wait()
 
 
-def _wait_listening(ports: list[int], procs: dict[str, subprocess.Popen[bytes]],
-                    timeout_s: float = 60.0) -> bool:
-    """True once every agent has bound its port (a port we can no longer bind is taken)."""
-    pending = set(ports)
+def _wait_listening(ports: dict[int, str], procs: dict[str, subprocess.Popen[bytes]],
+                    timeout_s: float = LISTEN_TIMEOUT_S) -> set[str]:
+    """Names of the processes whose ports are not bound yet (a port we cannot bind is taken)
+    once all are bound (empty), one has exited, or ``timeout_s`` has passed."""
+    pending = dict(ports)
     deadline = time.monotonic() + timeout_s
     while pending and time.monotonic() < deadline:
         for port in list(pending):
@@ -131,12 +147,34 @@ def _wait_listening(ports: list[int], procs: dict[str, subprocess.Popen[bytes]],
                 try:
                     s.bind(("127.0.0.1", port))
                 except OSError:
-                    pending.discard(port)
+                    del pending[port]
         if any(p.poll() is not None for p in procs.values()):
-            return False
+            break
         if pending:
             time.sleep(0.05)
-    return not pending
+    return set(pending.values())
+
+
+def default_agents_per_process(n_drones: int, cores: int | None = None) -> int:
+    """1 up to ONE_PER_PROCESS_MAX drones, else enough for about two host processes per core
+    (ceil(N / 4) on 2 cores): a lockstep tick waits for every agent, so more processes than
+    cores only add switching and the start-up imports of each."""
+    if n_drones <= ONE_PER_PROCESS_MAX:
+        return 1
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+    return max(1, math.ceil(n_drones / (HOSTS_PER_CORE * cores)))
+
+
+def agent_hosts(ids: list[int], per_process: int) -> dict[str, list[int]]:
+    """Process name -> the sysids it flies: ``agent<s>`` alone, ``agents<first>-<last>``."""
+    hosts: dict[str, list[int]] = {}
+    for k in range(0, len(ids), per_process):
+        chunk = ids[k:k + per_process]
+        name = f"agent{chunk[0]}" if len(chunk) == 1 else f"agents{chunk[0]}-{chunk[-1]}"
+        hosts[name] = chunk
+    return hosts
 
 
 def fly(cfg: RunConfig) -> RunResult:
@@ -146,6 +184,8 @@ def fly(cfg: RunConfig) -> RunResult:
     write_scenario(cfg.scenario, scenario_path)
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
+    per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
+    result.hosts = agent_hosts(list(ids), per_process)
     base = free_udp_block(max(ids))
     relay = GcsRelay(result.tlog, forward_to=cfg.gcs)
     relay.start()
@@ -156,14 +196,24 @@ def fly(cfg: RunConfig) -> RunResult:
     started = time.monotonic()
     try:
         # Agents first: in lockstep the fdm's first tick marker must find them listening.
-        for s in ids:
-            procs[f"agent{s}"] = _spawn(
-                [py, "-m", "agent", str(scenario_path), "--id", str(s), "--method", cfg.method,
+        for name, sysids in result.hosts.items():
+            which = (["--id", str(sysids[0])] if len(sysids) == 1
+                     else ["--ids", ",".join(map(str, sysids))])
+            procs[name] = _spawn(
+                [py, "-m", "agent", str(scenario_path), *which, "--method", cfg.method,
                  "--output", cfg.output, "--base-port", str(base),
                  *(["--lockstep"] if cfg.clock == "lockstep" else [])],
-                out / "logs" / f"agent{s}.log")
-        if not _wait_listening([base + s - 1 for s in ids], procs):
-            result.failed.extend(n for n, p in procs.items() if p.poll() is not None)
+                out / "logs" / f"{name}.log")
+        ports = {base + s - 1: name for name, sysids in result.hosts.items() for s in sysids}
+        not_listening = _wait_listening(ports, procs)
+        if not_listening:
+            for name, p in procs.items():
+                if p.poll() is not None:
+                    result.failed.append(name)
+                elif name in not_listening:
+                    result.failed.append(name)
+                    result.reasons[name] = (f"not listening on its port(s) within "
+                                            f"{LISTEN_TIMEOUT_S:g} s")
             raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
                    "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
@@ -225,6 +275,16 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def _positive(text: str) -> float:
     value = _non_negative(text)
     if value == 0:
@@ -257,6 +317,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
+    parser.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
+                        help="agents carried by one process (default: 1 up to "
+                             f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
+                             "processes per core)")
 
 
 def default_out_dir(scenario: Scenario) -> Path:
@@ -266,20 +330,28 @@ def default_out_dir(scenario: Scenario) -> Path:
 
 def summary_lines(tlog: Path, scenario: Scenario) -> list[str]:
     """Minimum separation, final pair distances, collisions: what a run prints at its end."""
-    from fdm.airframe import DEFAULT_AIRFRAME
-    from gcs_tools.metrics import MetricContext, compute_report, fleet_track, pair_distances
+    from gcs_tools.metrics import compute_report, context_for
     from gcs_tools.tlog import FlightLog
 
     flight = FlightLog.load(tlog, scenario.home)
-    ctx = MetricContext.from_scenario(scenario, DEFAULT_AIRFRAME.collision_radius_m)
-    report = compute_report(flight, ctx)
+    ctx = context_for(scenario, flight)
+    return summary_from_report(flight, ctx, compute_report(flight, ctx), scenario)
+
+
+def summary_from_report(flight: FlightLog, ctx: MetricContext, report: Report,
+                        scenario: Scenario) -> list[str]:
+    """``summary_lines`` from a log and report already computed."""
+    from gcs_tools.metrics import fleet_track, pair_distances
+
+    if not flight.vehicles:
+        return ["no vehicle positions (GLOBAL_POSITION_INT) in the log"]
     track = fleet_track(flight, scenario.leader_id)
+    min_sep = "n/a" if report.min_separation_m is None else f"{report.min_separation_m:.3f} m"
     lines = [
         f"simulated {report.duration_s:.1f} s, {len(track.sysids)} vehicles",
-        f"minimum separation {report.min_separation_m:.3f} m "
+        f"minimum separation {min_sep} "
         f"(r_min {scenario.apf.r_min_m:g} m, {report.time_below_rmin_s:.2f} s below it)",
-        f"collisions (closer than 2 x {DEFAULT_AIRFRAME.collision_radius_m:g} m): "
-        f"{report.collisions}",
+        f"collisions (closer than 2 x {ctx.collision_radius_m:g} m): {report.collisions}",
         "convergence (all formation pairs within +-10 %): "
         + (f"{report.convergence_time_s:.1f} s" if report.convergence_time_s is not None
            else "never"),
@@ -296,14 +368,46 @@ def summary_lines(tlog: Path, scenario: Scenario) -> list[str]:
     return lines
 
 
-def _summary(cfg: RunConfig, result: RunResult) -> int:
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def write_outputs(flight: FlightLog, ctx: MetricContext, report: Report, out_dir: Path) -> None:
+    """report.json, report.md and the plots of a log already loaded and reported on (what
+    ``report.write_flight_outputs`` does from the tlog path, without parsing it again)."""
+    from gcs_tools.plot import write_plots
+    from gcs_tools.report import render_markdown, to_json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(out_dir / "report.json", to_json(report))
+    _write_atomic(out_dir / "report.md", render_markdown(report))
+    write_plots(flight, ctx, out_dir, report.method, report.seed)
+
+
+def _finish(cfg: RunConfig, result: RunResult, make_outputs: bool) -> int:
+    """Parse the tlog once, print the summary and write report and plots: 0, or 1 on a log
+    that cannot be summarised (still a clear message, never a traceback)."""
+    from gcs_tools.metrics import compute_report, context_for
+    from gcs_tools.tlog import FlightLog
+
+    scenario = cfg.scenario
     try:
-        lines = summary_lines(result.tlog, cfg.scenario)
-    except Exception as err:  # a broken or empty log must still end with a clear message
+        flight = FlightLog.load(result.tlog, scenario.home)
+        ctx = context_for(scenario, flight)
+        report = compute_report(flight, ctx, cfg.method, scenario.seed)
+        lines = summary_from_report(flight, ctx, report, scenario)
+    except Exception as err:  # a broken log must still end with a clear message
         print(f"could not summarise {result.tlog}: {err}", file=sys.stderr)
         return 1
     for line in lines:
         print(line)
+    if not flight.vehicles:
+        return 1
+    if make_outputs:
+        write_outputs(flight, ctx, report, cfg.out_dir)
+        print(f"report: {cfg.out_dir / 'report.md'}, plots in {cfg.out_dir}")
     return 0
 
 
@@ -322,30 +426,29 @@ def run(args: argparse.Namespace) -> int:
         gcs = ("127.0.0.1", 14550)
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
                     method=args.method, output=args.output, clock=clock,
-                    speedup=args.speedup or 1.0, gcs=gcs)
+                    speedup=args.speedup or 1.0, gcs=gcs,
+                    agents_per_process=args.agents_per_process)
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         print(f"--out {cfg.out_dir}: {err}", file=sys.stderr)
         return 2
+    n = len(scenario.drone_ids)
+    per_process = cfg.agents_per_process or default_agents_per_process(n)
     print(f"fsitl run: {scenario.name}, method {cfg.method}, {clock}, "
-          f"{scenario.duration_s:g} s simulated -> {cfg.out_dir}", flush=True)
+          f"{scenario.duration_s:g} s simulated, {n} agents in "
+          f"{math.ceil(n / per_process)} process(es) -> {cfg.out_dir}", flush=True)
     result = fly(cfg)
     print(f"flown in {result.wall_s:.1f} s wall; tlog {result.tlog} "
           f"({result.tlog.stat().st_size if result.tlog.exists() else 0} bytes)")
     for name_ in result.failed:
         log = cfg.out_dir / "logs" / f"{name_}.log"
         tail = log.read_text(errors="replace").splitlines()[-5:] if log.exists() else []
-        print(f"{name_} failed (exit {result.returncodes.get(name_)}); last lines of {log}:",
-              file=sys.stderr)
+        why = result.reasons.get(name_, f"exit {result.returncodes.get(name_)}")
+        print(f"{name_} failed ({why}); last lines of {log}:", file=sys.stderr)
         for line in tail:
             print(f"  {line}", file=sys.stderr)
-    rc = _summary(cfg, result)
-    if not args.no_report and result.tlog.exists():
-        from gcs_tools.report import write_flight_outputs
-
-        write_flight_outputs(result.tlog, scenario, cfg.out_dir, cfg.method, scenario.seed)
-        print(f"report: {cfg.out_dir / 'report.md'}, plots in {cfg.out_dir}")
+    rc = _finish(cfg, result, make_outputs=not args.no_report and result.tlog.exists())
     if result.interrupted:
         return 130
     return 1 if result.failed else rc
