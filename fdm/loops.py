@@ -4,8 +4,10 @@ Interface: ``PidGains``, ``LoopGains``, ``TABLE2_GAINS``, ``TUNED_GAINS``, ``Com
 ``InnerLoops(n, gains, airframe)`` with ``update(state, cmd, dt_s) -> Actuators``,
 ``reset(mask)``, and the last commands actually flown (``last_roll_cmd_rad``,
 ``last_pitch_cmd_rad``, ``last_heading_cmd_rad``, ``last_airspeed_cmd_mps``) for
-NAV_CONTROLLER_OUTPUT. ``gains`` and ``airframe`` are live: fdm.params may mutate
-``loops.gains.speed.kp`` or assign a new ``loops.airframe``; the next update uses them.
+NAV_CONTROLLER_OUTPUT; ``prime(state, cmd)`` sets them before the first update (else they
+read 0 / cruise until the loops have run once). ``gains`` and ``airframe`` are live:
+fdm.params may mutate ``loops.gains.speed.kp`` or assign a new ``loops.airframe``; the next
+update uses them.
 
 Velocity mode (attitude_mode False): airspeed PID -> throttle around trim(V_cmd)
 (feed-forward), pitch PID -> elevator, yaw PID -> bank command (within the roll limit) -> roll
@@ -23,7 +25,7 @@ from numpy.typing import NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe
 from fdm.model import Actuators, FleetState, trim_throttle
-from fdm.pid import VectorPid
+from fdm.pid import VectorPid, wrap_pi
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -134,6 +136,7 @@ class InnerLoops:
                                 -1.0, 1.0)
         self._yaw = VectorPid(self.n, g.yaw.kp, g.yaw.ki, g.yaw.kd, g.deriv_tau_s,
                               wrap_error=True)
+        # Placeholders until prime() or update() records real commands.
         self.last_roll_cmd_rad = np.zeros(self.n)
         self.last_pitch_cmd_rad = np.zeros(self.n)
         self.last_heading_cmd_rad = np.zeros(self.n)
@@ -150,14 +153,43 @@ class InnerLoops:
         for pid in (self._speed, self._pitch, self._yaw):
             pid.reset(mask)
 
+    def _targets(self, cmd: Commands) -> tuple[BoolArray, FloatArray, FloatArray]:
+        """(velocity-mode mask, airspeed command, pitch command), clamped to the airframe."""
+        af = self.airframe
+        vel = ~np.asarray(cmd.attitude_mode, dtype=np.bool_)
+        v_cmd = np.clip(cmd.airspeed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+        theta_cmd = np.clip(cmd.pitch_rad, -af.pitch_limit_rad, af.pitch_limit_rad)
+        return vel, v_cmd, theta_cmd
+
+    def _roll_command(self, vel: BoolArray, bank_rad: FloatArray, cmd: Commands) -> FloatArray:
+        lim = self.airframe.roll_limit_rad
+        return np.where(vel, bank_rad, np.clip(cmd.roll_rad, -lim, lim))
+
+    def _record(
+        self, state: FleetState, cmd: Commands, vel: BoolArray, v_cmd: FloatArray,
+        theta_cmd: FloatArray, roll_cmd: FloatArray,
+    ) -> None:
+        # Attitude mode has no heading / speed target: report the flown values (zero error).
+        self.last_roll_cmd_rad = roll_cmd
+        self.last_pitch_cmd_rad = theta_cmd
+        self.last_heading_cmd_rad = np.where(vel, cmd.heading_rad, state.heading_rad)
+        self.last_airspeed_cmd_mps = np.where(vel, v_cmd, state.airspeed_mps)
+
+    def prime(self, state: FleetState, cmd: Commands) -> None:
+        """Record cmd as the last commands without running the loops (telemetry before the
+        first update). The bank of a velocity-mode aircraft is the yaw loop's proportional
+        answer to the heading error: its integral and derivative start empty."""
+        self._sync_gains()
+        vel, v_cmd, theta_cmd = self._targets(cmd)
+        lim = self.airframe.roll_limit_rad
+        bank = np.clip(self.gains.yaw.kp * wrap_pi(cmd.heading_rad - state.heading_rad), -lim, lim)
+        self._record(state, cmd, vel, v_cmd, theta_cmd, self._roll_command(vel, bank, cmd))
+
     def update(self, state: FleetState, cmd: Commands, dt_s: float) -> Actuators:
         self._sync_gains()
         af = self.airframe
-        att = np.asarray(cmd.attitude_mode, dtype=np.bool_)
-        vel = ~att
-
-        v_cmd = np.clip(cmd.airspeed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
-        theta_cmd = np.clip(cmd.pitch_rad, -af.pitch_limit_rad, af.pitch_limit_rad)
+        vel, v_cmd, theta_cmd = self._targets(cmd)
+        att = ~vel
 
         # Speed: feed-forward the level trim of the target speed, PID the remainder.
         thr_pid = self._speed.update(
@@ -174,19 +206,14 @@ class InnerLoops:
             self._speed.reset(att)
             self._yaw.reset(att)
 
-        roll_cmd = np.where(
-            vel, bank_pid, np.clip(cmd.roll_rad, -af.roll_limit_rad, af.roll_limit_rad)
-        )
+        roll_cmd = self._roll_command(vel, bank_pid, cmd)
         aileron = self.gains.roll_kp * (roll_cmd - state.roll_rad) \
             - self.gains.roll_kd * state.roll_rate_rps
         throttle = np.where(
             vel, thr_pid, np.clip(cmd.throttle, af.throttle_min, af.throttle_max)
         )
 
-        self.last_roll_cmd_rad = roll_cmd
-        self.last_pitch_cmd_rad = theta_cmd
-        self.last_heading_cmd_rad = np.where(vel, cmd.heading_rad, state.heading_rad)
-        self.last_airspeed_cmd_mps = np.where(vel, v_cmd, state.airspeed_mps)
+        self._record(state, cmd, vel, v_cmd, theta_cmd, roll_cmd)
         return Actuators(
             aileron=np.clip(aileron, -1.0, 1.0),
             elevator=elevator,

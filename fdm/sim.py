@@ -121,6 +121,8 @@ class Sim:
             np.zeros(n), np.zeros(n), self.state.throttle.copy()
         )
         self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
+        # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
+        self.loops.prime(self.state, self._commands())
         self.params = ParamTable(self._param_specs())
 
         self.radio = Radio(

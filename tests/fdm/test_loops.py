@@ -212,3 +212,30 @@ def test_loops_command_prints_table_and_json(capsys: pytest.CaptureFixture[str])
     with pytest.raises(SystemExit) as exc:
         parser.parse_args(["--gains", "bogus"])
     assert exc.value.code == 2
+
+
+def test_prime_records_the_commands_before_any_update() -> None:
+    """NAV_CONTROLLER_OUTPUT at t = 0 must show the targets, not the placeholders (0 heading)."""
+    s = initial_state(np.tile([0.0, 0.0, -100.0], (2, 1)), np.radians([45.0, 90.0]),
+                      AF.airspeed_cruise_mps, AF)
+    loops = InnerLoops(2)
+    cmd = Commands(
+        attitude_mode=np.array([False, True]),
+        airspeed_mps=np.array([99.0, 15.0]),  # aircraft 0: above ASPD_MAX, clamped
+        pitch_rad=np.array([0.05, 0.1]),
+        heading_rad=np.radians([55.0, 0.0]),  # aircraft 0: 10 deg right of its heading
+        roll_rad=np.array([0.0, 2.0]),  # aircraft 1: beyond the roll limit, clamped
+        throttle=np.array([0.5, 0.5]),
+    )
+    loops.prime(s, cmd)
+    assert np.degrees(loops.last_heading_cmd_rad) == pytest.approx([55.0, 90.0])
+    assert loops.last_airspeed_cmd_mps == pytest.approx([AF.airspeed_max_mps, s.airspeed_mps[1]])
+    assert loops.last_pitch_cmd_rad == pytest.approx([0.05, 0.1])
+    p_bank = TABLE2_GAINS.yaw.kp * math.radians(10.0)  # the yaw loop's proportional answer
+    assert loops.last_roll_cmd_rad == pytest.approx([p_bank, AF.roll_limit_rad])
+    # priming runs no loop: the first update still starts from empty PID memories
+    fresh = InnerLoops(2)
+    a, b = loops.update(s, cmd, DT), fresh.update(s, cmd, DT)
+    for name in ("aileron", "elevator", "throttle"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name))
+    assert loops.last_roll_cmd_rad == pytest.approx(fresh.last_roll_cmd_rad)

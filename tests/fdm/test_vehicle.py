@@ -53,6 +53,27 @@ def test_start_positions_from_global_position_int(fdm: Start) -> None:
     assert round(d[2, 3], 2) == 1.98
 
 
+def test_nav_controller_output_shows_hold_commands_from_t0(fdm: Start) -> None:
+    """In HOLD from the first tick: the commanded heading is the start heading (45 deg on the
+    paper route), speed error 0 at cruise, wings level; never the loops' zero placeholders."""
+    h = fdm()
+    first: dict[int, tuple[float, object]] = {}
+    later: list[object] = []
+    while len(later) < 15:
+        msg = h.gcs.wait_type("NAV_CONTROLLER_OUTPUT")
+        sysid = msg.get_srcSystem()
+        if sysid not in first:
+            first[sysid] = (h.gcs.sim_time_s, msg)
+        else:
+            later.append(msg)
+    assert sorted(first) == [1, 2, 3]
+    assert [t_s for t_s, _ in first.values()] == [0.0] * 3  # first tick: loops not yet run
+    for msg in [m for _, m in first.values()] + later:
+        assert msg.nav_bearing == 45 and msg.target_bearing == 45  # type: ignore[attr-defined]
+        assert abs(msg.aspd_error) < 0.5  # type: ignore[attr-defined]
+        assert abs(msg.nav_roll) < 1.0 and abs(msg.nav_pitch) < 2.0  # type: ignore[attr-defined]
+
+
 def test_param_list_read_set_round_trip(fdm: Start) -> None:
     h = fdm()
     gcs = h.gcs
