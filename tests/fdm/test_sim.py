@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -86,8 +87,8 @@ def test_velocity_setpoints_turn_to_heading_and_speed(fdm: Start) -> None:
     vn, ve = speed * math.cos(heading), speed * math.sin(heading)
     budget = SETTLING_MARGIN * max(_settling("yaw"), _settling("speed"))
 
-    def commanded(m: object) -> bool:
-        return abs(m.nav_bearing - 85) <= 1 and abs(m.aspd_error) > 1.0  # type: ignore[attr-defined]
+    def commanded(m: Any) -> bool:  # a pymavlink message (untyped)
+        return bool(abs(m.nav_bearing - 85) <= 1 and abs(m.aspd_error) > 1.0)
 
     def inside_velocity(m: object) -> bool:
         if m.get_type() != "GLOBAL_POSITION_INT":  # type: ignore[attr-defined]
@@ -112,8 +113,8 @@ def test_attitude_setpoint_rolls_to_bank(fdm: Start) -> None:
     def sp(t_ms: int) -> object:
         return M.MAVLink_set_attitude_target_message(t_ms, 2, 1, 0b111, q, 0, 0, 0, 0.6)
 
-    def commanded(m: object) -> bool:
-        return abs(m.nav_roll - 25.0) < 0.5  # type: ignore[attr-defined]
+    def commanded(m: Any) -> bool:  # a pymavlink message (untyped)
+        return bool(abs(m.nav_roll - 25.0) < 0.5)
 
     def inside_roll(m: object) -> bool:
         if m.get_type() != "ATTITUDE":  # type: ignore[attr-defined]

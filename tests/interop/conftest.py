@@ -2,7 +2,7 @@
 
 One concern: run `python3 -m fdm <scenario>` with its GCS link pointed at a port the test
 owns, and tear it down (process group, by pid) in the fixture finalizer. Interface:
-    free_udp_port() -> int   (gcs_tools.ports; bind_block from tests.fdm.conftest)
+    (free ports: gcs_tools.ports.free_udp_port; held blocks: tests.fdm.conftest.bind_block)
     start_fdm(scenario="paper_three_drones", *extra_args) -> FdmProcess   (fixture, factory)
     GcsRelay(fdm_facing_port, client_port)   # fdm <-> third-party client, records every datagram
     wait_until(predicate, timeout_s, what, fdm=None)

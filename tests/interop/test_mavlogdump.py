@@ -19,7 +19,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, free_udp_port, wait_until
+from gcs_tools.ports import free_udp_port
+
+from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, wait_until
 
 pytestmark = [pytest.mark.interop, pytest.mark.timeout(90)]
 

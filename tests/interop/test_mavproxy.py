@@ -23,7 +23,9 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, free_udp_port, wait_until
+from gcs_tools.ports import free_udp_port
+
+from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, wait_until
 
 pytestmark = [pytest.mark.interop, pytest.mark.timeout(120)]
 

@@ -18,10 +18,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from gcs_tools.ports import free_udp_port
 from scenarios import load_scenario
 from scenarios.frames import local_to_geodetic
 
-from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, free_udp_port, wait_until
+from .conftest import PAPER_SYSIDS, FdmProcess, GcsRelay, wait_until
 
 mavsdk = pytest.importorskip("mavsdk")
 telemetry_mod = pytest.importorskip("mavsdk.plugins.telemetry")
