@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -139,10 +140,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     except ValueError:
-        print(f"--sizes: expected comma-separated integers, got {args.sizes!r}")
+        print(f"fsitl bench: --sizes: expected comma-separated integers, got {args.sizes!r}",
+              file=sys.stderr)
         return 2
     if not sizes or min(sizes) < 1 or max(sizes) > 20000:
-        print(f"--sizes: each size must be in 1..20000, got {args.sizes!r}")
+        print(f"fsitl bench: --sizes: each size must be in 1..20000, got {args.sizes!r}",
+              file=sys.stderr)
         return 2
     results = run_benchmarks(sizes)
     if args.json:

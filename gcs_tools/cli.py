@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import Protocol, cast
@@ -41,17 +42,21 @@ def _load(name: str) -> CommandModule:
     return cast(CommandModule, importlib.import_module(COMMANDS[name][0]))
 
 
-def build_parser(selected: str | None) -> argparse.ArgumentParser:
+def build_parser(selected: str | None) -> tuple[
+        argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The ``fsitl`` parser (only ``selected``'s arguments configured) and its subparsers."""
     parser = argparse.ArgumentParser(
         prog="fsitl",
         description="SITL-style fixed-wing formation simulator and improved-APF agents.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers: dict[str, argparse.ArgumentParser] = {}
     for name, (_module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
+        subparsers[name] = p
         if name == selected:
             _load(name).configure(p)
-    return parser
+    return parser, subparsers
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -59,15 +64,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     selected = next((a for a in args_list if not a.startswith("-")), None)
     if selected not in COMMANDS:
         selected = None
-    parser = build_parser(selected)
-    args = parser.parse_args(args_list)
+    parser, subparsers = build_parser(selected)
+    args, extra = parser.parse_known_args(args_list)
     if args.command is None:
-        parser.print_help()
+        parser.print_help(sys.stderr)
         return 2
+    if extra:
+        # argparse would blame these on `fsitl` and print its usage; the command's usage is
+        # the one that helps (exits 2).
+        subparsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return _load(args.command).run(args)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # `fsitl report ... | head`: the reader left; not an error of ours, and Python's
+        # flush at exit would complain again unless stdout is pointed elsewhere.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
 
 
 def run_module(name: str, argv: Sequence[str] | None = None) -> int:

@@ -1,33 +1,44 @@
 """`fsitl compare`: every method over N seeded perturbations of the start — the article's Table 3.
 
-Each run is a lockstep ``fsitl run`` (so a run is reproducible from its seed) whose start
-positions are the scenario's plus a seeded Gaussian offset; runs go in parallel, as many as
-the cores allow. The table gives mean ± std over the runs of each metric of report.json, and
-the collision rate (runs with at least one collision) with its 95 % Wilson interval.
-Interface: ``compare(scenario, methods, runs, seed, out_dir, ...) -> CompareResult``.
+Each run is a lockstep ``fsitl run`` child process (reproducible from its seed; on Ctrl-C
+compare forwards SIGINT and each run stops its own fdm and agents) whose start positions are the scenario's plus a seeded
+Gaussian offset. Seed k gives the same starts to every method, so methods are compared on the
+same perturbations. Runs go in parallel, as many as the cores allow. The table gives mean ± std
+over the runs of the report.json metrics (docs/metrics.md) and the collision rate (runs with at
+least one collision) with its 95 % Wilson interval.
+
+Interface: ``perturbed(scenario, seed, sigma_m)``, ``wilson_interval(k, n)``,
+``render_table(rows, header)``, ``compare(scenario, methods, runs, seed, out_dir, ...) ->
+CompareResult``; ``configure(parser)`` / ``run(args)``.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import math
 import os
+import signal
+import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor, as_completed
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gcs_tools.run import METHOD_CHOICES, RunConfig, _positive, default_out_dir, fly
+from gcs_tools.run import METHOD_CHOICES, _positive, write_scenario
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.loader import DEFAULT_SCENARIO, parse_scenario
 
 
 def perturbed(scenario: Scenario, seed: int, sigma_m: float) -> Scenario:
-    """The scenario with each drone's start moved by N(0, sigma^2) per axis (seeded)."""
+    """The scenario with each drone's start moved by N(0, sigma^2) per axis (seeded), and its
+    seed (radio loss) set to ``seed``."""
     rng = np.random.default_rng(seed)
     data = scenario.model_dump(mode="json", exclude_none=True)
     for drone in data["drones"]:
@@ -40,9 +51,11 @@ def perturbed(scenario: Scenario, seed: int, sigma_m: float) -> Scenario:
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion (sane at 0 and n)."""
+    """95 % Wilson score interval of a binomial proportion (sane at 0 and n, unlike Wald's)."""
     if n == 0:
         return (0.0, 1.0)
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in 0..{n}, got {successes}")
     p = successes / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
@@ -54,141 +67,304 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 class MethodRow:
     method: str
     reports: list[dict[str, Any]] = field(default_factory=list)
-    failed_runs: int = 0
+    failed_seeds: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class CompareHeader:
+    """What every figure must name: scenario, seeds, methods, run count (and how it was flown)."""
+
+    scenario: str
+    methods: tuple[str, ...]
+    runs: int
+    seed: int
+    sigma_m: float
+    duration_s: float
+
+    def line(self) -> str:
+        seeds = f"{self.seed}" if self.runs == 1 else f"{self.seed}..{self.seed + self.runs - 1}"
+        return (f"Scenario `{self.scenario}`; methods {', '.join(self.methods)}; "
+                f"{self.runs} run{'s' if self.runs != 1 else ''} per method, seeds {seeds} "
+                f"(start perturbed by N(0, {self.sigma_m:g} m) per axis, the same starts for "
+                f"every method); lockstep, {self.duration_s:g} s simulated per run. "
+                "Mean ± sample std over the runs.")
 
 
 @dataclass
 class CompareResult:
-    scenario: str
-    runs: int
-    seed: int
+    header: CompareHeader
     rows: dict[str, MethodRow]
     table_md: str
+    interrupted: bool = False
+
+    @property
+    def failed_runs(self) -> int:
+        return sum(len(r.failed_seeds) for r in self.rows.values())
 
 
-def _mean_std(values: list[float]) -> str:
-    if not values:
+def _mean_std(values: Sequence[float | None], spec: str) -> str:
+    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if arr.size == 0:
         return "n/a"
-    arr = np.asarray(values, dtype=float)
-    return f"{arr.mean():.3g} ± {arr.std(ddof=1) if arr.size > 1 else 0.0:.2g}"
+    if arr.size == 1:
+        return f"{arr[0]:{spec}} (n=1)"
+    return f"{arr.mean():{spec}} ± {arr.std(ddof=1):{spec}}"
 
 
-def _per_drone_mean(report: dict[str, Any], key: str) -> float:
-    per = report.get(key) or {}
-    return float(np.mean(list(per.values()))) if per else float("nan")
+def _per_drone_mean(report: dict[str, Any], key: str) -> float | None:
+    per = report.get(key)
+    if isinstance(per, dict):
+        return float(np.mean(list(per.values()))) if per else None
+    return None if per is None else float(per)
 
 
-def render_table(result_rows: dict[str, MethodRow], scenario: str, runs: int, seed: int,
-                 sigma_m: float) -> str:
-    head = (f"Scenario `{scenario}`, {runs} runs per method, seeds {seed}..{seed + runs - 1}, "
-            f"start perturbation sigma {sigma_m:g} m, lockstep. Mean ± std over runs.\n\n")
-    cols = ["method", "converged runs", "convergence time (s)", "control effort / drone",
-            "propulsive energy / drone (J)", "collision rate [95 % CI]",
-            "min separation (m)", "MAVLink msgs / agent / s"]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for row in result_rows.values():
+COLUMNS = ("method", "runs", "converged", "convergence time (s)",
+           "control effort ∫‖u‖²dt / drone (s)", "propulsive energy / drone (J)",
+           "collision rate [95 % CI]", "min separation (m)", "worst min separation (m)",
+           "msgs / agent / s")
+
+NOTES = """
+- Definitions: docs/metrics.md. *converged*: runs whose convergence_time_s is not null
+  (every formation pair within ±10 % of its desired distance to the end of the run); the
+  convergence time is over those runs only.
+- *collision rate*: share of runs with at least one collision (two airframes closer than
+  twice the collision radius); 95 % Wilson score interval.
+- *min separation*: each run's minimum 3-D distance over all pairs; *worst*: the minimum
+  over the runs.
+- *msgs / agent / s*: MAVLink messages each vehicle sent on the GCS link per simulated
+  second (its telemetry), averaged over the vehicles.
+"""
+
+
+def render_table(rows: dict[str, MethodRow], header: CompareHeader) -> str:
+    lines = [f"# fsitl compare: {header.scenario}", "", header.line(), "",
+             "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for row in rows.values():
         reps = row.reports
         n = len(reps)
         conv = [r["convergence_time_s"] for r in reps if r["convergence_time_s"] is not None]
         collided = sum(1 for r in reps if r["collisions"] > 0)
         lo, hi = wilson_interval(collided, n)
-        rate = f"{100 * collided / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]" if n else "n/a"
-        msgs = [r["messages_per_s_per_agent"] for r in reps]
+        rate = f"{100 * collided / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] %" if n else "n/a"
+        seps = [r["min_separation_m"] for r in reps if r["min_separation_m"] is not None]
+        failed = f" ({len(row.failed_seeds)} failed)" if row.failed_seeds else ""
         cells = [
-            row.method + (f" ({row.failed_runs} failed)" if row.failed_runs else ""),
+            row.method,
+            f"{n}{failed}",
             f"{len(conv)}/{n}",
-            _mean_std(conv),
-            _mean_std([_per_drone_mean(r, "control_effort") for r in reps]),
-            _mean_std([_per_drone_mean(r, "propulsive_energy_j") for r in reps]),
+            _mean_std(conv, ".1f"),
+            _mean_std([_per_drone_mean(r, "control_effort") for r in reps], ".2f"),
+            _mean_std([_per_drone_mean(r, "propulsive_energy_j") for r in reps], ".0f"),
             rate,
-            _mean_std([r["min_separation_m"] for r in reps]),
-            _mean_std([float(m) if not isinstance(m, dict) else float(np.mean(list(m.values())))
-                       for m in msgs]),
+            _mean_std(seps, ".3f"),
+            f"{min(seps):.3f}" if seps else "n/a",
+            _mean_std([_per_drone_mean(r, "messages_per_s_per_agent") for r in reps], ".1f"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    return head + "\n".join(lines) + "\n"
+    failed_all = [(r.method, s) for r in rows.values() for s in r.failed_seeds]
+    tail = ""
+    if failed_all:
+        tail = ("\nFailed runs (not in the table; see their run.log): "
+                + ", ".join(f"{m} seed {s}" for m, s in failed_all) + "\n")
+    return "\n".join(lines) + "\n" + NOTES + tail
 
 
-def compare(scenario: Scenario, methods: list[str], runs: int, seed: int, out_dir: Path,
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class _Flights:
+    """The running ``fsitl run`` children, so an interrupt can stop every one of them."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._procs: set[subprocess.Popen[bytes]] = set()
+        self.stopping = False
+
+    def fly(self, scenario_path: Path, method: str, run_dir: Path, duration_s: float) -> int:
+        cmd = [sys.executable, "-m", "gcs_tools", "run", str(scenario_path), "--out",
+               str(run_dir), "--method", method, "--lockstep", "--duration", f"{duration_s!r}",
+               "--no-report"]
+        with open(run_dir / "run.log", "wb") as log:
+            with self._lock:
+                if self.stopping:
+                    return 130
+                # Own session: a terminal's Ctrl-C reaches only compare, which forwards exactly
+                # one SIGINT (a second one would interrupt `fsitl run` while it cleans up).
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, start_new_session=True)
+                self._procs.add(proc)
+            try:
+                return proc.wait()
+            finally:
+                with self._lock:
+                    self._procs.discard(proc)
+
+    def interrupt(self) -> None:
+        with self._lock:
+            self.stopping = True
+            procs = list(self._procs)
+        for p in procs:  # `fsitl run` stops its fdm and agents on SIGINT, then exits 130
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+
+
+def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, out_dir: Path,
             sigma_m: float = 0.3, jobs: int | None = None, duration_s: float | None = None,
-            progress: bool = True) -> CompareResult:
-    from gcs_tools.report import build_report
-
-    jobs = jobs or max(1, (os.cpu_count() or 2))
-    rows = {m: MethodRow(m) for m in methods}
-    tasks = [(m, seed + i) for m in methods for i in range(runs)]
-
-    def one(method: str, run_seed: int) -> tuple[str, dict[str, Any] | None]:
-        scen = perturbed(scenario, run_seed, sigma_m)
-        run_dir = out_dir / method / f"seed{run_seed}"
-        res = fly(RunConfig(scenario=scen, out_dir=run_dir, method=method,
-                            duration_s=duration_s, quiet=True, make_outputs=False))
-        if not res.ok:
-            return method, None
-        report = build_report(res.tlog, scen, method, run_seed)
-        (run_dir / "report.json").write_text(json.dumps(report, indent=2))
-        return method, report
-
+            progress: bool = True,
+            on_done: Callable[[str, int, dict[str, Any] | None], None] | None = None,
+            ) -> CompareResult:
+    """Fly every (method, seed) pair, write ``out_dir/table.md`` and ``out_dir/runs.json``."""
     from rich.progress import Progress
 
+    from gcs_tools.report import build_report
+
+    duration = float(duration_s if duration_s is not None else scenario.duration_s)
+    jobs = jobs or max(1, os.cpu_count() or 2)
+    header = CompareHeader(scenario.name, tuple(methods), runs, seed, sigma_m, duration)
+    rows = {m: MethodRow(m) for m in methods}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    flights = _Flights()
+    # One perturbed scenario per seed, shared by every method.
+    scen_paths: dict[int, tuple[Scenario, Path]] = {}
+    for k in range(seed, seed + runs):
+        scen = perturbed(scenario, k, sigma_m)
+        path = out_dir / f"scenario-seed{k}.yaml"
+        write_scenario(scen, path)
+        scen_paths[k] = (scen, path)
+
+    def one(method: str, run_seed: int) -> dict[str, Any] | None:
+        scen, path = scen_paths[run_seed]
+        run_dir = out_dir / method / f"seed{run_seed}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if flights.fly(path, method, run_dir, duration) != 0:
+            return None
+        report = build_report(run_dir / "flight.tlog", scen, method, run_seed)
+        _atomic_write(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
+        return report
+
+    tasks = [(m, s) for s in range(seed, seed + runs) for m in methods]
+    interrupted = False
     with Progress(disable=not progress, transient=False) as bar, \
             ThreadPoolExecutor(max_workers=jobs) as pool:
         task = bar.add_task(f"{scenario.name}: {len(tasks)} runs", total=len(tasks))
-        futures = [pool.submit(one, m, s) for m, s in tasks]
-        for fut in as_completed(futures):
-            method, report = fut.result()
-            if report is None:
-                rows[method].failed_runs += 1
-            else:
-                rows[method].reports.append(report)
-            bar.advance(task)
-    table = render_table(rows, scenario.name, runs, seed, sigma_m)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / "table.md.tmp"
-    tmp.write_text(table)
-    tmp.replace(out_dir / "table.md")
-    return CompareResult(scenario.name, runs, seed, rows, table)
+        futures: dict[Future[dict[str, Any] | None], tuple[str, int]] = {
+            pool.submit(one, m, s): (m, s) for m, s in tasks}
+        try:
+            for fut in as_completed(futures):
+                method, run_seed = futures[fut]
+                try:
+                    report = fut.result()
+                except Exception as err:  # a broken log is a failed run, not a crash
+                    print(f"{method} seed {run_seed}: {err}", file=sys.stderr)
+                    report = None
+                if report is None:
+                    rows[method].failed_seeds.append(run_seed)
+                else:
+                    rows[method].reports.append(report)
+                if on_done is not None:
+                    on_done(method, run_seed, report)
+                bar.advance(task)
+        except KeyboardInterrupt:
+            interrupted = True
+            for fut in futures:
+                fut.cancel()
+            flights.interrupt()
+    for row in rows.values():  # completion order is arbitrary; the table is by seed
+        row.reports.sort(key=lambda r: int(r["seed"]))
+        row.failed_seeds.sort()
+    table = render_table(rows, header)
+    _atomic_write(out_dir / "table.md", table)
+    _atomic_write(out_dir / "runs.json", json.dumps(
+        {"header": header.__dict__ | {"methods": list(methods)},
+         "runs": {m: r.reports for m, r in rows.items()},
+         "failed": {m: r.failed_seeds for m, r in rows.items()}}, indent=2) + "\n")
+    return CompareResult(header, rows, table, interrupted)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _sigma(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def _methods(text: str) -> list[str]:
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHOD_CHOICES]
+    if bad or not methods:
+        raise argparse.ArgumentTypeError(
+            f"unknown {', '.join(bad) or '(none given)'}; choose from {', '.join(METHOD_CHOICES)}")
+    if len(set(methods)) != len(methods):
+        raise argparse.ArgumentTypeError(f"a method is listed twice: {text!r}")
+    return methods
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario file or shipped name (default: paper_three_drones)")
-    parser.add_argument("--runs", type=int, default=5, metavar="N", help="runs per method")
-    parser.add_argument("--seed", type=int, default=0, metavar="S", help="first seed")
-    parser.add_argument("--out", type=Path, default=None, metavar="DIR")
-    parser.add_argument("--methods", default=",".join(METHOD_CHOICES),
+    parser.add_argument("--runs", type=_positive_int, default=5, metavar="N",
+                        help="runs per method (default 5)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S",
+                        help="first seed (runs use S..S+N-1)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output directory (default runs/compare-<scenario>-<UTC time>)")
+    parser.add_argument("--methods", type=_methods, default=list(METHOD_CHOICES),
                         help="comma-separated methods (default: all)")
-    parser.add_argument("--sigma", type=float, default=0.3, metavar="M",
+    parser.add_argument("--sigma", type=_sigma, default=0.3, metavar="M",
                         help="start perturbation standard deviation, metres (default 0.3)")
     parser.add_argument("--duration", type=_positive, default=None, metavar="S",
                         help="simulated seconds per run (default: the scenario's)")
-    parser.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: cores)")
+    parser.add_argument("--jobs", type=_positive_int, default=None, metavar="J",
+                        help="runs in parallel (default: the number of cores)")
 
 
 def run(args: argparse.Namespace) -> int:
     name = args.scenario or DEFAULT_SCENARIO
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in METHOD_CHOICES]
-    if bad or not methods:
-        print(f"--methods: unknown {', '.join(bad) or '(none)'}; choose from "
-              f"{', '.join(METHOD_CHOICES)}", file=sys.stderr)
-        return 2
-    if args.runs < 1:
-        print(f"--runs must be >= 1, got {args.runs}", file=sys.stderr)
-        return 2
-    if args.sigma < 0:
-        print(f"--sigma must be >= 0, got {args.sigma}", file=sys.stderr)
-        return 2
     try:
         scenario = load_scenario(name)
     except ScenarioError as err:
         for line in err.errors:
-            print(f"{name}: {line}", file=sys.stderr)
+            print(f"fsitl compare: {name}: {line}", file=sys.stderr)
         return 2
-    out = args.out or default_out_dir(scenario).with_name(f"compare-{scenario.name}")
-    result = compare(scenario, methods, args.runs, args.seed, out, sigma_m=args.sigma,
+    if args.duration is not None and not math.isfinite(args.duration):
+        print(f"fsitl compare: --duration must be finite, got {args.duration}", file=sys.stderr)
+        return 2
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    out: Path = args.out or Path("runs") / f"compare-{scenario.name}-{stamp}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        print(f"fsitl compare: --out {out}: {err.strerror or err}", file=sys.stderr)
+        return 2
+    result = compare(scenario, args.methods, args.runs, args.seed, out, sigma_m=args.sigma,
                      jobs=args.jobs, duration_s=args.duration)
     print(result.table_md)
-    print(f"table: {out / 'table.md'}")
-    failed = sum(r.failed_runs for r in result.rows.values())
-    return 1 if failed else 0
+    print(f"table: {out / 'table.md'}; per-run reports: {out / 'runs.json'}")
+    if result.interrupted:
+        print("fsitl compare: interrupted; the table holds the runs that finished",
+              file=sys.stderr)
+        return 130
+    if result.failed_runs:
+        print(f"fsitl compare: {result.failed_runs} run(s) failed (see their run.log)",
+              file=sys.stderr)
+        return 1
+    return 0

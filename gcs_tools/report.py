@@ -7,6 +7,8 @@ Interface:
 - ``write_flight_outputs(tlog_path, scenario, out_dir, method, seed) -> Report``: report.json,
   report.md and the plots, each written to a temp file then renamed (readers never see a
   half-written file).
+- ``load_inputs(tlog, scenario_arg, prog)`` (shared with plot): without ``--scenario`` the
+  ``scenario.yaml`` that ``fsitl run`` writes beside the tlog is used, said on stderr.
 - ``configure(parser)`` / ``run(args)``:
   ``fsitl report TLOG [--scenario S] [--method M] [--seed N] [--json]``.
 """
@@ -96,11 +98,25 @@ def write_flight_outputs(tlog_path: str | os.PathLike[str], scenario: Scenario |
     return report
 
 
+SCENARIO_BESIDE_TLOG = "scenario.yaml"  # what `fsitl run` writes next to flight.tlog
+
+
+def scenario_beside(tlog: Path) -> Path | None:
+    """The ``scenario.yaml`` that sits next to a tlog (as ``fsitl run`` writes it), if any."""
+    candidate = tlog.parent / SCENARIO_BESIDE_TLOG
+    return candidate if candidate.is_file() else None
+
+
 def load_inputs(tlog: Path, scenario_arg: str | None, prog: str) -> tuple[
         FlightLog, Scenario | None] | int:
     """Shared by plot and report: the flight and scenario, or an exit code 2 after printing
-    what is wrong."""
+    what is wrong. Without ``scenario_arg`` the scenario.yaml beside the tlog is used (and
+    the choice said on stderr), since that is the scenario the flight was flown with."""
     scenario: Scenario | None = None
+    if scenario_arg is None and tlog.is_file() and (beside := scenario_beside(tlog)):
+        scenario_arg = str(beside)
+        print(f"{prog}: using scenario {beside} (found beside the tlog; --scenario overrides)",
+              file=sys.stderr)
     if scenario_arg is not None:
         try:
             scenario = load_scenario(scenario_arg)
@@ -122,8 +138,9 @@ def load_inputs(tlog: Path, scenario_arg: str | None, prog: str) -> tuple[
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tlog", type=Path, metavar="TLOG")
     parser.add_argument("--scenario", default=None,
-                        help="scenario file or shipped name (without: every pair at 4 m, "
-                             "no route, no obstacles)")
+                        help="scenario file or shipped name (default: the scenario.yaml "
+                             "beside the tlog if there is one, else every pair at 4 m, no "
+                             "route, no obstacles)")
     parser.add_argument("--method", default="unknown", help="method that flew (default unknown)")
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the run (default: the scenario's, else 0)")
