@@ -32,7 +32,7 @@ class BenchResult:
         return self.value >= self.target if self.higher_is_better else self.value <= self.target
 
 
-def _best_of(fn: Callable[[], None], repeat: int) -> float:
+def _best_of(fn: Callable[[], object], repeat: int) -> float:
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
