@@ -19,7 +19,6 @@ NOT_YET_CLEAN: dict[str, str] = {
     "agent/attitude.py": "ruff",  # E501 at line 43
     "gcs_tools/compare.py": "ruff",  # E501 in the module docstring
     "gcs_tools/relay.py": "ruff",  # SIM105 at line 95
-    "gcs_tools/bench.py": "mypy",  # arg-type: _best_of wants Callable[[], None]
 }
 
 
