@@ -68,8 +68,9 @@ class PairFieldParams:
 class ObstacleFieldParams:
     """Obstacle field constants; distances are to the obstacle's surface.
 
-    ``max_repulsion_mps`` saturates the base repulsion as for the pair field (the agent fills
-    it from apf.max_separation_speed_mps); the [1 + k(V_o)] factor then multiplies it.
+    ``max_repulsion_mps`` saturates the amplified repulsion [1 + k(V_o)] g_o(s) and the sum
+    over spheres (the agent fills it with the cruise speed: a correction that can cancel the
+    formation's own approach, so a fixed-wing that cannot brake turns away instead).
     """
 
     r_min_m: float
@@ -336,11 +337,21 @@ def batch_obstacle_corrections(
         rel / np.where(at_centre, 1.0, dist)[..., None],
     )
     s = dist - rad[None, :]
-    mag = obstacle_repulsion(s, params)
+    mag = _repulsion(s, params.r_min_m, params.b, params.c)
     if use_velocity_term:
         closing = closing_speed_mps(rel, v[:, None, :], ov[None, :, :])
-        mag = mag * np.where(s > params.r_max_m, 1.0, obstacle_factor(closing, params))
-    result: FloatArray = np.sum(mag[..., None] * unit, axis=1)
+        mag = mag * obstacle_factor(closing, params)
+    # The factor amplifies the field before the saturation: a fast closing obstacle is felt
+    # farther out (the profile moves out by c_o ln(1 + k)), which is what the velocity term
+    # is for; saturating first would cap both methods at the same speed near the obstacle.
+    mag = np.minimum(mag, params.max_repulsion_mps)
+    mag = np.where(s <= params.r_min_m, params.max_repulsion_mps, mag)
+    mag = np.where(s > params.r_max_m, 0.0, mag)
+    total = np.sum(mag[..., None] * unit, axis=1)
+    # Several spheres must not add up beyond what one may command.
+    norm = np.sqrt(np.einsum("ni,ni->n", total, total))
+    scale = np.minimum(1.0, params.max_repulsion_mps / np.maximum(norm, _COINCIDENT_M))
+    result: FloatArray = total * scale[:, None]
     return result
 
 
@@ -353,7 +364,7 @@ def obstacle_corrections(
     params: ObstacleFieldParams,
     use_velocity_term: bool,
 ) -> FloatArray:
-    """Sum over K spheres of [1 + k(V_o)] g_o(|rho_io| - radius) rho_io / |rho_io| -> (3,)."""
+    """Sum over K spheres of min([1 + k(V_o)] g_o(s), max) rho_io / |rho_io| -> (3,)."""
     out = batch_obstacle_corrections(
         np.asarray(own_pos, dtype=np.float64).reshape(1, 3),
         np.asarray(own_vel, dtype=np.float64).reshape(1, 3),

@@ -5,6 +5,7 @@ Interface
 - ``GuidanceConfig``: carrot look-ahead, altitude gain and climb bound, optional slot keeping.
 - ``route_velocity(pos_ned, route_ned, cruise_mps, cfg) -> (3,)``: the leader's path A -> B.
 - ``consensus_velocity(own, nbrs, row, fallback) -> (3,)``: a follower's a_ij-weighted mean.
+- ``rejoin_velocity(own, nbrs, row, cfg) -> (3,)``: a follower's pull back into field range.
 - ``navigation_velocity(scenario, own, nbrs, row, cfg=GuidanceConfig()) -> (3,)``: either of
   the above by role (the field's correction is added on top by the caller).
 - ``Limits`` (from ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG) and
@@ -25,7 +26,9 @@ last leg is extended, holding its direction. Route altitude error feeds v_up, bo
 Followers: the a_ij-weighted mean of the fresh neighbours' velocities, so the formation moves
 as one; with nobody fresh they hold their own velocity (or, not yet moving, the route's first
 leg at cruise). Slot keeping toward the leader is available but off by default
-(``slot_gain_per_s = 0``): the field's desired distances already give the shape.
+(``slot_gain_per_s = 0``): the field's desired distances already give the shape. A follower
+farther than r_max from a formation neighbour (beyond the field, e.g. after an obstacle split
+the formation) is pulled back into range by ``rejoin_velocity``.
 """
 
 from __future__ import annotations
@@ -54,6 +57,10 @@ class GuidanceConfig:
     max_climb_mps: float = 3.0
     slot_gain_per_s: float = 0.0  # off: the field's desired distances give the shape
     max_slot_speed_mps: float = 3.0
+    # Rejoin: the pair field is zero beyond r_max, so a follower pushed out of range (an
+    # obstacle split the formation) would fly on parallel forever. Pull it back into range.
+    rejoin_gain_per_s: float = 0.2
+    max_rejoin_speed_mps: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -193,6 +200,32 @@ def _slot_term(
     return result
 
 
+def rejoin_velocity(
+    own: OwnState, nbrs: NeighbourStates, row: TopologyRow, cfg: GuidanceConfig
+) -> FloatArray:
+    """Pull toward formation neighbours heard beyond the field's range r_max (else 0).
+
+    Only pairs that want to be within range (d_ij <= r_max) pull; a_ij-weighted mean of
+    gain x (r - r_max) along the direction to j, bounded by ``max_rejoin_speed_mps``.
+    """
+    idx = row.index_of(nbrs.ids)
+    heard = idx >= 0
+    if cfg.rejoin_gain_per_s <= 0.0 or not np.any(heard):
+        return np.zeros(3)
+    r_max = row.pair_params.r_max_m
+    to_j = nbrs.pos_ned_m[heard] - np.asarray(own.pos_ned_m, dtype=np.float64)[None, :]
+    r = np.sqrt(np.einsum("mi,mi->m", to_j, to_j))
+    wants = row.desired_distances_m[idx[heard]] <= r_max
+    w = row.weights[idx[heard]] * wants
+    if float(w.sum()) <= 0.0:
+        return np.zeros(3)
+    pull = np.where(r > r_max, r - r_max, 0.0) / np.maximum(r, 1e-9)
+    v = cfg.rejoin_gain_per_s * (w * pull) @ to_j / float(w.sum())
+    n = float(np.linalg.norm(v))
+    result: FloatArray = v if n <= cfg.max_rejoin_speed_mps else v * (cfg.max_rejoin_speed_mps / n)
+    return result
+
+
 def navigation_velocity(
     scenario: Scenario,
     own: OwnState,
@@ -208,7 +241,7 @@ def navigation_velocity(
     first_leg = _unit(route[1] - route[0])
     assert first_leg is not None  # the schema requires a horizontal first leg
     fallback = scenario.cruise_speed_mps * first_leg
-    v = consensus_velocity(own, nbrs, row, fallback)
+    v = consensus_velocity(own, nbrs, row, fallback) + rejoin_velocity(own, nbrs, row, cfg)
     if cfg.slot_gain_per_s > 0.0:
         v = v + _slot_term(scenario, own, nbrs, cfg)
     return v

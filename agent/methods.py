@@ -5,7 +5,8 @@ Interface
 - ``OwnState``, ``NeighbourStates``, ``Obstacles``: the agent's inputs (NED metres, m/s).
 - ``Method`` protocol: ``name``, ``uses_weights``, ``uses_velocity_term``,
   ``neighbours(scenario, i) -> list[int]`` (who i hears), ``correction(own, nbrs, obstacles,
-  row) -> (3,)`` (the field's velocity correction, |.| <= row.max_correction_mps).
+  row) -> (3,)`` (the field's velocity correction: pair part |.| <= row.max_correction_mps,
+  plus the obstacle part, |.| <= row.obstacle_params.max_repulsion_mps).
 - ``METHODS`` (name -> method) and ``get_method(name)`` (``UnknownMethodError`` lists names).
 
 Methods:
@@ -107,7 +108,12 @@ class FieldMethod:
     def correction(
         self, own: OwnState, nbrs: NeighbourStates, obstacles: Obstacles, row: TopologyRow
     ) -> FloatArray:
-        """Pair field over the heard neighbours + obstacle field, bounded in norm."""
+        """Pair field (bounded by row.max_correction_mps) + obstacle field (its own bound).
+
+        The obstacle term is not squeezed into the pair field's bound: with one shared bound
+        a sphere dead ahead could never do more than trim the speed of a fixed-wing that
+        cannot brake, and the velocity term k(V_o) would be clipped away.
+        """
         idx = row.index_of(nbrs.ids)
         heard = idx >= 0  # states from drones outside this row are ignored
         idx = idx[heard]
@@ -121,6 +127,7 @@ class FieldMethod:
             own_id=own.id,
             nbr_ids=nbrs.ids[heard],
         )
+        v = bound_norm(v, row.max_correction_mps)
         if obstacles.radii_m.size:
             v = v + obstacle_corrections(
                 own.pos_ned_m,
@@ -131,7 +138,7 @@ class FieldMethod:
                 row.obstacle_params,
                 self.uses_velocity_term,
             )
-        return bound_norm(v, row.max_correction_mps)
+        return v
 
 
 class TraditionalMethod(FieldMethod):

@@ -113,7 +113,9 @@ def obstacle_params_of(scenario: Scenario) -> ObstacleFieldParams:
         b=o.b,
         c=o.c,
         k_factor_max=o.k_factor_max,
-        max_repulsion_mps=scenario.apf.max_separation_speed_mps,
+        # Cruise speed: the strongest obstacle correction can cancel the approach, so the
+        # drone turns away (up to 90 deg off its track) rather than flying on at min speed.
+        max_repulsion_mps=scenario.cruise_speed_mps,
     )
 
 

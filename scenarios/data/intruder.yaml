@@ -17,7 +17,11 @@ route:
   - {x_m: 1037.5, y_m: 4263.4, alt_m: 499.0}
   - {x_m: 7755.0, y_m: 10980.9, alt_m: 499.0}
 apf: {r_min_m: 2.0, r_max_m: 10.0, desired_distance_m: 4.0, b: 1.0, c: 1.0}
-obstacle_field: {r_min_m: 1.0, r_max_m: 30.0, b: 5.0, c: 3.0, k_factor_max: 5.0}
+# The paper_obstacle field (see there for the sizing). k_factor_max = 20 > e^-1 x 43 m/s:
+# the factor is not saturated at this closing speed, so it is 16.8 here against 7.6 for a
+# static sphere; with c_o = 20 m that moves the reaction ~16 m farther out than for a static
+# obstacle and ~50 m farther than without the velocity term (c_o ln(1 + k) in the tail).
+obstacle_field: {r_min_m: 3.0, r_max_m: 100.0, b: 120.0, c: 20.0, k_factor_max: 20.0}
 obstacles:
   - id: intruder-1
     # A + 1500 m along the route + 4 m to its right (heading 135 deg), mid-formation altitude.

@@ -14,6 +14,7 @@ from agent.guidance import (
     commands_from_velocity,
     max_turn_rate_radps,
     navigation_velocity,
+    rejoin_velocity,
     route_velocity,
 )
 from agent.methods import NeighbourStates, OwnState
@@ -120,7 +121,9 @@ def test_navigation_by_role() -> None:
     follower = OwnState(2, np.array([-3.0, 0.0, -100.0]), np.array([15.0, 1.0, 0.0]))
     nbrs = NeighbourStates(np.array([3, 1]), np.zeros((2, 3)),
                            np.array([[12.0, 3.0, 0.0], [18.0, 0.0, 0.0]]))
-    v2 = navigation_velocity(s, follower, nbrs, topo.row(2))
+    # Neighbours at the origin are ~100 m away: switch the rejoin pull off to see consensus.
+    no_rejoin = GuidanceConfig(rejoin_gain_per_s=0.0)
+    v2 = navigation_velocity(s, follower, nbrs, topo.row(2), no_rejoin)
     np.testing.assert_allclose(v2, (2 * np.array([18.0, 0, 0]) + [12.0, 3.0, 0.0]) / 3)
     alone = navigation_velocity(s, follower, NeighbourStates.empty(), topo.row(2))
     np.testing.assert_allclose(alone, follower.vel_ned_mps)
@@ -142,3 +145,25 @@ def test_optional_slot_keeping_pulls_toward_slot() -> None:
     on = navigation_velocity(s, own, nbrs, row, GuidanceConfig(slot_gain_per_s=0.2))
     np.testing.assert_allclose(off, [0.0, 18.0, 0.0])
     np.testing.assert_allclose(on, [0.0, 19.0, 0.0], atol=1e-12)
+
+
+def test_rejoin_pulls_a_follower_back_into_field_range() -> None:
+    s = scenario()
+    row = topology_for(s, "improved").row(2)
+    own = OwnState(2, np.array([0.0, 0.0, -100.0]), np.array([18.0, 0.0, 0.0]))
+    vel = np.array([[18.0, 0.0, 0.0], [18.0, 0.0, 0.0]])
+    r_max = row.pair_params.r_max_m
+    inside = NeighbourStates(np.array([1, 3]), np.array([[0.0, 6.0, -100.0], [0.0, -8.0, -100.0]]),
+                             vel)
+    np.testing.assert_allclose(rejoin_velocity(own, inside, row, CFG), 0.0)
+    # Leader (a_21 = 2) 14 m east, drone 3 (a_23 = 1) inside range: pull east, 2/3 of 0.2 x 4.
+    split = NeighbourStates(np.array([1, 3]),
+                            np.array([[0.0, r_max + 4.0, -100.0], [0.0, -8.0, -100.0]]), vel)
+    v = rejoin_velocity(own, split, row, CFG)
+    np.testing.assert_allclose(v, [0.0, 2.0 / 3.0 * CFG.rejoin_gain_per_s * 4.0, 0.0], atol=1e-12)
+    far = NeighbourStates(np.array([1]), np.array([[0.0, 0.0, -1100.0]]), vel[:1])
+    v_far = rejoin_velocity(own, far, row, CFG)
+    assert float(np.linalg.norm(v_far)) == pytest.approx(CFG.max_rejoin_speed_mps)
+    assert v_far[2] < 0.0  # the leader is 1 km above: climb (NED down negative)
+    with_consensus = navigation_velocity(s, own, split, row)
+    np.testing.assert_allclose(with_consensus, vel[0] + v, atol=1e-12)

@@ -134,7 +134,15 @@ def test_correction_ignores_unheard_and_is_bounded() -> None:
     v = get_method("traditional").correction(own[1], crowd, obst,
                                              topology_for(s, "traditional").row(1))
     assert np.all(np.isfinite(v))
-    assert float(np.linalg.norm(v)) == pytest.approx(s.apf.max_correction_mps)
+    # The pair part is bounded by max_correction; the obstacle part (the drone is inside the
+    # sphere's r_min) adds its own saturation, the cruise speed, on top and is not clipped.
+    row = topology_for(s, "traditional").row(1)
+    pair_only = get_method("traditional").correction(own[1], crowd, Obstacles.empty(), row)
+    assert float(np.linalg.norm(pair_only)) == pytest.approx(s.apf.max_correction_mps)
+    obstacle_part = v - pair_only
+    assert row.obstacle_params.max_repulsion_mps == pytest.approx(s.cruise_speed_mps)
+    assert float(np.linalg.norm(obstacle_part)) == pytest.approx(s.cruise_speed_mps)
+    np.testing.assert_allclose(obstacle_part / np.linalg.norm(obstacle_part), [0.0, -1.0, 0.0])
 
 
 def test_velocity_term_only_in_methods_that_use_it() -> None:
