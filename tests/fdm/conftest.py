@@ -5,6 +5,7 @@ Interface:
         .send(msg) (to the vehicle last heard) / .sim_time_s (latest time_boot_ms seen)
     FdmHandle: proc, gcs (MavClient on the GCS port), agents {sysid: MavClient}, stop()
     fdm (fixture, factory): fdm(scenario="paper_three_drones", *args, speedup=10) -> FdmHandle
+    guided_agent(handle, sysid) -> MavClient   (heartbeat heard, then GUIDED)
     set_guided(client, sysid)
 """
 
@@ -114,6 +115,14 @@ class MavClient:
             lambda m: m.get_type() == "COMMAND_ACK" and m.command == command
             and m.get_srcSystem() == sysid, 10.0, f"ack of {command}",
         )  # fmt: skip
+
+
+def guided_agent(handle: FdmHandle, sysid: int) -> MavClient:
+    """The agent-link client of ``sysid`` once its vehicle is heard, switched to GUIDED."""
+    agent = handle.agents[sysid]
+    agent.wait_type("HEARTBEAT", sysid)
+    set_guided(agent, sysid)
+    return agent
 
 
 def set_guided(client: MavClient, sysid: int) -> None:

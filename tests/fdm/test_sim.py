@@ -23,7 +23,15 @@ from fdm.analysis import analyse_loops
 from fdm.loops import TABLE2_GAINS
 from scenarios.links import MODE_FAILSAFE, MODE_GUIDED
 
-from .conftest import REPO_ROOT, FdmHandle, MavClient, bind_block, set_guided, velocity_setpoint
+from .conftest import (
+    REPO_ROOT,
+    FdmHandle,
+    MavClient,
+    bind_block,
+    guided_agent,
+    set_guided,
+    velocity_setpoint,
+)
 
 M = mavlink2
 Start = Callable[..., FdmHandle]
@@ -79,9 +87,7 @@ def _track(
 
 def test_velocity_setpoints_turn_to_heading_and_speed(fdm: Start) -> None:
     h = fdm(speedup=20.0)
-    agent = h.agents[1]
-    agent.wait_type("HEARTBEAT", 1)
-    set_guided(agent, 1)
+    agent = guided_agent(h, 1)
     heading = math.radians(45.0 + 40.0)
     speed = 21.0
     vn, ve = speed * math.cos(heading), speed * math.sin(heading)
@@ -104,9 +110,7 @@ def test_velocity_setpoints_turn_to_heading_and_speed(fdm: Start) -> None:
 
 def test_attitude_setpoint_rolls_to_bank(fdm: Start) -> None:
     h = fdm()
-    agent = h.agents[2]
-    agent.wait_type("HEARTBEAT", 2)
-    set_guided(agent, 2)
+    agent = guided_agent(h, 2)
     roll = math.radians(25.0)
     q = [math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0]
 
@@ -128,9 +132,7 @@ def test_attitude_setpoint_rolls_to_bank(fdm: Start) -> None:
 
 def test_speed_limit_holds(fdm: Start) -> None:
     h = fdm(speedup=20.0)
-    agent = h.agents[1]
-    agent.wait_type("HEARTBEAT", 1)
-    set_guided(agent, 1)
+    agent = guided_agent(h, 1)
     top = 0.0
     t_end = agent.sim_time_s + 25.0
     while agent.sim_time_s < t_end:
@@ -173,9 +175,7 @@ def test_set_gain_changes_behaviour(fdm: Start) -> None:
 
 def test_failsafe_and_recovery(fdm: Start) -> None:
     h = fdm()
-    agent = h.agents[3]
-    agent.wait_type("HEARTBEAT", 3)
-    set_guided(agent, 3)
+    agent = guided_agent(h, 3)
     last_sp = 0.0
     t_end = agent.sim_time_s + 2.0
     while agent.sim_time_s < t_end:

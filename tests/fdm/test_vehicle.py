@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from scenarios import frames, load_scenario
 from scenarios.links import MODE_GUIDED, MODE_HOLD, PARAM_NAMES
 
-from .conftest import FdmHandle, set_guided, velocity_setpoint
+from .conftest import FdmHandle, guided_agent, set_guided, velocity_setpoint
 
 M = mavlink2
 Start = Callable[..., FdmHandle]
@@ -171,9 +171,7 @@ def test_set_message_interval_changes_rate(fdm: Start) -> None:
 
 def test_foreign_messages_ignored_and_counted(fdm: Start) -> None:
     h = fdm()
-    agent = h.agents[1]
-    agent.wait_type("HEARTBEAT", 1)
-    set_guided(agent, 1)
+    agent = guided_agent(h, 1)
     for _ in range(5):
         agent.send(velocity_setpoint(7, 0, 0.0, 0.0, 0.0), 1)  # addressed to sysid 7
     agent.send(M.MAVLink_command_long_message(9, 1, M.MAV_CMD_COMPONENT_ARM_DISARM,
