@@ -1,0 +1,155 @@
+"""Every shipped scenario flown closed loop (fdm + agents over loopback UDP, lockstep).
+
+One flight per scenario (two for the intruder: improved vs no-velocity-term), shortened with
+``RunConfig.duration_s`` so the file stays well under 3 minutes on 2 cores. The bounds are
+the measured figures (lockstep is deterministic) with a margin, stated next to each:
+`python3 -m gcs_tools run SCENARIO --duration S [--method M]` reproduces them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fdm.airframe import DEFAULT_AIRFRAME
+from gcs_tools.metrics import (
+    FleetTrack,
+    MetricContext,
+    Report,
+    all_pairs,
+    compute_report,
+    fleet_track,
+    obstacle_clearance_series_m,
+    pair_distances,
+)
+from gcs_tools.run import RunConfig, effective_scenario, fly
+from gcs_tools.tlog import FlightLog
+from scenarios import Scenario, load_scenario
+
+pytestmark = pytest.mark.closedloop
+
+COLLISION_DISTANCE_M = 2.0 * DEFAULT_AIRFRAME.collision_radius_m  # 1.5 m: airframes touch
+
+
+@dataclass(frozen=True)
+class Flight:
+    scenario: Scenario
+    track: FleetTrack
+    report: Report
+    min_pair_m: np.ndarray  # closest pair at each grid time, m
+
+
+def _fly(root: Path, name: str, duration_s: float, method: str = "improved") -> Flight:
+    scenario = effective_scenario(load_scenario(name), duration_s=duration_s)
+    result = fly(RunConfig(scenario=scenario, out_dir=root / f"{name}-{method}", method=method,
+                           make_outputs=False, quiet=True))
+    assert result.ok, f"{name}: processes failed: {result.failed} {result.returncodes}"
+    flight = FlightLog.load(result.tlog, scenario.home)
+    track = fleet_track(flight, scenario.leader_id)
+    assert track.sysids == tuple(sorted(scenario.drone_ids))
+    assert track.time_s[-1] - track.time_s[0] >= duration_s - 1.0, "the flight ended early"
+    ctx = MetricContext.from_scenario(scenario, DEFAULT_AIRFRAME.collision_radius_m)
+    report = compute_report(flight, ctx, method, scenario.seed)
+    ii, jj = all_pairs(len(track.sysids))
+    min_pair = pair_distances(track.positions_m, ii, jj).min(axis=1)
+    return Flight(scenario, track, report, min_pair)
+
+
+def _last_time_below(flight: Flight, distance_m: float) -> float:
+    """Last grid time (from the first sample) at which some pair is closer than distance_m."""
+    t = flight.track.time_s - flight.track.time_s[0]
+    below = np.nonzero(flight.min_pair_m < distance_m)[0]
+    return float(t[below[-1]]) if below.size else -np.inf
+
+
+def _no_collisions(flight: Flight) -> None:
+    assert flight.report.collisions == 0
+    assert flight.report.min_separation_m is not None
+    assert flight.report.min_separation_m > COLLISION_DISTANCE_M
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("shipped")
+
+
+def test_paper_three_drones_separates_from_its_close_start(root: Path) -> None:
+    # Measured (15 s): min separation 1.977 m (the 1.98 m start), below r_min until 0.2 s,
+    # every pair above 3 m from 0.9 s on. The long-run formation is test_paper_scenario's.
+    f = _fly(root, "paper_three_drones", 15.0)
+    _no_collisions(f)
+    assert f.report.min_separation_m == pytest.approx(1.98, abs=0.02)  # never worse than start
+    assert _last_time_below(f, f.scenario.apf.r_min_m) <= 1.0
+    assert _last_time_below(f, 3.0) <= 3.0
+
+
+def test_paper_obstacle_formation_passes_the_sphere(root: Path) -> None:
+    # Measured (45 s, sphere reached ~33 s): clearance 4.15 m from the surface (r_min_o 3 m);
+    # no-velocity-term, same seed, enters it (-3.7 m; `--method no-velocity-term`).
+    f = _fly(root, "paper_obstacle", 45.0)
+    _no_collisions(f)
+    clearance = f.report.obstacle_clearance_m
+    assert clearance is not None
+    assert clearance > f.scenario.obstacle_field.r_min_m
+    # The avoidance does not push drones into each other: every pair above r_min after 1 s.
+    assert _last_time_below(f, f.scenario.apf.r_min_m) <= 1.0
+
+
+def _intruder_clearance(f: Flight) -> float:
+    assert f.report.obstacle_clearance_m is not None
+    return f.report.obstacle_clearance_m
+
+
+def test_intruder_velocity_term_keeps_the_formation_out(root: Path) -> None:
+    # Measured (42 s; the 25 m/s intruder meets the formation at ~35 s, closing at 43 m/s):
+    # improved 1.74 m clearance, no-velocity-term -0.34 m (inside the sphere), same seed.
+    improved = _fly(root, "intruder", 42.0)
+    ablated = _fly(root, "intruder", 42.0, method="no-velocity-term")
+    for f in (improved, ablated):
+        _no_collisions(f)
+    c_on, c_off = _intruder_clearance(improved), _intruder_clearance(ablated)
+    assert c_on > 1.0, c_on
+    assert c_on - c_off > 1.0, (c_on, c_off)
+    # The intruder really passed the formation within the flight: the closest approach is
+    # in the middle of the log, not at one of its ends.
+    ctx = MetricContext.from_scenario(improved.scenario, DEFAULT_AIRFRAME.collision_radius_m)
+    series = obstacle_clearance_series_m(improved.track.time_s, improved.track.positions_m, ctx)
+    k = int(np.argmin(series.min(axis=1)))
+    assert 0 < k < series.shape[0] - 1
+
+
+def test_dense_ten_opens_out_without_collisions_and_settles(root: Path) -> None:
+    # Measured (25 s): start 1.80 m (two pairs below r_min), last below r_min at 0.4 s,
+    # closest pair above 3 m from 5.7 s; formation-pair error max |d - d_ij| / d_ij 0.66 at
+    # 10 s -> 0.42 at 25 s (-> 0.17 at 60 s: the article's k gives a ~26 s time constant).
+    f = _fly(root, "dense_ten", 25.0)
+    _no_collisions(f)
+    assert _last_time_below(f, f.scenario.apf.r_min_m) <= 2.0
+    assert _last_time_below(f, 3.0) <= 8.0
+    ids = {s: k for k, s in enumerate(f.track.sysids)}
+    pairs = f.scenario.formation_pairs()
+    ii = [ids[i] for i, _, _ in pairs]
+    jj = [ids[j] for _, j, _ in pairs]
+    desired = np.array([d for _, _, d in pairs])
+    err = np.abs(pair_distances(f.track.positions_m, ii, jj) - desired) / desired
+    t = f.track.time_s - f.track.time_s[0]
+    at_10, at_end = err[np.searchsorted(t, 10.0)].max(), err[-1].max()
+    assert at_end < 0.5, at_end
+    assert at_end < 0.75 * at_10, (at_10, at_end)
+
+
+def test_swarm_50_flies_without_collisions(root: Path) -> None:
+    # Measured (10 s, 50 agents in 4 host processes; also 20 s): min separation 2.83 m (the
+    # start's closest pair, 2.84 m), never below r_min, no collision.
+    f = _fly(root, "swarm_50", SWARM_DURATION_S)
+    _no_collisions(f)
+    assert f.report.min_separation_m is not None
+    assert f.report.min_separation_m > SWARM_MIN_SEPARATION_M
+    assert _last_time_below(f, f.scenario.apf.r_min_m) < 0.0  # never below r_min
+
+
+SWARM_DURATION_S = 10.0  # 50 agents: ~35 s of wall time on 2 cores
+SWARM_MIN_SEPARATION_M = 2.5
