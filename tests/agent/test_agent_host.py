@@ -1,0 +1,100 @@
+"""Several agents in one process against a real lockstep fdm, over loopback UDP on free ports.
+
+A host must fly exactly like one process per agent (the GCS tlog is byte-identical), and its
+agents must leave cleanly, saying so, when the fdm is gone.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs_tools.ports import free_udp_block
+from gcs_tools.run import RunConfig, effective_scenario, fly
+from scenarios import load_scenario
+
+pytestmark = pytest.mark.closedloop
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SHORT_FLIGHT_S = 10.0
+
+
+def _fly(out: Path, agents_per_process: int) -> bytes:
+    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=SHORT_FLIGHT_S)
+    result = fly(RunConfig(scenario=scenario, out_dir=out, agents_per_process=agents_per_process,
+                           quiet=True, make_outputs=False))
+    assert result.ok, (result.failed, result.returncodes)
+    expected = ({"agent1": [1], "agent2": [2], "agent3": [3]} if agents_per_process == 1
+                else {"agents1-3": [1, 2, 3]})
+    assert result.hosts == expected
+    assert set(result.returncodes) == {*expected, "fdm"}
+    return result.tlog.read_bytes()
+
+
+def test_one_host_flies_like_three_processes(tmp_path: Path) -> None:
+    separate = _fly(tmp_path / "k1", 1)
+    hosted = _fly(tmp_path / "k3", 3)
+    # 10 s of telemetry from 3 vehicles: far more than a stalled lockstep would record
+    assert len(separate) > 50_000
+    assert hosted == separate
+
+
+def _wait_bound(ports: list[int], proc: subprocess.Popen[str], timeout_s: float = 30.0) -> None:
+    """Until every port is taken by the agent process (we can no longer bind it)."""
+    deadline = time.monotonic() + timeout_s
+    pending = set(ports)
+    while pending:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, f"agents not listening on {sorted(pending)}"
+        for port in list(pending):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    pending.discard(port)
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("hosted", [True, False], ids=["one-host", "three-processes"])
+def test_agents_exit_cleanly_when_the_vehicle_heartbeat_is_lost(tmp_path: Path,
+                                                                hosted: bool) -> None:
+    base = free_udp_block(3)
+    common = ["paper_three_drones", "--lockstep", "--base-port", str(base),
+              "--heartbeat-timeout", "3"]
+    cmds = ([["--ids", "1-3"]] if hosted else [["--id", str(s)] for s in (1, 2, 3)])
+    agents = [subprocess.Popen([sys.executable, "-m", "agent", *common, *which], cwd=REPO_ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+              for which in cmds]
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    try:
+        for k, proc in enumerate(agents):
+            _wait_bound([base + s - 1 for s in ((1, 2, 3) if hosted else (k + 1,))], proc)
+        fdm = subprocess.run(
+            [sys.executable, "-m", "fdm", "paper_three_drones", "--lockstep", "--duration", "2",
+             "--gcs", f"127.0.0.1:{gcs.getsockname()[1]}", "--agent-base-port", str(base),
+             "--lockstep-timeout", "20"],
+            cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+        fdm_gone = time.monotonic()
+        # every tick was answered, so the fdm flew its 2 s and ended normally
+        assert fdm.returncode == 0, fdm.stdout + fdm.stderr
+        outputs = [proc.communicate(timeout=30) for proc in agents]
+        left_after_s = time.monotonic() - fdm_gone
+    finally:
+        gcs.close()
+        for proc in agents:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert [proc.returncode for proc in agents] == [0] * len(agents)
+    stderr = "".join(err for _out, err in outputs)
+    for s in (1, 2, 3):
+        assert f"agent {s}: vehicle heartbeat lost for 3 s, exiting" in stderr
+    assert "Traceback" not in stderr
+    # the watchdog waited the 3 s it was given, not much more
+    assert 2.5 <= left_after_s < 15.0
