@@ -1,11 +1,12 @@
 """`fsitl compare`: every method over N seeded perturbations of the start — the article's Table 3.
 
 Each run is a lockstep ``fsitl run`` child process (reproducible from its seed; on Ctrl-C
-compare forwards SIGINT and each run stops its own fdm and agents) whose start positions are the scenario's plus a seeded
-Gaussian offset. Seed k gives the same starts to every method, so methods are compared on the
-same perturbations. Runs go in parallel, as many as the cores allow. The table gives mean ± std
-over the runs of the report.json metrics (docs/metrics.md) and the collision rate (runs with at
-least one collision) with its 95 % Wilson interval.
+compare forwards SIGINT and each run stops its own fdm and agents) whose start positions are
+the scenario's plus a seeded Gaussian offset (redrawn if a pair would start in collision).
+Seed k gives the same starts to every method, so methods are compared on the same
+perturbations. Runs go in parallel, as many as the cores allow. The table gives mean ± std
+over the runs of the report.json metrics (docs/metrics.md) and the collision rate (runs with
+at least one collision) with its 95 % Wilson interval.
 
 Interface: ``perturbed(scenario, seed, sigma_m)``, ``wilson_interval(k, n)``,
 ``render_table(rows, header)``, ``compare(scenario, methods, runs, seed, out_dir, ...) ->
@@ -36,16 +37,40 @@ from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.loader import DEFAULT_SCENARIO, parse_scenario
 
 
-def perturbed(scenario: Scenario, seed: int, sigma_m: float) -> Scenario:
+def _collision_distance_m() -> float:
+    from fdm.airframe import DEFAULT_AIRFRAME
+
+    return 2.0 * DEFAULT_AIRFRAME.collision_radius_m
+
+
+def perturbed(scenario: Scenario, seed: int, sigma_m: float,
+              min_separation_m: float | None = None, max_draws: int = 1000) -> Scenario:
     """The scenario with each drone's start moved by N(0, sigma^2) per axis (seeded), and its
-    seed (radio loss) set to ``seed``."""
+    seed (radio loss) set to ``seed``.
+
+    A draw that puts two drones closer than ``min_separation_m`` (default: the collision
+    distance, twice the airframe's collision radius) is redrawn from the same generator: a run
+    that starts in a collision would charge the method with the perturbation's collision.
+    """
+    floor_m = _collision_distance_m() if min_separation_m is None else min_separation_m
     rng = np.random.default_rng(seed)
+    starts = scenario.start_positions_m()
+    moved = starts
+    if sigma_m > 0:
+        iu = np.triu_indices(len(starts), 1)
+        for _ in range(max_draws):
+            moved = starts + rng.normal(0.0, sigma_m, starts.shape)
+            gaps = np.linalg.norm(moved[:, None, :] - moved[None, :, :], axis=-1)[iu]
+            if gaps.size == 0 or gaps.min() >= floor_m:
+                break
+        else:
+            raise ValueError(f"no start perturbation with sigma {sigma_m:g} m keeps every pair "
+                             f">= {floor_m:g} m apart in {max_draws} draws (seed {seed})")
     data = scenario.model_dump(mode="json", exclude_none=True)
+    by_id = dict(zip(scenario.drone_ids, moved.tolist(), strict=True))
     for drone in data["drones"]:
-        dx, dy, dz = rng.normal(0.0, sigma_m, 3) if sigma_m > 0 else (0.0, 0.0, 0.0)
-        drone["start"]["x_m"] += float(dx)
-        drone["start"]["y_m"] += float(dy)
-        drone["start"]["alt_m"] += float(dz)
+        x, y, alt = by_id[drone["id"]]
+        drone["start"].update(x_m=x, y_m=y, alt_m=alt)
     data["seed"] = seed
     return parse_scenario(data, source=f"perturbation seed {seed}")
 
@@ -85,8 +110,10 @@ class CompareHeader:
         seeds = f"{self.seed}" if self.runs == 1 else f"{self.seed}..{self.seed + self.runs - 1}"
         return (f"Scenario `{self.scenario}`; methods {', '.join(self.methods)}; "
                 f"{self.runs} run{'s' if self.runs != 1 else ''} per method, seeds {seeds} "
-                f"(start perturbed by N(0, {self.sigma_m:g} m) per axis, the same starts for "
-                f"every method); lockstep, {self.duration_s:g} s simulated per run. "
+                f"(start perturbed by N(0, {self.sigma_m:g} m) per axis, redrawn while a pair "
+                f"starts closer than the {_collision_distance_m():g} m collision distance; the "
+                f"same starts for every method); lockstep, {self.duration_s:g} s simulated per "
+                "run. "
                 "Mean ± sample std over the runs.")
 
 
@@ -136,8 +163,11 @@ NOTES = """
 """
 
 
-def render_table(rows: dict[str, MethodRow], header: CompareHeader) -> str:
-    lines = [f"# fsitl compare: {header.scenario}", "", header.line(), "",
+def render_table(rows: dict[str, MethodRow], header: CompareHeader,
+                 interrupted: bool = False) -> str:
+    stop = ("\n\n**Interrupted**: only the runs that finished before Ctrl-C are in the table."
+            if interrupted else "")
+    lines = [f"# fsitl compare: {header.scenario}", "", header.line() + stop, "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for row in rows.values():
         reps = row.reports
@@ -275,7 +305,7 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
     for row in rows.values():  # completion order is arbitrary; the table is by seed
         row.reports.sort(key=lambda r: int(r["seed"]))
         row.failed_seeds.sort()
-    table = render_table(rows, header)
+    table = render_table(rows, header, interrupted)
     _atomic_write(out_dir / "table.md", table)
     _atomic_write(out_dir / "runs.json", json.dumps(
         {"header": header.__dict__ | {"methods": list(methods)},
@@ -355,8 +385,12 @@ def run(args: argparse.Namespace) -> int:
     except OSError as err:
         print(f"fsitl compare: --out {out}: {err.strerror or err}", file=sys.stderr)
         return 2
-    result = compare(scenario, args.methods, args.runs, args.seed, out, sigma_m=args.sigma,
-                     jobs=args.jobs, duration_s=args.duration)
+    try:
+        result = compare(scenario, args.methods, args.runs, args.seed, out, sigma_m=args.sigma,
+                         jobs=args.jobs, duration_s=args.duration)
+    except ValueError as err:  # no collision-free perturbation: a bad --sigma for this scenario
+        print(f"fsitl compare: --sigma {args.sigma:g}: {err}", file=sys.stderr)
+        return 2
     print(result.table_md)
     print(f"table: {out / 'table.md'}; per-run reports: {out / 'runs.json'}")
     if result.interrupted:

@@ -1,0 +1,212 @@
+"""`fsitl compare`: the Table 3 run end to end (short), its table, Ctrl-C, and the helpers
+(Wilson interval, seeded start perturbation, table rendering)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gcs_tools.compare import (
+    COLUMNS,
+    CompareHeader,
+    MethodRow,
+    perturbed,
+    render_table,
+    wilson_interval,
+)
+from gcs_tools.run import METHOD_CHOICES
+from scenarios import load_scenario
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = os.environ | {"PYTHONPATH": os.pathsep.join(
+    p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)}
+
+
+def table_rows(md: str) -> dict[str, dict[str, str]]:
+    """The Markdown table as {method: {column: cell}}."""
+    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    cols = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {}
+    for ln in lines[2:]:
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        rows[cells[0]] = dict(zip(cols, cells, strict=True))
+    return rows
+
+
+@pytest.mark.closedloop
+def test_compare_short_run_every_method(tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    proc = subprocess.run([sys.executable, "-m", "gcs_tools", "compare", "--runs", "2",
+                           "--duration", "2", "--seed", "7", "--out", str(out)],
+                          capture_output=True, text=True, cwd=REPO, env=ENV, timeout=240,
+                          check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    md = (out / "table.md").read_text()
+    assert md in proc.stdout  # also printed
+    # the line that names scenario, seeds, methods and run count
+    assert ("Scenario `paper_three_drones`; methods improved, traditional, no-weights, "
+            "no-velocity-term; 2 runs per method, seeds 7..8") in md
+    rows = table_rows(md)
+    assert list(rows) == list(METHOD_CHOICES)
+    assert list(next(iter(rows.values()))) == list(COLUMNS)
+    for method, row in rows.items():
+        assert row["runs"] == "2", method
+        for col in ("control effort ∫‖u‖²dt / drone (s)", "propulsive energy / drone (J)",
+                    "min separation (m)", "msgs / agent / s"):
+            mean, _, std = row[col].partition(" ± ")
+            assert float(mean) > 0 and float(std) >= 0, (method, col, row[col])
+        assert row["collision rate [95 % CI]"].startswith("0 % [0, "), row
+        assert float(row["worst min separation (m)"]) > 1.5
+    saved = json.loads((out / "runs.json").read_text())
+    for method in METHOD_CHOICES:
+        reports = saved["runs"][method]
+        assert [r["seed"] for r in reports] == [7, 8]
+        assert all(r["method"] == method for r in reports)
+        assert (out / method / "seed7" / "flight.tlog").stat().st_size > 0
+    # the same seed gives every method the same perturbed start
+    starts = load_scenario(str(out / "scenario-seed7.yaml")).start_positions_m()
+    for method in METHOD_CHOICES:
+        flown = load_scenario(str(out / method / "seed7" / "scenario.yaml"))
+        assert np.array_equal(flown.start_positions_m(), starts)
+
+
+def _pids_mentioning(text: str) -> set[int]:
+    found = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            except OSError:
+                continue
+            if text in cmd and state != "Z":
+                found.add(int(d.name))
+    return found
+
+
+@pytest.mark.closedloop
+def test_compare_sigint_stops_its_runs(tmp_path: Path) -> None:
+    out = tmp_path / "cmp-int"
+    proc = subprocess.Popen([sys.executable, "-m", "gcs_tools", "compare", "--runs", "1",
+                             "--methods", "improved", "--duration", "400", "--out", str(out)],
+                            cwd=REPO, env=ENV, text=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    tlog = out / "improved" / "seed0" / "flight.tlog"
+    try:
+        deadline = time.monotonic() + 120
+        while not (tlog.exists() and tlog.stat().st_size > 20_000):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the run never started flying"
+            time.sleep(0.1)
+        assert len(_pids_mentioning(str(out))) >= 6  # compare, run, fdm, 3 agents
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    assert not _pids_mentioning(str(out)), "runs left behind"
+    md = (out / "table.md").read_text()
+    assert "**Interrupted**" in md and "| improved | 0 | 0/0 | n/a |" in md
+
+
+def test_wilson_interval_known_values() -> None:
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(1.96**2 / (10 + 1.96**2))  # 0.2775
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = wilson_interval(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(1 - 0.2775, abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+
+
+def test_wilson_interval_contains_p_and_narrows_with_n() -> None:
+    widths = []
+    for n in (10, 100, 1000):
+        lo, hi = wilson_interval(n // 5, n)
+        assert lo < 0.2 < hi
+        widths.append(hi - lo)
+    assert widths[0] > widths[1] > widths[2]
+
+
+def test_perturbed_is_seeded_and_moves_starts_by_sigma() -> None:
+    base = load_scenario("swarm_50")
+    a = perturbed(base, 3, 0.5)
+    b = perturbed(base, 3, 0.5)
+    c = perturbed(base, 4, 0.5)
+    assert np.array_equal(a.start_positions_m(), b.start_positions_m())
+    assert not np.allclose(a.start_positions_m(), c.start_positions_m())
+    offsets = a.start_positions_m() - base.start_positions_m()
+    assert offsets.shape == (50, 3)
+    assert abs(offsets.mean()) < 0.15  # 150 N(0, 0.5) samples: mean within 3.7 sigma/sqrt(n)
+    assert 0.4 < offsets.std(ddof=1) < 0.6
+    assert a.seed == 3 and c.seed == 4
+    # nothing but the starts and the seed changes
+    strip = {"drones", "seed"}
+    assert a.model_dump(exclude=strip) == base.model_dump(exclude=strip)
+    assert [d.id for d in a.drones] == [d.id for d in base.drones]
+
+
+def test_perturbed_never_starts_in_a_collision() -> None:
+    """The paper's 2-3 pair starts 1.98 m apart: sigma 0.3 m alone would put some seeds
+    inside the 1.5 m collision distance (seed 8 at 1.34 m); those draws are redrawn."""
+    base = load_scenario("paper_three_drones")
+    gaps = []
+    for seed in range(40):
+        p = perturbed(base, seed, 0.3).start_positions_m()
+        gaps.append(min(np.linalg.norm(p[i] - p[j]) for i, j in ((0, 1), (0, 2), (1, 2))))
+    assert min(gaps) >= 1.5
+    assert min(gaps) < 1.98  # still perturbed: some pairs start closer than the article's
+    with pytest.raises(ValueError, match="keeps every pair"):
+        perturbed(base, 0, 0.3, min_separation_m=50.0, max_draws=5)
+
+
+def test_perturbed_sigma_zero_keeps_starts() -> None:
+    base = load_scenario("paper_three_drones")
+    same = perturbed(base, 9, 0.0)
+    assert np.array_equal(same.start_positions_m(), base.start_positions_m())
+    assert same.seed == 9
+
+
+def _report(seed: int, conv: float | None, collisions: int, sep: float) -> dict[str, Any]:
+    return {"seed": seed, "convergence_time_s": conv, "collisions": collisions,
+            "min_separation_m": sep, "control_effort": {"1": 1.0, "2": 3.0},
+            "propulsive_energy_j": {"1": 100.0, "2": 120.0},
+            "messages_per_s_per_agent": {"1": 60.0, "2": 62.0}}
+
+
+def test_render_table_statistics() -> None:
+    header = CompareHeader("demo", ("improved", "traditional"), 3, 0, 0.3, 20.0)
+    rows = {
+        "improved": MethodRow("improved", [_report(0, 10.0, 0, 3.0), _report(1, 14.0, 0, 2.0),
+                                           _report(2, None, 0, 2.5)]),
+        "traditional": MethodRow("traditional", [_report(0, 12.0, 2, 1.0)], failed_seeds=[1, 2]),
+    }
+    md = render_table(rows, header)
+    assert "Scenario `demo`; methods improved, traditional; 3 runs per method, seeds 0..2" in md
+    t = table_rows(md)
+    imp, trad = t["improved"], t["traditional"]
+    assert imp["converged"] == "2/3"
+    assert imp["convergence time (s)"] == f"12.0 ± {math.sqrt(8):.1f}"  # over converged runs
+    assert imp["control effort ∫‖u‖²dt / drone (s)"] == "2.00 ± 0.00"
+    assert imp["min separation (m)"] == "2.500 ± 0.500"
+    assert imp["worst min separation (m)"] == "2.000"
+    assert imp["collision rate [95 % CI]"] == "0 % [0, 56] %"
+    assert trad["runs"] == "1 (2 failed)"
+    assert trad["convergence time (s)"] == "12.0 (n=1)"
+    assert trad["collision rate [95 % CI]"] == "100 % [21, 100] %"
+    assert "traditional seed 1, traditional seed 2" in md
