@@ -224,3 +224,21 @@ def test_bad_params_rejected() -> None:
         ObstacleFieldParams(1.0, 30.0, 5.0, 0.0, 5.0)
     with pytest.raises(ValueError, match="must exceed r_min_m"):
         k_balance(1.5, TABLE1)
+
+
+def test_velocity_term_amplifies_before_the_saturation() -> None:
+    """k(V_o) moves the reaction outward; near the sphere both methods saturate alike."""
+    params = ObstacleFieldParams(3.0, 100.0, 120.0, 20.0, 20.0, max_repulsion_mps=18.0)
+    center, radius, still = np.zeros((1, 3)), np.array([6.0]), np.zeros((1, 3))
+    approach = np.array([-18.0, 0.0, 0.0])  # flying at the sphere: closing at 18 m/s
+    factor = float(obstacle_factor(18.0, params))
+    far = np.array([80.0, 0.0, 0.0])  # 74 m from the surface: unsaturated either way
+    on = obstacle_corrections(far, approach, center, radius, still, params, True)
+    off = obstacle_corrections(far, approach, center, radius, still, params, False)
+    assert on[0] == pytest.approx(factor * off[0]) and on[0] < params.max_repulsion_mps
+    near = np.array([12.0, 0.0, 0.0])  # 6 m from the surface
+    on_near = obstacle_corrections(near, approach, center, radius, still, params, True)
+    assert on_near[0] == pytest.approx(params.max_repulsion_mps)
+    two = obstacle_corrections(near, approach, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5]]),
+                               np.array([6.0, 6.0]), np.zeros((2, 3)), params, True)
+    assert float(np.linalg.norm(two)) == pytest.approx(params.max_repulsion_mps)
