@@ -21,8 +21,6 @@ from gcs_tools.cli import main
 from gcs_tools.tlog import FlightLog
 from scenarios import load_scenario
 
-pytestmark = pytest.mark.closedloop
-
 REPO = Path(__file__).resolve().parents[2]
 ENV = os.environ | {"PYTHONPATH": os.pathsep.join(
     p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)}
@@ -66,6 +64,7 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     return out, proc.stdout
 
 
+@pytest.mark.closedloop
 def test_run_writes_tlog_report_and_plots(short_run: tuple[Path, str]) -> None:
     out, _stdout = short_run
     flight = FlightLog.load(out / "flight.tlog", load_scenario("paper_three_drones").home)
@@ -85,6 +84,7 @@ def test_run_writes_tlog_report_and_plots(short_run: tuple[Path, str]) -> None:
     assert load_scenario(str(out / "scenario.yaml")).name == "paper_three_drones"
 
 
+@pytest.mark.closedloop
 def test_run_prints_summary(short_run: tuple[Path, str]) -> None:
     out, stdout = short_run
     report = json.loads((out / "report.json").read_text())
@@ -99,6 +99,7 @@ def test_run_prints_summary(short_run: tuple[Path, str]) -> None:
     assert all(1.0 < float(d) < 10.0 for d in pairs.values()), pairs
 
 
+@pytest.mark.closedloop
 def test_report_picks_up_the_runs_scenario(short_run: tuple[Path, str]) -> None:
     """`fsitl report` without --scenario uses the scenario.yaml beside the tlog, and says so."""
     out, _ = short_run
@@ -113,6 +114,7 @@ def test_report_picks_up_the_runs_scenario(short_run: tuple[Path, str]) -> None:
         assert report[key] == saved[key], key
 
 
+@pytest.mark.closedloop
 def test_default_out_dir_is_runs_scenario_utc(tmp_path: Path) -> None:
     before = time.gmtime(time.time() - 1)
     proc = fsitl("run", "--duration", "1", "--no-report", cwd=tmp_path)
@@ -127,6 +129,7 @@ def test_default_out_dir_is_runs_scenario_utc(tmp_path: Path) -> None:
     assert not (dirs[0] / "report.json").exists()  # --no-report
 
 
+@pytest.mark.closedloop
 def test_sigint_stops_everything_promptly(tmp_path: Path) -> None:
     out = tmp_path / "interrupted"
     tlog = out / "flight.tlog"
@@ -187,3 +190,36 @@ def test_bad_out_dir_exits_2(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "--out" in proc.stderr and str(blocker) in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_report_scenario_beside_tlog_unit(known_tlog: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Fast version on a synthetic flight: used when present, overridden by --scenario, and a
+    broken one is an exit-2 error that names it."""
+    import yaml
+    from conftest import scenario_dict
+
+    run_dir = tmp_path / "flown"
+    run_dir.mkdir()
+    tlog = run_dir / "flight.tlog"
+    tlog.write_bytes(known_tlog.read_bytes())
+    assert main(["report", str(tlog), "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["scenario"] == "unknown" and "using scenario" not in out.err
+
+    (run_dir / "scenario.yaml").write_text(yaml.safe_dump(scenario_dict()))
+    assert main(["report", str(tlog), "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["scenario"] == "synthetic_three"
+    assert f"using scenario {run_dir / 'scenario.yaml'}" in out.err
+
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(scenario_dict() | {"name": "explicit"}))
+    assert main(["report", str(tlog), "--scenario", str(other), "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["scenario"] == "explicit" and "using scenario" not in out.err
+
+    (run_dir / "scenario.yaml").write_text("name: [broken\n")
+    assert main(["report", str(tlog)]) == 2
+    err = capsys.readouterr().err
+    assert str(run_dir / "scenario.yaml") in err and "YAML syntax error" in err
