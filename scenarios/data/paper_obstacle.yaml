@@ -3,8 +3,8 @@
 name: paper_obstacle
 description: >-
   Paper formation and route; a static sphere of radius 6 m centred on the route 600 m
-  ahead of the leader's start (reached after about 33 s at 18 m/s); 120 s: the formation
-  passes it and re-forms.
+  ahead of the leader's start (reached after about 33 s at 18 m/s); 120 s. The formation
+  splits round it and closes up again slowly (the article's weak k_ij).
 duration_s: 120
 seed: 0
 home: {lat_deg: 30.0, lon_deg: 120.0, alt_m: 0.0}
