@@ -40,7 +40,8 @@ class ScalarPid:
         raw_d = (error - self._prev_error) / dt_s
         self._d_state += alpha * (raw_d - self._d_state)
         self._prev_error = error
-        unclamped = feedforward + self.kp * error + self.ki * self.integral + self.kd * self._d_state
+        unclamped = (feedforward + self.kp * error + self.ki * self.integral
+                     + self.kd * self._d_state)
         out = min(self.out_max, max(self.out_min, unclamped))
         # Conditional integration: stop integrating while saturated in the same direction.
         if out == unclamped or (unclamped > out) != (error > 0):

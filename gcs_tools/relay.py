@@ -92,10 +92,9 @@ class GcsRelay:
                     self.writer.write(self._stamp(packet), packet)
                     self.packets += 1
                 if self._gcs_sock is not None and self.forward_to is not None:
-                    try:
+                    # no ground station listening: recording goes on
+                    with contextlib.suppress(OSError):
                         self._gcs_sock.sendto(data, self.forward_to)
-                    except OSError:
-                        pass  # no ground station listening: recording goes on
             else:
                 for vehicle in self._vehicle_addrs:
                     with contextlib.suppress(OSError):
