@@ -38,7 +38,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 
 FloatArray = NDArray[np.float64]
@@ -131,6 +130,8 @@ def equilibrium_distance(k: float, params: PairFieldParams) -> float:
     if f(hi) > 0.0:
         raise ValueError(f"k = {k} too small: no equilibrium inside r_max_m = {hi} m")
     lo = params.r_min_m + params.c * 1e-9  # f -> +inf at r_min+
+    from scipy.optimize import brentq  # here, not at import: it costs every agent start ~0.4 s
+
     return float(brentq(f, lo, hi, xtol=1e-12, rtol=1e-14))
 
 

@@ -48,7 +48,8 @@ class GcsRelay:
     def stop(self) -> None:
         """Drain what is queued, then close the tlog (nothing half-written)."""
         self._stop.set()
-        self._thread.join(timeout=10)
+        if self._thread.is_alive():
+            self._thread.join(timeout=10)
         self.writer.close()
         self.sock.close()
         if self._gcs_sock is not None:

@@ -29,6 +29,7 @@ import yaml
 from gcs_tools.ports import free_udp_block
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
+from scenarios.links import address_arg
 from scenarios.loader import DEFAULT_SCENARIO
 
 if TYPE_CHECKING:
@@ -73,6 +74,10 @@ class RunResult:
         return not self.failed and not self.interrupted
 
 
+def _raise_interrupt(_sig: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 class _AbortError(Exception):
     """A process failed before the flight could start."""
 
@@ -104,6 +109,26 @@ def effective_scenario(scenario: Scenario, *, seed: int | None = None,
     from scenarios.loader import parse_scenario
 
     return parse_scenario(data, source="command line")
+
+
+def scenario_for_method(scenario: Scenario, method: str) -> Scenario:
+    """The scenario whose topology is what the method hears, so the fdm's radio relays
+    exactly that (e.g. `traditional`: every drone hears every drone, a complete graph)."""
+    from agent.methods import get_method
+
+    m = get_method(method)
+    hears = {i: m.neighbours(scenario, i) for i in scenario.drone_ids}
+    if all(hears[i] == scenario.neighbours(i) for i in scenario.drone_ids):
+        return scenario
+    from scenarios.loader import parse_scenario
+
+    data = scenario.model_dump(mode="json", exclude_none=True)
+    topo = data.setdefault("topology", {})
+    topo["edges"] = [[i, j] for i, js in hears.items() for j in js]
+    edges = {(i, j) for i, js in hears.items() for j in js}
+    if "edge_weights" in topo:
+        topo["edge_weights"] = [w for w in topo["edge_weights"] if (w[0], w[1]) in edges]
+    return parse_scenario(data, source=f"topology of method {method}")
 
 
 def write_scenario(scenario: Scenario, path: Path) -> None:
@@ -181,14 +206,15 @@ def fly(cfg: RunConfig) -> RunResult:
     out = cfg.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
-    write_scenario(cfg.scenario, scenario_path)
+    write_scenario(scenario_for_method(cfg.scenario, cfg.method), scenario_path)
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
     result.hosts = agent_hosts(list(ids), per_process)
     base = free_udp_block(max(ids))
+    # Bound now (the fdm's first packets queue in its buffer), its thread started only after
+    # the last spawn: fork + preexec_fn is not safe while other threads run.
     relay = GcsRelay(result.tlog, forward_to=cfg.gcs)
-    relay.start()
     py = sys.executable
     clock_args = {"lockstep": ["--lockstep"], "realtime": [],
                   "speedup": ["--speedup", f"{cfg.speedup:g}"]}[cfg.clock]
@@ -220,6 +246,7 @@ def fly(cfg: RunConfig) -> RunResult:
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
         procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log")
+        relay.start()
         fdm = procs["fdm"]
         while fdm.poll() is None:
             for name, p in procs.items():
@@ -246,13 +273,6 @@ def fly(cfg: RunConfig) -> RunResult:
         if name != "fdm" and rc not in (0, -signal.SIGTERM) and name not in result.failed:
             result.failed.append(name)
     return result
-
-
-def _parse_hostport(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host, int(port)
 
 
 def _probability(text: str) -> float:
@@ -313,7 +333,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--latency-ms", type=_non_negative, default=None, metavar="L",
                         help="radio latency")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="radio seed")
-    parser.add_argument("--gcs", type=_parse_hostport, default=None, metavar="HOST:PORT",
+    parser.add_argument("--gcs", type=address_arg, default=None, metavar="HOST:PORT",
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
@@ -428,11 +448,18 @@ def run(args: argparse.Namespace) -> int:
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
                     agents_per_process=args.agents_per_process)
+    if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
+        print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
+        return 2
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        print(f"--out {cfg.out_dir}: {err}", file=sys.stderr)
+        print(f"--out {cfg.out_dir}: cannot create it: {err.strerror}", file=sys.stderr)
         return 2
+    # SIGTERM stops a run like Ctrl-C (children stopped, tlog closed, summary printed); and
+    # SIGINT is installed explicitly, since a shell's background job starts with it ignored.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     n = len(scenario.drone_ids)
     per_process = cfg.agents_per_process or default_agents_per_process(n)
     print(f"fsitl run: {scenario.name}, method {cfg.method}, {clock}, "

@@ -185,7 +185,7 @@ def test_failsafe_and_recovery(fdm: Start) -> None:
     text = agent.wait(lambda m: m.get_type() == "STATUSTEXT" and "FAILSAFE on" in m.text, 10.0)
     assert text.severity == M.MAV_SEVERITY_CRITICAL
     delay = agent.sim_time_s - last_sp
-    assert 0.9 <= delay <= 1.2, delay
+    assert 0.9 <= delay <= 1.2 + 1e-9, delay  # float sums of 0.05 s ticks
     hb = agent.wait(lambda m: m.get_type() == "HEARTBEAT", 10.0)
     assert hb.custom_mode == MODE_FAILSAFE and hb.system_status == M.MAV_STATE_CRITICAL
     assert hb.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
