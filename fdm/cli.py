@@ -8,29 +8,27 @@ runtime failure; 2 on bad input (scenario errors one per line, bad flag values).
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 from types import FrameType
 
-from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, GCS_PORT, address_arg, port_arg
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
+from scenarios.links import (
+    AGENT_BASE_PORT,
+    DEFAULT_HOST,
+    GCS_PORT,
+    address_arg,
+    non_negative_arg,
+    port_arg,
+    positive_arg,
+    probability_arg,
+)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario file or shipped name (default: paper_three_drones)")
     pace = parser.add_mutually_exclusive_group()
-    pace.add_argument("--speedup", type=_positive, default=None, metavar="K",
+    pace.add_argument("--speedup", type=positive_arg, default=None, metavar="K",
                       help="run K times faster than real time")
     pace.add_argument("--lockstep", action="store_true",
                       help="advance a control period only when every agent has answered it")
@@ -43,17 +41,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"agent of sysid s listens on P + s - 1 (default {AGENT_BASE_PORT})")
     parser.add_argument("--bind", default=DEFAULT_HOST, metavar="HOST",
                         help="local address of the vehicles' sockets (default 127.0.0.1)")
-    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
                         help="simulation seconds to run (default: the scenario's duration_s)")
-    parser.add_argument("--loss", type=float, default=None, metavar="P",
-                        help="radio loss probability 0..1 (default: the scenario's)")
-    parser.add_argument("--latency-ms", type=float, default=None, metavar="L",
+    parser.add_argument("--loss", type=probability_arg, default=None, metavar="P",
+                        help="radio loss probability in [0, 1) (default: the scenario's)")
+    parser.add_argument("--latency-ms", type=non_negative_arg, default=None, metavar="L",
                         help="radio latency in ms (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=None, metavar="N",
                         help="radio seed (default: the scenario's)")
     parser.add_argument("--gains", choices=("table2", "tuned"), default="table2",
                         help="inner-loop gains: the article's Table 2 or the tuned set")
-    parser.add_argument("--lockstep-timeout", type=_positive, default=30.0, metavar="S",
+    parser.add_argument("--lockstep-timeout", type=positive_arg, default=30.0, metavar="S",
                         help="wall seconds to wait for the agents in lockstep (default 30)")
 
 
@@ -68,12 +66,6 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_or_report(args.scenario)
     if scenario is None:
         return 2
-    if args.loss is not None and not 0.0 <= args.loss <= 1.0:
-        return _fail(f"--loss must be in [0, 1], got {args.loss}")
-    if args.latency_ms is not None and not (
-        args.latency_ms >= 0.0 and math.isfinite(args.latency_ms)
-    ):
-        return _fail(f"--latency-ms must be a finite number >= 0, got {args.latency_ms}")
     top_port = args.agent_base_port + max(scenario.drone_ids) - 1
     if top_port > 65535:
         return _fail(f"--agent-base-port {args.agent_base_port}: sysid "

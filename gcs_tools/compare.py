@@ -32,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from gcs_tools.run import METHOD_CHOICES, _positive, write_scenario
+from gcs_tools.run import METHOD_CHOICES, write_scenario
 from scenarios import Scenario, ScenarioError, load_scenario
+from scenarios.links import non_negative_arg, positive_arg, positive_int_arg
 from scenarios.loader import DEFAULT_SCENARIO, parse_scenario
 
 
@@ -314,24 +315,6 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
     return CompareResult(header, rows, table, interrupted)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _sigma(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
 
 
 def _methods(text: str) -> list[str]:
@@ -348,7 +331,7 @@ def _methods(text: str) -> list[str]:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario file or shipped name (default: paper_three_drones)")
-    parser.add_argument("--runs", type=_positive_int, default=5, metavar="N",
+    parser.add_argument("--runs", type=positive_int_arg, default=5, metavar="N",
                         help="runs per method (default 5)")
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="first seed (runs use S..S+N-1)")
@@ -356,11 +339,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="output directory (default runs/compare-<scenario>-<UTC time>)")
     parser.add_argument("--methods", type=_methods, default=list(METHOD_CHOICES),
                         help="comma-separated methods (default: all)")
-    parser.add_argument("--sigma", type=_sigma, default=0.3, metavar="M",
+    parser.add_argument("--sigma", type=non_negative_arg, default=0.3, metavar="M",
                         help="start perturbation standard deviation, metres (default 0.3)")
-    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
                         help="simulated seconds per run (default: the scenario's)")
-    parser.add_argument("--jobs", type=_positive_int, default=None, metavar="J",
+    parser.add_argument("--jobs", type=positive_int_arg, default=None, metavar="J",
                         help="runs in parallel (default: the number of cores)")
 
 

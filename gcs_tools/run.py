@@ -29,7 +29,13 @@ import yaml
 from gcs_tools.ports import free_udp_block
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
-from scenarios.links import address_arg
+from scenarios.links import (
+    address_arg,
+    non_negative_arg,
+    positive_arg,
+    positive_int_arg,
+    probability_arg,
+)
 from scenarios.loader import DEFAULT_SCENARIO
 
 if TYPE_CHECKING:
@@ -275,41 +281,8 @@ def fly(cfg: RunConfig) -> RunResult:
     return result
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"loss must be in [0, 1), got {value}")
-    return value
 
 
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if value < 0 or value != value:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _non_negative(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("must be > 0")
-    return value
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -324,20 +297,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     clock.add_argument("--lockstep", action="store_true",
                        help="deterministic, as fast as the agents answer (default)")
     clock.add_argument("--realtime", action="store_true", help="real time, to watch in a GCS")
-    clock.add_argument("--speedup", type=_positive, default=None, metavar="K",
+    clock.add_argument("--speedup", type=positive_arg, default=None, metavar="K",
                        help="K times real time")
-    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
                         help="simulated seconds (default: the scenario's)")
-    parser.add_argument("--loss", type=_probability, default=None, metavar="P",
+    parser.add_argument("--loss", type=probability_arg, default=None, metavar="P",
                         help="radio loss probability")
-    parser.add_argument("--latency-ms", type=_non_negative, default=None, metavar="L",
+    parser.add_argument("--latency-ms", type=non_negative_arg, default=None, metavar="L",
                         help="radio latency")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="radio seed")
     parser.add_argument("--gcs", type=address_arg, default=None, metavar="HOST:PORT",
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
-    parser.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
+    parser.add_argument("--agents-per-process", type=positive_int_arg, default=None, metavar="K",
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
                              "processes per core)")
