@@ -149,7 +149,7 @@ def _per_drone_mean(report: dict[str, Any], key: str) -> float | None:
 COLUMNS = ("method", "runs", "converged", "convergence time (s)",
            "control effort ∫‖u‖²dt / drone (s)", "propulsive energy / drone (J)",
            "collision rate [95 % CI]", "min separation (m)", "worst min separation (m)",
-           "msgs / agent / s")
+           "msgs / agent / s", "radio states heard / agent / s")
 
 NOTES = """
 - Definitions: docs/metrics.md. *converged*: runs whose convergence_time_s is not null
@@ -161,11 +161,27 @@ NOTES = """
   over the runs.
 - *msgs / agent / s*: MAVLink messages each vehicle sent on the GCS link per simulated
   second (its telemetry), averaged over the vehicles.
+- *radio states heard / agent / s*: the neighbour states the fdm's radio relays to each agent
+  per simulated second under the method's topology (the article's "communication usage"):
+  mean |N_i| x 20 Hz x (1 - loss). It follows from the topology by construction (`traditional`
+  hears every drone), so it is stated, not measured.
 """
 
 
+def radio_rate_per_agent(scenario: Scenario, method: str) -> float:
+    """Neighbour states relayed per agent per simulated second under the method's topology."""
+    from gcs_tools.run import scenario_for_method
+    from scenarios.links import CONTROL_PERIOD_S
+
+    flown = scenario_for_method(scenario, method)
+    ids = flown.drone_ids
+    mean_heard = sum(len(flown.neighbours(i)) for i in ids) / len(ids)
+    return mean_heard / CONTROL_PERIOD_S * (1.0 - flown.radio.loss)
+
+
 def render_table(rows: dict[str, MethodRow], header: CompareHeader,
-                 interrupted: bool = False) -> str:
+                 interrupted: bool = False,
+                 radio_rates: dict[str, float] | None = None) -> str:
     stop = ("\n\n**Interrupted**: only the runs that finished before Ctrl-C are in the table."
             if interrupted else "")
     lines = [f"# fsitl compare: {header.scenario}", "", header.line() + stop, "",
@@ -190,6 +206,8 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
             _mean_std(seps, ".3f"),
             f"{min(seps):.3f}" if seps else "n/a",
             _mean_std([_per_drone_mean(r, "messages_per_s_per_agent") for r in reps], ".1f"),
+            f"{radio_rates[row.method]:.0f}" if radio_rates and row.method in radio_rates
+            else "n/a",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     failed_all = [(r.method, s) for r in rows.values() for s in r.failed_seeds]
@@ -306,7 +324,8 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
     for row in rows.values():  # completion order is arbitrary; the table is by seed
         row.reports.sort(key=lambda r: int(r["seed"]))
         row.failed_seeds.sort()
-    table = render_table(rows, header, interrupted)
+    table = render_table(rows, header, interrupted,
+                         {m: radio_rate_per_agent(scenario, m) for m in methods})
     _atomic_write(out_dir / "table.md", table)
     _atomic_write(out_dir / "runs.json", json.dumps(
         {"header": header.__dict__ | {"methods": list(methods)},

@@ -19,3 +19,15 @@ def test_methods_on_the_scenario_topology_leave_it_unchanged() -> None:
     swarm = load_scenario("swarm_50")
     for method in ("improved", "no-weights", "no-velocity-term"):
         assert scenario_for_method(swarm, method) is swarm
+
+
+def test_compare_states_the_radio_load_of_each_method() -> None:
+    from gcs_tools.compare import radio_rate_per_agent
+
+    paper = load_scenario("paper_three_drones")
+    # Complete digraph of 3: every agent hears 2 neighbours at 20 Hz, whatever the method.
+    assert radio_rate_per_agent(paper, "improved") == 40.0
+    assert radio_rate_per_agent(paper, "traditional") == 40.0
+    swarm = load_scenario("swarm_50")
+    assert radio_rate_per_agent(swarm, "traditional") == 49 * 20.0
+    assert radio_rate_per_agent(swarm, "improved") < radio_rate_per_agent(swarm, "traditional")
