@@ -149,7 +149,8 @@ def _per_drone_mean(report: dict[str, Any], key: str) -> float | None:
 COLUMNS = ("method", "runs", "converged", "convergence time (s)",
            "control effort ∫‖u‖²dt / drone (s)", "propulsive energy / drone (J)",
            "collision rate [95 % CI]", "min separation (m)", "worst min separation (m)",
-           "msgs / agent / s", "radio states heard / agent / s")
+           "leader deviation (m)", "follower deviation (m)", "msgs / agent / s",
+           "radio states heard / agent / s")
 
 NOTES = """
 - Definitions: docs/metrics.md. *converged*: runs whose convergence_time_s is not null
@@ -159,6 +160,9 @@ NOTES = """
   twice the collision radius); 95 % Wilson score interval.
 - *min separation*: each run's minimum 3-D distance over all pairs; *worst*: the minimum
   over the runs.
+- *leader / follower deviation*: mean distance from the nominal track (docs/metrics.md); the
+  follower figure is the mean over the followers. The article's weights exist to keep the
+  leader's smaller.
 - *msgs / agent / s*: MAVLink messages each vehicle sent on the GCS link per simulated
   second (its telemetry), averaged over the vehicles.
 - *radio states heard / agent / s*: the neighbour states the fdm's radio relays to each agent
@@ -205,6 +209,10 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
             rate,
             _mean_std(seps, ".3f"),
             f"{min(seps):.3f}" if seps else "n/a",
+            _mean_std([r["leader_deviation_m"] for r in reps
+                       if r["leader_deviation_m"] is not None], ".3f"),
+            _mean_std([_per_drone_mean(r, "follower_deviation_m") for r in reps
+                       if r["follower_deviation_m"]], ".3f"),
             _mean_std([_per_drone_mean(r, "messages_per_s_per_agent") for r in reps], ".1f"),
             f"{radio_rates[row.method]:.0f}" if radio_rates and row.method in radio_rates
             else "n/a",

@@ -186,7 +186,8 @@ def _report(seed: int, conv: float | None, collisions: int, sep: float) -> dict[
     return {"seed": seed, "convergence_time_s": conv, "collisions": collisions,
             "min_separation_m": sep, "control_effort": {"1": 1.0, "2": 3.0},
             "propulsive_energy_j": {"1": 100.0, "2": 120.0},
-            "messages_per_s_per_agent": {"1": 60.0, "2": 62.0}}
+            "messages_per_s_per_agent": {"1": 60.0, "2": 62.0},
+            "leader_deviation_m": 0.1 * (seed + 1), "follower_deviation_m": {"2": 1.0}}
 
 
 def test_render_table_statistics() -> None:
@@ -203,6 +204,8 @@ def test_render_table_statistics() -> None:
     assert imp["converged"] == "2/3"
     assert imp["convergence time (s)"] == f"12.0 ± {math.sqrt(8):.1f}"  # over converged runs
     assert imp["control effort ∫‖u‖²dt / drone (s)"] == "2.00 ± 0.00"
+    assert imp["leader deviation (m)"] == "0.200 ± 0.100"  # 0.1, 0.2, 0.3
+    assert imp["follower deviation (m)"] == "1.000 ± 0.000"
     assert imp["min separation (m)"] == "2.500 ± 0.500"
     assert imp["worst min separation (m)"] == "2.000"
     assert imp["collision rate [95 % CI]"] == "0 % [0, 56] %"
