@@ -139,6 +139,13 @@ def _mean_std(values: Sequence[float | None], spec: str) -> str:
     return f"{arr.mean():{spec}} ± {arr.std(ddof=1):{spec}}"
 
 
+def _inside(reports: Sequence[dict[str, Any]]) -> str:
+    """Runs whose obstacle clearance went negative (a drone inside a sphere), of those with one."""
+    clear = [r["obstacle_clearance_m"] for r in reports
+             if r.get("obstacle_clearance_m") is not None]
+    return f"{sum(1 for c in clear if c < 0)}/{len(clear)}" if clear else "n/a"
+
+
 def _per_drone_mean(report: dict[str, Any], key: str) -> float | None:
     per = report.get(key)
     if isinstance(per, dict):
@@ -149,6 +156,7 @@ def _per_drone_mean(report: dict[str, Any], key: str) -> float | None:
 COLUMNS = ("method", "runs", "converged", "convergence time (s)",
            "control effort ∫‖u‖²dt / drone (s)", "propulsive energy / drone (J)",
            "collision rate [95 % CI]", "min separation (m)", "worst min separation (m)",
+           "obstacle clearance (m)", "runs inside an obstacle",
            "leader deviation (m)", "follower deviation (m)", "msgs / agent / s",
            "radio states heard / agent / s")
 
@@ -160,6 +168,8 @@ NOTES = """
   twice the collision radius); 95 % Wilson score interval.
 - *min separation*: each run's minimum 3-D distance over all pairs; *worst*: the minimum
   over the runs.
+- *obstacle clearance*: each run's minimum distance from any drone to any obstacle surface
+  (negative: inside); *runs inside an obstacle* counts the runs where it went negative.
 - *leader / follower deviation*: mean distance from the nominal track (docs/metrics.md); the
   follower figure is the mean over the followers. The article's weights exist to keep the
   leader's smaller.
@@ -209,6 +219,8 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
             rate,
             _mean_std(seps, ".3f"),
             f"{min(seps):.3f}" if seps else "n/a",
+            _mean_std([r.get("obstacle_clearance_m") for r in reps], ".2f"),
+            _inside(reps),
             _mean_std([r["leader_deviation_m"] for r in reps
                        if r["leader_deviation_m"] is not None], ".3f"),
             _mean_std([_per_drone_mean(r, "follower_deviation_m") for r in reps

@@ -187,7 +187,8 @@ def _report(seed: int, conv: float | None, collisions: int, sep: float) -> dict[
             "min_separation_m": sep, "control_effort": {"1": 1.0, "2": 3.0},
             "propulsive_energy_j": {"1": 100.0, "2": 120.0},
             "messages_per_s_per_agent": {"1": 60.0, "2": 62.0},
-            "leader_deviation_m": 0.1 * (seed + 1), "follower_deviation_m": {"2": 1.0}}
+            "leader_deviation_m": 0.1 * (seed + 1), "follower_deviation_m": {"2": 1.0},
+            "obstacle_clearance_m": 2.0 - 2.0 * seed}
 
 
 def test_render_table_statistics() -> None:
@@ -206,6 +207,8 @@ def test_render_table_statistics() -> None:
     assert imp["control effort ∫‖u‖²dt / drone (s)"] == "2.00 ± 0.00"
     assert imp["leader deviation (m)"] == "0.200 ± 0.100"  # 0.1, 0.2, 0.3
     assert imp["follower deviation (m)"] == "1.000 ± 0.000"
+    assert imp["obstacle clearance (m)"] == "0.00 ± 2.00"  # 2, 0, -2
+    assert imp["runs inside an obstacle"] == "1/3"
     assert imp["min separation (m)"] == "2.500 ± 0.500"
     assert imp["worst min separation (m)"] == "2.000"
     assert imp["collision rate [95 % CI]"] == "0 % [0, 56] %"
