@@ -33,7 +33,7 @@ from gcs_tools.metrics import (
     obstacle_clearance_series_m,
     pair_distances,
 )
-from gcs_tools.report import load_inputs
+from gcs_tools.report import load_inputs, method_beside
 from gcs_tools.tlog import FlightLog
 
 MAX_PAIR_LINES = 12
@@ -221,6 +221,13 @@ def plot_obstacle_distance(track: FleetTrack, ctx: MetricContext, title: str,
                         label="min..max over drones")
         ax.plot(track.time_s, c.min(axis=1), lw=1.2, label="closest drone")
     ax.axhline(0.0, color="red", ls="--", lw=1, label="obstacle surface")
+    if c.size:
+        # The approach spans hundreds of metres; what matters is the pass: frame it.
+        closest = float(np.nanmin(c))
+        ax.set_ylim(min(0.0, closest) - 2.0, max(closest + 40.0, 20.0))
+        k = int(np.nanargmin(np.nanmin(c, axis=1)))
+        ax.annotate(f"closest {closest:.2f} m", (float(track.time_s[k]), closest),
+                    textcoords="offset points", xytext=(10, 10), fontsize="small")
     ax.set_xlabel("simulation time (s)")
     ax.set_ylabel("distance to nearest obstacle surface (m)")
     ax.grid(alpha=0.3)
@@ -254,7 +261,8 @@ def write_plots(flight: FlightLog, ctx: MetricContext, out_dir: Path, method: st
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tlog", type=Path, metavar="TLOG")
     parser.add_argument("--scenario", default=None, help="scenario file or shipped name")
-    parser.add_argument("--method", default="unknown", help="method name for the titles")
+    parser.add_argument("--method", default=None,
+                        help="method name for the titles (default: run.json beside the tlog)")
     parser.add_argument("--seed", type=int, default=None, help="seed for the titles")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="directory for the PNGs")
@@ -267,7 +275,8 @@ def run(args: argparse.Namespace) -> int:
     flight, scenario = loaded
     seed = args.seed if args.seed is not None else (scenario.seed if scenario else 0)
     try:
-        paths = write_plots(flight, context_for(scenario, flight), args.out, args.method, seed)
+        method = args.method or method_beside(args.tlog)
+        paths = write_plots(flight, context_for(scenario, flight), args.out, method, seed)
     except OSError as err:
         print(f"fsitl plot: --out {args.out}: {err.strerror}", file=sys.stderr)
         return 2

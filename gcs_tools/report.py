@@ -107,6 +107,20 @@ def scenario_beside(tlog: Path) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
+RUN_INFO_BESIDE_TLOG = "run.json"  # what `fsitl run` flew: method, output, clock, seed
+
+
+def method_beside(tlog: Path) -> str:
+    """The method named in the ``run.json`` beside a tlog (as ``fsitl run`` writes it), else
+    ``"unknown"``: the tlog itself does not say which method flew."""
+    try:
+        info = json.loads((tlog.parent / RUN_INFO_BESIDE_TLOG).read_text())
+    except (OSError, ValueError):
+        return "unknown"
+    method = info.get("method") if isinstance(info, dict) else None
+    return method if isinstance(method, str) else "unknown"
+
+
 def load_inputs(tlog: Path, scenario_arg: str | None, prog: str) -> tuple[
         FlightLog, Scenario | None] | int:
     """Shared by plot and report: the flight and scenario, or an exit code 2 after printing
@@ -141,7 +155,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="scenario file or shipped name (default: the scenario.yaml "
                              "beside the tlog if there is one, else every pair at 4 m, no "
                              "route, no obstacles)")
-    parser.add_argument("--method", default="unknown", help="method that flew (default unknown)")
+    parser.add_argument("--method", default=None,
+                        help="method that flew (default: the run.json beside the tlog, else "
+                             "unknown)")
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the run (default: the scenario's, else 0)")
     parser.add_argument("--json", action="store_true", help="JSON instead of Markdown")
@@ -153,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
         return loaded
     flight, scenario = loaded
     seed = args.seed if args.seed is not None else (scenario.seed if scenario else 0)
-    report = compute_report(flight, context_for(scenario, flight), args.method, seed)
+    method = args.method or method_beside(args.tlog)
+    report = compute_report(flight, context_for(scenario, flight), method, seed)
     print(to_json(report) if args.json else render_markdown(report), end="")
     return 0

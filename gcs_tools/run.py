@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import datetime as dt
+import json
 import math
 import os
 import signal
@@ -213,6 +214,9 @@ def fly(cfg: RunConfig) -> RunResult:
     (out / "logs").mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
     write_scenario(scenario_for_method(cfg.scenario, cfg.method), scenario_path)
+    (out / "run.json").write_text(json.dumps(
+        {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
+         "speedup": cfg.speedup, "seed": cfg.scenario.seed}, indent=2) + "\n")
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))

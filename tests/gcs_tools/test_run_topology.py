@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from gcs_tools.run import scenario_for_method
 from scenarios import load_scenario
 
@@ -31,3 +33,17 @@ def test_compare_states_the_radio_load_of_each_method() -> None:
     swarm = load_scenario("swarm_50")
     assert radio_rate_per_agent(swarm, "traditional") == 49 * 20.0
     assert radio_rate_per_agent(swarm, "improved") < radio_rate_per_agent(swarm, "traditional")
+
+
+def test_report_names_the_method_from_the_run_json_beside_the_tlog(tmp_path: Path) -> None:
+    import json
+
+    from gcs_tools.report import method_beside
+
+    tlog = tmp_path / "flight.tlog"
+    tlog.write_bytes(b"")
+    assert method_beside(tlog) == "unknown"
+    (tmp_path / "run.json").write_text(json.dumps({"method": "no-weights"}))
+    assert method_beside(tlog) == "no-weights"
+    (tmp_path / "run.json").write_text("not json")
+    assert method_beside(tlog) == "unknown"
