@@ -16,11 +16,10 @@ from scenarios.links import (
     AGENT_BASE_PORT,
     DEFAULT_HOST,
     GCS_PORT,
+    add_override_arguments,
     address_arg,
-    non_negative_arg,
     port_arg,
     positive_arg,
-    probability_arg,
 )
 
 
@@ -41,14 +40,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"agent of sysid s listens on P + s - 1 (default {AGENT_BASE_PORT})")
     parser.add_argument("--bind", default=DEFAULT_HOST, metavar="HOST",
                         help="local address of the vehicles' sockets (default 127.0.0.1)")
-    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
-                        help="simulation seconds to run (default: the scenario's duration_s)")
-    parser.add_argument("--loss", type=probability_arg, default=None, metavar="P",
-                        help="radio loss probability in [0, 1) (default: the scenario's)")
-    parser.add_argument("--latency-ms", type=non_negative_arg, default=None, metavar="L",
-                        help="radio latency in ms (default: the scenario's)")
-    parser.add_argument("--seed", type=int, default=None, metavar="N",
-                        help="radio seed (default: the scenario's)")
+    add_override_arguments(parser)
     parser.add_argument("--gains", choices=("table2", "tuned"), default="table2",
                         help="inner-loop gains: the article's Table 2 or the tuned set")
     parser.add_argument("--lockstep-timeout", type=positive_arg, default=30.0, metavar="S",

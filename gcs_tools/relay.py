@@ -15,10 +15,8 @@ import socket
 import threading
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
-
+from gcs_tools.record import SimStamp
 from gcs_tools.tlog import TlogWriter, split_packets
-from scenarios.links import sim_time_us
 
 
 class GcsRelay:
@@ -34,9 +32,7 @@ class GcsRelay:
             self._gcs_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._gcs_sock.bind((host, 0))
         self.writer = TlogWriter(tlog_path)
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
-        self._sim_ms = 0
+        self._stamp = SimStamp()  # sim time from the packets: identical logs in lockstep
         self._vehicle_addrs: dict[tuple[str, int], None] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="gcs-relay", daemon=True)
@@ -54,16 +50,6 @@ class GcsRelay:
         self.sock.close()
         if self._gcs_sock is not None:
             self._gcs_sock.close()
-
-    def _stamp(self, packet: bytes) -> int:
-        try:
-            msg = self._parser.decode(bytearray(packet))
-        except Exception:  # pymavlink raises several unrelated types on bad bytes
-            msg = None
-        t_ms = getattr(msg, "time_boot_ms", None)
-        if isinstance(t_ms, int) and t_ms > self._sim_ms:
-            self._sim_ms = t_ms
-        return sim_time_us(self._sim_ms * 1e-3)
 
     def _loop(self) -> None:
         socks = [self.sock] + ([self._gcs_sock] if self._gcs_sock is not None else [])

@@ -31,11 +31,10 @@ from gcs_tools.ports import free_udp_block
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
+    add_override_arguments,
     address_arg,
-    non_negative_arg,
     positive_arg,
     positive_int_arg,
-    probability_arg,
 )
 from scenarios.loader import DEFAULT_SCENARIO
 
@@ -303,13 +302,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     clock.add_argument("--realtime", action="store_true", help="real time, to watch in a GCS")
     clock.add_argument("--speedup", type=positive_arg, default=None, metavar="K",
                        help="K times real time")
-    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
-                        help="simulated seconds (default: the scenario's)")
-    parser.add_argument("--loss", type=probability_arg, default=None, metavar="P",
-                        help="radio loss probability")
-    parser.add_argument("--latency-ms", type=non_negative_arg, default=None, metavar="L",
-                        help="radio latency")
-    parser.add_argument("--seed", type=int, default=None, metavar="N", help="radio seed")
+    add_override_arguments(parser)
     parser.add_argument("--gcs", type=address_arg, default=None, metavar="HOST:PORT",
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")

@@ -148,3 +148,15 @@ def positive_int_arg(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def add_override_arguments(parser: argparse.ArgumentParser) -> None:
+    """The scenario overrides every flying command takes: duration and the radio's settings."""
+    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
+                        help="simulated seconds (default: the scenario's duration_s)")
+    parser.add_argument("--loss", type=probability_arg, default=None, metavar="P",
+                        help="radio loss probability in [0, 1) (default: the scenario's)")
+    parser.add_argument("--latency-ms", type=non_negative_arg, default=None, metavar="L",
+                        help="radio latency in ms (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=None, metavar="N",
+                        help="radio seed (default: the scenario's)")
