@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from gcs_tools.report import atomic_write
 from gcs_tools.run import METHOD_CHOICES, write_scenario
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import non_negative_arg, positive_arg, positive_int_arg
@@ -238,12 +239,6 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
     return "\n".join(lines) + "\n" + NOTES + tail
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 class _Flights:
     """The running ``fsitl run`` children, so an interrupt can stop every one of them."""
 
@@ -311,7 +306,7 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
         if flights.fly(path, method, run_dir, duration) != 0:
             return None
         report = build_report(run_dir / "flight.tlog", scen, method, run_seed)
-        _atomic_write(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
+        atomic_write(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
         return report
 
     tasks = [(m, s) for s in range(seed, seed + runs) for m in methods]
@@ -346,8 +341,8 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
         row.failed_seeds.sort()
     table = render_table(rows, header, interrupted,
                          {m: radio_rate_per_agent(scenario, m) for m in methods})
-    _atomic_write(out_dir / "table.md", table)
-    _atomic_write(out_dir / "runs.json", json.dumps(
+    atomic_write(out_dir / "table.md", table)
+    atomic_write(out_dir / "runs.json", json.dumps(
         {"header": header.__dict__ | {"methods": list(methods)},
          "runs": {m: r.reports for m, r in rows.items()},
          "failed": {m: r.failed_seeds for m, r in rows.items()}}, indent=2) + "\n")

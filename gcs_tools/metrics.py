@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -372,21 +371,3 @@ def context_for(scenario: Scenario | None, flight: FlightLog) -> MetricContext:
     if scenario is None:
         return MetricContext.default(flight.sysids, radius)
     return MetricContext.from_scenario(scenario, radius)
-
-
-def flight_summary(tlog_path: str | Path, scenario: Scenario | None) -> list[str]:
-    """A few human lines about a flight (what `fsitl run` prints at the end)."""
-    flight = FlightLog.load(tlog_path, scenario.home if scenario is not None else None)
-    if not flight.vehicles:
-        return [f"{tlog_path}: no vehicle positions (GLOBAL_POSITION_INT) in the log"]
-    r = compute_report(flight, context_for(scenario, flight))
-
-    def f(x: float | None, unit: str) -> str:
-        return "never" if x is None else f"{x:.2f} {unit}"
-
-    return [
-        f"{len(flight.vehicles)} vehicles, {r.duration_s:.1f} s of flight in the log",
-        f"convergence {f(r.convergence_time_s, 's')}, min separation "
-        f"{f(r.min_separation_m, 'm')}, below r_min {r.time_below_rmin_s:.2f} s, "
-        f"collisions {r.collisions}",
-    ]

@@ -5,8 +5,9 @@ Interface:
   (the JSON object, exactly the keys of ``metrics.Report``).
 - ``render_markdown(report) -> str``.
 - ``write_flight_outputs(tlog_path, scenario, out_dir, method, seed) -> Report``: report.json,
-  report.md and the plots, each written to a temp file then renamed (readers never see a
-  half-written file).
+  report.md and the plots, each written to a temp file then renamed (``atomic_write``: readers
+  never see a half-written file); ``write_outputs(flight, ctx, report, out_dir)`` does the same
+  for a flight already loaded (``fsitl run`` parses its tlog once).
 - ``load_inputs(tlog, scenario_arg, prog)`` (shared with plot): without ``--scenario`` the
   ``scenario.yaml`` that ``fsitl run`` writes beside the tlog is used, said on stderr.
 - ``configure(parser)`` / ``run(args)``:
@@ -22,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from gcs_tools.metrics import Report, compute_report, context_for
+from gcs_tools.metrics import MetricContext, Report, compute_report, context_for
 from gcs_tools.tlog import FlightLog
 from scenarios import Scenario, ScenarioError, load_scenario
 
@@ -76,25 +77,30 @@ def render_markdown(report: Report) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def atomic_write(path: Path, text: str) -> None:
+    """Write to a temp name, then rename: a reader never sees a half-written file."""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
 
 
+def write_outputs(flight: FlightLog, ctx: MetricContext, report: Report, out_dir: Path) -> None:
+    """report.json, report.md and the plots of a flight already loaded and reported on."""
+    from gcs_tools.plot import write_plots  # matplotlib only when figures are wanted
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_dir / "report.json", to_json(report))
+    atomic_write(out_dir / "report.md", render_markdown(report))
+    write_plots(flight, ctx, out_dir, report.method, report.seed)
+
+
 def write_flight_outputs(tlog_path: str | os.PathLike[str], scenario: Scenario | None,
                          out_dir: str | os.PathLike[str], method: str = "unknown",
                          seed: int = 0) -> Report:
-    from gcs_tools.plot import write_plots  # matplotlib only when figures are wanted
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     flight = FlightLog.load(tlog_path, scenario.home if scenario is not None else None)
     ctx = context_for(scenario, flight)
     report = compute_report(flight, ctx, method, seed)
-    _atomic_write(out / "report.json", to_json(report))
-    _atomic_write(out / "report.md", render_markdown(report))
-    write_plots(flight, ctx, out, method, seed)
+    write_outputs(flight, ctx, report, Path(out_dir))
     return report
 
 

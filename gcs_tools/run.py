@@ -59,8 +59,6 @@ class RunConfig:
     speedup: float = 1.0
     duration_s: float | None = None
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
-    quiet: bool = False
-    make_outputs: bool = True
     agents_per_process: int | None = None  # None: default_agents_per_process(N)
 
 
@@ -318,19 +316,9 @@ def default_out_dir(scenario: Scenario) -> Path:
     return Path("runs") / f"{scenario.name}-{stamp}"
 
 
-def summary_lines(tlog: Path, scenario: Scenario) -> list[str]:
-    """Minimum separation, final pair distances, collisions: what a run prints at its end."""
-    from gcs_tools.metrics import compute_report, context_for
-    from gcs_tools.tlog import FlightLog
-
-    flight = FlightLog.load(tlog, scenario.home)
-    ctx = context_for(scenario, flight)
-    return summary_from_report(flight, ctx, compute_report(flight, ctx), scenario)
-
-
 def summary_from_report(flight: FlightLog, ctx: MetricContext, report: Report,
                         scenario: Scenario) -> list[str]:
-    """``summary_lines`` from a log and report already computed."""
+    """Minimum separation, final pair distances, collisions: what a run prints at its end."""
     from gcs_tools.metrics import fleet_track, pair_distances
 
     if not flight.vehicles:
@@ -358,24 +346,6 @@ def summary_from_report(flight: FlightLog, ctx: MetricContext, report: Report,
     return lines
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def write_outputs(flight: FlightLog, ctx: MetricContext, report: Report, out_dir: Path) -> None:
-    """report.json, report.md and the plots of a log already loaded and reported on (what
-    ``report.write_flight_outputs`` does from the tlog path, without parsing it again)."""
-    from gcs_tools.plot import write_plots
-    from gcs_tools.report import render_markdown, to_json
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _write_atomic(out_dir / "report.json", to_json(report))
-    _write_atomic(out_dir / "report.md", render_markdown(report))
-    write_plots(flight, ctx, out_dir, report.method, report.seed)
-
-
 def _finish(cfg: RunConfig, result: RunResult, make_outputs: bool) -> int:
     """Parse the tlog once, print the summary and write report and plots: 0, or 1 on a log
     that cannot be summarised (still a clear message, never a traceback)."""
@@ -396,6 +366,8 @@ def _finish(cfg: RunConfig, result: RunResult, make_outputs: bool) -> int:
     if not flight.vehicles:
         return 1
     if make_outputs:
+        from gcs_tools.report import write_outputs
+
         write_outputs(flight, ctx, report, cfg.out_dir)
         print(f"report: {cfg.out_dir / 'report.md'}, plots in {cfg.out_dir}")
     return 0

@@ -26,8 +26,7 @@ SHORT_FLIGHT_S = 10.0
 
 def _fly(out: Path, agents_per_process: int) -> bytes:
     scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=SHORT_FLIGHT_S)
-    result = fly(RunConfig(scenario=scenario, out_dir=out, agents_per_process=agents_per_process,
-                           quiet=True, make_outputs=False))
+    result = fly(RunConfig(scenario=scenario, out_dir=out, agents_per_process=agents_per_process))
     assert result.ok, (result.failed, result.returncodes)
     expected = ({"agent1": [1], "agent2": [2], "agent3": [3]} if agents_per_process == 1
                 else {"agents1-3": [1, 2, 3]})

@@ -28,7 +28,7 @@ def _fly(tmp_path: Path, name: str, output: str = "velocity",
          method: str = "improved") -> tuple[RunResult, FlightLog]:
     scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=DURATION_S)
     result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / name, method=method,
-                           output=output, make_outputs=False))
+                           output=output))
     assert result.ok, f"processes failed: {result.failed} {result.returncodes}"
     return result, FlightLog.load(result.tlog, scenario.home)
 

@@ -45,7 +45,7 @@ class Flight:
 def _fly(root: Path, name: str, duration_s: float, method: str = "improved") -> Flight:
     scenario = effective_scenario(load_scenario(name), duration_s=duration_s)
     result = fly(RunConfig(scenario=scenario, out_dir=root / f"{name}-{method}", method=method,
-                           make_outputs=False, quiet=True))
+                           ))
     assert result.ok, f"{name}: processes failed: {result.failed} {result.returncodes}"
     flight = FlightLog.load(result.tlog, scenario.home)
     track = fleet_track(flight, scenario.leader_id)
