@@ -37,7 +37,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from agent.attitude import AttitudeController
 from agent.guidance import Limits, commands_from_velocity, navigation_velocity
 from agent.link import AgentLink
-from agent.methods import NeighbourStates, Obstacles, OwnState, get_method
+from agent.methods import Obstacles, OwnState, get_method
+from agent.neighbours import NeighbourTable
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
@@ -81,30 +82,6 @@ class OwnView:
     armed: bool = False
     custom_mode: int = -1
     last_heartbeat_wall: float | None = None
-
-
-@dataclass
-class NeighbourTable:
-    """Latest state heard of each neighbour, stamped with its own simulation time."""
-
-    t_s: dict[int, float] = field(default_factory=dict)
-    pos_ned_m: dict[int, NDArray[np.float64]] = field(default_factory=dict)
-    vel_ned_mps: dict[int, NDArray[np.float64]] = field(default_factory=dict)
-
-    def update(self, sysid: int, t_s: float, pos: NDArray[np.float64],
-               vel: NDArray[np.float64]) -> None:
-        if t_s >= self.t_s.get(sysid, -math.inf):
-            self.t_s[sysid], self.pos_ned_m[sysid], self.vel_ned_mps[sysid] = t_s, pos, vel
-
-    def fresh(self, now_s: float, timeout_s: float, allowed: set[int]) -> NeighbourStates:
-        ids = sorted(i for i, t in self.t_s.items() if i in allowed and now_s - t <= timeout_s)
-        if not ids:
-            return NeighbourStates.empty()
-        return NeighbourStates(
-            np.array(ids, dtype=np.int64),
-            np.array([self.pos_ned_m[i] for i in ids]),
-            np.array([self.vel_ned_mps[i] for i in ids]),
-        )
 
 
 # GLOBAL_POSITION_INT integer units -> degrees, degrees, metres; velocity cm/s -> m/s.

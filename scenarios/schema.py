@@ -4,7 +4,8 @@ Interface: ``Scenario`` (the root model) with helpers ``drone_ids``, ``leader_id
 ``drone(i)``, ``neighbours(i)``, ``weight(i, j)``, ``desired_distance(i, j)``,
 ``formation_pairs()``, ``start_positions_m()``, ``start_heading_rad(i)``,
 ``obstacle_center_at(t_s)``; the parts ``Home``, ``Position``, ``Velocity``, ``Drone``, ``APF``,
-``ObstacleField``, ``Topology``, ``Formation``, ``Obstacle``, ``Radio``.
+``ObstacleField``, ``Topology``, ``Formation``, ``Obstacle``, ``Radio``, ``Waypoint``,
+``Mission`` (route end), ``Vehicle`` (gain set).
 Positions are local metres (x north, y east, alt up) about ``home``.
 
 Every model forbids unknown keys and is strict (no "1" for 1, no true for 1.0), except that an
@@ -85,6 +86,30 @@ class Position(_Model):
 
     def as_array(self) -> FloatArray:
         return np.array([self.x_m, self.y_m, self.alt_m], dtype=np.float64)
+
+
+class Waypoint(Position):
+    """A route point; ``speed_mps`` (optional) is the speed flown from this point on."""
+
+    speed_mps: PositiveFloat | None = None
+
+
+class Mission(_Model):
+    """How the leader flies its route: what happens past the last waypoint.
+
+    hold: keep the last leg's course (the article's behaviour); loop: fly back to the first
+    waypoint and round again (racetracks, patterns); loiter: circle the last waypoint at
+    ``loiter_radius_m`` (clockwise seen from above, as ArduPilot and PX4 do by default).
+    """
+
+    end: Literal["hold", "loop", "loiter"] = "hold"
+    loiter_radius_m: PositiveFloat = 80.0
+
+
+class Vehicle(_Model):
+    """The simulated autopilot's inner-loop gain set: the article's Table 2 or the tuned set."""
+
+    gains: Literal["table2", "tuned"] = "table2"
 
 
 class Velocity(_Model):
@@ -168,6 +193,9 @@ class Radio(_Model):
     loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
     latency_ms: NonNegativeFloat = 0.0
     neighbour_timeout_s: PositiveFloat = 1.0
+    # A neighbour's state is propagated to the hearer's time by its age, at most this far
+    # (beyond it the extrapolation would invent more than it knows).
+    max_extrapolation_s: PositiveFloat = 1.0
 
 
 class Scenario(_Model):
@@ -178,7 +206,12 @@ class Scenario(_Model):
     home: Home
     cruise_speed_mps: PositiveFloat = 18.0
     drones: Annotated[list[Drone], Field(min_length=1)]
-    route: Annotated[list[Position], Field(min_length=2)]  # leader's path A -> B
+    route: Annotated[list[Waypoint], Field(min_length=2)]  # the leader's mission, in order
+    mission: Mission = Mission()
+    # slots: followers keep a slot in the leader's frame (turns, climbs); consensus: the
+    # article's weighted-mean velocity, kept so its straight-line figures stay reproducible.
+    guidance: Literal["slots", "consensus"] = "slots"
+    vehicle: Vehicle = Vehicle()
     apf: APF = APF()
     obstacle_field: ObstacleField = ObstacleField()
     topology: Topology = Topology()
