@@ -1,12 +1,20 @@
-"""What an agent knows of its neighbours: the latest state heard of each, and its age.
+"""What an agent knows of its neighbours: the latest state heard of each, brought to its own time.
+
+A relayed GLOBAL_POSITION_INT is as old as the radio's latency (more under loss); at 18 m/s a
+200 ms old position sits 3.6 m behind the drone, which is the whole formation spacing budget.
+So ``fresh`` propagates every state from its sample time (the message's time_boot_ms) to the
+hearer's time: along a constant-turn-rate arc when the neighbour's turn rate is known from its
+last two samples, else straight, and never further than ``max_extrapolation_s``.
 
 Interface: ``NeighbourTable`` with ``update(sysid, t_s, pos, vel)`` (a state older than the one
-held is ignored) and ``fresh(now_s, timeout_s, allowed) -> NeighbourStates``.
+held is ignored) and ``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) ->
+NeighbourStates`` (states older than ``timeout_s`` are dropped; ids ascending).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Set
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,26 +22,115 @@ from numpy.typing import NDArray
 
 from agent.methods import NeighbourStates
 
+FloatArray = NDArray[np.float64]
+
+GRAVITY_MPS2 = 9.80665
+
 
 @dataclass
 class NeighbourTable:
-    """Latest state heard of each neighbour, stamped with its own simulation time."""
+    """Latest two samples of each neighbour, one row per sysid (ascending), in numpy arrays.
 
-    t_s: dict[int, float] = field(default_factory=dict)
-    pos_ned_m: dict[int, NDArray[np.float64]] = field(default_factory=dict)
-    vel_ned_mps: dict[int, NDArray[np.float64]] = field(default_factory=dict)
+    Rows hold the newest sample (t, pos, vel) and the newest one before it in time (prev_t,
+    prev_vel), from which ``fresh`` estimates the horizontal turn rate.
+    """
 
-    def update(self, sysid: int, t_s: float, pos: NDArray[np.float64],
-               vel: NDArray[np.float64]) -> None:
-        if t_s >= self.t_s.get(sysid, -math.inf):
-            self.t_s[sysid], self.pos_ned_m[sysid], self.vel_ned_mps[sysid] = t_s, pos, vel
+    # Turn rates are bounded to a coordinated turn at this bank: g tan(bank) / V. A quantized
+    # or glitched velocity pair cannot then bend the extrapolation more than a drone can turn.
+    max_bank_rad: float = math.radians(40.0)
+    # A turn rate is estimated only from two samples at most this far apart: over a longer gap
+    # (losses) it would average manoeuvres it never saw; the state is then flown straight.
+    turn_rate_window_s: float = 1.0
+    # Below this ground speed the heading, hence its rate, is noise: fly straight.
+    min_turn_speed_mps: float = 1.0
+    ids: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
+    pos_ned_m: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    vel_ned_mps: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    prev_t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
+    prev_vel_ned_mps: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    _row: dict[int, int] = field(default_factory=dict, repr=False)
 
-    def fresh(self, now_s: float, timeout_s: float, allowed: set[int]) -> NeighbourStates:
-        ids = sorted(i for i, t in self.t_s.items() if i in allowed and now_s - t <= timeout_s)
-        if not ids:
+    def update(self, sysid: int, t_s: float, pos: FloatArray, vel: FloatArray) -> None:
+        """Hold the sample of ``sysid`` taken at ``t_s`` unless a newer one is held."""
+        k = self._row.get(sysid)
+        if k is None:
+            k = self._insert(sysid)
+        held_t = self.t_s[k]
+        if t_s < held_t:
+            return  # out of order: the radio may reorder or a lost-then-resent copy arrives
+        if t_s > held_t:
+            # a repeat of the held sample's time (equal t) must not become its own "previous":
+            # the pair would have dt = 0 and say nothing about the turn rate
+            self.prev_t_s[k] = held_t
+            self.prev_vel_ned_mps[k] = self.vel_ned_mps[k]
+        self.t_s[k] = t_s
+        self.pos_ned_m[k] = pos
+        self.vel_ned_mps[k] = vel
+
+    def _insert(self, sysid: int) -> int:
+        """A new row for ``sysid``, keeping rows sorted by id (rare: once per neighbour)."""
+        k = int(np.searchsorted(self.ids, sysid))
+        self.ids = np.insert(self.ids, k, sysid)
+        self.t_s = np.insert(self.t_s, k, -math.inf)
+        self.pos_ned_m = np.insert(self.pos_ned_m, k, 0.0, axis=0)
+        self.vel_ned_mps = np.insert(self.vel_ned_mps, k, 0.0, axis=0)
+        self.prev_t_s = np.insert(self.prev_t_s, k, -math.inf)
+        self.prev_vel_ned_mps = np.insert(self.prev_vel_ned_mps, k, 0.0, axis=0)
+        self._row = {int(i): r for r, i in enumerate(self.ids)}
+        return k
+
+    def turn_rate_radps(self) -> FloatArray:
+        """Horizontal turn rate d(heading)/dt of every row (0 where unknown), bounded."""
+        v1, v0 = self.vel_ned_mps[:, :2], self.prev_vel_ned_mps[:, :2]
+        dt = self.t_s - self.prev_t_s  # inf for a row with one sample: rate 0 below
+        # signed angle v0 -> v1 by atan2(cross, dot): wrap-free and exact for any turn < pi
+        cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+        dot = np.einsum("ij,ij->i", v0, v1)
+        speed = np.hypot(v1[:, 0], v1[:, 1])
+        known = (dt > 0.0) & (dt <= self.turn_rate_window_s) & (speed >= self.min_turn_speed_mps) \
+            & (np.hypot(v0[:, 0], v0[:, 1]) >= self.min_turn_speed_mps)
+        rate = np.zeros(len(self.ids))
+        rate[known] = np.arctan2(cross[known], dot[known]) / dt[known]
+        bound = np.zeros(len(self.ids))
+        bound[known] = GRAVITY_MPS2 * math.tan(self.max_bank_rad) / speed[known]
+        return np.clip(rate, -bound, bound)
+
+    def fresh(self, now_s: float, timeout_s: float, allowed: Set[int], *,
+              max_extrapolation_s: float) -> NeighbourStates:
+        """States of the ``allowed`` neighbours heard within ``timeout_s``, at ``now_s``.
+
+        Each is moved by its age (now_s - t, clipped to +-max_extrapolation_s; negative when
+        the sample is newer than the hearer's clock) along its arc, and its velocity turned
+        by the same angle.
+        """
+        if not len(self.ids):
             return NeighbourStates.empty()
-        return NeighbourStates(
-            np.array(ids, dtype=np.int64),
-            np.array([self.pos_ned_m[i] for i in ids]),
-            np.array([self.vel_ned_mps[i] for i in ids]),
-        )
+        age_s = now_s - self.t_s
+        keep = (age_s <= timeout_s) & np.fromiter(
+            (int(i) in allowed for i in self.ids), dtype=bool, count=len(self.ids))
+        if not keep.any():
+            return NeighbourStates.empty()
+        dt = np.clip(age_s[keep], -max_extrapolation_s, max_extrapolation_s)
+        omega = self.turn_rate_radps()[keep]
+        pos, vel = propagate_arc(self.pos_ned_m[keep], self.vel_ned_mps[keep], omega, dt)
+        return NeighbourStates(self.ids[keep].copy(), pos, vel)
+
+
+def propagate_arc(pos_ned_m: FloatArray, vel_ned_mps: FloatArray, turn_rate_radps: FloatArray,
+                  dt_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Positions and velocities (M, 3) after dt_s (M,) of flight at constant turn rate (M,).
+
+    Horizontally a circular arc (a straight line at rate 0), vertically constant climb rate.
+    Heading is atan2(east, north), so a positive rate turns north towards east (right turn).
+    """
+    theta = turn_rate_radps * dt_s
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    # sin(theta)/omega and (1 - cos(theta))/omega, written with np.sinc (sin(pi x)/(pi x)) so
+    # they stay exact as omega -> 0 instead of dividing 0 by 0
+    s = dt_s * np.sinc(theta / math.pi)
+    c = dt_s * (theta / 2.0) * np.sinc(theta / (2.0 * math.pi)) ** 2
+    vn, ve, vd = vel_ned_mps[:, 0], vel_ned_mps[:, 1], vel_ned_mps[:, 2]
+    pos = pos_ned_m + np.column_stack((vn * s - ve * c, vn * c + ve * s, vd * dt_s))
+    vel = np.column_stack((vn * cos_t - ve * sin_t, vn * sin_t + ve * cos_t, vd))
+    return pos, vel

@@ -1,0 +1,195 @@
+"""NeighbourTable: late states propagated to the hearer's time, bounded, stale ones dropped."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from agent.methods import NeighbourStates
+from agent.neighbours import GRAVITY_MPS2, NeighbourTable, propagate_arc
+from scenarios import load_scenario
+from scenarios.frames import geodetic_to_ned, ned_to_geodetic
+
+FloatArray = NDArray[np.float64]
+HOME = load_scenario("paper_three_drones").home
+ALL = {1, 2, 3, 4, 5}
+TIMEOUT_S = 1.0
+MAX_EXTRAP_S = 1.0
+
+
+def heard(pos: FloatArray, vel: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(pos, vel) as an agent decodes them from GLOBAL_POSITION_INT: lat/lon 1e-7 deg, alt mm,
+    velocity cm/s."""
+    lla = ned_to_geodetic(pos[None, :], HOME)[0]
+    lla_int = np.round(lla * np.array([1e7, 1e7, 1e3])) / np.array([1e7, 1e7, 1e3])
+    return geodetic_to_ned(lla_int[None, :], HOME)[0], np.round(vel * 100.0) / 100.0
+
+
+def turning(t_s: float, speed_mps: float, heading0_rad: float, rate_radps: float,
+            climb_mps: float = 0.0) -> tuple[FloatArray, FloatArray]:
+    """Exact state at t_s of a drone starting at the origin in a steady coordinated turn."""
+    psi = heading0_rad + rate_radps * t_s
+    if abs(rate_radps) < 1e-9:  # the circle formula loses all precision; the arc is a line
+        pos = speed_mps * t_s * np.array([math.cos(psi), math.sin(psi), 0.0])
+    else:
+        r = speed_mps / rate_radps
+        pos = r * np.array([math.sin(psi) - math.sin(heading0_rad),
+                            math.cos(heading0_rad) - math.cos(psi), 0.0])
+    pos[2] = -climb_mps * t_s
+    vel = np.array([speed_mps * math.cos(psi), speed_mps * math.sin(psi), -climb_mps])
+    return pos, vel
+
+
+def fresh(table: NeighbourTable, now_s: float,
+          max_extrap_s: float = MAX_EXTRAP_S) -> NeighbourStates:
+    return table.fresh(now_s, TIMEOUT_S, ALL, max_extrapolation_s=max_extrap_s)
+
+
+def test_straight_neighbour_heard_200ms_late_is_where_it_is_now() -> None:
+    table = NeighbourTable()
+    vel = np.array([15.0, -9.94, 0.5])  # 18 m/s, whole cm/s: only the position is quantized
+    start = np.array([120.0, -40.0, -30.0])
+    for t in (9.75, 9.8):  # 50 ms telemetry, the last sample 200 ms before the hearer's now
+        table.update(2, t, *heard(start + vel * t, vel))
+    now_s = 10.0
+    got = fresh(table, now_s)
+    true = start + vel * now_s
+    assert np.linalg.norm(got.pos_ned_m[0] - true) < 0.01
+    # what the table used to return: the sample as it was, 3.6 m behind
+    assert np.linalg.norm(start + vel * 9.8 - true) == pytest.approx(3.6, abs=0.01)
+    np.testing.assert_allclose(got.vel_ned_mps[0], vel, atol=1e-12)
+
+
+def test_turning_neighbour_is_propagated_along_its_arc() -> None:
+    speed, rate = 18.0, GRAVITY_MPS2 * math.tan(math.radians(30.0)) / 18.0  # 30 deg bank
+    table = NeighbourTable()
+    for t in (9.75, 9.8):
+        table.update(3, t, *heard(*turning(t, speed, 0.4, rate)))
+    now_s = 10.0
+    true_pos, true_vel = turning(now_s, speed, 0.4, rate)
+    got = fresh(table, now_s)
+    arc_err = np.linalg.norm(got.pos_ned_m[0] - true_pos)
+    p, v = turning(9.8, speed, 0.4, rate)
+    straight_err = np.linalg.norm(p + v * (now_s - 9.8) - true_pos)
+    assert straight_err > 0.1  # 0.5 V omega dt^2 = 11 cm
+    assert arc_err < 0.02
+    assert arc_err < 0.2 * straight_err
+    # the velocity is turned with the arc: heading within the quantization of two samples
+    (gn, ge), (tn, te) = got.vel_ned_mps[0, :2], true_vel[:2]
+    heading_err = math.atan2(gn * te - ge * tn, gn * tn + ge * te)
+    assert abs(heading_err) < 5e-3
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    speed=st.floats(5.0, 40.0),
+    heading0=st.floats(-math.pi, math.pi),
+    bank_deg=st.floats(-39.0, 39.0),
+    climb=st.floats(-3.0, 3.0),
+    spacing_s=st.floats(0.01, 0.9),
+    age_s=st.floats(0.0, MAX_EXTRAP_S),
+)
+def test_exact_samples_of_a_steady_turn_propagate_exactly(
+        speed: float, heading0: float, bank_deg: float, climb: float, spacing_s: float,
+        age_s: float) -> None:
+    """Unquantized samples of a steady turn within the bank bound: the arc is the truth."""
+    rate = GRAVITY_MPS2 * math.tan(math.radians(bank_deg)) / speed
+    table = NeighbourTable()
+    t1 = 5.0
+    for t in (t1 - spacing_s, t1):
+        table.update(4, t, *turning(t, speed, heading0, rate, climb))
+    got = fresh(table, t1 + age_s)
+    true_pos, true_vel = turning(t1 + age_s, speed, heading0, rate, climb)
+    np.testing.assert_allclose(got.pos_ned_m[0], true_pos, atol=1e-6)
+    np.testing.assert_allclose(got.vel_ned_mps[0], true_vel, atol=1e-6)
+
+
+def test_extrapolation_is_bounded() -> None:
+    table = NeighbourTable()
+    pos, vel = np.array([1.0, 2.0, -30.0]), np.array([18.0, 0.0, -1.0])
+    table.update(2, 10.0, pos, vel)
+    got = fresh(table, 10.8, max_extrap_s=0.3)  # heard 0.8 s ago: kept, moved 0.3 s only
+    np.testing.assert_allclose(got.pos_ned_m[0], pos + 0.3 * vel, atol=1e-12)
+    got = fresh(table, 9.5, max_extrap_s=0.3)  # newer than the hearer's clock: back 0.3 s
+    np.testing.assert_allclose(got.pos_ned_m[0], pos - 0.3 * vel, atol=1e-12)
+
+
+def test_turn_rate_is_bounded_to_a_coordinated_turn() -> None:
+    table = NeighbourTable()
+    table.update(2, 1.0, np.zeros(3), np.array([18.0, 0.0, 0.0]))
+    table.update(2, 1.05, np.zeros(3), np.array([0.0, 18.0, 0.0]))  # 90 deg in 50 ms: a glitch
+    bound = GRAVITY_MPS2 * math.tan(math.radians(40.0)) / 18.0
+    np.testing.assert_allclose(table.turn_rate_radps(), [bound])
+    table.update(2, 1.10, np.zeros(3), np.array([18.0, 0.0, 0.0]))  # and back, to the left
+    np.testing.assert_allclose(table.turn_rate_radps(), [-bound])
+
+
+def test_turn_rate_needs_two_close_samples_at_speed() -> None:
+    table = NeighbourTable()
+    table.update(2, 1.0, np.zeros(3), np.array([18.0, 0.0, 0.0]))
+    assert table.turn_rate_radps()[0] == 0.0  # one sample: unknown, flown straight
+    table.update(2, 3.0, np.zeros(3), np.array([0.0, 18.0, 0.0]))  # 2 s gap: not a rate
+    assert table.turn_rate_radps()[0] == 0.0
+    slow = NeighbourTable()  # on the ground, heading is noise
+    slow.update(2, 1.0, np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    slow.update(2, 1.05, np.zeros(3), np.array([0.0, 0.1, 0.0]))
+    assert slow.turn_rate_radps()[0] == 0.0
+
+
+def test_stale_states_are_dropped_and_only_allowed_ids_returned() -> None:
+    table = NeighbourTable()
+    for sysid, t in ((5, 9.5), (3, 8.9), (2, 9.9), (1, 9.9)):
+        table.update(sysid, t, np.full(3, float(sysid)), np.zeros(3))
+    got = table.fresh(10.0, TIMEOUT_S, {2, 3, 5}, max_extrapolation_s=MAX_EXTRAP_S)
+    assert got.ids.tolist() == [2, 5]  # 3 is 1.1 s old, 1 is not heard by this agent
+    np.testing.assert_allclose(got.pos_ned_m[:, 0], [2.0, 5.0])
+    assert table.fresh(20.0, TIMEOUT_S, ALL, max_extrapolation_s=MAX_EXTRAP_S).ids.size == 0
+    assert NeighbourTable().fresh(0.0, TIMEOUT_S, ALL,
+                                  max_extrapolation_s=MAX_EXTRAP_S).ids.size == 0
+
+
+def test_older_sample_does_not_replace_a_newer_one() -> None:
+    table = NeighbourTable()
+    v = np.array([18.0, 0.0, 0.0])
+    table.update(2, 1.00, np.zeros(3), v)
+    table.update(2, 1.05, np.array([0.9, 0.0, 0.0]), v)
+    table.update(2, 0.95, np.array([-50.0, 0.0, 0.0]), np.array([0.0, 18.0, 0.0]))  # late
+    got = fresh(table, 1.05)
+    np.testing.assert_allclose(got.pos_ned_m[0], [0.9, 0.0, 0.0])
+    assert table.turn_rate_radps()[0] == 0.0  # nor does it enter the turn-rate pair
+    # a repeat of the held sample's time replaces it without becoming its own predecessor
+    table.update(2, 1.05, np.array([0.9, 0.0, 0.0]), np.array([18.0, 0.9, 0.0]))
+    assert table.prev_t_s[0] == 1.00
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.integers(0, 10_000), min_size=1, max_size=30, unique=True), st.randoms())
+def test_held_state_is_the_newest_whatever_the_arrival_order(
+        times_ms: list[int], rnd: random.Random) -> None:
+    arrival = list(times_ms)
+    rnd.shuffle(arrival)
+    table = NeighbourTable()
+    for ms in arrival:
+        table.update(7, ms * 1e-3, np.array([ms * 1e-3, 0.0, 0.0]), np.zeros(3))
+    newest = max(times_ms) * 1e-3
+    got = table.fresh(newest, TIMEOUT_S, {7}, max_extrapolation_s=MAX_EXTRAP_S)
+    assert got.pos_ned_m[0, 0] == newest
+
+
+def test_propagation_is_vectorized_over_neighbours() -> None:
+    """Many rows at once give the same answer as each row alone."""
+    rng = np.random.default_rng(1)
+    m = 300
+    pos, vel = rng.normal(size=(m, 3)) * 50, rng.normal(size=(m, 3)) * 10
+    omega, dt = rng.uniform(-0.5, 0.5, m), rng.uniform(0, 1, m)
+    all_pos, all_vel = propagate_arc(pos, vel, omega, dt)
+    for k in (0, 17, m - 1):
+        p, v = propagate_arc(pos[k:k + 1], vel[k:k + 1], omega[k:k + 1], dt[k:k + 1])
+        np.testing.assert_allclose(all_pos[k], p[0], rtol=1e-12)
+        np.testing.assert_allclose(all_vel[k], v[0], rtol=1e-12)
