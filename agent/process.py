@@ -257,7 +257,9 @@ class Agent:
     def compute(self, t_s: float) -> tuple[float, ...]:
         assert self.limits is not None and self.own.pos_ned_m is not None
         own = OwnState(self.cfg.sysid, self.own.pos_ned_m, self.own.vel_ned_mps)
-        nbrs = self.neighbours.fresh(t_s, self.scenario.radio.neighbour_timeout_s, self.hears)
+        nbrs = self.neighbours.fresh(
+            t_s, self.scenario.radio.neighbour_timeout_s, self.hears,
+            max_extrapolation_s=self.scenario.radio.max_extrapolation_s)
         obstacles = self._obstacles(t_s)
         v_nav = navigation_velocity(self.scenario, own, nbrs, self.row)
         v_corr = self.method.correction(own, nbrs, obstacles, self.row)
