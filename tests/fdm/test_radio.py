@@ -235,3 +235,13 @@ def test_fdm_relays_every_neighbour_state_each_period_to_agent_links() -> None:
         assert all(t % period_ms == 0 for t in times), (j, times[:10])
         steps = np.diff(times)
         assert steps.size > 30 and np.all(steps == period_ms), (j, sorted(set(steps.tolist())))
+
+
+def test_latency_keeps_the_sample_time_not_the_delivery_time() -> None:
+    """A late state says how old it is: the agent propagates it by that age."""
+    radio = Radio([(2, 1)], loss=0.0, latency_s=0.2, seed=0)
+    t0 = 12.35
+    radio.submit(t0, _packets([1], t0))
+    assert radio.due(t0 + 0.15) == []
+    (to_sysid, packet), = radio.due(t0 + 0.2)
+    assert to_sysid == 2 and _decode(packet).time_boot_ms == 12350
