@@ -33,9 +33,14 @@ from typing import Any
 import numpy as np
 
 from gcs_tools.report import atomic_write
-from gcs_tools.run import METHOD_CHOICES, write_scenario
+from gcs_tools.run import METHOD_CHOICES, effective_scenario, write_scenario
 from scenarios import Scenario, ScenarioError, load_scenario
-from scenarios.links import non_negative_arg, positive_arg, positive_int_arg
+from scenarios.links import (
+    add_radio_arguments,
+    non_negative_arg,
+    positive_arg,
+    positive_int_arg,
+)
 from scenarios.loader import DEFAULT_SCENARIO, parse_scenario
 
 
@@ -107,6 +112,8 @@ class CompareHeader:
     seed: int
     sigma_m: float
     duration_s: float
+    loss: float = 0.0  # the radio every run flew (the scenario's, or --loss / --latency-ms)
+    latency_ms: float = 0.0
 
     def line(self) -> str:
         seeds = f"{self.seed}" if self.runs == 1 else f"{self.seed}..{self.seed + self.runs - 1}"
@@ -115,7 +122,7 @@ class CompareHeader:
                 f"(start perturbed by N(0, {self.sigma_m:g} m) per axis, redrawn while a pair "
                 f"starts closer than the {_collision_distance_m():g} m collision distance; the "
                 f"same starts for every method); lockstep, {self.duration_s:g} s simulated per "
-                "run. "
+                f"run; radio loss {self.loss:g}, latency {self.latency_ms:g} ms. "
                 "Mean ± sample std over the runs.")
 
 
@@ -287,7 +294,8 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
 
     duration = float(duration_s if duration_s is not None else scenario.duration_s)
     jobs = jobs or max(1, os.cpu_count() or 2)
-    header = CompareHeader(scenario.name, tuple(methods), runs, seed, sigma_m, duration)
+    header = CompareHeader(scenario.name, tuple(methods), runs, seed, sigma_m, duration,
+                           scenario.radio.loss, scenario.radio.latency_ms)
     rows = {m: MethodRow(m) for m in methods}
     out_dir.mkdir(parents=True, exist_ok=True)
     flights = _Flights()
@@ -379,12 +387,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="simulated seconds per run (default: the scenario's)")
     parser.add_argument("--jobs", type=positive_int_arg, default=None, metavar="J",
                         help="runs in parallel (default: the number of cores)")
+    add_radio_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     name = args.scenario or DEFAULT_SCENARIO
     try:
-        scenario = load_scenario(name)
+        scenario = effective_scenario(load_scenario(name), loss=args.loss,
+                                      latency_ms=args.latency_ms)
     except ScenarioError as err:
         for line in err.errors:
             print(f"fsitl compare: {name}: {line}", file=sys.stderr)

@@ -150,13 +150,18 @@ def positive_int_arg(text: str) -> int:
     return value
 
 
-def add_override_arguments(parser: argparse.ArgumentParser) -> None:
-    """The scenario overrides every flying command takes: duration and the radio's settings."""
-    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
-                        help="simulated seconds (default: the scenario's duration_s)")
+def add_radio_arguments(parser: argparse.ArgumentParser) -> None:
+    """The radio overrides: also taken by `fsitl compare`, whose --seed and --duration differ."""
     parser.add_argument("--loss", type=probability_arg, default=None, metavar="P",
                         help="radio loss probability in [0, 1) (default: the scenario's)")
     parser.add_argument("--latency-ms", type=non_negative_arg, default=None, metavar="L",
                         help="radio latency in ms (default: the scenario's)")
+
+
+def add_override_arguments(parser: argparse.ArgumentParser) -> None:
+    """The scenario overrides every flying command takes: duration and the radio's settings."""
+    parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
+                        help="simulated seconds (default: the scenario's duration_s)")
+    add_radio_arguments(parser)
     parser.add_argument("--seed", type=int, default=None, metavar="N",
                         help="radio seed (default: the scenario's)")

@@ -216,3 +216,31 @@ def test_render_table_statistics() -> None:
     assert trad["convergence time (s)"] == "12.0 (n=1)"
     assert trad["collision rate [95 % CI]"] == "100 % [21, 100] %"
     assert "traditional seed 1, traditional seed 2" in md
+
+
+def test_compare_flies_the_radio_it_is_given(tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """--loss / --latency-ms reach every run's scenario, and the table says so."""
+    import argparse
+
+    from gcs_tools import compare as compare_mod
+
+    seen: list[Any] = []
+
+    def fake(scenario: Any, methods: Any, runs: int, seed: int, out_dir: Path,
+             **_: Any) -> compare_mod.CompareResult:
+        seen.append(scenario)
+        header = CompareHeader(scenario.name, tuple(methods), runs, seed, 0.3, 1.0,
+                               scenario.radio.loss, scenario.radio.latency_ms)
+        return compare_mod.CompareResult(header, {}, render_table({}, header))
+
+    monkeypatch.setattr(compare_mod, "compare", fake)
+    parser = argparse.ArgumentParser()
+    compare_mod.configure(parser)
+    args = parser.parse_args(["--loss", "0.3", "--latency-ms", "200", "--out", str(tmp_path)])
+    assert compare_mod.run(args) == 0
+    assert (seen[0].radio.loss, seen[0].radio.latency_ms) == (0.3, 200.0)
+    assert "radio loss 0.3, latency 200 ms" in render_table({}, CompareHeader(
+        "demo", ("improved",), 1, 0, 0.3, 1.0, seen[0].radio.loss, seen[0].radio.latency_ms))
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--loss", "1.5"])
