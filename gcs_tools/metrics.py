@@ -6,9 +6,12 @@ Interface:
   obstacles).
 - ``FleetTrack`` / ``fleet_track(flight, ref_sysid)``: every vehicle's local position
   interpolated onto one common time grid.
-- Array-level metric functions (``pair_distances``, ``convergence_time_s``, ``time_below_s``,
-  ``count_events``, ``integrate``, ``control_effort``, ``propulsive_energy_j``,
-  ``distance_to_track_m``, ``obstacle_clearance_m``).
+- Array-level metric functions (``pair_distances``, ``in_formation``, ``convergence_time_s``,
+  ``time_below_s``, ``count_events``, ``integrate``, ``control_effort``,
+  ``propulsive_energy_j``, ``distance_to_track_m``, ``obstacle_clearance_m``,
+  ``after_start_window``, ``formation_error_m``).
+- Manoeuvres of the leader from its recorded track: ``leader_motion``, ``manoeuvre_intervals``,
+  ``detect_manoeuvres(track, leader_id)``, ``Manoeuvre``, ``manoeuvres_of``.
 - ``Report`` (exactly the report keys, in order) and ``compute_report(flight, ctx, method, seed)``.
 """
 
@@ -31,6 +34,17 @@ ThrustFn = Callable[[FloatArray, FloatArray], FloatArray]
 CONVERGENCE_TOLERANCE = 0.10  # +-10 % of the desired distance
 DEFAULT_R_MIN_M = 2.0
 DEFAULT_DESIRED_M = 4.0
+# The issue's formation targets are stated "after the first 10 s": the start transient
+# (drones spreading from their start positions) is not formation keeping.
+AFTER_START_S = 10.0
+
+# Manoeuvre detection on the leader's recorded track (docs/metrics.md, "Manoeuvres").
+MANOEUVRE_TURN_RATE_DEG_S = 2.0  # |d course / dt| above this is a turn
+MANOEUVRE_CLIMB_RATE_MPS = 1.0  # |v_up| above this is a climb or descent
+MANOEUVRE_SMOOTHING_S = 1.0  # centred difference window of each derivative
+MANOEUVRE_MERGE_GAP_S = 3.0  # intervals closer than this are one manoeuvre
+MANOEUVRE_MIN_DURATION_S = 2.0  # shorter intervals are gusts / noise, not manoeuvres
+MIN_COURSE_SPEED_MPS = 1.0  # below this ground speed the course is noise: no turn rate
 
 
 @dataclass(frozen=True)
@@ -51,6 +65,7 @@ class MetricContext:
     route_m: FloatArray | None  # (K, 3) local polyline of the leader's nominal track
     offsets_m: Mapping[int, FloatArray] = field(default_factory=dict)  # follower - leader
     obstacles: tuple[ObstacleSpec, ...] = ()
+    r_max_m: float | None = None  # apf.r_max_m: the pair field's outer edge; None: unknown
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, collision_radius_m: float) -> MetricContext:
@@ -82,6 +97,7 @@ class MetricContext:
             route_m=np.array([p.as_array() for p in scenario.route], dtype=np.float64),
             offsets_m=offsets,
             obstacles=obstacles,
+            r_max_m=float(scenario.apf.r_max_m),
         )
 
     @classmethod
@@ -165,6 +181,17 @@ def all_pairs(n: int) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     return i.astype(np.intp), j.astype(np.intp)
 
 
+def in_formation(
+    distances_m: FloatArray, desired_m: FloatArray, tolerance: float = CONVERGENCE_TOLERANCE
+) -> BoolArray:
+    """(T,) every pair (column) within +-tolerance of its desired distance: the one "in
+    formation" test of convergence, time out of formation and recovery."""
+    ok: BoolArray = np.all(
+        np.abs(distances_m - desired_m[None, :]) <= tolerance * desired_m[None, :], axis=1
+    )
+    return ok
+
+
 def convergence_time_s(
     time_s: FloatArray,
     distances_m: FloatArray,
@@ -176,7 +203,7 @@ def convergence_time_s(
     out of tolerance (or there is no data / no pair)."""
     if len(time_s) == 0 or distances_m.shape[1] == 0:
         return None
-    ok = np.all(np.abs(distances_m - desired_m[None, :]) <= tolerance * desired_m[None, :], axis=1)
+    ok = in_formation(distances_m, desired_m, tolerance)
     if not ok[-1]:
         return None
     bad = np.flatnonzero(~ok)
@@ -259,6 +286,178 @@ def obstacle_clearance_m(
     return float(np.min(obstacle_clearance_series_m(time_s, positions_m, ctx)))
 
 
+def after_start_window(time_s: FloatArray, after_s: float = AFTER_START_S) -> BoolArray:
+    """(T,) the grid samples at least ``after_s`` after the first one."""
+    w: BoolArray = (time_s - time_s[0]) >= after_s if len(time_s) else np.zeros(0, dtype=bool)
+    return w
+
+
+@dataclass(frozen=True)
+class FormationError:
+    rms_m: float
+    max_m: float
+
+
+def formation_error_m(distances_m: FloatArray, desired_m: FloatArray) -> FormationError | None:
+    """RMS and max of |d - desired| over every (sample, pair) element of (T, P) distances,
+    each sample weighted equally (the grid is the leader's fixed-rate position stream);
+    None without samples or pairs."""
+    if distances_m.size == 0:
+        return None
+    err = np.abs(distances_m - desired_m[None, :])
+    return FormationError(rms_m=float(np.sqrt(np.mean(err**2))), max_m=float(np.max(err)))
+
+
+# --- manoeuvres of the leader -----------------------------------------------------------
+
+
+def centred_rate(time_s: FloatArray, values: FloatArray, window_s: float) -> FloatArray:
+    """d values / dt as (v(t + w/2) - v(t - w/2)) / w, both ends clipped to the series.
+
+    This is the mean of the derivative over the window: one step both differentiates and
+    smooths, so centimetre position quantization does not read as manoeuvring. ``values``
+    is (T,) or (T, K) (np.interp is 1-D: one call per column, not per sample)."""
+    if len(time_s) < 2:
+        return np.zeros_like(values)
+    lo = np.maximum(time_s - 0.5 * window_s, time_s[0])
+    hi = np.minimum(time_s + 0.5 * window_s, time_s[-1])
+    span = np.maximum(hi - lo, 1e-9)
+    cols = values.reshape(len(time_s), -1)
+    out = np.empty_like(cols)
+    for k in range(cols.shape[1]):
+        c = cols[:, k]
+        out[:, k] = (np.interp(hi, time_s, c) - np.interp(lo, time_s, c)) / span
+    rate: FloatArray = out.reshape(values.shape)
+    return rate
+
+
+@dataclass(frozen=True)
+class LeaderMotion:
+    """The leader's course and rates on the grid, from its positions only."""
+
+    time_s: FloatArray
+    course_rad: FloatArray  # atan2(v_east, v_north) of the smoothed velocity, unwrapped
+    turn_rate_rad_s: FloatArray  # 0 where the ground speed is below MIN_COURSE_SPEED_MPS
+    climb_rate_mps: FloatArray
+    alt_m: FloatArray
+
+
+def leader_motion(time_s: FloatArray, positions_m: FloatArray,
+                  window_s: float = MANOEUVRE_SMOOTHING_S) -> LeaderMotion:
+    """Course, turn rate and climb rate of one vehicle from its (T, 3) grid positions.
+
+    Velocity is differenced from positions rather than read from GLOBAL_POSITION_INT's
+    vx/vy/vz: the positions are what every other metric uses, on the same grid, and a sender
+    may leave the optional velocity fields at zero."""
+    vel = centred_rate(time_s, positions_m, window_s)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    course = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+    turn = centred_rate(time_s, course, window_s)
+    turn = np.where(speed >= MIN_COURSE_SPEED_MPS, turn, 0.0)
+    return LeaderMotion(time_s=time_s, course_rad=course, turn_rate_rad_s=turn,
+                        climb_rate_mps=vel[:, 2], alt_m=positions_m[:, 2].copy())
+
+
+def manoeuvre_intervals(time_s: FloatArray, active: BoolArray,
+                        merge_gap_s: float = MANOEUVRE_MERGE_GAP_S,
+                        min_duration_s: float = MANOEUVRE_MIN_DURATION_S,
+                        ) -> npt.NDArray[np.intp]:
+    """(M, 2) first and last sample index of each manoeuvre: maximal runs of ``active``,
+    runs whose gap (next first time - last time) is below ``merge_gap_s`` merged, then runs
+    whose last - first time is below ``min_duration_s`` dropped."""
+    if len(time_s) == 0 or not np.any(active):
+        return np.zeros((0, 2), dtype=np.intp)
+    edges = np.diff(np.concatenate([[0], active.astype(np.int8), [0]]))
+    first = np.flatnonzero(edges == 1)
+    last = np.flatnonzero(edges == -1) - 1
+    gap = time_s[first[1:]] - time_s[last[:-1]]
+    keep = np.concatenate([[True], gap >= merge_gap_s])  # a run that starts a new manoeuvre
+    starts = first[keep]
+    ends = last[np.concatenate([keep[1:], [True]])]
+    long_enough = time_s[ends] - time_s[starts] >= min_duration_s
+    out: npt.NDArray[np.intp] = np.column_stack([starts, ends])[long_enough].astype(np.intp)
+    return out
+
+
+@dataclass(frozen=True)
+class Manoeuvre:
+    """One leader manoeuvre; times are simulation time (the plots' time axis)."""
+
+    start_s: float
+    end_s: float
+    kind: str  # "turn", "climb" (or descent) or "turn+climb"
+    # course / altitude from MANOEUVRE_SMOOTHING_S before start_s to as long after end_s;
+    # heading + = clockwise (a right turn), course = atan2(v_east, v_north), unwrapped
+    heading_change_deg: float
+    altitude_change_m: float
+    recovery_s: float | None
+    max_formation_error_m: float | None  # during [start_s, end_s], formation pairs
+    min_separation_m: float | None  # during [start_s, end_s], all pairs
+
+
+def detect_manoeuvres(track: FleetTrack, leader_id: int | None
+                      ) -> tuple[LeaderMotion | None, npt.NDArray[np.intp]]:
+    """The leader's motion and its manoeuvre intervals (sample indices on the track's grid):
+    samples where |turn rate| > MANOEUVRE_TURN_RATE_DEG_S or |climb rate| >
+    MANOEUVRE_CLIMB_RATE_MPS, merged and filtered by ``manoeuvre_intervals``. From the
+    recorded track, not the scenario's route: the mission may come from a ground station."""
+    if leader_id is None or leader_id not in track.sysids or len(track.time_s) < 2:
+        return None, np.zeros((0, 2), dtype=np.intp)
+    motion = leader_motion(track.time_s, track.positions_m[:, track.index(leader_id)])
+    return motion, manoeuvre_intervals(track.time_s, _active(motion))
+
+
+def _active(motion: LeaderMotion) -> BoolArray:
+    return _turning(motion) | _climbing(motion)
+
+
+def _turning(motion: LeaderMotion) -> BoolArray:
+    turning: BoolArray = np.abs(motion.turn_rate_rad_s) > np.radians(MANOEUVRE_TURN_RATE_DEG_S)
+    return turning
+
+
+def _climbing(motion: LeaderMotion) -> BoolArray:
+    climbing: BoolArray = np.abs(motion.climb_rate_mps) > MANOEUVRE_CLIMB_RATE_MPS
+    return climbing
+
+
+def manoeuvres_of(track: FleetTrack, leader_id: int | None, formation_m: FloatArray,
+                  desired_m: FloatArray, all_pairs_m: FloatArray) -> list[Manoeuvre]:
+    """Each detected manoeuvre with its recovery: the time from its end until every formation
+    pair is within +-CONVERGENCE_TOLERANCE and stays there until the next manoeuvre starts
+    (or the log ends) -- ``convergence_time_s`` on that stretch; None if it does not.
+    ``formation_m`` (T, P) and ``all_pairs_m`` (T, Q) are the pair distances on the grid."""
+    motion, spans = detect_manoeuvres(track, leader_id)
+    if motion is None or len(spans) == 0:
+        return []
+    t = track.time_s
+    turning, climbing = _turning(motion), _climbing(motion)
+    nxt = np.append(spans[1:, 0], len(t))  # the stretch after each manoeuvre ends here
+    # Heading and altitude change from one smoothing window before the start to one after
+    # the end: the smoothing spreads a turn past the detected edges, where the rate is
+    # already below the threshold but the course still changes.
+    pre = np.searchsorted(t, t[spans[:, 0]] - MANOEUVRE_SMOOTHING_S, side="left")
+    post = np.searchsorted(t, t[spans[:, 1]] + MANOEUVRE_SMOOTHING_S, side="right") - 1
+    out: list[Manoeuvre] = []
+    rows = zip(spans.tolist(), nxt.tolist(), pre.tolist(), post.tolist(), strict=True)
+    for (a, b), c, a0, b1 in rows:  # a loop over manoeuvres (few), not over samples
+        turn, climb = bool(turning[a : b + 1].any()), bool(climbing[a : b + 1].any())
+        during_f = formation_m[a : b + 1]
+        during_all = all_pairs_m[a : b + 1]
+        err = formation_error_m(during_f, desired_m)
+        out.append(Manoeuvre(
+            start_s=float(t[a]),
+            end_s=float(t[b]),
+            kind="turn+climb" if turn and climb else ("turn" if turn else "climb"),
+            heading_change_deg=float(np.degrees(motion.course_rad[b1] - motion.course_rad[a0])),
+            altitude_change_m=float(motion.alt_m[b1] - motion.alt_m[a0]),
+            recovery_s=convergence_time_s(t[b:c], formation_m[b:c], desired_m),
+            max_formation_error_m=err.max_m if err is not None else None,
+            min_separation_m=float(during_all.min()) if during_all.size else None,
+        ))
+    return out
+
+
 # --- the report -------------------------------------------------------------------------
 
 
@@ -271,6 +470,17 @@ class Report:
     seed: int
     duration_s: float
     convergence_time_s: float | None
+    # Formation keeping: formation pairs only, over the grid samples at least AFTER_START_S
+    # (10 s) after the first one -- the issue's targets are "after the first 10 s".
+    formation_error_rms_m: float | None  # RMS of |d - desired| over (sample, pair)
+    formation_error_max_m: float | None  # max of |d - desired|
+    time_out_of_formation_s: float | None  # time with some pair outside +-10 %
+    min_formation_pair_after_10s_m: float | None
+    max_formation_pair_after_10s_m: float | None
+    formation_within_limits_after_10s: bool | None  # r_min <= every pair <= r_max
+    # Over ``manoeuvres``: None if none, or if any never recovered ("never" is the worst).
+    worst_recovery_s: float | None
+    unrecovered_manoeuvres: int
     min_separation_m: float | None
     time_below_rmin_s: float
     collisions: int
@@ -280,6 +490,7 @@ class Report:
     follower_deviation_m: dict[str, float]
     obstacle_clearance_m: float | None
     messages_per_s_per_agent: dict[str, float]
+    manoeuvres: list[Manoeuvre]
 
     def to_json_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -325,7 +536,26 @@ def compute_report(
     fi = [track.index(p[0]) for p in known]
     fj = [track.index(p[1]) for p in known]
     desired = np.array([p[2] for p in known], dtype=np.float64)
-    conv = convergence_time_s(t, pair_distances(pos, fi, fj), desired)
+    d_form = pair_distances(pos, fi, fj)
+    conv = convergence_time_s(t, d_form, desired)
+
+    # Formation keeping after the start transient, over formation pairs only.
+    after = after_start_window(t)
+    d_after = d_form[after]
+    err = formation_error_m(d_after, desired)
+    out_of_formation = (
+        time_below_s(t[after], ~in_formation(d_after, desired)) if d_after.size else None
+    )
+    pair_lo = float(d_after.min()) if d_after.size else None
+    pair_hi = float(d_after.max()) if d_after.size else None
+    within: bool | None = None
+    if pair_lo is not None and pair_hi is not None and ctx.r_max_m is not None:
+        within = pair_lo >= ctx.r_min_m and pair_hi <= ctx.r_max_m
+
+    manoeuvres = manoeuvres_of(track, ctx.leader_id, d_form, desired, d_all)
+    recoveries = [m.recovery_s for m in manoeuvres]
+    unrecovered = sum(1 for r in recoveries if r is None)
+    worst = max((r for r in recoveries if r is not None), default=None)
 
     leader_dev: float | None = None
     follower_dev: dict[str, float] = {}
@@ -353,6 +583,15 @@ def compute_report(
         seed=seed,
         duration_s=duration,
         convergence_time_s=conv,
+        formation_error_rms_m=err.rms_m if err is not None else None,
+        formation_error_max_m=err.max_m if err is not None else None,
+        time_out_of_formation_s=out_of_formation,
+        min_formation_pair_after_10s_m=pair_lo,
+        max_formation_pair_after_10s_m=pair_hi,
+        formation_within_limits_after_10s=within,
+        # "never" is the worst recovery: no number when any manoeuvre did not recover.
+        worst_recovery_s=worst if unrecovered == 0 else None,
+        unrecovered_manoeuvres=unrecovered,
         min_separation_m=min_sep,
         time_below_rmin_s=time_below_s(t, below_rmin),
         collisions=collisions,
@@ -362,6 +601,7 @@ def compute_report(
         follower_deviation_m=follower_dev,
         obstacle_clearance_m=obstacle_clearance_m(t, pos, ctx),
         messages_per_s_per_agent=rates,
+        manoeuvres=manoeuvres,
     )
 
 

@@ -58,6 +58,15 @@ def render_markdown(report: Report) -> str:
         "| metric | value |",
         "|---|---|",
         f"| convergence time | {_num(r.convergence_time_s, 's', '.2f') if r.convergence_time_s is not None else 'never'} |",  # noqa: E501
+        f"| formation error after 10 s, RMS / max | {_num(r.formation_error_rms_m, 'm')} / "
+        f"{_num(r.formation_error_max_m, 'm')} |",
+        f"| time out of formation after 10 s | {_num(r.time_out_of_formation_s, 's', '.2f')} |",
+        f"| formation pairs after 10 s, min / max | "
+        f"{_num(r.min_formation_pair_after_10s_m, 'm')} / "
+        f"{_num(r.max_formation_pair_after_10s_m, 'm')} |",
+        f"| within [r_min, r_max] after 10 s | {_yes_no(r.formation_within_limits_after_10s)} |",
+        f"| manoeuvres (leader) | {len(r.manoeuvres)} |",
+        f"| worst recovery after a manoeuvre | {_worst_recovery(r)} |",
         f"| min separation | {_num(r.min_separation_m, 'm')} |",
         f"| time below r_min | {_num(r.time_below_rmin_s, 's', '.2f')} |",
         f"| collisions | {r.collisions} |",
@@ -74,7 +83,36 @@ def render_markdown(report: Report) -> str:
             f"| {_num(r.follower_deviation_m.get(s))} "
             f"| {r.messages_per_s_per_agent.get(s, 0.0):.1f} |"
         )
+    if r.manoeuvres:
+        lines += [
+            "",
+            "Manoeuvres of the leader (from its recorded track; recovery: from the end until "
+            "every formation pair is back within ±10 % and stays there until the next one):",
+            "",
+            "| start (s) | end (s) | kind | heading change (deg) | altitude change (m) "
+            "| recovery | max formation error (m) | min separation (m) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for m in r.manoeuvres:
+            lines.append(
+                f"| {m.start_s:.1f} | {m.end_s:.1f} | {m.kind} | {m.heading_change_deg:+.1f} "
+                f"| {m.altitude_change_m:+.1f} "
+                f"| {_num(m.recovery_s, 's', '.1f') if m.recovery_s is not None else 'never'} "
+                f"| {_num(m.max_formation_error_m)} | {_num(m.min_separation_m)} |"
+            )
     return "\n".join(lines) + "\n"
+
+
+def _yes_no(x: bool | None) -> str:
+    return "n/a" if x is None else ("yes" if x else "no")
+
+
+def _worst_recovery(r: Report) -> str:
+    if not r.manoeuvres:
+        return "n/a (no manoeuvre)"
+    if r.worst_recovery_s is None:
+        return f"never ({r.unrecovered_manoeuvres} of {len(r.manoeuvres)} did not recover)"
+    return _num(r.worst_recovery_s, "s", ".1f")
 
 
 def atomic_write(path: Path, text: str) -> None:

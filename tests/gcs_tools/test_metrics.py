@@ -22,10 +22,13 @@ from gcs_tools.tlog import FlightLog
 from scenarios import Scenario, parse_scenario
 
 REPORT_KEYS = [
-    "scenario", "method", "seed", "duration_s", "convergence_time_s", "min_separation_m",
-    "time_below_rmin_s", "collisions", "control_effort", "propulsive_energy_j",
-    "leader_deviation_m", "follower_deviation_m", "obstacle_clearance_m",
-    "messages_per_s_per_agent",
+    "scenario", "method", "seed", "duration_s", "convergence_time_s",
+    "formation_error_rms_m", "formation_error_max_m", "time_out_of_formation_s",
+    "min_formation_pair_after_10s_m", "max_formation_pair_after_10s_m",
+    "formation_within_limits_after_10s", "worst_recovery_s", "unrecovered_manoeuvres",
+    "min_separation_m", "time_below_rmin_s", "collisions", "control_effort",
+    "propulsive_energy_j", "leader_deviation_m", "follower_deviation_m",
+    "obstacle_clearance_m", "messages_per_s_per_agent", "manoeuvres",
 ]
 
 
@@ -62,6 +65,18 @@ def test_known_answers(known_tlog: Path, scenario: Scenario) -> None:
     assert r["obstacle_clearance_m"] == pytest.approx(10.0, abs=0.02)
     assert r["messages_per_s_per_agent"] == pytest.approx(
         {k: (5 * N_TICKS + 21) / 20.0 for k in ("1", "2", "3")})
+    # After 10 s every formation pair sits at its slot distance (drone 2 reached 4 m at
+    # 3.2 s, drone 3's dips end at 9 s); only the 1 cm position encoding remains. Over the
+    # whole flight the errors would be metres (drone 2 starts at 1.6 m, drone 3 dips to 1 m).
+    assert r["formation_error_rms_m"] == pytest.approx(0.0, abs=0.02)
+    assert r["formation_error_max_m"] == pytest.approx(0.0, abs=0.02)
+    assert r["time_out_of_formation_s"] == 0.0
+    assert r["min_formation_pair_after_10s_m"] == pytest.approx(4.0, abs=0.02)
+    assert r["max_formation_pair_after_10s_m"] == pytest.approx(8.0, abs=0.02)
+    assert r["formation_within_limits_after_10s"] is True  # [2, 10] m
+    # a straight, level flight has no manoeuvre
+    assert r["manoeuvres"] == [] and r["worst_recovery_s"] is None
+    assert r["unrecovered_manoeuvres"] == 0
 
 
 def test_report_keys_and_types(known_tlog: Path, scenario: Scenario) -> None:

@@ -28,9 +28,13 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 # Issue 5: report.json has exactly these keys, in this order.
 REPORT_KEYS = ["scenario", "method", "seed", "duration_s", "convergence_time_s",
-               "min_separation_m", "time_below_rmin_s", "collisions", "control_effort",
-               "propulsive_energy_j", "leader_deviation_m", "follower_deviation_m",
-               "obstacle_clearance_m", "messages_per_s_per_agent"]
+               "formation_error_rms_m", "formation_error_max_m", "time_out_of_formation_s",
+               "min_formation_pair_after_10s_m", "max_formation_pair_after_10s_m",
+               "formation_within_limits_after_10s", "worst_recovery_s",
+               "unrecovered_manoeuvres", "min_separation_m", "time_below_rmin_s",
+               "collisions", "control_effort", "propulsive_energy_j", "leader_deviation_m",
+               "follower_deviation_m", "obstacle_clearance_m", "messages_per_s_per_agent",
+               "manoeuvres"]
 
 
 def fsitl(*args: str, cwd: Path = REPO, timeout_s: float = 180.0
