@@ -41,6 +41,7 @@ from fdm.radio import Radio, packets_from_telemetry, radio_edges
 from fdm.vehicle import FleetControl, Link, Vehicle, VehicleContext
 from scenarios import Scenario, frames
 from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, PHYSICS_DT_S, SIM_EPOCH_US
+from scenarios.route import Route
 
 FloatArray = npt.NDArray[np.float64]
 Address = tuple[str, int]
@@ -142,6 +143,10 @@ class Sim:
             wind_ned_mps=self.wind_ned_mps,
             now_s=lambda: self.clock.sim_time_s,
             telemetry=lambda: self._tel,
+            home=self.home,
+            # every vehicle starts with the scenario's route: a follower's agent can read the
+            # formation's route from its own vehicle, as from an autopilot loaded before flight
+            route=Route.from_scenario(sc),
         )
         self.vehicles: list[Vehicle] = []
         self._index_of = {s: k for k, s in enumerate(self.sysids)}

@@ -43,6 +43,7 @@ STREAMED: tuple[tuple[int, float], ...] = (
     (M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, 10.0),
     (M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 10.0),
     (M.MAVLINK_MSG_ID_BATTERY_STATUS, 1.0),
+    (M.MAVLINK_MSG_ID_MISSION_CURRENT, 1.0),  # built by fdm/mission.py, not from telemetry
     (M.MAVLINK_MSG_ID_HOME_POSITION, 0.0),  # off by default; can be requested or streamed
     (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0.0),
 )
@@ -140,6 +141,7 @@ class VehicleStatus:
     foreign_count: int  # messages addressed to another system (SYS_STATUS errors_count1)
     parse_errors: int  # undecodable bytes (errors_count2, and errors_comm)
     rejected_setpoints: int  # NaN / inf / type_mask / wrong mode (errors_count3)
+    rejected_missions: int = 0  # uploads refused or cancelled (errors_count4)
 
 
 def base_mode(mode: int, armed: bool) -> int:
@@ -185,7 +187,8 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
             min(st.foreign_count, 65535),
             min(st.parse_errors, 65535),
             min(st.rejected_setpoints, 65535),
-            0, 0, 0, 0,
+            min(st.rejected_missions, 65535),
+            0, 0, 0,
         )  # fmt: skip
     if msgid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
         return M.MAVLink_system_time_message(tel.time_usec, t_ms)

@@ -17,12 +17,16 @@ Interface:
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
         .send_adsb(messages)              # ADSB_VEHICLE for the intruders (vehicle 1)
         .set_mode(mode, why), .status()
+        .mission                          # fdm/mission.py MissionServer (None without home)
+Mission protocol messages go to the vehicle's MissionServer; its replies go to the sender,
+its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemetry (1 Hz).
 """
 
 from __future__ import annotations
 
 import math
 import socket
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -31,7 +35,9 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
+from fdm.mission import MissionServer, is_mission_message
 from fdm.params import ParamTable
+from scenarios.frames import HomeLike
 from scenarios.links import (
     MODE_FAILSAFE,
     MODE_GUIDED,
@@ -39,6 +45,7 @@ from scenarios.links import (
     MODE_NAMES,
     VEHICLE_COMPID,
 )
+from scenarios.route import Route
 
 M = mavlink2
 FloatArray = npt.NDArray[np.float64]
@@ -116,6 +123,9 @@ class VehicleContext:
     wind_ned_mps: FloatArray
     now_s: Callable[[], float]
     telemetry: Callable[[], tm.FleetTelemetry]
+    home: HomeLike | None = None  # None: no mission protocol (MISSION_* ignored)
+    route: Route | None = None  # every vehicle's initial mission (the scenario's route)
+    wall_s: Callable[[], float] = time.monotonic  # mission protocol timeouts (link time)
 
 
 class Link:
@@ -206,6 +216,11 @@ class Vehicle:
     agent: Link
     ctx: VehicleContext
     events: list[tuple[int, str]] = field(default_factory=list)  # queued STATUSTEXTs
+    mission: MissionServer[tuple[Link, Address]] | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        if self.ctx.home is not None:
+            self.mission = MissionServer(self.sysid, self.ctx.home, self.ctx.route, self.event)
 
     @property
     def links(self) -> tuple[Link, Link]:
@@ -221,6 +236,7 @@ class Vehicle:
             int(c.foreign_count[i]),
             int(c.parse_errors[i]),
             int(c.rejected_setpoints[i]),
+            self.mission.rejected if self.mission is not None else 0,
         )
 
     # ----- outgoing -----------------------------------------------------------------------
@@ -236,15 +252,29 @@ class Vehicle:
             for k in link.due(t_us):
                 msgid = STREAM_IDS[k]
                 if msgid not in built:
-                    built[msgid] = tm.build(msgid, tel, self.index, st)
+                    built[msgid] = (
+                        self._mission_current() if msgid == M.MAVLINK_MSG_ID_MISSION_CURRENT
+                        else tm.build(msgid, tel, self.index, st)
+                    )
                 msg = built[msgid]
                 if msg is not None:
                     link.send(msg)
+        self.poll_mission()
         for severity, text in self.events:
             msg = M.MAVLink_statustext_message(severity, text.encode(), 0, 0)
             for link in self.links:
                 link.send(msg)
         self.events.clear()
+
+    def _mission_current(self) -> tm.Message | None:
+        return None if self.mission is None else self.mission.mission_current()
+
+    def poll_mission(self) -> None:
+        """Upload timeouts: re-request a missing item or cancel; never waits."""
+        if self.mission is None or not self.mission.uploading:
+            return
+        for (link, addr), msg in self.mission.poll(self.ctx.wall_s()):
+            link.reply(msg, addr)
 
     def send_marker(self, tel: tm.FleetTelemetry) -> None:
         self.agent.send(M.MAVLink_system_time_message(tel.time_usec, tel.time_boot_ms))
@@ -278,6 +308,7 @@ class Vehicle:
                 self.ctx.control.parse_errors[self.index] += 1
                 _reset_parser(link.parser)
             link.note_sender((str(addr[0]), int(addr[1])))
+            self.poll_mission()
             for msg in msgs:
                 try:
                     self._handle(msg, link, (str(addr[0]), int(addr[1])))
@@ -305,7 +336,11 @@ class Vehicle:
         if target is not None and target not in (0, self.sysid):
             c.foreign_count[i] += 1
             return
-        if mtype == "COMMAND_LONG":
+        if self.mission is not None and is_mission_message(mtype):
+            # replies to the requester only, like PARAM_VALUE (deterministic GCS stream)
+            for reply in self.mission.handle(msg, (link, addr), self.ctx.wall_s()):
+                link.reply(reply, addr)
+        elif mtype == "COMMAND_LONG":
             self._command(msg, link, addr)
         elif mtype == "COMMAND_INT":
             link.reply(self._ack(int(msg.command), M.MAV_RESULT_UNSUPPORTED, msg), addr)
@@ -351,7 +386,10 @@ class Vehicle:
                 )
             )
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
-            reply = tm.build(int(msg.param1), self.ctx.telemetry(), self.index, self.status())
+            reply = (
+                self._mission_current() if int(msg.param1) == M.MAVLINK_MSG_ID_MISSION_CURRENT
+                else tm.build(int(msg.param1), self.ctx.telemetry(), self.index, self.status())
+            )
             if reply is None:
                 result = M.MAV_RESULT_UNSUPPORTED
             else:
