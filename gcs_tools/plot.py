@@ -5,7 +5,9 @@ Interface:
   view + altitude, with route and obstacles), pair_distances.png (every pair, or a
   min / median / max envelope beyond 12 pairs, with r_min and desired-distance lines),
   tracking.png (commanded vs flown speed, pitch, yaw per drone, first 8 drones) and, with
-  obstacles, obstacle_distance.png. Each file is written to a temp name then renamed.
+  obstacles, obstacle_distance.png. The leader's manoeuvres (``metrics.detect_manoeuvres``)
+  are shaded light grey on the time series and drawn thick grey on the top view. Each file
+  is written to a temp name then renamed.
 - ``configure(parser)`` / ``run(args)``: ``fsitl plot TLOG [--scenario S] --out DIR``.
 """
 
@@ -29,6 +31,7 @@ from gcs_tools.metrics import (
     MetricContext,
     all_pairs,
     context_for,
+    detect_manoeuvres,
     fleet_track,
     obstacle_clearance_series_m,
     pair_distances,
@@ -62,14 +65,29 @@ def _legend(ax: Any, n: int) -> None:
         ax.legend(loc="best", fontsize="small")
 
 
+def manoeuvre_spans_s(track: FleetTrack, ctx: MetricContext) -> list[tuple[float, float]]:
+    """(start, end) simulation times of the leader's manoeuvres, as the report finds them."""
+    _, spans = detect_manoeuvres(track, ctx.leader_id)
+    return [(float(track.time_s[a]), float(track.time_s[b])) for a, b in spans.tolist()]
+
+
+def shade_manoeuvres(ax: Any, spans_s: list[tuple[float, float]]) -> None:
+    """Light grey bands behind the data, labelled once for the legend."""
+    for k, (lo, hi) in enumerate(spans_s):
+        ax.axvspan(lo, hi, color="0.85", zorder=0, lw=0,
+                   label="leader manoeuvre" if k == 0 else None)
+
+
 def _span_limits(ax: Any, lo: float, hi: float, min_span: float, axis: str) -> None:
     """At least ``min_span`` wide, so centimetre noise does not look like manoeuvring."""
     mid, half = 0.5 * (lo + hi), max(0.5 * (hi - lo) * 1.08, 0.5 * min_span)
     (ax.set_xlim if axis == "x" else ax.set_ylim)(mid - half, mid + half)
 
 
-def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: Path) -> Path:
+def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: Path,
+                      manoeuvres_s: list[tuple[float, float]] | None = None) -> Path:
     fig, (top, rel, alt) = plt.subplots(1, 3, figsize=(16, 5.5), width_ratios=[1.1, 1, 1])
+    spans = manoeuvres_s or []
     n = len(flight.vehicles)
     leader = flight.vehicles.get(ctx.leader_id) if ctx.leader_id is not None else None
     xs: list[float] = []
@@ -89,6 +107,13 @@ def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: P
             rel.plot(dy, dx, lw=0.8, color=color, alpha=0.7)
             rel.plot(dy[:1], dx[:1], "o", color=color, ms=4)
             rel.plot(dy[-1:], dx[-1:], "s", color=color, ms=6, label=_label(ctx, s))
+    if leader is not None:
+        lp = leader.position
+        for k, (lo, hi) in enumerate(spans):
+            on = (lp.time_s >= lo) & (lp.time_s <= hi)
+            top.plot(lp.y_m[on], lp.x_m[on], color="0.6", lw=5, alpha=0.6, zorder=0,
+                     solid_capstyle="butt", label="leader manoeuvre" if k == 0 else None)
+    shade_manoeuvres(alt, spans)
     if ctx.route_m is not None:
         r = ctx.route_m
         top.plot(r[:, 1], r[:, 0], "k--", lw=1, label="route (nominal leader track)")
@@ -111,7 +136,7 @@ def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: P
     top.set_ylabel("north x (m)")
     top.set_title("top view (o = start; axes not to scale)")
     top.grid(alpha=0.3)
-    _legend(top, n + 1)
+    _legend(top, n + 1 + bool(spans))
     rel.set_xlabel("east offset from leader (m)")
     rel.set_ylabel("north offset from leader (m)")
     rel.set_title("formation about the leader (o start, \u25a0 end)")
@@ -132,9 +157,11 @@ def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: P
 
 
 def plot_pair_distances(
-    track: FleetTrack, ctx: MetricContext, title: str, path: Path
+    track: FleetTrack, ctx: MetricContext, title: str, path: Path,
+    manoeuvres_s: list[tuple[float, float]] | None = None,
 ) -> Path:
     fig, ax = plt.subplots(figsize=(11, 5))
+    shade_manoeuvres(ax, manoeuvres_s or [])
     t = track.time_s
     ii, jj = all_pairs(len(track.sysids))
     d = pair_distances(track.positions_m, ii, jj)
@@ -165,10 +192,13 @@ def plot_pair_distances(
     return _save(fig, path)
 
 
-def plot_tracking(flight: FlightLog, ctx: MetricContext, title: str, path: Path) -> Path:
+def plot_tracking(flight: FlightLog, ctx: MetricContext, title: str, path: Path,
+                  manoeuvres_s: list[tuple[float, float]] | None = None) -> Path:
     ids = flight.sysids[:MAX_TRACKING_DRONES]
     fig, axes = plt.subplots(len(ids), 3, figsize=(14, 2.4 * len(ids) + 0.8), squeeze=False,
                              sharex=True)
+    for ax in axes.flat:
+        shade_manoeuvres(ax, manoeuvres_s or [])
     for row, s in zip(axes, ids, strict=True):
         v = flight.vehicles[s]
         spd, pit, yaw = row
@@ -210,8 +240,10 @@ def plot_tracking(flight: FlightLog, ctx: MetricContext, title: str, path: Path)
 
 
 def plot_obstacle_distance(track: FleetTrack, ctx: MetricContext, title: str,
-                           path: Path) -> Path:
+                           path: Path, manoeuvres_s: list[tuple[float, float]] | None = None,
+                           ) -> Path:
     fig, ax = plt.subplots(figsize=(11, 4.5))
+    shade_manoeuvres(ax, manoeuvres_s or [])
     c = obstacle_clearance_series_m(track.time_s, track.positions_m, ctx)
     if len(track.sysids) <= MAX_LEGEND:
         for n, s in enumerate(track.sysids):
@@ -243,18 +275,19 @@ def write_plots(flight: FlightLog, ctx: MetricContext, out_dir: Path, method: st
     if not flight.vehicles:
         return []
     track = fleet_track(flight, ctx.leader_id)
+    spans = manoeuvre_spans_s(track, ctx)
     paths = [
         plot_trajectories(flight, ctx, _title(ctx, method, seed, "trajectories"),
-                          out_dir / "trajectories.png"),
+                          out_dir / "trajectories.png", spans),
         plot_pair_distances(track, ctx, _title(ctx, method, seed, "pair distances"),
-                            out_dir / "pair_distances.png"),
+                            out_dir / "pair_distances.png", spans),
         plot_tracking(flight, ctx, _title(ctx, method, seed, "commanded vs flown"),
-                      out_dir / "tracking.png"),
+                      out_dir / "tracking.png", spans),
     ]
     if ctx.obstacles:
         paths.append(plot_obstacle_distance(
             track, ctx, _title(ctx, method, seed, "obstacle clearance"),
-            out_dir / "obstacle_distance.png"))
+            out_dir / "obstacle_distance.png", spans))
     return paths
 
 

@@ -184,3 +184,20 @@ def test_unrecovered_turn_has_no_worst_recovery(tmp_path: Path) -> None:
     assert [m.recovery_s for m in rep.manoeuvres] == [None]
     assert rep.worst_recovery_s is None and rep.unrecovered_manoeuvres == 1
     assert "never (1 of 1 did not recover)" in render_markdown(rep)
+
+
+def test_plots_shade_the_detected_manoeuvres() -> None:
+    import matplotlib.pyplot as plt
+
+    from gcs_tools.metrics import MetricContext
+    from gcs_tools.plot import manoeuvre_spans_s, shade_manoeuvres
+
+    ctx = MetricContext.default([1, 2, 3], 0.75)
+    spans = manoeuvre_spans_s(turn_track(), ctx)
+    (m,) = manoeuvres(turn_track())
+    assert spans == [(m.start_s, m.end_s)]  # the plots shade what the report lists
+    fig, ax = plt.subplots()
+    shade_manoeuvres(ax, [*spans, (60.0, 70.0)])
+    extents = [x for p in ax.patches for x in (p.get_x(), p.get_x() + p.get_width())]
+    plt.close(fig)
+    assert extents == pytest.approx([*spans[0], 60.0, 70.0])
