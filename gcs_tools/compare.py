@@ -6,7 +6,8 @@ the scenario's plus a seeded Gaussian offset (redrawn if a pair would start in c
 Seed k gives the same starts to every method, so methods are compared on the same
 perturbations. Runs go in parallel, as many as the cores allow. The table gives mean ± std
 over the runs of the report.json metrics (docs/metrics.md) and the collision rate (runs with
-at least one collision) with its 95 % Wilson interval.
+at least one collision) with its 95 % Wilson interval; a second table gives formation keeping
+after the first 10 s and the recovery after the leader's manoeuvres.
 
 Interface: ``perturbed(scenario, seed, sigma_m)``, ``wilson_interval(k, n)``,
 ``render_table(rows, header)``, ``compare(scenario, methods, runs, seed, out_dir, ...) ->
@@ -168,6 +169,10 @@ COLUMNS = ("method", "runs", "converged", "convergence time (s)",
            "leader deviation (m)", "follower deviation (m)", "msgs / agent / s",
            "radio states heard / agent / s")
 
+FORMATION_COLUMNS = ("method", "runs", "formation error RMS (m)", "formation error max (m)",
+                     "time out of formation (s)", "manoeuvres / run", "worst recovery (s)",
+                     "runs not recovered", "within [r_min, r_max] [95 % CI]")
+
 NOTES = """
 - Definitions: docs/metrics.md. *converged*: runs whose convergence_time_s is not null
   (every formation pair within ±10 % of its desired distance to the end of the run); the
@@ -187,7 +192,41 @@ NOTES = """
   per simulated second under the method's topology (the article's "communication usage"):
   mean |N_i| x 20 Hz x (1 - loss). It follows from the topology by construction (`traditional`
   hears every drone), so it is stated, not measured.
+- Formation table, all over formation pairs after the first 10 s of each run: *formation
+  error* is each run's RMS / max of |d - desired|; *time out of formation* the time some pair
+  was outside ±10 %; *within [r_min, r_max]* the share of runs in which no formation pair went
+  below r_min or beyond r_max (95 % Wilson interval).
+- *manoeuvres*: the leader's turns and climbs found in its recorded track; *worst recovery*
+  is each run's longest time from a manoeuvre's end until every formation pair is back within
+  ±10 % for good, over the runs that recovered from all of theirs; *runs not recovered*
+  counts, of the runs with a manoeuvre, those where some manoeuvre never recovered.
 """
+
+
+def _rate(k: int, n: int) -> str:
+    lo, hi = wilson_interval(k, n)
+    return f"{100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] %" if n else "n/a"
+
+
+def _formation_cells(row: MethodRow) -> list[str]:
+    reps = row.reports
+    # .get: runs.json files written before these metrics existed lack the keys
+    within = [r["formation_within_limits_after_10s"] for r in reps
+              if r.get("formation_within_limits_after_10s") is not None]
+    with_man = [r for r in reps if r.get("manoeuvres")]
+    stuck = sum(1 for r in with_man if r.get("unrecovered_manoeuvres", 0) > 0)
+    failed = f" ({len(row.failed_seeds)} failed)" if row.failed_seeds else ""
+    return [
+        row.method,
+        f"{len(reps)}{failed}",
+        _mean_std([r.get("formation_error_rms_m") for r in reps], ".3f"),
+        _mean_std([r.get("formation_error_max_m") for r in reps], ".3f"),
+        _mean_std([r.get("time_out_of_formation_s") for r in reps], ".1f"),
+        _mean_std([float(len(r["manoeuvres"])) for r in reps if "manoeuvres" in r], ".1f"),
+        _mean_std([r.get("worst_recovery_s") for r in with_man], ".1f"),
+        f"{stuck}/{len(with_man)}" if with_man else "n/a",
+        _rate(sum(1 for w in within if w), len(within)),
+    ]
 
 
 def radio_rate_per_agent(scenario: Scenario, method: str) -> float:
@@ -213,8 +252,7 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
         n = len(reps)
         conv = [r["convergence_time_s"] for r in reps if r["convergence_time_s"] is not None]
         collided = sum(1 for r in reps if r["collisions"] > 0)
-        lo, hi = wilson_interval(collided, n)
-        rate = f"{100 * collided / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] %" if n else "n/a"
+        rate = _rate(collided, n)
         seps = [r["min_separation_m"] for r in reps if r["min_separation_m"] is not None]
         failed = f" ({len(row.failed_seeds)} failed)" if row.failed_seeds else ""
         cells = [
@@ -238,6 +276,9 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
             else "n/a",
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "## Formation keeping after the first 10 s, and recovery after manoeuvres", "",
+              "| " + " | ".join(FORMATION_COLUMNS) + " |", "|" + "---|" * len(FORMATION_COLUMNS)]
+    lines += ["| " + " | ".join(_formation_cells(row)) + " |" for row in rows.values()]
     failed_all = [(r.method, s) for r in rows.values() for s in r.failed_seeds]
     tail = ""
     if failed_all:

@@ -18,6 +18,7 @@ import pytest
 
 from gcs_tools.compare import (
     COLUMNS,
+    FORMATION_COLUMNS,
     CompareHeader,
     MethodRow,
     perturbed,
@@ -32,9 +33,18 @@ ENV = os.environ | {"PYTHONPATH": os.pathsep.join(
     p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)}
 
 
-def table_rows(md: str) -> dict[str, dict[str, str]]:
-    """The Markdown table as {method: {column: cell}}."""
-    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+def table_rows(md: str, table: int = 0) -> dict[str, dict[str, str]]:
+    """Markdown table number ``table`` (0: Table 3, 1: formation) as {method: {column: cell}}."""
+    blocks: list[list[str]] = []
+    previous = False
+    for ln in md.splitlines():
+        is_row = ln.startswith("|")
+        if is_row and not previous:
+            blocks.append([])
+        if is_row:
+            blocks[-1].append(ln)
+        previous = is_row
+    lines = blocks[table]
     cols = [c.strip() for c in lines[0].strip("|").split("|")]
     rows = {}
     for ln in lines[2:]:
@@ -59,6 +69,9 @@ def test_compare_short_run_every_method(tmp_path: Path) -> None:
     rows = table_rows(md)
     assert list(rows) == list(METHOD_CHOICES)
     assert list(next(iter(rows.values()))) == list(COLUMNS)
+    formation = table_rows(md, 1)
+    assert list(formation) == list(METHOD_CHOICES)
+    assert list(next(iter(formation.values()))) == list(FORMATION_COLUMNS)
     for method, row in rows.items():
         assert row["runs"] == "2", method
         for col in ("control effort ∫‖u‖²dt / drone (s)", "propulsive energy / drone (J)",
@@ -182,13 +195,23 @@ def test_perturbed_sigma_zero_keeps_starts() -> None:
     assert same.seed == 9
 
 
-def _report(seed: int, conv: float | None, collisions: int, sep: float) -> dict[str, Any]:
+def _report(seed: int, conv: float | None, collisions: int, sep: float,
+            recoveries: tuple[float | None, ...] = (), within: bool | None = True,
+            ) -> dict[str, Any]:
+    done = [r for r in recoveries if r is not None]
+    stuck = len(recoveries) - len(done)
     return {"seed": seed, "convergence_time_s": conv, "collisions": collisions,
             "min_separation_m": sep, "control_effort": {"1": 1.0, "2": 3.0},
             "propulsive_energy_j": {"1": 100.0, "2": 120.0},
             "messages_per_s_per_agent": {"1": 60.0, "2": 62.0},
             "leader_deviation_m": 0.1 * (seed + 1), "follower_deviation_m": {"2": 1.0},
-            "obstacle_clearance_m": 2.0 - 2.0 * seed}
+            "obstacle_clearance_m": 2.0 - 2.0 * seed,
+            "formation_error_rms_m": 0.1 * (seed + 1), "formation_error_max_m": 1.0 + seed,
+            "time_out_of_formation_s": 2.0 * seed,
+            "formation_within_limits_after_10s": within,
+            "worst_recovery_s": max(done) if done and not stuck else None,
+            "unrecovered_manoeuvres": stuck,
+            "manoeuvres": [{"recovery_s": r} for r in recoveries]}
 
 
 def test_render_table_statistics() -> None:
@@ -244,3 +267,34 @@ def test_compare_flies_the_radio_it_is_given(tmp_path: Path,
         "demo", ("improved",), 1, 0, 0.3, 1.0, seen[0].radio.loss, seen[0].radio.latency_ms))
     with pytest.raises(SystemExit):
         parser.parse_args(["--loss", "1.5"])
+
+
+def test_render_formation_table() -> None:
+    header = CompareHeader("demo", ("improved", "traditional", "old"), 3, 0, 0.3, 20.0)
+    old = _report(0, 10.0, 0, 3.0)
+    for key in ("formation_error_rms_m", "formation_error_max_m", "time_out_of_formation_s",
+                "formation_within_limits_after_10s", "worst_recovery_s",
+                "unrecovered_manoeuvres", "manoeuvres"):
+        del old[key]  # a runs.json from before these metrics
+    rows = {
+        "improved": MethodRow("improved", [
+            _report(0, 10.0, 0, 3.0, recoveries=(4.0, 6.0)),
+            _report(1, 14.0, 0, 2.0, recoveries=(8.0,)),
+            _report(2, None, 0, 2.5, recoveries=(3.0, None), within=False)]),
+        "traditional": MethodRow("traditional", [_report(0, 12.0, 2, 1.0, within=None)]),
+        "old": MethodRow("old", [old]),
+    }
+    t = table_rows(render_table(rows, header), 1)
+    imp, trad = t["improved"], t["traditional"]
+    assert imp["formation error RMS (m)"] == "0.200 ± 0.100"  # 0.1, 0.2, 0.3
+    assert imp["formation error max (m)"] == "2.000 ± 1.000"
+    assert imp["time out of formation (s)"] == "2.0 ± 2.0"  # 0, 2, 4
+    assert imp["manoeuvres / run"] == f"1.7 ± {np.std([2, 1, 2], ddof=1):.1f}"
+    # worst recovery per run: 6 and 8; the third run never recovered from one manoeuvre
+    assert imp["worst recovery (s)"] == f"7.0 ± {math.sqrt(2):.1f}"
+    assert imp["runs not recovered"] == "1/3"
+    assert imp["within [r_min, r_max] [95 % CI]"] == "67 % [21, 94] %"
+    assert trad["manoeuvres / run"] == "0.0 (n=1)"
+    assert trad["worst recovery (s)"] == "n/a" and trad["runs not recovered"] == "n/a"
+    assert trad["within [r_min, r_max] [95 % CI]"] == "n/a"  # no r_max known
+    assert set(t["old"].values()) <= {"old", "1", "n/a"}
