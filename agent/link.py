@@ -6,7 +6,8 @@ sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 
 Interface: ``AgentLink(sysid, listen_host, port)``; ``receive(timeout_s) -> list[message]``;
 ``drain() -> list[message]`` (no wait; ``fileno()`` lets a host select over many links);
-``send_*`` helpers; ``vehicle_addr`` is learnt from the first packet of the vehicle.
+``send_*`` helpers and ``send_message(msg)``; ``vehicle_addr`` is learnt from the first
+packet of the vehicle.
 """
 
 from __future__ import annotations
@@ -121,6 +122,10 @@ class AgentLink:
             self.stats.sent += 1
         except OSError:
             pass  # the vehicle is gone; the heartbeat watchdog ends the agent
+
+    def send_message(self, msg: mavlink.MAVLink_message) -> None:
+        """Any prepared message (e.g. agent.mission_client's requests) to the vehicle."""
+        self._send(msg)
 
     def send_heartbeat(self) -> None:
         self._send(
