@@ -58,6 +58,7 @@ from scenarios.route import Route
 
 M = mavlink2
 Message = Any  # pymavlink is untyped
+RECHECK_S = 1.5  # after a torn read: more than MISSION_CURRENT's 1 s period
 WINDOW = 8  # item requests in flight at once: a 100-item mission in ~13 round trips
 
 
@@ -85,6 +86,8 @@ class MissionClient:
         self.downloads = 0  # completed downloads
         self.failures = 0  # abandoned downloads (timeouts)
         self._items: list[mi.MissionItem] | None = None  # None: never downloaded
+        self._torn: list[mi.MissionItem] | None = None  # a download whose CRC did not match
+        self._recheck = False
         self._seen_id: int | None = None  # the latest MISSION_CURRENT.mission_id
         self._want = True
         self._state = "idle"  # idle | listing | fetching
@@ -141,6 +144,8 @@ class MissionClient:
                 self.mission_id = mid
             elif mid != self.mission_id and mid != self._target_id:
                 self._want = True
+                if self._state != "idle" and self._target_id is not None:
+                    self._state = "idle"  # changed under a download: start it over
         elif self._items is not None and int(msg.total) != len(self._items):
             self._want = True  # no mission_id from this autopilot: a changed count at least
 
@@ -150,9 +155,23 @@ class MissionClient:
         self._outbox.append(M.MAVLink_mission_ack_message(
             self.sysid, VEHICLE_COMPID, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION))
         self.downloads += 1
-        self.mission_id = self._target_id
+        crc = mi.mission_id(items)
+        if self._target_id is None and self._seen_id == crc:
+            self._target_id = crc  # the first MISSION_CURRENT came during the download
         if self._seen_id is not None and self._seen_id != self._target_id:
             self._want = True  # it changed while we were reading it: read it again
+            return
+        if self._target_id is not None and crc != self._target_id and items != self._torn:
+            # fsitl's mission_id is the items' CRC32: a mismatch means the mission changed
+            # during the download (a torn read, or the new MISSION_CURRENT is still due).
+            # Read again after a MISSION_CURRENT period; identical items twice are accepted
+            # (another autopilot computes its id differently).
+            self._torn = items
+            self._want = True
+            self._recheck = True
+            return
+        self._torn = None
+        self.mission_id = self._target_id
         if items == self._items:
             return  # the same mission (a re-download): nothing new for the caller
         self._items = items
@@ -177,6 +196,9 @@ class MissionClient:
 
     def poll(self, now_s: float) -> list[Message]:
         out, self._outbox = self._outbox, []
+        if self._recheck:
+            self._recheck = False
+            self._not_before = now_s + RECHECK_S
         if self._state == "idle" and self._want and now_s >= self._not_before:
             self._want = False
             self._target_id = self._seen_id

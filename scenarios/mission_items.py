@@ -351,6 +351,8 @@ def mission_id_of(msg: Message) -> int | None:
         return None
     payload = buf[10:10 + buf[1]]
     if len(payload) <= _MISSION_ID_OFFSET:
-        return None  # truncated away: zero (MAVLink 2 strips trailing zeros) or absent
+        # zero (MAVLink 2 strips trailing zeros) or never sent; with no items 0 is right either
+        # way (the spec's "no mission"), otherwise we cannot tell
+        return 0 if int(msg.total) == 0 else None
     raw = payload[_MISSION_ID_OFFSET:_MISSION_ID_OFFSET + 4].ljust(4, b"\x00")
     return int(struct.unpack("<I", raw)[0])
