@@ -34,20 +34,28 @@ the formation) is pulled back into range by ``rejoin_velocity``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from agent.limits import GRAVITY_MPS2, Limits
 from agent.methods import NeighbourStates, OwnState
+from agent.mission import RouteTracker, TrackerConfig
+from agent.slots import (
+    SlotConfig,
+    SlotFollower,
+    envelope_offsets_frd,
+    max_formation_turn_rate,
+    slot_offsets_frd,
+)
 from agent.topology import TopologyRow
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
+from scenarios.route import Route
 
 FloatArray = NDArray[np.float64]
-GRAVITY_MPS2 = 9.80665
 
 
 @dataclass(frozen=True)
@@ -61,43 +69,6 @@ class GuidanceConfig:
     # obstacle split the formation) would fly on parallel forever. Pull it back into range.
     rejoin_gain_per_s: float = 0.2
     max_rejoin_speed_mps: float = 4.0
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Airframe limits the agent reads from the vehicle's parameters."""
-
-    airspeed_min_mps: float  # ASPD_MIN: stall speed plus margin
-    airspeed_max_mps: float  # ASPD_MAX
-    pitch_limit_rad: float  # LIM_PTCH_DEG
-    roll_limit_rad: float  # LIM_ROLL_DEG
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.airspeed_min_mps < self.airspeed_max_mps:
-            raise ValueError(
-                f"limits: need 0 < airspeed_min_mps < airspeed_max_mps, got "
-                f"{self.airspeed_min_mps}, {self.airspeed_max_mps}"
-            )
-        if not 0.0 < self.pitch_limit_rad < math.pi / 2:
-            raise ValueError(f"limits: pitch_limit_rad must be in (0, pi/2), got "
-                             f"{self.pitch_limit_rad}")
-        if not 0.0 < self.roll_limit_rad < math.pi / 2:
-            raise ValueError(f"limits: roll_limit_rad must be in (0, pi/2), got "
-                             f"{self.roll_limit_rad}")
-
-    @classmethod
-    def from_params(cls, params: Mapping[str, float]) -> Limits:
-        """From the vehicle's parameter table (ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG)."""
-        missing = [n for n in ("ASPD_MIN", "ASPD_MAX", "LIM_PTCH_DEG", "LIM_ROLL_DEG")
-                   if n not in params]
-        if missing:
-            raise ValueError(f"limits: missing parameter(s) {', '.join(missing)}")
-        return cls(
-            airspeed_min_mps=float(params["ASPD_MIN"]),
-            airspeed_max_mps=float(params["ASPD_MAX"]),
-            pitch_limit_rad=math.radians(params["LIM_PTCH_DEG"]),
-            roll_limit_rad=math.radians(params["LIM_ROLL_DEG"]),
-        )
 
 
 class Commands(NamedTuple):
@@ -233,15 +204,104 @@ def navigation_velocity(
     row: TopologyRow,
     cfg: GuidanceConfig | None = None,
 ) -> FloatArray:
-    """The formation's velocity for ``own`` before the field's correction (NED, m/s)."""
+    """The article's consensus guidance, stateless (the leader on the closest leg).
+
+    Kept for the tests of the consensus pieces; agents fly ``FormationGuidance``.
+    """
     cfg = cfg or GuidanceConfig()
     route = local_to_ned(np.array([pt.as_array() for pt in scenario.route]))
     if row.is_leader:
         return route_velocity(own.pos_ned_m, route, scenario.cruise_speed_mps, cfg)
-    first_leg = _unit(route[1] - route[0])
+    return _consensus_follower(scenario, own, nbrs, row, cfg, route)
+
+
+def _consensus_follower(scenario: Scenario, own: OwnState, nbrs: NeighbourStates,
+                        row: TopologyRow, cfg: GuidanceConfig, route_ned: FloatArray
+                        ) -> FloatArray:
+    first_leg = _unit(route_ned[1] - route_ned[0])
     assert first_leg is not None  # the schema requires a horizontal first leg
     fallback = scenario.cruise_speed_mps * first_leg
     v = consensus_velocity(own, nbrs, row, fallback) + rejoin_velocity(own, nbrs, row, cfg)
     if cfg.slot_gain_per_s > 0.0:
         v = v + _slot_term(scenario, own, nbrs, cfg)
     return v
+
+
+class FormationGuidance:
+    """One agent's navigation velocity, with the state guidance keeps between periods.
+
+    Leader: the mission (``agent.mission.RouteTracker``), its turn rate limited by the
+    formation's rule (``agent.slots.max_formation_turn_rate``). Followers, by the scenario's
+    ``guidance``: ``slots`` keep their slot in the leader's frame (``agent.slots``); without
+    slots they fly consensus until the shape has converged, then freeze it as their slot.
+    ``consensus``: the article's weighted-mean velocity throughout.
+    ``set_route`` replaces the leader's mission (e.g. uploaded by a ground station).
+    """
+
+    def __init__(self, scenario: Scenario, row: TopologyRow, own_id: int,
+                 cfg: GuidanceConfig | None = None, slot_cfg: SlotConfig | None = None,
+                 tracker_cfg: TrackerConfig | None = None) -> None:
+        self.scenario = scenario
+        self.row = row
+        self.own_id = own_id
+        self.cfg = cfg or GuidanceConfig()
+        self.slot_cfg = slot_cfg or SlotConfig()
+        self.tracker_cfg = tracker_cfg
+        self.route = Route.from_scenario(scenario)
+        self._route_ned = local_to_ned(np.asarray(self.route.points_m)).reshape(-1, 3)
+        self.offset_frd = slot_offsets_frd(scenario).get(own_id)
+        self.follower = SlotFollower(self.slot_cfg)
+        if self.offset_frd is not None:
+            self.follower.frozen_offset_frd = self.offset_frd
+        self.tracker: RouteTracker | None = None
+        self._limits: Limits | None = None
+        self.turn_rate_limit_radps: float | None = None
+
+    def set_route(self, route: Route) -> None:
+        """A new mission for the leader: flown from its first leg."""
+        self.route = route
+        self._route_ned = local_to_ned(np.asarray(route.points_m)).reshape(-1, 3)
+        self.tracker = None
+
+    def _turn_limit(self, limits: Limits) -> float:
+        if self._limits != limits or self.turn_rate_limit_radps is None:
+            speeds = self.route.speeds_mps
+            fastest = float(np.nanmax(speeds)) if np.isfinite(speeds).any() else 0.0
+            speed = max(self.scenario.cruise_speed_mps, fastest)
+            self.turn_rate_limit_radps = max_formation_turn_rate(
+                envelope_offsets_frd(self.scenario), speed, limits, self.slot_cfg)
+            self._limits = limits
+        return self.turn_rate_limit_radps
+
+    def velocity(self, own: OwnState, nbrs: NeighbourStates, t_s: float, limits: Limits,
+                 heading_tau_s: float) -> FloatArray:
+        if self.row.is_leader:
+            rate = self._turn_limit(limits)
+            if self.tracker is None:
+                self.tracker = RouteTracker(self.route, self.scenario.cruise_speed_mps, rate,
+                                            self.tracker_cfg)
+            self.tracker.set_max_turn_rate(rate)
+            return self.tracker.update(own.pos_ned_m, t_s, heading_tau_s).vel_ned_mps
+        consensus = _consensus_follower(self.scenario, own, nbrs, self.row, self.cfg,
+                                        self._route_ned)
+        if self.scenario.guidance == "consensus":
+            return consensus
+        hit = np.nonzero(nbrs.ids == self.scenario.leader_id)[0]
+        if hit.size == 0:
+            return consensus  # the leader unheard: move with whom we hear
+        j = int(hit[0])
+        leader_pos, leader_vel = nbrs.pos_ned_m[j], nbrs.vel_ned_mps[j]
+        if self.follower.frozen_offset_frd is None:
+            idx = self.row.index_of(nbrs.ids)
+            heard = idx >= 0
+            desired = self.row.desired_distances_m[idx[heard]]
+            formation = desired <= self.row.pair_params.r_max_m
+            d = np.linalg.norm(nbrs.pos_ned_m[heard] - own.pos_ned_m[None, :], axis=1)
+            errors = (np.abs(d - desired) / desired)[formation]
+            if not self.follower.freeze_check(own.pos_ned_m, leader_pos, leader_vel, errors,
+                                              t_s):
+                return consensus
+        offset = self.follower.frozen_offset_frd
+        assert offset is not None
+        return self.follower.velocity(own.pos_ned_m, leader_pos, leader_vel, t_s, offset,
+                                      heading_tau_s, limits)

@@ -35,16 +35,20 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from agent.attitude import AttitudeController
-from agent.guidance import Limits, commands_from_velocity, navigation_velocity
+from agent.guidance import FormationGuidance, commands_from_velocity
+from agent.limits import Limits
 from agent.link import AgentLink
 from agent.methods import Obstacles, OwnState, get_method
 from agent.neighbours import NeighbourTable
+from agent.slots import heading_time_constant_s
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
 
-LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG")
+# The yaw gains give the heading loop's lag, which sets the slot-keeping bandwidth.
+LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG", "YAW_KP",
+                "YAW_KD")
 ATTITUDE_PARAMS = ("SPD_KP", "SPD_KI", "SPD_KD", "YAW_KP", "YAW_KI", "YAW_KD")
 # Streams the agent needs at the control rate, requested like any offboard program does.
 STREAMS = (
@@ -123,6 +127,7 @@ class Agent:
         self.neighbours = NeighbourTable()
         self.row = self.topology.row(cfg.sysid)
         self.hears = set(int(i) for i in self.row.ids)
+        self.guidance = FormationGuidance(self.scenario, self.row, cfg.sysid)
         self.params: dict[str, float] = {}
         self.limits: Limits | None = None
         self.attitude: AttitudeController | None = None
@@ -261,7 +266,9 @@ class Agent:
             t_s, self.scenario.radio.neighbour_timeout_s, self.hears,
             max_extrapolation_s=self.scenario.radio.max_extrapolation_s)
         obstacles = self._obstacles(t_s)
-        v_nav = navigation_velocity(self.scenario, own, nbrs, self.row)
+        tau = heading_time_constant_s(self.params["YAW_KP"], self.params["YAW_KD"],
+                                      self.scenario.cruise_speed_mps)
+        v_nav = self.guidance.velocity(own, nbrs, t_s, self.limits, tau)
         v_corr = self.method.correction(own, nbrs, obstacles, self.row)
         v_cmd = np.asarray(v_nav, dtype=np.float64) + np.asarray(v_corr, dtype=np.float64)
         airspeed, heading, pitch = commands_from_velocity(v_cmd, self.limits,

@@ -41,8 +41,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bind", default=DEFAULT_HOST, metavar="HOST",
                         help="local address of the vehicles' sockets (default 127.0.0.1)")
     add_override_arguments(parser)
-    parser.add_argument("--gains", choices=("table2", "tuned"), default="table2",
-                        help="inner-loop gains: the article's Table 2 or the tuned set")
     parser.add_argument("--lockstep-timeout", type=positive_arg, default=30.0, metavar="S",
                         help="wall seconds to wait for the agents in lockstep (default 30)")
 

@@ -69,7 +69,7 @@ class SimConfig:
     loss: float | None = None  # None: the scenario's radio settings
     latency_ms: float | None = None
     seed: int | None = None
-    gains: str = "table2"  # table2 | tuned
+    gains: str | None = None  # table2 | tuned; None: the scenario's vehicle.gains
     lockstep_timeout_s: float = 30.0
 
 
@@ -110,7 +110,8 @@ class Sim:
         af = DEFAULT_AIRFRAME
         if af.airspeed_min_mps <= cruise <= af.airspeed_max_mps:
             af = replace(af, airspeed_cruise_mps=cruise)
-        gains = (TUNED_GAINS if cfg.gains == "tuned" else TABLE2_GAINS).copy()
+        gain_set = cfg.gains or cfg.scenario.vehicle.gains
+        gains = (TUNED_GAINS if gain_set == "tuned" else TABLE2_GAINS).copy()
         self.loops = InnerLoops(n, gains, af)
         self.fs_timeout_s = 1.0
         start_local = sc.start_positions_m()

@@ -98,13 +98,15 @@ def _die_with_parent() -> None:
 
 def effective_scenario(scenario: Scenario, *, seed: int | None = None,
                        loss: float | None = None, latency_ms: float | None = None,
-                       duration_s: float | None = None) -> Scenario:
+                       duration_s: float | None = None, gains: str | None = None) -> Scenario:
     """The scenario with command-line overrides applied (validated like a file)."""
     data = scenario.model_dump(mode="json", exclude_none=True)
     if seed is not None:
         data["seed"] = seed
     if duration_s is not None:
         data["duration_s"] = duration_s
+    if gains is not None:
+        data.setdefault("vehicle", {})["gains"] = gains
     radio = data.setdefault("radio", {})
     if loss is not None:
         radio["loss"] = loss
@@ -213,7 +215,8 @@ def fly(cfg: RunConfig) -> RunResult:
     write_scenario(scenario_for_method(cfg.scenario, cfg.method), scenario_path)
     (out / "run.json").write_text(json.dumps(
         {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
-         "speedup": cfg.speedup, "seed": cfg.scenario.seed}, indent=2) + "\n")
+         "speedup": cfg.speedup, "seed": cfg.scenario.seed,
+         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance}, indent=2) + "\n")
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
@@ -377,7 +380,8 @@ def run(args: argparse.Namespace) -> int:
     name = args.scenario or DEFAULT_SCENARIO
     try:
         scenario = effective_scenario(load_scenario(name), seed=args.seed, loss=args.loss,
-                                      latency_ms=args.latency_ms, duration_s=args.duration)
+                                      latency_ms=args.latency_ms, duration_s=args.duration,
+                                      gains=args.gains)
     except ScenarioError as err:
         for line in err.errors:
             print(f"{name}: {line}", file=sys.stderr)

@@ -159,9 +159,12 @@ def add_radio_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_override_arguments(parser: argparse.ArgumentParser) -> None:
-    """The scenario overrides every flying command takes: duration and the radio's settings."""
+    """The scenario overrides every flying command takes: duration, the radio, the gains."""
     parser.add_argument("--duration", type=positive_arg, default=None, metavar="S",
                         help="simulated seconds (default: the scenario's duration_s)")
     add_radio_arguments(parser)
     parser.add_argument("--seed", type=int, default=None, metavar="N",
                         help="radio seed (default: the scenario's)")
+    parser.add_argument("--gains", choices=("table2", "tuned"), default=None,
+                        help="inner-loop gains: the article's Table 2 or the tuned set "
+                             "(default: the scenario's vehicle.gains)")

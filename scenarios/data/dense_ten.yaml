@@ -9,6 +9,9 @@ duration_s: 120
 seed: 0
 home: {lat_deg: 30.0, lon_deg: 120.0, alt_m: 0.0}
 cruise_speed_mps: 18.0
+# The article\'s guidance: followers fly the weighted mean of their neighbours\' velocities
+# (kept so the straight-line figures in the README stay reproducible; see paper_turns for slots).
+guidance: consensus
 drones:  # the 4 m grid shrunk to 2.5 m, plus up to 0.45 m (horizontal) and 0.3 m (vertical) of noise
   - {id: 1, role: leader, start: {x_m: 0.1, y_m: -0.2, alt_m: 299.7}}
   - {id: 2, role: follower, start: {x_m: -0.4, y_m: -5.4, alt_m: 299.8}}

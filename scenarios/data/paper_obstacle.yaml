@@ -9,6 +9,9 @@ duration_s: 120
 seed: 0
 home: {lat_deg: 30.0, lon_deg: 120.0, alt_m: 0.0}
 cruise_speed_mps: 18.0
+# The article\'s guidance: followers fly the weighted mean of their neighbours\' velocities
+# (kept so the straight-line figures in the README stay reproducible; see paper_turns for slots).
+guidance: consensus
 drones:  # the article's start; weights default to leader 2, followers 1
   - {id: 1, role: leader, start: {x_m: 1037.5, y_m: 4263.4, alt_m: 499.0}}
   - {id: 2, role: follower, start: {x_m: 1035.6, y_m: 4262.9, alt_m: 497.0}}

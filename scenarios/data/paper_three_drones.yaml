@@ -11,6 +11,9 @@ seed: 0
 # The article gives no geodetic origin; any plausible one works (the field is local).
 home: {lat_deg: 30.0, lon_deg: 120.0, alt_m: 0.0}
 cruise_speed_mps: 18.0
+# The article\'s guidance: followers fly the weighted mean of their neighbours\' velocities
+# (kept so the straight-line figures in the README stay reproducible; see paper_turns for slots).
+guidance: consensus
 drones:
   # weight = the a_ij every neighbour applies to this drone (Table 1: leader 2, follower 1),
   # written out although they are the defaults.

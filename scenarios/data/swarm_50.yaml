@@ -9,6 +9,9 @@ duration_s: 120
 seed: 0
 home: {lat_deg: 30.0, lon_deg: 120.0, alt_m: 0.0}
 cruise_speed_mps: 18.0
+# The article\'s guidance: followers fly the weighted mean of their neighbours\' velocities
+# (kept so the straight-line figures in the README stay reproducible; see paper_turns for slots).
+guidance: consensus
 drones:  # drone 1, the leader, sits on its slot at the front row centre
   - {id: 1, role: leader, start: {x_m: 0.0, y_m: 0.0, alt_m: 300.0}}
   - {id: 2, role: follower, start: {x_m: 0.1, y_m: -7.2, alt_m: 299.8}}

@@ -10,13 +10,13 @@ import pytest
 
 from agent.guidance import (
     GuidanceConfig,
-    Limits,
     commands_from_velocity,
     max_turn_rate_radps,
     navigation_velocity,
     rejoin_velocity,
     route_velocity,
 )
+from agent.limits import Limits
 from agent.methods import NeighbourStates, OwnState
 from agent.topology import topology_for
 from scenarios import Scenario

@@ -31,7 +31,9 @@ def test_default_scenario(capsys: pytest.CaptureFixture[str]) -> None:
 def test_all_shipped(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["validate", "--all"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 5
+    from scenarios import shipped_scenarios
+
+    assert len(lines) == len(shipped_scenarios()) >= 8
     assert all(line.startswith("OK ") for line in lines)
 
 

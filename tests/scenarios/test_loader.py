@@ -16,7 +16,8 @@ from scenarios import (
     shipped_scenarios,
 )
 
-SHIPPED = ["dense_ten", "intruder", "paper_obstacle", "paper_three_drones", "swarm_50"]
+SHIPPED = ["climb_turn", "dense_ten", "intruder", "paper_obstacle", "paper_three_drones",
+           "paper_turns", "racetrack_ten", "swarm_50"]
 
 
 def base_data() -> dict[str, object]:

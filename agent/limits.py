@@ -1,0 +1,50 @@
+"""The airframe limits an agent flies within, as its vehicle's parameters state them.
+
+Interface: ``Limits`` (from ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG via
+``Limits.from_params``) and ``GRAVITY_MPS2``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+GRAVITY_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Airframe limits the agent reads from the vehicle's parameters."""
+
+    airspeed_min_mps: float  # ASPD_MIN: stall speed plus margin
+    airspeed_max_mps: float  # ASPD_MAX
+    pitch_limit_rad: float  # LIM_PTCH_DEG
+    roll_limit_rad: float  # LIM_ROLL_DEG
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.airspeed_min_mps < self.airspeed_max_mps:
+            raise ValueError(
+                f"limits: need 0 < airspeed_min_mps < airspeed_max_mps, got "
+                f"{self.airspeed_min_mps}, {self.airspeed_max_mps}"
+            )
+        if not 0.0 < self.pitch_limit_rad < math.pi / 2:
+            raise ValueError(f"limits: pitch_limit_rad must be in (0, pi/2), got "
+                             f"{self.pitch_limit_rad}")
+        if not 0.0 < self.roll_limit_rad < math.pi / 2:
+            raise ValueError(f"limits: roll_limit_rad must be in (0, pi/2), got "
+                             f"{self.roll_limit_rad}")
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, float]) -> Limits:
+        """From the vehicle's parameter table (ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG)."""
+        missing = [n for n in ("ASPD_MIN", "ASPD_MAX", "LIM_PTCH_DEG", "LIM_ROLL_DEG")
+                   if n not in params]
+        if missing:
+            raise ValueError(f"limits: missing parameter(s) {', '.join(missing)}")
+        return cls(
+            airspeed_min_mps=float(params["ASPD_MIN"]),
+            airspeed_max_mps=float(params["ASPD_MAX"]),
+            pitch_limit_rad=math.radians(params["LIM_PTCH_DEG"]),
+            roll_limit_rad=math.radians(params["LIM_ROLL_DEG"]),
+        )
