@@ -18,15 +18,18 @@ Interface:
         .poll(now_s) -> list[Message]   # pymavlink messages to send to the vehicle, in order
         .take_update() -> MissionUpdate | None   # once per new download result, else None
         .route: Route | None            # the latest valid mission (None: none or unusable)
+        .point_seqs: tuple[int, ...]    # the item seq of each route point (MISSION_SET_CURRENT)
         .generation: int                # +1 each time a different mission arrived
         .error: str | None              # why the latest mission is not a Route
         .mission_id: int | None         # the vehicle's id of the mission held
         .progress(seq) -> Message       # MISSION_SET_CURRENT: the leader reports its leg
 
-now_s is the agent's clock for retries: the vehicle's simulation time (SYSTEM_TIME / tick
-markers) in lockstep, so retries land on the same ticks every run; monotonic otherwise.
+now_s is the agent's clock for retries: agent/process.py passes the vehicle's simulation
+time (the tick's time_boot_ms) in every clock mode, so lockstep retries land on the same ticks
+every run; a caller without simulation time may pass monotonic time.
 
-Wiring into agent/process.py (not done here; process.py is being rewritten). Per agent:
+Wired into agent/process.py's Agent (see there: polled in the control tick, before the
+setpoint, so lockstep round trips are tick-aligned). The pattern, per agent:
 
     mission = MissionClient(sysid, scenario.home)
     ...
@@ -69,6 +72,7 @@ class MissionUpdate:
     mission_id: int | None
     error: str | None  # why route is None although items arrived (decode refusal)
     item_count: int
+    point_seqs: tuple[int, ...] = ()  # per route point, the seq of its item (empty: no route)
 
 
 class MissionClient:
@@ -80,6 +84,7 @@ class MissionClient:
         self.max_retries = max_retries
         self.backoff_s = backoff_s
         self.route: Route | None = None
+        self.point_seqs: tuple[int, ...] = ()
         self.generation = 0
         self.error: str | None = None
         self.mission_id: int | None = None
@@ -177,14 +182,16 @@ class MissionClient:
         self._items = items
         route: Route | None = None
         error: str | None = None
+        seqs: tuple[int, ...] = ()
         if items:
             try:
-                route = mi.decode(items, self.home)
+                route, seqs = mi.decode_with_seqs(items, self.home)
             except mi.MissionDecodeError as err:
                 error = str(err)
-        self.route, self.error = route, error
+        self.route, self.error, self.point_seqs = route, error, seqs
         self.generation += 1
-        self._update = MissionUpdate(route, self.generation, self.mission_id, error, len(items))
+        self._update = MissionUpdate(route, self.generation, self.mission_id, error, len(items),
+                                     seqs)
 
     # ----- outgoing -----------------------------------------------------------------------
     def take_update(self) -> MissionUpdate | None:

@@ -8,6 +8,25 @@ period (20 Hz of the vehicle's simulation time, or one lockstep tick marker) it
    velocity, turns the sum into V / heading / pitch saturated to the vehicle's limits, and
 3. sends SET_POSITION_TARGET_LOCAL_NED (velocity) or SET_ATTITUDE_TARGET (attitude + thrust).
 
+Mission: every agent reads its vehicle's mission (``agent.mission_client``, downloaded at
+start and again whenever the vehicle's MISSION_CURRENT mission_id changes, e.g. a GCS upload),
+as an offboard companion does. It never waits for it: until a download completes the leader
+flies the scenario's route, which is also what every fdm vehicle starts with. The leader flies
+a downloaded mission only if it differs from the route flown by more than the items'
+quantization (``same_mission``; so the initial download of an untouched vehicle leaves the
+tracker alone and the flight is identical to not reading it); a new one is flown from its
+first leg. An unusable or cleared mission leaves the route flown as it is. The leader reports
+its progress with MISSION_SET_CURRENT: the seq of the item its active leg flies to (the
+LOITER_UNLIM once loitering), sent when that changes, so MISSION_CURRENT shows what it flies;
+before a download, or while the vehicle holds a mission other than the one flown, it reports
+nothing. Followers download too but do not fly it: they keep their place about the leader,
+and a follower's own mission would only steer it away from the formation.
+The client runs inside the control tick, before the setpoint (not in housekeeping): in
+lockstep the vehicle then reads every request before the setpoint that lets the tick advance
+and replies before the next tick, so each round trip takes exactly one tick and a download
+completes on the same tick in every run (MISSION_SET_CURRENT likewise, which keeps the GCS
+link's MISSION_CURRENT stream, and so the tlog, deterministic).
+
 All timing is simulation time from the vehicle's messages; only the heartbeat watchdog
 uses the wall clock (a vanished vehicle stops sending simulation time).
 
@@ -39,12 +58,14 @@ from agent.guidance import FormationGuidance, commands_from_velocity
 from agent.limits import Limits
 from agent.link import AgentLink
 from agent.methods import Obstacles, OwnState, get_method
+from agent.mission_client import MissionClient, MissionUpdate
 from agent.neighbours import NeighbourTable
 from agent.slots import heading_time_constant_s
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.route import Route
 
 # The yaw gains give the heading loop's lag, which sets the slot-keeping bandwidth.
 LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG", "YAW_KP",
@@ -57,6 +78,13 @@ STREAMS = (
     mavlink.MAVLINK_MSG_ID_VFR_HUD,
 )
 RETRY_WALL_S = 0.5
+# Mission items carry lat / lon in 1e-7 deg (1.1 cm: <= 0.6 cm of rounding per axis) and
+# float32 altitude, speed and radius: a downloaded route within these of the one flown is the
+# same mission. A real change of a waypoint is metres; comparing geometry rather than
+# mission_id also keeps the leader on course when a GCS re-uploads the same route encoded
+# differently (other item order, a relative-altitude frame).
+ROUTE_MATCH_M = 0.05
+SPEED_MATCH_MPS = 1e-3
 
 
 @dataclass
@@ -112,6 +140,22 @@ def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) ->
     return pos[0], vel[0]
 
 
+def same_mission(a: Route, b: Route, tol_m: float = ROUTE_MATCH_M) -> bool:
+    """Whether two routes are one mission up to the mission items' quantization (see
+    ROUTE_MATCH_M); the loiter radius counts only for a loiter end (elsewhere no item
+    carries it)."""
+    if a.points_m.shape != b.points_m.shape or a.end != b.end:
+        return False
+    if float(np.max(np.abs(a.points_m - b.points_m))) > tol_m:
+        return False
+    unset_a, unset_b = np.isnan(a.speeds_mps), np.isnan(b.speeds_mps)
+    if not np.array_equal(unset_a, unset_b):
+        return False
+    if np.any(np.abs(a.speeds_mps[~unset_a] - b.speeds_mps[~unset_b]) > SPEED_MATCH_MPS):
+        return False
+    return a.end != "loiter" or abs(a.loiter_radius_m - b.loiter_radius_m) <= tol_m
+
+
 class Agent:
     """Wires link, vehicle view, neighbours, method and guidance for one drone."""
 
@@ -140,12 +184,23 @@ class Agent:
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
         self.stop_reason: str | None = None
+        self.mission = MissionClient(cfg.sysid, self.scenario.home)
+        self.mission_switches = 0  # downloads that changed the leader's route
+        # Item seqs of the flown route's points on the vehicle (None: the vehicle's mission
+        # is not known to be the one flown, so MISSION_CURRENT cannot name our leg).
+        self._point_seqs: tuple[int, ...] | None = None
+        self._loiter_seq: int | None = None
+        self._reported_seq: int | None = None
+        self.progress_sent = 0
 
     # -- inputs -------------------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message, state_ned: StateNed | None = None) -> None:
         """One message from the link; ``state_ned``: a GLOBAL_POSITION_INT already converted."""
         src = msg.get_srcSystem()
         kind = msg.get_type()
+        if kind.startswith("MISSION_"):
+            self.mission.handle(msg)  # it keeps only its own vehicle's
+            return
         if kind == "GLOBAL_POSITION_INT":
             pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
                 self.scenario, msg)
@@ -239,6 +294,7 @@ class Agent:
         self.next_due_s = periods * CONTROL_PERIOD_S
 
     def _tick(self, time_boot_ms: int) -> None:
+        self._mission_step(time_boot_ms * 1e-3)
         if self.own.pos_ned_m is None or not self.ready():
             self.pending_marker_ms = time_boot_ms if self.cfg.lockstep else None
             if self.own.pos_ned_m is None and self.cfg.lockstep:
@@ -255,9 +311,57 @@ class Agent:
         if self.own.custom_mode != MODE_GUIDED or not self.own.armed:
             self._engage()  # precedes the setpoint on the same socket, so it is applied first
         values = self.compute(time_boot_ms * 1e-3)
+        self._report_progress()  # before the setpoint: the vehicle applies it this tick
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
         self._send(time_boot_ms, values)
+
+    # -- mission ------------------------------------------------------------------------
+    def _mission_step(self, now_s: float) -> None:
+        """Send what the mission client asks for; adopt a completed download (module doc)."""
+        for out in self.mission.poll(now_s):
+            self.link.send_message(out)
+        update = self.mission.take_update()
+        if update is not None:
+            self.adopt_mission(update)
+
+    def adopt_mission(self, update: MissionUpdate) -> None:
+        """A completed download: the leader flies it if it is a different mission."""
+        self._reported_seq = None  # a new mission on the vehicle restarts its current item
+        if update.route is None:
+            self._point_seqs = self._loiter_seq = None
+            if update.error is not None:
+                print(f"agent {self.cfg.sysid}: vehicle mission not flyable ({update.error}); "
+                      "keeping the route flown", file=sys.stderr, flush=True)
+            return
+        self._point_seqs = update.point_seqs
+        self._loiter_seq = update.item_count - 1 if update.route.end == "loiter" else None
+        if not self.row.is_leader:
+            return  # followers keep their place about the leader (module doc)
+        if not same_mission(update.route, self.guidance.route):
+            self.guidance.set_route(update.route)
+            self.mission_switches += 1
+
+    def progress_seq(self) -> int | None:
+        """The vehicle's item seq the leader flies to now (None: not known, see module doc)."""
+        tracker = self.guidance.tracker
+        seqs = self._point_seqs
+        if tracker is None or seqs is None or len(seqs) != len(tracker.route.points_m):
+            return None
+        if tracker.loitering:
+            return self._loiter_seq
+        if tracker.route.end == "loop":
+            return seqs[(tracker.leg + 1) % len(seqs)]
+        return seqs[min(tracker.leg + 1, len(seqs) - 1)]
+
+    def _report_progress(self) -> None:
+        if not self.row.is_leader:
+            return
+        seq = self.progress_seq()
+        if seq is not None and seq != self._reported_seq:
+            self.link.send_message(self.mission.progress(seq))
+            self._reported_seq = seq
+            self.progress_sent += 1
 
     def compute(self, t_s: float) -> tuple[float, ...]:
         assert self.limits is not None and self.own.pos_ned_m is not None

@@ -4,6 +4,7 @@ Interface:
     MissionItem(seq, frame, command, current, autocontinue, param1..param4, x, y, z)
     encode(route, home) -> list[MissionItem]          # what a vehicle serves for a Route
     decode(items, home) -> Route                      # raises MissionDecodeError (a ValueError)
+    decode_with_seqs(items, home) -> (Route, seqs)    # seqs[k]: the item seq of route point k
     check_item(item)                                  # the per-item part of decode (on arrival)
     item_from_message(msg) -> MissionItem             # MISSION_ITEM_INT or legacy MISSION_ITEM
     to_item_int_message(item, target_system, target_component) -> MISSION_ITEM_INT
@@ -203,6 +204,12 @@ def _local_points(items: list[MissionItem], home: HomeLike) -> np.ndarray[Any, A
 
 
 def decode(items: list[MissionItem], home: HomeLike) -> Route:
+    return decode_with_seqs(items, home)[0]
+
+
+def decode_with_seqs(items: list[MissionItem], home: HomeLike) -> tuple[Route, tuple[int, ...]]:
+    """The Route and, per route point, the seq of the item it came from (a NAV_WAYPOINT, or
+    the LOITER_UNLIM that added a point): what MISSION_SET_CURRENT names for that point."""
     for k, it in enumerate(items):
         if it.seq != k:
             raise MissionDecodeError(f"seq {it.seq} at position {k}",
@@ -259,9 +266,10 @@ def decode(items: list[MissionItem], home: HomeLike) -> Route:
             f"{math.hypot(points[k, 0], points[k, 1]) / 1000:.0f} km from home, beyond "
             f"{MAX_DISTANCE_M / 1000:.0f} km", M.MAV_MISSION_INVALID_PARAM5_X, positions[k].seq)
     try:
-        return Route(points, np.array(speeds, dtype=np.float64), end, float(radius))
+        route = Route(points, np.array(speeds, dtype=np.float64), end, float(radius))
     except ValueError as exc:
         raise MissionDecodeError(str(exc)) from exc
+    return route, tuple(it.seq for it in positions)
 
 
 # ----- messages ------------------------------------------------------------------------------

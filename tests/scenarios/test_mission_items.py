@@ -98,6 +98,17 @@ def _items() -> list[mi.MissionItem]:
     return mi.encode(_route(), HOME)
 
 
+def test_point_seqs_name_the_item_of_each_route_point() -> None:
+    items = mi.encode(_route("loop", (12.0, math.nan, 15.0)), HOME)  # S W W S W JUMP
+    route, seqs = mi.decode_with_seqs(items, HOME)
+    assert seqs == (1, 2, 4) and len(seqs) == len(route.points_m)
+    loiter = mi.encode(_route("loiter"), HOME)  # W W W LOITER at the last: no extra point
+    assert mi.decode_with_seqs(loiter, HOME)[1] == (0, 1, 2)
+    elsewhere = [*loiter[:3], dataclasses.replace(loiter[3], x=loiter[3].x + 1000)]
+    route, seqs = mi.decode_with_seqs(elsewhere, HOME)  # a loiter elsewhere adds a point
+    assert seqs == (0, 1, 2, 3) and len(route.points_m) == 4
+
+
 @pytest.mark.parametrize(
     ("change", "result", "words"),
     [
