@@ -262,6 +262,7 @@ class FormationGuidance:
         self.route = route
         self._route_ned = local_to_ned(np.asarray(route.points_m)).reshape(-1, 3)
         self.tracker = None
+        self.turn_rate_limit_radps = None  # its speeds may differ
 
     def _turn_limit(self, limits: Limits) -> float:
         if self._limits != limits or self.turn_rate_limit_radps is None:
@@ -281,7 +282,8 @@ class FormationGuidance:
                 self.tracker = RouteTracker(self.route, self.scenario.cruise_speed_mps, rate,
                                             self.tracker_cfg)
             self.tracker.set_max_turn_rate(rate)
-            return self.tracker.update(own.pos_ned_m, t_s, heading_tau_s).vel_ned_mps
+            return self.tracker.update(own.pos_ned_m, t_s, heading_tau_s,
+                                       own.vel_ned_mps).vel_ned_mps
         consensus = _consensus_follower(self.scenario, own, nbrs, self.row, self.cfg,
                                         self._route_ned)
         if self.scenario.guidance == "consensus":

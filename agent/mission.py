@@ -115,9 +115,11 @@ class RouteTracker:
             return 0.0
         turn = abs(wrap_pi(self._leg_course(self.leg + 1) - self._leg_course(self.leg)))
         radius = speed_mps / max(self.max_turn_rate_radps, 1e-6)
+        # The rate ramps in over turn_rate_ramp_s, which delays the turn by half the ramp.
+        ramp_m = 0.5 * speed_mps * self.cfg.turn_rate_ramp_s
         if turn > REVERSAL_RAD:
-            return radius
-        return radius * math.tan(turn / 2.0)
+            return radius + ramp_m
+        return radius * math.tan(turn / 2.0) + ramp_m
 
     def _turn(self, error_rad: float, dt_s: float) -> float:
         """Advance the course toward the desired one: rate <= max, |d rate / dt| <= accel,
@@ -137,11 +139,13 @@ class RouteTracker:
         self.max_turn_rate_radps = rate_radps
 
     # -- the law ----------------------------------------------------------------------------
-    def update(self, pos_ned_m: FloatArray, t_s: float, heading_lag_s: float = 0.0
-               ) -> LeaderCommand:
+    def update(self, pos_ned_m: FloatArray, t_s: float, heading_lag_s: float = 0.0,
+               vel_ned_mps: FloatArray | None = None) -> LeaderCommand:
         """``heading_lag_s``: the vehicle's heading-loop lag; the course sent leads the
         rate-limited course by turn rate x lag, so the flown course is not one lag late (which
-        would also wind up the vehicle's heading integrator and overshoot the turn's end)."""
+        would also wind up the vehicle's heading integrator and overshoot the turn's end).
+        ``vel_ned_mps``: the leader's velocity; the first course starts from its direction
+        (not the desired one), so even the first turn respects the rate limit."""
         p = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
         cfg = self.cfg
         while True:  # advance at most through legs whose switching point is already behind
@@ -188,6 +192,9 @@ class RouteTracker:
 
         if self._course is None or self._t_s is None:
             self._course = desired
+            if vel_ned_mps is not None and float(np.hypot(vel_ned_mps[0], vel_ned_mps[1])) > 1.0:
+                self._course = math.atan2(float(vel_ned_mps[1]), float(vel_ned_mps[0]))
+                self._course = self._turn(wrap_pi(desired - self._course), 0.0)
         else:
             self._course = self._turn(wrap_pi(desired - self._course), max(t_s - self._t_s, 0.0))
         self._t_s = t_s

@@ -66,6 +66,8 @@ class MetricContext:
     offsets_m: Mapping[int, FloatArray] = field(default_factory=dict)  # follower - leader
     obstacles: tuple[ObstacleSpec, ...] = ()
     r_max_m: float | None = None  # apf.r_max_m: the pair field's outer edge; None: unknown
+    gains: str | None = None  # vehicle.gains flown (table2 | tuned); None: unknown
+    guidance: str | None = None  # slots | consensus; None: unknown
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, collision_radius_m: float) -> MetricContext:
@@ -98,6 +100,8 @@ class MetricContext:
             offsets_m=offsets,
             obstacles=obstacles,
             r_max_m=float(scenario.apf.r_max_m),
+            gains=scenario.vehicle.gains,
+            guidance=scenario.guidance,
         )
 
     @classmethod
@@ -468,6 +472,8 @@ class Report:
     scenario: str
     method: str
     seed: int
+    gains: str | None  # the inner-loop gain set flown (from the scenario)
+    guidance: str | None
     duration_s: float
     convergence_time_s: float | None
     # Formation keeping: formation pairs only, over the grid samples at least AFTER_START_S
@@ -581,6 +587,8 @@ def compute_report(
         scenario=ctx.scenario_name,
         method=method,
         seed=seed,
+        gains=ctx.gains,
+        guidance=ctx.guidance,
         duration_s=duration,
         convergence_time_s=conv,
         formation_error_rms_m=err.rms_m if err is not None else None,

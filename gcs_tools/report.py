@@ -52,7 +52,8 @@ def render_markdown(report: Report) -> str:
     lines = [
         f"# Flight report: {r.scenario}",
         "",
-        f"Method **{r.method}**, seed **{r.seed}**, {r.duration_s:.1f} s of flight. "
+        f"Method **{r.method}**, seed **{r.seed}**, gains **{r.gains or 'unknown'}**, "
+        f"guidance **{r.guidance or 'unknown'}**, {r.duration_s:.1f} s of flight. "
         "Definitions: docs/metrics.md.",
         "",
         "| metric | value |",

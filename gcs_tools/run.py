@@ -98,7 +98,8 @@ def _die_with_parent() -> None:
 
 def effective_scenario(scenario: Scenario, *, seed: int | None = None,
                        loss: float | None = None, latency_ms: float | None = None,
-                       duration_s: float | None = None, gains: str | None = None) -> Scenario:
+                       duration_s: float | None = None, gains: str | None = None,
+                       guidance: str | None = None) -> Scenario:
     """The scenario with command-line overrides applied (validated like a file)."""
     data = scenario.model_dump(mode="json", exclude_none=True)
     if seed is not None:
@@ -107,6 +108,8 @@ def effective_scenario(scenario: Scenario, *, seed: int | None = None,
         data["duration_s"] = duration_s
     if gains is not None:
         data.setdefault("vehicle", {})["gains"] = gains
+    if guidance is not None:
+        data["guidance"] = guidance
     radio = data.setdefault("radio", {})
     if loss is not None:
         radio["loss"] = loss
@@ -304,6 +307,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     clock.add_argument("--speedup", type=positive_arg, default=None, metavar="K",
                        help="K times real time")
     add_override_arguments(parser)
+    parser.add_argument("--guidance", choices=("slots", "consensus"), default=None,
+                        help="followers' guidance: slots in the leader's frame, or the "
+                             "article's consensus (default: the scenario's guidance)")
     parser.add_argument("--gcs", type=address_arg, default=None, metavar="HOST:PORT",
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
@@ -381,7 +387,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = effective_scenario(load_scenario(name), seed=args.seed, loss=args.loss,
                                       latency_ms=args.latency_ms, duration_s=args.duration,
-                                      gains=args.gains)
+                                      gains=args.gains, guidance=args.guidance)
     except ScenarioError as err:
         for line in err.errors:
             print(f"{name}: {line}", file=sys.stderr)

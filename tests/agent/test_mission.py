@@ -63,7 +63,8 @@ def fly(r: Route, duration_s: float, start_ned_m: tuple[float, float, float],
                      bool]] = []
     for k in range(round(duration_s / DT_S)):
         t = k * DT_S
-        cmd = tracker.update(p, t, TAU_S)
+        own_vel = cruise_mps * np.array([math.cos(psi), math.sin(psi), 0.0])
+        cmd = tracker.update(p, t, TAU_S, own_vel)
         v = cmd.vel_ned_mps
         v_h = math.hypot(float(v[0]), float(v[1]))
         chi_c = math.atan2(float(v[1]), float(v[0]))
@@ -289,11 +290,7 @@ def test_altitude_follows_the_waypoints_with_bounded_climb() -> None:
 
 @pytest.mark.parametrize("ramp_s", [
     0.05,
-    pytest.param(TrackerConfig().turn_rate_ramp_s, marks=pytest.mark.xfail(strict=True, reason=(
-        "turn anticipation ignores the turn-rate ramp: the next leg starts R tan(dchi/2) "
-        "before the waypoint, but the ramped rate (turn_rate_ramp_s = 1.5 s in and out) "
-        "delays the turn by about V ramp / 2 = 13.5 m, so a 90-degree turn ends ~12 m "
-        "outside the next leg with its course ~9 degrees past it, then S-turns back"))),
+    TrackerConfig().turn_rate_ramp_s,  # anticipation includes the ramp's delay
 ])
 def test_turn_ends_on_the_next_leg(ramp_s: float) -> None:
     pts = [(0.0, 0.0, ALT_M), (600.0, 0.0, ALT_M), (600.0, 800.0, ALT_M)]
@@ -324,11 +321,6 @@ def test_displaced_leader_returns_to_its_line_within_the_turn_limit() -> None:
         assert np.all(f.leg == 0)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "RouteTracker.update seeds its course with the desired course chi_d on the first call, "
-    "not with the vehicle's course: a leader 22 m off its line and heading along it is "
-    "commanded a 15.8-degree course step at t=0, which its heading loop flies at ~0.23 rad/s, "
-    "above the 0.15 rad/s limit (and 4.6x a 0.05 rad/s formation limit)"))
 def test_displaced_leader_flies_no_faster_than_the_limit_from_the_start() -> None:
     _, f = fly(route(STRAIGHT), 30.0, (100.0, OFFSET_M, -ALT_M), 0.0)
     assert float(np.max(np.abs(f.psi_dot_radps))) <= 1.05 * MAX_RATE

@@ -22,7 +22,7 @@ from gcs_tools.tlog import FlightLog
 from scenarios import Scenario, parse_scenario
 
 REPORT_KEYS = [
-    "scenario", "method", "seed", "duration_s", "convergence_time_s",
+    "scenario", "method", "seed", "gains", "guidance", "duration_s", "convergence_time_s",
     "formation_error_rms_m", "formation_error_max_m", "time_out_of_formation_s",
     "min_formation_pair_after_10s_m", "max_formation_pair_after_10s_m",
     "formation_within_limits_after_10s", "worst_recovery_s", "unrecovered_manoeuvres",

@@ -27,7 +27,8 @@ ENV = os.environ | {"PYTHONPATH": os.pathsep.join(
 PNG = b"\x89PNG\r\n\x1a\n"
 
 # Issue 5: report.json has exactly these keys, in this order.
-REPORT_KEYS = ["scenario", "method", "seed", "duration_s", "convergence_time_s",
+REPORT_KEYS = ["scenario", "method", "seed", "gains", "guidance", "duration_s",
+               "convergence_time_s",
                "formation_error_rms_m", "formation_error_max_m", "time_out_of_formation_s",
                "min_formation_pair_after_10s_m", "max_formation_pair_after_10s_m",
                "formation_within_limits_after_10s", "worst_recovery_s",

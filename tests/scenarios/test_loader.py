@@ -17,7 +17,7 @@ from scenarios import (
 )
 
 SHIPPED = ["climb_turn", "dense_ten", "intruder", "paper_obstacle", "paper_three_drones",
-           "paper_turns", "racetrack_ten", "swarm_50"]
+           "paper_turns", "paper_turns_slotless", "racetrack_ten", "swarm_50"]
 
 
 def base_data() -> dict[str, object]:
