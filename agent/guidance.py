@@ -2,33 +2,31 @@
 
 Interface
 ---------
-- ``GuidanceConfig``: carrot look-ahead, altitude gain and climb bound, optional slot keeping.
-- ``route_velocity(pos_ned, route_ned, cruise_mps, cfg) -> (3,)``: the leader's path A -> B.
-- ``consensus_velocity(own, nbrs, row, fallback) -> (3,)``: a follower's a_ij-weighted mean.
-- ``rejoin_velocity(own, nbrs, row, cfg) -> (3,)``: a follower's pull back into field range.
-- ``navigation_velocity(scenario, own, nbrs, row, cfg=GuidanceConfig()) -> (3,)``: either of
-  the above by role (the field's correction is added on top by the caller).
-- ``Limits`` (from ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG) and
-  ``commands_from_velocity(v_ned, limits) -> Commands(airspeed_mps, heading_rad, pitch_rad)``.
+- ``FormationGuidance(scenario, row, own_id)``: one agent's guidance with its state;
+  ``velocity(own, nbrs, t_s, limits, heading_tau_s) -> (3,)`` (the avoidance layer's
+  correction is added on top by the caller) and ``set_route(route)`` for a new mission.
+- ``commands_from_velocity(v_ned, limits) -> Commands(airspeed_mps, heading_rad, pitch_rad)``,
+  ``max_turn_rate_radps(airspeed, limits)``; ``Limits`` lives in ``agent.limits``.
+- The article's consensus pieces, kept for ``guidance: consensus``: ``consensus_velocity``,
+  ``rejoin_velocity``, ``route_velocity`` (the old closest-leg carrot, no longer flown by a
+  leader) and the stateless ``navigation_velocity``.
+
+Roles. The leader flies its mission in order (``agent.mission.RouteTracker``) at a turn rate
+the formation can follow (``agent.slots.max_formation_turn_rate``). Followers, by the
+scenario's ``guidance``:
+- ``slots``: keep their slot in the leader's frame (``agent.slots.SlotFollower``): offsets
+  rotate with the leader's course, altitude offsets stay vertical, the leader's velocity and
+  turn rate are the feed-forward. A formation without slots flies consensus until every pair
+  it hears is within 5 % for 3 s, then freezes the shape it reached as its slot.
+- ``consensus``: the a_ij-weighted mean of the fresh neighbours' velocities (the article's
+  formation motion), plus ``rejoin_velocity`` for a follower pushed beyond r_max.
+A follower that does not hear the leader falls back to consensus.
 
 Commands: V = |v|, heading = atan2(v_east, v_north), pitch = atan2(v_up, |v_horizontal|). The
 article's arctan(Vy/Vx) is wrong for Vx <= 0 (it folds a southbound velocity onto the
 northbound half-plane and divides by zero at Vx = 0); atan2 covers all four quadrants.
 A fixed-wing cannot stop: V below ASPD_MIN (the airframe's stall-margin speed) is clamped up
-to it, keeping the direction, and a zero velocity keeps the fallback heading. The roll limit
-does not change these commands (the heading loop banks within it); ``max_turn_rate_radps``
-gives the turn rate it allows.
-
-Leader: a carrot ``lookahead_m`` ahead along the route polyline from the closest point (so a
-displaced leader returns to the line and corners are cut smoothly); past the last point the
-last leg is extended, holding its direction. Route altitude error feeds v_up, bounded by
-``max_climb_mps``; the horizontal speed is reduced so |v| stays at cruise.
-Followers: the a_ij-weighted mean of the fresh neighbours' velocities, so the formation moves
-as one; with nobody fresh they hold their own velocity (or, not yet moving, the route's first
-leg at cruise). Slot keeping toward the leader is available but off by default
-(``slot_gain_per_s = 0``): the field's desired distances already give the shape. A follower
-farther than r_max from a formation neighbour (beyond the field, e.g. after an obstacle split
-the formation) is pulled back into range by ``rejoin_velocity``.
+to it, keeping the direction, and a zero velocity keeps the fallback heading.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ at leader-frame offset (f, r) with velocity (V - w r, w f), speed |v_s|, and nee
 acceleration w |v_s|. The leader's turn rate is the largest w such that, for every slot and
 both turn directions,
     ASPD_MIN + margin <= |v_s| <= ASPD_MAX - margin,
+    | |v_s| - V | <= max_speed_spread (slot speeds change little: the speed loops lag it),
     w |v_s| <= g tan(bank_fraction x LIM_ROLL)
 (the leader itself is the slot (0, 0)). The margins keep authority for the slot feedback and
 the avoidance layer on top. w is found on a fine grid (|v_s| is not monotonic in w).
@@ -48,6 +49,9 @@ FloatArray = NDArray[np.float64]
 @dataclass(frozen=True)
 class SlotConfig:
     speed_margin_mps: float = 1.5
+    # No slot flies more than this faster or slower than the leader in a turn: the slot
+    # speeds change when a turn starts and ends, and the speed loops lag that change.
+    max_speed_spread_mps: float = 0.6
     bank_fraction: float = 0.6  # of LIM_ROLL: the rest is the followers' authority
     max_along_correction_mps: float = 3.0
     max_cross_correction_mps: float = 4.0
@@ -102,7 +106,8 @@ def max_formation_turn_rate(offsets_frd: FloatArray, speed_mps: float, limits: L
     for sign in (1.0, -1.0):
         ws = sign * w
         vs = np.hypot(speed_mps - ws * r[None, :], ws * f[None, :])
-        ok &= np.all((vs >= lo) & (vs <= hi) & (np.abs(ws) * vs
+        ok &= np.all((vs >= lo) & (vs <= hi) & (np.abs(vs - speed_mps) <= cfg.max_speed_spread_mps)
+                     & (np.abs(ws) * vs
                      <= GRAVITY_MPS2 * math.tan(cfg.bank_fraction * limits.roll_limit_rad)),
                      axis=1)
     bad = np.nonzero(~ok)[0]

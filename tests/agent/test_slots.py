@@ -214,7 +214,9 @@ def violations(w: FloatArray, offsets: FloatArray, speed: float, limits: Limits,
     worst = np.full(ws.shape[0], -np.inf)
     for sign in (1.0, -1.0):
         vs = np.hypot(speed - sign * ws * r, sign * ws * f)  # |(V - w r, w f)|
-        worst = np.maximum(worst, np.max(np.maximum(np.maximum(lo - vs, vs - hi),
+        spread = np.abs(vs - speed) - cfg.max_speed_spread_mps
+        worst = np.maximum(worst, np.max(np.maximum(np.maximum(np.maximum(lo - vs, vs - hi),
+                                                               spread),
                                                     np.abs(ws) * vs - a_max), axis=1))
     return worst
 
@@ -287,13 +289,19 @@ def test_turn_rate_examples() -> None:
     bank_rate = GRAVITY_MPS2 * math.tan(CFG.bank_fraction * LIMITS.roll_limit_rad) / speed
     alone = max_formation_turn_rate(np.zeros((0, 3)), speed, LIMITS, CFG)
     assert alone == pytest.approx(bank_rate)  # only the leader: the bank limit binds
-    # A slot 60 m abeam: the inner slot's speed V - w r reaches ASPD_MIN + margin first.
-    abeam = max_formation_turn_rate(np.array([[0.0, 60.0, 0.0]]), speed, LIMITS, CFG)
-    w_lo = (speed - (LIMITS.airspeed_min_mps + CFG.speed_margin_mps)) / 60.0
+    # A slot 60 m abeam, no spread rule: the inner slot's speed V - w r reaches ASPD_MIN +
+    # margin first.
+    wide_open = SlotConfig(max_speed_spread_mps=99.0)
+    abeam = max_formation_turn_rate(np.array([[0.0, 60.0, 0.0]]), speed, LIMITS, wide_open)
+    w_lo = (speed - (LIMITS.airspeed_min_mps + wide_open.speed_margin_mps)) / 60.0
     assert w_lo - bank_rate / 399.0 <= abeam <= w_lo
-    # Racetrack_ten's 4 m grid (+-8 m abeam) barely constrains an 18 m/s leader.
+    # With the spread rule (20 m abeam), |V -+ w r| - V reaches the spread first.
+    spread = max_formation_turn_rate(np.array([[0.0, 20.0, 0.0]]), speed, LIMITS, CFG)
+    w_spread = CFG.max_speed_spread_mps / 20.0
+    assert w_spread - bank_rate / 399.0 <= spread <= w_spread
+    # Racetrack_ten's 4 m grid (+-8 m abeam, 4 m deep): the spread binds, ~0.6 / 8 rad/s.
     grid = np.array([[f, r, 0.0] for f in (0.0, -4.0) for r in (-8.0, -4.0, 0.0, 4.0, 8.0)])
-    assert max_formation_turn_rate(grid, speed, LIMITS, CFG) > 0.85 * bank_rate
+    assert 0.06 < max_formation_turn_rate(grid, speed, LIMITS, CFG) <= 0.6 / 8.0
     # Too slow for the envelope even flying straight: the floor.
     assert max_formation_turn_rate(grid, 12.5, LIMITS, CFG) == 0.02
 

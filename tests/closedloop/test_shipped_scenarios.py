@@ -153,3 +153,39 @@ def test_swarm_50_flies_without_collisions(root: Path) -> None:
 
 SWARM_DURATION_S = 10.0  # 50 agents: ~35 s of wall time on 2 cores
 SWARM_MIN_SEPARATION_M = 2.5
+
+
+def _manoeuvre_checks(f: Flight, recovery_bound_s: float) -> None:
+    """The issue-8 targets: no collision; after 10 s every formation pair within
+    [r_min, r_max]; every manoeuvre recovered (pairs back within +-10 %) within the bound."""
+    _no_collisions(f)
+    r = f.report
+    assert r.formation_within_limits_after_10s is True, (
+        r.min_formation_pair_after_10s_m, r.max_formation_pair_after_10s_m)
+    assert r.manoeuvres, "the route's manoeuvres were not flown"
+    for m in r.manoeuvres:
+        assert m.recovery_s is not None, m
+        assert m.recovery_s <= recovery_bound_s, m
+
+
+def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None:
+    # Measured (400 s, tuned gains as the scenario declares): see README "Manoeuvres".
+    f = _fly(root, "paper_turns", 400.0)
+    _manoeuvre_checks(f, 30.0)
+    headings = sorted(round(m.heading_change_deg) for m in f.report.manoeuvres
+                      if m.kind != "climb" and abs(m.heading_change_deg) > 45.0)
+    # A right 90, a left 90 and a reversal: three turns of the route, flown in order.
+    assert len(headings) == 3, headings
+    assert f.report.min_formation_pair_after_10s_m is not None
+    assert f.report.min_formation_pair_after_10s_m > 2.5
+    assert f.report.max_formation_pair_after_10s_m is not None
+    assert f.report.max_formation_pair_after_10s_m < 8.0
+
+
+def test_climb_turn_climbs_and_turns_in_formation(root: Path) -> None:
+    # Measured (200 s): see README "Manoeuvres". The leader ends 50 m up, heading east.
+    f = _fly(root, "climb_turn", 200.0)
+    _manoeuvre_checks(f, 30.0)
+    alt = f.track.positions_m[:, :, 2]
+    assert float(np.min(alt[-1])) > 345.0, alt[-1]
+    assert float(np.max(np.abs(alt[-1] - alt[-1].mean()))) < 1.0  # offsets stay level
