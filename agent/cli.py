@@ -75,8 +75,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "+ id - 1)")
     parser.add_argument("--base-port", type=int, default=AGENT_BASE_PORT,
                         help="the first agent port; agent s listens on base + s - 1")
-    parser.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
-                        help="exit when the vehicle's heartbeat is lost this long (wall s)")
+    parser.add_argument("--heartbeat-timeout", type=float, default=2.5, metavar="S",
+                        help="exit 1 when nothing is heard from the vehicle this long "
+                             "(wall s, default 2.5)")
     parser.add_argument("--wait-first", type=float, default=60.0, metavar="S",
                         help="give up if no vehicle is heard within this many wall seconds")
 

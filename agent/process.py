@@ -96,7 +96,7 @@ class AgentConfig:
     lockstep: bool = False
     listen_host: str = "127.0.0.1"
     port: int = 14540
-    heartbeat_timeout_s: float = 3.0
+    heartbeat_timeout_s: float = 2.5  # a lost vehicle is reported within 3 s
 
 
 @dataclass
@@ -198,6 +198,10 @@ class Agent:
         """One message from the link; ``state_ned``: a GLOBAL_POSITION_INT already converted."""
         src = msg.get_srcSystem()
         kind = msg.get_type()
+        if src == self.cfg.sysid:
+            # any message of our vehicle proves it alive: heartbeats alone (1 Hz) would let a
+            # killed fdm go unnoticed for up to a second longer than the watchdog's timeout
+            self.own.last_heartbeat_wall = time.monotonic()
         if kind.startswith("MISSION_"):
             self.mission.handle(msg)  # it keeps only its own vehicle's
             return
@@ -416,7 +420,9 @@ class Agent:
             self.stop_reason = (f"agent {self.cfg.sysid}: vehicle heartbeat lost for "
                                 f"{self.cfg.heartbeat_timeout_s:g} s, exiting")
             print(self.stop_reason, file=sys.stderr, flush=True)
-            return 0
+            # non-zero: a lost vehicle is a failure to whoever started us (`fsitl run` stops
+            # its agents by SIGTERM at the end of a flight, before their watchdog fires)
+            return 1
         if self.own.last_heartbeat_wall is None and time.monotonic() - started_wall > wait_first_s:
             self.stop_reason = (f"agent {self.cfg.sysid}: no heartbeat from vehicle "
                                 f"{self.cfg.sysid} on port {self.cfg.port} within "
@@ -486,7 +492,7 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
     each agent its own messages in arrival order and runs its housekeeping and watchdog
     exactly as a process of its own would. An agent that must stop closes its link; the
     others fly on. Returns when all have stopped or on SIGTERM / SIGINT: 1 if an agent never
-    heard its vehicle, else 0.
+    heard its vehicle or lost it, else 0.
     """
     started = time.monotonic()
     stop = False

@@ -60,8 +60,8 @@ def _wait_bound(ports: list[int], proc: subprocess.Popen[str], timeout_s: float 
 
 
 @pytest.mark.parametrize("hosted", [True, False], ids=["one-host", "three-processes"])
-def test_agents_exit_cleanly_when_the_vehicle_heartbeat_is_lost(tmp_path: Path,
-                                                                hosted: bool) -> None:
+def test_agents_exit_1_when_the_vehicle_heartbeat_is_lost(tmp_path: Path,
+                                                          hosted: bool) -> None:
     base = free_udp_block(3)
     common = ["paper_three_drones", "--lockstep", "--base-port", str(base),
               "--heartbeat-timeout", "3"]
@@ -90,7 +90,8 @@ def test_agents_exit_cleanly_when_the_vehicle_heartbeat_is_lost(tmp_path: Path,
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
-    assert [proc.returncode for proc in agents] == [0] * len(agents)
+    # a lost vehicle is a failure: non-zero, so a supervisor sees it (issue 11)
+    assert [proc.returncode for proc in agents] == [1] * len(agents)
     stderr = "".join(err for _out, err in outputs)
     for s in (1, 2, 3):
         assert f"agent {s}: vehicle heartbeat lost for 3 s, exiting" in stderr
