@@ -17,7 +17,8 @@ scenario's ``guidance``:
 - ``slots``: keep their slot in the leader's frame (``agent.slots.SlotFollower``): offsets
   rotate with the leader's course, altitude offsets stay vertical, the leader's velocity and
   turn rate are the feed-forward. A formation without slots flies consensus until every pair
-  it hears is within 5 % for 3 s, then freezes the shape it reached as its slot.
+  it hears is within 5 % for 3 s, or until the leader starts turning, then freezes the shape
+  it reached as its slot.
 - ``consensus``: the a_ij-weighted mean of the fresh neighbours' velocities (the article's
   formation motion), plus ``rejoin_velocity`` for a follower pushed beyond r_max.
 A follower that does not hear the leader falls back to consensus.
@@ -292,6 +293,7 @@ class FormationGuidance:
         j = int(hit[0])
         leader_pos, leader_vel = nbrs.pos_ned_m[j], nbrs.vel_ned_mps[j]
         if self.follower.frozen_offset_frd is None:
+            self.follower.observe_leader(leader_vel, t_s, limits)
             idx = self.row.index_of(nbrs.ids)
             heard = idx >= 0
             desired = self.row.desired_distances_m[idx[heard]]

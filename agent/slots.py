@@ -65,9 +65,11 @@ class SlotConfig:
     integral_time_factor: float = 4.0  # integral time = factor / gain
     max_integral_mps: float = 1.5
     integrate_within_m: float = 3.0
-    # Slotless formations: freeze the shape once every heard pair is this close, this long.
+    # Slotless formations: freeze the shape once every heard pair is this close, this long,
+    # or as soon as the leader starts turning (consensus cannot fly a turn; see README).
     freeze_tolerance: float = 0.05
     freeze_hold_s: float = 3.0
+    freeze_turn_rate_radps: float = 0.03
 
 
 def slot_offsets_frd(scenario: Scenario) -> dict[int, FloatArray]:
@@ -146,16 +148,24 @@ class SlotFollower:
             self.leader_turn_rate_radps += a * (raw - self.leader_turn_rate_radps)
         self._leader_course, self._t_s = course, t_s
 
-    def velocity(self, own_pos_ned_m: FloatArray, leader_pos_ned_m: FloatArray,
-                 leader_vel_ned_mps: FloatArray, t_s: float, offset_frd: FloatArray,
-                 heading_tau_s: float, limits: Limits) -> FloatArray:
-        cfg = self.cfg
+    def observe_leader(self, leader_vel_ned_mps: FloatArray, t_s: float, limits: Limits
+                       ) -> float:
+        """Update the leader's turn-rate estimate from its velocity (once per time); returns
+        its course."""
         v_l = np.asarray(leader_vel_ned_mps, dtype=np.float64)
         speed_l = float(np.hypot(v_l[0], v_l[1]))
         course = math.atan2(float(v_l[1]), float(v_l[0])) if speed_l > 1.0 else (
             self._leader_course if self._leader_course is not None else 0.0)
         bank_rate = GRAVITY_MPS2 * math.tan(limits.roll_limit_rad) / max(speed_l, 1.0)
         self._update_turn_rate(course, t_s, bank_rate)
+        return course
+
+    def velocity(self, own_pos_ned_m: FloatArray, leader_pos_ned_m: FloatArray,
+                 leader_vel_ned_mps: FloatArray, t_s: float, offset_frd: FloatArray,
+                 heading_tau_s: float, limits: Limits) -> FloatArray:
+        cfg = self.cfg
+        v_l = np.asarray(leader_vel_ned_mps, dtype=np.float64)
+        course = self.observe_leader(v_l, t_s, limits)
         w = self.leader_turn_rate_radps
 
         rot = _rot(course)
@@ -189,17 +199,21 @@ class SlotFollower:
                      leader_vel_ned_mps: FloatArray, pair_errors: FloatArray,
                      t_s: float) -> bool:
         """Slotless formations: once every heard pair has been within the freeze tolerance
-        for ``freeze_hold_s``, keep the present offset from the leader as this drone's slot.
+        for ``freeze_hold_s``, or once the leader turns (its turn rate, from
+        ``observe_leader``, above ``freeze_turn_rate_radps``), keep the present offset from
+        the leader as this drone's slot.
         ``pair_errors``: |distance - desired| / desired of each heard formation pair."""
         if self.frozen_offset_frd is not None:
             return True
-        if pair_errors.size == 0 or float(np.max(pair_errors)) > self.cfg.freeze_tolerance:
-            self._within_since_s = None
-            return False
-        if self._within_since_s is None:
-            self._within_since_s = t_s
-        if t_s - self._within_since_s < self.cfg.freeze_hold_s:
-            return False
+        turning = abs(self.leader_turn_rate_radps) > self.cfg.freeze_turn_rate_radps
+        if not turning:
+            if pair_errors.size == 0 or float(np.max(pair_errors)) > self.cfg.freeze_tolerance:
+                self._within_since_s = None
+                return False
+            if self._within_since_s is None:
+                self._within_since_s = t_s
+            if t_s - self._within_since_s < self.cfg.freeze_hold_s:
+                return False
         v_l = np.asarray(leader_vel_ned_mps, dtype=np.float64)
         course = math.atan2(float(v_l[1]), float(v_l[0]))
         d = np.asarray(own_pos_ned_m, dtype=np.float64) - np.asarray(leader_pos_ned_m)
