@@ -330,3 +330,42 @@ def test_heading_time_constant_matches_the_linear_heading_loop(kp: float, kd: fl
     assert heading_time_constant_s(kp, kd, speed + 5.0) > tau
     assert heading_time_constant_s(2.0 * kp, kd, speed) < tau
     assert heading_time_constant_s(kp, kd + 0.1, speed) > tau
+
+
+# -- slotless formations: freezing the converged shape ----------------------------------------
+
+def test_slotless_shape_freezes_when_converged_or_when_the_leader_turns() -> None:
+    leader_pos = np.array([0.0, 0.0, -300.0])
+    own_pos = np.array([-3.0, 2.0, -300.0])  # 3 m behind, 2 m right of a north-flying leader
+    north = np.array([18.0, 0.0, 0.0])
+    # Converged: every heard pair within 5 % for 3 s freezes the present offset.
+    f = SlotFollower()
+    for k in range(70):  # 3.5 s at 20 Hz, pairs 2 % off
+        t = 0.05 * k
+        f.observe_leader(north, t, LIMITS)
+        frozen = f.freeze_check(own_pos, leader_pos, north, np.array([0.02]), t)
+        assert frozen == (t >= 3.0 - 1e-9)
+    assert f.frozen_offset_frd is not None
+    np.testing.assert_allclose(f.frozen_offset_frd, [-3.0, 2.0, 0.0], atol=1e-12)
+    # Far from converged, but the leader turns (0.1 rad/s): freeze at once, in the leader's
+    # frame of that moment (forward = its course).
+    g = SlotFollower()
+    frozen_at = None
+    for k in range(40):
+        t = 0.05 * k
+        course = 0.1 * t
+        vel = 18.0 * np.array([math.cos(course), math.sin(course), 0.0])
+        g.observe_leader(vel, t, LIMITS)
+        if g.freeze_check(own_pos, leader_pos, vel, np.array([0.4]), t):
+            frozen_at = t
+            break
+    assert frozen_at is not None and frozen_at < 1.0  # the filter needs a few periods
+    assert g.frozen_offset_frd is not None
+    c, s = math.cos(0.1 * frozen_at), math.sin(0.1 * frozen_at)
+    expected = np.array([c * -3.0 + s * 2.0, -s * -3.0 + c * 2.0, 0.0])
+    np.testing.assert_allclose(g.frozen_offset_frd, expected, atol=1e-9)
+    # Neither converged nor turning: no freeze.
+    h = SlotFollower()
+    for k in range(100):
+        h.observe_leader(north, 0.05 * k, LIMITS)
+        assert not h.freeze_check(own_pos, leader_pos, north, np.array([0.3]), 0.05 * k)
