@@ -4,18 +4,18 @@ Speaks only standard MAVLink 2 (common dialect), so the same agent can sit behin
 ArduPlane or the fsitl fdm. The agent identifies itself as the vehicle's onboard computer:
 sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 
-Interface: ``AgentLink(sysid, listen_host, port)``; ``receive(timeout_s) -> list[message]``;
-``drain() -> list[message]`` (no wait; ``fileno()`` lets a host select over many links);
-``send_*`` helpers and ``send_message(msg)``; ``vehicle_addr`` is learnt from the first
-packet of the vehicle.
+Interface: ``AgentLink(sysid, listen_host, port)``; ``drain() -> list[message]`` (no wait;
+``fileno()`` lets a host wait on many links); ``send_*`` helpers and ``send_message(msg)``
+queue frames that ``flush()`` sends as one datagram (MAVLink frames may share a UDP datagram:
+the vehicle parses them in order, and one send per control tick instead of one per message
+is most of the link's cost); ``vehicle_addr`` is learnt from the first packet of the vehicle.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-import select
 import socket
-from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -38,13 +38,6 @@ ATTITUDE_TYPE_MASK = (
     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
 )
-
-
-@dataclass
-class LinkStats:
-    received: int = 0
-    sent: int = 0
-    parse_errors: int = 0
 
 
 def euler_to_quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
@@ -71,7 +64,7 @@ class AgentLink:
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=AGENT_COMPID)
-        self.stats = LinkStats()
+        self._queued: list[bytes] = []
 
     def close(self) -> None:
         self.sock.close()
@@ -79,11 +72,6 @@ class AgentLink:
     def fileno(self) -> int:
         """The socket's descriptor, so a host can select() over many links at once."""
         return self.sock.fileno()
-
-    def receive(self, timeout_s: float) -> list[mavlink.MAVLink_message]:
-        """Every message waiting, or those that arrive within timeout_s if none is waiting."""
-        ready, _, _ = select.select([self.sock], [], [], timeout_s)
-        return self.drain() if ready else []
 
     def drain(self, max_datagrams: int = 4096) -> list[mavlink.MAVLink_message]:
         """Every message already queued on the socket, without waiting.
@@ -100,28 +88,32 @@ class AgentLink:
             except OSError:
                 break  # ICMP unreachable bounced from an earlier send: not fatal
             try:
-                msgs = self._rx.parse_buffer(data) or []
+                msgs = self._rx.parse_buffer(data) or []  # every frame of the datagram
             except mavlink.MAVError:
-                self.stats.parse_errors += 1
-                continue
+                continue  # garbage: the vehicle's next datagram is what counts
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
-                    self.stats.parse_errors += 1
                     continue
                 if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == VEHICLE_COMPID:
                     self.vehicle_addr = addr
-                self.stats.received += 1
                 out.append(msg)
         return out
 
     def _send(self, msg: mavlink.MAVLink_message) -> None:
         if self.vehicle_addr is None:
             return
-        try:
-            self.sock.sendto(msg.pack(self._tx), self.vehicle_addr)
-            self.stats.sent += 1
-        except OSError:
-            pass  # the vehicle is gone; the heartbeat watchdog ends the agent
+        self._queued.append(msg.pack(self._tx))
+
+    def flush(self) -> None:
+        """Send the queued frames, in order, as one datagram to the vehicle."""
+        if not self._queued or self.vehicle_addr is None:
+            self._queued.clear()
+            return
+        buf = b"".join(self._queued)
+        self._queued.clear()
+        # the vehicle is gone: the heartbeat watchdog ends the agent
+        with contextlib.suppress(OSError):
+            self.sock.sendto(buf, self.vehicle_addr)
 
     def send_message(self, msg: mavlink.MAVLink_message) -> None:
         """Any prepared message (e.g. agent.mission_client's requests) to the vehicle."""

@@ -30,16 +30,17 @@ link's MISSION_CURRENT stream, and so the tlog, deterministic).
 All timing is simulation time from the vehicle's messages; only the heartbeat watchdog
 uses the wall clock (a vanished vehicle stops sending simulation time).
 
-One process may carry many agents (``run_agents``): one select() over all their links, each
-agent independent (own link, state and setpoints), so the bytes each vehicle receives are the
-same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one loop
-pass drains, over all agents, go through one vectorized frame conversion.
+One process may carry many agents (``run_agents``): one selector (epoll) over all their links,
+each agent independent (own link, state and setpoints), so the bytes each vehicle receives
+are the same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one
+loop pass drains, over all agents, go through one vectorized frame conversion. What an agent
+sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
 """
 
 from __future__ import annotations
 
 import math
-import select
+import selectors
 import signal
 import sys
 import threading
@@ -179,7 +180,6 @@ class Agent:
         self.last_answered_ms = -1
         self.pending_marker_ms: int | None = None  # a tick marker seen before we were ready
         self.last_setpoint: tuple[int, tuple[float, ...]] | None = None
-        self.setpoints_sent = 0
         self._last_retry_wall = -math.inf
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
@@ -191,7 +191,12 @@ class Agent:
         self._point_seqs: tuple[int, ...] | None = None
         self._loiter_seq: int | None = None
         self._reported_seq: int | None = None
-        self.progress_sent = 0
+        # Obstacle radii and velocities are the scenario's constants: built once, not per tick
+        obs = self.scenario.obstacles or []
+        self._obstacle_radii_m = np.array([o.radius_m for o in obs])
+        self._obstacle_vel_ned_mps = local_to_ned(np.array([
+            o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
+        ]).reshape(-1, 3))
 
     # -- inputs -------------------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message, state_ned: StateNed | None = None) -> None:
@@ -365,7 +370,6 @@ class Agent:
         if seq is not None and seq != self._reported_seq:
             self.link.send_message(self.mission.progress(seq))
             self._reported_seq = seq
-            self.progress_sent += 1
 
     def compute(self, t_s: float) -> tuple[float, ...]:
         assert self.limits is not None and self.own.pos_ned_m is not None
@@ -392,22 +396,16 @@ class Agent:
 
     def _obstacles(self, t_s: float) -> Obstacles:
         """Obstacles are known from the scenario, as if sensed perfectly (positions at t)."""
-        obs = self.scenario.obstacles or []
-        if not obs:
+        if not self.scenario.obstacles:
             return Obstacles.empty()
         centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
-        radii = np.array([o.radius_m for o in obs])
-        vel = local_to_ned(np.array([
-            o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
-        ]))
-        return Obstacles(centers, radii, vel)
+        return Obstacles(centers, self._obstacle_radii_m, self._obstacle_vel_ned_mps)
 
     def _send(self, time_boot_ms: int, values: tuple[float, ...]) -> None:
         if self.cfg.output == "velocity":
             self.link.send_velocity(time_boot_ms, (values[0], values[1], values[2]))
         else:
             self.link.send_attitude(time_boot_ms, *values)
-        self.setpoints_sent += 1
 
     # -- loop ---------------------------------------------------------------------------
     def heartbeat_lost(self) -> bool:
@@ -430,10 +428,6 @@ class Agent:
             print(self.stop_reason, file=sys.stderr, flush=True)
             return 1
         return None
-
-    def run(self, wait_first_s: float = 60.0) -> int:
-        """Fly until the vehicle is gone or a signal: 0, or 1 if no vehicle was ever heard."""
-        return run_agents([self], wait_first_s)
 
 
 class AgentBindError(Exception):
@@ -486,7 +480,7 @@ def _convert_positions(inbox: Sequence[tuple[Agent, list[mavlink.MAVLink_message
 
 
 def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
-    """Fly several independent agents from this process, one select() over all their links.
+    """Fly several independent agents from this process, one selector over all their links.
 
     Each pass drains every ready link, converts all positions drained at once, then hands
     each agent its own messages in arrival order and runs its housekeeping and watchdog
@@ -507,14 +501,17 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
             previous[signum] = signal.signal(signum, _stop)
     active = list(agents)
     rc = 0
+    # epoll where there is one: select() cannot watch descriptors above 1024
+    selector = selectors.DefaultSelector()
+    for agent in active:
+        selector.register(agent.link.sock, selectors.EVENT_READ, agent)
     try:
         while active and not stop:
-            by_sock = {agent.link.sock: agent for agent in active}
             try:
-                ready, _, _ = select.select(list(by_sock), [], [], 0.1)
+                ready = [key.data for key, _ in selector.select(0.1)]
             except InterruptedError:
                 ready = []
-            inbox = [(by_sock[sock], by_sock[sock].link.drain()) for sock in ready]
+            inbox = [(agent, agent.link.drain()) for agent in ready]
             states = _convert_positions(inbox)
             for a, (agent, msgs) in enumerate(inbox):
                 for m, msg in enumerate(msgs):
@@ -523,14 +520,17 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
             for agent in active:
                 agent.housekeeping()
                 agent.poll_free_running()
+                agent.link.flush()  # this pass's frames, one datagram
                 code = agent.check_stop(started, wait_first_s)
                 if code is None:
                     still.append(agent)
                 else:
                     rc = max(rc, code)
+                    selector.unregister(agent.link.sock)
                     agent.link.close()
             active = still
     finally:
+        selector.close()
         for agent in agents:
             agent.link.close()
         for sig, handler in previous.items():

@@ -2,6 +2,6 @@
 
 import sys
 
-from gcs_tools.cli import run_module
+from fdm.cli import main
 
-sys.exit(run_module("fdm"))
+sys.exit(main())

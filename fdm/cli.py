@@ -1,6 +1,7 @@
 """`fsitl fdm` / `python -m fdm`: arguments, scenario loading, signals, then the sim loop.
 
-Interface: ``configure(parser)``, ``run(args) -> int`` (gcs_tools.cli command protocol).
+Interface: ``configure(parser)``, ``run(args) -> int`` (gcs_tools.cli command protocol);
+``main(argv)`` for ``python -m fdm``, which needs nothing of gcs_tools (fdm sits below it).
 Exit codes: 0 at the end of the run or on SIGINT / SIGTERM; 1 on a lockstep timeout or a
 runtime failure; 2 on bad input (scenario errors one per line, bad flag values).
 """
@@ -8,8 +9,10 @@ runtime failure; 2 on bad input (scenario errors one per line, bad flag values).
 from __future__ import annotations
 
 import argparse
+import resource
 import signal
 import sys
+import time
 from types import FrameType
 
 from scenarios.links import (
@@ -86,7 +89,15 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        sim.run(stop=lambda: stopping)
+        cpu0 = time.process_time()
+        result = sim.run(stop=lambda: stopping)
+        cpu_s = time.process_time() - cpu0
+        # the loop's own pace (after start-up): what `fsitl bench --closed-loop` reports
+        peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        print(f"fsitl fdm: {result.sim_time_s:.2f} s simulated in {result.wall_s:.2f} s wall "
+              f"({result.ticks} ticks, {result.sim_time_s / max(result.wall_s, 1e-9):.2f}x "
+              f"real time, {cpu_s:.2f} s CPU, peak RSS {peak_kib} KiB)",
+              file=sys.stderr, flush=True)
     except LockstepTimeoutError as err:
         print(f"fsitl fdm: {err}", file=sys.stderr)
         return 1
@@ -98,3 +109,13 @@ def run(args: argparse.Namespace) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m fdm",
+                                     description="the fleet simulator's MAVLink vehicles")
+    configure(parser)
+    try:
+        return run(parser.parse_args(argv))
+    except KeyboardInterrupt:
+        return 130

@@ -1,8 +1,9 @@
 """The simulated radio: relays each vehicle's state to the agents that hear it.
 
 One concern: neighbour-state delivery with seeded loss and fixed latency. Each control period
-the fdm encodes every vehicle's GLOBAL_POSITION_INT once (`encode_global_positions`), hands the
-packets to `Radio.submit`, and sends whatever `Radio.due` returns to agent i's link.
+the fdm encodes every vehicle's GLOBAL_POSITION_INT once (`packets_from_telemetry`, with
+fdm.telemetry's one builder), hands the packets to `Radio.submit` (fdm/core.py's `relay`), and
+sends whatever `Radio.due` returns to agent i's link.
 
 Interface:
     radio_edges(scenario) -> list[tuple[int, int]]        # (i, j): i hears j
@@ -11,7 +12,8 @@ Interface:
         # reuses fdm.telemetry's GLOBAL_POSITION_INT builder (the vehicle's own fields)
     encode_global_positions(sysids, t_s, lat_deg, lon_deg, alt_msl_m, relative_alt_m,
                             velocity_ned_mps, heading_rad) -> dict[int, bytes]
-    Radio(edges, loss, latency_s, seed)
+        # the same conversion and builder from raw arrays (tests, tools)
+    Radio[P](edges, loss, latency_s, seed)       # P: the relayed packet type
         .submit(t_s, packets_by_sysid) -> None
         .due(t_s) -> list[tuple[int, bytes]]               # (to_sysid i, packet of j)
         .stats -> RadioStats(submitted, delivered, dropped)
@@ -23,6 +25,7 @@ import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -33,6 +36,7 @@ from scenarios.links import VEHICLE_COMPID
 from scenarios.schema import Scenario
 
 FloatArray = npt.NDArray[np.float64]
+P = TypeVar("P")
 
 # Deliveries due "at" t_s are those stamped no later than t_s; the slack absorbs float error
 # in sums of CONTROL_PERIOD_S so a 100 ms latency lands exactly two 50 ms periods later.
@@ -46,7 +50,7 @@ def radio_edges(scenario: Scenario) -> list[tuple[int, int]]:
 
 def radio_for(
     scenario: Scenario, loss: float | None = None, latency_ms: float | None = None
-) -> Radio:
+) -> Radio[bytes]:
     """The scenario's radio (its topology, `radio` section and seed), with CLI overrides."""
     return Radio(
         radio_edges(scenario),
@@ -87,35 +91,21 @@ def encode_global_positions(
 ) -> dict[int, bytes]:
     """GLOBAL_POSITION_INT of every vehicle at sim time t_s, keyed by sysid (srcSystem).
 
-    Arrays are over aircraft in the order of `sysids`; velocity_ned_mps is (N, 3). Unit
-    conversion is vectorized; only the packing is per packet.
+    Arrays are over aircraft in the order of `sysids`; velocity_ned_mps is (N, 3). The units
+    are converted by fdm.telemetry's one conversion, the message built by its one builder.
     """
     n = len(sysids)
-    vel = np.asarray(velocity_ned_mps, dtype=np.float64).reshape(n, 3)
-    lat_e7 = np.round(np.asarray(lat_deg, dtype=np.float64) * 1e7).astype(np.int64)
-    lon_e7 = np.round(np.asarray(lon_deg, dtype=np.float64) * 1e7).astype(np.int64)
-    alt_mm = np.round(np.asarray(alt_msl_m, dtype=np.float64) * 1e3).astype(np.int64)
-    rel_mm = np.round(np.asarray(relative_alt_m, dtype=np.float64) * 1e3).astype(np.int64)
-    vel_cms = np.clip(np.round(vel * 100.0), -32768, 32767).astype(np.int64)
-    # hdg is centidegrees 0..35999 (UINT16_MAX means unknown, never sent here)
-    hdg_cdeg = np.round(np.degrees(np.mod(heading_rad, 2.0 * math.pi)) * 100.0).astype(np.int64)
-    hdg_cdeg = np.mod(hdg_cdeg, 36000)
+    fields = tm.position_fields(
+        np.asarray(lat_deg, dtype=np.float64), np.asarray(lon_deg, dtype=np.float64),
+        np.asarray(alt_msl_m, dtype=np.float64), np.asarray(relative_alt_m, dtype=np.float64),
+        np.asarray(velocity_ned_mps, dtype=np.float64).reshape(n, 3),
+        np.asarray(heading_rad, dtype=np.float64),
+    )  # fmt: skip
     time_boot_ms = round(t_s * 1000.0) & 0xFFFFFFFF
-    packets: dict[int, bytes] = {}
-    for k, sysid in enumerate(sysids):
-        msg = mavlink2.MAVLink_global_position_int_message(
-            time_boot_ms,
-            int(lat_e7[k]),
-            int(lon_e7[k]),
-            int(alt_mm[k]),
-            int(rel_mm[k]),
-            int(vel_cms[k, 0]),
-            int(vel_cms[k, 1]),
-            int(vel_cms[k, 2]),
-            int(hdg_cdeg[k]),
-        )
-        packets[int(sysid)] = _ENCODERS.pack(int(sysid), msg)
-    return packets
+    return {
+        int(sysid): _ENCODERS.pack(int(sysid), tm.global_position_int(time_boot_ms, fields, k))
+        for k, sysid in enumerate(sysids)
+    }
 
 
 def packets_from_telemetry(sysids: Sequence[int], tel: tm.FleetTelemetry) -> dict[int, bytes]:
@@ -124,14 +114,11 @@ def packets_from_telemetry(sysids: Sequence[int], tel: tm.FleetTelemetry) -> dic
     Same fields as the vehicle streams on its links, so an agent cannot tell a relayed
     neighbour state from a direct one; rows of `tel` are in the order of `sysids`.
     """
-    packets: dict[int, bytes] = {}
-    for k, sysid in enumerate(sysids):
-        # GLOBAL_POSITION_INT uses no discrete status; build() requires one
-        st = tm.VehicleStatus(int(sysid), 0, False, 0, 0, 0)
-        msg = tm.build(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, tel, k, st)
-        assert msg is not None  # GLOBAL_POSITION_INT is always a telemetry message
-        packets[int(sysid)] = _ENCODERS.pack(int(sysid), msg)
-    return packets
+    t_ms = tel.time_boot_ms & 0xFFFFFFFF
+    return {
+        int(sysid): _ENCODERS.pack(int(sysid), tm.global_position_int(t_ms, tel, k))
+        for k, sysid in enumerate(sysids)
+    }
 
 
 @dataclass
@@ -144,15 +131,18 @@ class RadioStats:
 
 
 @dataclass(frozen=True)
-class _InFlight:
+class _InFlight(Generic[P]):
     deliver_at_s: float
     to_sysid: int
-    packet: bytes
+    packet: P
 
 
 @dataclass
-class Radio:
+class Radio(Generic[P]):
     """Relays vehicle j's packet to agent i for each edge (i, j), with loss and latency.
+
+    The packet is opaque here (P): the fdm relays encoded MAVLink bytes; an engine without
+    sockets may relay anything that stands for the source's state at submission.
 
     Loss draws come from numpy's default_rng(seed), one draw per edge per submit in edge
     order (drawn whether or not the packet is present), so a run is reproducible.
@@ -174,9 +164,9 @@ class Radio:
         self._from = np.array([j for _, j in self.edges], dtype=np.int64)
         self._rng = np.random.default_rng(self.seed)
         # latency is constant, so submission order is delivery order: a FIFO suffices
-        self._queue: deque[_InFlight] = deque()
+        self._queue: deque[_InFlight[P]] = deque()
 
-    def submit(self, t_s: float, packets_by_sysid: Mapping[int, bytes]) -> None:
+    def submit(self, t_s: float, packets_by_sysid: Mapping[int, P]) -> None:
         """Queue this period's packets on every edge whose source sent one."""
         n_edges = len(self.edges)
         if n_edges == 0:
@@ -193,9 +183,9 @@ class Radio:
                 _InFlight(deliver_at_s, int(self._to[k]), packets_by_sysid[int(self._from[k])])
             )
 
-    def due(self, t_s: float) -> list[tuple[int, bytes]]:
+    def due(self, t_s: float) -> list[tuple[int, P]]:
         """Pop every packet deliverable at t_s, as (to_sysid, packet), in submission order."""
-        out: list[tuple[int, bytes]] = []
+        out: list[tuple[int, P]] = []
         while self._queue and self._queue[0].deliver_at_s <= t_s + _TIME_SLACK_S:
             item = self._queue.popleft()
             out.append((item.to_sysid, item.packet))

@@ -10,6 +10,9 @@ Interface:
     STREAMED                           # (msgid, default rate Hz) streamed per link
     ON_REQUEST                         # msgids sent only on request
     build(msgid, tel, i, status) -> MAVLink_message | None
+    position_fields(lat_deg, lon_deg, alt_msl_m, rel_alt_m, vel_ned_mps, heading_rad)
+        -> PositionFields                # the one unit conversion of GLOBAL_POSITION_INT
+    global_position_int(time_boot_ms, fields, i)   # the one GLOBAL_POSITION_INT builder
     VehicleStatus(mode, armed, errors...)   # the non-array part a HEARTBEAT / SYS_STATUS needs
 """
 
@@ -17,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, TypeAlias
+from typing import Any, Protocol, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
@@ -74,6 +77,61 @@ CAPABILITIES = (
     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 )
+
+
+class HasPositionFields(Protocol):
+    """GLOBAL_POSITION_INT's integer fields over aircraft (FleetTelemetry has them too)."""
+
+    @property
+    def lat_e7(self) -> IntArray: ...
+    @property
+    def lon_e7(self) -> IntArray: ...
+    @property
+    def alt_msl_mm(self) -> IntArray: ...
+    @property
+    def rel_alt_mm(self) -> IntArray: ...
+    @property
+    def vel_cms(self) -> IntArray: ...
+    @property
+    def hdg_cdeg(self) -> IntArray: ...
+
+
+@dataclass(frozen=True)
+class PositionFields:
+    lat_e7: IntArray
+    lon_e7: IntArray
+    alt_msl_mm: IntArray
+    rel_alt_mm: IntArray
+    vel_cms: IntArray  # (N, 3), int16-clamped
+    hdg_cdeg: IntArray  # 0..35999 (UINT16_MAX, unknown, is never sent)
+
+
+def position_fields(
+    lat_deg: FloatArray,
+    lon_deg: FloatArray,
+    alt_msl_m: FloatArray,
+    rel_alt_m: FloatArray,
+    vel_ned_mps: FloatArray,
+    heading_rad: FloatArray,
+) -> PositionFields:
+    """GLOBAL_POSITION_INT's unit conversion, vectorized over aircraft."""
+    return PositionFields(
+        lat_e7=np.round(lat_deg * 1e7).astype(np.int64),
+        lon_e7=np.round(lon_deg * 1e7).astype(np.int64),
+        alt_msl_mm=np.round(alt_msl_m * 1e3).astype(np.int64),
+        rel_alt_mm=np.round(rel_alt_m * 1e3).astype(np.int64),
+        vel_cms=np.clip(np.round(vel_ned_mps * 100.0), -32768, 32767).astype(np.int64),
+        hdg_cdeg=wrap_deg_int(heading_rad, 100.0),
+    )
+
+
+def global_position_int(time_boot_ms: int, f: HasPositionFields, i: int) -> Message:
+    """GLOBAL_POSITION_INT of aircraft i: streamed on the links and relayed by the radio."""
+    v = f.vel_cms[i]
+    return M.MAVLink_global_position_int_message(
+        time_boot_ms, int(f.lat_e7[i]), int(f.lon_e7[i]), int(f.alt_msl_mm[i]),
+        int(f.rel_alt_mm[i]), int(v[0]), int(v[1]), int(v[2]), int(f.hdg_cdeg[i]),
+    )  # fmt: skip
 
 
 @dataclass
@@ -193,11 +251,7 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
     if msgid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
         return M.MAVLink_system_time_message(tel.time_usec, t_ms)
     if msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-        v = tel.vel_cms[i]
-        return M.MAVLink_global_position_int_message(
-            t_ms, int(tel.lat_e7[i]), int(tel.lon_e7[i]), int(tel.alt_msl_mm[i]),
-            int(tel.rel_alt_mm[i]), int(v[0]), int(v[1]), int(v[2]), int(tel.hdg_cdeg[i]),
-        )  # fmt: skip
+        return global_position_int(t_ms, tel, i)
     if msgid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
         p = tel.pos_ned_m[i]
         u = tel.vel_ned_mps[i]

@@ -3,14 +3,17 @@
 One concern: the vehicle's side of the MAVLink protocol. A Vehicle owns one non-blocking UDP
 socket per link (GCS, agent), parses whatever arrives (garbage is counted, never fatal),
 answers commands / parameters to the sender, streams telemetry to the link's configured
-address and to every address that has talked to it, and writes accepted setpoints and mode
-changes into its row of the fleet-wide FleetControl arrays, which fdm/sim.py turns into
-inner-loop commands. Telemetry values come precomputed from fdm/telemetry.py.
+address and to every address that has talked to it, and turns accepted setpoints, mode and
+arming requests into calls on the fleet's engine core (fdm/core.py FleetCore), which owns
+what they do. Telemetry values come precomputed from the core's snapshot.
+
+Outgoing frames of a link are queued and leave as one datagram per link when the sim flushes
+it (MAVLink frames may share a UDP datagram; every parser reads them in order); a reply to a
+request first flushes what is queued, so each socket's byte stream keeps its order.
 
 Interface:
-    FleetControl.create(heading_rad, alt_m, cruise_mps)     # arrays over aircraft
-    Link(name, sock, default_dest, sysid, lockstep)
-    VehicleContext(control, params, wind_ned_mps, now_s, telemetry)
+    Link(name, sock, default_dest, sysid, lockstep)  .send(msg) queues; .flush(); .reply(msg, addr)
+    VehicleContext(core, wall_s)
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
         .poll(link) -> int                # read and handle everything waiting on a link
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
@@ -24,6 +27,7 @@ its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemet
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import time
@@ -35,16 +39,10 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
+from fdm.core import FleetControl, FleetCore
 from fdm.mission import MissionServer, is_mission_message
-from fdm.params import ParamTable
 from scenarios.frames import HomeLike
-from scenarios.links import (
-    MODE_FAILSAFE,
-    MODE_GUIDED,
-    MODE_HOLD,
-    MODE_NAMES,
-    VEHICLE_COMPID,
-)
+from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
 from scenarios.route import Route
 
 M = mavlink2
@@ -53,6 +51,9 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 Address = tuple[str, int]
 
+# A datagram of queued frames stays well below loopback's 64 KiB and a typical 1500 byte
+# MTU's fragmentation cost matters little on loopback; a real network would want <= 1472.
+MAX_DATAGRAM_BYTES = 8192
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
 STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
@@ -69,60 +70,10 @@ _IGNORE_ATTITUDE = 128
 
 
 @dataclass
-class FleetControl:
-    """Per-aircraft mode, arming and latest setpoint, as arrays the sim reads in one go."""
-
-    mode: IntArray
-    armed: BoolArray
-    sp_attitude: BoolArray  # latest setpoint was SET_ATTITUDE_TARGET
-    sp_airspeed_mps: FloatArray
-    sp_heading_rad: FloatArray
-    sp_pitch_rad: FloatArray
-    sp_roll_rad: FloatArray
-    sp_throttle: FloatArray  # NaN: thrust ignored, keep the speed loop
-    sp_time_s: FloatArray  # sim time of the latest accepted setpoint
-    answer_ms: IntArray  # time_boot_ms of the latest setpoint received (lockstep answer)
-    hold_heading_rad: FloatArray
-    hold_alt_m: FloatArray
-    foreign_count: IntArray
-    parse_errors: IntArray
-    rejected_setpoints: IntArray
-
-    @classmethod
-    def create(cls, heading_rad: FloatArray, alt_m: FloatArray, cruise_mps: float) -> FleetControl:
-        n = len(heading_rad)
-
-        def zeros() -> IntArray:
-            return np.zeros(n, dtype=np.int64)
-
-        return cls(
-            mode=np.full(n, MODE_HOLD, dtype=np.int64),
-            armed=np.ones(n, dtype=bool),
-            sp_attitude=np.zeros(n, dtype=bool),
-            sp_airspeed_mps=np.full(n, cruise_mps),
-            sp_heading_rad=np.array(heading_rad, dtype=np.float64),
-            sp_pitch_rad=np.zeros(n),
-            sp_roll_rad=np.zeros(n),
-            sp_throttle=np.full(n, np.nan),
-            sp_time_s=np.zeros(n),
-            answer_ms=np.full(n, -1, dtype=np.int64),
-            hold_heading_rad=np.array(heading_rad, dtype=np.float64),
-            hold_alt_m=np.array(alt_m, dtype=np.float64),
-            foreign_count=zeros(),
-            parse_errors=zeros(),
-            rejected_setpoints=zeros(),
-        )
-
-
-@dataclass
 class VehicleContext:
-    """What every vehicle shares: the fleet arrays, the parameters, the clock, the wind."""
+    """What every vehicle shares: the fleet's engine core, and the wall clock of its links."""
 
-    control: FleetControl
-    params: ParamTable
-    wind_ned_mps: FloatArray
-    now_s: Callable[[], float]
-    telemetry: Callable[[], tm.FleetTelemetry]
+    core: FleetCore
     home: HomeLike | None = None  # None: no mission protocol (MISSION_* ignored)
     route: Route | None = None  # every vehicle's initial mission (the scenario's route)
     wall_s: Callable[[], float] = time.monotonic  # mission protocol timeouts (link time)
@@ -146,8 +97,8 @@ class Link:
         if lockstep and name == "agent":
             # the tick marker already carries SYSTEM_TIME every tick on the agent link
             self.interval_us[_STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
-        self.bytes_sent = 0
-        self.send_errors = 0
+        self._queued: list[bytes] = []  # frames for self.dests, sent as one datagram by flush()
+        self._queued_len = 0
 
     def pack(self, msg: tm.Message) -> bytes:
         buf = bytes(msg.pack(self.encoder))
@@ -155,23 +106,32 @@ class Link:
         return buf
 
     def _sendto(self, buf: bytes, addr: Address) -> None:
-        try:
+        # nobody listening (ICMP refused) or buffer full: UDP semantics, drop it
+        with contextlib.suppress(OSError):
             self.sock.sendto(buf, addr)
-            self.bytes_sent += len(buf)
-        except OSError:
-            # nobody listening (ICMP refused) or buffer full: UDP semantics, drop it
-            self.send_errors += 1
 
     def send(self, msg: tm.Message) -> None:
-        buf = self.pack(msg)
-        for addr in self.dests:
-            self._sendto(buf, addr)
+        """Queue msg for the link's destinations (it leaves at the next flush)."""
+        self.send_raw(self.pack(msg))
 
     def send_raw(self, buf: bytes) -> None:
+        if self._queued_len + len(buf) > MAX_DATAGRAM_BYTES:
+            self.flush()
+        self._queued.append(buf)
+        self._queued_len += len(buf)
+
+    def flush(self) -> None:
+        """Send what is queued as one datagram to each destination."""
+        if not self._queued:
+            return
+        buf = b"".join(self._queued)
+        self._queued.clear()
+        self._queued_len = 0
         for addr in self.dests:
             self._sendto(buf, addr)
 
     def reply(self, msg: tm.Message, addr: Address) -> None:
+        self.flush()  # what was queued first leaves first
         self._sendto(self.pack(msg), addr)
 
     def note_sender(self, addr: Address) -> None:
@@ -215,10 +175,14 @@ class Vehicle:
     gcs: Link
     agent: Link
     ctx: VehicleContext
-    events: list[tuple[int, str]] = field(default_factory=list)  # queued STATUSTEXTs
     mission: MissionServer[tuple[Link, Address]] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
+        self.core = self.ctx.core
+        self.control: FleetControl = self.core.control
+        # queued STATUSTEXTs: the core's own queue for this aircraft, so events of the core
+        # (failsafe, modes) and of the protocol (missions, parameters) keep their order
+        self.events = self.core.events[self.index]
         if self.ctx.home is not None:
             self.mission = MissionServer(self.sysid, self.ctx.home, self.ctx.route, self.event)
 
@@ -227,7 +191,7 @@ class Vehicle:
         return (self.gcs, self.agent)
 
     def status(self) -> tm.VehicleStatus:
-        c = self.ctx.control
+        c = self.control
         i = self.index
         return tm.VehicleStatus(
             self.sysid,
@@ -243,7 +207,7 @@ class Vehicle:
     def event(self, severity: int, text: str) -> None:
         """Queue a STATUSTEXT: sent on both links at the next telemetry send (deterministic
         order in lockstep, whatever the arrival order of the commands that caused it)."""
-        self.events.append((severity, text[:50]))
+        self.core.event(self.index, severity, text)
 
     def send_due(self, t_us: int, tel: tm.FleetTelemetry) -> None:
         built: dict[int, tm.Message | None] = {}
@@ -300,12 +264,12 @@ class Vehicle:
             try:
                 msgs = link.parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises assorted errors on hostile input
-                self.ctx.control.parse_errors[self.index] += 1
+                self.control.parse_errors[self.index] += 1
                 msgs = []
             if link.parser.buf_len() > 0:
                 # UDP never splits a MAVLink packet across datagrams: a leftover is a
                 # truncated packet, and keeping it would swallow the next good one
-                self.ctx.control.parse_errors[self.index] += 1
+                self.control.parse_errors[self.index] += 1
                 _reset_parser(link.parser)
             link.note_sender((str(addr[0]), int(addr[1])))
             self.poll_mission()
@@ -313,10 +277,10 @@ class Vehicle:
                 try:
                     self._handle(msg, link, (str(addr[0]), int(addr[1])))
                 except Exception:  # a well-formed but absurd message must not stop the fleet
-                    self.ctx.control.parse_errors[self.index] += 1
+                    self.control.parse_errors[self.index] += 1
 
     def _handle(self, msg: tm.Message, link: Link, addr: Address) -> None:
-        c = self.ctx.control
+        c = self.control
         i = self.index
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
@@ -347,14 +311,14 @@ class Vehicle:
         elif mtype == "SET_MODE":
             self._mode_request(int(msg.base_mode), int(msg.custom_mode))
         elif mtype == "PARAM_REQUEST_LIST":
-            for k in range(self.ctx.params.count):
+            for k in range(self.core.params.count):
                 link.reply(self._param_value(k), addr)
         elif mtype == "PARAM_REQUEST_READ":
             k = int(msg.param_index)
             if k < 0:
-                found = self.ctx.params.index_of(_param_name(msg.param_id))
+                found = self.core.params.index_of(_param_name(msg.param_id))
                 k = -1 if found is None else found
-            if 0 <= k < self.ctx.params.count:
+            if 0 <= k < self.core.params.count:
                 link.reply(self._param_value(k), addr)
         elif mtype == "PARAM_SET":
             self._param_set(msg, link, addr)
@@ -368,7 +332,7 @@ class Vehicle:
         cmd = int(msg.command)
         result = M.MAV_RESULT_ACCEPTED
         followups: list[tm.Message] = []
-        t_us = round(self.ctx.now_s() * 1e6)
+        t_us = self.core.t_us
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             self.set_armed(msg.param1 >= 0.5)
         elif cmd == M.MAV_CMD_DO_SET_MODE:
@@ -388,7 +352,7 @@ class Vehicle:
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
             reply = (
                 self._mission_current() if int(msg.param1) == M.MAVLINK_MSG_ID_MISSION_CURRENT
-                else tm.build(int(msg.param1), self.ctx.telemetry(), self.index, self.status())
+                else tm.build(int(msg.param1), self.core.telemetry, self.index, self.status())
             )
             if reply is None:
                 result = M.MAV_RESULT_UNSUPPORTED
@@ -396,14 +360,14 @@ class Vehicle:
                 followups.append(reply)
         elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             reply = tm.build(
-                M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, self.ctx.telemetry(), self.index,
+                M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, self.core.telemetry, self.index,
                 self.status(),
             )  # fmt: skip
             assert reply is not None
             followups.append(reply)
         elif cmd == M.MAV_CMD_GET_HOME_POSITION:
             reply = tm.build(
-                M.MAVLINK_MSG_ID_HOME_POSITION, self.ctx.telemetry(), self.index, self.status()
+                M.MAVLINK_MSG_ID_HOME_POSITION, self.core.telemetry, self.index, self.status()
             )
             assert reply is not None
             followups.append(reply)
@@ -423,117 +387,47 @@ class Vehicle:
             return False
         else:
             target = MODE_GUIDED if base & M.MAV_MODE_FLAG_GUIDED_ENABLED else MODE_HOLD
-        if target == MODE_GUIDED and int(self.ctx.control.mode[self.index]) == MODE_FAILSAFE:
-            return True  # already guided; the next setpoint ends the failsafe
-        self.set_mode(target, "request")
+        self.core.request_mode(self.index, target)
         return True
 
     def set_mode(self, mode: int, why: str) -> None:
-        c = self.ctx.control
-        i = self.index
-        old = int(c.mode[i])
-        if old == mode:
-            return
-        tel = self.ctx.telemetry()
-        now = self.ctx.now_s()
-        if mode in (MODE_HOLD, MODE_FAILSAFE):
-            c.hold_heading_rad[i] = tel.yaw_rad[i]
-            c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
-        if mode == MODE_GUIDED and old == MODE_HOLD:
-            # until the first setpoint arrives, guided keeps the current course and speed
-            c.sp_attitude[i] = False
-            c.sp_heading_rad[i] = tel.yaw_rad[i]
-            c.sp_airspeed_mps[i] = tel.airspeed_mps[i]
-            c.sp_pitch_rad[i] = 0.0
-            c.sp_time_s[i] = now
-        c.mode[i] = mode
-        if mode == MODE_FAILSAFE:
-            self.event(M.MAV_SEVERITY_CRITICAL, "FAILSAFE on: setpoint stream lost, holding")
-        elif old == MODE_FAILSAFE and mode == MODE_GUIDED:
-            self.event(M.MAV_SEVERITY_NOTICE, "FAILSAFE off: setpoint stream resumed")
-        else:
-            self.event(M.MAV_SEVERITY_INFO, f"Mode {MODE_NAMES[mode]} ({why})")
+        self.core.set_mode(self.index, mode, why)
 
     def set_armed(self, armed: bool) -> None:
-        c = self.ctx.control
-        if bool(c.armed[self.index]) != armed:
-            c.armed[self.index] = armed
-            self.event(M.MAV_SEVERITY_NOTICE, "Armed" if armed else "Disarmed: throttle cut")
+        self.core.set_armed(self.index, armed)
 
     # ----- setpoints ----------------------------------------------------------------------
-    def _reject(self) -> None:
-        self.ctx.control.rejected_setpoints[self.index] += 1
-
-    def _accept_common(self) -> bool:
-        c = self.ctx.control
-        mode = int(c.mode[self.index])
-        if mode not in (MODE_GUIDED, MODE_FAILSAFE):
-            self._reject()
-            return False
-        c.sp_time_s[self.index] = self.ctx.now_s()
-        if mode == MODE_FAILSAFE:
-            self.set_mode(MODE_GUIDED, "stream resumed")
-        return True
-
     def _velocity_setpoint(self, msg: tm.Message) -> None:
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         if (
             int(msg.type_mask) & _IGNORE_VEL
             or int(msg.coordinate_frame) not in _VELOCITY_FRAMES
-            or not np.isfinite(v).all()
         ):
-            self._reject()
+            self.core.reject(self.index)
             return
-        if not self._accept_common():
-            return
-        air = v - self.ctx.wind_ned_mps  # the loops track airspeed: make it air-relative
-        c = self.ctx.control
-        i = self.index
-        horizontal = math.hypot(air[0], air[1])
-        c.sp_attitude[i] = False
-        c.sp_airspeed_mps[i] = float(np.linalg.norm(air))
-        if horizontal > 1e-6:
-            c.sp_heading_rad[i] = math.atan2(air[1], air[0])
-        # else: a vertical-only (or zero) vector has no heading: keep the last one
-        c.sp_pitch_rad[i] = math.atan2(-air[2], horizontal)
+        self.core.set_velocity(self.index, (msg.vx, msg.vy, msg.vz))
 
     def _attitude_setpoint(self, msg: tm.Message) -> None:
-        q = np.array(msg.q, dtype=np.float64)
-        thrust = float(msg.thrust)
         mask = int(msg.type_mask)
-        norm = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
-        if (
-            mask & _IGNORE_ATTITUDE
-            or not math.isfinite(norm)
-            or norm < 1e-6
-            or (not mask & _IGNORE_THRUST and not math.isfinite(thrust))
-        ):
-            self._reject()
+        if mask & _IGNORE_ATTITUDE:
+            self.core.reject(self.index)
             return
-        if not self._accept_common():
-            return
-        w, x, y, z = q / norm
-        c = self.ctx.control
-        i = self.index
-        c.sp_attitude[i] = True
-        c.sp_roll_rad[i] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-        c.sp_pitch_rad[i] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-        c.sp_throttle[i] = math.nan if mask & _IGNORE_THRUST else min(1.0, max(0.0, thrust))
+        thrust = None if mask & _IGNORE_THRUST else float(msg.thrust)
+        self.core.set_attitude(self.index, msg.q, thrust)
 
     # ----- parameters ---------------------------------------------------------------------
     def _param_value(self, k: int) -> tm.Message:
-        p = self.ctx.params
+        p = self.core.params
         return M.MAVLink_param_value_message(
             p.spec(k).name.encode(), p.get(self.index, k), M.MAV_PARAM_TYPE_REAL32, p.count, k
         )
 
     def _param_set(self, msg: tm.Message, link: Link, addr: Address) -> None:
         name = _param_name(msg.param_id)
-        k = self.ctx.params.index_of(name)
+        k = self.core.params.index_of(name)
         if k is None:
             self.event(M.MAV_SEVERITY_WARNING, f"PARAM_SET: unknown {name}")
             return
-        result = self.ctx.params.set(self.index, name, float(msg.param_value))
+        result = self.core.params.set(self.index, name, float(msg.param_value))
         if not result.accepted:
             self.event(M.MAV_SEVERITY_WARNING, f"Rejected {result.reason}")
         link.reply(self._param_value(k), addr)

@@ -1,0 +1,520 @@
+"""The fleet's whole behaviour in one in-process object, free of sockets, clocks and MAVLink.
+
+One concern: what the fleet does between two control ticks, vectorized over aircraft. Modes
+and arming, the setpoint stream failsafe, setpoints -> inner-loop commands (the hold law in
+HOLD / FAILSAFE), the inner loops and PHYSICS_DT_S substeps, the simulated radio's schedule
+and the telemetry snapshot. fdm/sim.py wraps it in MAVLink vehicles, sockets and a clock; a
+test or a batch engine steps it directly:
+
+    core = FleetCore(scenario)
+    tel = core.snapshot()                 # state at core.t_us, MAVLink units
+    core.set_mode(i, MODE_GUIDED, "test"); core.set_velocity(i, v_ned_mps)   # or apply([...])
+    core.step()                           # failsafe, commands, loops + physics, t += period
+
+Interface:
+    FleetControl                          # per-aircraft mode, arming, latest setpoint (arrays)
+    VelocityInput(index, v_ned_mps), AttitudeInput(index, q_wxyz, thrust | None),
+    ModeInput(index, mode, why), ArmInput(index, armed)      # for apply()
+    FleetCore(scenario, gains=None, loss=None, latency_ms=None, seed=None)
+        .t_us / .t_s / .time_boot_ms; .n, .sysids, .index_of, .state, .control, .params,
+        .loops, .airframe, .radio, .wind_ned_mps, .home, .fs_timeout_s
+        .snapshot() -> FleetTelemetry     # also kept as .telemetry (what set_mode reads)
+        .set_mode / .set_armed / .set_velocity / .set_attitude / .reject / .apply(inputs)
+        .events[i]                        # queued (severity, text) of aircraft i
+        .relay(payloads_by_sysid) -> [(to_sysid, payload)]   # the radio, once per tick
+        .intruders_due() -> IntruderTelemetry | None          # ADSB_VEHICLE schedule
+        .silent(time_boot_ms) -> indices without an answer for that tick (lockstep)
+        .step()
+    ALT_HOLD_KP, ALT_HOLD_KD, ALT_HOLD_PITCH_MAX_RAD, ICAO_BASE, ADSB_INTERVAL_US
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Any, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
+
+from fdm import telemetry as tm
+from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops
+from fdm.model import Actuators, FleetState, initial_state, step
+from fdm.params import ParamSpec, ParamTable
+from fdm.radio import Radio, radio_edges
+from scenarios import Scenario, frames
+from scenarios.links import (
+    CONTROL_PERIOD_S,
+    MODE_FAILSAFE,
+    MODE_GUIDED,
+    MODE_HOLD,
+    MODE_NAMES,
+    PHYSICS_DT_S,
+    SIM_EPOCH_US,
+)
+
+M = mavlink2
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+P = TypeVar("P")
+
+# Hold course and altitude: pitch = Kp (h_hold - h) - Kd climb, bounded. Kp V ~ 0.36 1/s at
+# cruise: a ~3 s altitude time constant, well below the pitch / flight-path lags' bandwidth.
+ALT_HOLD_KP = 0.02  # rad of pitch per m of altitude error
+ALT_HOLD_KD = 0.01  # rad of pitch per m/s of climb: damps the flight-path lag
+ALT_HOLD_PITCH_MAX_RAD = math.radians(10.0)
+ADSB_INTERVAL_US = round(1e6 / tm.ADSB_RATE_HZ)
+ICAO_BASE = 0xF00000  # ICAO address of intruder k = ICAO_BASE + k (obstacle index)
+PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
+SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
+
+
+@dataclass
+class FleetControl:
+    """Per-aircraft mode, arming and latest setpoint, as arrays the core reads in one go."""
+
+    mode: IntArray
+    armed: BoolArray
+    sp_attitude: BoolArray  # latest setpoint was an attitude one
+    sp_airspeed_mps: FloatArray
+    sp_heading_rad: FloatArray
+    sp_pitch_rad: FloatArray
+    sp_roll_rad: FloatArray
+    sp_throttle: FloatArray  # NaN: thrust ignored, keep the speed loop
+    sp_time_s: FloatArray  # sim time of the latest accepted setpoint
+    answer_ms: IntArray  # time_boot_ms of the latest setpoint received (lockstep answer)
+    hold_heading_rad: FloatArray
+    hold_alt_m: FloatArray
+    foreign_count: IntArray
+    parse_errors: IntArray
+    rejected_setpoints: IntArray
+
+    @classmethod
+    def create(cls, heading_rad: FloatArray, alt_m: FloatArray, cruise_mps: float) -> FleetControl:
+        n = len(heading_rad)
+
+        def zeros() -> IntArray:
+            return np.zeros(n, dtype=np.int64)
+
+        return cls(
+            mode=np.full(n, MODE_HOLD, dtype=np.int64),
+            armed=np.ones(n, dtype=bool),
+            sp_attitude=np.zeros(n, dtype=bool),
+            sp_airspeed_mps=np.full(n, cruise_mps),
+            sp_heading_rad=np.array(heading_rad, dtype=np.float64),
+            sp_pitch_rad=np.zeros(n),
+            sp_roll_rad=np.zeros(n),
+            sp_throttle=np.full(n, np.nan),
+            sp_time_s=np.zeros(n),
+            answer_ms=np.full(n, -1, dtype=np.int64),
+            hold_heading_rad=np.array(heading_rad, dtype=np.float64),
+            hold_alt_m=np.array(alt_m, dtype=np.float64),
+            foreign_count=zeros(),
+            parse_errors=zeros(),
+            rejected_setpoints=zeros(),
+        )
+
+
+@dataclass(frozen=True)
+class VelocityInput:
+    index: int
+    v_ned_mps: tuple[float, float, float]  # ground velocity
+
+
+@dataclass(frozen=True)
+class AttitudeInput:
+    index: int
+    q_wxyz: tuple[float, float, float, float]
+    thrust: float | None  # None: thrust ignored, the speed loop keeps the throttle
+
+
+@dataclass(frozen=True)
+class ModeInput:
+    index: int
+    mode: int
+    why: str = "request"
+
+
+@dataclass(frozen=True)
+class ArmInput:
+    index: int
+    armed: bool
+
+
+Input = VelocityInput | AttitudeInput | ModeInput | ArmInput
+
+
+class FleetCore:
+    """Every aircraft of a scenario: state, loops, control arrays, parameters, radio, time.
+
+    The fleet shares one airframe and one set of loop gains (the loops are vectorized over
+    the fleet), so a parameter set on any aircraft applies to every aircraft.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        gains: str | None = None,
+        loss: float | None = None,
+        latency_ms: float | None = None,
+        seed: int | None = None,
+    ) -> None:
+        sc = self.scenario = scenario
+        self.sysids: list[int] = list(sc.drone_ids)
+        n = self.n = len(self.sysids)
+        self.index_of = {s: k for k, s in enumerate(self.sysids)}
+        wind = sc.wind.as_array()
+        self.wind_ned_mps = np.array([wind[0], wind[1], -wind[2]], dtype=np.float64)
+        self.home = sc.home
+        self.t_us = 0
+        cruise = float(sc.cruise_speed_mps)
+        af = DEFAULT_AIRFRAME
+        if af.airspeed_min_mps <= cruise <= af.airspeed_max_mps:
+            af = replace(af, airspeed_cruise_mps=cruise)
+        gain_set = gains or sc.vehicle.gains
+        loop_gains = (TUNED_GAINS if gain_set == "tuned" else TABLE2_GAINS).copy()
+        self.loops = InnerLoops(n, loop_gains, af)
+        self.fs_timeout_s = 1.0
+        start_local = sc.start_positions_m()
+        headings = np.array([sc.start_heading_rad(i) for i in self.sysids], dtype=np.float64)
+        self.state: FleetState = initial_state(
+            frames.local_to_ned(start_local), headings, cruise, af
+        )
+        self.act = Actuators(np.zeros(n), np.zeros(n), self.state.throttle.copy())
+        self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
+        # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
+        self.loops.prime(self.state, self._commands())
+        self.params = ParamTable(self._param_specs())
+        # the payload is the driver's: MAVLink bytes over UDP, anything in a batch engine
+        self.radio: Radio[Any] = Radio(
+            radio_edges(sc),
+            sc.radio.loss if loss is None else loss,
+            (sc.radio.latency_ms if latency_ms is None else latency_ms) / 1000.0,
+            sc.seed if seed is None else seed,
+        )
+        self.events: list[list[tuple[int, str]]] = [[] for _ in range(n)]
+        # moving obstacles: indices and velocities never change, so build their arrays once
+        self._intruders = np.array(
+            [k for k, o in enumerate(sc.obstacles) if o.velocity is not None], dtype=np.int64
+        )
+        self._intruder_vel = np.array(
+            [v.as_array() for o in sc.obstacles if (v := o.velocity) is not None]
+        ).reshape(-1, 3)
+        self._intruder_callsigns = tuple(sc.obstacles[k].id.encode()[:8] for k in self._intruders)
+        self._next_adsb_us = 0
+        self.telemetry = self.snapshot()
+
+    # ----- time ---------------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self.t_us / 1e6
+
+    @property
+    def time_boot_ms(self) -> int:
+        return self.t_us // 1000
+
+    @property
+    def airframe(self) -> Airframe:
+        return self.loops.airframe
+
+    # ----- parameters ---------------------------------------------------------------------
+    def _param_specs(self) -> list[ParamSpec]:
+        loops = self.loops
+
+        def gain(loop: str, term: str, hi: float) -> ParamSpec:
+            name = {"speed": "SPD", "pitch": "PTCH", "yaw": "YAW"}[loop] + "_" + term.upper()
+
+            def get(_i: int) -> float:
+                return float(getattr(getattr(loops.gains, loop), term))
+
+            def put(_i: int, value: float) -> None:
+                setattr(getattr(loops.gains, loop), term, value)
+
+            return ParamSpec(name, 0.0, hi, get, put)
+
+        def frame(name: str, field: str, lo: float, hi: float, scale: float = 1.0) -> ParamSpec:
+            def get(_i: int) -> float:
+                return float(getattr(loops.airframe, field)) / scale
+
+            def put(_i: int, value: float) -> None:
+                loops.airframe = replace(loops.airframe, **{field: value * scale})
+
+            return ParamSpec(name, lo, hi, get, put)
+
+        def roll(term: str, hi: float) -> ParamSpec:
+            def get(_i: int) -> float:
+                return float(getattr(loops.gains, term))
+
+            def put(_i: int, value: float) -> None:
+                setattr(loops.gains, term, value)
+
+            return ParamSpec(term.upper(), 0.0, hi, get, put)
+
+        def fs_get(_i: int) -> float:
+            return self.fs_timeout_s
+
+        def fs_put(_i: int, value: float) -> None:
+            self.fs_timeout_s = value
+
+        deg = math.pi / 180.0
+        specs = [gain(lp, t, 50.0) for lp in ("speed", "pitch", "yaw") for t in ("kp", "ki", "kd")]
+        specs += [roll("roll_kp", 20.0), roll("roll_kd", 5.0)]
+        specs += [
+            frame("ASPD_MIN", "airspeed_min_mps", 5.0, 60.0),
+            frame("ASPD_MAX", "airspeed_max_mps", 5.0, 60.0),
+            frame("ASPD_CRUISE", "airspeed_cruise_mps", 5.0, 60.0),
+            frame("LIM_ROLL_DEG", "roll_limit_rad", 5.0, 80.0, deg),
+            frame("LIM_PTCH_DEG", "pitch_limit_rad", 2.0, 45.0, deg),
+            frame("THR_MAX", "throttle_max", 0.05, 1.0),
+            ParamSpec("FS_TIMEOUT_S", 0.1, 60.0, fs_get, fs_put),
+            frame("COLL_RADIUS_M", "collision_radius_m", 0.05, 50.0),
+        ]
+        return specs
+
+    # ----- telemetry ----------------------------------------------------------------------
+    def snapshot(self) -> tm.FleetTelemetry:
+        """Every aircraft's state now, in MAVLink units; kept as ``telemetry`` too."""
+        s = self.state
+        t_us = self.t_us
+        lla = frames.ned_to_geodetic(s.pos_ned_m, self.home)
+        vel = s.velocity_ned_mps(self.wind_ned_mps)
+        rel_alt = -s.pos_ned_m[:, 2]
+        v_safe = np.maximum(s.airspeed_mps, 1.0)
+        ground = np.hypot(vel[:, 0], vel[:, 1])
+        loops = self.loops
+        home_lla = (self.home.lat_deg, self.home.lon_deg, self.home.alt_m)
+        servo = np.stack(
+            (
+                1500.0 + 500.0 * np.clip(self.act.aileron, -1.0, 1.0),
+                1500.0 + 500.0 * np.clip(self.act.elevator, -1.0, 1.0),
+                1000.0 + 1000.0 * np.clip(s.throttle, 0.0, 1.0),
+            ),
+            axis=1,
+        )
+        pf = tm.position_fields(lla[:, 0], lla[:, 1], lla[:, 2], rel_alt, vel, s.heading_rad)
+        self.telemetry = tm.FleetTelemetry(
+            time_boot_ms=t_us // 1000,
+            time_usec=SIM_EPOCH_US + t_us,
+            lat_deg=lla[:, 0],
+            lon_deg=lla[:, 1],
+            alt_msl_m=lla[:, 2],
+            rel_alt_m=rel_alt,
+            lat_e7=pf.lat_e7,
+            lon_e7=pf.lon_e7,
+            alt_msl_mm=pf.alt_msl_mm,
+            rel_alt_mm=pf.rel_alt_mm,
+            pos_ned_m=s.pos_ned_m,
+            vel_ned_mps=vel,
+            vel_cms=pf.vel_cms,
+            roll_rad=s.roll_rad,
+            pitch_rad=s.pitch_rad,
+            yaw_rad=s.heading_rad,
+            rollspeed_rps=s.roll_rate_rps,
+            pitchspeed_rps=s.pitch_rate_rps,
+            yawspeed_rps=GRAVITY_MPS2 * np.tan(s.roll_rad) / v_safe,
+            airspeed_mps=s.airspeed_mps,
+            groundspeed_mps=ground,
+            climb_mps=-vel[:, 2],
+            heading_deg=tm.wrap_deg_int(s.heading_rad),
+            hdg_cdeg=pf.hdg_cdeg,
+            cog_cdeg=tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
+            throttle_pct=np.round(np.clip(s.throttle, 0.0, 1.0) * 100.0).astype(np.int64),
+            nav_roll_deg=np.degrees(loops.last_roll_cmd_rad),
+            nav_pitch_deg=np.degrees(loops.last_pitch_cmd_rad),
+            nav_bearing_deg=tm.wrap_deg_int(loops.last_heading_cmd_rad),
+            aspd_error_mps=loops.last_airspeed_cmd_mps - s.airspeed_mps,
+            servo_us=np.round(servo).astype(np.int64),
+            energy_hj=np.round(s.energy_j / 100.0).astype(np.int64),
+            home_lat_e7=round(home_lla[0] * 1e7),
+            home_lon_e7=round(home_lla[1] * 1e7),
+            home_alt_mm=round(home_lla[2] * 1e3),
+        )
+        return self.telemetry
+
+    def intruders_due(self) -> tm.IntruderTelemetry | None:
+        """The moving obstacles' state when an ADSB_VEHICLE round is due now, else None."""
+        if self._intruders.size == 0 or self.t_us < self._next_adsb_us:
+            return None
+        self._next_adsb_us = self.t_us + ADSB_INTERVAL_US
+        idx = self._intruders
+        centers = self.scenario.obstacle_center_at(self.t_s)[idx]
+        lla = frames.local_to_geodetic(centers, self.home)
+        vel = self._intruder_vel
+        return tm.IntruderTelemetry(
+            icao=ICAO_BASE + idx,
+            callsign=self._intruder_callsigns,
+            lat_e7=np.round(lla[:, 0] * 1e7).astype(np.int64),
+            lon_e7=np.round(lla[:, 1] * 1e7).astype(np.int64),
+            alt_mm=np.round(lla[:, 2] * 1e3).astype(np.int64),
+            heading_cdeg=tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
+            hor_velocity_cms=np.clip(np.round(np.hypot(vel[:, 0], vel[:, 1]) * 100), 0, 65535)
+            .astype(np.int64),
+            ver_velocity_cms=np.clip(np.round(vel[:, 2] * 100), -32768, 32767).astype(np.int64),
+        )
+
+    def relay(self, payloads_by_sysid: Mapping[int, P]) -> list[tuple[int, P]]:
+        """This tick's radio: submit every source's payload, return what is due now."""
+        self.radio.submit(self.t_s, payloads_by_sysid)
+        return self.radio.due(self.t_s)
+
+    def silent(self, time_boot_ms: int) -> IntArray:
+        """Indices of the aircraft whose latest setpoint does not answer tick time_boot_ms."""
+        return np.flatnonzero(self.control.answer_ms != time_boot_ms)
+
+    # ----- inputs -------------------------------------------------------------------------
+    def event(self, i: int, severity: int, text: str) -> None:
+        """Queue a STATUSTEXT of aircraft i (the vehicle layer sends and clears them)."""
+        self.events[i].append((severity, text[:50]))
+
+    def set_mode(self, i: int, mode: int, why: str) -> None:
+        c = self.control
+        old = int(c.mode[i])
+        if old == mode:
+            return
+        tel = self.telemetry
+        if mode in (MODE_HOLD, MODE_FAILSAFE):
+            c.hold_heading_rad[i] = tel.yaw_rad[i]
+            c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
+        if mode == MODE_GUIDED and old == MODE_HOLD:
+            # until the first setpoint arrives, guided keeps the current course and speed
+            c.sp_attitude[i] = False
+            c.sp_heading_rad[i] = tel.yaw_rad[i]
+            c.sp_airspeed_mps[i] = tel.airspeed_mps[i]
+            c.sp_pitch_rad[i] = 0.0
+            c.sp_time_s[i] = self.t_s
+        c.mode[i] = mode
+        if mode == MODE_FAILSAFE:
+            self.event(i, M.MAV_SEVERITY_CRITICAL, "FAILSAFE on: setpoint stream lost, holding")
+        elif old == MODE_FAILSAFE and mode == MODE_GUIDED:
+            self.event(i, M.MAV_SEVERITY_NOTICE, "FAILSAFE off: setpoint stream resumed")
+        else:
+            self.event(i, M.MAV_SEVERITY_INFO, f"Mode {MODE_NAMES[mode]} ({why})")
+
+    def request_mode(self, i: int, mode: int) -> None:
+        """A ground station's or agent's mode change: GUIDED during a failsafe is already
+        guided (the next setpoint ends the failsafe)."""
+        if mode == MODE_GUIDED and int(self.control.mode[i]) == MODE_FAILSAFE:
+            return
+        self.set_mode(i, mode, "request")
+
+    def set_armed(self, i: int, armed: bool) -> None:
+        c = self.control
+        if bool(c.armed[i]) != armed:
+            c.armed[i] = armed
+            self.event(i, M.MAV_SEVERITY_NOTICE, "Armed" if armed else "Disarmed: throttle cut")
+
+    def reject(self, i: int) -> None:
+        self.control.rejected_setpoints[i] += 1
+
+    def _accept(self, i: int) -> bool:
+        c = self.control
+        mode = int(c.mode[i])
+        if mode not in (MODE_GUIDED, MODE_FAILSAFE):
+            self.reject(i)
+            return False
+        c.sp_time_s[i] = self.t_s
+        if mode == MODE_FAILSAFE:
+            self.set_mode(i, MODE_GUIDED, "stream resumed")
+        return True
+
+    def set_velocity(self, i: int, v_ned_mps: Sequence[float]) -> bool:
+        """A ground-velocity setpoint: flown as airspeed, heading and pitch (air-relative)."""
+        v = np.array(v_ned_mps, dtype=np.float64)
+        if not np.isfinite(v).all():
+            self.reject(i)
+            return False
+        if not self._accept(i):
+            return False
+        air = v - self.wind_ned_mps  # the loops track airspeed: make it air-relative
+        c = self.control
+        horizontal = math.hypot(air[0], air[1])
+        c.sp_attitude[i] = False
+        c.sp_airspeed_mps[i] = float(np.linalg.norm(air))
+        if horizontal > 1e-6:
+            c.sp_heading_rad[i] = math.atan2(air[1], air[0])
+        # else: a vertical-only (or zero) vector has no heading: keep the last one
+        c.sp_pitch_rad[i] = math.atan2(-air[2], horizontal)
+        return True
+
+    def set_attitude(self, i: int, q_wxyz: Sequence[float], thrust: float | None) -> bool:
+        """An attitude setpoint (quaternion, thrust 0..1 or None to keep the speed loop)."""
+        q = np.array(q_wxyz, dtype=np.float64)
+        norm = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
+        if not math.isfinite(norm) or norm < 1e-6 or (thrust is not None
+                                                      and not math.isfinite(thrust)):
+            self.reject(i)
+            return False
+        if not self._accept(i):
+            return False
+        w, x, y, z = q / norm
+        c = self.control
+        c.sp_attitude[i] = True
+        c.sp_roll_rad[i] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        c.sp_pitch_rad[i] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+        c.sp_throttle[i] = math.nan if thrust is None else min(1.0, max(0.0, thrust))
+        return True
+
+    def apply(self, inputs: Sequence[Input]) -> None:
+        """Inputs in order, as the MAVLink layer applies the messages that carry them."""
+        for inp in inputs:
+            if isinstance(inp, VelocityInput):
+                self.set_velocity(inp.index, inp.v_ned_mps)
+            elif isinstance(inp, AttitudeInput):
+                self.set_attitude(inp.index, inp.q_wxyz, inp.thrust)
+            elif isinstance(inp, ModeInput):
+                self.request_mode(inp.index, inp.mode)
+            else:
+                self.set_armed(inp.index, inp.armed)
+
+    # ----- stepping -----------------------------------------------------------------------
+    def step(self) -> None:
+        """One control period: failsafe, commands, loops and physics substeps, time."""
+        self._apply_failsafe()
+        self._physics()
+        self.t_us += PERIOD_US
+
+    def _apply_failsafe(self) -> None:
+        c = self.control
+        t_s = self.t_s
+        lost = (c.mode == MODE_GUIDED) & (t_s - c.sp_time_s > self.fs_timeout_s)
+        for k in np.flatnonzero(lost):
+            self.set_mode(int(k), MODE_FAILSAFE, "stream lost")
+
+    def _commands(self) -> Commands:
+        c = self.control
+        s = self.state
+        af = self.airframe
+        guided = c.mode == MODE_GUIDED
+        alt_m = -s.pos_ned_m[:, 2]
+        climb_mps = s.airspeed_mps * np.sin(s.flight_path_rad)
+        hold_pitch = np.clip(
+            ALT_HOLD_KP * (c.hold_alt_m - alt_m) - ALT_HOLD_KD * climb_mps,
+            -ALT_HOLD_PITCH_MAX_RAD,
+            ALT_HOLD_PITCH_MAX_RAD,
+        )
+        throttle = np.where(np.isnan(c.sp_throttle), s.throttle, c.sp_throttle)
+        return Commands(
+            attitude_mode=guided & c.sp_attitude,
+            airspeed_mps=np.where(guided, c.sp_airspeed_mps, af.airspeed_cruise_mps),
+            pitch_rad=np.where(guided, c.sp_pitch_rad, hold_pitch),
+            heading_rad=np.where(guided, c.sp_heading_rad, c.hold_heading_rad),
+            roll_rad=np.where(guided, c.sp_roll_rad, 0.0),
+            throttle=throttle,
+        )
+
+    def _physics(self) -> None:
+        cmd = self._commands()
+        disarmed = ~self.control.armed
+        any_disarmed = bool(disarmed.any())
+        for _ in range(SUBSTEPS):
+            act = self.loops.update(self.state, cmd, PHYSICS_DT_S)
+            if any_disarmed:
+                act.throttle = np.where(disarmed, 0.0, act.throttle)
+            self.act = act
+            self.state = step(self.state, act, self.airframe, PHYSICS_DT_S, self.wind_ned_mps)
+        if not np.isfinite(self.state.pos_ned_m).all():
+            raise FloatingPointError("aircraft state became non-finite")

@@ -1,0 +1,182 @@
+"""fdm.core.FleetCore stepped in process, without sockets: modes, setpoints, failsafe, radio.
+
+The same behaviour the UDP suite checks end to end (tests/fdm/test_sim.py), here in
+milliseconds: a control period is one ``step()``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fdm.core import (
+    ALT_HOLD_PITCH_MAX_RAD,
+    ArmInput,
+    AttitudeInput,
+    FleetCore,
+    ModeInput,
+    VelocityInput,
+)
+from fdm.loops import TABLE2_GAINS
+from scenarios import load_scenario
+from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD
+
+PERIODS_PER_S = round(1.0 / CONTROL_PERIOD_S)
+
+
+def _core(name: str = "paper_three_drones", **kw: object) -> FleetCore:
+    return FleetCore(load_scenario(name), **kw)  # type: ignore[arg-type]
+
+
+def _wrap_deg(a_rad: float) -> float:
+    return abs(math.degrees((a_rad + math.pi) % (2 * math.pi) - math.pi))
+
+
+def test_starts_in_hold_at_the_scenario_start() -> None:
+    core = _core()
+    tel = core.snapshot()
+    assert core.t_us == 0 and tel.time_boot_ms == 0
+    assert (core.control.mode == MODE_HOLD).all() and core.control.armed.all()
+    sc = core.scenario
+    assert np.allclose(tel.rel_alt_m, sc.start_positions_m()[:, 2])
+    assert tel.lat_e7.shape == (core.n,) and tel.vel_cms.shape == (core.n, 3)
+
+
+def test_step_advances_one_control_period_and_hold_keeps_course_and_altitude() -> None:
+    core = _core()
+    tel0 = core.snapshot()
+    for _ in range(10 * PERIODS_PER_S):
+        core.step()
+    tel = core.snapshot()
+    assert core.t_us == round(10 * 1e6)
+    assert tel.time_boot_ms == 10_000
+    for i in range(core.n):
+        assert _wrap_deg(float(tel.yaw_rad[i] - tel0.yaw_rad[i])) < 2.0
+    assert np.abs(tel.rel_alt_m - tel0.rel_alt_m).max() < 2.0
+
+
+def test_velocity_setpoint_in_guided_turns_to_its_heading() -> None:
+    core = _core()
+    core.apply([ModeInput(0, MODE_GUIDED)])
+    assert int(core.control.mode[0]) == MODE_GUIDED
+    cruise = float(core.scenario.cruise_speed_mps)
+    east = (0.0, cruise, 0.0)
+    for _ in range(30 * PERIODS_PER_S):
+        core.snapshot()
+        core.apply([VelocityInput(0, east)])
+        core.step()
+    tel = core.snapshot()
+    wind = core.wind_ned_mps
+    want = math.atan2(east[1] - wind[1], east[0] - wind[0])
+    assert _wrap_deg(float(tel.yaw_rad[0]) - want) < 3.0
+    assert abs(float(tel.airspeed_mps[0]) - cruise) < 1.0
+    assert int(core.control.mode[1]) == MODE_HOLD  # the others are untouched
+
+
+def test_setpoints_outside_guided_and_non_finite_ones_are_rejected() -> None:
+    core = _core()
+    assert not core.set_velocity(1, (18.0, 0.0, 0.0))  # HOLD
+    core.request_mode(1, MODE_GUIDED)
+    assert not core.set_velocity(1, (math.nan, 0.0, 0.0))
+    assert not core.set_attitude(1, (0.0, 0.0, 0.0, 0.0), None)
+    assert not core.set_attitude(1, (1.0, 0.0, 0.0, 0.0), math.inf)
+    assert int(core.control.rejected_setpoints[1]) == 4
+    assert core.set_attitude(1, (1.0, 0.0, 0.0, 0.0), 0.5)
+    assert bool(core.control.sp_attitude[1]) and float(core.control.sp_throttle[1]) == 0.5
+
+
+def test_attitude_setpoint_rolls_to_its_bank() -> None:
+    core = _core()
+    core.request_mode(2, MODE_GUIDED)
+    bank = math.radians(20.0)
+    q = (math.cos(bank / 2), math.sin(bank / 2), 0.0, 0.0)
+    for _ in range(5 * PERIODS_PER_S):
+        core.snapshot()
+        core.apply([AttitudeInput(2, q, None)])
+        core.step()
+    assert abs(math.degrees(float(core.snapshot().roll_rad[2])) - 20.0) < 2.0
+
+
+def test_failsafe_after_the_timeout_and_recovery_on_the_next_setpoint() -> None:
+    core = _core()
+    core.request_mode(0, MODE_GUIDED)
+    core.set_velocity(0, (18.0, 0.0, 0.0))
+    steps = math.ceil(core.fs_timeout_s / CONTROL_PERIOD_S) + 2  # strictly older than it
+    for _ in range(steps):
+        core.step()
+    assert int(core.control.mode[0]) == MODE_FAILSAFE
+    texts = [t for _, t in core.events[0]]
+    assert any(t.startswith("FAILSAFE on") for t in texts)
+    core.request_mode(0, MODE_GUIDED)  # GUIDED during a failsafe: already guided
+    assert int(core.control.mode[0]) == MODE_FAILSAFE
+    assert core.set_velocity(0, (18.0, 0.0, 0.0))
+    assert int(core.control.mode[0]) == MODE_GUIDED
+    assert core.events[0][-1][1].startswith("FAILSAFE off")
+
+
+def test_hold_pitch_is_bounded_and_disarmed_cuts_throttle() -> None:
+    core = _core()
+    core.control.hold_alt_m[:] += 500.0  # far below the hold altitude: pitch saturates
+    assert np.allclose(core._commands().pitch_rad, ALT_HOLD_PITCH_MAX_RAD)
+    core.apply([ArmInput(1, False)])
+    core.step()
+    assert float(core.act.throttle[1]) == 0.0 and float(core.act.throttle[0]) > 0.0
+    assert core.events[1][-1][1].startswith("Disarmed")
+
+
+def test_parameters_write_the_shared_loops() -> None:
+    core = _core()
+    k = core.params.index_of("YAW_KP")
+    assert k is not None
+    assert core.params.get(0, k) == pytest.approx(TABLE2_GAINS.yaw.kp)
+    assert core.params.set(2, "YAW_KP", 1.5).accepted
+    assert core.loops.gains.yaw.kp == 1.5 and core.params.get(0, k) == 1.5
+    assert not core.params.set(0, "ASPD_MAX", 1e6).accepted
+    assert core.params.set(0, "FS_TIMEOUT_S", 3.0).accepted and core.fs_timeout_s == 3.0
+
+
+def test_relay_delivers_every_edge_after_the_latency() -> None:
+    core = _core(loss=0.0, latency_ms=100.0)
+    edges = len(core.radio.edges)
+    assert edges > 0
+    payloads = {s: s for s in core.sysids}
+    assert core.relay(payloads) == []
+    core.step()
+    assert core.relay(payloads) == []
+    core.step()
+    out = core.relay(payloads)  # two periods later: the first round
+    assert len(out) == edges
+    assert sorted((to, src) for to, src in out) == sorted(core.radio.edges)
+
+
+def test_lockstep_answer_bookkeeping() -> None:
+    core = _core()
+    assert list(core.silent(0)) == [0, 1, 2]
+    core.control.answer_ms[1] = 0
+    assert list(core.silent(0)) == [0, 2]
+
+
+def test_intruders_due_at_the_adsb_rate() -> None:
+    core = _core("intruder")
+    first = core.intruders_due()
+    assert first is not None and len(first.icao) >= 1
+    assert core.intruders_due() is None  # same tick: not again
+    due = 0
+    for _ in range(2 * PERIODS_PER_S):
+        core.step()
+        due += core.intruders_due() is not None
+    assert due == 4  # 2 Hz over 2 s
+    assert _core().intruders_due() is None  # no moving obstacle
+
+
+def test_two_cores_step_identically() -> None:
+    a, b = _core(), _core()
+    for core in (a, b):
+        core.request_mode(0, MODE_GUIDED)
+        for _ in range(3 * PERIODS_PER_S):
+            core.snapshot()
+            core.set_velocity(0, (15.0, 5.0, -0.5))
+            core.step()
+    assert np.array_equal(a.state.pos_ned_m, b.state.pos_ned_m)
