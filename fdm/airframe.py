@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fdm.fastnp import clip
+
 GRAVITY_MPS2 = 9.80665
 
 
@@ -113,8 +115,8 @@ def thrust_n(
     """
     thr = np.asarray(throttle, dtype=np.float64)
     v = np.asarray(airspeed_mps, dtype=np.float64)
-    fall = np.clip(1.0 - v / airframe.prop_zero_thrust_speed_mps, 0.0, 1.0)
-    return np.asarray(airframe.thrust_max_n * np.clip(thr, 0.0, 1.0) * fall, dtype=np.float64)
+    fall = clip(1.0 - v / airframe.prop_zero_thrust_speed_mps, 0.0, 1.0)
+    return np.asarray(airframe.thrust_max_n * clip(thr, 0.0, 1.0) * fall, dtype=np.float64)
 
 
 def stall_speed_mps(airframe: Airframe = DEFAULT_AIRFRAME, load_factor: float = 1.0) -> float:

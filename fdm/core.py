@@ -508,10 +508,11 @@ class FleetCore:
 
     def _physics(self) -> None:
         cmd = self._commands()
+        targets = self.loops.targets(cmd)  # the same for every substep of the period
         disarmed = ~self.control.armed
         any_disarmed = bool(disarmed.any())
         for _ in range(SUBSTEPS):
-            act = self.loops.update(self.state, cmd, PHYSICS_DT_S)
+            act = self.loops.update(self.state, cmd, PHYSICS_DT_S, targets)
             if any_disarmed:
                 act.throttle = np.where(disarmed, 0.0, act.throttle)
             self.act = act

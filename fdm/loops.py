@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe
+from fdm.fastnp import clip
 from fdm.model import Actuators, FleetState, trim_throttle
 from fdm.pid import VectorPid, wrap_pi
 
@@ -121,6 +122,22 @@ class Commands:
         )
 
 
+@dataclass(frozen=True)
+class Targets:
+    """What update() derives from one Commands alone: compute once per control period
+    (``InnerLoops.targets``) and pass it to every physics substep of that period."""
+
+    airframe: Airframe  # the airframe they were clamped to (a PARAM_SET replaces it)
+    vel: BoolArray  # velocity mode
+    att: BoolArray
+    any_att: bool
+    airspeed_mps: FloatArray  # clamped to the airframe's speed range
+    pitch_rad: FloatArray  # clamped to its pitch limit
+    trim_throttle: FloatArray  # level trim of airspeed_mps: the speed loop's feed-forward
+    throttle: FloatArray  # attitude-mode throttle, clamped
+    roll_rad: FloatArray  # attitude-mode roll, clamped
+
+
 @dataclass
 class InnerLoops:
     n: int
@@ -157,13 +174,13 @@ class InnerLoops:
         """(velocity-mode mask, airspeed command, pitch command), clamped to the airframe."""
         af = self.airframe
         vel = ~np.asarray(cmd.attitude_mode, dtype=np.bool_)
-        v_cmd = np.clip(cmd.airspeed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
-        theta_cmd = np.clip(cmd.pitch_rad, -af.pitch_limit_rad, af.pitch_limit_rad)
+        v_cmd = clip(cmd.airspeed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+        theta_cmd = clip(cmd.pitch_rad, -af.pitch_limit_rad, af.pitch_limit_rad)
         return vel, v_cmd, theta_cmd
 
     def _roll_command(self, vel: BoolArray, bank_rad: FloatArray, cmd: Commands) -> FloatArray:
         lim = self.airframe.roll_limit_rad
-        return np.where(vel, bank_rad, np.clip(cmd.roll_rad, -lim, lim))
+        return np.where(vel, bank_rad, clip(cmd.roll_rad, -lim, lim))
 
     def _record(
         self, state: FleetState, cmd: Commands, vel: BoolArray, v_cmd: FloatArray,
@@ -182,40 +199,54 @@ class InnerLoops:
         self._sync_gains()
         vel, v_cmd, theta_cmd = self._targets(cmd)
         lim = self.airframe.roll_limit_rad
-        bank = np.clip(self.gains.yaw.kp * wrap_pi(cmd.heading_rad - state.heading_rad), -lim, lim)
+        bank = clip(self.gains.yaw.kp * wrap_pi(cmd.heading_rad - state.heading_rad), -lim, lim)
         self._record(state, cmd, vel, v_cmd, theta_cmd, self._roll_command(vel, bank, cmd))
 
-    def update(self, state: FleetState, cmd: Commands, dt_s: float) -> Actuators:
-        self._sync_gains()
+    def targets(self, cmd: Commands) -> Targets:
         af = self.airframe
         vel, v_cmd, theta_cmd = self._targets(cmd)
         att = ~vel
+        lim = af.roll_limit_rad
+        return Targets(
+            airframe=af, vel=vel, att=att, any_att=bool(att.any()), airspeed_mps=v_cmd,
+            pitch_rad=theta_cmd, trim_throttle=trim_throttle(v_cmd, af),
+            throttle=clip(cmd.throttle, af.throttle_min, af.throttle_max),
+            roll_rad=clip(cmd.roll_rad, -lim, lim),
+        )  # fmt: skip
+
+    def update(
+        self, state: FleetState, cmd: Commands, dt_s: float, targets: Targets | None = None
+    ) -> Actuators:
+        """Actuators for one substep; ``targets``: ``self.targets(cmd)`` if already computed
+        (recomputed when the airframe has changed since)."""
+        self._sync_gains()
+        af = self.airframe
+        tg = targets if targets is not None and targets.airframe is af else self.targets(cmd)
+        vel = tg.vel
 
         # Speed: feed-forward the level trim of the target speed, PID the remainder.
         thr_pid = self._speed.update(
-            v_cmd, state.airspeed_mps, dt_s, feedforward=trim_throttle(v_cmd, af),
+            tg.airspeed_mps, state.airspeed_mps, dt_s, feedforward=tg.trim_throttle,
             out_min=af.throttle_min, out_max=af.throttle_max,
         )
         bank_pid = self._yaw.update(
             cmd.heading_rad, state.heading_rad, dt_s,
             out_min=-af.roll_limit_rad, out_max=af.roll_limit_rad,
         )
-        elevator = self._pitch.update(theta_cmd, state.pitch_rad, dt_s)
+        elevator = self._pitch.update(tg.pitch_rad, state.pitch_rad, dt_s)
         # Loops not flown in attitude mode keep no memory (no windup while unused).
-        if att.any():
-            self._speed.reset(att)
-            self._yaw.reset(att)
+        if tg.any_att:
+            self._speed.reset(tg.att)
+            self._yaw.reset(tg.att)
 
-        roll_cmd = self._roll_command(vel, bank_pid, cmd)
+        roll_cmd = np.where(vel, bank_pid, tg.roll_rad)
         aileron = self.gains.roll_kp * (roll_cmd - state.roll_rad) \
             - self.gains.roll_kd * state.roll_rate_rps
-        throttle = np.where(
-            vel, thr_pid, np.clip(cmd.throttle, af.throttle_min, af.throttle_max)
-        )
+        throttle = np.where(vel, thr_pid, tg.throttle)
 
-        self._record(state, cmd, vel, v_cmd, theta_cmd, roll_cmd)
+        self._record(state, cmd, vel, tg.airspeed_mps, tg.pitch_rad, roll_cmd)
         return Actuators(
-            aileron=np.clip(aileron, -1.0, 1.0),
+            aileron=clip(aileron, -1.0, 1.0),
             elevator=elevator,
             throttle=throttle,
         )

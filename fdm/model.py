@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
+from fdm.fastnp import clip
 
 FloatArray = NDArray[np.float64]
 
@@ -184,7 +185,7 @@ def trim_throttle(airspeed_mps: ArrayLike, airframe: Airframe = DEFAULT_AIRFRAME
     full = thrust_n(1.0, v, airframe)
     with np.errstate(divide="ignore", invalid="ignore"):
         thr = np.where(full > 0.0, d / np.where(full > 0.0, full, 1.0), airframe.throttle_max)
-    return np.asarray(np.clip(thr, airframe.throttle_min, airframe.throttle_max), dtype=np.float64)
+    return np.asarray(clip(thr, airframe.throttle_min, airframe.throttle_max), dtype=np.float64)
 
 
 def initial_state(
@@ -234,7 +235,7 @@ def _limit_angle(
     hi = angle >= limit_rad
     lo = angle <= -limit_rad
     rate = np.where((hi & (rate > 0.0)) | (lo & (rate < 0.0)), 0.0, rate)
-    return np.clip(angle, -limit_rad, limit_rad), rate
+    return clip(angle, -limit_rad, limit_rad), rate
 
 
 def step(
@@ -251,9 +252,9 @@ def step(
     g = af.gravity_mps2
     v0 = np.maximum(state.airspeed_mps, _MIN_AIRSPEED_MPS)
 
-    aileron = np.clip(_f64(act.aileron), -1.0, 1.0)
-    elevator = np.clip(_f64(act.elevator), -1.0, 1.0)
-    thr_cmd = np.clip(_f64(act.throttle), af.throttle_min, af.throttle_max)
+    aileron = clip(_f64(act.aileron), -1.0, 1.0)
+    elevator = clip(_f64(act.elevator), -1.0, 1.0)
+    thr_cmd = clip(_f64(act.throttle), af.throttle_min, af.throttle_max)
 
     # Lags first (exact), so the angles below integrate the end-of-step rates.
     a_p, b_p = roll_coefficients(v0, af)
@@ -272,9 +273,9 @@ def step(
     gamma = theta + (state.flight_path_rad - theta) * np.exp(-k_gamma * dt_s)
     load = np.cos(gamma) / np.cos(phi)
     v_stall = stall_speed_mps(af) * np.sqrt(np.maximum(load, 1e-6))
-    lift_deficit = np.clip(1.0 - (v0 / v_stall) ** 2, 0.0, 1.0)
+    lift_deficit = clip(1.0 - (v0 / v_stall) ** 2, 0.0, 1.0)
     gamma = gamma - g * np.cos(gamma) * lift_deficit / v0 * dt_s
-    gamma = np.clip(gamma, -np.pi / 2, np.pi / 2)
+    gamma = clip(gamma, -np.pi / 2, np.pi / 2)
 
     v_dot = airspeed_rate_mps2(thr, v0, gamma, phi, af)
     v1 = np.maximum(v0 + v_dot * dt_s, _MIN_AIRSPEED_MPS)

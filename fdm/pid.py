@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fdm.fastnp import as_fleet, clip
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -82,7 +84,7 @@ class VectorPid:
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         sp = np.asarray(setpoint, dtype=np.float64)
-        y = np.broadcast_to(np.asarray(measurement, dtype=np.float64), (self.n,))
+        y = as_fleet(measurement, self.n)
         lo = self.out_min if out_min is None else np.asarray(out_min, dtype=np.float64)
         hi = self.out_max if out_max is None else np.asarray(out_max, dtype=np.float64)
         ff = np.asarray(feedforward, dtype=np.float64)
@@ -92,7 +94,7 @@ class VectorPid:
         if self.wrap_error:
             err = wrap_pi(err)
             dy = wrap_pi(dy)
-        err = np.broadcast_to(err, (self.n,))
+        err = as_fleet(err, self.n)
         dy = np.where(self._has_prev, dy, 0.0)
 
         tau = max(self.deriv_tau_s, 0.0)
@@ -108,4 +110,4 @@ class VectorPid:
         self._has_prev[:] = True
         self.last_error = err.copy()
         u = ff + self.kp * err + self.integral + self.derivative
-        return np.asarray(np.clip(u, lo, hi), dtype=np.float64)
+        return np.asarray(clip(u, lo, hi), dtype=np.float64)

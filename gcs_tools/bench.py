@@ -4,19 +4,37 @@ Benchmarks the hot paths that decide how far fsitl scales: the vectorized physic
 loops step over N aircraft, the batch APF field over N agents (dense numpy and cKDTree
 paths), MAVLink telemetry encoding, and the memory of a large fleet. Each line states its
 target; ``--check`` exits 1 when a target is missed.
+
+``--closed-loop`` instead flies whole scenarios over MAVLink in lockstep (`fsitl run`'s
+processes: the fdm, the agent hosts, the tlog relay): the paper scenario for N = 3 and
+generated grids (scenario files written to a temporary directory) for larger N, and reports
+the fdm loop's real-time factor (from its own end-of-run line, so start-up is excluded), the
+whole run's, and the peak memory of all the run's processes per vehicle. The machine (CPU,
+cores, load average) is named with the figures, since they are only comparable on one.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import platform
+import re
 import sys
+import tempfile
+import threading
 import time
 import tracemalloc
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from scenarios import Scenario
 
 
 @dataclass
@@ -61,10 +79,12 @@ def bench_physics(n: int, sim_s: float = 1.0) -> BenchResult:
     cmd = Commands.hold(state0, af.airspeed_cruise_mps)
     steps = round(sim_s / PHYSICS_DT_S)
 
+    targets = loops.targets(cmd)  # as fdm.core: once per control period, here once
+
     def run() -> None:
         s = state0
         for _ in range(steps):
-            s = step(s, loops.update(s, cmd, PHYSICS_DT_S), af, PHYSICS_DT_S)
+            s = step(s, loops.update(s, cmd, PHYSICS_DT_S, targets), af, PHYSICS_DT_S)
 
     wall = _best_of(run, 3)
     return BenchResult(f"physics+loops, {n} aircraft", sim_s / wall, "x real time",
@@ -119,6 +139,169 @@ def bench_memory(n: int) -> BenchResult:
                        target=4096.0, higher_is_better=False)
 
 
+GRID_SPACING_M = 4.0
+GRID_HEARING_M = 10.0  # r_max: beyond it the pair field is zero, so the radio need not relay
+
+
+def grid_scenario(n: int, duration_s: float) -> Scenario:
+    """n drones on a 4 m grid (rows across the track), the leader at the front on its route
+    north, swarm_50's settings; i hears j within r_max, every follower hears the leader."""
+    from scenarios import load_scenario
+
+    template = load_scenario("swarm_50")
+    side = math.ceil(math.sqrt(n))
+    k = np.arange(n)
+    x = -(k // side) * GRID_SPACING_M
+    y = (k % side - (side - 1) / 2.0) * GRID_SPACING_M
+    alt = 300.0
+    ids = [int(i) + 1 for i in k]
+    drones = [{"id": s, "role": "leader" if s == 1 else "follower",
+               "start": {"x_m": float(x[s - 1]), "y_m": float(y[s - 1]), "alt_m": alt}}
+              for s in ids]
+    d = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
+    edges = [[i + 1, j + 1] for i in range(n) for j in range(n)
+             if i != j and (d[i, j] <= GRID_HEARING_M + 1e-9 or j == 0)]
+    slots = {str(s): {"x_m": float(x[s - 1] - x[0]), "y_m": float(y[s - 1] - y[0]),
+                      "alt_m": 0.0} for s in ids}
+    data = template.model_dump(mode="json", exclude_none=True)
+    data.update(
+        name=f"grid_{n}", description=f"{n} drones on a {GRID_SPACING_M:g} m grid (bench)",
+        duration_s=duration_s, drones=drones, topology={"edges": edges},
+        formation={"slots": slots},
+        route=[{"x_m": float(x[0]), "y_m": float(y[0]), "alt_m": alt},
+               {"x_m": float(x[0]) + 20.0 * duration_s + 1000.0, "y_m": float(y[0]),
+                "alt_m": alt}],
+    )
+    return type(template).model_validate(data)
+
+
+def machine_name() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f
+                        if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+            f"load average {load:.1f} at start")
+
+
+def _descendants_rss_kib(root: int) -> int:
+    """Summed VmRSS of every descendant process of root (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/status") as f:
+                fields = dict(line.split(":", 1) for line in f if ":" in line)
+        except OSError:
+            continue
+        pid = int(entry)
+        children.setdefault(int(fields.get("PPid", "0").strip()), []).append(pid)
+        rss[pid] = int(fields.get("VmRSS", "0 kB").split()[0])
+    total, todo = 0, list(children.get(root, []))
+    while todo:
+        pid = todo.pop()
+        total += rss.get(pid, 0)
+        todo += children.get(pid, [])
+    return total
+
+
+_FDM_LINE = re.compile(r"simulated in ([0-9.]+) s wall .* ([0-9.]+)x real time")
+
+
+@dataclass
+class ClosedLoopResult:
+    n: int
+    scenario: str
+    sim_s: float
+    fdm_loop_wall_s: float  # the fdm's loop, start-up excluded
+    run_wall_s: float  # the whole `fsitl run` flight: processes started to fdm exit
+    peak_rss_mib: float  # all of the run's processes together
+    ok: bool
+    failed: str = ""  # the processes that failed, when not ok
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.fdm_loop_wall_s if self.fdm_loop_wall_s > 0 else 0.0
+
+    @property
+    def kib_per_vehicle(self) -> float:
+        return self.peak_rss_mib * 1024.0 / self.n
+
+
+def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopResult:
+    """One lockstep flight over MAVLink: the paper scenario for n = 3, else a grid."""
+    from gcs_tools.run import RunConfig, fly, write_scenario
+    from scenarios import load_scenario
+
+    if n == 3:
+        base = load_scenario("paper_three_drones")
+        scenario = base.model_copy(update={"duration_s": duration_s})
+    else:
+        scenario = grid_scenario(n, duration_s)
+    out = workdir / scenario.name
+    out.mkdir(parents=True, exist_ok=True)
+    write_scenario(scenario, out / "generated.yaml")  # the scenario file flown, kept with it
+    peak = 0
+    done = threading.Event()
+
+    def watch() -> None:
+        nonlocal peak
+        while not done.wait(0.5):
+            peak = max(peak, _descendants_rss_kib(os.getpid()))
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    # N = 3: one process per agent, as `fsitl run`; above, one agent host per core (a lockstep
+    # tick waits for the slowest host, and more hosts than cores only add switching)
+    per_host = None if n <= 3 else math.ceil(n / (os.cpu_count() or 2))
+    try:
+        result = fly(RunConfig(scenario=scenario, out_dir=out, clock="lockstep",
+                               agents_per_process=per_host))
+    finally:
+        done.set()
+        watcher.join()
+    log = (out / "logs" / "fdm.log").read_text(errors="replace")
+    found = _FDM_LINE.search(log)
+    loop_wall = float(found.group(1)) if found else 0.0
+    failed = ", ".join(f"{p} ({result.reasons.get(p, result.returncodes.get(p))})"
+                       for p in result.failed)
+    return ClosedLoopResult(n, scenario.name, duration_s, loop_wall, result.wall_s,
+                            peak / 1024.0, result.ok and found is not None, failed)
+
+
+def run_closed_loop(sizes: list[int], duration_s: float, as_json: bool) -> int:
+    machine = machine_name()
+    results: list[ClosedLoopResult] = []
+    with tempfile.TemporaryDirectory(prefix="fsitl-bench-") as tmp:
+        for n in sizes:
+            results.append(bench_closed_loop(n, duration_s, Path(tmp)))
+    if as_json:
+        print(json.dumps({"machine": machine, "results": [
+            asdict(r) | {"realtime_factor": r.realtime_factor,
+                         "kib_per_vehicle": r.kib_per_vehicle} for r in results]}, indent=2))
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"fsitl bench --closed-loop (lockstep, MAVLink)\n{machine}")
+        for col in ("N", "scenario", "simulated", "fdm loop", "real time", "whole run",
+                    "memory / vehicle", "ok"):
+            table.add_column(col)
+        for r in results:
+            table.add_row(str(r.n), r.scenario, f"{r.sim_s:g} s", f"{r.fdm_loop_wall_s:.1f} s",
+                          f"{r.realtime_factor:.2f}x", f"{r.run_wall_s:.1f} s",
+                          f"{r.kib_per_vehicle / 1024.0:.1f} MiB",
+                          "yes" if r.ok else f"[red]no[/red] {r.failed}")
+        Console().print(table)
+    return 0 if all(r.ok for r in results) else 1
+
+
 def run_benchmarks(sizes: list[int]) -> list[BenchResult]:
     results: list[BenchResult] = []
     for n in sizes:
@@ -131,22 +314,36 @@ def run_benchmarks(sizes: list[int]) -> list[BenchResult]:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--sizes", default="3,100,1000", help="fleet sizes (comma-separated)")
+    parser.add_argument("--sizes", default=None,
+                        help="fleet sizes, comma-separated (default 3,100,1000; with "
+                             "--closed-loop 3,100,255)")
+    parser.add_argument("--closed-loop", action="store_true",
+                        help="fly the sizes over MAVLink in lockstep and report the real-time "
+                             "factor and memory per vehicle (paper scenario for 3, grids above)")
+    parser.add_argument("--duration", type=float, default=20.0, metavar="S",
+                        help="simulated seconds per closed-loop flight (default 20)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--check", action="store_true", help="exit 1 if any target is missed")
 
 
 def run(args: argparse.Namespace) -> int:
+    spec = args.sizes or ("3,100,255" if args.closed_loop else "3,100,1000")
     try:
-        sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+        sizes = [int(s) for s in spec.split(",") if s.strip()]
     except ValueError:
-        print(f"fsitl bench: --sizes: expected comma-separated integers, got {args.sizes!r}",
+        print(f"fsitl bench: --sizes: expected comma-separated integers, got {spec!r}",
               file=sys.stderr)
         return 2
-    if not sizes or min(sizes) < 1 or max(sizes) > 20000:
-        print(f"fsitl bench: --sizes: each size must be in 1..20000, got {args.sizes!r}",
+    top = 255 if args.closed_loop else 20000  # MAVLink: 255 sysids per network
+    if not sizes or min(sizes) < 1 or max(sizes) > top:
+        print(f"fsitl bench: --sizes: each size must be in 1..{top}, got {spec!r}",
               file=sys.stderr)
         return 2
+    if args.closed_loop:
+        if not args.duration > 0:
+            print("fsitl bench: --duration must be > 0", file=sys.stderr)
+            return 2
+        return run_closed_loop(sizes, args.duration, args.json)
     results = run_benchmarks(sizes)
     if args.json:
         print(json.dumps([asdict(r) | {"ok": r.ok} for r in results], indent=2))

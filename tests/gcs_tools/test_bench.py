@@ -64,3 +64,29 @@ def test_bench_bad_sizes_exit_2(sizes: str, words: str,
     assert main(["bench", "--sizes", sizes]) == 2
     out = capsys.readouterr()
     assert "--sizes" in out.err and words in out.err and out.out == ""
+
+
+@pytest.mark.parametrize("n", [10, 100, 255])
+def test_closed_loop_grid_scenarios_are_valid_scenarios(n: int, tmp_path: Path) -> None:
+    """The generated grids load like shipped files: n drones, 4 m apart, the leader heard by
+    every follower, every other edge within r_max (the flights are `fsitl bench
+    --closed-loop`'s, not a test's)."""
+    from gcs_tools.bench import GRID_HEARING_M, grid_scenario
+    from gcs_tools.run import write_scenario
+    from scenarios import load_scenario
+
+    path = tmp_path / f"grid_{n}.yaml"
+    write_scenario(grid_scenario(n, 10.0), path)
+    sc = load_scenario(path)
+    assert sc.drone_ids == list(range(1, n + 1)) and sc.duration_s == 10.0
+    start = sc.start_positions_m()
+    gaps = [math.dist(start[i], start[j]) for i in range(n) for j in range(i + 1, n)]
+    assert min(gaps) == pytest.approx(4.0)
+    edges = {(i, j) for i in sc.drone_ids for j in sc.neighbours(i)}
+    assert all((i, 1) in edges for i in sc.drone_ids if i != 1)
+    assert all(math.dist(start[i - 1], start[j - 1]) <= GRID_HEARING_M + 1e-9
+               for i, j in edges if j != 1)
+
+
+def test_closed_loop_rejects_more_than_255_vehicles() -> None:
+    assert main(["bench", "--closed-loop", "--sizes", "256"]) == 2
