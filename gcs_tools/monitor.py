@@ -16,12 +16,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import signal
 import socket
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -211,6 +213,14 @@ def run(args: argparse.Namespace) -> int:
     state = MonitorState()
     stop = threading.Event()
     console = Console()
+
+    def on_signal(_sig: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    # SIGTERM and SIGINT stop the loop alike; SIGINT installed explicitly, since a
+    # non-interactive shell starts a background job with it ignored
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
 
     def on_bound(addr: tuple[str, int]) -> None:
         print(f"fsitl monitor: listening on {addr[0]}:{addr[1]}", file=sys.stderr, flush=True)

@@ -156,7 +156,10 @@ def run(args: argparse.Namespace) -> int:
     def on_term(_sig: int, _frame: FrameType | None) -> None:
         stop.set()
 
-    signal.signal(signal.SIGTERM, on_term)
+    # SIGINT too, explicitly: a non-interactive shell starts a background job with SIGINT
+    # ignored, and Python then leaves it ignored (no KeyboardInterrupt would ever come)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_term)
 
     def on_bound(addr: tuple[str, int]) -> None:
         print(f"fsitl record: listening on {addr[0]}:{addr[1]}, writing {out}", flush=True)

@@ -288,8 +288,16 @@ def fly(cfg: RunConfig) -> RunResult:
     return result
 
 
-
-
+def describe_exit(returncode: int | None) -> str:
+    """``exit N`` or ``killed by SIGNAME`` (Popen's negative return codes)."""
+    if returncode is None:
+        return "still running"
+    if returncode < 0:
+        try:
+            return f"killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"killed by signal {-returncode}"
+    return f"exit {returncode}"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -423,8 +431,11 @@ def run(args: argparse.Namespace) -> int:
     for name_ in result.failed:
         log = cfg.out_dir / "logs" / f"{name_}.log"
         tail = log.read_text(errors="replace").splitlines()[-5:] if log.exists() else []
-        why = result.reasons.get(name_, f"exit {result.returncodes.get(name_)}")
-        print(f"{name_} failed ({why}); last lines of {log}:", file=sys.stderr)
+        why = result.reasons.get(name_, describe_exit(result.returncodes.get(name_)))
+        # name the sysids: in lockstep a dead agent is a silent vehicle the whole fleet waits on
+        sysids = result.hosts.get(name_)
+        who = f"{name_} (sysid {', '.join(map(str, sysids))})" if sysids else name_
+        print(f"{who} failed ({why}); last lines of {log}:", file=sys.stderr)
         for line in tail:
             print(f"  {line}", file=sys.stderr)
     rc = _finish(cfg, result, make_outputs=not args.no_report and result.tlog.exists())
