@@ -266,7 +266,8 @@ def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopRes
     finally:
         done.set()
         watcher.join()
-    log = (out / "logs" / "fdm.log").read_text(errors="replace")
+    log_path = out / "logs" / "fdm.log"  # absent when the agents never came up
+    log = log_path.read_text(errors="replace") if log_path.exists() else ""
     found = _FDM_LINE.search(log)
     loop_wall = float(found.group(1)) if found else 0.0
     failed = ", ".join(f"{p} ({result.reasons.get(p, result.returncodes.get(p))})"
@@ -275,12 +276,14 @@ def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopRes
                             peak / 1024.0, result.ok and found is not None, failed)
 
 
-def run_closed_loop(sizes: list[int], duration_s: float, as_json: bool) -> int:
+def run_closed_loop(sizes: list[int], duration_s: float, as_json: bool,
+                    out_dir: Path | None = None) -> int:
+    """The flights go to out_dir (kept: scenario files, logs, tlogs), else a temporary one."""
     machine = machine_name()
     results: list[ClosedLoopResult] = []
     with tempfile.TemporaryDirectory(prefix="fsitl-bench-") as tmp:
         for n in sizes:
-            results.append(bench_closed_loop(n, duration_s, Path(tmp)))
+            results.append(bench_closed_loop(n, duration_s, out_dir or Path(tmp)))
     if as_json:
         print(json.dumps({"machine": machine, "results": [
             asdict(r) | {"realtime_factor": r.realtime_factor,
@@ -322,6 +325,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "factor and memory per vehicle (paper scenario for 3, grids above)")
     parser.add_argument("--duration", type=float, default=20.0, metavar="S",
                         help="simulated seconds per closed-loop flight (default 20)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="keep the closed-loop flights (scenario files, logs, tlogs) here")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--check", action="store_true", help="exit 1 if any target is missed")
 
@@ -343,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.duration > 0:
             print("fsitl bench: --duration must be > 0", file=sys.stderr)
             return 2
-        return run_closed_loop(sizes, args.duration, args.json)
+        return run_closed_loop(sizes, args.duration, args.json, args.out)
     results = run_benchmarks(sizes)
     if args.json:
         print(json.dumps([asdict(r) | {"ok": r.ok} for r in results], indent=2))
