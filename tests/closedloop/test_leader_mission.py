@@ -137,7 +137,10 @@ def test_leader_agent_switches_to_an_uploaded_mission(tmp_path: Path) -> None:
     assert not flying.is_alive()
 
 
-FLIGHT_S = 30.0
+# The leader turns onto the new first leg at the formation's turn rate (0.15 rad/s for the
+# article's slotless formation: a 120 m radius, so it ends ~120 m off the new line, which the
+# line law closes in ~20 s): 45 s leaves it time to settle on the line.
+FLIGHT_S = 45.0
 UPLOAD_AT_S = 4.0
 
 
