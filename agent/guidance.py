@@ -281,8 +281,16 @@ class FormationGuidance:
                 self.tracker = RouteTracker(self.route, self.scenario.cruise_speed_mps, rate,
                                             self.tracker_cfg)
             self.tracker.set_max_turn_rate(rate)
-            return self.tracker.update(own.pos_ned_m, t_s, heading_tau_s,
-                                       own.vel_ned_mps).vel_ned_mps
+            flown = self.tracker.update(own.pos_ned_m, t_s, heading_tau_s,
+                                        own.vel_ned_mps).vel_ned_mps
+            if self.scenario.guidance == "consensus":
+                # The article's guidance whole, leader included (its closest-leg carrot), so
+                # the straight-line figures stay reproducible (with the tracker's line law
+                # paper_obstacle's formation entered the sphere). The tracker still keeps the
+                # leg for MISSION_CURRENT; the carrot skips legs on self-crossing routes.
+                return route_velocity(own.pos_ned_m, self._route_ned,
+                                      self.scenario.cruise_speed_mps, self.cfg)
+            return flown
         consensus = _consensus_follower(self.scenario, own, nbrs, self.row, self.cfg,
                                         self._route_ned)
         if self.scenario.guidance == "consensus":
