@@ -168,6 +168,7 @@ def _manoeuvre_checks(f: Flight, recovery_bound_s: float) -> None:
         assert m.recovery_s <= recovery_bound_s, m
 
 
+@pytest.mark.timeout(900)  # 400 s simulated: ~1 min idle, several on a loaded machine
 def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None:
     # Measured (400 s, tuned gains as the scenario declares): see README "Manoeuvres".
     f = _fly(root, "paper_turns", 400.0)
@@ -182,6 +183,7 @@ def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None
     assert f.report.max_formation_pair_after_10s_m < 8.0
 
 
+@pytest.mark.timeout(900)
 def test_climb_turn_climbs_and_turns_in_formation(root: Path) -> None:
     # Measured (200 s): see README "Manoeuvres". The leader ends 50 m up, heading east.
     f = _fly(root, "climb_turn", 200.0)
