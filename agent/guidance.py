@@ -3,10 +3,10 @@
 Interface
 ---------
 - ``FormationGuidance(scenario, row, own_id)``: one agent's guidance with its state;
-  ``velocity(own, nbrs, t_s, limits, heading_tau_s) -> (3,)`` (the avoidance layer's
-  correction is added on top by the caller) and ``set_route(route)`` for a new mission.
+  ``velocity(own, nbrs, t_s, limits, heading_tau_s) -> (3,)`` (the avoidance method turns
+  it into the commanded velocity: ``Method.velocity``) and ``set_route(route)`` for a new mission.
 - ``commands_from_velocity(v_ned, limits) -> Commands(airspeed_mps, heading_rad, pitch_rad)``,
-  ``max_turn_rate_radps(airspeed, limits)``; ``Limits`` lives in ``agent.limits``.
+  ``max_turn_rate_radps(airspeed, limits)`` (it and ``Limits`` live in ``agent.limits``).
 - The article's consensus pieces, kept for ``guidance: consensus``: ``consensus_velocity``,
   ``rejoin_velocity``, ``route_velocity`` (the old closest-leg carrot, no longer flown by a
   leader) and the stateless ``navigation_velocity``.
@@ -39,7 +39,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agent.limits import GRAVITY_MPS2, Limits
+from agent.limits import Limits
+from agent.limits import max_turn_rate_radps as max_turn_rate_radps  # re-exported
 from agent.methods import NeighbourStates, OwnState
 from agent.mission import RouteTracker, TrackerConfig
 from agent.slots import (
@@ -89,11 +90,6 @@ def commands_from_velocity(
     speed = math.sqrt(north * north + east * east + up * up)
     speed = min(max(speed, limits.airspeed_min_mps), limits.airspeed_max_mps)
     return Commands(speed, heading, pitch)
-
-
-def max_turn_rate_radps(airspeed_mps: float, limits: Limits) -> float:
-    """Coordinated-turn rate at the bank limit: g tan(phi_max) / V."""
-    return GRAVITY_MPS2 * math.tan(limits.roll_limit_rad) / max(airspeed_mps, 1e-6)
 
 
 def _unit(v: FloatArray) -> FloatArray | None:

@@ -1,7 +1,7 @@
 """The airframe limits an agent flies within, as its vehicle's parameters state them.
 
 Interface: ``Limits`` (from ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG via
-``Limits.from_params``) and ``GRAVITY_MPS2``.
+``Limits.from_params``), ``GRAVITY_MPS2`` and ``max_turn_rate_radps(airspeed, limits)``.
 """
 
 from __future__ import annotations
@@ -48,3 +48,8 @@ class Limits:
             pitch_limit_rad=math.radians(params["LIM_PTCH_DEG"]),
             roll_limit_rad=math.radians(params["LIM_ROLL_DEG"]),
         )
+
+
+def max_turn_rate_radps(airspeed_mps: float, limits: Limits) -> float:
+    """Coordinated-turn rate at the bank limit: g tan(phi_max) / V."""
+    return GRAVITY_MPS2 * math.tan(limits.roll_limit_rad) / max(airspeed_mps, 1e-6)

@@ -1,13 +1,19 @@
-"""Avoidance methods: one small interface, a registry, and the four methods compared.
+"""Avoidance methods: one small interface, a registry, and the methods compared.
 
 Interface
 ---------
-- ``OwnState``, ``NeighbourStates``, ``Obstacles``: the agent's inputs (NED metres, m/s).
+- ``OwnState``, ``NeighbourStates``, ``Obstacles``: the agent's inputs (NED metres, m/s);
+  ``Envelope``: what the vehicle can fly now (its limits, its heading loop's lag).
 - ``Method`` protocol: ``name``, ``uses_weights``, ``uses_velocity_term``,
   ``neighbours(scenario, i) -> list[int]`` (who i hears), ``correction(own, nbrs, obstacles,
   row) -> (3,)`` (the field's velocity correction: pair part |.| <= row.max_correction_mps,
-  plus the obstacle part, |.| <= row.obstacle_params.max_repulsion_mps).
-- ``METHODS`` (name -> method) and ``get_method(name)`` (``UnknownMethodError`` lists names).
+  plus the obstacle part, |.| <= row.obstacle_params.max_repulsion_mps),
+  ``velocity(v_nav, own, nbrs, obstacles, row, envelope) -> (3,)`` (the velocity the agent
+  commands: for the field methods v_nav + correction; ORCA and CBF replace or filter it) and
+  ``stats() -> dict`` (the method's own counters, for the agent's exit summary).
+- ``METHODS`` (name -> method) and ``get_method(name)`` (``UnknownMethodError`` lists names);
+  ``new_method(name)``: a fresh instance, for a method that keeps state per agent (CBF's warm
+  start and counters).
 
 Methods:
 - ``improved``: the scenario's topology and weights a_ij, obstacle velocity term on.
@@ -15,9 +21,14 @@ Methods:
   (the article's baseline).
 - ``no-weights``: the scenario's topology, uniform weights (ablation of a_ij).
 - ``no-velocity-term``: the scenario's topology and weights, k(V_o) = 0 (ablation).
+- ``orca``: no field; ORCA (RVO2-3D) on the navigation velocity, bounded to the fixed wing
+  (``agent.orca``). The scenario's topology and weights (the latter only for guidance).
+- ``cbf``: the improved APF's velocity through a control-barrier-function safety filter
+  (``agent.cbf``): h = |p|^2 - d^2 against neighbours (d = r_min) and obstacles (d = radius
+  + the obstacle field's r_min).
 
 Adding a method = one new ``FieldMethod`` subclass setting its class attributes (or
-overriding ``neighbours`` / ``correction``) plus one line in ``METHODS``.
+overriding ``neighbours`` / ``correction`` / ``velocity``) plus one line in ``METHODS``.
 """
 
 from __future__ import annotations
@@ -28,7 +39,10 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from agent.cbf import CbfConfig, CbfFilter, barriers
 from agent.field import obstacle_corrections, pair_corrections
+from agent.limits import Limits
+from agent.orca import OrcaConfig, bound_to_fixed_wing, orca_velocity
 from agent.topology import TopologyRow
 from scenarios import Scenario
 
@@ -66,6 +80,14 @@ class Obstacles:
         return Obstacles(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
 
 
+@dataclass(frozen=True)
+class Envelope:
+    """What the vehicle can fly now, for methods that shape the whole velocity."""
+
+    limits: Limits
+    heading_tau_s: float  # the heading loop's time constant (agent.slots)
+
+
 class Method(Protocol):
     @property
     def name(self) -> str: ...
@@ -81,6 +103,11 @@ class Method(Protocol):
     def correction(
         self, own: OwnState, nbrs: NeighbourStates, obstacles: Obstacles, row: TopologyRow
     ) -> FloatArray: ...
+
+    def velocity(self, v_nav: FloatArray, own: OwnState, nbrs: NeighbourStates,
+                 obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray: ...
+
+    def stats(self) -> dict[str, float]: ...
 
 
 def bound_norm(v: FloatArray, max_norm: float) -> FloatArray:
@@ -140,6 +167,17 @@ class FieldMethod:
             )
         return v
 
+    def velocity(self, v_nav: FloatArray, own: OwnState, nbrs: NeighbourStates,
+                 obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray:
+        """The commanded velocity: navigation velocity + the field's correction."""
+        v_corr = self.correction(own, nbrs, obstacles, row)
+        result: FloatArray = (np.asarray(v_nav, dtype=np.float64)
+                              + np.asarray(v_corr, dtype=np.float64))
+        return result
+
+    def stats(self) -> dict[str, float]:
+        return {}
+
 
 class TraditionalMethod(FieldMethod):
     name = "traditional"
@@ -158,9 +196,60 @@ class NoVelocityTermMethod(FieldMethod):
     uses_velocity_term = False
 
 
+class OrcaMethod(FieldMethod):
+    """ORCA replaces the field: preferred velocity = v_nav, bounded to the fixed wing.
+
+    Radii: r_min / 2 per drone (a pair keeps r_min between centres); an obstacle's radius
+    plus the obstacle field's r_min, less the drone's own half.
+    """
+
+    name = "orca"
+    uses_velocity_term = False
+    cfg = OrcaConfig()
+
+    def velocity(self, v_nav: FloatArray, own: OwnState, nbrs: NeighbourStates,
+                 obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray:
+        own_radius = 0.5 * row.pair_params.r_min_m
+        pos = np.asarray(own.pos_ned_m, dtype=np.float64)
+        rel = np.vstack([nbrs.pos_ned_m - pos, obstacles.centers_ned_m - pos])
+        vel = np.vstack([nbrs.vel_ned_mps, obstacles.vel_ned_mps])
+        radii = np.concatenate([
+            np.full(nbrs.ids.size, own_radius),
+            np.maximum(obstacles.radii_m + row.obstacle_params.r_min_m - own_radius, 1e-3)])
+        limits = envelope.limits
+        v = orca_velocity(np.asarray(v_nav, dtype=np.float64), own.vel_ned_mps, rel, vel,
+                          radii, own_radius, limits.airspeed_max_mps, self.cfg)
+        return bound_to_fixed_wing(v, own.vel_ned_mps, limits, envelope.heading_tau_s)
+
+
+class CbfMethod(FieldMethod):
+    """The improved APF's velocity, filtered by the CBF-QP (state: one filter per agent)."""
+
+    name = "cbf"
+
+    def __init__(self, cfg: CbfConfig | None = None) -> None:
+        self.filter = CbfFilter(cfg)
+
+    def velocity(self, v_nav: FloatArray, own: OwnState, nbrs: NeighbourStates,
+                 obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray:
+        v_nom = super().velocity(v_nav, own, nbrs, obstacles, row, envelope)
+        safe = np.concatenate([np.full(nbrs.ids.size, row.pair_params.r_min_m),
+                               obstacles.radii_m + row.obstacle_params.r_min_m])
+        barrier = barriers(own.pos_ned_m, np.vstack([nbrs.pos_ned_m, obstacles.centers_ned_m]),
+                           np.vstack([nbrs.vel_ned_mps, obstacles.vel_ned_mps]), safe,
+                           self.filter.cfg.alpha_per_s)
+        return self.filter.filter(v_nom, own.vel_ned_mps, barrier, envelope.limits)
+
+    def stats(self) -> dict[str, float]:
+        f = self.filter
+        return {"cbf_ticks": float(f.ticks), "cbf_infeasible_ticks": float(f.infeasible_ticks),
+                "cbf_max_violation_mps": f.max_violation_mps}
+
+
 METHODS: dict[str, Method] = {
     m.name: m
-    for m in (FieldMethod(), TraditionalMethod(), NoWeightsMethod(), NoVelocityTermMethod())
+    for m in (FieldMethod(), TraditionalMethod(), NoWeightsMethod(), NoVelocityTermMethod(),
+              OrcaMethod(), CbfMethod())
 }
 
 
@@ -174,3 +263,9 @@ def get_method(name: str) -> Method:
     except KeyError:
         known = ", ".join(sorted(METHODS))
         raise UnknownMethodError(f"unknown method {name!r}; choose one of: {known}") from None
+
+
+def new_method(name: str) -> Method:
+    """A fresh instance of method ``name``: its own state, not shared with other agents."""
+    method: Method = type(get_method(name))()
+    return method

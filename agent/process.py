@@ -58,10 +58,11 @@ from agent.attitude import AttitudeController
 from agent.guidance import FormationGuidance, commands_from_velocity
 from agent.limits import Limits
 from agent.link import AgentLink
-from agent.methods import Obstacles, OwnState, get_method
+from agent.methods import Envelope, Obstacles, OwnState, get_method, new_method
 from agent.mission_client import MissionClient, MissionUpdate
 from agent.neighbours import NeighbourTable
 from agent.slots import heading_time_constant_s
+from agent.summary import TickTimes, summary_line
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
@@ -164,7 +165,7 @@ class Agent:
         """``topology``: the method's rows for this scenario, when a host shares one."""
         self.cfg = cfg
         self.scenario = cfg.scenario
-        self.method = get_method(cfg.method)
+        self.method = new_method(cfg.method)  # its own instance: CBF keeps state per agent
         self.topology = topology if topology is not None else topology_for(self.scenario,
                                                                            self.method)
         self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port)
@@ -184,6 +185,7 @@ class Agent:
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
         self.stop_reason: str | None = None
+        self.times = TickTimes()
         self.mission = MissionClient(cfg.sysid, self.scenario.home)
         self.mission_switches = 0  # downloads that changed the leader's route
         # Item seqs of the flown route's points on the vehicle (None: the vehicle's mission
@@ -319,7 +321,10 @@ class Agent:
             return
         if self.own.custom_mode != MODE_GUIDED or not self.own.armed:
             self._engage()  # precedes the setpoint on the same socket, so it is applied first
+        started_cpu = time.thread_time()
         values = self.compute(time_boot_ms * 1e-3)
+        self.times.ticks += 1
+        self.times.compute_cpu_s += time.thread_time() - started_cpu
         self._report_progress()  # before the setpoint: the vehicle applies it this tick
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
@@ -381,8 +386,10 @@ class Agent:
         tau = heading_time_constant_s(self.params["YAW_KP"], self.params["YAW_KD"],
                                       self.scenario.cruise_speed_mps)
         v_nav = self.guidance.velocity(own, nbrs, t_s, self.limits, tau)
-        v_corr = self.method.correction(own, nbrs, obstacles, self.row)
-        v_cmd = np.asarray(v_nav, dtype=np.float64) + np.asarray(v_corr, dtype=np.float64)
+        started_cpu = time.thread_time()
+        v_cmd = self.method.velocity(v_nav, own, nbrs, obstacles, self.row,
+                                     Envelope(self.limits, tau))
+        self.times.avoidance_cpu_s += time.thread_time() - started_cpu
         airspeed, heading, pitch = commands_from_velocity(v_cmd, self.limits,
                                                           fallback_heading_rad=self.own.yaw_rad)
         if self.cfg.output == "velocity":
@@ -406,6 +413,10 @@ class Agent:
             self.link.send_velocity(time_boot_ms, (values[0], values[1], values[2]))
         else:
             self.link.send_attitude(time_boot_ms, *values)
+
+    def summary(self) -> str:
+        """The exit summary line (``agent.summary``): ticks, CPU per tick, method counters."""
+        return summary_line(self.cfg.sysid, self.cfg.method, self.times, self.method.stats())
 
     # -- loop ---------------------------------------------------------------------------
     def heartbeat_lost(self) -> bool:
@@ -533,6 +544,7 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
         selector.close()
         for agent in agents:
             agent.link.close()
+            print(agent.summary(), file=sys.stderr, flush=True)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return rc

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from gcs_tools import agent_summary
 from gcs_tools.report import atomic_write
 from gcs_tools.run import METHOD_CHOICES, effective_scenario, write_scenario
 from scenarios import Scenario, ScenarioError, load_scenario
@@ -167,7 +168,8 @@ COLUMNS = ("method", "runs", "converged", "convergence time (s)",
            "collision rate [95 % CI]", "min separation (m)", "worst min separation (m)",
            "obstacle clearance (m)", "runs inside an obstacle",
            "leader deviation (m)", "follower deviation (m)", "msgs / agent / s",
-           "radio states heard / agent / s")
+           "radio states heard / agent / s", "avoidance CPU / agent / tick (µs)",
+           "CBF infeasible periods / run")
 
 FORMATION_COLUMNS = ("method", "runs", "formation error RMS (m)", "formation error max (m)",
                      "time out of formation (s)", "manoeuvres / run", "worst recovery (s)",
@@ -192,6 +194,13 @@ NOTES = """
   per simulated second under the method's topology (the article's "communication usage"):
   mean |N_i| x 20 Hz x (1 - loss). It follows from the topology by construction (`traditional`
   hears every drone), so it is stated, not measured.
+- *avoidance CPU / agent / tick*: the CPU time (the agent thread's, not wall time) of the
+  method's part of each control period (APF field; ORCA; APF + CBF-QP), mean over the
+  agents of a run, then mean ± std over the runs; from each agent's exit summary in run.json.
+  Measured with the other processes of the flight (and whatever else the machine runs) on
+  the same cores, so it is an upper bound of what the method costs alone.
+- *CBF infeasible periods*: control periods in which the CBF-QP had no solution and the
+  least-violating one was flown, summed over the agents of a run ("n/a" for other methods).
 - Formation table, all over formation pairs after the first 10 s of each run: *formation
   error* is each run's RMS / max of |d - desired|; *time out of formation* the time some pair
   was outside ±10 %; *within [r_min, r_max]* the share of runs in which no formation pair went
@@ -201,6 +210,16 @@ NOTES = """
   ±10 % for good, over the runs that recovered from all of theirs; *runs not recovered*
   counts, of the runs with a manoeuvre, those where some manoeuvre never recovered.
 """
+
+
+def _agent_mean(report: dict[str, Any], key: str) -> float | None:
+    values = [float(a[key]) for a in report.get("agents", []) if key in a]
+    return float(np.mean(values)) if values else None
+
+
+def _agent_sum(report: dict[str, Any], key: str) -> float | None:
+    values = [float(a[key]) for a in report.get("agents", []) if key in a]
+    return float(np.sum(values)) if values else None
 
 
 def _rate(k: int, n: int) -> str:
@@ -274,6 +293,8 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
             _mean_std([_per_drone_mean(r, "messages_per_s_per_agent") for r in reps], ".1f"),
             f"{radio_rates[row.method]:.0f}" if radio_rates and row.method in radio_rates
             else "n/a",
+            _mean_std([_agent_mean(r, "avoidance_cpu_us_per_tick") for r in reps], ".0f"),
+            _mean_std([_agent_sum(r, "cbf_infeasible_ticks") for r in reps], ".1f"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Formation keeping after the first 10 s, and recovery after manoeuvres", "",
@@ -355,6 +376,7 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
         if flights.fly(path, method, run_dir, duration) != 0:
             return None
         report = build_report(run_dir / "flight.tlog", scen, method, run_seed)
+        report["agents"] = agent_summary.read(run_dir)  # CPU per tick, method counters
         atomic_write(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
         return report
 

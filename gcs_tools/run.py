@@ -42,7 +42,9 @@ if TYPE_CHECKING:
     from gcs_tools.metrics import MetricContext, Report
     from gcs_tools.tlog import FlightLog
 
-METHOD_CHOICES = ("improved", "traditional", "no-weights", "no-velocity-term")
+# agent.methods.METHODS' names, spelled out so that `fsitl` starts without the agent's imports
+# (scipy); tests/agent/test_methods.py holds the two equal.
+METHOD_CHOICES = ("improved", "traditional", "no-weights", "no-velocity-term", "orca", "cbf")
 # Up to this many drones every agent gets its own process (the DESIGN default).
 ONE_PER_PROCESS_MAX = 10
 HOSTS_PER_CORE = 2
@@ -276,6 +278,9 @@ def fly(cfg: RunConfig) -> RunResult:
         _stop_all(procs)
         relay.stop()
     result.wall_s = time.monotonic() - started
+    from gcs_tools import agent_summary
+
+    agent_summary.record(out)  # their CPU per tick and method counters, into run.json
     for name, p in procs.items():
         result.returncodes[name] = p.returncode
     fdm_rc = result.returncodes.get("fdm")

@@ -40,7 +40,8 @@ def scenario(**overrides: Any) -> Scenario:
 
 
 def test_registry_names_and_unknown_method_error() -> None:
-    assert set(METHODS) == {"improved", "traditional", "no-weights", "no-velocity-term"}
+    assert set(METHODS) == {"improved", "traditional", "no-weights", "no-velocity-term", "orca",
+                            "cbf"}
     assert all(get_method(n).name == n for n in METHODS)
     with pytest.raises(UnknownMethodError) as err:
         get_method("magic")
