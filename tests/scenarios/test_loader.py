@@ -16,8 +16,9 @@ from scenarios import (
     shipped_scenarios,
 )
 
-SHIPPED = ["climb_turn", "dense_ten", "intruder", "paper_obstacle", "paper_three_drones",
-           "paper_turns", "paper_turns_slotless", "racetrack_ten", "swarm_50"]
+SHIPPED = ["climb_turn", "dense_ten", "head_on", "intruder", "paper_obstacle",
+           "paper_three_drones", "paper_turns", "paper_turns_slotless", "racetrack_ten",
+           "swarm_50"]
 
 
 def base_data() -> dict[str, object]:
