@@ -65,7 +65,7 @@ def test_compare_short_run_every_method(tmp_path: Path) -> None:
     assert md in proc.stdout  # also printed
     # the line that names scenario, seeds, methods and run count
     assert ("Scenario `paper_three_drones`; methods improved, traditional, no-weights, "
-            "no-velocity-term; 2 runs per method, seeds 7..8") in md
+            "no-velocity-term, orca, cbf; 2 runs per method, seeds 7..8") in md
     rows = table_rows(md)
     assert list(rows) == list(METHOD_CHOICES)
     assert list(next(iter(rows.values()))) == list(COLUMNS)
@@ -235,6 +235,7 @@ def test_render_table_statistics() -> None:
     assert imp["min separation (m)"] == "2.500 ± 0.500"
     assert imp["worst min separation (m)"] == "2.000"
     assert imp["collision rate [95 % CI]"] == "0 % [0, 56] %"
+    assert imp["avoidance CPU / agent / tick (µs)"] == "n/a"  # no agent summaries
     assert trad["runs"] == "1 (2 failed)"
     assert trad["convergence time (s)"] == "12.0 (n=1)"
     assert trad["collision rate [95 % CI]"] == "100 % [21, 100] %"
@@ -298,3 +299,19 @@ def test_render_formation_table() -> None:
     assert trad["worst recovery (s)"] == "n/a" and trad["runs not recovered"] == "n/a"
     assert trad["within [r_min, r_max] [95 % CI]"] == "n/a"  # no r_max known
     assert set(t["old"].values()) <= {"old", "1", "n/a"}
+
+
+def test_render_table_agent_cpu_and_cbf_infeasible_columns() -> None:
+    """From the agents' exit summaries compare keeps in each report (agent.summary)."""
+    header = CompareHeader("demo", ("cbf",), 2, 0, 0.3, 20.0)
+    reps = []
+    for seed, (cpu, infeasible) in enumerate([((100.0, 300.0), (0.0, 3.0)),
+                                              ((200.0, 400.0), (1.0, 0.0))]):
+        rep = _report(seed, 10.0, 0, 3.0)
+        rep["agents"] = [{"sysid": k + 1, "avoidance_cpu_us_per_tick": c,
+                          "cbf_infeasible_ticks": n}
+                         for k, (c, n) in enumerate(zip(cpu, infeasible, strict=True))]
+        reps.append(rep)
+    row = table_rows(render_table({"cbf": MethodRow("cbf", reps)}, header))["cbf"]
+    assert row["avoidance CPU / agent / tick (µs)"] == f"250 ± {math.sqrt(5000):.0f}"  # 200, 300
+    assert row["CBF infeasible periods / run"] == f"2.0 ± {math.sqrt(2):.1f}"  # 3, 1 summed
