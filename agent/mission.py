@@ -40,8 +40,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.attitude import wrap_pi
-from scenarios.frames import local_to_ned
+from scenarios.frames import local_to_ned, wrap_pi
 from scenarios.route import Route
 
 FloatArray = NDArray[np.float64]

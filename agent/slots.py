@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.attitude import wrap_pi
 from agent.limits import GRAVITY_MPS2, Limits
 from scenarios import Scenario
+from scenarios.frames import wrap_pi
 
 FloatArray = NDArray[np.float64]
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fdm.fastnp import clip
+from scenarios.fastnp import clip
 
 GRAVITY_MPS2 = 9.80665
 

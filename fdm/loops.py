@@ -24,9 +24,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe
-from fdm.fastnp import clip
 from fdm.model import Actuators, FleetState, trim_throttle
-from fdm.pid import VectorPid, wrap_pi
+from scenarios.fastnp import clip
+from scenarios.frames import wrap_pi
+from scenarios.pid import VectorPid
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -30,7 +30,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
-from fdm.fastnp import clip
+from scenarios.fastnp import clip
+from scenarios.frames import wrap_pi
 
 FloatArray = NDArray[np.float64]
 
@@ -207,7 +208,7 @@ def initial_state(
         pos_ned_m=pos,
         airspeed_mps=v,
         flight_path_rad=zeros.copy(),
-        heading_rad=_wrap(np.broadcast_to(_f64(heading_rad), (n,)).copy()),
+        heading_rad=wrap_pi(np.broadcast_to(_f64(heading_rad), (n,)).copy()),
         roll_rad=zeros.copy(),
         roll_rate_rps=zeros.copy(),
         pitch_rad=zeros.copy(),
@@ -215,11 +216,6 @@ def initial_state(
         throttle=trim_throttle(v, airframe),
         energy_j=zeros.copy(),
     )
-
-
-def _wrap(angle_rad: FloatArray) -> FloatArray:
-    """Wrap to [-pi, pi)."""
-    return np.asarray(np.mod(angle_rad + np.pi, 2.0 * np.pi) - np.pi, dtype=np.float64)
 
 
 def _lag(x: FloatArray, a: FloatArray, b_u: FloatArray, dt_s: float) -> FloatArray:
@@ -280,7 +276,7 @@ def step(
     v_dot = airspeed_rate_mps2(thr, v0, gamma, phi, af)
     v1 = np.maximum(v0 + v_dot * dt_s, _MIN_AIRSPEED_MPS)
 
-    psi = _wrap(state.heading_rad + g * np.tan(phi) / v1 * dt_s)
+    psi = wrap_pi(state.heading_rad + g * np.tan(phi) / v1 * dt_s)
 
     new = replace(
         state,

@@ -5,6 +5,8 @@ of the same shape): ``local_to_ned``, ``ned_to_local``, ``ned_to_geodetic(ned, h
 ``geodetic_to_ned(lla, home)``, ``local_to_geodetic(local, home)``,
 ``geodetic_to_local(lla, home)``. Geodetic points are (lat_deg, lon_deg, alt_m) on WGS84;
 ``home`` is anything with ``lat_deg``, ``lon_deg``, ``alt_m`` (e.g. ``schema.Home``).
+``wrap_pi(angle_rad)``: the one angle wrap, to (-pi, pi], for floats and arrays alike (the
+vehicle's heading state, its heading loop and the agents' course laws must agree on it).
 NED and local are about home, alt measured from home's altitude along home's vertical: the
 local frame is home's tangent plane, so a point at local alt h, r metres away, is about
 r^2 / (2 R_earth) higher above the ellipsoid than h + home.alt_m (1.5 m at the paper's 4.4 km).
@@ -12,7 +14,8 @@ r^2 / (2 R_earth) higher above the ellipsoid than h + home.alt_m (1.5 m at the p
 
 from __future__ import annotations
 
-from typing import Protocol
+import math
+from typing import Protocol, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -32,6 +35,21 @@ class HomeLike(Protocol):
 
     @property
     def alt_m(self) -> float: ...
+
+
+@overload
+def wrap_pi(angle_rad: float) -> float: ...
+
+
+@overload
+def wrap_pi(angle_rad: npt.NDArray[np.floating]) -> FloatArray: ...
+
+
+def wrap_pi(angle_rad: float | npt.NDArray[np.floating]) -> float | FloatArray:
+    """Wrap to (-pi, pi]."""
+    if isinstance(angle_rad, float | int):
+        return math.pi - (math.pi - angle_rad) % (2.0 * math.pi)
+    return np.asarray(np.pi - np.mod(np.pi - angle_rad, 2.0 * np.pi), dtype=np.float64)
 
 
 def _points(p: npt.ArrayLike) -> FloatArray:

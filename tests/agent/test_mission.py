@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from agent.attitude import wrap_pi
 from agent.limits import GRAVITY_MPS2
 from agent.mission import RouteTracker, TrackerConfig
 from agent.slots import heading_time_constant_s
+from scenarios.frames import wrap_pi
 from scenarios.route import Route
 
 FloatArray = NDArray[np.float64]
@@ -95,13 +95,8 @@ def assert_turns_within_limit(f: Flight, max_rate: float = MAX_RATE,
     accel = np.abs(np.diff(f.rate_cmd_radps)) / DT_S
     assert float(np.max(accel)) <= max_rate / ramp_s * (1.0 + 1e-9)
     assert float(np.max(accel)) > 0.5 * max_rate / ramp_s  # the ramp was actually exercised
-    steps = np.abs(wrap_pi_array(np.diff(f.course_cmd_rad)))
+    steps = np.abs(wrap_pi(np.diff(f.course_cmd_rad)))
     assert float(np.max(steps)) <= max_rate * DT_S * (1.0 + 1e-9)
-
-
-def wrap_pi_array(a: FloatArray) -> FloatArray:
-    out: FloatArray = (a + math.pi) % (2.0 * math.pi) - math.pi
-    return out
 
 
 def fillet_gap_m(turn_rad: float, speed_mps: float = CRUISE_MPS,
@@ -179,8 +174,8 @@ def test_hold_keeps_the_last_legs_course_past_the_end() -> None:
     past = along_past_end > 100.0
     assert int(past.sum()) > 200  # flown well past W4 (> 10 s)
     assert np.all(f.leg[past] == 3)
-    assert float(np.max(np.abs(wrap_pi_array(f.course_cmd_rad[past] - chi_last)))) < 1e-3
-    assert float(np.max(np.abs(wrap_pi_array(f.psi_rad[past] - chi_last)))) < 1e-2
+    assert float(np.max(np.abs(wrap_pi(f.course_cmd_rad[past] - chi_last)))) < 1e-3
+    assert float(np.max(np.abs(wrap_pi(f.psi_rad[past] - chi_last)))) < 1e-2
     cross = (f.pos_ned_m[past, :2] - pts[4, :2]) @ np.array([-u[1], u[0]])
     assert float(np.max(np.abs(cross))) < 1.0
 
@@ -209,7 +204,7 @@ def test_loop_flies_the_closing_leg_and_counts_laps() -> None:
     np.testing.assert_array_equal(f.laps, f.leg // 4)  # a lap counted on entering leg 0
     # The closing leg W3 -> W0 is flown (westward course), then leg 0 northward again.
     on_closing = f.leg % 4 == 3
-    assert np.all(np.abs(wrap_pi_array(f.course_cmd_rad[on_closing] + math.pi / 2)) < math.pi)
+    assert np.all(np.abs(wrap_pi(f.course_cmd_rad[on_closing] + math.pi / 2)) < math.pi)
     mid_closing = on_closing & (np.abs(f.pos_ned_m[:, 1] - 200.0) < 50.0)
     assert mid_closing.any()
     np.testing.assert_allclose(f.course_cmd_rad[mid_closing], -math.pi / 2, atol=math.radians(15))
@@ -312,7 +307,7 @@ def test_displaced_leader_returns_to_its_line_within_the_turn_limit() -> None:
     for max_rate in (MAX_RATE, 0.05):
         _, f = fly(route(STRAIGHT), 90.0, (100.0, OFFSET_M, -ALT_M), 0.0, max_rate=max_rate)
         assert np.all(np.abs(f.rate_cmd_radps) <= max_rate + 1e-12)
-        steps = np.abs(wrap_pi_array(np.diff(f.course_cmd_rad)))
+        steps = np.abs(wrap_pi(np.diff(f.course_cmd_rad)))
         assert float(np.max(steps)) <= max_rate * DT_S * (1.0 + 1e-9)
         east = f.pos_ned_m[:, 1]
         assert float(np.min(east)) > -1.0  # no swing through the line (into the formation)

@@ -1,4 +1,4 @@
-"""fdm.pid / fdm.loops / fdm.analysis: margins, the same loops in the discrete sim, limits."""
+"""scenarios.pid / fdm.loops / fdm.analysis: margins, the same loops in the discrete sim, limits."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from fdm import analysis
 from fdm.airframe import DEFAULT_AIRFRAME
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, LoopGains
 from fdm.model import FleetState, initial_state, step
-from fdm.pid import VectorPid, wrap_pi
+from scenarios.frames import wrap_pi
+from scenarios.pid import VectorPid
 
 AF = DEFAULT_AIRFRAME
 DT = 0.01

@@ -1,5 +1,9 @@
 """Vectorized discrete PID over N aircraft: filtered derivative, anti-windup, output limits.
 
+Shared by both sides of the link: the vehicle's inner loops (fdm.loops) and an agent that
+closes the speed and heading loops itself (agent.attitude, ``--output attitude``) run the
+same law with the same SPD_*/YAW_* gains, so both output modes fly the same loops.
+
 Interface: ``VectorPid(n, kp, ki, kd, deriv_tau_s, out_min, out_max, wrap_error=False)`` with
 ``update(setpoint, measurement, dt_s, feedforward=0, out_min=None, out_max=None) -> u`` and
 ``reset(mask=None)``. ``kp``, ``ki``, ``kd``, ``deriv_tau_s`` are plain attributes: a GCS
@@ -24,16 +28,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fdm.fastnp import as_fleet, clip
+from scenarios.fastnp import as_fleet, clip
+from scenarios.frames import wrap_pi
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-
-def wrap_pi(angle_rad: ArrayLike) -> FloatArray:
-    """Wrap to (-pi, pi]."""
-    a = np.asarray(angle_rad, dtype=np.float64)
-    return np.asarray(np.pi - np.mod(np.pi - a, 2.0 * np.pi), dtype=np.float64)
 
 
 class VectorPid:
