@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from gcs_tools.report import atomic_write
 from gcs_tools.run import METHOD_CHOICES, effective_scenario, write_scenario
+from gcs_tools.rundir import REPORT_JSON, TLOG, atomic_write
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
     add_radio_arguments,
@@ -354,8 +354,8 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
         run_dir.mkdir(parents=True, exist_ok=True)
         if flights.fly(path, method, run_dir, duration) != 0:
             return None
-        report = build_report(run_dir / "flight.tlog", scen, method, run_seed)
-        atomic_write(run_dir / "report.json", json.dumps(report, indent=2) + "\n")
+        report = build_report(run_dir / TLOG, scen, method, run_seed)
+        atomic_write(run_dir / REPORT_JSON, json.dumps(report, indent=2) + "\n")
         return report
 
     tasks = [(m, s) for s in range(seed, seed + runs) for m in methods]

@@ -36,7 +36,7 @@ from gcs_tools.metrics import (
     obstacle_clearance_series_m,
     pair_distances,
 )
-from gcs_tools.report import load_inputs, method_beside
+from gcs_tools.rundir import load_inputs, method_beside
 from gcs_tools.tlog import FlightLog
 
 MAX_PAIR_LINES = 12

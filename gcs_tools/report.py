@@ -5,11 +5,11 @@ Interface:
   (the JSON object, exactly the keys of ``metrics.Report``).
 - ``render_markdown(report) -> str``.
 - ``write_flight_outputs(tlog_path, scenario, out_dir, method, seed) -> Report``: report.json,
-  report.md and the plots, each written to a temp file then renamed (``atomic_write``: readers
-  never see a half-written file); ``write_outputs(flight, ctx, report, out_dir)`` does the same
-  for a flight already loaded (``fsitl run`` parses its tlog once).
-- ``load_inputs(tlog, scenario_arg, prog)`` (shared with plot): without ``--scenario`` the
-  ``scenario.yaml`` that ``fsitl run`` writes beside the tlog is used, said on stderr.
+  report.md and the plots, each written to a temp file then renamed (``rundir.atomic_write``:
+  readers never see a half-written file); ``write_outputs(flight, ctx, report, out_dir)``
+  does the same for a flight already loaded (``fsitl run`` parses its tlog once).
+- The run directory's layout (file names, the scenario and method beside a tlog) is
+  ``gcs_tools.rundir``'s, shared with plot and compare.
 - ``configure(parser)`` / ``run(args)``:
   ``fsitl report TLOG [--scenario S] [--method M] [--seed N] [--json]``.
 """
@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
 from gcs_tools.metrics import MetricContext, Report, compute_report, context_for
+from gcs_tools.rundir import REPORT_JSON, REPORT_MD, atomic_write, load_inputs, method_beside
 from gcs_tools.tlog import FlightLog
-from scenarios import Scenario, ScenarioError, load_scenario
+from scenarios import Scenario
 
 
 def compute(tlog_path: str | os.PathLike[str], scenario: Scenario | None,
@@ -116,20 +116,13 @@ def _worst_recovery(r: Report) -> str:
     return _num(r.worst_recovery_s, "s", ".1f")
 
 
-def atomic_write(path: Path, text: str) -> None:
-    """Write to a temp name, then rename: a reader never sees a half-written file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_outputs(flight: FlightLog, ctx: MetricContext, report: Report, out_dir: Path) -> None:
     """report.json, report.md and the plots of a flight already loaded and reported on."""
     from gcs_tools.plot import write_plots  # matplotlib only when figures are wanted
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / "report.json", to_json(report))
-    atomic_write(out_dir / "report.md", render_markdown(report))
+    atomic_write(out_dir / REPORT_JSON, to_json(report))
+    atomic_write(out_dir / REPORT_MD, render_markdown(report))
     write_plots(flight, ctx, out_dir, report.method, report.seed)
 
 
@@ -141,57 +134,6 @@ def write_flight_outputs(tlog_path: str | os.PathLike[str], scenario: Scenario |
     report = compute_report(flight, ctx, method, seed)
     write_outputs(flight, ctx, report, Path(out_dir))
     return report
-
-
-SCENARIO_BESIDE_TLOG = "scenario.yaml"  # what `fsitl run` writes next to flight.tlog
-
-
-def scenario_beside(tlog: Path) -> Path | None:
-    """The ``scenario.yaml`` that sits next to a tlog (as ``fsitl run`` writes it), if any."""
-    candidate = tlog.parent / SCENARIO_BESIDE_TLOG
-    return candidate if candidate.is_file() else None
-
-
-RUN_INFO_BESIDE_TLOG = "run.json"  # what `fsitl run` flew: method, output, clock, seed
-
-
-def method_beside(tlog: Path) -> str:
-    """The method named in the ``run.json`` beside a tlog (as ``fsitl run`` writes it), else
-    ``"unknown"``: the tlog itself does not say which method flew."""
-    try:
-        info = json.loads((tlog.parent / RUN_INFO_BESIDE_TLOG).read_text())
-    except (OSError, ValueError):
-        return "unknown"
-    method = info.get("method") if isinstance(info, dict) else None
-    return method if isinstance(method, str) else "unknown"
-
-
-def load_inputs(tlog: Path, scenario_arg: str | None, prog: str) -> tuple[
-        FlightLog, Scenario | None] | int:
-    """Shared by plot and report: the flight and scenario, or an exit code 2 after printing
-    what is wrong. Without ``scenario_arg`` the scenario.yaml beside the tlog is used (and
-    the choice said on stderr), since that is the scenario the flight was flown with."""
-    scenario: Scenario | None = None
-    if scenario_arg is None and tlog.is_file() and (beside := scenario_beside(tlog)):
-        scenario_arg = str(beside)
-        print(f"{prog}: using scenario {beside} (found beside the tlog; --scenario overrides)",
-              file=sys.stderr)
-    if scenario_arg is not None:
-        try:
-            scenario = load_scenario(scenario_arg)
-        except ScenarioError as err:
-            for line in err.errors:
-                print(f"{prog}: {scenario_arg}: {line}", file=sys.stderr)
-            return 2
-    if not tlog.is_file():
-        print(f"{prog}: {tlog}: no such file", file=sys.stderr)
-        return 2
-    flight = FlightLog.load(tlog, scenario.home if scenario is not None else None)
-    if not flight.vehicles:
-        print(f"{prog}: {tlog}: no vehicle positions (GLOBAL_POSITION_INT) in this log",
-              file=sys.stderr)
-        return 2
-    return flight, scenario
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -38,7 +38,7 @@ def test_compare_states_the_radio_load_of_each_method() -> None:
 def test_report_names_the_method_from_the_run_json_beside_the_tlog(tmp_path: Path) -> None:
     import json
 
-    from gcs_tools.report import method_beside
+    from gcs_tools.rundir import method_beside
 
     tlog = tmp_path / "flight.tlog"
     tlog.write_bytes(b"")
