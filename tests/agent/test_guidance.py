@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from unit_scenario import EDGES, unit_scenario
 
 from agent.guidance import (
     GuidanceConfig,
@@ -23,22 +24,7 @@ from scenarios import Scenario
 
 
 def scenario(**overrides: Any) -> Scenario:
-    """Leader 1 and followers 2, 3 on a northbound route at 100 m (as in test_methods)."""
-    data: dict[str, Any] = {
-        "name": "unit",
-        "duration_s": 10.0,
-        "home": {"lat_deg": 30.0, "lon_deg": 120.0},
-        "drones": [
-            {"id": i, "role": "leader" if i == 1 else "follower",
-             "start": {"x_m": 0.0, "y_m": 0.0, "alt_m": 100.0 + 5.0 * i}}
-            for i in (1, 2, 3)
-        ],
-        "route": [{"x_m": 0.0, "y_m": 0.0, "alt_m": 100.0},
-                  {"x_m": 1000.0, "y_m": 0.0, "alt_m": 100.0}],
-        "topology": {"edges": [[1, 2], [2, 1], [2, 3], [3, 1], [3, 2]]},
-    }
-    data.update(overrides)
-    return Scenario.model_validate(data)
+    return unit_scenario(**({"topology": {"edges": EDGES}} | overrides))
 
 LIMITS = Limits(airspeed_min_mps=12.0, airspeed_max_mps=30.0,
                 pitch_limit_rad=math.radians(20.0), roll_limit_rad=math.radians(45.0))

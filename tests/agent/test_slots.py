@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 from itertools import combinations
-from typing import Any
 
 import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
+from unit_scenario import unit_scenario
 
 from agent.limits import GRAVITY_MPS2, Limits
 from agent.slots import (
@@ -21,7 +21,6 @@ from agent.slots import (
     max_formation_turn_rate,
     slot_offsets_frd,
 )
-from scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
 LIMITS = Limits(airspeed_min_mps=12.0, airspeed_max_mps=30.0,
@@ -29,22 +28,7 @@ LIMITS = Limits(airspeed_min_mps=12.0, airspeed_max_mps=30.0,
 CFG = SlotConfig()
 
 
-def scenario(**overrides: Any) -> Scenario:
-    """Leader 1 and followers 2, 3 on a northbound route at 100 m (as in test_guidance)."""
-    data: dict[str, Any] = {
-        "name": "unit",
-        "duration_s": 10.0,
-        "home": {"lat_deg": 30.0, "lon_deg": 120.0},
-        "drones": [
-            {"id": i, "role": "leader" if i == 1 else "follower",
-             "start": {"x_m": 0.0, "y_m": 0.0, "alt_m": 100.0 + 5.0 * i}}
-            for i in (1, 2, 3)
-        ],
-        "route": [{"x_m": 0.0, "y_m": 0.0, "alt_m": 100.0},
-                  {"x_m": 1000.0, "y_m": 0.0, "alt_m": 100.0}],
-    }
-    data.update(overrides)
-    return Scenario.model_validate(data)
+scenario = unit_scenario
 
 
 def forward_right(course_rad: float) -> tuple[FloatArray, FloatArray]:
