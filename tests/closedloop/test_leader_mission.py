@@ -62,13 +62,7 @@ def _new_route(start_local: np.ndarray) -> Route:
 def _upload(gcs: MavClient, route: Route) -> list[mi.MissionItem]:
     items = mi.encode(route, SC.home)
     assert items[NEW_FIRST_ITEM_SEQ].command == M.MAV_CMD_NAV_WAYPOINT
-    gcs.send(M.MAVLink_mission_count_message(1, 1, len(items), 0), 1)
-    while True:
-        reply = gcs.wait(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK")
-                         and m.get_srcSystem() == 1, 10.0, "mission request")
-        if reply.get_type() == "MISSION_ACK":
-            break
-        gcs.send(mi.to_item_int_message(items[reply.seq], 1, 1), 1)
+    reply = gcs.upload_mission(1, items, 10.0)
     assert reply.type == M.MAV_MISSION_ACCEPTED
     return items
 

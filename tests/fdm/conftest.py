@@ -18,13 +18,15 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
+
+from scenarios.mission_items import MissionItem, to_item_int_message
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 Message = Any  # pymavlink is untyped
@@ -115,6 +117,18 @@ class MavClient:
             lambda m: m.get_type() == "COMMAND_ACK" and m.command == command
             and m.get_srcSystem() == sysid, 10.0, f"ack of {command}",
         )  # fmt: skip
+
+    def upload_mission(self, sysid: int, items: Sequence[MissionItem],
+                       timeout_s: float = 10.0) -> Message:
+        """The GCS side of a mission upload (MISSION_COUNT, then each requested item); the
+        vehicle's closing MISSION_ACK."""
+        self.send(mavlink2.MAVLink_mission_count_message(sysid, 1, len(items), 0), sysid)
+        while True:
+            reply = self.wait(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK")
+                              and m.get_srcSystem() == sysid, timeout_s, "mission request")
+            if reply.get_type() == "MISSION_ACK":
+                return reply
+            self.send(to_item_int_message(items[reply.seq], sysid, 1), sysid)
 
 
 def guided_agent(handle: FdmHandle, sysid: int) -> MavClient:

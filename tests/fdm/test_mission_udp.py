@@ -51,13 +51,7 @@ def test_agent_downloads_then_follows_a_gcs_upload(fdm: Start) -> None:
     new = Route(np.array([[0.0, 0.0, 300.0], [1500.0, 0.0, 320.0], [1500.0, 1500.0, 300.0]]),
                 np.array([math.nan, 19.0, math.nan]), "loop", 80.0)
     items = mi.encode(new, SC.home)
-    gcs.send(M.MAVLink_mission_count_message(1, 1, len(items), 0), 1)
-    while True:
-        reply = gcs.wait(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK")
-                         and m.get_srcSystem() == 1, 5.0, "mission request")
-        if reply.get_type() == "MISSION_ACK":
-            break
-        gcs.send(mi.to_item_int_message(items[reply.seq], 1, 1), 1)
+    reply = gcs.upload_mission(1, items, 5.0)
     assert reply.type == M.MAV_MISSION_ACCEPTED
 
     second = _pump(client, agent, 10.0)  # MISSION_CURRENT's mission_id changed
