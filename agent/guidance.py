@@ -246,22 +246,19 @@ class FormationGuidance:
         self.cfg = cfg or GuidanceConfig()
         self.slot_cfg = slot_cfg or SlotConfig()
         self.tracker_cfg = tracker_cfg
-        self.route = Route.from_scenario(scenario)
-        self._route_ned = local_to_ned(np.asarray(self.route.points_m)).reshape(-1, 3)
+        self.set_route(Route.from_scenario(scenario))
         self.offset_frd = slot_offsets_frd(scenario).get(own_id)
         self.follower = SlotFollower(self.slot_cfg)
         if self.offset_frd is not None:
             self.follower.frozen_offset_frd = self.offset_frd
-        self.tracker: RouteTracker | None = None
         self._limits: Limits | None = None
-        self.turn_rate_limit_radps: float | None = None
 
     def set_route(self, route: Route) -> None:
         """A new mission for the leader: flown from its first leg."""
         self.route = route
         self._route_ned = local_to_ned(np.asarray(route.points_m)).reshape(-1, 3)
-        self.tracker = None
-        self.turn_rate_limit_radps = None  # its speeds may differ
+        self.tracker: RouteTracker | None = None  # built at the first step (needs the limits)
+        self.turn_rate_limit_radps: float | None = None  # its speeds may differ
 
     def _turn_limit(self, limits: Limits) -> float:
         if self._limits != limits or self.turn_rate_limit_radps is None:
