@@ -36,7 +36,8 @@ from scenarios.links import CONTROL_PERIOD_S
 from scenarios.route import Route
 
 Address = tuple[str, int]
-MARKER_RESEND_S = 0.5  # lockstep: wall seconds between marker resends to silent agents
+MARKER_RESEND_S = 0.5  # lockstep wait: wall s between marker resends (silent agents) and
+# keepalive heartbeats (agents that answered)
 __all__ = ["ALT_HOLD_KP", "ALT_HOLD_PITCH_MAX_RAD", "LockstepTimeoutError", "Sim", "SimConfig",
            "SimResult"]
 
@@ -182,10 +183,16 @@ class Sim:
                 )
             if now - last_marker >= MARKER_RESEND_S:
                 last_marker = now
-                for k in silent:
-                    agent = self.vehicles[k]
-                    agent.send_marker(self.core.telemetry)
-                    agent.agent.flush()
+                tel = self.core.telemetry
+                waiting = set(silent.tolist())
+                for k, v in enumerate(self.vehicles):
+                    if k in waiting:
+                        v.send_marker(tel)
+                    else:
+                        # An agent that answered hears nothing while the slowest host
+                        # computes; its lost-vehicle watchdog (wall time) must not fire.
+                        v.send_keepalive(tel)
+                    v.agent.flush()
             self.serve(min(0.05, MARKER_RESEND_S))
 
     # ----- main loop ----------------------------------------------------------------------

@@ -243,6 +243,12 @@ class Vehicle:
     def send_marker(self, tel: tm.FleetTelemetry) -> None:
         self.agent.send(M.MAVLink_system_time_message(tel.time_usec, tel.time_boot_ms))
 
+    def send_keepalive(self, tel: tm.FleetTelemetry) -> None:
+        """A HEARTBEAT on the agent link outside the telemetry schedule (the lockstep wait)."""
+        msg = tm.build(M.MAVLINK_MSG_ID_HEARTBEAT, tel, self.index, self.status())
+        assert msg is not None
+        self.agent.send(msg)
+
     def send_adsb(self, messages: list[tm.Message]) -> None:
         for msg in messages:
             for link in self.links:

@@ -301,6 +301,27 @@ def test_lockstep_timeout_names_silent_sysids() -> None:
     assert "sysid 1, 2, 3" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_lockstep_wait_keeps_answered_agents_alive(fdm: Start) -> None:
+    """While the fdm waits for a slow host, an agent that answered still hears its vehicle
+    (HEARTBEAT keepalives, no resent marker), so its 2.5 s lost-vehicle watchdog stays quiet."""
+    h = fdm("paper_three_drones", "--lockstep", "--lockstep-timeout", "20", speedup=None)
+    a1 = h.agents[1]
+    marker = a1.wait_type("SYSTEM_TIME", 1, 15.0)
+    a1.send(velocity_setpoint(1, marker.time_boot_ms, 18.0, 0.0, 0.0), 1)
+    heard: list[tuple[float, str]] = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.5:  # agents 2 and 3 stay silent: the tick cannot end
+        msg = a1.recv(0.2)
+        if msg is not None and msg.get_srcSystem() == 1:
+            heard.append((time.monotonic() - t0, msg.get_type()))
+    beats = [t for t, kind in heard if kind == "HEARTBEAT"]
+    assert len(beats) >= 3, heard
+    gaps = [b - a for a, b in zip([0.0, *beats], [*beats, 2.5], strict=True)]
+    assert max(gaps) < 1.0, beats  # never a second without word
+    assert all(kind != "SYSTEM_TIME" for _, kind in heard), heard  # it already answered
+    assert a1.sim_time_s == pytest.approx(marker.time_boot_ms / 1000.0)  # time did not move
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_exits_cleanly(fdm: Start, sig: int) -> None:
     h = fdm(speedup=None)
