@@ -10,6 +10,7 @@ import argparse
 import sys
 
 from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, agent_port
+from scenarios.signing import add_signing_arguments, key_from_args
 
 MAX_SYSID = 255
 
@@ -80,6 +81,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(wall s, default 2.5)")
     parser.add_argument("--wait-first", type=float, default=60.0, metavar="S",
                         help="give up if no vehicle is heard within this many wall seconds")
+    add_signing_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +89,11 @@ def run(args: argparse.Namespace) -> int:
     from scenarios import ScenarioError, load_scenario
     from scenarios.loader import DEFAULT_SCENARIO
 
+    try:
+        signing_key = key_from_args(args)  # the flags, else $FSITL_SIGNING_KEY
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
     ids: list[int] = args.ids if args.ids is not None else [args.sysid]
     flag = "--ids" if args.ids is not None else "--id"
     if args.ids is not None and args.port is not None:
@@ -109,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
         AgentConfig(scenario=scenario, sysid=s, method=args.method, output=args.output,
                     lockstep=args.lockstep, listen_host=args.listen,
                     port=args.port if args.port is not None else agent_port(s, args.base_port),
-                    heartbeat_timeout_s=args.heartbeat_timeout)
+                    heartbeat_timeout_s=args.heartbeat_timeout, signing_key=signing_key)
         for s in ids
     ]
     try:

@@ -4,11 +4,14 @@ Speaks only standard MAVLink 2 (common dialect), so the same agent can sit behin
 ArduPlane or the fsitl fdm. The agent identifies itself as the vehicle's onboard computer:
 sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 
-Interface: ``AgentLink(sysid, listen_host, port)``; ``drain() -> list[message]`` (no wait;
-``fileno()`` lets a host wait on many links); ``send_*`` helpers and ``send_message(msg)``
+Interface: ``AgentLink(sysid, listen_host, port, signing_key=None)``; ``drain() -> list[message]``
+(no wait; ``fileno()`` lets a host wait on many links); ``send_*`` helpers and ``send_message(msg)``
 queue frames that ``flush()`` sends as one datagram (MAVLink frames may share a UDP datagram:
 the vehicle parses them in order, and one send per control tick instead of one per message
 is most of the link's cost); ``vehicle_addr`` is learnt from the first packet of the vehicle.
+With a signing key every frame sent is MAVLink 2 signed (link id SIGNING_LINK_ID), its
+timestamp kept on the wall clock (scenarios/signing.py); what arrives is not checked (the
+vehicle's telemetry may stay unsigned, as ArduPilot's does).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ import socket
 from pymavlink.dialects.v20 import common as mavlink
 
 from scenarios.links import AGENT_COMPID, VEHICLE_COMPID
+from scenarios.signing import refresh_timestamp, sign_outgoing
+
+SIGNING_LINK_ID = 1  # the agent's one link to its vehicle
 
 # SET_POSITION_TARGET_LOCAL_NED: track velocity only (position, acceleration, yaw ignored).
 VELOCITY_TYPE_MASK = (
@@ -54,7 +60,8 @@ def euler_to_quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> li
 
 
 class AgentLink:
-    def __init__(self, sysid: int, listen_host: str, port: int) -> None:
+    def __init__(self, sysid: int, listen_host: str, port: int,
+                 signing_key: bytes | None = None) -> None:
         self.sysid = sysid
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
@@ -64,6 +71,9 @@ class AgentLink:
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=AGENT_COMPID)
+        self._signing = signing_key is not None
+        if signing_key is not None:
+            sign_outgoing(self._tx, signing_key, SIGNING_LINK_ID)
         self._queued: list[bytes] = []
 
     def close(self) -> None:
@@ -102,6 +112,8 @@ class AgentLink:
     def _send(self, msg: mavlink.MAVLink_message) -> None:
         if self.vehicle_addr is None:
             return
+        if self._signing:
+            refresh_timestamp(self._tx)
         self._queued.append(msg.pack(self._tx))
 
     def flush(self) -> None:

@@ -98,6 +98,7 @@ class AgentConfig:
     listen_host: str = "127.0.0.1"
     port: int = 14540
     heartbeat_timeout_s: float = 2.5  # a lost vehicle is reported within 3 s
+    signing_key: bytes | None = None  # sign everything sent (MAVLink 2 signing)
 
 
 @dataclass
@@ -167,7 +168,7 @@ class Agent:
         self.method = get_method(cfg.method)
         self.topology = topology if topology is not None else topology_for(self.scenario,
                                                                            self.method)
-        self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port)
+        self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port, cfg.signing_key)
         self.own = OwnView()
         self.neighbours = NeighbourTable()
         self.row = self.topology.row(cfg.sysid)

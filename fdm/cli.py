@@ -19,11 +19,13 @@ from scenarios.links import (
     AGENT_BASE_PORT,
     DEFAULT_HOST,
     GCS_PORT,
+    add_link_fault_arguments,
     add_override_arguments,
     address_arg,
     port_arg,
     positive_arg,
 )
+from scenarios.signing import add_signing_arguments, key_from_args
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_override_arguments(parser)
     parser.add_argument("--lockstep-timeout", type=positive_arg, default=30.0, metavar="S",
                         help="wall seconds to wait for the agents in lockstep (default 30)")
+    add_link_fault_arguments(parser)
+    add_signing_arguments(parser)
 
 
 def _fail(message: str) -> int:
@@ -56,6 +60,11 @@ def _fail(message: str) -> int:
 def run(args: argparse.Namespace) -> int:
     from scenarios.loader import load_or_report
 
+    try:
+        # flags, else $FSITL_SIGNING_KEY (how `fsitl run` hands it down, off the command line)
+        signing_key = key_from_args(args)
+    except ValueError as err:
+        return _fail(str(err))
     scenario = load_or_report(args.scenario)
     if scenario is None:
         return 2
@@ -64,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--agent-base-port {args.agent_base_port}: sysid "
                      f"{max(scenario.drone_ids)} would need port {top_port} > 65535")
 
+    from fdm.linkfaults import LinkFaults
     from fdm.sim import LockstepTimeoutError, Sim, SimConfig
 
     mode = "lockstep" if args.lockstep else ("speedup" if args.speedup else "realtime")
@@ -72,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
         agent_host=args.agent_host, agent_base_port=args.agent_base_port,
         bind_host=args.bind, duration_s=args.duration, loss=args.loss,
         latency_ms=args.latency_ms, seed=args.seed, gains=args.gains,
-        lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_timeout_s=args.lockstep_timeout, signing_key=signing_key,
+        link_faults=LinkFaults(args.link_loss, args.link_latency_ms, args.link_duplicate,
+                               args.link_reorder_ms),
     )  # fmt: skip
     try:
         sim = Sim(config)

@@ -1,6 +1,8 @@
 """The simulated radio: relays each vehicle's state to the agents that hear it.
 
-One concern: neighbour-state delivery with seeded loss and fixed latency. Each control period
+One concern: seeded delivery faults (loss, latency, duplication, reordering) of packets on
+directed edges. The fdm's radio relays neighbour states with it; fdm/linkfaults.py uses the
+same model for each agent -> vehicle link. Each control period
 the fdm encodes every vehicle's GLOBAL_POSITION_INT once (`packets_from_telemetry`, with
 fdm.telemetry's one builder), hands the packets to `Radio.submit` (fdm/core.py's `relay`), and
 sends whatever `Radio.due` returns to agent i's link.
@@ -13,7 +15,7 @@ Interface:
     encode_global_positions(sysids, t_s, lat_deg, lon_deg, alt_msl_m, relative_alt_m,
                             velocity_ned_mps, heading_rad) -> dict[int, bytes]
         # the same conversion and builder from raw arrays (tests, tools)
-    Radio[P](edges, loss, latency_s, seed)       # P: the relayed packet type
+    Radio[P](edges, loss, latency_s, seed, duplicate=0.0, jitter_s=0.0)  # P: the packet type
         .submit(t_s, packets_by_sysid) -> None
         .due(t_s) -> list[tuple[int, bytes]]               # (to_sysid i, packet of j)
         .stats -> RadioStats(submitted, delivered, dropped)
@@ -21,6 +23,8 @@ Interface:
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -123,11 +127,12 @@ def packets_from_telemetry(sysids: Sequence[int], tel: tm.FleetTelemetry) -> dic
 
 @dataclass
 class RadioStats:
-    """Counters over edges: submitted = delivered + dropped + still in flight."""
+    """Counters over edges: submitted + duplicated = delivered + dropped + still in flight."""
 
     submitted: int = 0
     delivered: int = 0
     dropped: int = 0
+    duplicated: int = 0
 
 
 @dataclass(frozen=True)
@@ -146,25 +151,41 @@ class Radio(Generic[P]):
 
     Loss draws come from numpy's default_rng(seed), one draw per edge per submit in edge
     order (drawn whether or not the packet is present), so a run is reproducible.
+    Duplication (probability ``duplicate``: the packet is delivered twice) and reordering
+    (each delivery delayed by a further uniform [0, jitter_s), so later packets may overtake)
+    draw from a second generator, and only when enabled: a radio without them makes exactly
+    the loss draws it always made.
     """
 
     edges: list[tuple[int, int]]
     loss: float
     latency_s: float
-    seed: int
+    seed: int | tuple[int, ...]
     stats: RadioStats = field(default_factory=RadioStats)
+    duplicate: float = 0.0
+    jitter_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.loss <= 1.0 or math.isnan(self.loss):
             raise ValueError(f"radio loss must be in [0, 1], got {self.loss}")
         if not self.latency_s >= 0.0 or math.isinf(self.latency_s):
             raise ValueError(f"radio latency must be finite and >= 0 s, got {self.latency_s}")
+        if not 0.0 <= self.duplicate <= 1.0:
+            raise ValueError(f"duplication probability must be in [0, 1], got {self.duplicate}")
+        if not 0.0 <= self.jitter_s < math.inf:
+            raise ValueError(f"jitter must be finite and >= 0 s, got {self.jitter_s}")
         self.edges = [(int(i), int(j)) for i, j in self.edges]
         self._to = np.array([i for i, _ in self.edges], dtype=np.int64)
         self._from = np.array([j for _, j in self.edges], dtype=np.int64)
-        self._rng = np.random.default_rng(self.seed)
-        # latency is constant, so submission order is delivery order: a FIFO suffices
+        seed = list(self.seed) if isinstance(self.seed, tuple) else self.seed
+        self._rng = np.random.default_rng(seed)
+        self._extra_rng = np.random.default_rng(
+            [*(seed if isinstance(seed, list) else [seed]), 0x0D0B])
+        # constant latency: submission order is delivery order and a FIFO suffices; with
+        # jitter, a heap ordered by (delivery time, submission count)
         self._queue: deque[_InFlight[P]] = deque()
+        self._heap: list[tuple[float, int, _InFlight[P]]] = []
+        self._count = itertools.count()
 
     def submit(self, t_s: float, packets_by_sysid: Mapping[int, P]) -> None:
         """Queue this period's packets on every edge whose source sent one."""
@@ -178,10 +199,22 @@ class Radio(Generic[P]):
         self.stats.submitted += int(present.sum())
         self.stats.dropped += int((present & ~kept).sum())
         deliver_at_s = t_s + self.latency_s
-        for k in np.flatnonzero(present & kept):
-            self._queue.append(
-                _InFlight(deliver_at_s, int(self._to[k]), packets_by_sysid[int(self._from[k])])
-            )
+        sent = np.flatnonzero(present & kept)
+        if self.duplicate == 0.0 and self.jitter_s == 0.0:
+            for k in sent:
+                self._queue.append(
+                    _InFlight(deliver_at_s, int(self._to[k]), packets_by_sysid[int(self._from[k])])
+                )
+            return
+        # one (duplicate, jitter, jitter) triple per edge per submit, like the loss draws
+        extra = self._extra_rng.random((n_edges, 3))
+        for k in sent:
+            copies = 2 if extra[k, 0] < self.duplicate else 1
+            self.stats.duplicated += copies - 1
+            for c in range(copies):
+                at = deliver_at_s + self.jitter_s * float(extra[k, 1 + c])
+                item = _InFlight(at, int(self._to[k]), packets_by_sysid[int(self._from[k])])
+                heapq.heappush(self._heap, (at, next(self._count), item))
 
     def due(self, t_s: float) -> list[tuple[int, P]]:
         """Pop every packet deliverable at t_s, as (to_sysid, packet), in submission order."""
@@ -189,9 +222,12 @@ class Radio(Generic[P]):
         while self._queue and self._queue[0].deliver_at_s <= t_s + _TIME_SLACK_S:
             item = self._queue.popleft()
             out.append((item.to_sysid, item.packet))
+        while self._heap and self._heap[0][0] <= t_s + _TIME_SLACK_S:
+            item = heapq.heappop(self._heap)[2]
+            out.append((item.to_sysid, item.packet))
         self.stats.delivered += len(out)
         return out
 
     @property
     def in_flight(self) -> int:
-        return len(self._queue)
+        return len(self._queue) + len(self._heap)

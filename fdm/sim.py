@@ -10,7 +10,8 @@ the core to t_k+1.
 
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
-              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s)
+              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s,
+              signing_key, link_faults)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
@@ -29,6 +30,7 @@ from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
 from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, FleetCore
+from fdm.linkfaults import LinkFaults
 from fdm.radio import packets_from_telemetry
 from fdm.vehicle import Link, Vehicle, VehicleContext
 from scenarios import Scenario
@@ -56,6 +58,8 @@ class SimConfig:
     seed: int | None = None
     gains: str | None = None  # table2 | tuned; None: the scenario's vehicle.gains
     lockstep_timeout_s: float = 30.0
+    signing_key: bytes | None = None  # commands must be MAVLink 2 signed (fdm/auth.py)
+    link_faults: LinkFaults | None = None  # on every agent -> vehicle link
 
 
 @dataclass(frozen=True)
@@ -99,6 +103,9 @@ class Sim:
             # every vehicle starts with the scenario's route: a follower's agent can read the
             # formation's route from its own vehicle, as from an autopilot loaded before flight
             route=Route.from_scenario(sc),
+            signing_key=cfg.signing_key,
+            link_faults=cfg.link_faults,
+            seed=sc.seed if cfg.seed is None else cfg.seed,
         )
         self.vehicles: list[Vehicle] = []
         try:
@@ -202,6 +209,8 @@ class Sim:
                 self.serve(0.0)  # behind schedule the clock does not sleep: still read input
             if stop():
                 break
+            for v in self.vehicles:
+                v.release_uplink()
             self.core.step()
             self.clock.advance(CONTROL_PERIOD_S)
             self.ticks += 1

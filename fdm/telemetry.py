@@ -197,9 +197,10 @@ class VehicleStatus:
     mode: int
     armed: bool
     foreign_count: int  # messages addressed to another system (SYS_STATUS errors_count1)
-    parse_errors: int  # undecodable bytes (errors_count2, and errors_comm)
+    parse_errors: int  # undecodable bytes (errors_count2)
     rejected_setpoints: int  # NaN / inf / type_mask / wrong mode (errors_count3)
     rejected_missions: int = 0  # uploads refused or cancelled (errors_count4)
+    rejected_signatures: int = 0  # refused by MAVLink 2 signing (errors_comm; fdm/auth.py)
 
 
 def base_mode(mode: int, armed: bool) -> int:
@@ -241,7 +242,7 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
             SENSORS | CONTROL_SENSORS,
             SENSORS | CONTROL_SENSORS,
             0, 12600, -1, -1, 0,
-            min(st.parse_errors, 65535),
+            min(st.rejected_signatures, 65535),
             min(st.foreign_count, 65535),
             min(st.parse_errors, 65535),
             min(st.rejected_setpoints, 65535),

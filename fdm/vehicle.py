@@ -13,9 +13,11 @@ request first flushes what is queued, so each socket's byte stream keeps its ord
 
 Interface:
     Link(name, sock, default_dest, sysid, lockstep)  .send(msg) queues; .flush(); .reply(msg, addr)
-    VehicleContext(core, wall_s)
+    VehicleContext(core, wall_s, signing_key=None, link_faults=None, seed=0)
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
-        .poll(link) -> int                # read and handle everything waiting on a link
+        .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams), admit
+                                          # (fdm/auth.py: signatures) and handle
+        .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
         .send_adsb(messages)              # ADSB_VEHICLE for the intruders (vehicle 1)
@@ -23,6 +25,12 @@ Interface:
         .mission                          # fdm/mission.py MissionServer (None without home)
 Mission protocol messages go to the vehicle's MissionServer; its replies go to the sender,
 its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemetry (1 Hz).
+
+Receive path: a datagram not starting with a MAVLink magic byte is counted and dropped
+unparsed (cheap under a flood); with a signing key, only admitted messages act (refusals in
+SYS_STATUS errors_comm, the first one by STATUSTEXT); with link faults the agent link's
+admitted messages go through fdm/linkfaults.py first. A setpoint older (time_boot_ms) than
+the last one applied from the same sender is ignored and counted (SYS_STATUS errors_count3).
 """
 
 from __future__ import annotations
@@ -39,7 +47,9 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
+from fdm.auth import Authoriser
 from fdm.core import FleetControl, FleetCore
+from fdm.linkfaults import LinkFaults, UplinkFaults
 from fdm.mission import MissionServer, is_mission_message
 from scenarios.frames import HomeLike
 from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
@@ -54,6 +64,9 @@ Address = tuple[str, int]
 # A datagram of queued frames stays well below loopback's 64 KiB and a typical 1500 byte
 # MTU's fragmentation cost matters little on loopback; a real network would want <= 1472.
 MAX_DATAGRAM_BYTES = 8192
+MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock
+_MAGIC = (M.PROTOCOL_MARKER_V1, M.PROTOCOL_MARKER_V2)
+_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
 STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
@@ -77,6 +90,9 @@ class VehicleContext:
     home: HomeLike | None = None  # None: no mission protocol (MISSION_* ignored)
     route: Route | None = None  # every vehicle's initial mission (the scenario's route)
     wall_s: Callable[[], float] = time.monotonic  # mission protocol timeouts (link time)
+    signing_key: bytes | None = None  # MAVLink 2 signing required for commands (fdm/auth.py)
+    link_faults: LinkFaults | None = None  # on every agent link (fdm/linkfaults.py)
+    seed: int = 0  # of the link faults
 
 
 class Link:
@@ -185,6 +201,14 @@ class Vehicle:
         self.events = self.core.events[self.index]
         if self.ctx.home is not None:
             self.mission = MissionServer(self.sysid, self.ctx.home, self.ctx.route, self.event)
+        self.auth = Authoriser(self.ctx.signing_key)
+        faults = self.ctx.link_faults
+        self.uplink: UplinkFaults[tuple[tm.Message, Address]] | None = (
+            UplinkFaults(faults, self.sysid, self.ctx.seed)
+            if faults is not None and faults.active else None)
+        # time_boot_ms of the last setpoint applied, per sender (sysid, compid): each sender
+        # stamps with its own clock
+        self._setpoint_ms: dict[tuple[int, int], int] = {}
 
     @property
     def links(self) -> tuple[Link, Link]:
@@ -201,6 +225,7 @@ class Vehicle:
             int(c.parse_errors[i]),
             int(c.rejected_setpoints[i]),
             self.mission.rejected if self.mission is not None else 0,
+            self.auth.rejected,
         )
 
     # ----- outgoing -----------------------------------------------------------------------
@@ -250,9 +275,10 @@ class Vehicle:
 
     # ----- incoming -----------------------------------------------------------------------
     def poll(self, link: Link) -> int:
-        """Read every datagram waiting on the link and handle its messages."""
+        """Read the datagrams waiting on the link (at most MAX_READS_PER_POLL: the selector
+        reports the rest) and handle their messages."""
         handled = 0
-        while True:
+        for _ in range(MAX_READS_PER_POLL):
             try:
                 data, addr = link.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -261,6 +287,10 @@ class Vehicle:
                 # e.g. ICMP port unreachable reported on the next recv: not our input
                 continue
             handled += 1
+            if not data or data[0] not in _MAGIC:
+                # every datagram of a MAVLink peer starts with a frame: not worth parsing
+                self.control.parse_errors[self.index] += 1
+                continue
             try:
                 msgs = link.parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises assorted errors on hostile input
@@ -275,23 +305,54 @@ class Vehicle:
             self.poll_mission()
             for msg in msgs:
                 try:
-                    self._handle(msg, link, (str(addr[0]), int(addr[1])))
+                    self._receive(msg, link, (str(addr[0]), int(addr[1])))
                 except Exception:  # a well-formed but absurd message must not stop the fleet
                     self.control.parse_errors[self.index] += 1
+        return handled
+
+    def _receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
+        """Admit (signing), note a lockstep answer, then act now or after the link faults."""
+        if msg.get_type() == "BAD_DATA":
+            self.control.parse_errors[self.index] += 1
+            return
+        if self.auth.admit(msg) is not None:
+            first = self.auth.first_refusal()
+            if first is not None:
+                self.event(M.MAV_SEVERITY_WARNING, first)
+            return
+        if msg.get_type() in _SETPOINTS and getattr(msg, "target_system", None) == self.sysid:
+            # the lockstep answer: taken on arrival, before any simulated link fault
+            self.control.answer_ms[self.index] = int(msg.time_boot_ms)
+        if self.uplink is not None and link is self.agent:
+            self.uplink.arrive((msg, addr))
+        else:
+            self._handle(msg, link, addr)
+
+    def release_uplink(self) -> None:
+        """End of a control period: act on what the faulted agent link delivers now."""
+        if self.uplink is None:
+            return
+        for msg, addr in self.uplink.release(self.core.t_s):
+            try:
+                self._handle(msg, self.agent, addr)
+            except Exception:  # as in poll: absurd input never stops the fleet
+                self.control.parse_errors[self.index] += 1
 
     def _handle(self, msg: tm.Message, link: Link, addr: Address) -> None:
         c = self.control
         i = self.index
         mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            c.parse_errors[i] += 1
-            return
         target = getattr(msg, "target_system", None)
-        if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"):
+        if mtype in _SETPOINTS:
             if target != self.sysid:
                 c.foreign_count[i] += 1
                 return
-            c.answer_ms[i] = int(msg.time_boot_ms)
+            sender = (msg.get_srcSystem(), msg.get_srcComponent())
+            t_ms = int(msg.time_boot_ms)
+            if t_ms < self._setpoint_ms.get(sender, -1):
+                self.core.reject(i)  # older than the one applied: never fly back in time
+                return
+            self._setpoint_ms[sender] = t_ms
             if mtype == "SET_POSITION_TARGET_LOCAL_NED":
                 self._velocity_setpoint(msg)
             else:

@@ -31,12 +31,14 @@ from gcs_tools.ports import free_udp_block
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
+    add_link_fault_arguments,
     add_override_arguments,
     address_arg,
     positive_arg,
     positive_int_arg,
 )
 from scenarios.loader import DEFAULT_SCENARIO
+from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
 
 if TYPE_CHECKING:
     from gcs_tools.metrics import MetricContext, Report
@@ -60,6 +62,10 @@ class RunConfig:
     duration_s: float | None = None
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
     agents_per_process: int | None = None  # None: default_agents_per_process(N)
+    # handed to the fdm and agents in $FSITL_SIGNING_KEY: a process's environment is
+    # readable only by its owner (and root), its command line by anyone (ps)
+    signing_key: bytes | None = None
+    fdm_args: list[str] = field(default_factory=list)  # e.g. the --link-* faults
 
 
 @dataclass
@@ -147,11 +153,13 @@ def write_scenario(scenario: Scenario, path: Path) -> None:
     tmp.replace(path)
 
 
-def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+def _spawn(cmd: list[str], log_path: Path,
+           env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
     log = open(log_path, "wb")  # noqa: SIM115 - closed by the child's exit
     try:
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+                                stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent,
+                                env=env)
     finally:
         log.close()
 
@@ -231,6 +239,10 @@ def fly(cfg: RunConfig) -> RunResult:
     py = sys.executable
     clock_args = {"lockstep": ["--lockstep"], "realtime": [],
                   "speedup": ["--speedup", f"{cfg.speedup:g}"]}[cfg.clock]
+    env = dict(os.environ)
+    env.pop(KEY_ENV, None)
+    if cfg.signing_key is not None:
+        env[KEY_ENV] = cfg.signing_key.hex()
     procs: dict[str, subprocess.Popen[bytes]] = {}
     started = time.monotonic()
     try:
@@ -242,7 +254,7 @@ def fly(cfg: RunConfig) -> RunResult:
                 [py, "-m", "agent", str(scenario_path), *which, "--method", cfg.method,
                  "--output", cfg.output, "--base-port", str(base),
                  *(["--lockstep"] if cfg.clock == "lockstep" else [])],
-                out / "logs" / f"{name}.log")
+                out / "logs" / f"{name}.log", env)
         ports = {base + s - 1: name for name, sysids in result.hosts.items() for s in sysids}
         not_listening = _wait_listening(ports, procs)
         if not_listening:
@@ -258,7 +270,8 @@ def fly(cfg: RunConfig) -> RunResult:
                    "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
-        procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log")
+        fdm_cmd += cfg.fdm_args
+        procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log", env)
         relay.start()
         fdm = procs["fdm"]
         while fdm.poll() is None:
@@ -326,6 +339,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
                              "processes per core)")
+    add_link_fault_arguments(parser)
+    add_signing_arguments(parser)
+
+
+def _link_fault_args(args: argparse.Namespace) -> list[str]:
+    """The fdm's --link-* flags for those given (seeded by the scenario's --seed)."""
+    out: list[str] = []
+    for flag, value in (("--link-loss", args.link_loss), ("--link-latency-ms",
+                        args.link_latency_ms), ("--link-duplicate", args.link_duplicate),
+                        ("--link-reorder-ms", args.link_reorder_ms)):
+        if value:
+            out += [flag, repr(float(value))]
+    return out
 
 
 def default_out_dir(scenario: Scenario) -> Path:
@@ -400,6 +426,11 @@ def run(args: argparse.Namespace) -> int:
         for line in err.errors:
             print(f"{name}: {line}", file=sys.stderr)
         return 2
+    try:
+        signing_key = key_from_args(args)
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
     clock = "realtime" if args.realtime else "speedup" if args.speedup else "lockstep"
     gcs = args.gcs
     if gcs is None and clock != "lockstep":
@@ -407,7 +438,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
-                    agents_per_process=args.agents_per_process)
+                    agents_per_process=args.agents_per_process, signing_key=signing_key,
+                    fdm_args=_link_fault_args(args))
     if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
         print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
         return 2

@@ -168,3 +168,19 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gains", choices=("table2", "tuned"), default=None,
                         help="inner-loop gains: the article's Table 2 or the tuned set "
                              "(default: the scenario's vehicle.gains)")
+
+
+def add_link_fault_arguments(parser: argparse.ArgumentParser) -> None:
+    """Faults of every agent -> vehicle link (fdm/linkfaults.py), seeded by --seed."""
+    parser.add_argument("--link-loss", type=probability_arg, default=0.0, metavar="P",
+                        help="agent -> vehicle link: probability a control period's traffic "
+                             "is lost, in [0, 1) (default 0)")
+    parser.add_argument("--link-latency-ms", type=non_negative_arg, default=0.0, metavar="MS",
+                        help="agent -> vehicle link latency in ms, in whole control periods "
+                             "(default 0)")
+    parser.add_argument("--link-duplicate", type=probability_arg, default=0.0, metavar="P",
+                        help="agent -> vehicle link: probability a period's traffic arrives "
+                             "twice (default 0)")
+    parser.add_argument("--link-reorder-ms", type=non_negative_arg, default=0.0, metavar="MS",
+                        help="agent -> vehicle link: extra uniform delay [0, MS) per period's "
+                             "traffic, so it may overtake (default 0)")
