@@ -7,11 +7,13 @@ this one process, each on its own port base + s - 1 (see ``agent.process.run_age
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, agent_port
+from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, address_arg, agent_port
 
 MAX_SYSID = 255
+RADIO_CONNECT_TIMEOUT_S = 10.0
 
 
 def parse_ids(spec: str) -> list[int]:
@@ -80,6 +82,28 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(wall s, default 2.5)")
     parser.add_argument("--wait-first", type=float, default=60.0, metavar="S",
                         help="give up if no vehicle is heard within this many wall seconds")
+    add_radio_arguments(parser)
+
+
+def add_radio_arguments(parser: argparse.ArgumentParser) -> None:
+    """--radio / --broker / --mqtt-prefix: also `fsitl run`'s, passed on to its agents."""
+    parser.add_argument("--radio", choices=("fdm", "mqtt"), default="fdm",
+                        help="where neighbour states come from: the fdm's simulated radio "
+                             "(default) or MQTT through --broker (agents on any machine)")
+    parser.add_argument("--broker", type=address_arg, default=None, metavar="HOST:PORT",
+                        help="MQTT broker of --radio mqtt (default 127.0.0.1:1883)")
+    parser.add_argument("--mqtt-prefix", default="fsitl", metavar="PREFIX",
+                        help="topic prefix of --radio mqtt (default fsitl)")
+
+
+def radio_arguments_error(args: argparse.Namespace) -> str | None:
+    """A one-line complaint about the radio flags, or None."""
+    if args.radio != "mqtt" and args.broker is not None:
+        return "--broker applies to --radio mqtt only"
+    if not args.mqtt_prefix or any(c in args.mqtt_prefix for c in "#+") or \
+            args.mqtt_prefix.endswith("/"):
+        return f"--mqtt-prefix {args.mqtt_prefix!r}: not a topic prefix (no #, + or final /)"
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
     if args.ids is not None and args.port is not None:
         print("--port applies to --id only; with --ids each agent listens on "
               "--base-port + id - 1", file=sys.stderr)
+        return 2
+    radio_error = radio_arguments_error(args)
+    if radio_error is not None:
+        print(radio_error, file=sys.stderr)
         return 2
     try:
         scenario = load_scenario(args.scenario or DEFAULT_SCENARIO)
@@ -112,12 +140,36 @@ def run(args: argparse.Namespace) -> int:
                     heartbeat_timeout_s=args.heartbeat_timeout)
         for s in ids
     ]
+    radio = None
+    if args.radio == "mqtt":
+        from agent.mqtt_radio import MqttRadio, RadioError, attach
+        from agent.topology import topology_for
+
+        # Connected and subscribed before our ports are bound: `fsitl run` starts the fdm
+        # once they are, so no neighbour's first state goes out before we listen for it.
+        rows = topology_for(scenario, args.method)
+        hears = {int(j) for s in ids for j in rows.row(s).ids}
+        radio = MqttRadio(args.broker or (DEFAULT_HOST, 1883), args.mqtt_prefix, hears,
+                          name=f"agent-host-{ids[0]}-{os.getpid()}")
+        try:
+            radio.start(timeout_s=RADIO_CONNECT_TIMEOUT_S)
+        except RadioError as err:
+            print(f"agent {','.join(map(str, ids))}: {err}", file=sys.stderr)
+            return 1
     try:
         agents = build_agents(cfgs)
     except AgentBindError as err:
         print(err, file=sys.stderr)
+        if radio is not None:
+            radio.close()
         return 2
-    return run_agents(agents, wait_first_s=args.wait_first)
+    if radio is None:
+        return run_agents(agents, wait_first_s=args.wait_first)
+    attach(agents, radio)
+    try:
+        return run_agents(agents, wait_first_s=args.wait_first, radio=radio)
+    finally:
+        radio.close()
 
 
 def main(argv: list[str] | None = None) -> int:

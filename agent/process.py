@@ -48,7 +48,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import FrameType
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -157,6 +157,24 @@ def same_mission(a: Route, b: Route, tol_m: float = ROUTE_MATCH_M) -> bool:
     return a.end != "loiter" or abs(a.loiter_radius_m - b.loiter_radius_m) <= tol_m
 
 
+class TickGate(Protocol):
+    """Whether a lockstep tick may be answered yet (agent.mqtt_radio.LockstepGate)."""
+
+    def ready(self, tick_ms: int, held_ms: dict[int, int], now_wall: float) -> bool: ...
+
+
+class HostRadio(Protocol):
+    """A radio beside the links (agent.mqtt_radio.MqttRadio), driven by ``run_agents``."""
+
+    def fileno(self) -> int: ...
+
+    def deliver(self, agents: Sequence[Agent]) -> None: ...
+
+    def after_pass(self, agents: Sequence[Agent]) -> None: ...
+
+    def timeout_s(self, agents: Sequence[Agent]) -> float: ...
+
+
 class Agent:
     """Wires link, vehicle view, neighbours, method and guidance for one drone."""
 
@@ -184,6 +202,12 @@ class Agent:
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
         self.stop_reason: str | None = None
+        # Radio beside the link (agent.mqtt_radio.attach): neighbours' states come from it,
+        # not from the link; in lockstep the gate holds a tick until they are in.
+        self.external_radio = False
+        self.gate: TickGate | None = None
+        self.own_gpi: mavlink.MAVLink_message | None = None
+        self.own_gpi_fresh = False  # a new own GLOBAL_POSITION_INT since the radio last looked
         self.mission = MissionClient(cfg.sysid, self.scenario.home)
         self.mission_switches = 0  # downloads that changed the leader's route
         # Item seqs of the flown route's points on the vehicle (None: the vehicle's mission
@@ -215,10 +239,11 @@ class Agent:
                 self.scenario, msg)
             if src == self.cfg.sysid:
                 self.own.pos_ned_m, self.own.vel_ned_mps = pos, vel
+                self.own_gpi, self.own_gpi_fresh = msg, True
                 self._clock(msg.time_boot_ms)
                 if self.pending_marker_ms is not None and self.ready():
                     self._tick(self.pending_marker_ms)
-            else:
+            elif not self.external_radio:
                 self.neighbours.update(src, msg.time_boot_ms * 1e-3, pos, vel)
             return
         if src != self.cfg.sysid or msg.get_srcComponent() != VEHICLE_COMPID:
@@ -302,7 +327,21 @@ class Agent:
         periods = math.floor(self.own.t_s / CONTROL_PERIOD_S + 1e-9) + 1
         self.next_due_s = periods * CONTROL_PERIOD_S
 
+    def retry_pending(self) -> None:
+        """Answer a tick held back only by the gate, once it allows (a radio state came in
+        or its wait ran out)."""
+        if (self.gate is not None and self.pending_marker_ms is not None
+                and self.own.pos_ned_m is not None and self.ready()):
+            self._tick(self.pending_marker_ms)
+
     def _tick(self, time_boot_ms: int) -> None:
+        if self.gate is not None and time_boot_ms != self.last_answered_ms:
+            held = {int(j): round(float(t) * 1000)
+                    for j, t in zip(self.neighbours.ids, self.neighbours.t_s, strict=True)
+                    if math.isfinite(t)}
+            if not self.gate.ready(time_boot_ms, held, time.monotonic()):
+                self.pending_marker_ms = time_boot_ms
+                return
         self._mission_step(time_boot_ms * 1e-3)
         if self.own.pos_ned_m is None or not self.ready():
             self.pending_marker_ms = time_boot_ms if self.cfg.lockstep else None
@@ -479,14 +518,16 @@ def _convert_positions(inbox: Sequence[tuple[Agent, list[mavlink.MAVLink_message
     return out
 
 
-def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
+def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
+               radio: HostRadio | None = None) -> int:
     """Fly several independent agents from this process, one selector over all their links.
 
     Each pass drains every ready link, converts all positions drained at once, then hands
     each agent its own messages in arrival order and runs its housekeeping and watchdog
     exactly as a process of its own would. An agent that must stop closes its link; the
     others fly on. Returns when all have stopped or on SIGTERM / SIGINT: 1 if an agent never
-    heard its vehicle or lost it, else 0.
+    heard its vehicle or lost it, else 0. ``radio``: neighbour states from beside the links
+    (the MQTT radio), handed over before each pass's link messages.
     """
     started = time.monotonic()
     stop = False
@@ -505,17 +546,24 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
     selector = selectors.DefaultSelector()
     for agent in active:
         selector.register(agent.link.sock, selectors.EVENT_READ, agent)
+    if radio is not None:
+        selector.register(radio.fileno(), selectors.EVENT_READ, None)
     try:
         while active and not stop:
+            wait_s = 0.1 if radio is None else min(0.1, radio.timeout_s(active))
             try:
-                ready = [key.data for key, _ in selector.select(0.1)]
+                ready = [key.data for key, _ in selector.select(wait_s) if key.data is not None]
             except InterruptedError:
                 ready = []
+            if radio is not None:
+                radio.deliver(active)
             inbox = [(agent, agent.link.drain()) for agent in ready]
             states = _convert_positions(inbox)
             for a, (agent, msgs) in enumerate(inbox):
                 for m, msg in enumerate(msgs):
                     agent.handle(msg, states.get((a, m)))
+            if radio is not None:
+                radio.after_pass(active)
             still: list[Agent] = []
             for agent in active:
                 agent.housekeeping()

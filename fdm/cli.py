@@ -46,6 +46,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_override_arguments(parser)
     parser.add_argument("--lockstep-timeout", type=positive_arg, default=30.0, metavar="S",
                         help="wall seconds to wait for the agents in lockstep (default 30)")
+    parser.add_argument("--no-radio", action="store_true",
+                        help="relay no neighbour states to the agents (they use --radio mqtt)")
 
 
 def _fail(message: str) -> int:
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         agent_host=args.agent_host, agent_base_port=args.agent_base_port,
         bind_host=args.bind, duration_s=args.duration, loss=args.loss,
         latency_ms=args.latency_ms, seed=args.seed, gains=args.gains,
-        lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_timeout_s=args.lockstep_timeout, radio=not args.no_radio,
     )  # fmt: skip
     try:
         sim = Sim(config)

@@ -10,7 +10,7 @@ the core to t_k+1.
 
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
-              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s)
+              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s, radio)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
@@ -56,6 +56,7 @@ class SimConfig:
     seed: int | None = None
     gains: str | None = None  # table2 | tuned; None: the scenario's vehicle.gains
     lockstep_timeout_s: float = 30.0
+    radio: bool = True  # False: agents hear each other elsewhere (MQTT); relay nothing
 
 
 @dataclass(frozen=True)
@@ -142,10 +143,11 @@ class Sim:
             v0 = self.vehicles[0]
             v0.send_adsb([tm.build_adsb(intruders, k) for k in range(len(intruders.icao))])
             v0.gcs.flush()
-        for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
-            k = core.index_of.get(to_sysid)
-            if k is not None:
-                self.vehicles[k].agent.send_raw(packet)
+        if self.config.radio:
+            for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
+                k = core.index_of.get(to_sysid)
+                if k is not None:
+                    self.vehicles[k].agent.send_raw(packet)
         for v in self.vehicles:
             if self.lockstep:
                 v.send_marker(tel)  # last: the agent answers the tick once it has read it

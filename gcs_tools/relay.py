@@ -5,6 +5,8 @@ The fdm sends its GCS link to the relay's private port; the relay writes each pa
 so two lockstep runs give identical logs) and, when a ground station address is given,
 forwards it there and relays the ground station's replies back to the vehicles. A private
 port means parallel runs never fight over 14550, yet QGC / MAVProxy still see the flight.
+``mirror_to`` addresses get a one-way copy of the vehicles' datagrams (``fsitl run --mqtt``'s
+bridge), with nothing relayed back.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import contextlib
 import select
 import socket
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
 from gcs_tools.record import SimStamp
@@ -21,7 +24,8 @@ from gcs_tools.tlog import TlogWriter, split_packets
 
 class GcsRelay:
     def __init__(self, tlog_path: Path, host: str = "127.0.0.1",
-                 forward_to: tuple[str, int] | None = None) -> None:
+                 forward_to: tuple[str, int] | None = None,
+                 mirror_to: Sequence[tuple[str, int]] = ()) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 24)
         self.sock.bind((host, 0))
@@ -31,6 +35,10 @@ class GcsRelay:
         if forward_to is not None:
             self._gcs_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._gcs_sock.bind((host, 0))
+        self.mirror_to = list(mirror_to)
+        self._mirror_sock: socket.socket | None = None
+        if self.mirror_to:
+            self._mirror_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.writer = TlogWriter(tlog_path)
         self._stamp = SimStamp()  # sim time from the packets: identical logs in lockstep
         self._vehicle_addrs: dict[tuple[str, int], None] = {}
@@ -50,6 +58,8 @@ class GcsRelay:
         self.sock.close()
         if self._gcs_sock is not None:
             self._gcs_sock.close()
+        if self._mirror_sock is not None:
+            self._mirror_sock.close()
 
     def _loop(self) -> None:
         socks = [self.sock] + ([self._gcs_sock] if self._gcs_sock is not None else [])
@@ -82,6 +92,10 @@ class GcsRelay:
                     # no ground station listening: recording goes on
                     with contextlib.suppress(OSError):
                         self._gcs_sock.sendto(data, self.forward_to)
+                if self._mirror_sock is not None:
+                    for addr in self.mirror_to:
+                        with contextlib.suppress(OSError):  # a mirror gone: recording goes on
+                            self._mirror_sock.sendto(data, addr)
             else:
                 for vehicle in self._vehicle_addrs:
                     with contextlib.suppress(OSError):

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import yaml
 
-from gcs_tools.ports import free_udp_block
+from gcs_tools.ports import free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
@@ -60,6 +60,10 @@ class RunConfig:
     duration_s: float | None = None
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
     agents_per_process: int | None = None  # None: default_agents_per_process(N)
+    radio: str = "fdm"  # fdm | mqtt (agents hear each other through `broker`)
+    broker: tuple[str, int] | None = None  # --radio mqtt's broker (None: 127.0.0.1:1883)
+    mqtt_prefix: str = "fsitl"
+    mqtt_feed: tuple[str, int] | None = None  # run `fsitl mqtt-bridge` to this broker
 
 
 @dataclass
@@ -227,11 +231,18 @@ def fly(cfg: RunConfig) -> RunResult:
     base = free_udp_block(max(ids))
     # Bound now (the fdm's first packets queue in its buffer), its thread started only after
     # the last spawn: fork + preexec_fn is not safe while other threads run.
-    relay = GcsRelay(result.tlog, forward_to=cfg.gcs)
+    feed_port = free_udp_port() if cfg.mqtt_feed is not None else None
+    relay = GcsRelay(result.tlog, forward_to=cfg.gcs,
+                     mirror_to=[("127.0.0.1", feed_port)] if feed_port is not None else [])
     py = sys.executable
     clock_args = {"lockstep": ["--lockstep"], "realtime": [],
                   "speedup": ["--speedup", f"{cfg.speedup:g}"]}[cfg.clock]
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    radio_args: list[str] = []
+    if cfg.radio == "mqtt":
+        host, port = cfg.broker or ("127.0.0.1", 1883)
+        radio_args = ["--radio", "mqtt", "--broker", f"{host}:{port}",
+                      "--mqtt-prefix", cfg.mqtt_prefix]
     started = time.monotonic()
     try:
         # Agents first: in lockstep the fdm's first tick marker must find them listening.
@@ -241,9 +252,16 @@ def fly(cfg: RunConfig) -> RunResult:
             procs[name] = _spawn(
                 [py, "-m", "agent", str(scenario_path), *which, "--method", cfg.method,
                  "--output", cfg.output, "--base-port", str(base),
-                 *(["--lockstep"] if cfg.clock == "lockstep" else [])],
+                 *(["--lockstep"] if cfg.clock == "lockstep" else []), *radio_args],
                 out / "logs" / f"{name}.log")
         ports = {base + s - 1: name for name, sysids in result.hosts.items() for s in sysids}
+        if cfg.mqtt_feed is not None and feed_port is not None:
+            host, port = cfg.mqtt_feed
+            procs["mqtt-bridge"] = _spawn(
+                [py, "-m", "gcs_tools", "mqtt-bridge", "--scenario", str(scenario_path),
+                 "--listen", f"127.0.0.1:{feed_port}", "--broker", f"{host}:{port}",
+                 "--prefix", cfg.mqtt_prefix], out / "logs" / "mqtt-bridge.log")
+            ports[feed_port] = "mqtt-bridge"
         not_listening = _wait_listening(ports, procs)
         if not_listening:
             for name, p in procs.items():
@@ -255,7 +273,8 @@ def fly(cfg: RunConfig) -> RunResult:
                                             f"{LISTEN_TIMEOUT_S:g} s")
             raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
-                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
+                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base),
+                   *(["--no-radio"] if cfg.radio == "mqtt" else [])]
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
         procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log")
@@ -326,6 +345,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
                              "processes per core)")
+    from agent.cli import add_radio_arguments
+
+    add_radio_arguments(parser)  # --radio mqtt: the agents' radio; the fdm's is then off
+    parser.add_argument("--mqtt", type=address_arg, default=None, metavar="HOST:PORT",
+                        help="also publish the state feed (fsitl mqtt-bridge) to this broker")
 
 
 def default_out_dir(scenario: Scenario) -> Path:
@@ -407,7 +431,14 @@ def run(args: argparse.Namespace) -> int:
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
-                    agents_per_process=args.agents_per_process)
+                    agents_per_process=args.agents_per_process, radio=args.radio,
+                    broker=args.broker, mqtt_prefix=args.mqtt_prefix, mqtt_feed=args.mqtt)
+    from agent.cli import radio_arguments_error
+
+    radio_error = radio_arguments_error(args)
+    if radio_error is not None:
+        print(radio_error, file=sys.stderr)
+        return 2
     if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
         print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
         return 2

@@ -1,0 +1,342 @@
+"""The MQTT radio: agents hear their neighbours through a real broker, not the fdm's radio.
+
+Each agent publishes its own vehicle's state (``scenarios.mqtt.VehicleState``, from the
+GLOBAL_POSITION_INT, ATTITUDE, VFR_HUD and HEARTBEAT it reads anyway) on
+``<prefix>/<sysid>/state`` once per control period, and its host subscribes to the states of
+the neighbours its agents' topology rows name. A heard state goes into the agent's
+NeighbourTable exactly as a relayed GLOBAL_POSITION_INT would: the payload carries the same
+quantized numbers (lat/lon 1e-7 deg, alt mm, velocity cm/s, time ms) scaled the same way, so
+the agent cannot tell the radios apart.
+
+Threads. The agent host loop is synchronous: one selector over the UDP links, and in lockstep
+every answer goes out within the pass that allows it. aiomqtt is asyncio. So the MQTT I/O
+runs on a thread of its own with its own event loop; the host hands it states to publish
+with ``call_soon_threadsafe`` (never waits), and takes heard states from a deque, woken by a
+socketpair that sits in the host's selector. A slow or dead broker then never blocks a
+control tick: publishing is fire-and-forget (dropped and counted while disconnected), and
+reconnecting, with backoff, happens on the radio thread.
+
+Lockstep (``LockstepGate``): an agent answers tick k once it holds every neighbour's state
+sampled at t_k, or once ``radio.neighbour_timeout_s`` wall seconds have passed since the
+marker (simulation time stands still while the fleet waits); a neighbour that timed out is
+not waited for again until it is heard, so a dead broker costs one such wait, not one per
+tick. With no loss the flight is the fdm radio's, state for state.
+
+Interface: ``MqttRadio(broker, prefix, hears, name)`` ``.start(timeout_s)`` (connected and
+subscribed, or ``RadioError``), ``.close()``, ``.stats``; it implements
+``agent.process.HostRadio`` for ``run_agents(..., radio=...)``. ``attach(agents, radio)``
+switches agents over to it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import socket
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.process import Agent
+from scenarios.frames import geodetic_to_ned, ned_to_local
+from scenarios.links import MODE_FAILSAFE, MODE_NAMES
+from scenarios.mqtt import QOS, ValidationError, VehicleState, state_topic, sysid_of_topic
+
+BACKOFF_FIRST_S = 0.5
+BACKOFF_MAX_S = 5.0
+# A state not superseded for this long is published again: in lockstep the fleet may stand
+# at one tick, and a host that subscribed after the first copy would otherwise wait for it.
+REPUBLISH_S = 0.5
+MAX_QUEUED = 10_000
+
+
+class RadioError(Exception):
+    """The broker could not be reached (or subscribed) at start."""
+
+
+@dataclass
+class RadioStats:
+    published: int = 0
+    received: int = 0
+    dropped: int = 0  # not published: broker away
+    bad: int = 0  # undecodable payloads, or a payload whose sysid is not its topic's
+    connects: int = 0
+
+
+@dataclass
+class LockstepGate:
+    """When an agent may answer a lockstep tick (module doc). Pure logic, wall time passed in."""
+
+    sysid: int
+    hears: frozenset[int]
+    wait_s: float
+    absent: set[int] = field(default_factory=set)
+    _tick_ms: int | None = None
+    _deadline_wall: float = math.inf
+
+    def heard(self, sysid: int) -> None:
+        self.absent.discard(sysid)
+
+    def ready(self, tick_ms: int, held_ms: Mapping[int, int], now_wall: float) -> bool:
+        """``held_ms``: sample time of the newest state held of each neighbour."""
+        if tick_ms != self._tick_ms:
+            self._tick_ms = tick_ms
+            self._deadline_wall = now_wall + self.wait_s
+        missing = sorted(j for j in self.hears - self.absent if held_ms.get(j, -1) < tick_ms)
+        if not missing:
+            return True
+        if now_wall < self._deadline_wall:
+            return False
+        self.absent.update(missing)
+        print(f"agent {self.sysid}: radio: no state of sysid {', '.join(map(str, missing))} "
+              f"for t={tick_ms / 1000:.2f} s within {self.wait_s:g} s; flying on without "
+              "waiting for it until heard again", file=sys.stderr, flush=True)
+        return True
+
+    def deadline_wall(self) -> float:
+        return self._deadline_wall
+
+
+def own_state(agent: Agent) -> VehicleState | None:
+    """The agent's vehicle as a radio payload (None before its first GLOBAL_POSITION_INT)."""
+    gpi = agent.own_gpi
+    pos = agent.own.pos_ned_m
+    if gpi is None or pos is None:
+        return None
+    local = ned_to_local(pos)
+    mode = agent.own.custom_mode
+    # the same scaling as agent.process.global_positions_to_ned: bit-identical after JSON
+    return VehicleState(
+        sysid=agent.cfg.sysid, source="agent", time_s=gpi.time_boot_ms * 1e-3,
+        lat_deg=gpi.lat * 1e-7, lon_deg=gpi.lon * 1e-7, alt_m=gpi.alt * 1e-3,
+        x_m=float(local[0]), y_m=float(local[1]), local_alt_m=float(local[2]),
+        vel_ned_mps=(gpi.vx * 0.01, gpi.vy * 0.01, gpi.vz * 0.01),
+        roll_deg=math.degrees(agent.own.roll_rad), pitch_deg=math.degrees(agent.own.pitch_rad),
+        yaw_deg=math.degrees(agent.own.yaw_rad), airspeed_mps=float(agent.own.airspeed_mps),
+        mode=MODE_NAMES.get(mode, "UNKNOWN"), armed=agent.own.armed,
+        failsafe=mode == MODE_FAILSAFE,
+    )
+
+
+def attach(agents: Sequence[Agent], radio: MqttRadio) -> None:
+    """Agents hear their neighbours from ``radio`` only; in lockstep each waits as above."""
+    for agent in agents:
+        agent.external_radio = True
+        if agent.cfg.lockstep:
+            agent.gate = LockstepGate(agent.cfg.sysid, frozenset(agent.hears),
+                                      agent.scenario.radio.neighbour_timeout_s)
+
+
+class MqttRadio:
+    """One MQTT connection per agent host: publishes its agents' states, hears their
+    neighbours' (module doc)."""
+
+    def __init__(self, broker: tuple[str, int], prefix: str, hears: set[int], name: str) -> None:
+        self.broker = broker
+        self.prefix = prefix
+        self.hears = frozenset(hears)
+        self.name = name  # MQTT client id, and how log lines name this host
+        self.stats = RadioStats()
+        self._inbox: deque[VehicleState] = deque()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._queue: asyncio.Queue[VehicleState] | None = None
+        self._stop: asyncio.Event | None = None
+        self._connected = threading.Event()
+        self._ended = threading.Event()
+        self._first_error: str | None = None
+        self._thread = threading.Thread(target=self._run, name=f"mqtt-radio-{name}", daemon=True)
+        self._latest: dict[int, tuple[VehicleState, float]] = {}  # own sysid -> (state, wall)
+
+    # -- host side (the agent loop's thread) ---------------------------------------------
+    def start(self, timeout_s: float) -> None:
+        self._thread.start()
+        if not self._connected.wait(timeout_s):
+            why = self._first_error or "no answer"
+            self.close()
+            raise RadioError(f"MQTT broker {self.broker[0]}:{self.broker[1]} not reachable "
+                             f"within {timeout_s:g} s ({why})")
+
+    def fileno(self) -> int:
+        return self._wake_r.fileno()
+
+    def publish(self, state: VehicleState) -> None:
+        loop, queue = self._loop, self._queue
+        if loop is None or queue is None:
+            return
+        with contextlib.suppress(RuntimeError):  # loop closed: we are stopping
+            loop.call_soon_threadsafe(self._enqueue, state)
+
+    def take(self) -> list[VehicleState]:
+        with contextlib.suppress(BlockingIOError, InterruptedError):
+            while self._wake_r.recv(4096):
+                pass
+        out: list[VehicleState] = []
+        while self._inbox:
+            out.append(self._inbox.popleft())
+        return out
+
+    def deliver(self, agents: Sequence[Agent]) -> None:
+        """Heard states into the neighbour tables of the agents that hear them."""
+        states = self.take()
+        if not states:
+            return
+        lla = np.array([(s.lat_deg, s.lon_deg, s.alt_m) for s in states], dtype=np.float64)
+        vel = np.array([s.vel_ned_mps for s in states], dtype=np.float64)
+        by_home: dict[int, np.ndarray] = {}
+        for agent in agents:
+            home = agent.scenario.home
+            pos = by_home.get(id(home))
+            if pos is None:
+                pos = by_home[id(home)] = geodetic_to_ned(lla, home)
+            for k, s in enumerate(states):
+                if s.sysid in agent.hears and s.sysid != agent.cfg.sysid:
+                    agent.neighbours.update(s.sysid, s.time_s, pos[k], vel[k])
+                    if agent.gate is not None:
+                        agent.gate.heard(s.sysid)
+
+    def after_pass(self, agents: Sequence[Agent]) -> None:
+        """Publish each agent's new own state; answer the ticks the gates now allow."""
+        for agent in agents:
+            if agent.own_gpi_fresh:
+                agent.own_gpi_fresh = False
+                state = own_state(agent)
+                if state is not None:
+                    self.publish(state)
+            agent.retry_pending()
+
+    def timeout_s(self, agents: Sequence[Agent]) -> float:
+        """How long the host may wait in select: until the next gate deadline."""
+        now = time.monotonic()
+        waits = [a.gate.deadline_wall() - now for a in agents
+                 if a.gate is not None and a.pending_marker_ms is not None]
+        return max(0.0, min(waits)) if waits else math.inf
+
+    def close(self) -> None:
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None and not self._ended.is_set():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(stop.set)
+        if self._thread.is_alive():
+            self._thread.join(timeout=3.0)
+        self._wake_r.close()
+        self._wake_w.close()
+
+    # -- radio thread --------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            asyncio.run(self._main())
+        finally:
+            self._ended.set()
+
+    def _enqueue(self, state: VehicleState) -> None:
+        assert self._queue is not None
+        self._latest[state.sysid] = (state, time.monotonic())
+        if not self._connected.is_set():
+            self.stats.dropped += 1  # stale by the time a broker is back: drop, count
+            return
+        try:
+            self._queue.put_nowait(state)
+        except asyncio.QueueFull:
+            self.stats.dropped += 1
+
+    def _hear(self, topic: str, payload: bytes) -> None:
+        try:
+            state = VehicleState.model_validate_json(payload)
+        except ValidationError:
+            self.stats.bad += 1
+            return
+        if sysid_of_topic(topic) != state.sysid:
+            self.stats.bad += 1
+            return
+        self.stats.received += 1
+        self._inbox.append(state)
+        with contextlib.suppress(BlockingIOError, InterruptedError):
+            self._wake_w.send(b"\0")  # a full pipe already wakes the host
+
+    async def _main(self) -> None:
+        import aiomqtt
+
+        self._loop = asyncio.get_running_loop()
+        self._queue = asyncio.Queue(maxsize=MAX_QUEUED)
+        self._stop = stop = asyncio.Event()
+        backoff_s = BACKOFF_FIRST_S
+        host, port = self.broker
+        while not stop.is_set():
+            try:
+                async with aiomqtt.Client(host, port, identifier=self.name,
+                                          keepalive=5) as client:
+                    for j in sorted(self.hears):
+                        await client.subscribe(state_topic(self.prefix, j), qos=QOS)
+                    self.stats.connects += 1
+                    if self.stats.connects > 1:
+                        print(f"{self.name}: radio: reconnected to {host}:{port}",
+                              file=sys.stderr, flush=True)
+                    self._connected.set()
+                    backoff_s = BACKOFF_FIRST_S
+                    await self._serve(client, stop)
+            except aiomqtt.MqttError as err:
+                was_connected = self._connected.is_set()
+                self._connected.clear()
+                self._first_error = self._first_error or str(err)
+                while not self._queue.empty():
+                    self._queue.get_nowait()
+                    self.stats.dropped += 1
+                if was_connected or self.stats.connects:
+                    print(f"{self.name}: radio: broker {host}:{port}: {err}; neighbours go "
+                          f"stale; retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), timeout=backoff_s)
+                backoff_s = min(backoff_s * 2, BACKOFF_MAX_S)
+
+    async def _serve(self, client: object, stop: asyncio.Event) -> None:
+        import aiomqtt
+
+        assert isinstance(client, aiomqtt.Client)
+
+        async def receive() -> None:
+            async for message in client.messages:
+                payload = message.payload
+                if isinstance(payload, (bytes, bytearray)):
+                    self._hear(str(message.topic), bytes(payload))
+
+        async def send() -> None:
+            assert self._queue is not None
+            while True:
+                try:
+                    state = await asyncio.wait_for(self._queue.get(), timeout=REPUBLISH_S)
+                except TimeoutError:
+                    await self._republish(client)
+                    continue
+                await client.publish(state_topic(self.prefix, state.sysid), state.to_json(),
+                                     qos=QOS)
+                self.stats.published += 1
+
+        tasks = [asyncio.create_task(receive()), asyncio.create_task(send()),
+                 asyncio.create_task(stop.wait())]
+        try:
+            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in tasks:
+                t.cancel()
+        for t in done:
+            t.result()  # re-raises the MqttError that ended the connection
+
+    async def _republish(self, client: object) -> None:
+        import aiomqtt
+
+        assert isinstance(client, aiomqtt.Client)
+        now = time.monotonic()
+        for sysid, (state, wall) in list(self._latest.items()):
+            if now - wall >= REPUBLISH_S:
+                await client.publish(state_topic(self.prefix, sysid), state.to_json(), qos=QOS)
+                self._latest[sysid] = (state, now)
+                self.stats.published += 1
