@@ -38,7 +38,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,7 +83,7 @@ class LockstepGate:
     def heard(self, sysid: int) -> None:
         self.absent.discard(sysid)
 
-    def ready(self, tick_ms: int, held_ms: Mapping[int, int], now_wall: float) -> bool:
+    def ready(self, tick_ms: int, held_ms: dict[int, int], now_wall: float) -> bool:
         """``held_ms``: sample time of the newest state held of each neighbour."""
         if tick_ms != self._tick_ms:
             self._tick_ms = tick_ms

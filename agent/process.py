@@ -162,6 +162,10 @@ class TickGate(Protocol):
 
     def ready(self, tick_ms: int, held_ms: dict[int, int], now_wall: float) -> bool: ...
 
+    def heard(self, sysid: int) -> None: ...
+
+    def deadline_wall(self) -> float: ...
+
 
 class HostRadio(Protocol):
     """A radio beside the links (agent.mqtt_radio.MqttRadio), driven by ``run_agents``."""

@@ -1,11 +1,19 @@
-"""`fsitl mqtt-bridge`: fan the GCS link's telemetry out to remote consumers through MQTT.
+"""`fsitl mqtt-bridge`: the GCS link's telemetry as an MQTT state feed for dashboards.
 
-Listens on a UDP port of the GCS link like any ground station and publishes every decoded
-MAVLink message as JSON to ``<prefix>/<sysid>/<MESSAGE_NAME>`` on a real broker (mosquitto),
-so dashboards and loggers on other machines subscribe instead of opening MAVLink links.
-Uses aiomqtt (the maintained asyncio MQTT client). Reconnects to the broker with backoff;
-messages that arrive while the broker is away are dropped and counted, never buffered
-without bound.
+Listens on a UDP port of the GCS link like any ground station and publishes, on a real broker
+(mosquitto), what a dashboard or fleet operator subscribes to (topics and payloads:
+``scenarios.mqtt``, schemas in docs/mqtt/): ``<prefix>/<sysid>/state`` at ``--rate`` Hz of
+simulation time, ``<prefix>/<sysid>/event`` (STATUSTEXT, mode and failsafe changes),
+``<prefix>/swarm`` (count, minimum separation and its pair, formation error against
+``--scenario``'s formation) and ``<prefix>/<sysid>/online`` (retained). With ``--raw`` every
+decoded message also goes, field for field, to ``<prefix>/<sysid>/<MESSAGE>``.
+
+Each vehicle gets its own MQTT connection, whose last will sets its ``online`` false: a
+broker knows one will per connection, and a subscriber must see every vehicle of a vanished
+bridge go offline. The swarm summary has a connection of its own. All run on one asyncio loop
+with the UDP reader (aiomqtt, the maintained asyncio client). A connection that fails
+retries with backoff (0.5 s doubling to 5 s); meanwhile its messages are dropped and
+counted, never buffered without bound, so the MAVLink side is never held up.
 """
 
 from __future__ import annotations
@@ -13,48 +21,112 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
-import math
 import signal
 import sys
 from dataclasses import dataclass
-from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg
+from gcs_tools.mqtt_feed import FeedCore, Outgoing
+from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg, positive_arg
+from scenarios.mqtt import DEFAULT_PREFIX, QOS, Online, online_topic
+
+BACKOFF_FIRST_S = 0.5
+BACKOFF_MAX_S = 5.0
+QUEUE_MAX = 10_000
 
 
 @dataclass
 class BridgeStats:
-    received: int = 0
+    received: int = 0  # MAVLink messages decoded
     published: int = 0
-    dropped: int = 0
+    dropped: int = 0  # not published: broker away or a queue full
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, (bytes, bytearray)):
-        return value.decode(errors="replace").rstrip("\x00")
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, list):
-        return [_jsonable(v) for v in value]
-    return value
+class Publisher:
+    """One MQTT connection: a queue of messages, reconnect with backoff, an optional
+    retained presence topic with its last will."""
 
+    def __init__(self, label: str, broker: tuple[str, int], client_id: str,
+                 stats: BridgeStats, presence: tuple[str, int] | None) -> None:
+        self.label = label
+        self.broker = broker
+        self.client_id = client_id
+        self.stats = stats
+        self.presence = presence  # (topic, sysid)
+        self.queue: asyncio.Queue[Outgoing] = asyncio.Queue(maxsize=QUEUE_MAX)
+        # Only a lost broker drops: before the first connection (milliseconds) messages
+        # wait in the queue, so a vehicle's first events are not lost to start-up.
+        self.down = False
 
-def message_payload(msg: mavlink.MAVLink_message) -> bytes:
-    fields = {k: _jsonable(v) for k, v in msg.to_dict().items()}
-    fields["sysid"] = msg.get_srcSystem()
-    fields["compid"] = msg.get_srcComponent()
-    return json.dumps(fields, separators=(",", ":")).encode()
+    def put(self, item: Outgoing) -> None:
+        if self.down:
+            self.stats.dropped += 1
+            return
+        try:
+            self.queue.put_nowait(item)
+        except asyncio.QueueFull:
+            self.stats.dropped += 1
+
+    def _online(self, online: bool, reason: str) -> bytes:
+        assert self.presence is not None
+        return Online(sysid=self.presence[1], online=online, reason=reason).to_json()
+
+    async def run(self, stop: asyncio.Event) -> None:
+        import aiomqtt
+
+        host, port = self.broker
+        backoff_s = BACKOFF_FIRST_S
+        will = None
+        if self.presence is not None:
+            will = aiomqtt.Will(self.presence[0], self._online(False, "bridge lost (last will)"),
+                                qos=1, retain=True)
+        while not stop.is_set():
+            try:
+                async with aiomqtt.Client(host, port, identifier=self.client_id, will=will,
+                                          keepalive=5) as client:
+                    if self.presence is not None:
+                        await client.publish(self.presence[0], self._online(True, "bridge up"),
+                                             qos=1, retain=True)
+                    self.down = False
+                    backoff_s = BACKOFF_FIRST_S
+                    print(f"mqtt-bridge: {self.label}: connected to {host}:{port}", flush=True)
+                    await self._drain(client, stop)
+                    if self.presence is not None:  # a clean goodbye: the will is not sent
+                        await client.publish(self.presence[0],
+                                             self._online(False, "bridge stopped"),
+                                             qos=1, retain=True)
+            except aiomqtt.MqttError as err:
+                self.down = True
+                while not self.queue.empty():  # stale by the time the broker is back
+                    self.queue.get_nowait()
+                    self.stats.dropped += 1
+                print(f"mqtt-bridge: {self.label}: broker {host}:{port}: {err}; retrying in "
+                      f"{backoff_s:g} s", flush=True)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), timeout=backoff_s)
+                backoff_s = min(backoff_s * 2, BACKOFF_MAX_S)
+
+    async def _drain(self, client: object, stop: asyncio.Event) -> None:
+        import aiomqtt
+
+        assert isinstance(client, aiomqtt.Client)
+        while True:
+            if stop.is_set() and self.queue.empty():
+                return
+            try:
+                item = await asyncio.wait_for(self.queue.get(), timeout=0.2)
+            except TimeoutError:
+                continue  # a dead broker shows at the next publish (aiomqtt raises)
+            await client.publish(item.topic, item.payload, qos=QOS)
+            self.stats.published += 1
 
 
 class _UdpInbox(asyncio.DatagramProtocol):
-    def __init__(self, queue: asyncio.Queue[mavlink.MAVLink_message], stats: BridgeStats,
-                 types: set[str] | None) -> None:
-        self.queue = queue
-        self.stats = stats
-        self.types = types
+    """Decodes each datagram, feeds the core, routes what it gives to the publishers."""
+
+    def __init__(self, bridge: Bridge) -> None:
+        self.bridge = bridge
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
 
@@ -63,54 +135,61 @@ class _UdpInbox(asyncio.DatagramProtocol):
             msgs = self.parser.parse_buffer(data) or []
         except mavlink.MAVError:
             return
+        core = self.bridge.core
         for msg in msgs:
-            name = msg.get_type()
-            if name == "BAD_DATA" or (self.types is not None and name not in self.types):
+            if msg.get_type() == "BAD_DATA":
                 continue
-            self.stats.received += 1
-            try:
-                self.queue.put_nowait(msg)
-            except asyncio.QueueFull:
-                self.stats.dropped += 1
+            self.bridge.stats.received += 1
+            for item in core.handle(msg):
+                self.bridge.route(item)
+        for item in core.flush():
+            self.bridge.route(item)
 
 
-async def bridge(listen: tuple[str, int], broker: tuple[str, int], prefix: str,
-                 types: set[str] | None, stop: asyncio.Event,
-                 stats: BridgeStats | None = None) -> BridgeStats:
-    import aiomqtt
+class Bridge:
+    def __init__(self, core: FeedCore, broker: tuple[str, int], client_tag: str,
+                 stop: asyncio.Event, stats: BridgeStats | None = None) -> None:
+        self.core = core
+        self.broker = broker
+        self.client_tag = client_tag
+        self.stop = stop
+        self.stats = stats or BridgeStats()
+        self.publishers: dict[int | None, Publisher] = {}
+        self.tasks: list[asyncio.Task[None]] = []
 
-    stats = stats or BridgeStats()
-    queue: asyncio.Queue[mavlink.MAVLink_message] = asyncio.Queue(maxsize=10000)
+    def publisher(self, sysid: int | None) -> Publisher:
+        pub = self.publishers.get(sysid)
+        if pub is None:
+            if sysid is None:
+                pub = Publisher("swarm", self.broker, f"{self.client_tag}-swarm", self.stats,
+                                None)
+            else:
+                pub = Publisher(f"sysid {sysid}", self.broker, f"{self.client_tag}-{sysid}",
+                                self.stats, (online_topic(self.core.prefix, sysid), sysid))
+            self.publishers[sysid] = pub
+            self.tasks.append(asyncio.get_running_loop().create_task(pub.run(self.stop)))
+        return pub
+
+    def route(self, item: Outgoing) -> None:
+        self.publisher(item.sysid).put(item)
+
+
+async def bridge(listen: tuple[str, int], broker: tuple[str, int], core: FeedCore,
+                 stop: asyncio.Event, stats: BridgeStats | None = None) -> BridgeStats:
+    """Serve until ``stop``; then every connection says goodbye (online false) and closes."""
+    b = Bridge(core, broker, f"fsitl-bridge-{listen[1]}", stop, stats)
     loop = asyncio.get_running_loop()
-    transport, _ = await loop.create_datagram_endpoint(
-        lambda: _UdpInbox(queue, stats, types), local_addr=listen)
-    backoff_s = 0.5
+    transport, _ = await loop.create_datagram_endpoint(lambda: _UdpInbox(b), local_addr=listen)
+    b.publisher(None)  # the swarm connection from the start, so failures show at once
     try:
-        while not stop.is_set():
-            try:
-                async with aiomqtt.Client(broker[0], broker[1],
-                                          identifier=f"fsitl-bridge-{listen[1]}") as client:
-                    backoff_s = 0.5
-                    while not stop.is_set():
-                        try:
-                            msg = await asyncio.wait_for(queue.get(), timeout=0.2)
-                        except TimeoutError:
-                            continue
-                        topic = f"{prefix}/{msg.get_srcSystem()}/{msg.get_type()}"
-                        await client.publish(topic, message_payload(msg), qos=0)
-                        stats.published += 1
-            except aiomqtt.MqttError as err:
-                print(f"mqtt-bridge: broker {broker[0]}:{broker[1]}: {err}; retrying in "
-                      f"{backoff_s:g} s", file=sys.stderr, flush=True)
-                while not queue.empty():  # stale telemetry is worthless: drop, count
-                    queue.get_nowait()
-                    stats.dropped += 1
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), timeout=backoff_s)
-                backoff_s = min(backoff_s * 2, 10.0)
+        await stop.wait()
     finally:
         transport.close()
-    return stats
+        if b.tasks:
+            await asyncio.wait(b.tasks, timeout=3.0)
+        for t in b.tasks:
+            t.cancel()
+    return b.stats
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -118,13 +197,38 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         metavar="HOST:PORT", help="GCS-link UDP address to listen on")
     parser.add_argument("--broker", type=address_arg, default=(DEFAULT_HOST, 1883),
                         metavar="HOST:PORT", help="MQTT broker (default 127.0.0.1:1883)")
-    parser.add_argument("--prefix", default="fsitl", help="topic prefix (default fsitl)")
+    parser.add_argument("--prefix", default=DEFAULT_PREFIX,
+                        help=f"topic prefix (default {DEFAULT_PREFIX})")
+    parser.add_argument("--rate", type=positive_arg, default=2.0, metavar="HZ",
+                        help="state and swarm messages per simulated second (default 2)")
+    parser.add_argument("--scenario", default=None, metavar="SCENARIO",
+                        help="scenario file or shipped name whose formation the swarm's "
+                             "formation error is measured against (default: none, no error)")
+    parser.add_argument("--raw", action="store_true",
+                        help="also publish every message, field for field, to "
+                             "<prefix>/<sysid>/<MESSAGE>")
     parser.add_argument("--types", default=None,
-                        help="comma-separated MAVLink message names to publish (default all)")
+                        help="with --raw: comma-separated MAVLink message names (default all)")
 
 
 def run(args: argparse.Namespace) -> int:
     types = {t.strip().upper() for t in args.types.split(",")} if args.types else None
+    if types is not None and not args.raw:
+        print("--types applies to --raw only", file=sys.stderr)
+        return 2
+    if any(c in args.prefix for c in "#+") or not args.prefix or args.prefix.endswith("/"):
+        print(f"--prefix {args.prefix!r}: not a topic prefix (no #, + or final /)",
+              file=sys.stderr)
+        return 2
+    pairs = None
+    if args.scenario is not None:
+        from scenarios.loader import load_or_report
+
+        scenario = load_or_report(args.scenario)
+        if scenario is None:
+            return 2
+        pairs = list(scenario.formation_pairs())
+    core = FeedCore(args.prefix, args.rate, pairs, raw=args.raw, raw_types=types)
 
     async def main() -> BridgeStats:
         stop = asyncio.Event()
@@ -132,8 +236,9 @@ def run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         print(f"mqtt-bridge: {args.listen[0]}:{args.listen[1]} -> mqtt://{args.broker[0]}:"
-              f"{args.broker[1]}/{args.prefix}/<sysid>/<MESSAGE>", flush=True)
-        return await bridge(args.listen, args.broker, args.prefix, types, stop)
+              f"{args.broker[1]}/{args.prefix}/ (state, event, swarm, online"
+              f"{', raw' if args.raw else ''}) at {args.rate:g} Hz", flush=True)
+        return await bridge(args.listen, args.broker, core, stop)
 
     try:
         stats = asyncio.run(main())
@@ -142,5 +247,5 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     print(f"mqtt-bridge: {stats.received} received, {stats.published} published, "
-          f"{stats.dropped} dropped")
+          f"{stats.dropped} dropped", flush=True)
     return 0

@@ -141,8 +141,12 @@ PAYLOADS: dict[str, type[_Payload]] = {
 
 def schemas() -> dict[str, str]:
     """File name -> JSON Schema text of every payload."""
-    return {f"{name}.schema.json": json.dumps(model.model_json_schema(), indent=2) + "\n"
-            for name, model in PAYLOADS.items()}
+    out = {}
+    for name, model in PAYLOADS.items():
+        schema = {"$schema": "https://json-schema.org/draft/2020-12/schema",
+                  **model.model_json_schema()}
+        out[f"{name}.schema.json"] = json.dumps(schema, indent=2) + "\n"
+    return out
 
 
 def write_schemas(directory: Path = SCHEMA_DIR) -> list[Path]:
