@@ -50,6 +50,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="wall seconds to wait for the agents in lockstep (default 30)")
     add_link_fault_arguments(parser)
     add_signing_arguments(parser)
+    parser.add_argument("--no-radio", action="store_true",
+                        help="relay no neighbour states to the agents (they use --radio mqtt)")
 
 
 def _fail(message: str) -> int:
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         latency_ms=args.latency_ms, seed=args.seed, gains=args.gains,
         lockstep_timeout_s=args.lockstep_timeout, signing_key=signing_key,
         link_faults=LinkFaults(args.link_loss, args.link_latency_ms, args.link_duplicate,
-                               args.link_reorder_ms),
+                               args.link_reorder_ms), radio=not args.no_radio,
     )  # fmt: skip
     try:
         sim = Sim(config)
