@@ -46,7 +46,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
@@ -54,24 +54,23 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
-from agent.attitude import AttitudeController
-from agent.guidance import FormationGuidance, commands_from_velocity
-from agent.limits import Limits
+from agent.controller import (  # noqa: F401 - re-exported: the names' home before the split
+    ATTITUDE_PARAMS,
+    LIMIT_PARAMS,
+    ROUTE_MATCH_M,
+    SPEED_MATCH_MPS,
+    AgentController,
+    OwnView,
+    same_mission,
+)
 from agent.link import AgentLink
-from agent.methods import Obstacles, OwnState, get_method
-from agent.mission_client import MissionClient, MissionUpdate
-from agent.neighbours import NeighbourTable
-from agent.slots import heading_time_constant_s
+from agent.methods import get_method
+from agent.mission_client import MissionUpdate
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
-from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
+from scenarios.frames import HomeLike, geodetic_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
-from scenarios.route import Route
 
-# The yaw gains give the heading loop's lag, which sets the slot-keeping bandwidth.
-LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG", "YAW_KP",
-                "YAW_KD")
-ATTITUDE_PARAMS = ("SPD_KP", "SPD_KI", "SPD_KD", "YAW_KP", "YAW_KI", "YAW_KD")
 # Streams the agent needs at the control rate, requested like any offboard program does.
 STREAMS = (
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
@@ -79,13 +78,6 @@ STREAMS = (
     mavlink.MAVLINK_MSG_ID_VFR_HUD,
 )
 RETRY_WALL_S = 0.5
-# Mission items carry lat / lon in 1e-7 deg (1.1 cm: <= 0.6 cm of rounding per axis) and
-# float32 altitude, speed and radius: a downloaded route within these of the one flown is the
-# same mission. A real change of a waypoint is metres; comparing geometry rather than
-# mission_id also keeps the leader on course when a GCS re-uploads the same route encoded
-# differently (other item order, a relative-altitude frame).
-ROUTE_MATCH_M = 0.05
-SPEED_MATCH_MPS = 1e-3
 
 
 @dataclass
@@ -100,27 +92,17 @@ class AgentConfig:
     heartbeat_timeout_s: float = 2.5  # a lost vehicle is reported within 3 s
 
 
-@dataclass
-class OwnView:
-    """The latest state of the agent's own vehicle, from its telemetry."""
-
-    t_s: float = -1.0
-    pos_ned_m: NDArray[np.float64] | None = None
-    vel_ned_mps: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
-    roll_rad: float = 0.0
-    pitch_rad: float = 0.0
-    yaw_rad: float = 0.0
-    airspeed_mps: float = 0.0
-    throttle: float = 0.5
-    armed: bool = False
-    custom_mode: int = -1
-    last_heartbeat_wall: float | None = None
-
-
 # GLOBAL_POSITION_INT integer units -> degrees, degrees, metres; velocity cm/s -> m/s.
 _GPI_LLA_SCALE = np.array([1e-7, 1e-7, 1e-3])
 _GPI_VEL_SCALE = 0.01
 StateNed = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+
+def position_ints_to_ned(raw: NDArray[np.float64], home: HomeLike) -> StateNed:
+    """NED positions and velocities (n, 3) from GLOBAL_POSITION_INT's integer fields as
+    float64 rows (lat e7, lon e7, alt mm, vx, vy, vz cm/s): what an agent decodes."""
+    pos = geodetic_to_ned(raw[:, :3] * _GPI_LLA_SCALE, home)
+    return pos, raw[:, 3:] * _GPI_VEL_SCALE
 
 
 def global_positions_to_ned(msgs: Sequence[mavlink.MAVLink_message], home: HomeLike) -> tuple[
@@ -132,8 +114,7 @@ def global_positions_to_ned(msgs: Sequence[mavlink.MAVLink_message], home: HomeL
     """
     raw = np.array([(m.lat, m.lon, m.alt, m.vx, m.vy, m.vz) for m in msgs],
                    dtype=np.float64).reshape(-1, 6)
-    pos = geodetic_to_ned(raw[:, :3] * _GPI_LLA_SCALE, home)
-    return pos, raw[:, 3:] * _GPI_VEL_SCALE
+    return position_ints_to_ned(raw, home)
 
 
 def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) -> StateNed:
@@ -141,41 +122,17 @@ def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) ->
     return pos[0], vel[0]
 
 
-def same_mission(a: Route, b: Route, tol_m: float = ROUTE_MATCH_M) -> bool:
-    """Whether two routes are one mission up to the mission items' quantization (see
-    ROUTE_MATCH_M); the loiter radius counts only for a loiter end (elsewhere no item
-    carries it)."""
-    if a.points_m.shape != b.points_m.shape or a.end != b.end:
-        return False
-    if float(np.max(np.abs(a.points_m - b.points_m))) > tol_m:
-        return False
-    unset_a, unset_b = np.isnan(a.speeds_mps), np.isnan(b.speeds_mps)
-    if not np.array_equal(unset_a, unset_b):
-        return False
-    if np.any(np.abs(a.speeds_mps[~unset_a] - b.speeds_mps[~unset_b]) > SPEED_MATCH_MPS):
-        return False
-    return a.end != "loiter" or abs(a.loiter_radius_m - b.loiter_radius_m) <= tol_m
-
-
 class Agent:
-    """Wires link, vehicle view, neighbours, method and guidance for one drone."""
+    """The MAVLink link around one drone's AgentController (agent/controller.py): decodes the
+    vehicle's messages into the controller's inputs, sends its requests and setpoints, and
+    keeps the link's own state (lockstep markers, retries, watchdog)."""
 
     def __init__(self, cfg: AgentConfig, topology: Topology | None = None) -> None:
         """``topology``: the method's rows for this scenario, when a host shares one."""
         self.cfg = cfg
         self.scenario = cfg.scenario
-        self.method = get_method(cfg.method)
-        self.topology = topology if topology is not None else topology_for(self.scenario,
-                                                                           self.method)
+        self.ctl = AgentController(cfg.scenario, cfg.sysid, cfg.method, cfg.output, topology)
         self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port)
-        self.own = OwnView()
-        self.neighbours = NeighbourTable()
-        self.row = self.topology.row(cfg.sysid)
-        self.hears = set(int(i) for i in self.row.ids)
-        self.guidance = FormationGuidance(self.scenario, self.row, cfg.sysid)
-        self.params: dict[str, float] = {}
-        self.limits: Limits | None = None
-        self.attitude: AttitudeController | None = None
         self.next_due_s = 0.0
         self.last_answered_ms = -1
         self.pending_marker_ms: int | None = None  # a tick marker seen before we were ready
@@ -184,87 +141,95 @@ class Agent:
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
         self.stop_reason: str | None = None
-        self.mission = MissionClient(cfg.sysid, self.scenario.home)
-        self.mission_switches = 0  # downloads that changed the leader's route
-        # Item seqs of the flown route's points on the vehicle (None: the vehicle's mission
-        # is not known to be the one flown, so MISSION_CURRENT cannot name our leg).
-        self._point_seqs: tuple[int, ...] | None = None
-        self._loiter_seq: int | None = None
-        self._reported_seq: int | None = None
-        # Obstacle radii and velocities are the scenario's constants: built once, not per tick
-        obs = self.scenario.obstacles or []
-        self._obstacle_radii_m = np.array([o.radius_m for o in obs])
-        self._obstacle_vel_ned_mps = local_to_ned(np.array([
-            o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
-        ]).reshape(-1, 3))
+
+    # -- the controller's state, under the names it had before the split ----------------
+    @property
+    def own(self) -> OwnView:
+        return self.ctl.own
+
+    @property
+    def guidance(self) -> Any:
+        return self.ctl.guidance
+
+    @property
+    def mission(self) -> Any:
+        return self.ctl.mission
+
+    @property
+    def mission_switches(self) -> int:
+        return self.ctl.mission_switches
+
+    @property
+    def limits(self) -> Any:
+        return self.ctl.limits
+
+    @property
+    def params(self) -> dict[str, float]:
+        return self.ctl.params
+
+    @property
+    def row(self) -> Any:
+        return self.ctl.row
+
+    def ready(self) -> bool:
+        return self.ctl.ready()
+
+    def adopt_mission(self, update: MissionUpdate) -> None:
+        self.ctl.adopt_mission(update)
+
+    def progress_seq(self) -> int | None:
+        return self.ctl.progress_seq()
+
+    def compute(self, t_s: float) -> tuple[float, ...]:
+        return self.ctl.compute(t_s)
 
     # -- inputs -------------------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message, state_ned: StateNed | None = None) -> None:
         """One message from the link; ``state_ned``: a GLOBAL_POSITION_INT already converted."""
         src = msg.get_srcSystem()
         kind = msg.get_type()
+        ctl = self.ctl
         if src == self.cfg.sysid:
             # any message of our vehicle proves it alive: heartbeats alone (1 Hz) would let a
             # killed fdm go unnoticed for up to a second longer than the watchdog's timeout
             self.own.last_heartbeat_wall = time.monotonic()
         if kind.startswith("MISSION_"):
-            self.mission.handle(msg)  # it keeps only its own vehicle's
+            ctl.mission.handle(msg)  # it keeps only its own vehicle's
             return
         if kind == "GLOBAL_POSITION_INT":
             pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
                 self.scenario, msg)
             if src == self.cfg.sysid:
-                self.own.pos_ned_m, self.own.vel_ned_mps = pos, vel
-                self._clock(msg.time_boot_ms)
-                if self.pending_marker_ms is not None and self.ready():
+                ctl.own_position(msg.time_boot_ms, pos, vel)
+                if self.pending_marker_ms is not None and ctl.ready():
                     self._tick(self.pending_marker_ms)
             else:
-                self.neighbours.update(src, msg.time_boot_ms * 1e-3, pos, vel)
+                ctl.neighbour(src, msg.time_boot_ms * 1e-3, pos, vel)
             return
         if src != self.cfg.sysid or msg.get_srcComponent() != VEHICLE_COMPID:
             return
         if kind == "HEARTBEAT":
             self.own.last_heartbeat_wall = time.monotonic()
-            self.own.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.own.custom_mode = msg.custom_mode
+            ctl.own_status(bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                           msg.custom_mode)
         elif kind == "ATTITUDE":
-            self.own.roll_rad, self.own.pitch_rad, self.own.yaw_rad = msg.roll, msg.pitch, msg.yaw
-            self._clock(msg.time_boot_ms)
+            ctl.own_attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw)
         elif kind == "VFR_HUD":
-            self.own.airspeed_mps, self.own.throttle = msg.airspeed, msg.throttle / 100.0
+            ctl.own_hud(msg.airspeed, msg.throttle / 100.0)
         elif kind == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            self.params[name.rstrip("\x00")] = float(msg.param_value)
-            if self.pending_marker_ms is not None and self.ready():
+            ctl.set_param(name.rstrip("\x00"), float(msg.param_value))
+            if self.pending_marker_ms is not None and ctl.ready():
                 self._tick(self.pending_marker_ms)  # answer now rather than at the resend
         elif kind == "SYSTEM_TIME":
-            self._clock(msg.time_boot_ms)
+            ctl.clock(msg.time_boot_ms)
             if self.cfg.lockstep:
                 # A slow lockstep run may space heartbeats out in wall time; the tick
                 # markers prove the vehicle is alive just as well.
                 self.own.last_heartbeat_wall = time.monotonic()
                 self._tick(msg.time_boot_ms)
 
-    def _clock(self, time_boot_ms: int) -> None:
-        self.own.t_s = max(self.own.t_s, time_boot_ms * 1e-3)
-
     # -- set-up -------------------------------------------------------------------------
-    def _needed_params(self) -> tuple[str, ...]:
-        return LIMIT_PARAMS + (ATTITUDE_PARAMS if self.cfg.output == "attitude" else ())
-
-    def ready(self) -> bool:
-        """Limits known: the agent only commands what the airframe says it can fly."""
-        if self.limits is not None:
-            return True
-        missing = [p for p in self._needed_params() if p not in self.params]
-        if missing:
-            return False
-        p = self.params
-        self.limits = Limits.from_params(p)
-        if self.cfg.output == "attitude":
-            self.attitude = AttitudeController.from_params(p, self.limits.roll_limit_rad)
-        return True
-
     def housekeeping(self) -> None:
         """Retries for what the vehicle has not confirmed yet; heartbeat at 1 Hz sim time."""
         if self.link.vehicle_addr is None:
@@ -276,7 +241,7 @@ class Agent:
         if now - self._last_retry_wall < RETRY_WALL_S:
             return
         self._last_retry_wall = now
-        for name in self._needed_params():
+        for name in self.ctl.needed_params():
             if name not in self.params:
                 self.link.request_param(name)
         if not self._streams_requested:
@@ -287,9 +252,10 @@ class Agent:
         self._engage()
 
     def _engage(self) -> None:
-        if not self.own.armed:
+        arm, guided = self.ctl.engage_needed()
+        if arm:
             self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if self.own.custom_mode != MODE_GUIDED:
+        if guided:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
             self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, base, MODE_GUIDED)
 
@@ -303,8 +269,9 @@ class Agent:
         self.next_due_s = periods * CONTROL_PERIOD_S
 
     def _tick(self, time_boot_ms: int) -> None:
-        self._mission_step(time_boot_ms * 1e-3)
-        if self.own.pos_ned_m is None or not self.ready():
+        for out in self.ctl.mission_step(time_boot_ms * 1e-3):
+            self.link.send_message(out)
+        if self.own.pos_ned_m is None or not self.ctl.ready():
             self.pending_marker_ms = time_boot_ms if self.cfg.lockstep else None
             if self.own.pos_ned_m is None and self.cfg.lockstep:
                 # Started after the vehicle's burst for this tick: ask for the state again
@@ -317,89 +284,15 @@ class Agent:
         if time_boot_ms == self.last_answered_ms and self.last_setpoint is not None:
             self._send(*self.last_setpoint)  # the marker was resent: answer it again
             return
-        if self.own.custom_mode != MODE_GUIDED or not self.own.armed:
+        if any(self.ctl.engage_needed()):
             self._engage()  # precedes the setpoint on the same socket, so it is applied first
-        values = self.compute(time_boot_ms * 1e-3)
-        self._report_progress()  # before the setpoint: the vehicle applies it this tick
+        values = self.ctl.compute(time_boot_ms * 1e-3)
+        progress = self.ctl.progress_message()  # before the setpoint: applied this tick
+        if progress is not None:
+            self.link.send_message(progress)
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
         self._send(time_boot_ms, values)
-
-    # -- mission ------------------------------------------------------------------------
-    def _mission_step(self, now_s: float) -> None:
-        """Send what the mission client asks for; adopt a completed download (module doc)."""
-        for out in self.mission.poll(now_s):
-            self.link.send_message(out)
-        update = self.mission.take_update()
-        if update is not None:
-            self.adopt_mission(update)
-
-    def adopt_mission(self, update: MissionUpdate) -> None:
-        """A completed download: the leader flies it if it is a different mission."""
-        self._reported_seq = None  # a new mission on the vehicle restarts its current item
-        if update.route is None:
-            self._point_seqs = self._loiter_seq = None
-            if update.error is not None:
-                print(f"agent {self.cfg.sysid}: vehicle mission not flyable ({update.error}); "
-                      "keeping the route flown", file=sys.stderr, flush=True)
-            return
-        self._point_seqs = update.point_seqs
-        self._loiter_seq = update.item_count - 1 if update.route.end == "loiter" else None
-        if not self.row.is_leader:
-            return  # followers keep their place about the leader (module doc)
-        if not same_mission(update.route, self.guidance.route):
-            self.guidance.set_route(update.route)
-            self.mission_switches += 1
-
-    def progress_seq(self) -> int | None:
-        """The vehicle's item seq the leader flies to now (None: not known, see module doc)."""
-        tracker = self.guidance.tracker
-        seqs = self._point_seqs
-        if tracker is None or seqs is None or len(seqs) != len(tracker.route.points_m):
-            return None
-        if tracker.loitering:
-            return self._loiter_seq
-        if tracker.route.end == "loop":
-            return seqs[(tracker.leg + 1) % len(seqs)]
-        return seqs[min(tracker.leg + 1, len(seqs) - 1)]
-
-    def _report_progress(self) -> None:
-        if not self.row.is_leader:
-            return
-        seq = self.progress_seq()
-        if seq is not None and seq != self._reported_seq:
-            self.link.send_message(self.mission.progress(seq))
-            self._reported_seq = seq
-
-    def compute(self, t_s: float) -> tuple[float, ...]:
-        assert self.limits is not None and self.own.pos_ned_m is not None
-        own = OwnState(self.cfg.sysid, self.own.pos_ned_m, self.own.vel_ned_mps)
-        nbrs = self.neighbours.fresh(
-            t_s, self.scenario.radio.neighbour_timeout_s, self.hears,
-            max_extrapolation_s=self.scenario.radio.max_extrapolation_s)
-        obstacles = self._obstacles(t_s)
-        tau = heading_time_constant_s(self.params["YAW_KP"], self.params["YAW_KD"],
-                                      self.scenario.cruise_speed_mps)
-        v_nav = self.guidance.velocity(own, nbrs, t_s, self.limits, tau)
-        v_corr = self.method.correction(own, nbrs, obstacles, self.row)
-        v_cmd = np.asarray(v_nav, dtype=np.float64) + np.asarray(v_corr, dtype=np.float64)
-        airspeed, heading, pitch = commands_from_velocity(v_cmd, self.limits,
-                                                          fallback_heading_rad=self.own.yaw_rad)
-        if self.cfg.output == "velocity":
-            horizontal = airspeed * math.cos(pitch)
-            return (horizontal * math.cos(heading), horizontal * math.sin(heading),
-                    -airspeed * math.sin(pitch))
-        assert self.attitude is not None
-        out = self.attitude.update(airspeed, heading, pitch, self.own.airspeed_mps,
-                                   self.own.yaw_rad, self.own.throttle, CONTROL_PERIOD_S)
-        return (out.roll_rad, out.pitch_rad, out.yaw_rad, out.thrust)
-
-    def _obstacles(self, t_s: float) -> Obstacles:
-        """Obstacles are known from the scenario, as if sensed perfectly (positions at t)."""
-        if not self.scenario.obstacles:
-            return Obstacles.empty()
-        centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
-        return Obstacles(centers, self._obstacle_radii_m, self._obstacle_vel_ned_mps)
 
     def _send(self, time_boot_ms: int, values: tuple[float, ...]) -> None:
         if self.cfg.output == "velocity":
@@ -428,7 +321,6 @@ class Agent:
             print(self.stop_reason, file=sys.stderr, flush=True)
             return 1
         return None
-
 
 class AgentBindError(Exception):
     """An agent's link could not listen on its address."""

@@ -41,6 +41,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm import telemetry as tm
 from fdm.core import FleetControl, FleetCore
 from fdm.mission import MissionServer, is_mission_message
+from fdm.streams import STREAM_IDS, STREAM_INDEX, StreamSchedule
 from scenarios.frames import HomeLike
 from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
 from scenarios.route import Route
@@ -56,11 +57,6 @@ Address = tuple[str, int]
 MAX_DATAGRAM_BYTES = 8192
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
-STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
-DEFAULT_INTERVAL_US = np.array(
-    [round(1e6 / hz) if hz > 0 else -1 for _, hz in tm.STREAMED], dtype=np.int64
-)
-_STREAM_INDEX = {m: k for k, m in enumerate(STREAM_IDS)}
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
 _IGNORE_VEL = 8 | 16 | 32
@@ -79,8 +75,9 @@ class VehicleContext:
     wall_s: Callable[[], float] = time.monotonic  # mission protocol timeouts (link time)
 
 
-class Link:
-    """One UDP socket of one vehicle: parser, encoder (own sequence), destinations, rates."""
+class Link(StreamSchedule):
+    """One UDP socket of one vehicle: parser, encoder (own sequence), destinations, rates
+    (its StreamSchedule: due, set_interval, interval_of)."""
 
     def __init__(
         self, name: str, sock: socket.socket, default_dest: Address, sysid: int, lockstep: bool
@@ -92,11 +89,10 @@ class Link:
         self.parser.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
         self.dests: list[Address] = [default_dest]
-        self.interval_us = DEFAULT_INTERVAL_US.copy()
-        self.next_due_us = np.zeros(len(STREAM_IDS), dtype=np.int64)
+        super().__init__()
         if lockstep and name == "agent":
             # the tick marker already carries SYSTEM_TIME every tick on the agent link
-            self.interval_us[_STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
+            self.interval_us[STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
         self._queued: list[bytes] = []  # frames for self.dests, sent as one datagram by flush()
         self._queued_len = 0
 
@@ -137,33 +133,6 @@ class Link:
     def note_sender(self, addr: Address) -> None:
         if addr not in self.dests and len(self.dests) < MAX_PEERS:
             self.dests.append(addr)
-
-    def due(self, t_us: int) -> list[int]:
-        """Stream indices due at t_us; advances their schedule."""
-        mask = (self.interval_us > 0) & (self.next_due_us <= t_us)
-        if not mask.any():
-            return []
-        nxt = self.next_due_us[mask] + self.interval_us[mask]
-        # after a long gap (or a new, faster rate) restart from now rather than bursting
-        self.next_due_us[mask] = np.where(nxt <= t_us, t_us + self.interval_us[mask], nxt)
-        return [int(k) for k in np.flatnonzero(mask)]
-
-    def set_interval(self, msgid: int, interval_us: float, t_us: int) -> bool:
-        k = _STREAM_INDEX.get(msgid)
-        if k is None:
-            return False
-        if interval_us == 0:
-            self.interval_us[k] = DEFAULT_INTERVAL_US[k]
-        elif interval_us < 0:
-            self.interval_us[k] = -1
-        else:
-            self.interval_us[k] = max(1, round(interval_us))
-        self.next_due_us[k] = t_us
-        return True
-
-    def interval_of(self, msgid: int) -> int:
-        k = _STREAM_INDEX.get(msgid)
-        return -1 if k is None else int(self.interval_us[k])
 
 
 @dataclass

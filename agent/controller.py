@@ -1,0 +1,251 @@
+"""The formation agent's control part, without sockets: vehicle view in, a setpoint at t out.
+
+One concern: what one agent decides. It holds the agent's own view of its vehicle, the
+neighbour table, guidance, the method, the vehicle's limits (from its parameters) and the
+mission tracking (the mission client's state machine and the leader's progress report). It
+never touches a socket: agent/process.py's ``Agent`` is the thin MAVLink link around it, and
+an engine without sockets (batch/) feeds it the same values the link would decode.
+
+Interface:
+    OwnView                              # the latest state of the agent's own vehicle
+    AgentController(scenario, sysid, method="improved", output="velocity", topology=None)
+        inputs:  .own_position(time_boot_ms, pos, vel), .own_attitude(time_boot_ms, r, p, y),
+                 .own_hud(airspeed_mps, throttle), .own_status(armed, custom_mode),
+                 .neighbour(sysid, t_s, pos, vel), .set_param(name, value), .clock(ms)
+        set-up:  .needed_params(), .ready()
+        control: .mission_step(now_s) -> [messages to the vehicle]  (adopts a download)
+                 .engage_needed() -> (arm, guided)   # requests to send before the setpoint
+                 .compute(t_s) -> setpoint values     # velocity NED or roll/pitch/yaw/thrust
+                 .progress_message() -> MISSION_SET_CURRENT | None  (leader, when it changes)
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+
+from agent.attitude import AttitudeController
+from agent.guidance import FormationGuidance, commands_from_velocity
+from agent.limits import Limits
+from agent.methods import Obstacles, OwnState, get_method
+from agent.mission_client import MissionClient, MissionUpdate
+from agent.neighbours import NeighbourTable
+from agent.slots import heading_time_constant_s
+from agent.topology import Topology, topology_for
+from scenarios import Scenario
+from scenarios.frames import local_to_ned
+from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED
+from scenarios.route import Route
+
+# The yaw gains give the heading loop's lag, which sets the slot-keeping bandwidth.
+LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE", "LIM_ROLL_DEG", "LIM_PTCH_DEG", "YAW_KP",
+                "YAW_KD")
+ATTITUDE_PARAMS = ("SPD_KP", "SPD_KI", "SPD_KD", "YAW_KP", "YAW_KI", "YAW_KD")
+# Mission items carry lat / lon in 1e-7 deg (1.1 cm: <= 0.6 cm of rounding per axis) and
+# float32 altitude, speed and radius: a downloaded route within these of the one flown is the
+# same mission. A real change of a waypoint is metres; comparing geometry rather than
+# mission_id also keeps the leader on course when a GCS re-uploads the same route encoded
+# differently (other item order, a relative-altitude frame).
+ROUTE_MATCH_M = 0.05
+SPEED_MATCH_MPS = 1e-3
+
+
+@dataclass
+class OwnView:
+    """The latest state of the agent's own vehicle, from its telemetry."""
+
+    t_s: float = -1.0
+    pos_ned_m: NDArray[np.float64] | None = None
+    vel_ned_mps: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+    airspeed_mps: float = 0.0
+    throttle: float = 0.5
+    armed: bool = False
+    custom_mode: int = -1
+    last_heartbeat_wall: float | None = None
+
+
+def same_mission(a: Route, b: Route, tol_m: float = ROUTE_MATCH_M) -> bool:
+    """Whether two routes are one mission up to the mission items' quantization (see
+    ROUTE_MATCH_M); the loiter radius counts only for a loiter end (elsewhere no item
+    carries it)."""
+    if a.points_m.shape != b.points_m.shape or a.end != b.end:
+        return False
+    if float(np.max(np.abs(a.points_m - b.points_m))) > tol_m:
+        return False
+    unset_a, unset_b = np.isnan(a.speeds_mps), np.isnan(b.speeds_mps)
+    if not np.array_equal(unset_a, unset_b):
+        return False
+    if np.any(np.abs(a.speeds_mps[~unset_a] - b.speeds_mps[~unset_b]) > SPEED_MATCH_MPS):
+        return False
+    return a.end != "loiter" or abs(a.loiter_radius_m - b.loiter_radius_m) <= tol_m
+
+
+class AgentController:
+    """One drone's own view, neighbours, guidance, method, limits and mission tracking."""
+
+    def __init__(self, scenario: Scenario, sysid: int, method: str = "improved",
+                 output: str = "velocity", topology: Topology | None = None) -> None:
+        """``topology``: the method's rows for this scenario, when a host shares one."""
+        self.scenario = scenario
+        self.sysid = sysid
+        self.output = output
+        self.method = get_method(method)
+        self.topology = topology if topology is not None else topology_for(scenario, self.method)
+        self.own = OwnView()
+        self.neighbours = NeighbourTable()
+        self.row = self.topology.row(sysid)
+        self.hears = set(int(i) for i in self.row.ids)
+        self.guidance = FormationGuidance(scenario, self.row, sysid)
+        self.params: dict[str, float] = {}
+        self.limits: Limits | None = None
+        self.attitude: AttitudeController | None = None
+        self.mission = MissionClient(sysid, scenario.home)
+        self.mission_switches = 0  # downloads that changed the leader's route
+        # Item seqs of the flown route's points on the vehicle (None: the vehicle's mission
+        # is not known to be the one flown, so MISSION_CURRENT cannot name our leg).
+        self._point_seqs: tuple[int, ...] | None = None
+        self._loiter_seq: int | None = None
+        self._reported_seq: int | None = None
+        # Obstacle radii and velocities are the scenario's constants: built once, not per tick
+        obs = scenario.obstacles or []
+        self._obstacle_radii_m = np.array([o.radius_m for o in obs])
+        self._obstacle_vel_ned_mps = local_to_ned(np.array([
+            o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
+        ]).reshape(-1, 3))
+
+    # -- inputs -------------------------------------------------------------------------
+    def clock(self, time_boot_ms: int) -> None:
+        self.own.t_s = max(self.own.t_s, time_boot_ms * 1e-3)
+
+    def own_position(self, time_boot_ms: int, pos_ned_m: NDArray[np.float64],
+                     vel_ned_mps: NDArray[np.float64]) -> None:
+        self.own.pos_ned_m, self.own.vel_ned_mps = pos_ned_m, vel_ned_mps
+        self.clock(time_boot_ms)
+
+    def own_attitude(self, time_boot_ms: int, roll_rad: float, pitch_rad: float,
+                     yaw_rad: float) -> None:
+        self.own.roll_rad, self.own.pitch_rad, self.own.yaw_rad = roll_rad, pitch_rad, yaw_rad
+        self.clock(time_boot_ms)
+
+    def own_hud(self, airspeed_mps: float, throttle: float) -> None:
+        self.own.airspeed_mps, self.own.throttle = airspeed_mps, throttle
+
+    def own_status(self, armed: bool, custom_mode: int) -> None:
+        self.own.armed, self.own.custom_mode = armed, custom_mode
+
+    def neighbour(self, sysid: int, t_s: float, pos_ned_m: NDArray[np.float64],
+                  vel_ned_mps: NDArray[np.float64]) -> None:
+        self.neighbours.update(sysid, t_s, pos_ned_m, vel_ned_mps)
+
+    def set_param(self, name: str, value: float) -> None:
+        self.params[name] = value
+
+    # -- set-up -------------------------------------------------------------------------
+    def needed_params(self) -> tuple[str, ...]:
+        return LIMIT_PARAMS + (ATTITUDE_PARAMS if self.output == "attitude" else ())
+
+    def ready(self) -> bool:
+        """Limits known: the agent only commands what the airframe says it can fly."""
+        if self.limits is not None:
+            return True
+        if any(p not in self.params for p in self.needed_params()):
+            return False
+        p = self.params
+        self.limits = Limits.from_params(p)
+        if self.output == "attitude":
+            self.attitude = AttitudeController.from_params(p, self.limits.roll_limit_rad)
+        return True
+
+    def engage_needed(self) -> tuple[bool, bool]:
+        """(arm, guided): the requests the agent sends before its setpoint, as its view of
+        the vehicle says they are still needed."""
+        return (not self.own.armed, self.own.custom_mode != MODE_GUIDED)
+
+    # -- mission ------------------------------------------------------------------------
+    def mission_step(self, now_s: float) -> list[mavlink.MAVLink_message]:
+        """What the mission client asks to send; adopts a completed download (see
+        agent/process.py's module doc)."""
+        out = self.mission.poll(now_s)
+        update = self.mission.take_update()
+        if update is not None:
+            self.adopt_mission(update)
+        return out
+
+    def adopt_mission(self, update: MissionUpdate) -> None:
+        """A completed download: the leader flies it if it is a different mission."""
+        self._reported_seq = None  # a new mission on the vehicle restarts its current item
+        if update.route is None:
+            self._point_seqs = self._loiter_seq = None
+            if update.error is not None:
+                print(f"agent {self.sysid}: vehicle mission not flyable ({update.error}); "
+                      "keeping the route flown", file=sys.stderr, flush=True)
+            return
+        self._point_seqs = update.point_seqs
+        self._loiter_seq = update.item_count - 1 if update.route.end == "loiter" else None
+        if not self.row.is_leader:
+            return  # followers keep their place about the leader (module doc)
+        if not same_mission(update.route, self.guidance.route):
+            self.guidance.set_route(update.route)
+            self.mission_switches += 1
+
+    def progress_seq(self) -> int | None:
+        """The vehicle's item seq the leader flies to now (None: not known, see module doc)."""
+        tracker = self.guidance.tracker
+        seqs = self._point_seqs
+        if tracker is None or seqs is None or len(seqs) != len(tracker.route.points_m):
+            return None
+        if tracker.loitering:
+            return self._loiter_seq
+        if tracker.route.end == "loop":
+            return seqs[(tracker.leg + 1) % len(seqs)]
+        return seqs[min(tracker.leg + 1, len(seqs) - 1)]
+
+    def progress_message(self) -> mavlink.MAVLink_message | None:
+        """MISSION_SET_CURRENT when the leader's item changed since it last said so."""
+        if not self.row.is_leader:
+            return None
+        seq = self.progress_seq()
+        if seq is None or seq == self._reported_seq:
+            return None
+        self._reported_seq = seq
+        return self.mission.progress(seq)
+
+    # -- control ------------------------------------------------------------------------
+    def compute(self, t_s: float) -> tuple[float, ...]:
+        """The setpoint at t_s: velocity NED (m/s), or roll, pitch, yaw (rad) and thrust."""
+        assert self.limits is not None and self.own.pos_ned_m is not None
+        own = OwnState(self.sysid, self.own.pos_ned_m, self.own.vel_ned_mps)
+        radio = self.scenario.radio
+        nbrs = self.neighbours.fresh(t_s, radio.neighbour_timeout_s, self.hears,
+                                     max_extrapolation_s=radio.max_extrapolation_s)
+        obstacles = self._obstacles(t_s)
+        tau = heading_time_constant_s(self.params["YAW_KP"], self.params["YAW_KD"],
+                                      self.scenario.cruise_speed_mps)
+        v_nav = self.guidance.velocity(own, nbrs, t_s, self.limits, tau)
+        v_corr = self.method.correction(own, nbrs, obstacles, self.row)
+        v_cmd = np.asarray(v_nav, dtype=np.float64) + np.asarray(v_corr, dtype=np.float64)
+        airspeed, heading, pitch = commands_from_velocity(v_cmd, self.limits,
+                                                          fallback_heading_rad=self.own.yaw_rad)
+        if self.output == "velocity":
+            horizontal = airspeed * math.cos(pitch)
+            return (horizontal * math.cos(heading), horizontal * math.sin(heading),
+                    -airspeed * math.sin(pitch))
+        assert self.attitude is not None
+        out = self.attitude.update(airspeed, heading, pitch, self.own.airspeed_mps,
+                                   self.own.yaw_rad, self.own.throttle, CONTROL_PERIOD_S)
+        return (out.roll_rad, out.pitch_rad, out.yaw_rad, out.thrust)
+
+    def _obstacles(self, t_s: float) -> Obstacles:
+        """Obstacles are known from the scenario, as if sensed perfectly (positions at t)."""
+        if not self.scenario.obstacles:
+            return Obstacles.empty()
+        centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
+        return Obstacles(centers, self._obstacle_radii_m, self._obstacle_vel_ned_mps)

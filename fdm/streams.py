@@ -1,0 +1,58 @@
+"""Telemetry stream schedules: which streamed messages are due on a link at time t.
+
+One concern: the per-link rate table of MAV_CMD_SET_MESSAGE_INTERVAL and the due times it
+gives. fdm/vehicle.py's Link keeps one per socket; an engine without sockets (batch/) keeps
+one per link kind for the whole fleet when every vehicle's link is configured alike.
+
+Interface:
+    STREAM_IDS, DEFAULT_INTERVAL_US, STREAM_INDEX
+    StreamSchedule()  .interval_us / .next_due_us (arrays over STREAM_IDS)
+        .due(t_us) -> [stream index]   # advances the schedule
+        .set_interval(msgid, interval_us, t_us) -> bool
+        .interval_of(msgid) -> int
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fdm import telemetry as tm
+
+STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
+DEFAULT_INTERVAL_US = np.array(
+    [round(1e6 / hz) if hz > 0 else -1 for _, hz in tm.STREAMED], dtype=np.int64
+)
+STREAM_INDEX = {m: k for k, m in enumerate(STREAM_IDS)}
+
+
+class StreamSchedule:
+    def __init__(self) -> None:
+        self.interval_us = DEFAULT_INTERVAL_US.copy()
+        self.next_due_us = np.zeros(len(STREAM_IDS), dtype=np.int64)
+
+    def due(self, t_us: int) -> list[int]:
+        """Stream indices due at t_us; advances their schedule."""
+        mask = (self.interval_us > 0) & (self.next_due_us <= t_us)
+        if not mask.any():
+            return []
+        nxt = self.next_due_us[mask] + self.interval_us[mask]
+        # after a long gap (or a new, faster rate) restart from now rather than bursting
+        self.next_due_us[mask] = np.where(nxt <= t_us, t_us + self.interval_us[mask], nxt)
+        return [int(k) for k in np.flatnonzero(mask)]
+
+    def set_interval(self, msgid: int, interval_us: float, t_us: int) -> bool:
+        k = STREAM_INDEX.get(msgid)
+        if k is None:
+            return False
+        if interval_us == 0:
+            self.interval_us[k] = DEFAULT_INTERVAL_US[k]
+        elif interval_us < 0:
+            self.interval_us[k] = -1
+        else:
+            self.interval_us[k] = max(1, round(interval_us))
+        self.next_due_us[k] = t_us
+        return True
+
+    def interval_of(self, msgid: int) -> int:
+        k = STREAM_INDEX.get(msgid)
+        return -1 if k is None else int(self.interval_us[k])
