@@ -19,6 +19,24 @@ from gcs_tools.record import SimStamp
 from gcs_tools.tlog import TlogWriter, split_packets
 
 
+class TlogRecorder:
+    """Writes the GCS link's datagrams to a tlog, each packet stamped with simulation time
+    (SimStamp): the relay's recording, shared with the batch engine's in-process link."""
+
+    def __init__(self, tlog_path: Path) -> None:
+        self.writer = TlogWriter(tlog_path)
+        self._stamp = SimStamp()  # sim time from the packets: identical logs in lockstep
+        self.packets = 0
+
+    def datagram(self, data: bytes) -> None:
+        for packet in split_packets(data):
+            self.writer.write(self._stamp(packet), packet)
+            self.packets += 1
+
+    def close(self) -> None:
+        self.writer.close()
+
+
 class GcsRelay:
     def __init__(self, tlog_path: Path, host: str = "127.0.0.1",
                  forward_to: tuple[str, int] | None = None) -> None:
@@ -31,12 +49,14 @@ class GcsRelay:
         if forward_to is not None:
             self._gcs_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._gcs_sock.bind((host, 0))
-        self.writer = TlogWriter(tlog_path)
-        self._stamp = SimStamp()  # sim time from the packets: identical logs in lockstep
+        self.recorder = TlogRecorder(tlog_path)
         self._vehicle_addrs: dict[tuple[str, int], None] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="gcs-relay", daemon=True)
-        self.packets = 0
+
+    @property
+    def packets(self) -> int:
+        return self.recorder.packets
 
     def start(self) -> None:
         self._thread.start()
@@ -46,7 +66,7 @@ class GcsRelay:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=10)
-        self.writer.close()
+        self.recorder.close()
         self.sock.close()
         if self._gcs_sock is not None:
             self._gcs_sock.close()
@@ -56,7 +76,7 @@ class GcsRelay:
         while True:
             ready, _, _ = select.select(socks, [], [], 0.05)
             if not ready:
-                self.writer.poll()
+                self.recorder.writer.poll()
                 if self._stop.is_set():
                     return
                 continue
@@ -75,9 +95,7 @@ class GcsRelay:
                 s.setblocking(False)
             if s is self.sock:
                 self._vehicle_addrs[addr] = None
-                for packet in split_packets(data):
-                    self.writer.write(self._stamp(packet), packet)
-                    self.packets += 1
+                self.recorder.datagram(data)
                 if self._gcs_sock is not None and self.forward_to is not None:
                     # no ground station listening: recording goes on
                     with contextlib.suppress(OSError):

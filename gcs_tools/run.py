@@ -60,6 +60,7 @@ class RunConfig:
     duration_s: float | None = None
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
     agents_per_process: int | None = None  # None: default_agents_per_process(N)
+    engine: str = "mavlink"  # mavlink | batch (in process, lockstep, batch/engine.py)
 
 
 @dataclass
@@ -211,7 +212,9 @@ def agent_hosts(ids: list[int], per_process: int) -> dict[str, list[int]]:
     return hosts
 
 
-def fly(cfg: RunConfig) -> RunResult:
+def prepare_run_dir(cfg: RunConfig) -> Path:
+    """DIR/logs, DIR/scenario.yaml (the scenario the method flies) and DIR/run.json, for
+    either engine; returns the scenario file the flight reads."""
     out = cfg.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
@@ -219,7 +222,18 @@ def fly(cfg: RunConfig) -> RunResult:
     (out / "run.json").write_text(json.dumps(
         {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
          "speedup": cfg.speedup, "seed": cfg.scenario.seed,
-         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance}, indent=2) + "\n")
+         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
+         "engine": cfg.engine}, indent=2) + "\n")
+    return scenario_path
+
+
+def fly(cfg: RunConfig) -> RunResult:
+    if cfg.engine == "batch":
+        from gcs_tools.batch_run import fly_batch
+
+        return fly_batch(cfg, prepare_run_dir(cfg))
+    out = cfg.out_dir
+    scenario_path = prepare_run_dir(cfg)
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
@@ -322,6 +336,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
+    parser.add_argument("--engine", choices=("mavlink", "batch"), default="mavlink",
+                        help="mavlink: fdm and agent processes over UDP (default); batch: "
+                             "the same lockstep flight in this process, no sockets")
     parser.add_argument("--agents-per-process", type=positive_int_arg, default=None, metavar="K",
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
@@ -401,13 +418,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name}: {line}", file=sys.stderr)
         return 2
     clock = "realtime" if args.realtime else "speedup" if args.speedup else "lockstep"
+    if args.engine == "batch" and clock != "lockstep":
+        print("--engine batch flies lockstep only (no wall clock to follow): drop "
+              "--realtime / --speedup", file=sys.stderr)
+        return 2
     gcs = args.gcs
     if gcs is None and clock != "lockstep":
         gcs = ("127.0.0.1", 14550)
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
-                    agents_per_process=args.agents_per_process)
+                    agents_per_process=args.agents_per_process, engine=args.engine)
     if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
         print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
         return 2

@@ -1,0 +1,275 @@
+"""The batch engine: the fleet's engine core and every agent's controller in one process.
+
+One concern: stepping fdm/core.py's FleetCore and agent/controller.py's AgentControllers
+together with no socket, feeding each controller exactly what its MAVLink link would decode
+in a lockstep flight, in the same order. It is the one place that wires fdm and agent
+in-process; neither imports it.
+
+What a lockstep MAVLink flight gives an agent, reproduced here (fdm/sim.py, fdm/vehicle.py,
+agent/process.py):
+- tick 0: the vehicle's default streams, then the agent's start-up (mission REQUEST_LIST,
+  PARAM_REQUEST_READ, SET_MESSAGE_INTERVAL of GLOBAL_POSITION_INT, ATTITUDE and VFR_HUD to
+  the control rate, DO_SET_MODE GUIDED), then its first setpoint;
+- every tick: the agent link's due streams in the vehicle's order (HEARTBEAT: armed and
+  custom_mode; GLOBAL_POSITION_INT in integer units, decoded as the agent decodes it;
+  ATTITUDE and VFR_HUD as float32, their wire type), then the radio's deliveries (fdm/radio.py
+  itself, so its seeded loss and latency draws are the MAVLink flight's), then the tick: the
+  controller's mission step, engage requests, setpoint (float32 on the wire) and, for the
+  leader, MISSION_SET_CURRENT;
+- the GCS link's streams built by fdm.telemetry's builders and packed by per-vehicle
+  encoders, so the datagrams handed to ``gcs_sink`` are the bytes the fdm sends to
+  ``fsitl run``'s recorder.
+The leader's mission download goes through fdm/mission.py's MissionServer as packed MAVLink
+(its items carry float32 fields); followers' downloads are skipped: a follower never flies
+nor reports its mission, and the server keeps no download state, so they change nothing.
+
+Interface:
+    BatchConfig(scenario, method="improved", output="velocity", duration_s=None)
+    BatchFlight(cfg, gcs_sink=None)   .core, .controllers
+        .run(stop=lambda: False) -> BatchResult      # gcs_sink(datagram) per vehicle per tick
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
+
+from agent.controller import AgentController
+from agent.link import euler_to_quaternion
+from agent.methods import get_method
+from agent.process import STREAMS, position_ints_to_ned
+from agent.topology import topology_for
+from fdm import telemetry as tm
+from fdm.core import FleetCore
+from fdm.mission import MissionServer
+from fdm.streams import STREAM_IDS, StreamSchedule
+from scenarios import Scenario
+from scenarios.links import AGENT_COMPID, CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.route import Route
+
+M = mavlink2
+FloatArray = npt.NDArray[np.float64]
+GcsSink = Callable[[bytes], None]
+_GPI = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+_ATT = M.MAVLINK_MSG_ID_ATTITUDE
+_HUD = M.MAVLINK_MSG_ID_VFR_HUD
+_HB = M.MAVLINK_MSG_ID_HEARTBEAT
+_MC = M.MAVLINK_MSG_ID_MISSION_CURRENT
+_SYSTEM_TIME = M.MAVLINK_MSG_ID_SYSTEM_TIME
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    scenario: Scenario  # the scenario the method flies (gcs_tools.run.scenario_for_method)
+    method: str = "improved"
+    output: str = "velocity"  # velocity | attitude
+    duration_s: float | None = None  # None: the scenario's
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    sim_time_s: float
+    ticks: int
+    wall_s: float
+    stopped: bool
+
+
+def _f32(x: npt.ArrayLike) -> FloatArray:
+    """Values as a float32 MAVLink field carries them."""
+    return np.asarray(x, dtype=np.float32).astype(np.float64)
+
+
+class _Wire:
+    """Packs a message as one side of a link and parses it as the other (rare messages:
+    the leader's mission protocol), so field types and headers are the wire's."""
+
+    def __init__(self, sysid: int, compid: int) -> None:
+        self.tx = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.rx = M.MAVLink(None)
+
+    def carry(self, msg: Any) -> Any:
+        buf = bytes(msg.pack(self.tx))
+        self.tx.seq = (self.tx.seq + 1) % 256
+        return self.rx.parse_char(bytearray(buf))
+
+
+class _GcsLinks:
+    """Every vehicle's GCS link: one encoder each (own sequence), one fleet-wide schedule
+    (no GCS in a batch run changes a rate), datagrams to the sink in vehicle order."""
+
+    def __init__(self, sysids: Sequence[int], sink: GcsSink) -> None:
+        self.encoders = [M.MAVLink(None, srcSystem=s, srcComponent=VEHICLE_COMPID)
+                         for s in sysids]
+        self.schedule = StreamSchedule()
+        self.sink = sink
+
+    def pack(self, k: int, msg: Any) -> bytes:
+        enc = self.encoders[k]
+        buf = bytes(msg.pack(enc))
+        enc.seq = (enc.seq + 1) % 256
+        return buf
+
+
+class BatchFlight:
+    """A lockstep flight of fleet and agents, in process (module doc)."""
+
+    def __init__(self, cfg: BatchConfig, gcs_sink: GcsSink | None = None) -> None:
+        sc = self.scenario = cfg.scenario
+        self.cfg = cfg
+        self.core = core = FleetCore(sc)
+        self.sysids = core.sysids
+        self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
+        topology = topology_for(sc, get_method(cfg.method))
+        self.controllers = [AgentController(sc, s, cfg.method, cfg.output, topology)
+                            for s in self.sysids]
+        self.leader = core.index_of[sc.leader_id]
+        route = Route.from_scenario(sc)
+        # followers' servers never change (no download state, no progress): one serves all
+        self._server_of_followers: MissionServer[None] = MissionServer(
+            0, sc.home, route, self._no_event)
+        self.leader_server: MissionServer[None] = MissionServer(
+            sc.leader_id, sc.home, route, lambda sev, text: core.event(self.leader, sev, text))
+        self._to_vehicle = _Wire(sc.leader_id, AGENT_COMPID)
+        self._to_agent = _Wire(sc.leader_id, VEHICLE_COMPID)
+        self.agent_schedule = StreamSchedule()
+        # lockstep: the tick marker carries SYSTEM_TIME on the agent link (fdm/vehicle.py)
+        self.agent_schedule.set_interval(_SYSTEM_TIME, -1, 0)
+        self.gcs = _GcsLinks(self.sysids, gcs_sink) if gcs_sink is not None else None
+        self.ticks = 0
+
+    @staticmethod
+    def _no_event(_severity: int, _text: str) -> None:
+        return None
+
+    def _server(self, k: int) -> MissionServer[None]:
+        return self.leader_server if k == self.leader else self._server_of_followers
+
+    # ----- the leader's mission protocol ----------------------------------------------
+    def _to_leader_vehicle(self, msgs: Sequence[Any]) -> None:
+        client = self.controllers[self.leader].mission
+        for msg in msgs:
+            wired = self._to_vehicle.carry(msg)
+            for reply in self.leader_server.handle(wired, None, self.core.t_s):
+                client.handle(self._to_agent.carry(reply))
+
+    # ----- one tick ---------------------------------------------------------------------
+    def _send_tick(self) -> None:
+        """What sim._send_tick sends, as the controllers' inputs and the GCS datagrams."""
+        core = self.core
+        t_us = core.t_us
+        tel = core.snapshot()
+        t_ms = tel.time_boot_ms & 0xFFFFFFFF
+        raw = np.concatenate((np.stack((tel.lat_e7, tel.lon_e7, tel.alt_msl_mm), axis=1),
+                              tel.vel_cms), axis=1).astype(np.float64)
+        pos, vel = position_ints_to_ned(raw, self.scenario.home)
+        agent_due = [STREAM_IDS[k] for k in self.agent_schedule.due(t_us)]
+        gcs_due = [STREAM_IDS[k] for k in self.gcs.schedule.due(t_us)] if self.gcs else []
+        c = core.control
+        if _ATT in agent_due:
+            roll, pitch, yaw = _f32(tel.roll_rad), _f32(tel.pitch_rad), _f32(tel.yaw_rad)
+        if _HUD in agent_due:
+            airspeed = _f32(tel.airspeed_mps)
+        for k, ctl in enumerate(self.controllers):
+            if self.gcs is not None:
+                self._send_gcs(k, gcs_due, tel)
+            for msgid in agent_due:
+                if msgid == _HB:
+                    ctl.own_status(bool(c.armed[k]), int(c.mode[k]))
+                elif msgid == _GPI:
+                    ctl.own_position(t_ms, pos[k], vel[k])
+                elif msgid == _ATT:
+                    ctl.own_attitude(t_ms, float(roll[k]), float(pitch[k]), float(yaw[k]))
+                elif msgid == _HUD:
+                    ctl.own_hud(float(airspeed[k]), int(tel.throttle_pct[k]) / 100.0)
+                elif msgid == _MC and k == self.leader:
+                    ctl.mission.handle(self._to_agent.carry(self.leader_server.mission_current()))
+            core.events[k].clear()  # sent on both links (GCS above); the agent ignores them
+        intruders = core.intruders_due()
+        if intruders is not None and self.gcs is not None:
+            self.gcs.sink(b"".join(self.gcs.pack(0, tm.build_adsb(intruders, j))
+                                   for j in range(len(intruders.icao))))
+        t_s = t_ms * 1e-3
+        payloads = {s: (s, t_s, pos[k], vel[k]) for k, s in enumerate(self.sysids)}
+        for to_sysid, (src, sent_s, p, v) in core.relay(payloads):
+            dest = core.index_of.get(to_sysid)
+            if dest is not None:
+                self.controllers[dest].neighbour(src, sent_s, p, v)
+
+    def _send_gcs(self, k: int, due: Sequence[int], tel: tm.FleetTelemetry) -> None:
+        gcs = self.gcs
+        assert gcs is not None
+        core = self.core
+        c = core.control
+        status = tm.VehicleStatus(self.sysids[k], int(c.mode[k]), bool(c.armed[k]),
+                                  int(c.foreign_count[k]), int(c.parse_errors[k]),
+                                  int(c.rejected_setpoints[k]), 0)
+        frames: list[bytes] = []
+        for msgid in due:
+            msg = (self._server(k).mission_current() if msgid == _MC
+                   else tm.build(msgid, tel, k, status))
+            if msg is not None:
+                frames.append(gcs.pack(k, msg))
+        for severity, text in core.events[k]:
+            frames.append(gcs.pack(k, M.MAVLink_statustext_message(severity, text.encode(), 0, 0)))
+        if frames:
+            gcs.sink(b"".join(frames))
+
+    def _engage(self, k: int) -> None:
+        arm, guided = self.controllers[k].engage_needed()
+        if arm:
+            self.core.set_armed(k, True)
+        if guided:
+            self.core.request_mode(k, MODE_GUIDED)
+
+    def _start(self) -> None:
+        """Tick 0's start-up of every agent, before its first setpoint (module doc)."""
+        core = self.core
+        self._to_leader_vehicle(self.controllers[self.leader].mission_step(0.0))
+        for msgid in STREAMS:
+            self.agent_schedule.set_interval(msgid, CONTROL_PERIOD_S * 1e6, core.t_us)
+        for k, ctl in enumerate(self.controllers):
+            for name in ctl.needed_params():
+                found = core.params.index_of(name)
+                assert found is not None, name
+                ctl.set_param(name, float(np.float32(core.params.get(k, found))))
+            self._engage(k)
+            if not ctl.ready():
+                raise ValueError(f"agent {self.sysids[k]}: the vehicle's limits are unusable")
+
+    def _answer(self, time_boot_ms: int) -> None:
+        """Every agent's tick: mission step, engage, setpoint, progress (agent/process.py)."""
+        core = self.core
+        t_s = time_boot_ms * 1e-3
+        velocity = self.cfg.output == "velocity"
+        for k, ctl in enumerate(self.controllers):
+            if k == self.leader:
+                self._to_leader_vehicle(ctl.mission_step(t_s))
+            if any(ctl.engage_needed()):
+                self._engage(k)
+            values = ctl.compute(t_s)
+            progress = ctl.progress_message()
+            if progress is not None:
+                self._to_leader_vehicle([progress])
+            if velocity:
+                v = _f32(values[:3])
+                core.set_velocity(k, (float(v[0]), float(v[1]), float(v[2])))
+            else:
+                q = _f32(euler_to_quaternion(values[0], values[1], values[2]))
+                core.set_attitude(k, tuple(float(x) for x in q), float(np.float32(values[3])))
+
+    def run(self, stop: Callable[[], bool] = lambda: False) -> BatchResult:
+        wall0 = time.monotonic()
+        while self.core.t_us < self.duration_us and not stop():
+            self._send_tick()
+            if self.ticks == 0:
+                self._start()
+            self._answer(self.core.time_boot_ms)
+            self.core.step()
+            self.ticks += 1
+        return BatchResult(self.core.t_s, self.ticks, time.monotonic() - wall0, stop())
