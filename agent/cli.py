@@ -99,6 +99,12 @@ def run(args: argparse.Namespace) -> int:
         for line in err.errors:
             print(f"{args.scenario or DEFAULT_SCENARIO}: {line}", file=sys.stderr)
         return 2
+    from scenarios.schema import mavlink_limit_error
+
+    too_many = mavlink_limit_error(scenario.drone_ids)
+    if too_many is not None:
+        print(f"{args.scenario or DEFAULT_SCENARIO}: {too_many}", file=sys.stderr)
+        return 2
     unknown = [s for s in ids if s not in scenario.drone_ids]
     if unknown:
         print(f"{flag} {', '.join(map(str, unknown))}: no such drone in scenario "

@@ -59,6 +59,11 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_or_report(args.scenario)
     if scenario is None:
         return 2
+    from scenarios.schema import mavlink_limit_error
+
+    too_many = mavlink_limit_error(scenario.drone_ids)
+    if too_many is not None:
+        return _fail(too_many)
     top_port = args.agent_base_port + max(scenario.drone_ids) - 1
     if top_port > 65535:
         return _fail(f"--agent-base-port {args.agent_base_port}: sysid "

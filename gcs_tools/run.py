@@ -418,6 +418,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name}: {line}", file=sys.stderr)
         return 2
     clock = "realtime" if args.realtime else "speedup" if args.speedup else "lockstep"
+    from scenarios.schema import mavlink_limit_error
+
+    too_many = mavlink_limit_error(scenario.drone_ids)
+    if args.engine == "mavlink" and too_many is not None:
+        print(f"{name}: {too_many}", file=sys.stderr)
+        return 2
     if args.engine == "batch" and clock != "lockstep":
         print("--engine batch flies lockstep only (no wall clock to follow): drop "
               "--realtime / --speedup", file=sys.stderr)

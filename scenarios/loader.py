@@ -20,6 +20,7 @@ import yaml
 from pydantic import ValidationError
 from pydantic_core import ErrorDetails
 
+from scenarios.generate import GenerateError, expand_generated
 from scenarios.schema import RULE_ERROR_TYPE, Scenario
 
 DEFAULT_SCENARIO = "paper_three_drones"
@@ -124,6 +125,10 @@ def parse_scenario(data: object, source: str = "") -> Scenario:
     if not isinstance(data, dict):
         kind = "empty" if data is None else type(data).__name__
         raise ScenarioError([f"top level must be a mapping of scenario fields, got {kind}"], source)
+    try:
+        data = expand_generated(data)
+    except GenerateError as err:
+        raise ScenarioError([str(err)], source) from None
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:

@@ -27,11 +27,14 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    PrivateAttr,
     Strict,
     StrictInt,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+
+from scenarios.neighbourhood import neighbour_lists, pairs_within
 
 RULE_ERROR_TYPE = "scenario_rule"
 DEFAULT_LEADER_WEIGHT = 2.0  # Table 1: a_ij a drone applies to the leader
@@ -41,7 +44,20 @@ FloatArray = npt.NDArray[np.float64]
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
-DroneId = Annotated[StrictInt, Field(ge=1, le=255)]  # = MAVLink sysid
+# = MAVLink sysid for the MAVLink engine, which refuses ids above MAVLINK_MAX_SYSID (one
+# byte); the batch engine flies any id up to 2**24 - 1.
+MAVLINK_MAX_SYSID = 255
+DroneId = Annotated[StrictInt, Field(ge=1, le=2**24 - 1)]
+
+
+def mavlink_limit_error(drone_ids: list[int]) -> str | None:
+    """Why a fleet cannot fly over MAVLink (None: it can): one sysid byte per vehicle."""
+    top = max(drone_ids)
+    if len(drone_ids) <= MAVLINK_MAX_SYSID and top <= MAVLINK_MAX_SYSID:
+        return None
+    return (f"{len(drone_ids)} vehicles, ids up to {top}: a MAVLink sysid is one byte "
+            f"(1-{MAVLINK_MAX_SYSID}), as for PX4 and ArduPilot, so the MAVLink engine flies "
+            f"at most {MAVLINK_MAX_SYSID}; fly it with --engine batch")
 # YAML gives lists; strict mode only takes real tuples, so relax the container, not the items.
 Edge = Annotated[tuple[StrictInt, StrictInt], Strict(False)]
 EdgeWeight = Annotated[tuple[StrictInt, StrictInt, float], Strict(False)]
@@ -174,8 +190,19 @@ class ObstacleField(_Model):
 
 
 class Topology(_Model):
-    edges: list[Edge] | None = None  # [i, j]: i hears j; None: complete digraph
+    edges: list[Edge] | None = None  # [i, j]: i hears j; None: complete digraph (or range_m)
     edge_weights: list[EdgeWeight] | None = None  # [i, j, a_ij] overriding the default
+    # i hears j when their slots (without slots: their starts) are within range_m, found by
+    # scenarios.neighbourhood's KD-tree; every follower also hears the leader unless
+    # hear_leader is false.
+    range_m: PositiveFloat | None = None
+    hear_leader: bool = True
+
+    @model_validator(mode="after")
+    def _one_rule(self) -> Topology:
+        if self.range_m is not None and self.edges is not None:
+            _raise_issues([("range_m", "give either edges or range_m, not both")])
+        return self
 
 
 class Formation(_Model):
@@ -219,6 +246,10 @@ class Scenario(_Model):
     obstacles: list[Obstacle] = []
     radio: Radio = Radio()
     wind: Velocity = Velocity()
+    # derived once, for large formations; keyed by the fields they come from, since
+    # model_copy(update=...) carries private attributes over to the copy
+    _by_id: tuple[object, dict[int, Drone]] | None = PrivateAttr(default=None)
+    _range_hears: tuple[tuple[object, ...], dict[int, list[int]]] | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
     def _cross_field(self) -> Scenario:
@@ -284,7 +315,10 @@ class Scenario(_Model):
         issues += [
             (f"formation.slots.{i}", f"unknown drone id {i}") for i in sorted(slots.keys() - known)
         ]
-        for i, j in combinations(sorted(slots.keys() & known), 2):
+        ids = sorted(slots.keys() & known)
+        pts = np.array([slots[i].as_array() for i in ids]).reshape(-1, 3)
+        for a, b in zip(*pairs_within(pts, self.apf.r_min_m * 1.000001), strict=True):
+            i, j = ids[int(a)], ids[int(b)]
             d_m = float(np.linalg.norm(slots[i].as_array() - slots[j].as_array()))
             if d_m <= self.apf.r_min_m:
                 issues.append(
@@ -308,17 +342,45 @@ class Scenario(_Model):
         return next(d.id for d in self.drones if d.role == "leader")
 
     def drone(self, i: int) -> Drone:
-        for d in self.drones:
-            if d.id == i:
-                return d
-        raise KeyError(f"no drone with id {i}")
+        if self._by_id is None or self._by_id[0] is not self.drones:
+            self._by_id = (self.drones, {d.id: d for d in self.drones})
+        try:
+            return self._by_id[1][i]
+        except KeyError:
+            raise KeyError(f"no drone with id {i}") from None
 
     def neighbours(self, i: int) -> list[int]:
         """The drones i hears (N_i), sorted."""
         self.drone(i)
+        if self.topology.range_m is not None:
+            return list(self._range_topology()[i])
         if self.topology.edges is None:
             return sorted(j for j in self.drone_ids if j != i)
         return sorted({j for a, j in self.topology.edges if a == i})
+
+    def range_points_m(self) -> FloatArray:
+        """(n, 3) the points a range topology measures: slots if any, else starts."""
+        slots = self.formation.slots
+        if slots is None:
+            return self.start_positions_m()
+        return np.array([slots[i].as_array() for i in self.drone_ids]).reshape(-1, 3)
+
+    def _range_topology(self) -> dict[int, list[int]]:
+        key: tuple[object, ...] = (self.drones, self.formation, self.topology)
+        cached = self._range_hears
+        if cached is None or any(a is not b for a, b in zip(cached[0], key, strict=True)):
+            assert self.topology.range_m is not None
+            ids = np.array(self.drone_ids, dtype=np.int64)
+            lists = neighbour_lists(self.range_points_m(), self.topology.range_m)
+            leader = self.leader_id
+            hears: dict[int, list[int]] = {}
+            for k, i in enumerate(self.drone_ids):
+                heard = ids[lists[k]].tolist()
+                if self.topology.hear_leader and i != leader and leader not in heard:
+                    heard.append(leader)
+                hears[i] = sorted(heard)
+            cached = self._range_hears = (key, hears)
+        return cached[1]
 
     def carried_weight(self, j: int) -> float:
         """The a_ij every drone applies to j unless an edge weight overrides it."""
@@ -348,10 +410,14 @@ class Scenario(_Model):
         apf.r_max_m, since the pair field does not act beyond it.
         """
         ids = sorted(self.drone_ids)
-        pairs = [(i, j, self.desired_distance(i, j)) for i, j in combinations(ids, 2)]
         if self.formation.slots is None:
-            return pairs
-        return [p for p in pairs if p[2] <= self.apf.r_max_m]
+            return [(i, j, self.desired_distance(i, j)) for i, j in combinations(ids, 2)]
+        slots = self.formation.slots
+        pts = np.array([slots[i].as_array() for i in ids]).reshape(-1, 3)
+        near = pairs_within(pts, self.apf.r_max_m * 1.000001)  # then the exact test below
+        pairs = [(ids[int(a)], ids[int(b)]) for a, b in zip(*near, strict=True)]
+        out = [(i, j, self.desired_distance(i, j)) for i, j in pairs]
+        return [p for p in out if p[2] <= self.apf.r_max_m]
 
     def start_positions_m(self) -> FloatArray:
         """(n, 3) local start positions in ``drone_ids`` order."""

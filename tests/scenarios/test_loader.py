@@ -79,7 +79,7 @@ MALFORMED: list[tuple[str, object, str, str]] = [
     ("drones.1.start.alt_m", "high", "drones.1.start.alt_m", "valid number"),
     ("drones.0.start.x_m", True, "drones.0.start.x_m", "valid number"),
     ("drones.2.id", 0, "drones.2.id", "greater than or equal to 1"),
-    ("drones.2.id", 256, "drones.2.id", "less than or equal to 255"),
+    ("drones.2.id", 2**24, "drones.2.id", "less than or equal to 16777215"),
     ("drones.2.id", 2, "drones.2.id", "duplicate drone id 2"),
     ("drones.2.id", "3", "drones.2.id", "valid integer"),
     ("drones.0.role", "follower", "drones", "exactly one drone must have role leader"),

@@ -1,0 +1,79 @@
+"""The batch engine's flight is the MAVLink lockstep flight, bit for bit, on every shipped
+scenario (and through radio loss + latency, and with attitude setpoints).
+
+Each case flies `fsitl run`'s MAVLink lockstep path (real fdm and agent processes over
+loopback UDP) and `--engine batch` for the same scenario and duration, then compares the two
+flight.tlog files byte for byte: every packet (positions in GLOBAL_POSITION_INT's integer
+units, attitude, modes, MISSION_CURRENT, STATUSTEXT) and every timestamp. Durations are short
+(the MAVLink side is the slow one); swarm_50 flies 4 s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_tools.run import RunConfig, effective_scenario, fly
+from gcs_tools.tlog import read_tlog
+from scenarios import load_scenario
+from scenarios.loader import shipped_scenarios
+
+pytestmark = pytest.mark.closedloop
+
+DURATION_S = {"swarm_50": 4.0, "dense_ten": 15.0, "racetrack_ten": 15.0}
+
+
+def _positions(path: Path) -> dict[int, np.ndarray]:
+    out: dict[int, list[tuple[int, int, int, int]]] = {}
+    for _t, msg in read_tlog(path):
+        if msg.get_type() == "GLOBAL_POSITION_INT":
+            out.setdefault(msg.get_srcSystem(), []).append(
+                (msg.time_boot_ms, msg.lat, msg.lon, msg.alt))
+    return {s: np.array(rows) for s, rows in out.items()}
+
+
+def _both(tmp_path: Path, name: str, duration_s: float, **overrides: object) -> tuple[Path, Path]:
+    method = str(overrides.pop("method", "improved"))
+    output = str(overrides.pop("output", "velocity"))
+    scenario = effective_scenario(load_scenario(name), duration_s=duration_s,
+                                  **overrides)  # type: ignore[arg-type]
+    tlogs = []
+    for engine in ("mavlink", "batch"):
+        result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / engine, method=method,
+                               output=output, engine=engine))
+        assert result.ok, f"{name} {engine}: {result.failed} {result.reasons}"
+        tlogs.append(result.tlog)
+    return tlogs[0], tlogs[1]
+
+
+def _assert_same_flight(mavlink_tlog: Path, batch_tlog: Path) -> None:
+    a, b = mavlink_tlog.read_bytes(), batch_tlog.read_bytes()
+    assert len(a) > 10_000, "the MAVLink flight logged almost nothing"
+    if a != b:  # say where they part: positions first, the 1 cm fallback criterion
+        pa, pb = _positions(mavlink_tlog), _positions(batch_tlog)
+        assert pa.keys() == pb.keys()
+        for s in pa:
+            assert pa[s].shape == pb[s].shape, f"sysid {s}: sample counts differ"
+            worst_mm = np.abs(pa[s][:, 3] - pb[s][:, 3]).max()
+            worst_e7 = np.abs(pa[s][:, 1:3] - pb[s][:, 1:3]).max()
+            assert worst_e7 == 0 and worst_mm == 0, f"sysid {s}: positions differ"
+        raise AssertionError("positions agree but the tlogs differ elsewhere")
+
+
+@pytest.mark.parametrize("name", shipped_scenarios())
+def test_batch_flight_is_the_mavlink_lockstep_flight(tmp_path: Path, name: str) -> None:
+    duration = DURATION_S.get(name, 25.0)
+    _assert_same_flight(*_both(tmp_path, name, duration))
+
+
+def test_same_flight_through_radio_loss_and_latency(tmp_path: Path) -> None:
+    # the radio's seeded draws: fdm/radio.py serves both engines
+    _assert_same_flight(*_both(tmp_path, "paper_three_drones", 20.0, loss=0.3,
+                               latency_ms=200.0, seed=3))
+
+
+def test_same_flight_with_attitude_setpoints_and_traditional_method(tmp_path: Path) -> None:
+    _assert_same_flight(*_both(tmp_path, "paper_obstacle", 20.0, output="attitude",
+                               method="traditional"))
