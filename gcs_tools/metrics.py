@@ -185,6 +185,53 @@ def all_pairs(n: int) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     return i.astype(np.intp), j.astype(np.intp)
 
 
+# Up to this many vehicles every pair's distance series is computed (T x N(N-1)/2); above,
+# a KD-tree per sample finds the close pairs and each drone's nearest (scenarios.neighbourhood).
+BRUTE_FORCE_MAX_N = 200
+
+
+@dataclass(frozen=True)
+class Separation:
+    """Closest approach per sample and the events below r_min / the collision distance."""
+
+    min_m: FloatArray  # (T,) the closest pair at each sample (inf with fewer than 2 drones)
+    below_rmin: BoolArray  # (T,) some pair closer than r_min
+    collisions: int  # count_events of pairs closer than the collision distance
+
+
+def separation(positions_m: FloatArray, r_min_m: float, collision_m: float,
+               brute_force_max_n: int = BRUTE_FORCE_MAX_N) -> Separation:
+    """Every pair's separation in O(N) memory per sample above ``brute_force_max_n``: pairs
+    ever within max(r_min, collision) come from a KD-tree per sample and get their full
+    series; the per-sample minimum is over each drone's nearest neighbour. Distances are
+    computed by ``pair_distances`` either way, so both paths give the same numbers."""
+    t_n, n = positions_m.shape[0], positions_m.shape[1]
+    if n < 2:
+        return Separation(np.full(t_n, np.inf), np.zeros(t_n, dtype=bool), 0)
+    if n <= brute_force_max_n:
+        d_all = pair_distances(positions_m, *all_pairs(n))
+        return Separation(d_all.min(axis=1), np.any(d_all < r_min_m, axis=1),
+                          count_events(d_all < collision_m))
+    from scipy.spatial import cKDTree
+
+    cutoff = max(r_min_m, collision_m)
+    close: set[tuple[int, int]] = set()
+    min_m = np.empty(t_n)
+    for k in range(t_n):  # a loop over samples, each a tree over the fleet
+        tree = cKDTree(positions_m[k])
+        close.update(tree.query_pairs(cutoff * (1.0 + 1e-9)))
+        _, nearest = tree.query(positions_m[k], k=2)
+        ii = np.arange(n)
+        jj = np.where(nearest[:, 0] == ii, nearest[:, 1], nearest[:, 0])
+        min_m[k] = pair_distances(positions_m[k:k + 1], ii, jj).min()
+    if not close:
+        return Separation(min_m, np.zeros(t_n, dtype=bool), 0)
+    pairs = np.array(sorted(close), dtype=np.intp)
+    d_close = pair_distances(positions_m, pairs[:, 0], pairs[:, 1])
+    return Separation(min_m, np.any(d_close < r_min_m, axis=1),
+                      count_events(d_close < collision_m))
+
+
 def in_formation(
     distances_m: FloatArray, desired_m: FloatArray, tolerance: float = CONVERGENCE_TOLERANCE
 ) -> BoolArray:
@@ -530,13 +577,11 @@ def compute_report(
     n = len(track.sysids)
     duration = float(t[-1] - t[0]) if len(t) else 0.0
 
-    ai, aj = all_pairs(n)
-    d_all = pair_distances(pos, ai, aj)
-    min_sep = float(d_all.min()) if d_all.size else None
-    below_rmin = (
-        np.any(d_all < ctx.r_min_m, axis=1) if d_all.size else np.zeros(len(t), dtype=bool)
-    )
-    collisions = count_events(d_all < 2.0 * ctx.collision_radius_m)
+    sep = separation(pos, ctx.r_min_m, 2.0 * ctx.collision_radius_m)
+    min_sep = float(sep.min_m.min()) if n >= 2 and len(t) else None
+    below_rmin = sep.below_rmin
+    collisions = sep.collisions
+    d_all = sep.min_m[:, None] if n >= 2 else np.zeros((len(t), 0))  # manoeuvres' minimum
 
     known = [p for p in ctx.pairs if p[0] in track.sysids and p[1] in track.sysids]
     fi = [track.index(p[0]) for p in known]
