@@ -72,6 +72,7 @@ class RunConfig:
     broker: tuple[str, int] | None = None  # --radio mqtt's broker (None: 127.0.0.1:1883)
     mqtt_prefix: str = "fsitl"
     mqtt_feed: tuple[str, int] | None = None  # run `fsitl mqtt-bridge` to this broker
+    engine: str = "mavlink"  # mavlink | batch (in process, lockstep, batch/engine.py)
 
 
 @dataclass
@@ -225,7 +226,9 @@ def agent_hosts(ids: list[int], per_process: int) -> dict[str, list[int]]:
     return hosts
 
 
-def fly(cfg: RunConfig) -> RunResult:
+def prepare_run_dir(cfg: RunConfig) -> Path:
+    """DIR/logs, DIR/scenario.yaml (the scenario the method flies) and DIR/run.json, for
+    either engine; returns the scenario file the flight reads."""
     out = cfg.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
@@ -233,7 +236,18 @@ def fly(cfg: RunConfig) -> RunResult:
     (out / "run.json").write_text(json.dumps(
         {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
          "speedup": cfg.speedup, "seed": cfg.scenario.seed,
-         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance}, indent=2) + "\n")
+         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
+         "engine": cfg.engine}, indent=2) + "\n")
+    return scenario_path
+
+
+def fly(cfg: RunConfig) -> RunResult:
+    if cfg.engine == "batch":
+        from gcs_tools.batch_run import fly_batch
+
+        return fly_batch(cfg, prepare_run_dir(cfg))
+    out = cfg.out_dir
+    scenario_path = prepare_run_dir(cfg)
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
@@ -359,6 +373,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
+    parser.add_argument("--engine", choices=("mavlink", "batch"), default="mavlink",
+                        help="mavlink: fdm and agent processes over UDP (default); batch: "
+                             "the same lockstep flight in this process, no sockets")
     parser.add_argument("--agents-per-process", type=positive_int_arg, default=None, metavar="K",
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
@@ -461,6 +478,16 @@ def run(args: argparse.Namespace) -> int:
         print(err, file=sys.stderr)
         return 2
     clock = "realtime" if args.realtime else "speedup" if args.speedup else "lockstep"
+    from scenarios.schema import mavlink_limit_error
+
+    too_many = mavlink_limit_error(scenario.drone_ids)
+    if args.engine == "mavlink" and too_many is not None:
+        print(f"{name}: {too_many}", file=sys.stderr)
+        return 2
+    if args.engine == "batch" and clock != "lockstep":
+        print("--engine batch flies lockstep only (no wall clock to follow): drop "
+              "--realtime / --speedup", file=sys.stderr)
+        return 2
     gcs = args.gcs
     if gcs is None and clock != "lockstep":
         gcs = ("127.0.0.1", 14550)
@@ -469,7 +496,8 @@ def run(args: argparse.Namespace) -> int:
                     speedup=args.speedup or 1.0, gcs=gcs,
                     agents_per_process=args.agents_per_process, signing_key=signing_key,
                     fdm_args=_link_fault_args(args), radio=args.radio,
-                    broker=args.broker, mqtt_prefix=args.mqtt_prefix, mqtt_feed=args.mqtt)
+                    broker=args.broker, mqtt_prefix=args.mqtt_prefix, mqtt_feed=args.mqtt,
+                    engine=args.engine)
     from agent.cli import radio_arguments_error
 
     radio_error = radio_arguments_error(args)
