@@ -27,16 +27,18 @@ from typing import TYPE_CHECKING
 
 import yaml
 
-from gcs_tools.ports import free_udp_block
+from gcs_tools.ports import free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
+    add_link_fault_arguments,
     add_override_arguments,
     address_arg,
     positive_arg,
     positive_int_arg,
 )
 from scenarios.loader import DEFAULT_SCENARIO
+from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
 
 if TYPE_CHECKING:
     from gcs_tools.metrics import MetricContext, Report
@@ -62,6 +64,15 @@ class RunConfig:
     duration_s: float | None = None
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
     agents_per_process: int | None = None  # None: default_agents_per_process(N)
+    # handed to the fdm and agents in $FSITL_SIGNING_KEY: a process's environment is
+    # readable only by its owner (and root), its command line by anyone (ps)
+    signing_key: bytes | None = None
+    fdm_args: list[str] = field(default_factory=list)  # e.g. the --link-* faults
+    radio: str = "fdm"  # fdm | mqtt (agents hear each other through `broker`)
+    broker: tuple[str, int] | None = None  # --radio mqtt's broker (None: 127.0.0.1:1883)
+    mqtt_prefix: str = "fsitl"
+    mqtt_feed: tuple[str, int] | None = None  # run `fsitl mqtt-bridge` to this broker
+    engine: str = "mavlink"  # mavlink | batch (in process, lockstep, batch/engine.py)
 
 
 @dataclass
@@ -149,11 +160,13 @@ def write_scenario(scenario: Scenario, path: Path) -> None:
     tmp.replace(path)
 
 
-def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+def _spawn(cmd: list[str], log_path: Path,
+           env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
     log = open(log_path, "wb")  # noqa: SIM115 - closed by the child's exit
     try:
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+                                stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent,
+                                env=env)
     finally:
         log.close()
 
@@ -213,7 +226,9 @@ def agent_hosts(ids: list[int], per_process: int) -> dict[str, list[int]]:
     return hosts
 
 
-def fly(cfg: RunConfig) -> RunResult:
+def prepare_run_dir(cfg: RunConfig) -> Path:
+    """DIR/logs, DIR/scenario.yaml (the scenario the method flies) and DIR/run.json, for
+    either engine; returns the scenario file the flight reads."""
     out = cfg.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
@@ -221,7 +236,18 @@ def fly(cfg: RunConfig) -> RunResult:
     (out / "run.json").write_text(json.dumps(
         {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
          "speedup": cfg.speedup, "seed": cfg.scenario.seed,
-         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance}, indent=2) + "\n")
+         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
+         "engine": cfg.engine}, indent=2) + "\n")
+    return scenario_path
+
+
+def fly(cfg: RunConfig) -> RunResult:
+    if cfg.engine == "batch":
+        from gcs_tools.batch_run import fly_batch
+
+        return fly_batch(cfg, prepare_run_dir(cfg))
+    out = cfg.out_dir
+    scenario_path = prepare_run_dir(cfg)
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
@@ -229,11 +255,22 @@ def fly(cfg: RunConfig) -> RunResult:
     base = free_udp_block(max(ids))
     # Bound now (the fdm's first packets queue in its buffer), its thread started only after
     # the last spawn: fork + preexec_fn is not safe while other threads run.
-    relay = GcsRelay(result.tlog, forward_to=cfg.gcs)
+    feed_port = free_udp_port() if cfg.mqtt_feed is not None else None
+    relay = GcsRelay(result.tlog, forward_to=cfg.gcs,
+                     mirror_to=[("127.0.0.1", feed_port)] if feed_port is not None else [])
     py = sys.executable
     clock_args = {"lockstep": ["--lockstep"], "realtime": [],
                   "speedup": ["--speedup", f"{cfg.speedup:g}"]}[cfg.clock]
+    env = dict(os.environ)
+    env.pop(KEY_ENV, None)
+    if cfg.signing_key is not None:
+        env[KEY_ENV] = cfg.signing_key.hex()
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    radio_args: list[str] = []
+    if cfg.radio == "mqtt":
+        host, port = cfg.broker or ("127.0.0.1", 1883)
+        radio_args = ["--radio", "mqtt", "--broker", f"{host}:{port}",
+                      "--mqtt-prefix", cfg.mqtt_prefix]
     started = time.monotonic()
     try:
         # Agents first: in lockstep the fdm's first tick marker must find them listening.
@@ -243,9 +280,16 @@ def fly(cfg: RunConfig) -> RunResult:
             procs[name] = _spawn(
                 [py, "-m", "agent", str(scenario_path), *which, "--method", cfg.method,
                  "--output", cfg.output, "--base-port", str(base),
-                 *(["--lockstep"] if cfg.clock == "lockstep" else [])],
-                out / "logs" / f"{name}.log")
+                 *(["--lockstep"] if cfg.clock == "lockstep" else []), *radio_args],
+                out / "logs" / f"{name}.log", env)
         ports = {base + s - 1: name for name, sysids in result.hosts.items() for s in sysids}
+        if cfg.mqtt_feed is not None and feed_port is not None:
+            host, port = cfg.mqtt_feed
+            procs["mqtt-bridge"] = _spawn(
+                [py, "-m", "gcs_tools", "mqtt-bridge", "--scenario", str(scenario_path),
+                 "--listen", f"127.0.0.1:{feed_port}", "--broker", f"{host}:{port}",
+                 "--prefix", cfg.mqtt_prefix], out / "logs" / "mqtt-bridge.log")
+            ports[feed_port] = "mqtt-bridge"
         not_listening = _wait_listening(ports, procs)
         if not_listening:
             for name, p in procs.items():
@@ -257,10 +301,12 @@ def fly(cfg: RunConfig) -> RunResult:
                                             f"{LISTEN_TIMEOUT_S:g} s")
             raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
-                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
+                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base),
+                   *(["--no-radio"] if cfg.radio == "mqtt" else [])]
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
-        procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log")
+        fdm_cmd += cfg.fdm_args
+        procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log", env)
         relay.start()
         fdm = procs["fdm"]
         while fdm.poll() is None:
@@ -327,10 +373,31 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
+    parser.add_argument("--engine", choices=("mavlink", "batch"), default="mavlink",
+                        help="mavlink: fdm and agent processes over UDP (default); batch: "
+                             "the same lockstep flight in this process, no sockets")
     parser.add_argument("--agents-per-process", type=positive_int_arg, default=None, metavar="K",
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
                              "processes per core)")
+    add_link_fault_arguments(parser)
+    add_signing_arguments(parser)
+    from agent.cli import add_radio_arguments
+
+    add_radio_arguments(parser)  # --radio mqtt: the agents' radio; the fdm's is then off
+    parser.add_argument("--mqtt", type=address_arg, default=None, metavar="HOST:PORT",
+                        help="also publish the state feed (fsitl mqtt-bridge) to this broker")
+
+
+def _link_fault_args(args: argparse.Namespace) -> list[str]:
+    """The fdm's --link-* flags for those given (seeded by the scenario's --seed)."""
+    out: list[str] = []
+    for flag, value in (("--link-loss", args.link_loss), ("--link-latency-ms",
+                        args.link_latency_ms), ("--link-duplicate", args.link_duplicate),
+                        ("--link-reorder-ms", args.link_reorder_ms)):
+        if value:
+            out += [flag, repr(float(value))]
+    return out
 
 
 def default_out_dir(scenario: Scenario) -> Path:
@@ -405,14 +472,38 @@ def run(args: argparse.Namespace) -> int:
         for line in err.errors:
             print(f"{name}: {line}", file=sys.stderr)
         return 2
+    try:
+        signing_key = key_from_args(args)
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
     clock = "realtime" if args.realtime else "speedup" if args.speedup else "lockstep"
+    from scenarios.schema import mavlink_limit_error
+
+    too_many = mavlink_limit_error(scenario.drone_ids)
+    if args.engine == "mavlink" and too_many is not None:
+        print(f"{name}: {too_many}", file=sys.stderr)
+        return 2
+    if args.engine == "batch" and clock != "lockstep":
+        print("--engine batch flies lockstep only (no wall clock to follow): drop "
+              "--realtime / --speedup", file=sys.stderr)
+        return 2
     gcs = args.gcs
     if gcs is None and clock != "lockstep":
         gcs = ("127.0.0.1", 14550)
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
-                    agents_per_process=args.agents_per_process)
+                    agents_per_process=args.agents_per_process, signing_key=signing_key,
+                    fdm_args=_link_fault_args(args), radio=args.radio,
+                    broker=args.broker, mqtt_prefix=args.mqtt_prefix, mqtt_feed=args.mqtt,
+                    engine=args.engine)
+    from agent.cli import radio_arguments_error
+
+    radio_error = radio_arguments_error(args)
+    if radio_error is not None:
+        print(radio_error, file=sys.stderr)
+        return 2
     if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
         print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
         return 2
