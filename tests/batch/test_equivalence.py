@@ -77,3 +77,10 @@ def test_same_flight_through_radio_loss_and_latency(tmp_path: Path) -> None:
 def test_same_flight_with_attitude_setpoints_and_traditional_method(tmp_path: Path) -> None:
     _assert_same_flight(*_both(tmp_path, "paper_obstacle", 20.0, output="attitude",
                                method="traditional"))
+
+
+@pytest.mark.parametrize("method", ["orca", "cbf"])
+def test_same_flight_with_the_peer_avoidance_methods(tmp_path: Path, method: str) -> None:
+    # head_on: the pair meets after about 10 s, so both methods act (ORCA's RVO2-3D step, the
+    # CBF's QP with its warm start and infeasible periods) well inside the 20 s
+    _assert_same_flight(*_both(tmp_path, "head_on", 20.0, method=method))
