@@ -1,8 +1,8 @@
 """An agent's exit summary: control periods computed, their CPU time, the method's counters.
 
-Interface: ``TickTimes`` (accumulated by the agent), ``summary_line(sysid, method, times,
-stats)`` (one stderr line, ``agent-summary {json}``) and ``parse_summary_lines(text)`` (the
-records found in a log, for ``fsitl run``'s run.json).
+Interface: ``TickTimes`` (accumulated by the agent), ``summary_record(sysid, method, times,
+stats)`` (a dict), ``summary_line(...)`` (it as one stderr line, ``agent-summary {json}``) and
+``parse_summary_lines(text)`` (the records found in a log, for ``fsitl run``'s run.json).
 
 Times are the agent thread's CPU time (``time.thread_time``), not wall time: on a shared
 machine wall time would count whatever else the core ran in between.
@@ -24,14 +24,19 @@ class TickTimes:
     avoidance_cpu_s: float = 0.0  # the method's part alone
 
 
-def summary_line(sysid: int, method: str, times: TickTimes, stats: dict[str, float]) -> str:
+def summary_record(sysid: int, method: str, times: TickTimes,
+                   stats: dict[str, float]) -> dict[str, Any]:
+    """The summary as a record (what ``parse_summary_lines`` gives back)."""
     per_tick = 1e6 / times.ticks if times.ticks else 0.0
-    record: dict[str, Any] = {
+    return {
         "sysid": sysid, "method": method, "ticks": times.ticks,
         "compute_cpu_us_per_tick": round(times.compute_cpu_s * per_tick, 2),
         "avoidance_cpu_us_per_tick": round(times.avoidance_cpu_s * per_tick, 2),
     } | stats
-    return PREFIX + json.dumps(record, sort_keys=True)
+
+
+def summary_line(sysid: int, method: str, times: TickTimes, stats: dict[str, float]) -> str:
+    return PREFIX + json.dumps(summary_record(sysid, method, times, stats), sort_keys=True)
 
 
 def parse_summary_lines(text: str) -> list[dict[str, Any]]:

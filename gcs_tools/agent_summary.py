@@ -1,8 +1,9 @@
 """The agents' exit summaries of a flight, gathered from their logs into run.json.
 
 Interface: ``gather(out_dir) -> list[dict]`` (one record per agent, by sysid, from
-``out_dir/logs/agent*.log``), ``record(out_dir)`` (adds them to ``out_dir/run.json`` as
-``agents``) and ``read(run_dir)`` (the records of a finished run, [] when there are none).
+``out_dir/logs/agent*.log``), ``record(out_dir, records=None)`` (adds them, or the records
+given, to ``out_dir/run.json`` as ``agents``) and ``read(run_dir)`` (the records of a
+finished run, [] when there are none).
 What a record holds: ``agent.summary``.
 """
 
@@ -22,9 +23,11 @@ def gather(out_dir: Path) -> list[dict[str, Any]]:
     return sorted(records, key=lambda r: int(r.get("sysid", 0)))
 
 
-def record(out_dir: Path) -> list[dict[str, Any]]:
-    """Add the agents' summaries to run.json (written at the start of the flight)."""
-    records = gather(out_dir)
+def record(out_dir: Path, records: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Add the agents' summaries to run.json (written at the start of the flight): the
+    ``records`` given (the batch engine's controllers), else those in the agents' logs."""
+    if records is None:
+        records = gather(out_dir)
     path = out_dir / "run.json"
     try:
         data = json.loads(path.read_text())

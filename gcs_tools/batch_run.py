@@ -12,7 +12,9 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from agent.summary import summary_record
 from batch.engine import BatchConfig, BatchFlight
+from gcs_tools import agent_summary
 from gcs_tools.relay import TlogRecorder
 from scenarios import load_scenario
 
@@ -30,6 +32,9 @@ def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
         flight = BatchFlight(BatchConfig(load_scenario(str(scenario_path)), cfg.method,
                                          cfg.output, cfg.duration_s), recorder.datagram)
         flight.run()
+        agent_summary.record(cfg.out_dir, [
+            summary_record(c.sysid, cfg.method, c.times, c.method.stats())
+            for c in flight.controllers])  # as the MAVLink agents' exit summaries
     except KeyboardInterrupt:
         result.interrupted = True
     except FloatingPointError as err:

@@ -10,6 +10,7 @@ units, attitude, modes, MISSION_CURRENT, STATUSTEXT) and every timestamp. Durati
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -84,3 +85,13 @@ def test_same_flight_with_the_peer_avoidance_methods(tmp_path: Path, method: str
     # head_on: the pair meets after about 10 s, so both methods act (ORCA's RVO2-3D step, the
     # CBF's QP with its warm start and infeasible periods) well inside the 20 s
     _assert_same_flight(*_both(tmp_path, "head_on", 20.0, method=method))
+    # both engines keep the agents' exit summaries in run.json, and the counters agree
+    # (the CPU times differ, of course)
+    counted = []
+    for engine in ("mavlink", "batch"):
+        agents = json.loads((tmp_path / engine / "run.json").read_text())["agents"]
+        counted.append([{k: v for k, v in a.items() if "cpu" not in k} for a in agents])
+    assert [a["sysid"] for a in counted[0]] == [1, 2, 3]
+    assert counted[0] == counted[1]
+    if method == "cbf":
+        assert sum(a["cbf_infeasible_ticks"] for a in counted[0]) > 0  # the fallback flew
