@@ -43,10 +43,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.process import Agent
-from scenarios.frames import geodetic_to_ned, ned_to_local
+from agent.process import Agent, StateNed, gpi_rows_to_ned
+from scenarios.frames import ned_to_local
 from scenarios.links import MODE_FAILSAFE, MODE_NAMES
-from scenarios.mqtt import QOS, ValidationError, VehicleState, state_topic, sysid_of_topic
+from scenarios.mqtt import (
+    QOS,
+    ValidationError,
+    VehicleState,
+    gpi_fields,
+    state_topic,
+    sysid_of_topic,
+)
 
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 5.0
@@ -111,17 +118,15 @@ def own_state(agent: Agent) -> VehicleState | None:
         return None
     local = ned_to_local(pos)
     mode = agent.own.custom_mode
-    # the same scaling as agent.process.global_positions_to_ned: bit-identical after JSON
-    return VehicleState(
-        sysid=agent.cfg.sysid, source="agent", time_s=gpi.time_boot_ms * 1e-3,
-        lat_deg=gpi.lat * 1e-7, lon_deg=gpi.lon * 1e-7, alt_m=gpi.alt * 1e-3,
-        x_m=float(local[0]), y_m=float(local[1]), local_alt_m=float(local[2]),
-        vel_ned_mps=(gpi.vx * 0.01, gpi.vy * 0.01, gpi.vz * 0.01),
-        roll_deg=math.degrees(agent.own.roll_rad), pitch_deg=math.degrees(agent.own.pitch_rad),
-        yaw_deg=math.degrees(agent.own.yaw_rad), airspeed_mps=float(agent.own.airspeed_mps),
-        mode=MODE_NAMES.get(mode, "UNKNOWN"), armed=agent.own.armed,
-        failsafe=mode == MODE_FAILSAFE,
-    )
+    return VehicleState.model_validate({
+        **gpi_fields(gpi.time_boot_ms, gpi.lat, gpi.lon, gpi.alt, gpi.vx, gpi.vy, gpi.vz),
+        "sysid": agent.cfg.sysid, "source": "agent",
+        "x_m": float(local[0]), "y_m": float(local[1]), "local_alt_m": float(local[2]),
+        "roll_deg": math.degrees(agent.own.roll_rad),
+        "pitch_deg": math.degrees(agent.own.pitch_rad),
+        "yaw_deg": math.degrees(agent.own.yaw_rad), "airspeed_mps": float(agent.own.airspeed_mps),
+        "mode": MODE_NAMES.get(mode, "UNKNOWN"), "armed": agent.own.armed,
+        "failsafe": mode == MODE_FAILSAFE})
 
 
 def attach(agents: Sequence[Agent], radio: MqttRadio) -> None:
@@ -189,17 +194,18 @@ class MqttRadio:
         states = self.take()
         if not states:
             return
-        lla = np.array([(s.lat_deg, s.lon_deg, s.alt_m) for s in states], dtype=np.float64)
-        vel = np.array([s.vel_ned_mps for s in states], dtype=np.float64)
-        by_home: dict[int, np.ndarray] = {}
+        # GLOBAL_POSITION_INT's integers again, through the link path's one conversion
+        units = np.array([s.gpi_units() for s in states], dtype=np.int64)
+        by_home: dict[int, StateNed] = {}
         for agent in agents:
             home = agent.scenario.home
-            pos = by_home.get(id(home))
-            if pos is None:
-                pos = by_home[id(home)] = geodetic_to_ned(lla, home)
+            ned = by_home.get(id(home))
+            if ned is None:
+                ned = by_home[id(home)] = gpi_rows_to_ned(units[:, 1:], home)
+            pos, vel = ned
             for k, s in enumerate(states):
                 if s.sysid in agent.hears and s.sysid != agent.cfg.sysid:
-                    agent.neighbours.update(s.sysid, s.time_s, pos[k], vel[k])
+                    agent.neighbours.update(s.sysid, int(units[k, 0]) * 1e-3, pos[k], vel[k])
                     if agent.gate is not None:
                         agent.gate.heard(s.sysid)
 

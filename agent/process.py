@@ -132,6 +132,14 @@ def global_positions_to_ned(msgs: Sequence[mavlink.MAVLink_message], home: HomeL
     """
     raw = np.array([(m.lat, m.lon, m.alt, m.vx, m.vy, m.vz) for m in msgs],
                    dtype=np.float64).reshape(-1, 6)
+    return gpi_rows_to_ned(raw, home)
+
+
+def gpi_rows_to_ned(raw: NDArray[Any], home: HomeLike) -> tuple[
+        NDArray[np.float64], NDArray[np.float64]]:
+    """The same from GLOBAL_POSITION_INT's integers (n, 6): lat, lon, alt, vx, vy, vz (the
+    MQTT radio recovers them from its payload, so both radios compute alike)."""
+    raw = np.asarray(raw, dtype=np.float64).reshape(-1, 6)
     pos = geodetic_to_ned(raw[:, :3] * _GPI_LLA_SCALE, home)
     return pos, raw[:, 3:] * _GPI_VEL_SCALE
 

@@ -58,6 +58,7 @@ class Publisher:
         # Only a lost broker drops: before the first connection (milliseconds) messages
         # wait in the queue, so a vehicle's first events are not lost to start-up.
         self.down = False
+        self.connections = 0
 
     def put(self, item: Outgoing) -> None:
         if self.down:
@@ -90,7 +91,9 @@ class Publisher:
                                              qos=1, retain=True)
                     self.down = False
                     backoff_s = BACKOFF_FIRST_S
-                    print(f"mqtt-bridge: {self.label}: connected to {host}:{port}", flush=True)
+                    self.connections += 1
+                    print(f"mqtt-bridge: {self.label}: connected to {host}:{port} (connection "
+                          f"{self.connections})", flush=True)
                     await self._drain(client, stop)
                     if self.presence is not None:  # a clean goodbye: the will is not sent
                         await client.publish(self.presence[0],

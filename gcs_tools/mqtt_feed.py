@@ -28,9 +28,13 @@ from scenarios.mqtt import (
     VehicleEvent,
     VehicleState,
     event_topic,
+    gpi_fields,
     state_topic,
     swarm_topic,
 )
+
+
+STALE_S = 1.0  # a vehicle silent this long (simulation time) leaves the swarm summary
 
 
 @dataclass(frozen=True)
@@ -48,8 +52,7 @@ class VehicleView:
 
     sysid: int
     time_s: float = -1.0
-    lla: tuple[float, float, float] | None = None  # deg, deg, m MSL
-    vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gpi: dict[str, object] | None = None  # scenarios.mqtt.gpi_fields of the newest
     local_m: tuple[float, float, float] | None = None  # x north, y east, alt up
     attitude_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     airspeed_mps: float = 0.0
@@ -121,9 +124,11 @@ class FeedCore:
         if v is None:
             v = self.vehicles[sysid] = VehicleView(sysid)
         if kind == "GLOBAL_POSITION_INT":
-            v.time_s = max(v.time_s, msg.time_boot_ms * 1e-3)
-            v.lla = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-            v.vel_ned_mps = (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01)
+            t_s = msg.time_boot_ms / 1e3
+            if t_s >= v.time_s:
+                v.time_s = t_s
+                v.gpi = gpi_fields(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.vx, msg.vy,
+                                   msg.vz)
             self._newest_s = max(self._newest_s, v.time_s)
             self._dirty = True
         elif kind == "LOCAL_POSITION_NED":
@@ -153,14 +158,14 @@ class FeedCore:
                                      "text": "failsafe on" if v.failsafe else "failsafe off"}))
 
     def state_of(self, v: VehicleView) -> VehicleState | None:
-        if v.lla is None or v.local_m is None:
+        if v.gpi is None or v.local_m is None:
             return None
-        return VehicleState(
-            sysid=v.sysid, source="bridge", time_s=v.time_s, lat_deg=v.lla[0],
-            lon_deg=v.lla[1], alt_m=v.lla[2], x_m=v.local_m[0], y_m=v.local_m[1],
-            local_alt_m=v.local_m[2], vel_ned_mps=v.vel_ned_mps, roll_deg=v.attitude_deg[0],
-            pitch_deg=v.attitude_deg[1], yaw_deg=v.attitude_deg[2],
-            airspeed_mps=v.airspeed_mps, mode=v.mode, armed=v.armed, failsafe=v.failsafe)
+        return VehicleState.model_validate({
+            **v.gpi, "sysid": v.sysid, "source": "bridge", "x_m": v.local_m[0],
+            "y_m": v.local_m[1], "local_alt_m": v.local_m[2], "roll_deg": v.attitude_deg[0],
+            "pitch_deg": v.attitude_deg[1], "yaw_deg": v.attitude_deg[2],
+            "airspeed_mps": v.airspeed_mps, "mode": v.mode, "armed": v.armed,
+            "failsafe": v.failsafe})
 
     def flush(self) -> list[Outgoing]:
         """Events of the datagram just read, then the states and swarm summary due."""
@@ -181,14 +186,23 @@ class FeedCore:
                 continue
             v.next_state_s = self._period_after(v.time_s)
             out.append(Outgoing(state_topic(self.prefix, v.sysid), state.to_json(), v.sysid))
-        if self._newest_s >= self._next_swarm_s:
-            self._next_swarm_s = self._period_after(self._newest_s)
+        current = self._current()
+        t_swarm = min((v.time_s for v in current), default=-1.0)
+        if current and t_swarm >= self._next_swarm_s:
+            self._next_swarm_s = self._period_after(t_swarm)
             swarm = self.swarm()
             out.append(Outgoing(swarm_topic(self.prefix), swarm.to_json(), None))
         return out
 
+    def _current(self) -> list[VehicleView]:
+        """Vehicles placed and heard within STALE_S of the newest: the swarm waits for each
+        of them to reach a period (so its pairs are of one time), but not for a vanished one."""
+        return [v for v in self.vehicles.values()
+                if v.local_m is not None and v.time_s >= self._newest_s - STALE_S]
+
     def swarm(self) -> SwarmState:
-        placed = sorted((s, v.local_m) for s, v in self.vehicles.items() if v.local_m is not None)
+        current = self._current()
+        placed = sorted((v.sysid, v.local_m) for v in current if v.local_m is not None)
         ids = [s for s, _ in placed]
         pos = np.array([p for _, p in placed], dtype=np.float64).reshape(1, -1, 3)
         min_sep: float | None = None
@@ -209,6 +223,7 @@ class FeedCore:
                 err = formation_error_m(d, np.array([dd for _, _, dd in known]))
                 if err is not None:
                     rms, worst = err.rms_m, err.max_m
-        return SwarmState(time_s=max(self._newest_s, 0.0), count=len(ids),
+        t_s = min((v.time_s for v in current), default=self._newest_s)
+        return SwarmState(time_s=max(t_s, 0.0), count=len(ids),
                           min_separation_m=min_sep, min_pair=min_pair,
                           formation_error_rms_m=rms, formation_error_max_m=worst)

@@ -11,8 +11,10 @@ Topics, under a prefix (default ``fsitl``):
 
 Payloads are pydantic models (``extra="forbid"``): their JSON Schemas are generated into
 ``docs/mqtt/`` by ``write_schemas`` (a test keeps the files current), and the same models
-encode and decode, so what is documented is what flies. JSON floats round-trip exactly
-(shortest repr), which keeps a lockstep flight over MQTT identical to one over the fdm radio.
+encode and decode, so what is documented is what flies. A state's position, velocity and
+time are GLOBAL_POSITION_INT's integers as decimals (``gpi_fields``: 1e-7 deg, mm, cm/s,
+ms); ``VehicleState.gpi_units`` recovers the integers exactly, so an agent hearing a state
+over MQTT computes with the very numbers the fdm radio would have relayed.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ __all__ = [
     "VehicleEvent",
     "VehicleState",
     "event_topic",
+    "gpi_fields",
     "online_topic",
     "schemas",
     "state_topic",
@@ -101,6 +104,21 @@ class VehicleState(_Payload):
     failsafe: bool
 
 
+    def gpi_units(self) -> tuple[int, int, int, int, int, int, int]:
+        """(time_boot_ms, lat 1e-7 deg, lon 1e-7 deg, alt mm, vx, vy, vz cm/s): exact, since
+        each number is an integer over a power of ten well inside a double's precision."""
+        vn, ve, vd = self.vel_ned_mps
+        return (round(self.time_s * 1e3), round(self.lat_deg * 1e7), round(self.lon_deg * 1e7),
+                round(self.alt_m * 1e3), round(vn * 1e2), round(ve * 1e2), round(vd * 1e2))
+
+
+def gpi_fields(time_boot_ms: int, lat: int, lon: int, alt: int, vx: int, vy: int,
+               vz: int) -> dict[str, object]:
+    """VehicleState's time, position and velocity from GLOBAL_POSITION_INT's integers."""
+    return {"time_s": time_boot_ms / 1e3, "lat_deg": lat / 1e7, "lon_deg": lon / 1e7,
+            "alt_m": alt / 1e3, "vel_ned_mps": (vx / 1e2, vy / 1e2, vz / 1e2)}
+
+
 class VehicleEvent(_Payload):
     model_config = ConfigDict(title="fsitl vehicle event (<prefix>/<sysid>/event)")
 
@@ -117,8 +135,8 @@ class VehicleEvent(_Payload):
 class SwarmState(_Payload):
     model_config = ConfigDict(title="fsitl swarm state (<prefix>/swarm)")
 
-    time_s: float = Field(ge=0, description="newest simulation time heard")
-    count: int = Field(ge=0, description="vehicles heard")
+    time_s: float = Field(ge=0, description="simulation time every vehicle counted has reached")
+    count: int = Field(ge=0, description="vehicles heard within the last simulated second")
     min_separation_m: float | None = Field(description="closest pair's distance (None: < 2)")
     min_pair: tuple[int, int] | None
     formation_error_rms_m: float | None = Field(

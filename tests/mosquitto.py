@@ -70,3 +70,75 @@ class Mosquitto:
                 self.proc.kill()
                 self.proc.wait()
         self.proc = None
+
+
+class Subscriber:
+    """A real MQTT subscriber on a thread of its own, reconnecting (every 50 ms) when the
+    broker goes away: ``messages`` holds (wall time, topic, payload) in arrival order."""
+
+    def __init__(self, port: int, topic: str) -> None:
+        import threading
+
+        self.port = port
+        self.topic = topic
+        self.messages: list[tuple[float, str, bytes]] = []
+        self.subscriptions = 0  # times subscribed (1 + reconnections)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Subscriber:
+        self._thread.start()
+        self.wait(lambda: self.subscriptions >= 1, 10.0, "subscribed")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def snapshot(self) -> list[tuple[float, str, bytes]]:
+        with self._lock:
+            return list(self.messages)
+
+    def wait(self, pred: object, timeout_s: float, what: str) -> None:
+        assert callable(pred)
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            assert time.monotonic() < deadline, f"subscriber: timed out waiting: {what}"
+            time.sleep(0.02)
+
+    def _run(self) -> None:
+        import asyncio
+
+        asyncio.run(self._main())
+
+    async def _main(self) -> None:
+        import asyncio
+
+        import aiomqtt
+
+        async def stopped() -> None:
+            while not self._stop.is_set():
+                await asyncio.sleep(0.05)
+
+        async def read(client: aiomqtt.Client) -> None:
+            # never cancelled mid-message: a cancelled __anext__ can drop the one it took
+            async for msg in client.messages:
+                payload = msg.payload if isinstance(msg.payload, bytes) else b""
+                with self._lock:
+                    self.messages.append((time.monotonic(), str(msg.topic), payload))
+
+        stop = asyncio.create_task(stopped())
+        while not stop.done():
+            try:
+                async with aiomqtt.Client("127.0.0.1", self.port, keepalive=5) as client:
+                    await client.subscribe(self.topic)
+                    self.subscriptions += 1
+                    reader = asyncio.create_task(read(client))
+                    await asyncio.wait({reader, stop}, return_when=asyncio.FIRST_COMPLETED)
+                    if not reader.done():
+                        reader.cancel()
+                        return
+                    reader.result()  # the MqttError of a lost broker
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.05)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from mavlink_vehicle import ScriptedVehicle
@@ -74,7 +77,7 @@ def test_swarm_names_the_closest_pair_and_the_formation_error() -> None:
     for sysid, y in ((1, 0.0), (2, 5.0), (3, -3.0)):
         out += feed(core, ScriptedVehicle(sysid).tick(0.0, (0.0, y, 100.0)))
     swarm = SwarmState.model_validate(by_topic(out, "t/swarm")[0])
-    assert swarm.count == 1  # due at the first position heard: the others came after it
+    assert swarm.count == 1  # due at the first datagram, when only vehicle 1 was known
     late = core.swarm()
     assert late.count == 3
     assert late.min_pair == (1, 3) and late.min_separation_m == pytest.approx(3.0, abs=1e-3)
@@ -91,3 +94,25 @@ def test_raw_topics_only_with_raw_and_filtered_by_type() -> None:
     attitude = by_topic(raw, "t/1/ATTITUDE")
     assert len(attitude) == 1 and attitude[0]["roll"] == pytest.approx(0.1)
     assert not by_topic(raw, "t/1/VFR_HUD")
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    (["mqtt-bridge", "--broker", "nope"], "HOST:PORT"),
+    (["mqtt-bridge", "--types", "HEARTBEAT"], "--types applies to --raw only"),
+    (["mqtt-bridge", "--prefix", "a/#"], "--prefix 'a/#': not a topic prefix"),
+    (["mqtt-bridge", "--rate", "0"], "must be > 0"),
+    (["mqtt-bridge", "--scenario", "no_such_scenario"], "no_such_scenario"),
+    (["agent", "--id", "1", "--broker", "127.0.0.1:1883"], "--broker applies to --radio mqtt"),
+    (["agent", "--id", "1", "--radio", "mqtt", "--mqtt-prefix", "x/"], "not a topic prefix"),
+    (["run", "--radio", "udp"], "invalid choice: 'udp'"),
+    (["run", "--broker", "127.0.0.1:1883"], "--broker applies to --radio mqtt"),
+    (["run", "--mqtt", "127.0.0.1"], "HOST:PORT"),
+])
+def test_bad_mqtt_arguments_exit_2_with_one_clear_line(args: list[str], says: str,
+                                                       tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "gcs_tools", *args, *(
+        ["--out", str(tmp_path / "run")] if args[0] == "run" else [])],
+        capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert says in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from scenarios.mqtt import SCHEMA_DIR, VehicleState, schemas
+from scenarios.mqtt import SCHEMA_DIR, VehicleState, gpi_fields, schemas
 
 
 def _state(**over: object) -> VehicleState:
@@ -45,11 +45,16 @@ def test_schema_accepts_a_payload_and_rejects_broken_ones() -> None:
 @given(lat=st.integers(-900_000_000, 900_000_000), lon=st.integers(-1_800_000_000, 1_800_000_000),
        alt=st.integers(-10**6, 10**7), v=st.integers(-32768, 32767),
        t=st.integers(0, 2**32 - 1))
-def test_radio_numbers_round_trip_bit_exactly(lat: int, lon: int, alt: int, v: int,
-                                              t: int) -> None:
-    sent = _state(lat_deg=lat * 1e-7, lon_deg=lon * 1e-7, alt_m=alt * 1e-3, time_s=t * 1e-3,
-                  vel_ned_mps=(v * 0.01, -v * 0.01, v * 0.01))
+def test_global_position_int_numbers_survive_the_json_round_trip_exactly(
+        lat: int, lon: int, alt: int, v: int, t: int) -> None:
+    sent = _state(**gpi_fields(t, lat, lon, alt, v, -v, v // 2))
     got = VehicleState.model_validate_json(sent.to_json())
     assert got == sent
-    assert (got.lat_deg, got.lon_deg, got.alt_m, got.time_s) == (lat * 1e-7, lon * 1e-7,
-                                                                  alt * 1e-3, t * 1e-3)
+    assert got.gpi_units() == (t, lat, lon, alt, v, -v, v // 2)
+
+
+def test_payload_decimals_read_as_the_integers_they_are() -> None:
+    state = _state(**gpi_fields(700, 300_093_511, 1_200_441_873, 500_508, 1273, -5, 0))
+    text = state.to_json().decode()
+    assert '"time_s":0.7,' in text and '"lon_deg":120.0441873,' in text
+    assert '"alt_m":500.508,' in text and '"vel_ned_mps":[12.73,-0.05,0.0]' in text
