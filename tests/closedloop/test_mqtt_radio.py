@@ -1,0 +1,143 @@
+"""The MQTT radio flown closed loop through a real mosquitto (tests/mosquitto.py).
+
+- lockstep, no loss: the flight over MQTT equals the fdm radio's (positions within 1 cm at
+  every sample), no neighbour ever timed out, and what the agents and `fsitl run --mqtt`'s
+  bridge publish follows the schema files;
+- the broker killed mid-flight (speedup) and started again: nobody crashes, every vehicle
+  stays GUIDED, the formation stays clear of r_min, the agents reconnect and hear each other
+  again (at the end the formation has the shape of the same flight without an outage).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+
+from gcs_tools.metrics import all_pairs, pair_distances
+from gcs_tools.ports import free_udp_port
+from gcs_tools.tlog import FlightLog
+from scenarios import load_scenario
+from scenarios.links import MODE_GUIDED
+from scenarios.mqtt import SCHEMA_DIR
+from tests.closedloop.proc_tools import REPO_ROOT, Lines
+from tests.mosquitto import Mosquitto, Subscriber
+
+pytestmark = [pytest.mark.closedloop, pytest.mark.mqtt]
+LOCKSTEP_FLIGHT_S = 15.0
+
+
+def _positions(flight: FlightLog) -> dict[int, np.ndarray]:
+    return {s: np.column_stack([v.position.time_s, v.position.local_m()])
+            for s, v in flight.vehicles.items()}
+
+
+def _run(out: Path, *extra: str, duration_s: float = LOCKSTEP_FLIGHT_S,
+         timeout_s: float = 600) -> None:
+    # a child process, not gcs_tools.run.fly here: fly forks with a preexec_fn, which is not
+    # safe while this process runs the subscriber's thread
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs_tools", "run", "paper_three_drones", "--duration",
+         f"{duration_s:g}", "--out", str(out), "--no-report", *extra],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout_s)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_lockstep_flight_over_mqtt_equals_the_fdm_radios(mosquitto: Mosquitto,
+                                                         tmp_path: Path) -> None:
+    scenario = load_scenario("paper_three_drones")
+    _run(tmp_path / "udp")
+    with Subscriber(mosquitto.port, "fsitl/#") as sub:
+        _run(tmp_path / "mqtt", "--radio", "mqtt", "--broker", mosquitto.address,
+             "--mqtt", mosquitto.address)
+        got = sub.snapshot()
+    assert (tmp_path / "mqtt" / "logs" / "mqtt-bridge.log").exists()
+    a = _positions(FlightLog.load(tmp_path / "udp" / "flight.tlog", scenario.home))
+    b = _positions(FlightLog.load(tmp_path / "mqtt" / "flight.tlog", scenario.home))
+    assert sorted(a) == sorted(b) == [1, 2, 3]
+    for s in a:
+        assert a[s].shape == b[s].shape and len(a[s]) >= 10 * LOCKSTEP_FLIGHT_S
+        assert np.array_equal(a[s][:, 0], b[s][:, 0])  # the same sample times
+        worst = float(np.max(np.linalg.norm(a[s][:, 1:] - b[s][:, 1:], axis=1)))
+        assert worst <= 0.01, f"sysid {s}: {worst:.4f} m apart"
+    logs = "\n".join(p.read_text() for p in (tmp_path / "mqtt" / "logs").glob("agent*.log"))
+    assert "without waiting" not in logs  # no neighbour ever timed out: the run waited
+    # what went over the broker: the agents' radio (20 Hz) and the bridge's feed
+    schemas = {k: json.loads((SCHEMA_DIR / f"{k}.schema.json").read_text())
+               for k in ("state", "event", "swarm", "online")}
+    by_source: dict[str, int] = {}
+    for _, topic, payload in got:
+        leaf = topic.rsplit("/", 1)[-1]
+        doc = json.loads(payload)
+        jsonschema.validate(doc, schemas[leaf])
+        if leaf == "state":
+            by_source[doc["source"]] = by_source.get(doc["source"], 0) + 1
+    assert by_source["agent"] >= 3 * 20 * LOCKSTEP_FLIGHT_S * 0.9
+    assert by_source["bridge"] >= 3 * 2 * LOCKSTEP_FLIGHT_S * 0.9
+
+
+def test_broker_killed_mid_flight_agents_fly_on_guided_and_rejoin(mosquitto: Mosquitto,
+                                                                  tmp_path: Path) -> None:
+    duration_s, kill_at_s, down_wall_s = 40.0, 10.0, 3.0
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs_tools", "run", "paper_three_drones", "--speedup", "2",
+         "--duration", f"{duration_s:g}", "--radio", "mqtt", "--broker", mosquitto.address,
+         "--gcs", f"127.0.0.1:{free_udp_port()}", "--out", str(out), "--no-report"],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL, text=True)
+    lines = Lines(proc)
+    try:
+        with Subscriber(mosquitto.port, "fsitl/+/state") as sub:
+            sub.wait(lambda: any(json.loads(p)["time_s"] >= kill_at_s
+                                 for _, _, p in sub.snapshot()), 120, "the flight under way")
+        mosquitto.kill()
+        time.sleep(down_wall_s)  # the outage itself: wall time is what is being tested
+        mosquitto.start()
+        with Subscriber(mosquitto.port, "fsitl/+/state") as after:
+            after.wait(lambda: {json.loads(p)["sysid"] for _, _, p in after.snapshot()}
+                       == {1, 2, 3}, 30, "every agent publishing again")
+        assert proc.wait(timeout=240) == 0, lines.rest()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    scenario = load_scenario("paper_three_drones")
+    flight = FlightLog.load(out / "flight.tlog", scenario.home)
+    assert sorted(flight.vehicles) == [1, 2, 3]
+    for s, v in flight.vehicles.items():
+        hb = v.heartbeat
+        engaged = hb.time_s >= hb.time_s[np.argmax(hb.custom_mode == MODE_GUIDED)]
+        assert np.all(hb.custom_mode[engaged] == MODE_GUIDED), f"sysid {s} left GUIDED"
+        assert v.last_time_s >= duration_s - 1.0
+    logs = {p.stem: p.read_text() for p in (out / "logs").glob("agent*.log")}
+    for name, text in logs.items():
+        assert "neighbours go stale" in text and "radio: reconnected" in text, (name, text)
+    # the outage in simulation time: from the last state before the kill to the reconnection
+    t, d = _pair_distances(flight)
+    assert float(d[t >= 5.0].min()) > scenario.apf.r_min_m  # clear of r_min throughout
+    # back in formation: the shape the same flight takes without an outage (the paper's
+    # triangle settles at about 3.9 / 3.9 / 4.8 m, not at its 4 m: it is a compromise)
+    _run(tmp_path / "reference", duration_s=duration_s)
+    t_ref, d_ref = _pair_distances(FlightLog.load(tmp_path / "reference" / "flight.tlog",
+                                                  scenario.home))
+    end, end_ref = d[t >= duration_s - 3.0].mean(axis=0), d_ref[t_ref >= duration_s - 3.0].mean(
+        axis=0)
+    assert np.all(np.abs(end - end_ref) <= 0.25), (end, end_ref)
+
+
+def _pair_distances(flight: FlightLog) -> tuple[np.ndarray, np.ndarray]:
+    """Times of vehicle 1's samples and the (T, 3) distances 1-2, 1-3, 2-3 at them."""
+    t = flight.vehicles[1].position.time_s
+    pos = np.stack([np.column_stack([np.interp(t, v.position.time_s, c)
+                                     for c in (v.position.x_m, v.position.y_m,
+                                               v.position.alt_m)])
+                    for v in (flight.vehicles[s] for s in (1, 2, 3))], axis=1)
+    ii, jj = all_pairs(3)
+    return t, pair_distances(pos, ii, jj)
