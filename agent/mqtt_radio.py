@@ -296,9 +296,12 @@ class MqttRadio:
                 while not self._queue.empty():
                     self._queue.get_nowait()
                     self.stats.dropped += 1
-                if was_connected or self.stats.connects:
+                if was_connected:
                     print(f"{self.name}: radio: broker {host}:{port}: {err}; neighbours go "
                           f"stale; retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
+                elif self.stats.connects:
+                    print(f"{self.name}: radio: broker {host}:{port} still away ({err}); "
+                          f"retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), timeout=backoff_s)
                 backoff_s = min(backoff_s * 2, BACKOFF_MAX_S)

@@ -5,7 +5,9 @@
   bridge publish follows the schema files;
 - the broker killed mid-flight (speedup) and started again: nobody crashes, every vehicle
   stays GUIDED, the formation stays clear of r_min, the agents reconnect and hear each other
-  again (at the end the formation has the shape of the same flight without an outage).
+  again (at the end the formation has the shape of the same flight without an outage);
+- the same in lockstep: each agent waits for its silent neighbours once, not at every tick,
+  and the flight runs to its end.
 """
 
 from __future__ import annotations
@@ -111,11 +113,8 @@ def test_broker_killed_mid_flight_agents_fly_on_guided_and_rejoin(mosquitto: Mos
     scenario = load_scenario("paper_three_drones")
     flight = FlightLog.load(out / "flight.tlog", scenario.home)
     assert sorted(flight.vehicles) == [1, 2, 3]
-    for s, v in flight.vehicles.items():
-        hb = v.heartbeat
-        engaged = hb.time_s >= hb.time_s[np.argmax(hb.custom_mode == MODE_GUIDED)]
-        assert np.all(hb.custom_mode[engaged] == MODE_GUIDED), f"sysid {s} left GUIDED"
-        assert v.last_time_s >= duration_s - 1.0
+    _all_guided_after_engaging(flight)
+    assert min(v.last_time_s for v in flight.vehicles.values()) >= duration_s - 1.0
     logs = {p.stem: p.read_text() for p in (out / "logs").glob("agent*.log")}
     for name, text in logs.items():
         assert "neighbours go stale" in text and "radio: reconnected" in text, (name, text)
@@ -141,3 +140,42 @@ def _pair_distances(flight: FlightLog) -> tuple[np.ndarray, np.ndarray]:
                     for v in (flight.vehicles[s] for s in (1, 2, 3))], axis=1)
     ii, jj = all_pairs(3)
     return t, pair_distances(pos, ii, jj)
+
+
+def _all_guided_after_engaging(flight: FlightLog) -> None:
+    for s, v in flight.vehicles.items():
+        hb = v.heartbeat
+        engaged = hb.time_s >= hb.time_s[np.argmax(hb.custom_mode == MODE_GUIDED)]
+        assert np.all(hb.custom_mode[engaged] == MODE_GUIDED), f"sysid {s} left GUIDED"
+
+
+def test_broker_killed_in_lockstep_costs_one_wait_and_the_flight_ends(
+        mosquitto: Mosquitto, tmp_path: Path) -> None:
+    duration_s, kill_at_s = 20.0, 6.0
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs_tools", "run", "paper_three_drones", "--duration",
+         f"{duration_s:g}", "--radio", "mqtt", "--broker", mosquitto.address, "--out",
+         str(out), "--no-report"],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL, text=True)
+    lines = Lines(proc)
+    try:
+        with Subscriber(mosquitto.port, "fsitl/+/state") as sub:
+            sub.wait(lambda: any(json.loads(p)["time_s"] >= kill_at_s
+                                 for _, _, p in sub.snapshot()), 300, "the flight under way")
+        mosquitto.kill()
+        time.sleep(3.0)
+        mosquitto.start()
+        assert proc.wait(timeout=600) == 0, lines.rest()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    flight = FlightLog.load(out / "flight.tlog", load_scenario("paper_three_drones").home)
+    assert min(v.last_time_s for v in flight.vehicles.values()) >= duration_s - 1.0
+    _all_guided_after_engaging(flight)
+    for log in (out / "logs").glob("agent*.log"):
+        text = log.read_text()
+        assert text.count("without waiting") == 1, text  # one wait, then flying on
+        assert "neighbours go stale" in text and "radio: reconnected" in text, text
