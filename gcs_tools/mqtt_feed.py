@@ -33,7 +33,6 @@ from scenarios.mqtt import (
     swarm_topic,
 )
 
-
 STALE_S = 1.0  # a vehicle silent this long (simulation time) leaves the swarm summary
 
 
