@@ -19,8 +19,8 @@ reconnecting, with backoff, happens on the radio thread.
 Lockstep (``LockstepGate``): an agent answers tick k once it holds every neighbour's state
 sampled at t_k, or once ``radio.neighbour_timeout_s`` wall seconds have passed since the
 marker (simulation time stands still while the fleet waits); a neighbour that timed out is
-not waited for again until it is heard, so a dead broker costs one such wait, not one per
-tick. With no loss the flight is the fdm radio's, state for state.
+not waited for again until it is heard, so a dead broker costs at most one such wait per
+neighbour, not one per tick. With no loss the flight is the fdm radio's, state for state.
 
 Interface: ``MqttRadio(broker, prefix, hears, name)`` ``.start(timeout_s)`` (connected and
 subscribed, or ``RadioError``), ``.close()``, ``.stats``; it implements

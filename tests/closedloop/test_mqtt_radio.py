@@ -6,13 +6,14 @@
 - the broker killed mid-flight (speedup) and started again: nobody crashes, every vehicle
   stays GUIDED, the formation stays clear of r_min, the agents reconnect and hear each other
   again (at the end the formation has the shape of the same flight without an outage);
-- the same in lockstep: each agent waits for its silent neighbours once, not at every tick,
+- the same in lockstep: each agent waits for each silent neighbour once, not at every tick,
   and the flight runs to its end.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -177,5 +178,9 @@ def test_broker_killed_in_lockstep_costs_one_wait_and_the_flight_ends(
     _all_guided_after_engaging(flight)
     for log in (out / "logs").glob("agent*.log"):
         text = log.read_text()
-        assert text.count("without waiting") == 1, text  # one wait, then flying on
+        # one wait per silent neighbour, then flying on (two when the broker died between
+        # one neighbour's state of a tick and the other's)
+        waited = [int(x) for m in re.findall(r"no state of sysid ([\d, ]+) for", text)
+                  for x in m.split(",")]
+        assert waited and len(waited) == len(set(waited)), text
         assert "neighbours go stale" in text and "radio: reconnected" in text, text
