@@ -1,15 +1,19 @@
 """Seeded faults on each agent -> vehicle link: loss, latency, duplication, reordering.
 
-One concern: what the network between an agent and its vehicle does to the agent's traffic,
-in simulation time, with the radio's own fault model (fdm/radio.py Radio over the one edge
-vehicle <- agent). Everything the vehicle admits from its agent link during a control period
-is one batch (an agent sends one datagram per period); at the end of the period the batch
+One concern: what the network between an agent and its vehicle does to the agent's setpoint
+stream, in simulation time, with the radio's own fault model (fdm/radio.py Radio over the one
+edge vehicle <- agent). The setpoints the vehicle admits from its agent link during a control
+period are one batch (an agent sends one per period); at the end of the period the batch
 goes through the model (one set of draws per period whether or not anything came, so the
 draws, and with them the flight, do not depend on wall-clock timing in lockstep), and what
 is due is handed back to the vehicle to act on. Latency therefore moves in whole periods.
 
 The lockstep answer is taken when a setpoint arrives, before the faults: lockstep is the
 simulator's clock, not part of the simulated network, and a lost answer would stop the run.
+Only setpoints are faulted: an agent's requests (parameters, mission, REQUEST_MESSAGE) and
+commands pass as they come. In lockstep an agent waiting for a reply cannot answer the tick,
+so a request held back to the end of that tick would stop the run; and their retries are
+timed by the wall clock, which would make the flight differ from run to run.
 
 Interface:
     LinkFaults(loss=0, latency_ms=0, duplicate=0, reorder_ms=0)   .active

@@ -29,7 +29,7 @@ its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemet
 Receive path: a datagram not starting with a MAVLink magic byte is counted and dropped
 unparsed (cheap under a flood); with a signing key, only admitted messages act (refusals in
 SYS_STATUS errors_comm, the first one by STATUSTEXT); with link faults the agent link's
-admitted messages go through fdm/linkfaults.py first. A setpoint older (time_boot_ms) than
+setpoints go through fdm/linkfaults.py first. A setpoint older (time_boot_ms) than
 the last one applied from the same sender is ignored and counted (SYS_STATUS errors_count3).
 """
 
@@ -320,10 +320,11 @@ class Vehicle:
             if first is not None:
                 self.event(M.MAV_SEVERITY_WARNING, first)
             return
-        if msg.get_type() in _SETPOINTS and getattr(msg, "target_system", None) == self.sysid:
+        setpoint = msg.get_type() in _SETPOINTS
+        if setpoint and getattr(msg, "target_system", None) == self.sysid:
             # the lockstep answer: taken on arrival, before any simulated link fault
             self.control.answer_ms[self.index] = int(msg.time_boot_ms)
-        if self.uplink is not None and link is self.agent:
+        if setpoint and self.uplink is not None and link is self.agent:
             self.uplink.arrive((msg, addr))
         else:
             self._handle(msg, link, addr)
