@@ -189,10 +189,16 @@ class Sim:
                 )
             if now - last_marker >= MARKER_RESEND_S:
                 last_marker = now
-                for k in silent:
-                    agent = self.vehicles[k]
-                    agent.send_marker(self.core.telemetry)
-                    agent.agent.flush()
+                waiting = set(silent.tolist())
+                for k, v in enumerate(self.vehicles):
+                    if k in waiting:
+                        v.send_marker(self.core.telemetry)
+                    else:
+                        # the agents that answered hear their vehicle alive (HEARTBEAT), so
+                        # while one agent hangs the others' watchdogs stay quiet and the
+                        # timeout names the silent one alone
+                        v.send_heartbeat()
+                    v.agent.flush()
             self.serve(min(0.05, MARKER_RESEND_S))
 
     # ----- main loop ----------------------------------------------------------------------

@@ -20,6 +20,7 @@ Interface:
         .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
+        .send_heartbeat()                 # HEARTBEAT on the agent link (lockstep keep-alive)
         .send_adsb(messages)              # ADSB_VEHICLE for the intruders (vehicle 1)
         .set_mode(mode, why), .status()
         .mission                          # fdm/mission.py MissionServer (None without home)
@@ -267,6 +268,12 @@ class Vehicle:
 
     def send_marker(self, tel: tm.FleetTelemetry) -> None:
         self.agent.send(M.MAVLink_system_time_message(tel.time_usec, tel.time_boot_ms))
+
+    def send_heartbeat(self) -> None:
+        """A HEARTBEAT now on the agent link (lockstep keep-alive while the fleet waits)."""
+        msg = tm.build(M.MAVLINK_MSG_ID_HEARTBEAT, self.core.telemetry, self.index, self.status())
+        assert msg is not None
+        self.agent.send(msg)
 
     def send_adsb(self, messages: list[tm.Message]) -> None:
         for msg in messages:

@@ -16,6 +16,7 @@ import datetime as dt
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -66,6 +67,7 @@ class RunConfig:
     # readable only by its owner (and root), its command line by anyone (ps)
     signing_key: bytes | None = None
     fdm_args: list[str] = field(default_factory=list)  # e.g. the --link-* faults
+    lockstep_timeout_s: float | None = None  # None: the fdm's default
 
 
 @dataclass
@@ -168,6 +170,7 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.0) -
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
+            p.send_signal(signal.SIGCONT)  # a stopped (hung) child handles SIGTERM now
     deadline = time.monotonic() + grace_s
     for p in procs.values():
         try:
@@ -271,6 +274,8 @@ def fly(cfg: RunConfig) -> RunResult:
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
         fdm_cmd += cfg.fdm_args
+        if cfg.lockstep_timeout_s is not None:
+            fdm_cmd += ["--lockstep-timeout", repr(cfg.lockstep_timeout_s)]
         procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log", env)
         relay.start()
         fdm = procs["fdm"]
@@ -286,6 +291,8 @@ def fly(cfg: RunConfig) -> RunResult:
     except _AbortError:
         pass
     finally:
+        # how the agents still there are, before they are stopped: a hung one is "T" (stopped)
+        states = {name: _proc_state(p.pid) for name, p in procs.items() if p.poll() is None}
         _stop_all(procs)
         relay.stop()
     result.wall_s = time.monotonic() - started
@@ -294,11 +301,49 @@ def fly(cfg: RunConfig) -> RunResult:
     fdm_rc = result.returncodes.get("fdm")
     if fdm_rc not in (0, None) and "fdm" not in result.failed and not result.interrupted:
         result.failed.append("fdm")
+    _blame_silent(result, out / "logs" / "fdm.log", states)
     # Agents we stopped with SIGTERM exit 0; any other code is a failure of theirs.
     for name, rc in result.returncodes.items():
         if name != "fdm" and rc not in (0, -signal.SIGTERM) and name not in result.failed:
             result.failed.append(name)
     return result
+
+
+_SILENT = re.compile(r"lockstep: no setpoint for t=([0-9.]+) s from sysid ([0-9, ]+) after")
+_STATES = {"T": "stopped", "t": "stopped by a tracer", "D": "in uninterruptible sleep",
+           "Z": "exited"}
+
+
+def _proc_state(pid: int) -> str | None:
+    """The kernel's one-letter state of a process (R, S, T, ...), None when unknown."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+def _blame_silent(result: RunResult, fdm_log: Path, states: dict[str, str | None]) -> None:
+    """A lockstep fdm that timed out named the silent sysids: the agents flying them failed
+    (a hung agent never exits, so nothing else would name it), not the fdm."""
+    if result.returncodes.get("fdm") != 1:
+        return
+    try:
+        match = _SILENT.search(fdm_log.read_text(errors="replace"))
+    except OSError:
+        return
+    if match is None:
+        return
+    silent = {int(s) for s in match.group(2).split(",")}
+    blamed = False
+    for name, sysids in result.hosts.items():
+        if silent & set(sysids) and name not in result.failed:
+            state = _STATES.get(states.get(name) or "", "running")
+            result.failed.append(name)
+            result.reasons[name] = (f"silent: no setpoint for t={match.group(1)} s within the "
+                                    f"lockstep timeout; the process was {state}")
+            blamed = True
+    if blamed and "fdm" in result.failed:
+        result.failed.remove("fdm")
 
 
 def describe_exit(returncode: int | None) -> str:
@@ -339,6 +384,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
                              "processes per core)")
+    parser.add_argument("--lockstep-timeout", type=positive_arg, default=None, metavar="S",
+                        help="wall seconds the fdm waits for a silent agent before the run "
+                             "fails naming it (default: the fdm's, 30)")
     add_link_fault_arguments(parser)
     add_signing_arguments(parser)
 
@@ -439,7 +487,7 @@ def run(args: argparse.Namespace) -> int:
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
                     agents_per_process=args.agents_per_process, signing_key=signing_key,
-                    fdm_args=_link_fault_args(args))
+                    fdm_args=_link_fault_args(args), lockstep_timeout_s=args.lockstep_timeout)
     if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
         print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
         return 2
