@@ -15,8 +15,8 @@ Interface:
     Link(name, sock, default_dest, sysid, lockstep)  .send(msg) queues; .flush(); .reply(msg, addr)
     VehicleContext(core, wall_s, signing_key=None, link_faults=None, seed=0)
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
-        .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams), admit
-                                          # (fdm/auth.py: signatures) and handle
+        .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams) and
+        .datagram(link, data, addr)       # handle each: parse, admit (fdm/auth.py), act
         .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
@@ -294,28 +294,33 @@ class Vehicle:
                 # e.g. ICMP port unreachable reported on the next recv: not our input
                 continue
             handled += 1
-            if not data or data[0] not in _MAGIC:
-                # every datagram of a MAVLink peer starts with a frame: not worth parsing
-                self.control.parse_errors[self.index] += 1
-                continue
-            try:
-                msgs = link.parser.parse_buffer(data) or []
-            except Exception:  # pymavlink raises assorted errors on hostile input
-                self.control.parse_errors[self.index] += 1
-                msgs = []
-            if link.parser.buf_len() > 0:
-                # UDP never splits a MAVLink packet across datagrams: a leftover is a
-                # truncated packet, and keeping it would swallow the next good one
-                self.control.parse_errors[self.index] += 1
-                _reset_parser(link.parser)
-            link.note_sender((str(addr[0]), int(addr[1])))
-            self.poll_mission()
-            for msg in msgs:
-                try:
-                    self._receive(msg, link, (str(addr[0]), int(addr[1])))
-                except Exception:  # a well-formed but absurd message must not stop the fleet
-                    self.control.parse_errors[self.index] += 1
+            self.datagram(link, data, (str(addr[0]), int(addr[1])))
         return handled
+
+    def datagram(self, link: Link, data: bytes, addr: Address) -> None:
+        """One datagram received on ``link`` from ``addr``: parsed, admitted, acted on. Never
+        raises: whatever cannot be used is counted (SYS_STATUS) and dropped."""
+        if not data or data[0] not in _MAGIC:
+            # every datagram of a MAVLink peer starts with a frame: not worth parsing
+            self.control.parse_errors[self.index] += 1
+            return
+        try:
+            msgs = link.parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raises assorted errors on hostile input
+            self.control.parse_errors[self.index] += 1
+            msgs = []
+        if link.parser.buf_len() > 0:
+            # UDP never splits a MAVLink packet across datagrams: a leftover is a
+            # truncated packet, and keeping it would swallow the next good one
+            self.control.parse_errors[self.index] += 1
+            _reset_parser(link.parser)
+        link.note_sender(addr)
+        self.poll_mission()
+        for msg in msgs:
+            try:
+                self._receive(msg, link, addr)
+            except Exception:  # a well-formed but absurd message must not stop the fleet
+                self.control.parse_errors[self.index] += 1
 
     def _receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
         """Admit (signing), note a lockstep answer, then act now or after the link faults."""
