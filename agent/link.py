@@ -22,6 +22,7 @@ import socket
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from scenarios.datagrams import DatagramParser
 from scenarios.links import AGENT_COMPID, VEHICLE_COMPID
 from scenarios.signing import refresh_timestamp, sign_outgoing
 
@@ -68,8 +69,7 @@ class AgentLink:
         self.sock.bind((listen_host, port))
         self.sock.setblocking(False)
         self.vehicle_addr: tuple[str, int] | None = None
-        self._rx = mavlink.MAVLink(None)
-        self._rx.robust_parsing = True
+        self._rx = DatagramParser()  # .dropped: what was not MAVLink (hostile input)
         self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=AGENT_COMPID)
         self._signing = signing_key is not None
         if signing_key is not None:
@@ -78,6 +78,11 @@ class AgentLink:
 
     def close(self) -> None:
         self.sock.close()
+
+    @property
+    def dropped(self) -> int:
+        """Received pieces that were not MAVLink, dropped (hostile input)."""
+        return self._rx.dropped
 
     def fileno(self) -> int:
         """The socket's descriptor, so a host can select() over many links at once."""
@@ -97,13 +102,8 @@ class AgentLink:
                 break
             except OSError:
                 break  # ICMP unreachable bounced from an earlier send: not fatal
-            try:
-                msgs = self._rx.parse_buffer(data) or []  # every frame of the datagram
-            except mavlink.MAVError:
-                continue  # garbage: the vehicle's next datagram is what counts
+            msgs, _ = self._rx.parse(data)  # every frame of the datagram; garbage dropped
             for msg in msgs:
-                if msg.get_type() == "BAD_DATA":
-                    continue
                 if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == VEHICLE_COMPID:
                     self.vehicle_addr = addr
                 out.append(msg)

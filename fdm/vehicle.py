@@ -27,11 +27,12 @@ Interface:
 Mission protocol messages go to the vehicle's MissionServer; its replies go to the sender,
 its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemetry (1 Hz).
 
-Receive path: a datagram not starting with a MAVLink magic byte is counted and dropped
-unparsed (cheap under a flood); with a signing key, only admitted messages act (refusals in
-SYS_STATUS errors_comm, the first one by STATUSTEXT); with link faults the agent link's
-setpoints go through fdm/linkfaults.py first. A setpoint older (time_boot_ms) than
-the last one applied from the same sender is ignored and counted (SYS_STATUS errors_count3).
+Receive path: scenarios/datagrams.py drops and counts what is not MAVLink (a datagram not
+starting with a magic byte goes unparsed, cheap under a flood); with a signing key, only
+admitted messages act (refusals in SYS_STATUS errors_comm, the first one by STATUSTEXT); with
+link faults the agent link's setpoints go through fdm/linkfaults.py first. A setpoint older
+(time_boot_ms) than the last one applied from the same sender is ignored and counted
+(SYS_STATUS errors_count3).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from fdm.auth import Authoriser
 from fdm.core import FleetControl, FleetCore
 from fdm.linkfaults import LinkFaults, UplinkFaults
 from fdm.mission import MissionServer, is_mission_message
+from scenarios.datagrams import DatagramParser
 from scenarios.frames import HomeLike
 from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
 from scenarios.route import Route
@@ -66,7 +68,6 @@ Address = tuple[str, int]
 # MTU's fragmentation cost matters little on loopback; a real network would want <= 1472.
 MAX_DATAGRAM_BYTES = 8192
 MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock
-_MAGIC = (M.PROTOCOL_MARKER_V1, M.PROTOCOL_MARKER_V2)
 _SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
@@ -105,8 +106,7 @@ class Link:
         self.name = name
         self.sock = sock
         self.sock.setblocking(False)
-        self.parser = M.MAVLink(None)
-        self.parser.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
+        self.parser = DatagramParser()  # drops (and counts) what is not MAVLink
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
         self.dests: list[Address] = [default_dest]
         self.interval_us = DEFAULT_INTERVAL_US.copy()
@@ -300,20 +300,10 @@ class Vehicle:
     def datagram(self, link: Link, data: bytes, addr: Address) -> None:
         """One datagram received on ``link`` from ``addr``: parsed, admitted, acted on. Never
         raises: whatever cannot be used is counted (SYS_STATUS) and dropped."""
-        if not data or data[0] not in _MAGIC:
-            # every datagram of a MAVLink peer starts with a frame: not worth parsing
-            self.control.parse_errors[self.index] += 1
-            return
-        try:
-            msgs = link.parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raises assorted errors on hostile input
-            self.control.parse_errors[self.index] += 1
-            msgs = []
-        if link.parser.buf_len() > 0:
-            # UDP never splits a MAVLink packet across datagrams: a leftover is a
-            # truncated packet, and keeping it would swallow the next good one
-            self.control.parse_errors[self.index] += 1
-            _reset_parser(link.parser)
+        msgs, bad = link.parser.parse(data)
+        self.control.parse_errors[self.index] += bad
+        if not msgs:
+            return  # nothing decodable: its sender is not a peer to stream to
         link.note_sender(addr)
         self.poll_mission()
         for msg in msgs:
@@ -324,9 +314,6 @@ class Vehicle:
 
     def _receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
         """Admit (signing), note a lockstep answer, then act now or after the link faults."""
-        if msg.get_type() == "BAD_DATA":
-            self.control.parse_errors[self.index] += 1
-            return
         if self.auth.admit(msg) is not None:
             first = self.auth.first_refusal()
             if first is not None:
@@ -511,9 +498,3 @@ def _param_name(raw: str | bytes) -> str:
     text = raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)
     return text.split("\x00", 1)[0]
 
-
-def _reset_parser(parser: mavlink2.MAVLink) -> None:
-    parser.buf = bytearray()
-    parser.buf_index = 0
-    parser.expected_length = M.HEADER_LEN_V1 + 2
-    parser.have_prefix_error = False

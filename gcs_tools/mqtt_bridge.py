@@ -22,6 +22,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from scenarios.datagrams import DatagramParser
 from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg
 
 
@@ -30,6 +31,7 @@ class BridgeStats:
     received: int = 0
     published: int = 0
     dropped: int = 0
+    invalid: int = 0  # received pieces that were not MAVLink (scenarios/datagrams.py)
 
 
 def _jsonable(value: Any) -> Any:
@@ -55,17 +57,14 @@ class _UdpInbox(asyncio.DatagramProtocol):
         self.queue = queue
         self.stats = stats
         self.types = types
-        self.parser = mavlink.MAVLink(None)
-        self.parser.robust_parsing = True
+        self.parser = DatagramParser()
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        try:
-            msgs = self.parser.parse_buffer(data) or []
-        except mavlink.MAVError:
-            return
+        msgs, bad = self.parser.parse(data)
+        self.stats.invalid += bad
         for msg in msgs:
             name = msg.get_type()
-            if name == "BAD_DATA" or (self.types is not None and name not in self.types):
+            if self.types is not None and name not in self.types:
                 continue
             self.stats.received += 1
             try:
@@ -142,5 +141,5 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     print(f"mqtt-bridge: {stats.received} received, {stats.published} published, "
-          f"{stats.dropped} dropped")
+          f"{stats.dropped} dropped, {stats.invalid} invalid")
     return 0
