@@ -192,15 +192,15 @@ class Sim:
                 )
             if now - last_marker >= MARKER_RESEND_S:
                 last_marker = now
-                tel = self.core.telemetry
                 waiting = set(silent.tolist())
                 for k, v in enumerate(self.vehicles):
                     if k in waiting:
-                        v.send_marker(tel)
+                        v.send_marker(self.core.telemetry)
                     else:
-                        # An agent that answered hears nothing while the slowest host
-                        # computes; its lost-vehicle watchdog (wall time) must not fire.
-                        v.send_keepalive(tel)
+                        # the agents that answered hear their vehicle alive (HEARTBEAT), so
+                        # while one agent hangs the others' watchdogs stay quiet and the
+                        # timeout names the silent one alone
+                        v.send_heartbeat()
                     v.agent.flush()
             self.serve(min(0.05, MARKER_RESEND_S))
 

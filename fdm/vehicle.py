@@ -15,22 +15,24 @@ Interface:
     Link(name, sock, default_dest, sysid, lockstep)  .send(msg) queues; .flush(); .reply(msg, addr)
     VehicleContext(core, wall_s, signing_key=None, link_faults=None, seed=0)
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
-        .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams), admit
-                                          # (fdm/auth.py: signatures) and handle
+        .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams) and
+        .datagram(link, data, addr)       # handle each: parse, admit (fdm/auth.py), act
         .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
+        .send_heartbeat()                 # HEARTBEAT on the agent link (lockstep keep-alive)
         .send_adsb(messages)              # ADSB_VEHICLE for the intruders (vehicle 1)
         .set_mode(mode, why), .status()
         .mission                          # fdm/mission.py MissionServer (None without home)
 Mission protocol messages go to the vehicle's MissionServer; its replies go to the sender,
 its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemetry (1 Hz).
 
-Receive path: a datagram not starting with a MAVLink magic byte is counted and dropped
-unparsed (cheap under a flood); with a signing key, only admitted messages act (refusals in
-SYS_STATUS errors_comm, the first one by STATUSTEXT); with link faults the agent link's
-admitted messages go through fdm/linkfaults.py first. A setpoint older (time_boot_ms) than
-the last one applied from the same sender is ignored and counted (SYS_STATUS errors_count3).
+Receive path: scenarios/datagrams.py drops and counts what is not MAVLink (a datagram not
+starting with a magic byte goes unparsed, cheap under a flood); with a signing key, only
+admitted messages act (refusals in SYS_STATUS errors_comm, the first one by STATUSTEXT); with
+link faults the agent link's setpoints go through fdm/linkfaults.py first. A setpoint older
+(time_boot_ms) than the last one applied from the same sender is ignored and counted
+(SYS_STATUS errors_count3).
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ from fdm.core import FleetControl, FleetCore
 from fdm.linkfaults import LinkFaults, UplinkFaults
 from fdm.mission import MissionServer, is_mission_message
 from fdm.streams import STREAM_IDS, STREAM_INDEX, StreamSchedule
+from scenarios.datagrams import DatagramParser
 from scenarios.frames import HomeLike
 from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
 from scenarios.route import Route
@@ -66,7 +69,6 @@ Address = tuple[str, int]
 # MTU's fragmentation cost matters little on loopback; a real network would want <= 1472.
 MAX_DATAGRAM_BYTES = 8192
 MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock
-_MAGIC = (M.PROTOCOL_MARKER_V1, M.PROTOCOL_MARKER_V2)
 _SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
@@ -101,8 +103,7 @@ class Link(StreamSchedule):
         self.name = name
         self.sock = sock
         self.sock.setblocking(False)
-        self.parser = M.MAVLink(None)
-        self.parser.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
+        self.parser = DatagramParser()  # drops (and counts) what is not MAVLink
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
         self.dests: list[Address] = [default_dest]
         super().__init__()
@@ -237,9 +238,9 @@ class Vehicle:
     def send_marker(self, tel: tm.FleetTelemetry) -> None:
         self.agent.send(M.MAVLink_system_time_message(tel.time_usec, tel.time_boot_ms))
 
-    def send_keepalive(self, tel: tm.FleetTelemetry) -> None:
-        """A HEARTBEAT on the agent link outside the telemetry schedule (the lockstep wait)."""
-        msg = tm.build(M.MAVLINK_MSG_ID_HEARTBEAT, tel, self.index, self.status())
+    def send_heartbeat(self) -> None:
+        """A HEARTBEAT now on the agent link (lockstep keep-alive while the fleet waits)."""
+        msg = tm.build(M.MAVLINK_MSG_ID_HEARTBEAT, self.core.telemetry, self.index, self.status())
         assert msg is not None
         self.agent.send(msg)
 
@@ -262,43 +263,36 @@ class Vehicle:
                 # e.g. ICMP port unreachable reported on the next recv: not our input
                 continue
             handled += 1
-            if not data or data[0] not in _MAGIC:
-                # every datagram of a MAVLink peer starts with a frame: not worth parsing
-                self.control.parse_errors[self.index] += 1
-                continue
-            try:
-                msgs = link.parser.parse_buffer(data) or []
-            except Exception:  # pymavlink raises assorted errors on hostile input
-                self.control.parse_errors[self.index] += 1
-                msgs = []
-            if link.parser.buf_len() > 0:
-                # UDP never splits a MAVLink packet across datagrams: a leftover is a
-                # truncated packet, and keeping it would swallow the next good one
-                self.control.parse_errors[self.index] += 1
-                _reset_parser(link.parser)
-            link.note_sender((str(addr[0]), int(addr[1])))
-            self.poll_mission()
-            for msg in msgs:
-                try:
-                    self._receive(msg, link, (str(addr[0]), int(addr[1])))
-                except Exception:  # a well-formed but absurd message must not stop the fleet
-                    self.control.parse_errors[self.index] += 1
+            self.datagram(link, data, (str(addr[0]), int(addr[1])))
         return handled
+
+    def datagram(self, link: Link, data: bytes, addr: Address) -> None:
+        """One datagram received on ``link`` from ``addr``: parsed, admitted, acted on. Never
+        raises: whatever cannot be used is counted (SYS_STATUS) and dropped."""
+        msgs, bad = link.parser.parse(data)
+        self.control.parse_errors[self.index] += bad
+        if not msgs:
+            return  # nothing decodable: its sender is not a peer to stream to
+        link.note_sender(addr)
+        self.poll_mission()
+        for msg in msgs:
+            try:
+                self._receive(msg, link, addr)
+            except Exception:  # a well-formed but absurd message must not stop the fleet
+                self.control.parse_errors[self.index] += 1
 
     def _receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
         """Admit (signing), note a lockstep answer, then act now or after the link faults."""
-        if msg.get_type() == "BAD_DATA":
-            self.control.parse_errors[self.index] += 1
-            return
         if self.auth.admit(msg) is not None:
             first = self.auth.first_refusal()
             if first is not None:
                 self.event(M.MAV_SEVERITY_WARNING, first)
             return
-        if msg.get_type() in _SETPOINTS and getattr(msg, "target_system", None) == self.sysid:
+        setpoint = msg.get_type() in _SETPOINTS
+        if setpoint and getattr(msg, "target_system", None) == self.sysid:
             # the lockstep answer: taken on arrival, before any simulated link fault
             self.control.answer_ms[self.index] = int(msg.time_boot_ms)
-        if self.uplink is not None and link is self.agent:
+        if setpoint and self.uplink is not None and link is self.agent:
             self.uplink.arrive((msg, addr))
         else:
             self._handle(msg, link, addr)
@@ -473,9 +467,3 @@ def _param_name(raw: str | bytes) -> str:
     text = raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)
     return text.split("\x00", 1)[0]
 
-
-def _reset_parser(parser: mavlink2.MAVLink) -> None:
-    parser.buf = bytearray()
-    parser.buf_index = 0
-    parser.expected_length = M.HEADER_LEN_V1 + 2
-    parser.have_prefix_error = False
