@@ -264,13 +264,16 @@ def fly(cfg: RunConfig) -> RunResult:
             ports[feed_port] = "mqtt-bridge"
         not_listening = _wait_listening(ports, procs)
         if not_listening:
-            for name, p in procs.items():
-                if p.poll() is not None:
+            exited = [name for name, p in procs.items() if p.poll() is not None]
+            for name in procs:
+                if name in exited:
                     result.failed.append(name)
-                elif name in not_listening:
+                elif name in not_listening and not exited:
                     result.failed.append(name)
                     result.reasons[name] = (f"not listening on its port(s) within "
                                             f"{LISTEN_TIMEOUT_S:g} s")
+            # else: still starting when another one failed (e.g. none reached the MQTT
+            # broker, and the first to give up ended the wait): not blamed
             raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
                    "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base),
