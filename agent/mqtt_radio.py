@@ -73,6 +73,7 @@ class RadioStats:
     received: int = 0
     dropped: int = 0  # not published: broker away
     bad: int = 0  # undecodable payloads, or a payload whose sysid is not its topic's
+    others: int = 0  # states published by someone other than an agent (mqtt-bridge)
     connects: int = 0
 
 
@@ -262,6 +263,10 @@ class MqttRadio:
             return
         if sysid_of_topic(topic) != state.sysid:
             self.stats.bad += 1
+            return
+        if state.source != "agent":
+            # the bridge's dashboard feed shares the topic: the radio is agent to agent
+            self.stats.others += 1
             return
         self.stats.received += 1
         self._inbox.append(state)

@@ -88,7 +88,7 @@ def test_a_state_through_the_broker_is_the_link_radios_state_bit_for_bit(
 
 
 @pytest.mark.mqtt
-def test_bad_payloads_are_counted_and_not_delivered(mosquitto: Mosquitto) -> None:
+def test_bad_payloads_and_the_bridges_states_are_not_delivered(mosquitto: Mosquitto) -> None:
     import aiomqtt
 
     radio = MqttRadio(("127.0.0.1", mosquitto.port), "t", {2, 3}, name="rx")
@@ -102,14 +102,17 @@ def test_bad_payloads_are_counted_and_not_delivered(mosquitto: Mosquitto) -> Non
             async with aiomqtt.Client("127.0.0.1", mosquitto.port) as client:
                 await client.publish(state_topic("t", 2), b"{not json")
                 await client.publish(state_topic("t", 2), good.to_json())  # sysid 3 on 2's topic
+                await client.publish(state_topic("t", 3), bridge.to_json())  # not the radio's
                 await client.publish(state_topic("t", 3), good.to_json())
 
+        bridge = good.model_copy(update={"source": "bridge", "time_s": 99.0})
         asyncio.run(send())
         deadline = time.monotonic() + 10
         while radio.stats.received + radio.stats.bad < 3 and time.monotonic() < deadline:
             time.sleep(0.02)
         radio.deliver([agent])
-        assert (radio.stats.bad, radio.stats.received) == (2, 1)
+        assert (radio.stats.bad, radio.stats.others, radio.stats.received) == (2, 1, 1)
+        assert agent.neighbours.t_s[0] == good.time_s
         assert list(agent.neighbours.ids) == [3]
     finally:
         radio.close()

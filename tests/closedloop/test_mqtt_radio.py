@@ -30,7 +30,7 @@ from scenarios import load_scenario
 from scenarios.links import MODE_GUIDED
 from scenarios.mqtt import SCHEMA_DIR
 from tests.closedloop.proc_tools import REPO_ROOT, Lines
-from tests.mosquitto import Mosquitto, Subscriber
+from tests.mosquitto import Mosquitto, Subscriber, free_tcp_port
 
 pytestmark = [pytest.mark.closedloop, pytest.mark.mqtt]
 LOCKSTEP_FLIGHT_S = 15.0
@@ -184,3 +184,15 @@ def test_broker_killed_in_lockstep_costs_one_wait_and_the_flight_ends(
                   for x in m.split(",")]
         assert waited and len(waited) == len(set(waited)), text
         assert "neighbours go stale" in text and "radio: reconnected" in text, text
+
+
+def test_run_without_a_broker_names_it_and_exits_1(tmp_path: Path) -> None:
+    port = free_tcp_port()  # nothing listens there
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs_tools", "run", "--duration", "2", "--radio", "mqtt",
+         "--broker", f"127.0.0.1:{port}", "--out", str(tmp_path / "run"), "--no-report"],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert f"MQTT broker 127.0.0.1:{port} not reachable within 10 s" in proc.stderr
+    assert "failed (exit 1)" in proc.stderr and "Traceback" not in proc.stderr
+    assert "within 60 s" not in proc.stderr  # nobody blamed for a deadline never reached
