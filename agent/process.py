@@ -347,7 +347,10 @@ class Agent:
             self._tick(self.pending_marker_ms)
 
     def _tick(self, time_boot_ms: int) -> None:
-        if self.gate is not None and time_boot_ms != self.last_answered_ms:
+        # the gate only once we could answer: an agent without its own state must first ask
+        # for it (below), or its neighbours would wait for a state it cannot publish
+        if (self.gate is not None and time_boot_ms != self.last_answered_ms
+                and self.own.pos_ned_m is not None and self.ready()):
             held = {int(j): round(float(t) * 1000)
                     for j, t in zip(self.neighbours.ids, self.neighbours.t_s, strict=True)
                     if math.isfinite(t)}

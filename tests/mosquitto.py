@@ -25,34 +25,50 @@ def free_tcp_port() -> int:
 
 
 class Mosquitto:
-    def __init__(self, directory: Path) -> None:
+    """``host``/``netns``: listen on that address inside that network namespace (readiness
+    is then read from the broker's log, since this process cannot reach the address)."""
+
+    def __init__(self, directory: Path, host: str = "127.0.0.1",
+                 netns: str | None = None) -> None:
         if MOSQUITTO is None:
             raise RuntimeError("mosquitto is not installed: .ci/run installs it with apt-get")
         self.port = free_tcp_port()
-        self.address = f"127.0.0.1:{self.port}"
+        self.host = host
+        self.netns = netns
+        self.address = f"{host}:{self.port}"
         self.conf = directory / "mosquitto.conf"
         self.log = directory / "mosquitto.log"
-        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\n"
+        self.conf.write_text(f"listener {self.port} {host}\nallow_anonymous true\n"
                              "persistence false\n")
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self, timeout_s: float = 10.0) -> None:
         assert MOSQUITTO is not None
+        ns = ["ip", "netns", "exec", self.netns] if self.netns else []
+        runs_before = self._log_text().count(" running")
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)], stdout=log,
+            self.proc = subprocess.Popen([*ns, MOSQUITTO, "-c", str(self.conf)], stdout=log,
                                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"mosquitto exited {self.proc.returncode}: "
-                                   f"{self.log.read_text(errors='replace')[-500:]}")
+                                   f"{self._log_text()[-500:]}")
+            if self.netns is not None:
+                if self._log_text().count(" running") > runs_before:  # "mosquitto ... running"
+                    return
+                time.sleep(0.05)
+                continue
             try:
-                socket.create_connection(("127.0.0.1", self.port), timeout=0.2).close()
+                socket.create_connection((self.host, self.port), timeout=0.2).close()
                 return
             except OSError:
                 time.sleep(0.02)
         self.kill()
         raise RuntimeError(f"mosquitto did not listen on {self.port} within {timeout_s:g} s")
+
+    def _log_text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
 
     def kill(self) -> None:
         """The broker dies: SIGKILL, no goodbye to its clients."""
