@@ -35,6 +35,10 @@ each agent independent (own link, state and setpoints), so the bytes each vehicl
 are the same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one
 loop pass drains, over all agents, go through one vectorized frame conversion. What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
+
+With the MQTT radio (``agent.mqtt_radio``, ``run_agents(..., radio=...)``) neighbour states
+come from beside the links instead of from them, and in lockstep a ``TickGate`` holds each
+tick until the neighbours' states of that tick are in (or their timeout has passed).
 """
 
 from __future__ import annotations
