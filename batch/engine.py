@@ -25,8 +25,10 @@ nor reports its mission, and the server keeps no download state, so they change 
 
 Interface:
     BatchConfig(scenario, method="improved", output="velocity", duration_s=None)
-    BatchFlight(cfg, gcs_sink=None)   .core, .controllers
-        .run(stop=lambda: False) -> BatchResult      # gcs_sink(datagram) per vehicle per tick
+    BatchFlight(cfg, gcs_sink=None, positions=None)   .core, .controllers
+        .run(stop=lambda: False) -> BatchResult
+        # gcs_sink(datagram) per vehicle per tick (sysids <= 255: MAVLink); positions.add(...)
+        # with the fleet's GLOBAL_POSITION_INT fields whenever the GCS stream carries them
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -52,10 +54,19 @@ from fdm.streams import STREAM_IDS, StreamSchedule
 from scenarios import Scenario
 from scenarios.links import AGENT_COMPID, CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
 from scenarios.route import Route
+from scenarios.schema import MAVLINK_MAX_SYSID
 
 M = mavlink2
 FloatArray = npt.NDArray[np.float64]
 GcsSink = Callable[[bytes], None]
+
+
+class PositionSink(Protocol):
+    def add(self, time_boot_ms: int, lat_e7: npt.NDArray[np.int64],
+            lon_e7: npt.NDArray[np.int64], alt_mm: npt.NDArray[np.int64],
+            vel_cms: npt.NDArray[np.int64]) -> None: ...
+
+
 _GPI = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _ATT = M.MAVLINK_MSG_ID_ATTITUDE
 _HUD = M.MAVLINK_MSG_ID_VFR_HUD
@@ -119,7 +130,10 @@ class _GcsLinks:
 class BatchFlight:
     """A lockstep flight of fleet and agents, in process (module doc)."""
 
-    def __init__(self, cfg: BatchConfig, gcs_sink: GcsSink | None = None) -> None:
+    def __init__(self, cfg: BatchConfig, gcs_sink: GcsSink | None = None,
+                 positions: PositionSink | None = None) -> None:
+        """``gcs_sink``: the GCS link's datagrams (needs sysids <= 255); ``positions``: the
+        GCS link's GLOBAL_POSITION_INT fields of the whole fleet each time it is due."""
         sc = self.scenario = cfg.scenario
         self.cfg = cfg
         self.core = core = FleetCore(sc)
@@ -135,12 +149,17 @@ class BatchFlight:
             0, sc.home, route, self._no_event)
         self.leader_server: MissionServer[None] = MissionServer(
             sc.leader_id, sc.home, route, lambda sev, text: core.event(self.leader, sev, text))
-        self._to_vehicle = _Wire(sc.leader_id, AGENT_COMPID)
-        self._to_agent = _Wire(sc.leader_id, VEHICLE_COMPID)
+        # a leader beyond MAVLink's sysids has no mission protocol to speak (nor a tlog for
+        # its MISSION_CURRENT): it flies the scenario's route, as a leader does until then
+        self._leader_mission = sc.leader_id <= MAVLINK_MAX_SYSID
+        self._to_vehicle = _Wire(min(sc.leader_id, MAVLINK_MAX_SYSID), AGENT_COMPID)
+        self._to_agent = _Wire(min(sc.leader_id, MAVLINK_MAX_SYSID), VEHICLE_COMPID)
         self.agent_schedule = StreamSchedule()
         # lockstep: the tick marker carries SYSTEM_TIME on the agent link (fdm/vehicle.py)
         self.agent_schedule.set_interval(_SYSTEM_TIME, -1, 0)
         self.gcs = _GcsLinks(self.sysids, gcs_sink) if gcs_sink is not None else None
+        self.gcs_schedule = self.gcs.schedule if self.gcs is not None else StreamSchedule()
+        self.positions = positions
         self.ticks = 0
 
     @staticmethod
@@ -152,6 +171,8 @@ class BatchFlight:
 
     # ----- the leader's mission protocol ----------------------------------------------
     def _to_leader_vehicle(self, msgs: Sequence[Any]) -> None:
+        if not self._leader_mission:
+            return
         client = self.controllers[self.leader].mission
         for msg in msgs:
             wired = self._to_vehicle.carry(msg)
@@ -169,7 +190,9 @@ class BatchFlight:
                               tel.vel_cms), axis=1).astype(np.float64)
         pos, vel = position_ints_to_ned(raw, self.scenario.home)
         agent_due = [STREAM_IDS[k] for k in self.agent_schedule.due(t_us)]
-        gcs_due = [STREAM_IDS[k] for k in self.gcs.schedule.due(t_us)] if self.gcs else []
+        gcs_due = [STREAM_IDS[k] for k in self.gcs_schedule.due(t_us)]
+        if self.positions is not None and _GPI in gcs_due:
+            self.positions.add(t_ms, tel.lat_e7, tel.lon_e7, tel.alt_msl_mm, tel.vel_cms)
         c = core.control
         if _ATT in agent_due:
             roll, pitch, yaw = _f32(tel.roll_rad), _f32(tel.pitch_rad), _f32(tel.yaw_rad)
@@ -187,7 +210,7 @@ class BatchFlight:
                     ctl.own_attitude(t_ms, float(roll[k]), float(pitch[k]), float(yaw[k]))
                 elif msgid == _HUD:
                     ctl.own_hud(float(airspeed[k]), int(tel.throttle_pct[k]) / 100.0)
-                elif msgid == _MC and k == self.leader:
+                elif msgid == _MC and k == self.leader and self._leader_mission:
                     ctl.mission.handle(self._to_agent.carry(self.leader_server.mission_current()))
             core.events[k].clear()  # sent on both links (GCS above); the agent ignores them
         intruders = core.intruders_due()

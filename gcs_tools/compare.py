@@ -323,12 +323,58 @@ class _Flights:
                 p.send_signal(signal.SIGINT)
 
 
+def _fly_mavlink(tasks: Sequence[tuple[str, int]],
+                 one: Callable[[str, int], dict[str, Any] | None], jobs: int, name: str,
+                 progress: bool, flights: _Flights,
+                 done: Callable[[str, int, dict[str, Any] | None], None]) -> None:
+    """The MAVLink runs: ``fsitl run`` children from a thread pool; Ctrl-C stops them all
+    (``flights.stopping`` says so afterwards)."""
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=False) as bar, \
+            ThreadPoolExecutor(max_workers=jobs) as pool:
+        task = bar.add_task(f"{name}: {len(tasks)} runs", total=len(tasks))
+        futures: dict[Future[dict[str, Any] | None], tuple[str, int]] = {
+            pool.submit(one, m, s): (m, s) for m, s in tasks}
+        try:
+            for fut in as_completed(futures):
+                method, run_seed = futures[fut]
+                try:
+                    report = fut.result()
+                except Exception as err:  # a broken log is a failed run, not a crash
+                    print(f"{method} seed {run_seed}: {err}", file=sys.stderr)
+                    report = None
+                done(method, run_seed, report)
+                bar.advance(task)
+        except KeyboardInterrupt:
+            for fut in futures:
+                fut.cancel()
+            flights.interrupt()
+
+
+# `--engine auto` flies batch above this many runs in all (methods x runs): the batch flight
+# is the MAVLink lockstep flight bit for bit (tests/batch/test_equivalence.py) at a fraction
+# of its cost; small sweeps keep the MAVLink path, which also exercises the real links.
+BATCH_ABOVE_RUNS = 8
+
+
+def choose_engine(engine: str, total_runs: int) -> str:
+    if engine != "auto":
+        return engine
+    return "batch" if total_runs > BATCH_ABOVE_RUNS else "mavlink"
+
+
 def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, out_dir: Path,
             sigma_m: float = 0.3, jobs: int | None = None, duration_s: float | None = None,
             progress: bool = True,
             on_done: Callable[[str, int, dict[str, Any] | None], None] | None = None,
+            engine: str = "mavlink", scheduler: str | None = None,
             ) -> CompareResult:
-    """Fly every (method, seed) pair, write ``out_dir/table.md`` and ``out_dir/runs.json``."""
+    """Fly every (method, seed) pair, write ``out_dir/table.md`` and ``out_dir/runs.json``.
+
+    ``engine``: mavlink (``fsitl run`` children, lockstep) or batch (gcs_tools.sweep: a local
+    process pool, or the Dask cluster at ``scheduler``; there the run directories stay on
+    the workers' temp dirs and only the reports come back)."""
     from rich.progress import Progress
 
     from gcs_tools.report import build_report
@@ -360,31 +406,36 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
 
     tasks = [(m, s) for s in range(seed, seed + runs) for m in methods]
     interrupted = False
-    with Progress(disable=not progress, transient=False) as bar, \
-            ThreadPoolExecutor(max_workers=jobs) as pool:
-        task = bar.add_task(f"{scenario.name}: {len(tasks)} runs", total=len(tasks))
-        futures: dict[Future[dict[str, Any] | None], tuple[str, int]] = {
-            pool.submit(one, m, s): (m, s) for m, s in tasks}
-        try:
-            for fut in as_completed(futures):
-                method, run_seed = futures[fut]
-                try:
-                    report = fut.result()
-                except Exception as err:  # a broken log is a failed run, not a crash
-                    print(f"{method} seed {run_seed}: {err}", file=sys.stderr)
-                    report = None
-                if report is None:
-                    rows[method].failed_seeds.append(run_seed)
-                else:
-                    rows[method].reports.append(report)
-                if on_done is not None:
-                    on_done(method, run_seed, report)
-                bar.advance(task)
-        except KeyboardInterrupt:
-            interrupted = True
-            for fut in futures:
-                fut.cancel()
-            flights.interrupt()
+
+    def done(method: str, run_seed: int, report: dict[str, Any] | None) -> None:
+        if report is None:
+            rows[method].failed_seeds.append(run_seed)
+        else:
+            rows[method].reports.append(report)
+        if on_done is not None:
+            on_done(method, run_seed, report)
+
+    if engine == "batch":
+        from gcs_tools.sweep import RunTask, run_sweep
+
+        texts = {k: path.read_text() for k, (_scen, path) in scen_paths.items()}
+        sweep = [RunTask(m, k, texts[k], duration,
+                         None if scheduler else str(out_dir / m / f"seed{k}"))
+                 for m, k in tasks]
+        with Progress(disable=not progress, transient=False) as bar:
+            task = bar.add_task(f"{scenario.name}: {len(tasks)} batch runs", total=len(tasks))
+            try:
+                for method, run_seed, report in run_sweep(sweep, jobs, scheduler):
+                    if report is not None and scheduler is None:
+                        atomic_write(out_dir / method / f"seed{run_seed}" / "report.json",
+                                     json.dumps(report, indent=2) + "\n")
+                    done(method, run_seed, report)
+                    bar.advance(task)
+            except KeyboardInterrupt:
+                interrupted = True
+    else:
+        _fly_mavlink(tasks, one, jobs, scenario.name, progress, flights, done)
+        interrupted = flights.stopping
     for row in rows.values():  # completion order is arbitrary; the table is by seed
         row.reports.sort(key=lambda r: int(r["seed"]))
         row.failed_seeds.sort()
@@ -428,6 +479,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="simulated seconds per run (default: the scenario's)")
     parser.add_argument("--jobs", type=positive_int_arg, default=None, metavar="J",
                         help="runs in parallel (default: the number of cores)")
+    parser.add_argument("--engine", choices=("auto", "mavlink", "batch"), default="auto",
+                        help="mavlink: fsitl run children over UDP; batch: in-process flights "
+                             "(bit-identical) on a process pool or --scheduler; auto (default): "
+                             f"batch above {BATCH_ABOVE_RUNS} runs in all")
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help="a Dask distributed scheduler to hand chunks of batch runs to")
     add_radio_arguments(parser)
 
 
@@ -443,6 +500,15 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not math.isfinite(args.duration):
         print(f"fsitl compare: --duration must be finite, got {args.duration}", file=sys.stderr)
         return 2
+    engine = choose_engine(args.engine, args.runs * len(args.methods))
+    if args.scheduler is not None and engine != "batch":
+        print("fsitl compare: --scheduler hands batch runs to Dask: use --engine batch",
+              file=sys.stderr)
+        return 2
+    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
+        print(f"fsitl compare: --scheduler {args.scheduler}: expected tcp://HOST:PORT",
+              file=sys.stderr)
+        return 2
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     out: Path = args.out or Path("runs") / f"compare-{scenario.name}-{stamp}"
     try:
@@ -455,9 +521,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         result = compare(scenario, args.methods, args.runs, args.seed, out, sigma_m=args.sigma,
-                         jobs=args.jobs, duration_s=args.duration)
+                         jobs=args.jobs, duration_s=args.duration, engine=engine,
+                         scheduler=args.scheduler)
     except ValueError as err:  # no collision-free perturbation: a bad --sigma for this scenario
         print(f"fsitl compare: --sigma {args.sigma:g}: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # e.g. no scheduler at that address
+        print(f"fsitl compare: --scheduler {args.scheduler}: {err}", file=sys.stderr)
         return 2
     print(result.table_md)
     print(f"table: {out / 'table.md'}; per-run reports: {out / 'runs.json'}")

@@ -449,9 +449,11 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _raise_interrupt)
     n = len(scenario.drone_ids)
     per_process = cfg.agents_per_process or default_agents_per_process(n)
+    where = (f"{math.ceil(n / per_process)} process(es)" if cfg.engine == "mavlink"
+             else "this process (batch engine)")
     print(f"fsitl run: {scenario.name}, method {cfg.method}, {clock}, "
-          f"{scenario.duration_s:g} s simulated, {n} agents in "
-          f"{math.ceil(n / per_process)} process(es) -> {cfg.out_dir}", flush=True)
+          f"{scenario.duration_s:g} s simulated, {n} agents in {where} -> {cfg.out_dir}",
+          flush=True)
     result = fly(cfg)
     print(f"flown in {result.wall_s:.1f} s wall; tlog {result.tlog} "
           f"({result.tlog.stat().st_size if result.tlog.exists() else 0} bytes)")

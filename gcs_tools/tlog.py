@@ -265,7 +265,12 @@ class FlightLog:
     @classmethod
     def load(cls, path: str | os.PathLike[str], home: frames.HomeLike | None = None) -> FlightLog:
         """Parse a tlog once. Vehicles are the sysids that sent GLOBAL_POSITION_INT.
-        Without ``home`` the first position of the lowest such sysid is the origin."""
+        Without ``home`` the first position of the lowest such sysid is the origin.
+        A ``.npz`` path is a batch flight beyond 255 sysids (gcs_tools.flight_arrays)."""
+        if Path(path).suffix == ".npz":
+            from gcs_tools.flight_arrays import load_npz
+
+            return load_npz(path, home)
         builders: dict[int, _VehicleBuilder] = {}
         records = 0
         for ts_us, msg in read_tlog(path):

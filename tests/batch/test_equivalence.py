@@ -10,6 +10,7 @@ units, attitude, modes, MISSION_CURRENT, STATUSTEXT) and every timestamp. Durati
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,9 @@ from gcs_tools.tlog import read_tlog
 from scenarios import load_scenario
 from scenarios.loader import shipped_scenarios
 
-pytestmark = pytest.mark.closedloop
+# one MAVLink flight per case, at most ~25 s simulated, but a loaded 2-core machine may run
+# it at 0.1x real time
+pytestmark = [pytest.mark.closedloop, pytest.mark.timeout(1200)]
 
 DURATION_S = {"swarm_50": 4.0, "dense_ten": 15.0, "racetrack_ten": 15.0}
 
@@ -41,8 +44,13 @@ def _both(tmp_path: Path, name: str, duration_s: float, **overrides: object) -> 
                                   **overrides)  # type: ignore[arg-type]
     tlogs = []
     for engine in ("mavlink", "batch"):
+        # two agent hosts above three drones: byte-identical to one process per agent
+        # (README), and far fewer interpreters to start on a loaded machine
+        per_process = None if len(scenario.drone_ids) <= 3 else math.ceil(
+            len(scenario.drone_ids) / 2)
         result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / engine, method=method,
-                               output=output, engine=engine))
+                               output=output, engine=engine,
+                               agents_per_process=per_process))
         assert result.ok, f"{name} {engine}: {result.failed} {result.reasons}"
         tlogs.append(result.tlog)
     return tlogs[0], tlogs[1]

@@ -1,0 +1,77 @@
+"""`fsitl compare --engine batch`: a Dask cluster (a scheduler and two workers on loopback,
+started here with `dask scheduler` / `dask worker`) gives the local process pool's results."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from gcs_tools.compare import compare
+from scenarios import load_scenario
+
+DASK = Path(sys.executable).with_name("dask")
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[str]:
+    if not DASK.exists():
+        pytest.skip(f"no {DASK} (the dask CLI of distributed)")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    info = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", str(info)],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.monotonic() + 120
+        while not info.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert info.exists(), "the dask scheduler never wrote its address"
+        address = json.loads(info.read_text())["address"]
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
+                 "--host", "127.0.0.1", "--local-directory", str(tmp_path / "dask")],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+
+        with Client(address, timeout="60s") as client:  # type: ignore[no-untyped-call]
+            client.wait_for_workers(2, timeout=180)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.timeout(900)  # two sweeps and a cluster's start-up on a loaded 2-core machine
+def test_dask_cluster_gives_the_local_results(tmp_path: Path, cluster: str) -> None:
+    scenario = load_scenario("paper_three_drones")
+    args = dict(methods=["improved", "no-weights"], runs=2, seed=4, duration_s=8.0,
+                progress=False, engine="batch", jobs=2)
+    local = compare(scenario, out_dir=tmp_path / "local", **args)  # type: ignore[arg-type]
+    remote = compare(scenario, out_dir=tmp_path / "dask", scheduler=cluster,
+                     **args)  # type: ignore[arg-type]
+    assert local.failed_runs == 0 and remote.failed_runs == 0
+    runs_local = json.loads((tmp_path / "local" / "runs.json").read_text())["runs"]
+    runs_dask = json.loads((tmp_path / "dask" / "runs.json").read_text())["runs"]
+    assert runs_dask == runs_local
+    for method in ("improved", "no-weights"):
+        assert [r["seed"] for r in runs_local[method]] == [4, 5]
+        assert all(r["duration_s"] > 7.0 for r in runs_local[method])
+    # different seeds perturb the start differently: the runs are not copies of each other
+    assert runs_local["improved"][0]["min_separation_m"] != runs_local["improved"][1][
+        "min_separation_m"]
+    # the local runs keep their run directories, as MAVLink compare runs do
+    assert (tmp_path / "local" / "improved" / "seed4" / "flight.tlog").stat().st_size > 10_000
