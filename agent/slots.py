@@ -72,15 +72,24 @@ class SlotConfig:
     freeze_turn_rate_radps: float = 0.03
 
 
+_OFFSETS_CACHE: list[tuple[object, int, dict[int, FloatArray]]] = []
+
+
 def slot_offsets_frd(scenario: Scenario) -> dict[int, FloatArray]:
+    """Every slot's offset (read-only: the dict is shared by every agent of a scenario,
+    so a host of N agents builds it once rather than N times)."""
     slots = scenario.formation.slots
     if slots is None:
         return {}
+    for cached_slots, leader, offsets in _OFFSETS_CACHE:
+        if cached_slots is slots and leader == scenario.leader_id:
+            return offsets
     lead = slots[scenario.leader_id].as_array()
     out: dict[int, FloatArray] = {}
     for i, s in slots.items():
         d = s.as_array() - lead
         out[i] = np.array([d[0], d[1], -d[2]])
+    _OFFSETS_CACHE[:] = [(slots, scenario.leader_id, out)]  # one scenario at a time
     return out
 
 

@@ -327,11 +327,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="simulated seconds per closed-loop flight (default 20)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="keep the closed-loop flights (scenario files, logs, tlogs) here")
+    parser.add_argument("--batch", action="store_true",
+                        help="time the batch engine (sizes default 3,1000,10000) and a sweep "
+                             "of --sweep-runs paper runs (gcs_tools.bench_batch)")
+    parser.add_argument("--sweep-runs", type=int, default=8, metavar="R",
+                        help="with --batch: runs in the sweep figure (0: none; default 8)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--check", action="store_true", help="exit 1 if any target is missed")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.batch:
+        from gcs_tools.bench_batch import run_batch_benchmarks
+
+        try:
+            batch_sizes = [int(x) for x in (args.sizes or "3,1000,10000").split(",") if x.strip()]
+        except ValueError:
+            print(f"fsitl bench: --sizes: expected comma-separated integers, got {args.sizes!r}",
+                  file=sys.stderr)
+            return 2
+        if not batch_sizes or min(batch_sizes) < 1 or args.sweep_runs < 0:
+            print("fsitl bench: --sizes must be >= 1 and --sweep-runs >= 0", file=sys.stderr)
+            return 2
+        return run_batch_benchmarks(batch_sizes, args.sweep_runs, args.json)
     spec = args.sizes or ("3,100,255" if args.closed_loop else "3,100,1000")
     try:
         sizes = [int(s) for s in spec.split(",") if s.strip()]
