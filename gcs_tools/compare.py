@@ -51,6 +51,21 @@ def _collision_distance_m() -> float:
     return 2.0 * DEFAULT_AIRFRAME.collision_radius_m
 
 
+_ALL_PAIRS_MAX_N = 200  # above, the closest pairs come from a KD-tree: no N x N matrix
+
+
+def _all_apart(points: np.ndarray, floor_m: float,
+               iu: tuple[np.ndarray, np.ndarray] | None) -> bool:
+    """No pair closer than floor_m (the same distances either way: numpy's norm)."""
+    if iu is not None:
+        gaps = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)[iu]
+        return bool(gaps.size == 0 or gaps.min() >= floor_m)
+    from scenarios.neighbourhood import pairs_within
+
+    ii, jj = pairs_within(points, floor_m)
+    return not bool(np.any(np.linalg.norm(points[ii] - points[jj], axis=1) < floor_m))
+
+
 def perturbed(scenario: Scenario, seed: int, sigma_m: float,
               min_separation_m: float | None = None, max_draws: int = 1000) -> Scenario:
     """The scenario with each drone's start moved by N(0, sigma^2) per axis (seeded), and its
@@ -65,11 +80,10 @@ def perturbed(scenario: Scenario, seed: int, sigma_m: float,
     starts = scenario.start_positions_m()
     moved = starts
     if sigma_m > 0:
-        iu = np.triu_indices(len(starts), 1)
+        iu = np.triu_indices(len(starts), 1) if len(starts) <= _ALL_PAIRS_MAX_N else None
         for _ in range(max_draws):
             moved = starts + rng.normal(0.0, sigma_m, starts.shape)
-            gaps = np.linalg.norm(moved[:, None, :] - moved[None, :, :], axis=-1)[iu]
-            if gaps.size == 0 or gaps.min() >= floor_m:
+            if _all_apart(moved, floor_m, iu):
                 break
         else:
             raise ValueError(f"no start perturbation with sigma {sigma_m:g} m keeps every pair "
@@ -501,6 +515,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"fsitl compare: --duration must be finite, got {args.duration}", file=sys.stderr)
         return 2
     engine = choose_engine(args.engine, args.runs * len(args.methods))
+    from scenarios.schema import mavlink_limit_error
+
+    too_many = mavlink_limit_error(scenario.drone_ids)
+    if too_many is not None and engine == "mavlink":
+        print(f"fsitl compare: {name}: {too_many}", file=sys.stderr)
+        return 2
     if args.scheduler is not None and engine != "batch":
         print("fsitl compare: --scheduler hands batch runs to Dask: use --engine batch",
               file=sys.stderr)

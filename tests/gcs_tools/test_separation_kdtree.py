@@ -24,3 +24,14 @@ def test_kdtree_separation_equals_all_pairs(seed: int) -> None:
     assert kd.collisions == count_events(d_all < 1.5) >= 1
     np.testing.assert_array_equal(brute.min_m, kd.min_m)
     assert brute.collisions == kd.collisions
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_perturbation_check_without_the_pair_matrix_agrees(seed: int) -> None:
+    from gcs_tools.compare import _all_apart
+
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0.0, 40.0, size=(300, 3))
+    iu = np.triu_indices(len(pts), 1)
+    for floor_m in (0.2, 0.5, 1.0, 1.5):
+        assert _all_apart(pts, floor_m, None) == _all_apart(pts, floor_m, iu)
