@@ -4,7 +4,10 @@ Interface:
 - ``VehicleView`` (the latest state of one sysid), ``MonitorState.update(msg, now_s)``,
   ``MonitorState.neighbours() -> {sysid: (nearest sysid, distance m)}``.
 - ``build_table(state, now_s, r_min_m) -> rich.table.Table``: a row per vehicle; rows whose
-  nearest neighbour is closer than r_min are red and marked "<r_min".
+  nearest neighbour is closer than r_min are red and marked "<r_min". What was dropped is
+  shown: per vehicle, what it refused as its SYS_STATUS reports it (signing / foreign /
+  undecodable / rejected setpoints: errors_comm, errors_count1..3), and in the title what
+  the monitor itself could not use (not MAVLink, or a position out of range).
 - ``listen(host, port, state, stop, on_bound, on_tick)``: the receive loop (also sends GCS
   heartbeats once a second to the vehicles heard so they keep streaming).
 - ``configure(parser)`` / ``run(args)``: rich Live view until Ctrl-C, or ``--once S``: listen
@@ -37,6 +40,7 @@ from scenarios import frames
 from scenarios.links import DEFAULT_HOST, GCS_PORT, MODE_FAILSAFE, MODE_NAMES, listen_arg
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAX_PEERS = 64  # heartbeats go to senders of MAVLink; spoofed floods cannot grow this set
 
 
 @dataclass
@@ -53,6 +57,7 @@ class VehicleView:
     airspeed_mps: float | None = None
     pitch_rad: float | None = None
     yaw_rad: float | None = None
+    refused: tuple[int, int, int, int] | None = None  # SYS_STATUS: sig, foreign, bad, setpt
 
     @property
     def mode_name(self) -> str:
@@ -72,6 +77,7 @@ class _Origin:
 class MonitorState:
     vehicles: dict[int, VehicleView] = field(default_factory=dict)
     gcs_sysids: set[int] = field(default_factory=set)
+    invalid: int = 0  # received pieces the monitor dropped (not MAVLink, absurd positions)
 
     def update(self, msg: Any, now_s: float) -> None:
         sysid = int(msg.get_srcSystem())
@@ -93,7 +99,13 @@ class MonitorState:
                 MAV_STATE_CRITICAL
             )
         elif name == "GLOBAL_POSITION_INT":
+            if abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000:
+                self.invalid += 1  # not a place on Earth: the distances need real ones
+                return
             v.lat_deg, v.lon_deg, v.alt_m = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
+        elif name == "SYS_STATUS":
+            v.refused = (int(msg.errors_comm), int(msg.errors_count1), int(msg.errors_count2),
+                         int(msg.errors_count3))
         elif name == "VFR_HUD":
             v.airspeed_mps = float(msg.airspeed)
         elif name == "ATTITUDE":
@@ -126,12 +138,13 @@ def _yes_no(value: bool | None) -> str:
 
 
 def build_table(state: MonitorState, now_s: float, r_min_m: float) -> Table:
-    table = Table(title=f"fsitl monitor: {len(state.vehicles)} vehicle(s), r_min {r_min_m:g} m")
+    table = Table(title=f"fsitl monitor: {len(state.vehicles)} vehicle(s), r_min {r_min_m:g} m, "
+                        f"{state.invalid} invalid received here")
     for col, justify in (("sysid", "right"), ("mode", "left"), ("armed", "left"),
                          ("failsafe", "left"), ("lat (deg)", "right"), ("lon (deg)", "right"),
                          ("alt (m)", "right"), ("V (m/s)", "right"), ("pitch (deg)", "right"),
                          ("yaw (deg)", "right"), ("nearest", "right"), ("dist (m)", "right"),
-                         ("age (s)", "right")):
+                         ("age (s)", "right"), ("refused sig/for/bad/sp", "right")):
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
     near = state.neighbours()
     for sysid in sorted(state.vehicles):
@@ -146,6 +159,7 @@ def build_table(state: MonitorState, now_s: float, r_min_m: float) -> Table:
             _fmt(None if v.pitch_rad is None else math.degrees(v.pitch_rad), ".1f"),
             _fmt(None if v.yaw_rad is None else math.degrees(v.yaw_rad), ".0f"),
             "-" if nb is None else str(nb[0]), dist, f"{now_s - v.last_seen_s:.1f}",
+            "-" if v.refused is None else "/".join(map(str, v.refused)),
             style="bold red" if close else None,
         )
     return table
@@ -176,11 +190,16 @@ def listen(
                 data = b""
             now = time.monotonic()
             if data:
-                peers.add(addr)
+                heard = False
                 for packet in split_packets(data):
                     msg = decoder.decode(packet)
-                    if msg is not None:
-                        state.update(msg, now)
+                    if msg is None or msg.get_type() == "BAD_DATA":
+                        state.invalid += 1
+                        continue
+                    heard = True
+                    state.update(msg, now)
+                if heard and len(peers) < MAX_PEERS:
+                    peers.add(addr)
             if now >= next_hb:
                 next_hb = now + 1.0
                 for peer in peers:

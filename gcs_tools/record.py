@@ -30,6 +30,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from gcs_tools.tlog import TlogWriter, split_packets
 from scenarios.links import DEFAULT_HOST, GCS_PORT, GCS_SYSID, listen_arg, sim_time_us
 
+MAX_PEERS = 64  # senders that get GCS heartbeats
+
 Stamp = Literal["wall", "sim"] | Callable[[bytes], int]
 MAV_COMP_ID_MISSIONPLANNER = 190
 
@@ -117,7 +119,8 @@ def record_udp(
                 data = b""
             if data:
                 stats.datagrams += 1
-                stats.peers.add(addr)
+                if len(stats.peers) < MAX_PEERS:  # a spoofed flood cannot grow it
+                    stats.peers.add(addr)
                 for packet in split_packets(data):
                     writer.write(stamp_fn(packet), packet)
                     stats.packets += 1

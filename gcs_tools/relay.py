@@ -18,6 +18,8 @@ from pathlib import Path
 from gcs_tools.record import SimStamp
 from gcs_tools.tlog import TlogWriter, split_packets
 
+MAX_VEHICLE_ADDRS = 512  # one GCS-link socket per vehicle: 255 sysids at most
+
 
 class GcsRelay:
     def __init__(self, tlog_path: Path, host: str = "127.0.0.1",
@@ -74,7 +76,8 @@ class GcsRelay:
             finally:
                 s.setblocking(False)
             if s is self.sock:
-                self._vehicle_addrs[addr] = None
+                if len(self._vehicle_addrs) < MAX_VEHICLE_ADDRS:  # bounded under a flood
+                    self._vehicle_addrs[addr] = None
                 for packet in split_packets(data):
                     self.writer.write(self._stamp(packet), packet)
                     self.packets += 1

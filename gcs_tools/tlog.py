@@ -29,14 +29,13 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from scenarios import frames
+from scenarios.datagrams import frame_length
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
 
 _TS = struct.Struct(">Q")
-_V1_OVERHEAD = 8  # stx, len, seq, sys, comp, msgid, crc(2)
-_V2_OVERHEAD = 12  # stx, len, incompat, compat, seq, sys, comp, msgid(3), crc(2)
 
 MAV_TYPE_GCS = 6
 MAV_STATE_CRITICAL = 5
@@ -94,18 +93,8 @@ class TlogWriter:
 
 def packet_length(buf: bytes | bytearray | memoryview, offset: int = 0) -> int | None:
     """Length of the MAVLink packet starting at ``offset``; None if no packet starts there
-    or the header is incomplete."""
-    if len(buf) - offset < 3:
-        return None
-    stx = buf[offset]
-    if stx == mavlink.PROTOCOL_MARKER_V2:
-        signed = buf[offset + 2] & mavlink.MAVLINK_IFLAG_SIGNED
-        return (
-            buf[offset + 1] + _V2_OVERHEAD + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if signed else 0)
-        )
-    if stx == mavlink.PROTOCOL_MARKER_V1:
-        return buf[offset + 1] + _V1_OVERHEAD
-    return None
+    or the header is incomplete (scenarios.datagrams.frame_length)."""
+    return frame_length(buf, offset)
 
 
 def split_packets(datagram: bytes) -> list[bytes]:
