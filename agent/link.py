@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import math
 import socket
+import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -88,14 +89,19 @@ class AgentLink:
         """The socket's descriptor, so a host can select() over many links at once."""
         return self.sock.fileno()
 
-    def drain(self, max_datagrams: int = 4096) -> list[mavlink.MAVLink_message]:
+    def drain(self, max_datagrams: int = 4096,
+              max_s: float = 0.005) -> list[mavlink.MAVLink_message]:
         """Every message already queued on the socket, without waiting.
 
-        ``max_datagrams`` bounds one call so a flooded link cannot starve the other links
-        of a host; what is left stays queued for the next call.
+        ``max_datagrams`` and ``max_s`` bound one call so a flooded link cannot starve the
+        other links of a host or the agent's own control tick; what is left stays queued for
+        the next call (or is dropped by the kernel when the socket's buffer is full).
         """
         out: list[mavlink.MAVLink_message] = []
-        for _ in range(max_datagrams):
+        until = time.monotonic() + max_s
+        for k in range(max_datagrams):
+            if k and time.monotonic() > until:
+                break
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):

@@ -67,7 +67,8 @@ Address = tuple[str, int]
 # A datagram of queued frames stays well below loopback's 64 KiB and a typical 1500 byte
 # MTU's fragmentation cost matters little on loopback; a real network would want <= 1472.
 MAX_DATAGRAM_BYTES = 8192
-MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock
+MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock:
+MAX_POLL_S = 0.005  # after this many datagrams or this long, whichever comes first
 _SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
@@ -282,10 +283,13 @@ class Vehicle:
 
     # ----- incoming -----------------------------------------------------------------------
     def poll(self, link: Link) -> int:
-        """Read the datagrams waiting on the link (at most MAX_READS_PER_POLL: the selector
-        reports the rest) and handle their messages."""
+        """Read the datagrams waiting on the link (at most MAX_READS_PER_POLL, for at most
+        MAX_POLL_S: the selector reports the rest) and handle their messages."""
         handled = 0
+        until = time.monotonic() + MAX_POLL_S
         for _ in range(MAX_READS_PER_POLL):
+            if handled and time.monotonic() > until:
+                return handled
             try:
                 data, addr = link.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
