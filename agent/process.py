@@ -185,6 +185,7 @@ class Agent:
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
         self.stop_reason: str | None = None
+        self.bad_input = 0  # messages that raised in handle() (run_agents drops them)
         self.mission = MissionClient(cfg.sysid, self.scenario.home)
         self.mission_switches = 0  # downloads that changed the leader's route
         # Item seqs of the flown route's points on the vehicle (None: the vehicle's mission
@@ -211,7 +212,7 @@ class Agent:
         if kind.startswith("MISSION_"):
             self.mission.handle(msg)  # it keeps only its own vehicle's
             return
-        if kind == "GLOBAL_POSITION_INT":
+        if kind == "GLOBAL_POSITION_INT" and msg.get_srcComponent() == VEHICLE_COMPID:
             pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
                 self.scenario, msg)
             if src == self.cfg.sysid:
@@ -516,7 +517,14 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0) -> int:
             states = _convert_positions(inbox)
             for a, (agent, msgs) in enumerate(inbox):
                 for m, msg in enumerate(msgs):
-                    agent.handle(msg, states.get((a, m)))
+                    try:
+                        agent.handle(msg, states.get((a, m)))
+                    except Exception as err:  # hostile input (e.g. absurd values) never
+                        agent.bad_input += 1   # stops the agent: counted, said once
+                        if agent.bad_input == 1:
+                            print(f"agent {agent.cfg.sysid}: dropped a {msg.get_type()} it "
+                                  f"could not use ({err!r}); further ones only counted",
+                                  file=sys.stderr, flush=True)
             still: list[Agent] = []
             for agent in active:
                 agent.housekeeping()
