@@ -70,6 +70,7 @@ MAX_DATAGRAM_BYTES = 8192
 MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock:
 MAX_POLL_S = 0.005  # after this many datagrams or this long, whichever comes first
 _SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
+MAX_PROTOCOL_EVENTS = 16  # queued STATUSTEXTs a vehicle's protocol may add before a send
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
 STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
@@ -211,6 +212,7 @@ class Vehicle:
         # time_boot_ms of the last setpoint applied, per sender (sysid, compid): each sender
         # stamps with its own clock
         self._setpoint_ms: dict[tuple[int, int], int] = {}
+        self.events_dropped = 0  # protocol STATUSTEXTs not queued (MAX_PROTOCOL_EVENTS)
 
     @property
     def links(self) -> tuple[Link, Link]:
@@ -233,7 +235,12 @@ class Vehicle:
     # ----- outgoing -----------------------------------------------------------------------
     def event(self, severity: int, text: str) -> None:
         """Queue a STATUSTEXT: sent on both links at the next telemetry send (deterministic
-        order in lockstep, whatever the arrival order of the commands that caused it)."""
+        order in lockstep, whatever the arrival order of the commands that caused it).
+        At most MAX_PROTOCOL_EVENTS wait at once: a flood of bad requests cannot turn into
+        a flood of STATUSTEXTs (the rest are counted in .events_dropped)."""
+        if len(self.events) >= MAX_PROTOCOL_EVENTS:
+            self.events_dropped += 1
+            return
         self.core.event(self.index, severity, text)
 
     def send_due(self, t_us: int, tel: tm.FleetTelemetry) -> None:
