@@ -77,7 +77,7 @@ def flood(sock: socket.socket, addr: tuple[str, int], rate_hz: float, seconds: f
     while (now := time.monotonic()) < end:
         due = int((now - t0) * rate_hz) - sent
         for _ in range(min(due, 2000)):
-            try:
+            try:  # noqa: SIM105 - suppress() would cost the flood's loop ~1 us a datagram
                 sock.sendto(datagrams[k], addr)
             except OSError:
                 pass  # our send buffer is full: the flood goes on
