@@ -176,6 +176,7 @@ class Agent:
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
         self.stop_reason: str | None = None
+        self.bad_input = 0  # messages that raised in handle() (run_agents drops them)
 
     # -- the controller's state, under the names it had before the split ----------------
     @property
@@ -239,7 +240,7 @@ class Agent:
         if kind.startswith("MISSION_"):
             ctl.mission.handle(msg)  # it keeps only its own vehicle's
             return
-        if kind == "GLOBAL_POSITION_INT":
+        if kind == "GLOBAL_POSITION_INT" and msg.get_srcComponent() == VEHICLE_COMPID:
             pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
                 self.scenario, msg)
             if src == self.cfg.sysid:
@@ -480,7 +481,14 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             states = _convert_positions(inbox)
             for a, (agent, msgs) in enumerate(inbox):
                 for m, msg in enumerate(msgs):
-                    agent.handle(msg, states.get((a, m)))
+                    try:
+                        agent.handle(msg, states.get((a, m)))
+                    except Exception as err:  # hostile input (e.g. absurd values) never
+                        agent.bad_input += 1   # stops the agent: counted, said once
+                        if agent.bad_input == 1:
+                            print(f"agent {agent.cfg.sysid}: dropped a {msg.get_type()} it "
+                                  f"could not use ({err!r}); further ones only counted",
+                                  file=sys.stderr, flush=True)
             if radio is not None:
                 radio.after_pass(active)
             still: list[Agent] = []

@@ -21,6 +21,8 @@ from pathlib import Path
 from gcs_tools.record import SimStamp
 from gcs_tools.tlog import TlogWriter, split_packets
 
+MAX_VEHICLE_ADDRS = 512  # one GCS-link socket per vehicle: 255 sysids at most
+
 
 class TlogRecorder:
     """Writes the GCS link's datagrams to a tlog, each packet stamped with simulation time
@@ -104,7 +106,8 @@ class GcsRelay:
             finally:
                 s.setblocking(False)
             if s is self.sock:
-                self._vehicle_addrs[addr] = None
+                if len(self._vehicle_addrs) < MAX_VEHICLE_ADDRS:  # bounded under a flood
+                    self._vehicle_addrs[addr] = None
                 self.recorder.datagram(data)
                 if self._gcs_sock is not None and self.forward_to is not None:
                     # no ground station listening: recording goes on
