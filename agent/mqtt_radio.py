@@ -19,8 +19,8 @@ reconnecting, with backoff, happens on the radio thread.
 Lockstep (``LockstepGate``): an agent answers tick k once it holds every neighbour's state
 sampled at t_k, or once ``radio.neighbour_timeout_s`` wall seconds have passed since the
 marker (simulation time stands still while the fleet waits); a neighbour that timed out is
-not waited for again until it is heard, so a dead broker costs one such wait, not one per
-tick. With no loss the flight is the fdm radio's, state for state.
+not waited for again until it is heard, so a dead broker costs at most one such wait per
+neighbour, not one per tick. With no loss the flight is the fdm radio's, state for state.
 
 Interface: ``MqttRadio(broker, prefix, hears, name)`` ``.start(timeout_s)`` (connected and
 subscribed, or ``RadioError``), ``.close()``, ``.stats``; it implements
@@ -43,10 +43,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.process import Agent
-from scenarios.frames import geodetic_to_ned, ned_to_local
+from agent.process import Agent, StateNed, position_ints_to_ned
+from scenarios.frames import ned_to_local
 from scenarios.links import MODE_FAILSAFE, MODE_NAMES
-from scenarios.mqtt import QOS, ValidationError, VehicleState, state_topic, sysid_of_topic
+from scenarios.mqtt import (
+    QOS,
+    ValidationError,
+    VehicleState,
+    gpi_fields,
+    state_topic,
+    sysid_of_topic,
+)
 
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 5.0
@@ -66,6 +73,7 @@ class RadioStats:
     received: int = 0
     dropped: int = 0  # not published: broker away
     bad: int = 0  # undecodable payloads, or a payload whose sysid is not its topic's
+    others: int = 0  # states published by someone other than an agent (mqtt-bridge)
     connects: int = 0
 
 
@@ -111,17 +119,15 @@ def own_state(agent: Agent) -> VehicleState | None:
         return None
     local = ned_to_local(pos)
     mode = agent.own.custom_mode
-    # the same scaling as agent.process.global_positions_to_ned: bit-identical after JSON
-    return VehicleState(
-        sysid=agent.cfg.sysid, source="agent", time_s=gpi.time_boot_ms * 1e-3,
-        lat_deg=gpi.lat * 1e-7, lon_deg=gpi.lon * 1e-7, alt_m=gpi.alt * 1e-3,
-        x_m=float(local[0]), y_m=float(local[1]), local_alt_m=float(local[2]),
-        vel_ned_mps=(gpi.vx * 0.01, gpi.vy * 0.01, gpi.vz * 0.01),
-        roll_deg=math.degrees(agent.own.roll_rad), pitch_deg=math.degrees(agent.own.pitch_rad),
-        yaw_deg=math.degrees(agent.own.yaw_rad), airspeed_mps=float(agent.own.airspeed_mps),
-        mode=MODE_NAMES.get(mode, "UNKNOWN"), armed=agent.own.armed,
-        failsafe=mode == MODE_FAILSAFE,
-    )
+    return VehicleState.model_validate({
+        **gpi_fields(gpi.time_boot_ms, gpi.lat, gpi.lon, gpi.alt, gpi.vx, gpi.vy, gpi.vz),
+        "sysid": agent.cfg.sysid, "source": "agent",
+        "x_m": float(local[0]), "y_m": float(local[1]), "local_alt_m": float(local[2]),
+        "roll_deg": math.degrees(agent.own.roll_rad),
+        "pitch_deg": math.degrees(agent.own.pitch_rad),
+        "yaw_deg": math.degrees(agent.own.yaw_rad), "airspeed_mps": float(agent.own.airspeed_mps),
+        "mode": MODE_NAMES.get(mode, "UNKNOWN"), "armed": agent.own.armed,
+        "failsafe": mode == MODE_FAILSAFE})
 
 
 def attach(agents: Sequence[Agent], radio: MqttRadio) -> None:
@@ -189,17 +195,19 @@ class MqttRadio:
         states = self.take()
         if not states:
             return
-        lla = np.array([(s.lat_deg, s.lon_deg, s.alt_m) for s in states], dtype=np.float64)
-        vel = np.array([s.vel_ned_mps for s in states], dtype=np.float64)
-        by_home: dict[int, np.ndarray] = {}
+        # GLOBAL_POSITION_INT's integers again, through the link path's one conversion
+        units = np.array([s.gpi_units() for s in states], dtype=np.int64)
+        by_home: dict[int, StateNed] = {}
         for agent in agents:
             home = agent.scenario.home
-            pos = by_home.get(id(home))
-            if pos is None:
-                pos = by_home[id(home)] = geodetic_to_ned(lla, home)
+            ned = by_home.get(id(home))
+            if ned is None:
+                ned = by_home[id(home)] = position_ints_to_ned(
+                    units[:, 1:].astype(np.float64), home)
+            pos, vel = ned
             for k, s in enumerate(states):
                 if s.sysid in agent.hears and s.sysid != agent.cfg.sysid:
-                    agent.neighbours.update(s.sysid, s.time_s, pos[k], vel[k])
+                    agent.neighbours.update(s.sysid, int(units[k, 0]) * 1e-3, pos[k], vel[k])
                     if agent.gate is not None:
                         agent.gate.heard(s.sysid)
 
@@ -257,6 +265,10 @@ class MqttRadio:
         if sysid_of_topic(topic) != state.sysid:
             self.stats.bad += 1
             return
+        if state.source != "agent":
+            # the bridge's dashboard feed shares the topic: the radio is agent to agent
+            self.stats.others += 1
+            return
         self.stats.received += 1
         self._inbox.append(state)
         with contextlib.suppress(BlockingIOError, InterruptedError):
@@ -290,9 +302,12 @@ class MqttRadio:
                 while not self._queue.empty():
                     self._queue.get_nowait()
                     self.stats.dropped += 1
-                if was_connected or self.stats.connects:
+                if was_connected:
                     print(f"{self.name}: radio: broker {host}:{port}: {err}; neighbours go "
                           f"stale; retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
+                elif self.stats.connects:
+                    print(f"{self.name}: radio: broker {host}:{port} still away ({err}); "
+                          f"retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), timeout=backoff_s)
                 backoff_s = min(backoff_s * 2, BACKOFF_MAX_S)

@@ -35,6 +35,10 @@ each agent independent (own link, state and setpoints), so the bytes each vehicl
 are the same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one
 loop pass drains, over all agents, go through one vectorized frame conversion. What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
+
+With the MQTT radio (``agent.mqtt_radio``, ``run_agents(..., radio=...)``) neighbour states
+come from beside the links instead of from them, and in lockstep a ``TickGate`` holds each
+tick until the neighbours' states of that tick are in (or their timeout has passed).
 """
 
 from __future__ import annotations
@@ -316,7 +320,10 @@ class Agent:
             self._tick(self.pending_marker_ms)
 
     def _tick(self, time_boot_ms: int) -> None:
-        if self.gate is not None and time_boot_ms != self.last_answered_ms:
+        # the gate only once we could answer: an agent without its own state must first ask
+        # for it (below), or its neighbours would wait for a state it cannot publish
+        if (self.gate is not None and time_boot_ms != self.last_answered_ms
+                and self.own.pos_ned_m is not None and self.ready()):
             nb = self.neighbours
             held = {int(j): round(float(t) * 1000)
                     for j, t in zip(nb.ids, nb.t_s, strict=True) if math.isfinite(t)}

@@ -25,9 +25,8 @@ import signal
 import sys
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
-
 from gcs_tools.mqtt_feed import FeedCore, Outgoing
+from scenarios.datagrams import DatagramParser
 from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg, positive_arg
 from scenarios.mqtt import DEFAULT_PREFIX, QOS, Online, online_topic
 
@@ -41,6 +40,7 @@ class BridgeStats:
     received: int = 0  # MAVLink messages decoded
     published: int = 0
     dropped: int = 0  # not published: broker away or a queue full
+    invalid: int = 0  # received pieces that were not MAVLink (scenarios/datagrams.py)
 
 
 class Publisher:
@@ -58,6 +58,7 @@ class Publisher:
         # Only a lost broker drops: before the first connection (milliseconds) messages
         # wait in the queue, so a vehicle's first events are not lost to start-up.
         self.down = False
+        self.connections = 0
 
     def put(self, item: Outgoing) -> None:
         if self.down:
@@ -90,7 +91,9 @@ class Publisher:
                                              qos=1, retain=True)
                     self.down = False
                     backoff_s = BACKOFF_FIRST_S
-                    print(f"mqtt-bridge: {self.label}: connected to {host}:{port}", flush=True)
+                    self.connections += 1
+                    print(f"mqtt-bridge: {self.label}: connected to {host}:{port} (connection "
+                          f"{self.connections})", flush=True)
                     await self._drain(client, stop)
                     if self.presence is not None:  # a clean goodbye: the will is not sent
                         await client.publish(self.presence[0],
@@ -127,14 +130,11 @@ class _UdpInbox(asyncio.DatagramProtocol):
 
     def __init__(self, bridge: Bridge) -> None:
         self.bridge = bridge
-        self.parser = mavlink.MAVLink(None)
-        self.parser.robust_parsing = True
+        self.parser = DatagramParser()
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        try:
-            msgs = self.parser.parse_buffer(data) or []
-        except mavlink.MAVError:
-            return
+        msgs, bad = self.parser.parse(data)
+        self.bridge.stats.invalid += bad
         core = self.bridge.core
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
@@ -247,5 +247,5 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     print(f"mqtt-bridge: {stats.received} received, {stats.published} published, "
-          f"{stats.dropped} dropped", flush=True)
+          f"{stats.dropped} dropped, {stats.invalid} invalid", flush=True)
     return 0
