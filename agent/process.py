@@ -65,7 +65,8 @@ from agent.slots import heading_time_constant_s
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned, local_to_ned
-from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.modes import FLAG_GUIDED_ENABLED, decode_heartbeat, encoding_of
 from scenarios.route import Route
 
 # The yaw gains give the heading loop's lag, which sets the slot-keeping bandwidth.
@@ -113,7 +114,8 @@ class OwnView:
     airspeed_mps: float = 0.0
     throttle: float = 0.5
     armed: bool = False
-    custom_mode: int = -1
+    autopilot: int | None = None  # HEARTBEAT.autopilot: which mode encoding it speaks
+    mode: int | None = None  # scenarios.links MODE_*, decoded; None: unknown / another mode
     last_heartbeat_wall: float | None = None
 
 
@@ -183,6 +185,7 @@ class Agent:
         self._last_retry_wall = -math.inf
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
+        self._was_guided = False  # seen GUIDED once: a later HOLD is a pilot's (see _wants_guided)
         self.stop_reason: str | None = None
         self.mission = MissionClient(cfg.sysid, self.scenario.home)
         self.mission_switches = 0  # downloads that changed the leader's route
@@ -226,7 +229,11 @@ class Agent:
         if kind == "HEARTBEAT":
             self.own.last_heartbeat_wall = time.monotonic()
             self.own.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.own.custom_mode = msg.custom_mode
+            self.own.autopilot = msg.autopilot
+            self.own.mode = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
+                                             msg.system_status)
+            if self.own.mode == MODE_GUIDED:
+                self._was_guided = True
         elif kind == "ATTITUDE":
             self.own.roll_rad, self.own.pitch_rad, self.own.yaw_rad = msg.roll, msg.pitch, msg.yaw
             self._clock(msg.time_boot_ms)
@@ -284,14 +291,24 @@ class Agent:
                 self.link.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id,
                                        CONTROL_PERIOD_S * 1e6)
             self._streams_requested = True
-        self._engage()
-
-    def _engage(self) -> None:
         if not self.own.armed:
             self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if self.own.custom_mode != MODE_GUIDED:
-            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-            self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, base, MODE_GUIDED)
+        if self._wants_guided():
+            self._request_guided()
+
+    def _wants_guided(self) -> bool:
+        """Ask for GUIDED (OFFBOARD) at start, and after a failsafe took the vehicle out of
+        it; not when a pilot chose another mode after we flew (a GCS's HOLD or go-to), as an
+        offboard program leaves a pilot's choice to the pilot."""
+        mode = self.own.mode
+        return mode != MODE_GUIDED and (mode == MODE_FAILSAFE or not self._was_guided)
+
+    def _request_guided(self) -> None:
+        """DO_SET_MODE in the encoding the vehicle's heartbeat names; before any heartbeat,
+        the generic request (GUIDED_ENABLED, no custom mode), which fsitl reads either way."""
+        enc = encoding_of(self.own.autopilot) if self.own.autopilot is not None else None
+        params = enc.request(MODE_GUIDED) if enc is not None else (FLAG_GUIDED_ENABLED, 0, 0)
+        self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *params)
 
     # -- control ------------------------------------------------------------------------
     def poll_free_running(self) -> None:
@@ -317,13 +334,23 @@ class Agent:
         if time_boot_ms == self.last_answered_ms and self.last_setpoint is not None:
             self._send(*self.last_setpoint)  # the marker was resent: answer it again
             return
-        if self.own.custom_mode != MODE_GUIDED or not self.own.armed:
-            self._engage()  # precedes the setpoint on the same socket, so it is applied first
+        if not self.own.armed:
+            self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        # The request shares the setpoint's datagram, in the order the vehicle needs: a
+        # generic vehicle is switched first and flies the setpoint; PX4 enters OFFBOARD only
+        # with a setpoint received, so it goes after (and the vehicle flies that setpoint at
+        # once). Not knowing yet, both: either way the tick flies the same.
+        engage = self._wants_guided()
+        enc = encoding_of(self.own.autopilot) if self.own.autopilot is not None else None
+        if engage and (enc is None or not enc.px4):
+            self._request_guided()
         values = self.compute(time_boot_ms * 1e-3)
         self._report_progress()  # before the setpoint: the vehicle applies it this tick
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
         self._send(time_boot_ms, values)
+        if engage and (enc is None or enc.px4):
+            self._request_guided()
 
     # -- mission ------------------------------------------------------------------------
     def _mission_step(self, now_s: float) -> None:

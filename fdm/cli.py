@@ -24,6 +24,7 @@ from scenarios.links import (
     port_arg,
     positive_arg,
 )
+from scenarios.modes import add_autopilot_argument
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +47,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_override_arguments(parser)
     parser.add_argument("--lockstep-timeout", type=positive_arg, default=30.0, metavar="S",
                         help="wall seconds to wait for the agents in lockstep (default 30)")
+    add_autopilot_argument(parser)
 
 
 def _fail(message: str) -> int:
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         agent_host=args.agent_host, agent_base_port=args.agent_base_port,
         bind_host=args.bind, duration_s=args.duration, loss=args.loss,
         latency_ms=args.latency_ms, seed=args.seed, gains=args.gains,
-        lockstep_timeout_s=args.lockstep_timeout,
+        lockstep_timeout_s=args.lockstep_timeout, autopilot=args.autopilot,
     )  # fmt: skip
     try:
         sim = Sim(config)

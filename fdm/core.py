@@ -20,6 +20,9 @@ Interface:
         .loops, .airframe, .radio, .wind_ned_mps, .home, .fs_timeout_s
         .snapshot() -> FleetTelemetry     # also kept as .telemetry (what set_mode reads)
         .set_mode / .set_armed / .set_velocity / .set_attitude / .reject / .apply(inputs)
+        .request_mode(i, mode) -> MAV_RESULT  # a ground station's or agent's request, by rules
+        .reposition(i, target_ned_m, radius_m, speed_mps, change_mode) -> MAV_RESULT (go-to)
+    ModeRules, PX4_RULES, GENERIC_RULES   # which mode requests an autopilot convention honours
         .events[i]                        # queued (severity, text) of aircraft i
         .relay(payloads_by_sysid) -> [(to_sysid, payload)]   # the radio, once per tick
         .intruders_due() -> IntruderTelemetry | None          # ADSB_VEHICLE schedule
@@ -41,6 +44,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops
 from fdm.model import Actuators, FleetState, initial_state, step
 from fdm.params import ParamSpec, ParamTable
@@ -73,6 +77,26 @@ PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
 
 
+@dataclass(frozen=True)
+class ModeRules:
+    """What an autopilot convention demands of a mode change (fdm --autopilot).
+
+    offboard_window_s: entering GUIDED needs a setpoint received within this many seconds,
+    else the request is TEMPORARILY_REJECTED; setpoints received outside GUIDED are kept
+    (not flown, not counted as rejected) and the latest is flown on entry, as PX4 keeps the
+    offboard setpoint. None: no condition, setpoints outside GUIDED are rejected.
+    failsafe_holds: a lost stream leaves GUIDED for a hold that only a new GUIDED request
+    ends (PX4); False: the next setpoint resumes GUIDED by itself.
+    """
+
+    offboard_window_s: float | None = None
+    failsafe_holds: bool = False
+
+
+GENERIC_RULES = ModeRules()
+PX4_RULES = ModeRules(offboard_window_s=0.5, failsafe_holds=True)
+
+
 @dataclass
 class FleetControl:
     """Per-aircraft mode, arming and latest setpoint, as arrays the core reads in one go."""
@@ -92,6 +116,11 @@ class FleetControl:
     foreign_count: IntArray
     parse_errors: IntArray
     rejected_setpoints: IntArray
+    sp_seen_s: FloatArray  # sim time of the latest well-formed setpoint, flown or not
+    goto_active: BoolArray  # HOLD flies to (and circles) a point: a go-to (DO_REPOSITION)
+    goto_ne_m: FloatArray  # (N, 2) its north / east, local NED
+    goto_radius_m: FloatArray  # signed: > 0 clockwise
+    goto_speed_mps: FloatArray  # NaN: cruise
 
     @classmethod
     def create(cls, heading_rad: FloatArray, alt_m: FloatArray, cruise_mps: float) -> FleetControl:
@@ -116,6 +145,11 @@ class FleetControl:
             foreign_count=zeros(),
             parse_errors=zeros(),
             rejected_setpoints=zeros(),
+            sp_seen_s=np.full(n, -np.inf),
+            goto_active=np.zeros(n, dtype=bool),
+            goto_ne_m=np.zeros((n, 2)),
+            goto_radius_m=np.full(n, DEFAULT_LOITER_RADIUS_M),
+            goto_speed_mps=np.full(n, np.nan),
         )
 
 
@@ -162,8 +196,10 @@ class FleetCore:
         loss: float | None = None,
         latency_ms: float | None = None,
         seed: int | None = None,
+        rules: ModeRules = GENERIC_RULES,
     ) -> None:
         sc = self.scenario = scenario
+        self.rules = rules
         self.sysids: list[int] = list(sc.drone_ids)
         n = self.n = len(self.sysids)
         self.index_of = {s: k for k, s in enumerate(self.sysids)}
@@ -186,6 +222,8 @@ class FleetCore:
         )
         self.act = Actuators(np.zeros(n), np.zeros(n), self.state.throttle.copy())
         self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
+        # the latest setpoint of each aircraft, replayed on entering GUIDED (ModeRules)
+        self._kept: list[VelocityInput | AttitudeInput | None] = [None] * n
         # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
         self.loops.prime(self.state, self._commands())
         self.params = ParamTable(self._param_specs())
@@ -376,6 +414,7 @@ class FleetCore:
         if old == mode:
             return
         tel = self.telemetry
+        c.goto_active[i] = False  # a go-to ends with any mode change (reposition sets it after)
         if mode in (MODE_HOLD, MODE_FAILSAFE):
             c.hold_heading_rad[i] = tel.yaw_rad[i]
             c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
@@ -394,12 +433,58 @@ class FleetCore:
         else:
             self.event(i, M.MAV_SEVERITY_INFO, f"Mode {MODE_NAMES[mode]} ({why})")
 
-    def request_mode(self, i: int, mode: int) -> None:
-        """A ground station's or agent's mode change: GUIDED during a failsafe is already
-        guided (the next setpoint ends the failsafe)."""
-        if mode == MODE_GUIDED and int(self.control.mode[i]) == MODE_FAILSAFE:
-            return
+    def request_mode(self, i: int, mode: int) -> int:
+        """A ground station's or agent's mode change, by the rules; the MAV_RESULT that says
+        what happened. FAILSAFE cannot be requested. Generic rules: GUIDED during a failsafe
+        is already guided (the next setpoint ends the failsafe). PX4 rules: GUIDED needs a
+        setpoint within offboard_window_s and flies the latest one at once."""
+        c = self.control
+        old = int(c.mode[i])
+        window = self.rules.offboard_window_s
+        if mode not in (MODE_HOLD, MODE_GUIDED):
+            return int(M.MAV_RESULT_DENIED)
+        if mode == MODE_GUIDED and old == MODE_FAILSAFE and not self.rules.failsafe_holds:
+            return int(M.MAV_RESULT_ACCEPTED)
+        if mode != MODE_GUIDED or window is None or old == MODE_GUIDED:
+            self.set_mode(i, mode, "request")
+            return int(M.MAV_RESULT_ACCEPTED)
+        kept = self._kept[i]
+        seen_s = float(c.sp_seen_s[i])
+        if kept is None or self.t_s - seen_s > window:
+            return int(M.MAV_RESULT_TEMPORARILY_REJECTED)
         self.set_mode(i, mode, "request")
+        self._fly(kept)
+        c.sp_time_s[i] = seen_s  # the stream's age counts from the setpoint, not the switch
+        return int(M.MAV_RESULT_ACCEPTED)
+
+    def _fly(self, inp: VelocityInput | AttitudeInput) -> None:
+        if isinstance(inp, VelocityInput):
+            self.set_velocity(inp.index, inp.v_ned_mps)
+        else:
+            self.set_attitude(inp.index, inp.q_wxyz, inp.thrust)
+
+    def reposition(self, i: int, target_ned_m: npt.ArrayLike, radius_m: float,
+                   speed_mps: float | None, change_mode: bool) -> int:
+        """Fly to a point and circle it (radius > 0 clockwise), in HOLD: the go-to of
+        MAV_CMD_DO_REPOSITION. Outside HOLD it needs ``change_mode`` (the command's
+        MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), else DENIED: never accepted without effect."""
+        c = self.control
+        target = np.array(target_ned_m, dtype=np.float64)
+        if target.shape != (3,) or not np.isfinite(target).all() or not math.isfinite(radius_m):
+            return int(M.MAV_RESULT_DENIED)
+        if int(c.mode[i]) != MODE_HOLD:
+            if not change_mode:
+                return int(M.MAV_RESULT_DENIED)
+            self.set_mode(i, MODE_HOLD, "reposition")
+        c.goto_active[i] = True
+        c.goto_ne_m[i] = target[:2]
+        c.hold_alt_m[i] = -target[2]
+        c.goto_radius_m[i] = radius_m
+        c.goto_speed_mps[i] = math.nan if speed_mps is None else speed_mps
+        pos = self.telemetry.pos_ned_m[i]
+        self.event(i, M.MAV_SEVERITY_INFO,
+                   f"Reposition: {math.hypot(*(target[:2] - pos[:2])):.0f} m away")
+        return int(M.MAV_RESULT_ACCEPTED)
 
     def set_armed(self, i: int, armed: bool) -> None:
         c = self.control
@@ -410,16 +495,22 @@ class FleetCore:
     def reject(self, i: int) -> None:
         self.control.rejected_setpoints[i] += 1
 
-    def _accept(self, i: int) -> bool:
+    def _accept(self, i: int, inp: VelocityInput | AttitudeInput) -> bool:
+        """Whether a well-formed setpoint is flown now (see ModeRules for the others)."""
         c = self.control
         mode = int(c.mode[i])
-        if mode not in (MODE_GUIDED, MODE_FAILSAFE):
+        keep = self.rules.offboard_window_s is not None
+        if keep:
+            c.sp_seen_s[i] = self.t_s
+            self._kept[i] = inp
+        if mode == MODE_GUIDED or (mode == MODE_FAILSAFE and not self.rules.failsafe_holds):
+            c.sp_time_s[i] = self.t_s
+            if mode == MODE_FAILSAFE:
+                self.set_mode(i, MODE_GUIDED, "stream resumed")
+            return True
+        if not keep:
             self.reject(i)
-            return False
-        c.sp_time_s[i] = self.t_s
-        if mode == MODE_FAILSAFE:
-            self.set_mode(i, MODE_GUIDED, "stream resumed")
-        return True
+        return False
 
     def set_velocity(self, i: int, v_ned_mps: Sequence[float]) -> bool:
         """A ground-velocity setpoint: flown as airspeed, heading and pitch (air-relative)."""
@@ -427,7 +518,7 @@ class FleetCore:
         if not np.isfinite(v).all():
             self.reject(i)
             return False
-        if not self._accept(i):
+        if not self._accept(i, VelocityInput(i, (float(v[0]), float(v[1]), float(v[2])))):
             return False
         air = v - self.wind_ned_mps  # the loops track airspeed: make it air-relative
         c = self.control
@@ -448,7 +539,8 @@ class FleetCore:
                                                       and not math.isfinite(thrust)):
             self.reject(i)
             return False
-        if not self._accept(i):
+        if not self._accept(i, AttitudeInput(i, (float(q[0]), float(q[1]), float(q[2]),
+                                                  float(q[3])), thrust)):
             return False
         w, x, y, z = q / norm
         c = self.control
@@ -497,11 +589,19 @@ class FleetCore:
             ALT_HOLD_PITCH_MAX_RAD,
         )
         throttle = np.where(np.isnan(c.sp_throttle), s.throttle, c.sp_throttle)
+        hold_heading: FloatArray = c.hold_heading_rad
+        hold_airspeed: FloatArray | float = af.airspeed_cruise_mps
+        going = c.goto_active & ~guided
+        if going.any():  # only with a go-to set: other flights compute exactly as before
+            course = goto_course(s.pos_ned_m[:, :2], c.goto_ne_m, c.goto_radius_m)
+            hold_heading = np.where(going, course, hold_heading)
+            speed = np.clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+            hold_airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
         return Commands(
             attitude_mode=guided & c.sp_attitude,
-            airspeed_mps=np.where(guided, c.sp_airspeed_mps, af.airspeed_cruise_mps),
+            airspeed_mps=np.where(guided, c.sp_airspeed_mps, hold_airspeed),
             pitch_rad=np.where(guided, c.sp_pitch_rad, hold_pitch),
-            heading_rad=np.where(guided, c.sp_heading_rad, c.hold_heading_rad),
+            heading_rad=np.where(guided, c.sp_heading_rad, hold_heading),
             roll_rad=np.where(guided, c.sp_roll_rad, 0.0),
             throttle=throttle,
         )

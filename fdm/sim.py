@@ -10,7 +10,7 @@ the core to t_k+1.
 
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
-              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s)
+              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s, autopilot)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
@@ -28,11 +28,12 @@ from dataclasses import dataclass
 from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
-from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, FleetCore
+from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.radio import packets_from_telemetry
 from fdm.vehicle import Link, Vehicle, VehicleContext
 from scenarios import Scenario
 from scenarios.links import CONTROL_PERIOD_S
+from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 
 Address = tuple[str, int]
@@ -56,6 +57,7 @@ class SimConfig:
     seed: int | None = None
     gains: str | None = None  # table2 | tuned; None: the scenario's vehicle.gains
     lockstep_timeout_s: float = 30.0
+    autopilot: str = DEFAULT_AUTOPILOT  # px4 | generic: identity, mode encoding and rules
 
 
 @dataclass(frozen=True)
@@ -82,8 +84,10 @@ class Sim:
         self.config = cfg = config
         sc = cfg.scenario
         self.scenario = sc
+        encoding = ENCODINGS[cfg.autopilot]
         self.core = core = FleetCore(sc, gains=cfg.gains, loss=cfg.loss,
-                                     latency_ms=cfg.latency_ms, seed=cfg.seed)
+                                     latency_ms=cfg.latency_ms, seed=cfg.seed,
+                                     rules=PX4_RULES if encoding.px4 else GENERIC_RULES)
         self.sysids = core.sysids
         self.n = core.n
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
@@ -99,6 +103,7 @@ class Sim:
             # every vehicle starts with the scenario's route: a follower's agent can read the
             # formation's route from its own vehicle, as from an autopilot loaded before flight
             route=Route.from_scenario(sc),
+            encoding=encoding,
         )
         self.vehicles: list[Vehicle] = []
         try:

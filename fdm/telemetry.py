@@ -26,7 +26,8 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED
+from scenarios.links import MODE_FAILSAFE
+from scenarios.modes import ENCODINGS, Encoding
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
@@ -71,12 +72,21 @@ CONTROL_SENSORS = (
     | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
     | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
 )
+# What the vehicle serves, and no more: QGroundControl sends its go-to as COMMAND_INT because
+# of COMMAND_INT, and uses MISSION_ITEM_INT because of MISSION_INT.
 CAPABILITIES = (
     M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 )
+# AUTOPILOT_VERSION.flight_sw_version as PX4 packs it: major << 24 | minor << 16 | patch << 8
+# | FIRMWARE_VERSION_TYPE. QGroundControl's PX4 plugin reads it as the PX4 release the vehicle
+# behaves like (mode set, offboard rules): v1.15.0, "official".
+PX4_FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
+GENERIC_FLIGHT_SW_VERSION = 0x00010000 | 0xFF  # fsitl's own 0.1.0, as before
 
 
 class HasPositionFields(Protocol):
@@ -200,14 +210,13 @@ class VehicleStatus:
     parse_errors: int  # undecodable bytes (errors_count2, and errors_comm)
     rejected_setpoints: int  # NaN / inf / type_mask / wrong mode (errors_count3)
     rejected_missions: int = 0  # uploads refused or cancelled (errors_count4)
+    encoding: Encoding = ENCODINGS["generic"]  # the autopilot convention it reports in
 
 
-def base_mode(mode: int, armed: bool) -> int:
-    flags = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+def base_mode(mode: int, armed: bool, encoding: Encoding = ENCODINGS["generic"]) -> int:
+    flags = encoding.base_flags(mode)
     if armed:
         flags |= M.MAV_MODE_FLAG_SAFETY_ARMED
-    if mode in (MODE_GUIDED, MODE_FAILSAFE):
-        flags |= M.MAV_MODE_FLAG_GUIDED_ENABLED
     return int(flags)
 
 
@@ -227,11 +236,12 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
     """The message `msgid` for aircraft index i, or None when it is not a telemetry message."""
     t_ms = tel.time_boot_ms & 0xFFFFFFFF
     if msgid == M.MAVLINK_MSG_ID_HEARTBEAT:
+        enc = st.encoding
         return M.MAVLink_heartbeat_message(
             M.MAV_TYPE_FIXED_WING,
-            M.MAV_AUTOPILOT_GENERIC,
-            base_mode(st.mode, st.armed),
-            st.mode,
+            enc.mav_autopilot,
+            base_mode(st.mode, st.armed, enc),
+            enc.custom_mode(st.mode),
             system_status(st.mode, st.armed),
             3,
         )
@@ -299,8 +309,10 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
             [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tel.time_usec,
         )  # fmt: skip
     if msgid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+        version = PX4_FLIGHT_SW_VERSION if st.encoding.px4 else GENERIC_FLIGHT_SW_VERSION
+        # uid: the sysid, so every vehicle of the fleet reports a distinct one
         return M.MAVLink_autopilot_version_message(
-            CAPABILITIES, 0x00010000 | 0xFF, 0, 0, 0,
+            CAPABILITIES, version, 0, 0, 0,
             [0] * 8, [0] * 8, [0] * 8, 0, 0, st.sysid, [0] * 18,
         )  # fmt: skip
     return None

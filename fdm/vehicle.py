@@ -38,11 +38,13 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm import commands
 from fdm import telemetry as tm
 from fdm.core import FleetControl, FleetCore
 from fdm.mission import MissionServer, is_mission_message
 from scenarios.frames import HomeLike
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
+from scenarios.links import VEHICLE_COMPID
+from scenarios.modes import ENCODINGS, Encoding
 from scenarios.route import Route
 
 M = mavlink2
@@ -77,6 +79,7 @@ class VehicleContext:
     home: HomeLike | None = None  # None: no mission protocol (MISSION_* ignored)
     route: Route | None = None  # every vehicle's initial mission (the scenario's route)
     wall_s: Callable[[], float] = time.monotonic  # mission protocol timeouts (link time)
+    encoding: Encoding = ENCODINGS["generic"]  # the autopilot convention (fdm --autopilot)
 
 
 class Link:
@@ -201,6 +204,7 @@ class Vehicle:
             int(c.parse_errors[i]),
             int(c.rejected_setpoints[i]),
             self.mission.rejected if self.mission is not None else 0,
+            self.ctx.encoding,
         )
 
     # ----- outgoing -----------------------------------------------------------------------
@@ -307,9 +311,13 @@ class Vehicle:
         elif mtype == "COMMAND_LONG":
             self._command(msg, link, addr)
         elif mtype == "COMMAND_INT":
-            link.reply(self._ack(int(msg.command), M.MAV_RESULT_UNSUPPORTED, msg), addr)
+            self._command_int(msg, link, addr)
         elif mtype == "SET_MODE":
-            self._mode_request(int(msg.base_mode), int(msg.custom_mode))
+            # no ACK is due for SET_MODE, but PX4 answers it as a DO_SET_MODE: clients that
+            # wait for one (or log it) see the truth
+            result = commands.set_mode(self.core, self.index, self.ctx.encoding,
+                                       int(msg.base_mode), int(msg.custom_mode))
+            link.reply(self._ack(M.MAV_CMD_DO_SET_MODE, result, msg), addr)
         elif mtype == "PARAM_REQUEST_LIST":
             for k in range(self.core.params.count):
                 link.reply(self._param_value(k), addr)
@@ -335,9 +343,8 @@ class Vehicle:
         t_us = self.core.t_us
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             self.set_armed(msg.param1 >= 0.5)
-        elif cmd == M.MAV_CMD_DO_SET_MODE:
-            if not self._mode_request(int(msg.param1), int(msg.param2)):
-                result = M.MAV_RESULT_DENIED
+        elif cmd in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION):
+            result = self._mode_command(cmd, commands.CommandArgs.of(msg))
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not math.isfinite(msg.param2) or not link.set_interval(
                 int(msg.param1), float(msg.param2), t_us
@@ -377,18 +384,23 @@ class Vehicle:
         for f in followups:
             link.reply(f, addr)
 
+    def _command_int(self, msg: tm.Message, link: Link, addr: Address) -> None:
+        """COMMAND_INT: the commands that take a position or a mode; the rest are COMMAND_LONG
+        only (UNSUPPORTED here, as MAVLink has it)."""
+        cmd = int(msg.command)
+        result = M.MAV_RESULT_UNSUPPORTED
+        if cmd in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION):
+            result = self._mode_command(cmd, commands.CommandArgs.of(msg))
+        link.reply(self._ack(cmd, result, msg), addr)
+
     # ----- mode / arming ------------------------------------------------------------------
-    def _mode_request(self, base: int, custom: int) -> bool:
-        """DO_SET_MODE / SET_MODE: custom_mode HOLD / GUIDED selects directly; otherwise
-        GUIDED_ENABLED in base_mode means GUIDED, else HOLD. FAILSAFE cannot be requested."""
-        if base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and custom in (MODE_HOLD, MODE_GUIDED):
-            target = custom
-        elif base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and custom == MODE_FAILSAFE:
-            return False
-        else:
-            target = MODE_GUIDED if base & M.MAV_MODE_FLAG_GUIDED_ENABLED else MODE_HOLD
-        self.core.request_mode(self.index, target)
-        return True
+    def _mode_command(self, cmd: int, args: commands.CommandArgs) -> int:
+        if cmd == M.MAV_CMD_DO_REPOSITION:
+            return commands.reposition(self.core, self.index, args)
+        if not all(math.isfinite(p) for p in (args.param1, args.param2, args.param3)):
+            return int(M.MAV_RESULT_DENIED)
+        return commands.set_mode(self.core, self.index, self.ctx.encoding, int(args.param1),
+                                 int(args.param2), int(args.param3))
 
     def set_mode(self, mode: int, why: str) -> None:
         self.core.set_mode(self.index, mode, why)

@@ -37,6 +37,7 @@ from scenarios.links import (
     positive_int_arg,
 )
 from scenarios.loader import DEFAULT_SCENARIO
+from scenarios.modes import DEFAULT_AUTOPILOT, add_autopilot_argument
 
 if TYPE_CHECKING:
     from gcs_tools.metrics import MetricContext, Report
@@ -60,6 +61,7 @@ class RunConfig:
     duration_s: float | None = None
     gcs: tuple[str, int] | None = None  # forward the GCS link to a live ground station
     agents_per_process: int | None = None  # None: default_agents_per_process(N)
+    autopilot: str = DEFAULT_AUTOPILOT  # the fdm's --autopilot (px4 | generic)
 
 
 @dataclass
@@ -219,7 +221,8 @@ def fly(cfg: RunConfig) -> RunResult:
     (out / "run.json").write_text(json.dumps(
         {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
          "speedup": cfg.speedup, "seed": cfg.scenario.seed,
-         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance}, indent=2) + "\n")
+         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
+         "autopilot": cfg.autopilot}, indent=2) + "\n")
     result = RunResult(out_dir=out, tlog=out / "flight.tlog")
     ids = cfg.scenario.drone_ids
     per_process = cfg.agents_per_process or default_agents_per_process(len(ids))
@@ -255,7 +258,8 @@ def fly(cfg: RunConfig) -> RunResult:
                                             f"{LISTEN_TIMEOUT_S:g} s")
             raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
-                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base)]
+                   "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base),
+                   "--autopilot", cfg.autopilot]
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
         procs["fdm"] = _spawn(fdm_cmd, out / "logs" / "fdm.log")
@@ -322,6 +326,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="forward the GCS link to a ground station (default with "
                              "--realtime/--speedup: 127.0.0.1:14550)")
     parser.add_argument("--no-report", action="store_true", help="skip report and plots")
+    add_autopilot_argument(parser)
     parser.add_argument("--agents-per-process", type=positive_int_arg, default=None, metavar="K",
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
@@ -407,7 +412,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
                     method=args.method, output=args.output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
-                    agents_per_process=args.agents_per_process)
+                    agents_per_process=args.agents_per_process, autopilot=args.autopilot)
     if cfg.out_dir.exists() and not cfg.out_dir.is_dir():
         print(f"--out {cfg.out_dir}: exists and is not a directory", file=sys.stderr)
         return 2

@@ -7,6 +7,7 @@ Interface:
     fdm (fixture, factory): fdm(scenario="paper_three_drones", *args, speedup=10) -> FdmHandle
     guided_agent(handle, sysid) -> MavClient   (heartbeat heard, then GUIDED)
     set_guided(client, sysid)
+    mode_of(heartbeat) -> MODE_* | None   (decoded in the heartbeat's own encoding)
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
+
+from scenarios.links import MODE_GUIDED
+from scenarios.modes import decode_heartbeat, encoding_of
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 Message = Any  # pymavlink is untyped
@@ -126,10 +130,22 @@ def guided_agent(handle: FdmHandle, sysid: int) -> MavClient:
 
 
 def set_guided(client: MavClient, sysid: int) -> None:
-    ack = client.command(
-        sysid, mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 2
-    )
+    """GUIDED in the encoding the vehicle's heartbeat names. PX4 enters OFFBOARD only with a
+    recent setpoint: one is sent first, the vehicle's own velocity (it flies on as it was)."""
+    hb = client.wait_type("HEARTBEAT", sysid)
+    enc = encoding_of(hb.autopilot)
+    assert enc is not None, hb
+    if enc.px4:
+        gpi = client.wait_type("GLOBAL_POSITION_INT", sysid)
+        client.send(velocity_setpoint(sysid, gpi.time_boot_ms, gpi.vx / 100, gpi.vy / 100,
+                                      gpi.vz / 100), sysid)
+    ack = client.command(sysid, mavlink2.MAV_CMD_DO_SET_MODE, *enc.request(MODE_GUIDED))
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+
+
+def mode_of(hb: Message) -> int | None:
+    """fsitl's mode (scenarios.links MODE_*) of a HEARTBEAT, whatever its encoding."""
+    return decode_heartbeat(hb.autopilot, hb.base_mode, hb.custom_mode, hb.system_status)
 
 
 def velocity_setpoint(sysid: int, t_ms: int, vn: float, ve: float, vd: float) -> Message:

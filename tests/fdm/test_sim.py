@@ -29,6 +29,7 @@ from .conftest import (
     MavClient,
     bind_block,
     guided_agent,
+    mode_of,
     set_guided,
     velocity_setpoint,
 )
@@ -86,12 +87,13 @@ def _track(
 
 
 def test_velocity_setpoints_turn_to_heading_and_speed(fdm: Start) -> None:
+    # computed before engaging: a PX4 vehicle left without setpoints fails safe to HOLD
+    budget = SETTLING_MARGIN * max(_settling("yaw"), _settling("speed"))
     h = fdm(speedup=20.0)
     agent = guided_agent(h, 1)
     heading = math.radians(45.0 + 40.0)
     speed = 21.0
     vn, ve = speed * math.cos(heading), speed * math.sin(heading)
-    budget = SETTLING_MARGIN * max(_settling("yaw"), _settling("speed"))
 
     def commanded(m: Any) -> bool:  # a pymavlink message (untyped)
         return bool(abs(m.nav_bearing - 85) <= 1 and abs(m.aspd_error) > 1.0)
@@ -109,6 +111,7 @@ def test_velocity_setpoints_turn_to_heading_and_speed(fdm: Start) -> None:
 
 
 def test_attitude_setpoint_rolls_to_bank(fdm: Start) -> None:
+    budget = SETTLING_MARGIN * _settling("roll") + 0.1  # + one telemetry period
     h = fdm()
     agent = guided_agent(h, 2)
     roll = math.radians(25.0)
@@ -125,7 +128,6 @@ def test_attitude_setpoint_rolls_to_bank(fdm: Start) -> None:
             return True
         return abs(math.degrees(m.roll - roll)) < 1.0  # type: ignore[attr-defined]
 
-    budget = SETTLING_MARGIN * _settling("roll") + 0.1  # + one telemetry period
     t_cmd, t_in = _track(agent, 2, sp, commanded, inside_roll, "ATTITUDE", budget + 3.0)
     assert t_in - t_cmd <= budget
 
@@ -173,8 +175,12 @@ def test_set_gain_changes_behaviour(fdm: Start) -> None:
     assert max_bank_deg(3.0) > 20.0  # gain restored: the same error banks it hard
 
 
-def test_failsafe_and_recovery(fdm: Start) -> None:
-    h = fdm()
+@pytest.mark.parametrize("autopilot", ["px4", "generic"])
+def test_failsafe_and_recovery(fdm: Start, autopilot: str) -> None:
+    """The stream lost: a failsafe hold, CRITICAL. PX4 (default): reported as AUTO / LOITER,
+    it leaves OFFBOARD, and only a new OFFBOARD request with the stream back ends it;
+    generic: still guided (custom_mode FAILSAFE), the next setpoint resumes it."""
+    h = fdm("paper_three_drones", "--autopilot", autopilot)
     agent = guided_agent(h, 3)
     last_sp = 0.0
     t_end = agent.sim_time_s + 2.0
@@ -187,8 +193,12 @@ def test_failsafe_and_recovery(fdm: Start) -> None:
     delay = agent.sim_time_s - last_sp
     assert 0.9 <= delay <= 1.2 + 1e-9, delay  # float sums of 0.05 s ticks
     hb = agent.wait(lambda m: m.get_type() == "HEARTBEAT", 10.0)
-    assert hb.custom_mode == MODE_FAILSAFE and hb.system_status == M.MAV_STATE_CRITICAL
-    assert hb.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
+    assert mode_of(hb) == MODE_FAILSAFE and hb.system_status == M.MAV_STATE_CRITICAL
+    if autopilot == "px4":
+        assert hb.autopilot == M.MAV_AUTOPILOT_PX4 and hb.custom_mode == (3 << 24) | (4 << 16)
+    else:
+        assert hb.custom_mode == MODE_FAILSAFE
+        assert hb.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
     # holding altitude while the stream is gone
     alt0 = agent.wait_type("GLOBAL_POSITION_INT", 3).relative_alt / 1e3
     t_end = agent.sim_time_s + 5.0
@@ -196,9 +206,14 @@ def test_failsafe_and_recovery(fdm: Start) -> None:
         msg = agent.wait_type("GLOBAL_POSITION_INT", 3)
         assert abs(msg.relative_alt / 1e3 - alt0) < 3.0
     agent.send(velocity_setpoint(3, msg.time_boot_ms, 12.7, 12.7, 0.0), 3)
+    if autopilot == "px4":
+        # the stream alone does not end a PX4 failsafe: the next heartbeat still holds
+        hb = agent.wait(lambda m: m.get_type() == "HEARTBEAT", 10.0)
+        assert mode_of(hb) == MODE_FAILSAFE
+        set_guided(agent, 3)  # a setpoint, then OFFBOARD (what fsitl's agent does)
     agent.wait(lambda m: m.get_type() == "STATUSTEXT" and "FAILSAFE off" in m.text, 10.0)
     hb = agent.wait(lambda m: m.get_type() == "HEARTBEAT", 10.0)
-    assert hb.custom_mode == MODE_GUIDED
+    assert mode_of(hb) == MODE_GUIDED and hb.system_status == M.MAV_STATE_ACTIVE
 
 
 def _lockstep_run(tmp_path: object, seconds: float) -> bytes:
@@ -241,14 +256,16 @@ def _lockstep_run(tmp_path: object, seconds: float) -> bytes:
                     for msg in c.parser.parse_buffer(data) or []:
                         if msg.get_type() != "SYSTEM_TIME" or msg.get_srcSystem() != sysid:
                             continue
-                        if sysid not in guided:
-                            guided.add(sysid)
-                            c.send(M.MAVLink_set_mode_message(
-                                sysid, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 2), sysid)
                         t = msg.time_boot_ms
                         turn = 0.3 * sysid * math.sin(t / 1000.0)
                         c.send(velocity_setpoint(sysid, t, 18 * math.cos(0.8 + turn),
                                                  18 * math.sin(0.8 + turn), 0.2), sysid)
+                        if sysid not in guided:
+                            # the generic request (GUIDED_ENABLED) after the setpoint:
+                            # OFFBOARD on the default PX4 vehicle
+                            guided.add(sysid)
+                            c.send(M.MAVLink_set_mode_message(
+                                sysid, M.MAV_MODE_FLAG_GUIDED_ENABLED, 0), sysid)
         time.sleep(0.05)
         with_data = True
         while with_data:
@@ -277,7 +294,7 @@ def test_lockstep_is_deterministic(tmp_path: object) -> None:
     assert a == b
     parser = M.MAVLink(None)
     msgs = parser.parse_buffer(a) or []
-    modes = {m.custom_mode for m in msgs if m.get_type() == "HEARTBEAT"}
+    modes = {mode_of(m) for m in msgs if m.get_type() == "HEARTBEAT"}
     assert MODE_GUIDED in modes  # the scripted agents really flew it
     last = max(m.time_boot_ms for m in msgs if m.get_type() == "GLOBAL_POSITION_INT")
     assert last >= 3900

@@ -6,29 +6,37 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from scenarios import frames, load_scenario
 from scenarios.links import MODE_GUIDED, MODE_HOLD, PARAM_NAMES
 
-from .conftest import FdmHandle, guided_agent, set_guided, velocity_setpoint
+from .conftest import FdmHandle, guided_agent, mode_of, set_guided, velocity_setpoint
 
 M = mavlink2
 Start = Callable[..., FdmHandle]
 
 
-def test_heartbeat_per_vehicle(fdm: Start) -> None:
-    h = fdm()
+@pytest.mark.parametrize("autopilot", ["px4", "generic"])
+def test_heartbeat_per_vehicle(fdm: Start, autopilot: str) -> None:
+    h = fdm("paper_three_drones", *(["--autopilot", autopilot] if autopilot != "px4" else []))
     seen: dict[int, object] = {}
     while len(seen) < 3:
         msg = h.gcs.wait_type("HEARTBEAT")
         seen[msg.get_srcSystem()] = msg
         assert msg.get_srcComponent() == 1
         assert msg.type == M.MAV_TYPE_FIXED_WING
-        assert msg.autopilot == M.MAV_AUTOPILOT_GENERIC
-        assert msg.custom_mode == MODE_HOLD
+        if autopilot == "px4":  # the default: PX4's AUTO / LOITER (main 4, sub 3)
+            assert msg.autopilot == M.MAV_AUTOPILOT_PX4
+            assert msg.custom_mode == (3 << 24) | (4 << 16)
+            assert msg.base_mode & M.MAV_MODE_FLAG_AUTO_ENABLED
+        else:  # today's identity, unchanged
+            assert msg.autopilot == M.MAV_AUTOPILOT_GENERIC
+            assert msg.custom_mode == MODE_HOLD
+            assert not msg.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
+        assert mode_of(msg) == MODE_HOLD
         assert msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert not msg.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
         assert msg.system_status == M.MAV_STATE_ACTIVE
     assert sorted(seen) == [1, 2, 3]
     # the agent link streams too, to agent base + s - 1
@@ -118,14 +126,17 @@ def test_commands_ack_modes_and_requests(fdm: Start) -> None:
     gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "GUIDED" in m.text, 10.0)
     hb = gcs.wait(
         lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2
-        and m.custom_mode == MODE_GUIDED, 10.0, "guided heartbeat",
+        and mode_of(m) == MODE_GUIDED, 10.0, "guided heartbeat",
     )  # fmt: skip
+    assert hb.custom_mode == 6 << 16  # PX4 OFFBOARD
     assert hb.base_mode & M.MAV_MODE_FLAG_GUIDED_ENABLED
-    # SET_MODE without GUIDED_ENABLED -> HOLD
+    # SET_MODE without GUIDED_ENABLED -> HOLD, answered like a DO_SET_MODE
     gcs.send(M.MAVLink_set_mode_message(2, M.MAV_MODE_FLAG_STABILIZE_ENABLED, 0), 2)
+    ack = gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 2, 10.0)
+    assert (ack.command, ack.result) == (M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_ACCEPTED)
     gcs.wait(
         lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2
-        and m.custom_mode == MODE_HOLD, 10.0, "hold heartbeat",
+        and mode_of(m) == MODE_HOLD, 10.0, "hold heartbeat",
     )  # fmt: skip
     ack = gcs.command(2, M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED
@@ -143,6 +154,9 @@ def test_commands_ack_modes_and_requests(fdm: Start) -> None:
     assert ack.result == M.MAV_RESULT_ACCEPTED
     ver = gcs.wait_type("AUTOPILOT_VERSION", 2)
     assert ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    # PX4's layout: major.minor.patch.type in the bytes of flight_sw_version, type official
+    assert ver.flight_sw_version >> 24 == 1 and ver.flight_sw_version & 0xFF == 255
     assert gcs.command(2, M.MAV_CMD_NAV_TAKEOFF).result == M.MAV_RESULT_UNSUPPORTED
 
 

@@ -1,0 +1,105 @@
+"""The vehicle's mode and go-to commands: MAVLink requests -> FleetCore calls -> MAV_RESULT.
+
+One concern: reading MAV_CMD_DO_SET_MODE, SET_MODE and MAV_CMD_DO_REPOSITION (from
+COMMAND_LONG or COMMAND_INT alike) in the vehicle's autopilot encoding, and answering the
+result that tells what happened: ACCEPTED only with the effect, DENIED for what cannot be
+requested, UNSUPPORTED for a mode or frame the vehicle does not have, TEMPORARILY_REJECTED
+for OFFBOARD without a recent setpoint (fdm.core ModeRules). Free of sockets: fdm/vehicle.py
+calls these with the message's fields and sends the ACK.
+
+Interface:
+    set_mode(core, index, encoding, base_mode, custom, sub=0) -> MAV_RESULT
+    CommandArgs(param1..param4, x, y, z, frame, is_int)   # a COMMAND_LONG / COMMAND_INT's
+    CommandArgs.of(msg)
+    reposition(core, index, args) -> MAV_RESULT
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from fdm.core import FleetCore
+from fdm.goto import DEFAULT_LOITER_RADIUS_M
+from scenarios import frames
+from scenarios.modes import Encoding
+
+M = mavlink2
+_AMSL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
+_RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+
+def set_mode(core: FleetCore, index: int, encoding: Encoding, base_mode: int, custom: int,
+             sub: int = 0) -> int:
+    """A mode request (DO_SET_MODE param1..3, or SET_MODE's base / custom mode)."""
+    mode = encoding.parse(base_mode, custom, sub)
+    if mode is None:
+        return int(M.MAV_RESULT_UNSUPPORTED)  # a mode this vehicle does not have
+    return core.request_mode(index, mode)  # FAILSAFE: DENIED (it cannot be requested)
+
+
+@dataclass(frozen=True)
+class CommandArgs:
+    """A command's parameters, the same from COMMAND_LONG (x, y, z = param5..7, lat / lon in
+    degrees) and COMMAND_INT (x, y in 1e-7 degrees, with a frame)."""
+
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: float
+    y: float
+    z: float
+    frame: int = M.MAV_FRAME_GLOBAL  # COMMAND_LONG's DO_REPOSITION is AMSL (as PX4 reads it)
+    is_int: bool = False
+
+    @classmethod
+    def of(cls, msg: Any) -> CommandArgs:
+        if msg.get_type() == "COMMAND_INT":
+            return cls(float(msg.param1), float(msg.param2), float(msg.param3),
+                       float(msg.param4), float(msg.x), float(msg.y), float(msg.z),
+                       int(msg.frame), True)
+        return cls(float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4),
+                   float(msg.param5), float(msg.param6), float(msg.param7))
+
+    def lat_lon_deg(self) -> tuple[float, float]:
+        if self.is_int:
+            # COMMAND_INT's integers have no NaN: INT32_MAX is MAVLink's "unset"
+            unset = self.x == 2**31 - 1 or self.y == 2**31 - 1
+            return (math.nan, math.nan) if unset else (self.x * 1e-7, self.y * 1e-7)
+        return self.x, self.y
+
+
+def reposition(core: FleetCore, index: int, args: CommandArgs) -> int:
+    """MAV_CMD_DO_REPOSITION: fly to (lat, lon, alt) and circle it, in HOLD.
+
+    param1 ground speed (< 0: cruise), param2 MAV_DO_REPOSITION_FLAGS (CHANGE_MODE switches
+    to HOLD), param3 loiter radius (> 0 clockwise, < 0 counter-clockwise, 0 / NaN: default),
+    NaN lat / lon: here, NaN alt: this altitude.
+    """
+    if args.frame not in _AMSL_FRAMES + _RELATIVE_FRAMES:
+        return int(M.MAV_RESULT_UNSUPPORTED)
+    tel = core.telemetry
+    lat, lon = args.lat_lon_deg()
+    if not (math.isfinite(lat) and math.isfinite(lon)):
+        lat, lon = float(tel.lat_deg[index]), float(tel.lon_deg[index])
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        return int(M.MAV_RESULT_DENIED)
+    alt = args.z
+    if not math.isfinite(alt):
+        alt_msl = float(tel.alt_msl_m[index])
+    elif args.frame in _RELATIVE_FRAMES:
+        alt_msl = core.home.alt_m + alt
+    else:
+        alt_msl = alt
+    ned = frames.geodetic_to_ned(np.array([lat, lon, alt_msl]), core.home).reshape(3)
+    radius = args.param3 if math.isfinite(args.param3) and args.param3 != 0.0 else (
+        DEFAULT_LOITER_RADIUS_M)
+    speed = args.param1 if math.isfinite(args.param1) and args.param1 > 0.0 else None
+    change_mode = bool(int(args.param2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE) if (
+        math.isfinite(args.param2)) else False
+    return core.reposition(index, ned, radius, speed, change_mode)

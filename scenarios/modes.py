@@ -1,0 +1,152 @@
+"""Flight modes on the wire: how each autopilot convention encodes fsitl's modes.
+
+fsitl's vehicle has three modes (scenarios.links MODE_HOLD / MODE_GUIDED / MODE_FAILSAFE).
+A HEARTBEAT carries them in the encoding of the autopilot it names, and a mode request
+(MAV_CMD_DO_SET_MODE, SET_MODE) is read in the vehicle's encoding. Both ends (the fdm's
+vehicle, the agent, the ground tools that decode heartbeats) use this one module.
+
+- ``px4`` (MAV_AUTOPILOT_PX4, the default): PX4's px4_custom_mode.h layout, main mode in
+  bits 16-23 and sub mode in bits 24-31 of custom_mode. HOLD is AUTO / LOITER, GUIDED is
+  OFFBOARD. A failsafe is PX4's: the vehicle leaves OFFBOARD for AUTO / LOITER, and
+  system_status CRITICAL tells the failsafe hold from a requested one. DO_SET_MODE carries
+  main and sub mode in param2 / param3 (as MAVSDK, MAVProxy and QGroundControl send it);
+  SET_MODE carries the whole custom_mode.
+- ``generic`` (MAV_AUTOPILOT_GENERIC): fsitl's own numbers, custom_mode 1 / 2 / 3.
+
+Either way, a request without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED selects GUIDED when
+MAV_MODE_FLAG_GUIDED_ENABLED is set and HOLD otherwise (the generic MAVLink request).
+
+Interface:
+    AUTOPILOTS, DEFAULT_AUTOPILOT; MAV_AUTOPILOT_PX4, MAV_AUTOPILOT_GENERIC
+    Encoding: .name, .mav_autopilot, .custom_mode(mode), .base_flags(mode),
+              .parse(base_mode, main_or_custom, sub) -> mode | None (None: no such mode here),
+              .request(mode) -> (param1, param2, param3) of a DO_SET_MODE
+    ENCODINGS[name]; encoding_of(mav_autopilot) -> Encoding | None
+    decode_heartbeat(autopilot, base_mode, custom_mode, system_status) -> mode | None
+    mode_name(autopilot, base_mode, custom_mode, system_status) -> str
+    add_autopilot_argument(parser)      # --autopilot px4|generic (fsitl fdm, fsitl run)
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from typing import Final
+
+from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_NAMES
+
+# MAVLink common.xml values, repeated so that decoding a heartbeat needs no pymavlink import
+MAV_AUTOPILOT_GENERIC: Final = 0
+MAV_AUTOPILOT_PX4: Final = 12
+FLAG_CUSTOM_MODE_ENABLED: Final = 1
+FLAG_GUIDED_ENABLED: Final = 8
+FLAG_STABILIZE_ENABLED: Final = 16
+FLAG_AUTO_ENABLED: Final = 4
+MAV_STATE_CRITICAL: Final = 5
+
+# px4_custom_mode.h
+PX4_MAIN_AUTO: Final = 4
+PX4_MAIN_OFFBOARD: Final = 6
+PX4_SUB_AUTO_LOITER: Final = 3
+PX4_SUB_AUTO_MISSION: Final = 4
+
+AUTOPILOTS: Final = ("px4", "generic")
+DEFAULT_AUTOPILOT: Final = "px4"
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return ((sub & 0xFF) << 24) | ((main & 0xFF) << 16)
+
+
+@dataclass(frozen=True)
+class Encoding:
+    name: str
+    mav_autopilot: int
+
+    @property
+    def px4(self) -> bool:
+        return self.mav_autopilot == MAV_AUTOPILOT_PX4
+
+    def custom_mode(self, mode: int) -> int:
+        if not self.px4:
+            return mode
+        if mode == MODE_GUIDED:
+            return px4_custom_mode(PX4_MAIN_OFFBOARD)
+        return px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)  # HOLD, and FAILSAFE's hold
+
+    def base_flags(self, mode: int) -> int:
+        """base_mode flags of a mode (arming apart), as the autopilot sets them."""
+        flags = FLAG_CUSTOM_MODE_ENABLED | FLAG_STABILIZE_ENABLED
+        if self.px4:
+            # PX4 flags every autonomous mode (hold, offboard, mission) AUTO | GUIDED
+            return flags | FLAG_AUTO_ENABLED | FLAG_GUIDED_ENABLED
+        if mode in (MODE_GUIDED, MODE_FAILSAFE):
+            flags |= FLAG_GUIDED_ENABLED
+        return flags
+
+    def parse(self, base_mode: int, custom: int, sub: int = 0) -> int | None:
+        """The mode a request names (FAILSAFE included: the caller refuses it), None when
+        this vehicle has no such mode. ``custom``: a DO_SET_MODE's param2 (PX4: the main
+        mode, param3 the sub mode) or a SET_MODE's whole custom_mode."""
+        if not base_mode & FLAG_CUSTOM_MODE_ENABLED:
+            return MODE_GUIDED if base_mode & FLAG_GUIDED_ENABLED else MODE_HOLD
+        if not self.px4:
+            return custom if custom in MODE_NAMES else None
+        if custom > 0xFF:  # a whole custom_mode (SET_MODE, or a DO_SET_MODE sent that way)
+            custom, sub = (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
+        if custom == PX4_MAIN_OFFBOARD:
+            return MODE_GUIDED
+        if custom == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_LOITER:
+            return MODE_HOLD
+        return None
+
+    def request(self, mode: int) -> tuple[float, float, float]:
+        """DO_SET_MODE param1..3 that select ``mode`` on a vehicle of this encoding."""
+        if not self.px4:
+            return (float(self.base_flags(mode)), float(mode), 0.0)
+        main = PX4_MAIN_OFFBOARD if mode == MODE_GUIDED else PX4_MAIN_AUTO
+        sub = 0 if mode == MODE_GUIDED else PX4_SUB_AUTO_LOITER
+        return (float(FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub))
+
+
+ENCODINGS: Final = {
+    "px4": Encoding("px4", MAV_AUTOPILOT_PX4),
+    "generic": Encoding("generic", MAV_AUTOPILOT_GENERIC),
+}
+_BY_ID: Final = {e.mav_autopilot: e for e in ENCODINGS.values()}
+
+
+def encoding_of(mav_autopilot: int) -> Encoding | None:
+    """The encoding a heartbeat's autopilot field names; None for one fsitl does not speak."""
+    return _BY_ID.get(mav_autopilot)
+
+
+def decode_heartbeat(autopilot: int, base_mode: int, custom_mode: int,
+                     system_status: int) -> int | None:
+    """fsitl's mode of a vehicle's HEARTBEAT, None when it is none of HOLD / GUIDED /
+    FAILSAFE (another autopilot, or a PX4 mode fsitl does not have)."""
+    enc = encoding_of(autopilot)
+    if enc is None:
+        return None
+    if not enc.px4:
+        return custom_mode if custom_mode in MODE_NAMES else None
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main == PX4_MAIN_OFFBOARD:
+        return MODE_GUIDED
+    if main == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_LOITER:
+        return MODE_FAILSAFE if system_status == MAV_STATE_CRITICAL else MODE_HOLD
+    return None
+
+
+def mode_name(autopilot: int, base_mode: int, custom_mode: int, system_status: int) -> str:
+    mode = decode_heartbeat(autopilot, base_mode, custom_mode, system_status)
+    if mode is None:
+        return f"mode {custom_mode:#x}" if autopilot == MAV_AUTOPILOT_PX4 else f"mode {custom_mode}"
+    return MODE_NAMES[mode]
+
+
+def add_autopilot_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--autopilot", choices=AUTOPILOTS, default=DEFAULT_AUTOPILOT,
+                        help="the vehicles' MAVLink identity and mode conventions: px4 "
+                             "(MAV_AUTOPILOT_PX4, PX4 custom modes, OFFBOARD rules; default) "
+                             "or generic (fsitl's own modes 1 / 2 / 3)")
