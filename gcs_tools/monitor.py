@@ -34,7 +34,8 @@ from rich.table import Table
 from gcs_tools.record import gcs_heartbeat
 from gcs_tools.tlog import MAV_STATE_CRITICAL, MAV_TYPE_GCS, PacketDecoder, split_packets
 from scenarios import frames
-from scenarios.links import DEFAULT_HOST, GCS_PORT, MODE_FAILSAFE, MODE_NAMES, listen_arg
+from scenarios.links import DEFAULT_HOST, GCS_PORT, MODE_FAILSAFE, listen_arg
+from scenarios.modes import decode_heartbeat, mode_name
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 
@@ -45,6 +46,7 @@ class VehicleView:
     last_seen_s: float
     messages: int = 0
     custom_mode: int | None = None
+    heartbeat: tuple[int, int, int, int] | None = None  # autopilot, base, custom, status
     armed: bool | None = None
     failsafe: bool | None = None
     lat_deg: float | None = None
@@ -56,9 +58,9 @@ class VehicleView:
 
     @property
     def mode_name(self) -> str:
-        if self.custom_mode is None:
+        if self.heartbeat is None:
             return "?"
-        return MODE_NAMES.get(self.custom_mode, f"mode {self.custom_mode}")
+        return mode_name(*self.heartbeat)  # in the encoding the heartbeat names (PX4 / generic)
 
 
 @dataclass(frozen=True)
@@ -88,10 +90,11 @@ class MonitorState:
         v.messages += 1
         if name == "HEARTBEAT":
             v.custom_mode = int(msg.custom_mode)
+            v.heartbeat = (int(msg.autopilot), int(msg.base_mode), v.custom_mode,
+                           int(msg.system_status))
             v.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-            v.failsafe = msg.custom_mode == MODE_FAILSAFE or msg.system_status == (
-                MAV_STATE_CRITICAL
-            )
+            v.failsafe = decode_heartbeat(*v.heartbeat) == MODE_FAILSAFE or (
+                msg.system_status == MAV_STATE_CRITICAL)
         elif name == "GLOBAL_POSITION_INT":
             v.lat_deg, v.lon_deg, v.alt_m = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
         elif name == "VFR_HUD":

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from gcs_tools.tlog import PacketDecoder, packet_length, split_packets
+from scenarios.modes import decode_heartbeat
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 FSITL = [sys.executable, "-m", "gcs_tools"]
@@ -139,8 +140,8 @@ def wait_bound(ports: Sequence[int], procs: Sequence[subprocess.Popen[str]],
 @dataclass
 class VehicleSeen:
     t_s: float = -1.0  # the newest time_boot_ms heard from it
-    custom_mode: int | None = None
-    modes: list[tuple[float, int]] = field(default_factory=list)  # (t, custom_mode) changes
+    mode: int | None = None  # scenarios.links MODE_*, decoded in the heartbeat's encoding
+    modes: list[tuple[float, int | None]] = field(default_factory=list)  # (t, mode) changes
     texts: list[tuple[float, str]] = field(default_factory=list)
     positions: dict[int, tuple[float, float, float, float, float]] = field(default_factory=dict)
 
@@ -181,9 +182,11 @@ class GcsListener:
         if t_ms is not None:
             v.t_s = max(v.t_s, t_ms * 1e-3)
         if kind == "HEARTBEAT":
-            if msg.custom_mode != v.custom_mode:
-                v.modes.append((v.t_s, msg.custom_mode))
-            v.custom_mode = msg.custom_mode
+            mode = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
+                                    msg.system_status)
+            if mode != v.mode:
+                v.modes.append((v.t_s, mode))
+            v.mode = mode
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             v.texts.append((v.t_s, text.rstrip("\x00")))
@@ -195,7 +198,7 @@ class GcsListener:
     def snapshot(self, sysid: int) -> VehicleSeen:
         with self._lock:
             v = self.vehicles.get(sysid, VehicleSeen())
-            return VehicleSeen(v.t_s, v.custom_mode, list(v.modes), list(v.texts),
+            return VehicleSeen(v.t_s, v.mode, list(v.modes), list(v.texts),
                                dict(v.positions))
 
     def close(self) -> None:

@@ -28,6 +28,7 @@ import pytest
 from gcs_tools.ports import free_udp_block
 from gcs_tools.tlog import read_tlog
 from scenarios.links import MODE_GUIDED
+from scenarios.modes import decode_heartbeat
 from tests.closedloop.proc_tools import (
     FSITL,
     REPO_ROOT,
@@ -140,7 +141,8 @@ def test_paper_scenario_across_two_hosts_in_lockstep(hosts: Hosts, tmp_path: Pat
         s = msg.get_srcSystem()
         if msg.get_type() == "GLOBAL_POSITION_INT":
             last_ms[s] = max(last_ms.get(s, 0), msg.time_boot_ms)
-        elif msg.get_type() == "HEARTBEAT" and msg.custom_mode == MODE_GUIDED:
+        elif msg.get_type() == "HEARTBEAT" and decode_heartbeat(
+                msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status) == MODE_GUIDED:
             guided.add(s)
     # every vehicle flown by its agent across the link, the whole flight
     assert guided == {1, 2, 3}

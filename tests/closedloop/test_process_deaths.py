@@ -65,7 +65,7 @@ def _fdm(base: int, gcs_port: int, clock: list[str], scenario: str = "paper_thre
 
 
 def _all_guided(gcs: GcsListener, ids: tuple[int, ...] = IDS) -> bool:
-    return all(gcs.snapshot(s).custom_mode == MODE_GUIDED for s in ids)
+    return all(gcs.snapshot(s).mode == MODE_GUIDED for s in ids)
 
 
 # -- lockstep, an agent dies ---------------------------------------------------------------
@@ -167,14 +167,14 @@ def test_killed_agent_failsafe_restart_rejoins_then_fdm_killed(tmp_path: Path) -
         wait_until(lambda: bool(failsafe_text()), 10.0, "STATUSTEXT FAILSAFE on from vehicle 2")
         t_fs = failsafe_text()[0][0]
         # the mode shows in the next HEARTBEAT (1 Hz)
-        wait_until(lambda: gcs.snapshot(2).custom_mode == MODE_FAILSAFE, 5.0,
-                   "HEARTBEAT custom_mode FAILSAFE from vehicle 2")
+        wait_until(lambda: gcs.snapshot(2).mode == MODE_FAILSAFE, 5.0,
+                   "HEARTBEAT failsafe from vehicle 2 (PX4: AUTO / LOITER, CRITICAL)")
         # hold the failsafe ~6 s simulated, then restart the agent
         wait_until(lambda: gcs.snapshot(2).t_s >= t_kill + 6.0, 20.0, "6 s of failsafe")
         agents[2] = spawn([*FSITL, "agent", "paper_turns", "--id", "2", "--base-port", str(base)])
         lines[2] = Lines(agents[2])
         procs.append(agents[2])
-        wait_until(lambda: gcs.snapshot(2).custom_mode == MODE_GUIDED, 30.0,
+        wait_until(lambda: gcs.snapshot(2).mode == MODE_GUIDED, 30.0,
                    "vehicle 2 GUIDED again")
         t_back = gcs.snapshot(2).t_s
         wait_until(lambda: gcs.snapshot(2).t_s >= t_back + 15.0, 60.0,
