@@ -184,7 +184,7 @@ def test_reposition_flies_to_the_point_then_circles_it() -> None:
         dist.append(float(np.hypot(*(core.state.pos_ned_m[2, :2] - target))))
     assert dist[30 * PERIODS_PER_S] < dist[0] - 300.0  # flies towards it at about cruise
     last = np.array(dist[-40 * PERIODS_PER_S:])
-    assert 50.0 < last.min() and last.max() < 120.0, (last.min(), last.max())  # circles ~80 m
+    assert last.min() > 50.0 and last.max() < 120.0, (last.min(), last.max())  # circles ~80 m
     assert abs(float(core.snapshot().rel_alt_m[2]) - alt0) < 3.0
     assert commands.reposition(core, 2, _reposition_args(core, 2, 0, 0, 0)) == ACCEPTED  # in HOLD
 
