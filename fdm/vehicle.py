@@ -67,6 +67,8 @@ _STREAM_INDEX = {m: k for k, m in enumerate(STREAM_IDS)}
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
 _IGNORE_VEL = 8 | 16 | 32
 _VELOCITY_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED)
+# forward / right / down, rotated by the heading as PX4 reads them (MAVProxy's `velocity`)
+_BODY_FRAMES = (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD)
 _IGNORE_THRUST = 64
 _IGNORE_ATTITUDE = 128
 
@@ -410,13 +412,16 @@ class Vehicle:
 
     # ----- setpoints ----------------------------------------------------------------------
     def _velocity_setpoint(self, msg: tm.Message) -> None:
-        if (
-            int(msg.type_mask) & _IGNORE_VEL
-            or int(msg.coordinate_frame) not in _VELOCITY_FRAMES
-        ):
+        frame = int(msg.coordinate_frame)
+        if int(msg.type_mask) & _IGNORE_VEL or frame not in _VELOCITY_FRAMES + _BODY_FRAMES:
             self.core.reject(self.index)
             return
-        self.core.set_velocity(self.index, (msg.vx, msg.vy, msg.vz))
+        vx, vy = float(msg.vx), float(msg.vy)
+        if frame in _BODY_FRAMES:
+            yaw = float(self.core.telemetry.yaw_rad[self.index])
+            vx, vy = (vx * math.cos(yaw) - vy * math.sin(yaw),
+                      vx * math.sin(yaw) + vy * math.cos(yaw))
+        self.core.set_velocity(self.index, (vx, vy, msg.vz))
 
     def _attitude_setpoint(self, msg: tm.Message) -> None:
         mask = int(msg.type_mask)
