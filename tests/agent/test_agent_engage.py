@@ -1,0 +1,113 @@
+"""How an agent asks its vehicle for GUIDED (OFFBOARD): in the encoding its heartbeat names,
+in the order that vehicle needs, and not against a pilot's choice (agent/process.py).
+
+Real UDP: the Agent binds a free port, a plain socket plays vehicle 2 (it sends the first
+datagram, so the agent learns its address) and reads what the agent sends in one tick.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from agent.process import LIMIT_PARAMS, Agent, AgentConfig
+from scenarios import frames, load_scenario
+from scenarios.links import MODE_GUIDED, MODE_HOLD
+from scenarios.modes import ENCODINGS, FLAG_GUIDED_ENABLED
+
+M = mavlink2
+SC = load_scenario("paper_three_drones")
+PARAMS = {"ASPD_MIN": 13.0, "ASPD_MAX": 25.0, "ASPD_CRUISE": 18.0, "LIM_ROLL_DEG": 40.0,
+          "LIM_PTCH_DEG": 20.0, "YAW_KP": 1.2, "YAW_KD": 0.2}
+SETPOINT, COMMAND = "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"
+
+
+class FakeVehicle:
+    """Vehicle 2's side of the link: feeds the agent its messages, reads what it sends."""
+
+    def __init__(self, agent: Agent) -> None:
+        self.agent = agent
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(2.0)
+        self.mav = M.MAVLink(None, srcSystem=2, srcComponent=1)
+        self.rx = M.MAVLink(None)
+        # a first datagram: the agent learns the vehicle's address from it
+        ping = M.MAVLink_system_time_message(0, 0)
+        self.sock.sendto(bytes(ping.pack(self.mav)), agent.link.sock.getsockname())
+        deadline = time.monotonic() + 5.0
+        while agent.link.vehicle_addr is None and time.monotonic() < deadline:
+            agent.link.drain()
+            time.sleep(0.01)
+        assert agent.link.vehicle_addr is not None
+
+    def give(self, msg: Any) -> None:
+        msg.pack(self.mav)  # sets the header (sysid 2, compid 1) the agent checks
+        self.agent.handle(msg)
+
+    def heartbeat(self, autopilot: str, mode: int, status: int = M.MAV_STATE_ACTIVE) -> None:
+        enc = ENCODINGS[autopilot]
+        self.give(M.MAVLink_heartbeat_message(
+            M.MAV_TYPE_FIXED_WING, enc.mav_autopilot,
+            enc.base_flags(mode) | M.MAV_MODE_FLAG_SAFETY_ARMED, enc.custom_mode(mode),
+            status, 3))
+
+    def tick(self, t_ms: int) -> list[tuple[str, tuple[float, ...]]]:
+        """One control tick of the agent: (type, DO_SET_MODE params) it sent, in order."""
+        self.agent._tick(t_ms)
+        self.agent.link.flush()
+        data, _ = self.sock.recvfrom(65535)
+        out = []
+        for m in self.rx.parse_buffer(data) or []:
+            if m.get_type() == SETPOINT:
+                out.append((SETPOINT, ()))
+            elif m.get_type() == COMMAND and m.command == M.MAV_CMD_DO_SET_MODE:
+                out.append((COMMAND, (m.param1, m.param2, m.param3)))
+        return out
+
+
+@pytest.fixture
+def vehicle() -> Iterator[FakeVehicle]:
+    agent = Agent(AgentConfig(SC, 2, port=0))
+    v = FakeVehicle(agent)
+    for name in LIMIT_PARAMS:
+        agent.params[name] = PARAMS[name]
+    start = SC.drone(2).start
+    lla = frames.local_to_geodetic([start.x_m, start.y_m, start.alt_m], SC.home).reshape(3)
+    v.give(M.MAVLink_global_position_int_message(
+        0, round(lla[0] * 1e7), round(lla[1] * 1e7), round(lla[2] * 1e3),
+        round(start.alt_m * 1e3), 1270, 1270, 0, 4500))
+    yield v
+    v.sock.close()
+    agent.link.close()
+
+
+def test_px4_vehicle_gets_the_setpoint_first_then_offboard(vehicle: FakeVehicle) -> None:
+    vehicle.heartbeat("px4", MODE_HOLD)
+    assert vehicle.tick(0) == [(SETPOINT, ()), (COMMAND, (1.0, 6.0, 0.0))]  # OFFBOARD
+
+
+def test_generic_vehicle_gets_the_request_first(vehicle: FakeVehicle) -> None:
+    vehicle.heartbeat("generic", MODE_HOLD)
+    assert vehicle.tick(0) == [(COMMAND, ENCODINGS["generic"].request(MODE_GUIDED)),
+                               (SETPOINT, ())]
+
+
+def test_before_any_heartbeat_both_orders_with_the_generic_request(
+        vehicle: FakeVehicle) -> None:
+    generic = (float(FLAG_GUIDED_ENABLED), 0.0, 0.0)
+    assert vehicle.tick(0) == [(COMMAND, generic), (SETPOINT, ()), (COMMAND, generic)]
+
+
+def test_a_pilots_hold_is_left_alone_a_failsafe_is_recovered(vehicle: FakeVehicle) -> None:
+    vehicle.heartbeat("px4", MODE_GUIDED)
+    assert vehicle.tick(0) == [(SETPOINT, ())]  # flying: no request
+    vehicle.heartbeat("px4", MODE_HOLD)  # a GCS chose HOLD (or a go-to): the pilot's
+    assert vehicle.tick(50) == [(SETPOINT, ())]  # keeps streaming, does not take it back
+    vehicle.heartbeat("px4", MODE_HOLD, M.MAV_STATE_CRITICAL)  # the failsafe hold
+    assert vehicle.tick(100) == [(SETPOINT, ()), (COMMAND, (1.0, 6.0, 0.0))]
