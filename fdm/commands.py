@@ -8,7 +8,8 @@ for OFFBOARD without a recent setpoint (fdm.core ModeRules). Free of sockets: fd
 calls these with the message's fields and sends the ACK.
 
 Interface:
-    set_mode(core, index, encoding, base_mode, custom, sub=0) -> MAV_RESULT
+    set_mode(core, index, encoding, base_mode, custom, sub=0, mission=None) -> MAV_RESULT
+    mission_plan(route) -> MissionPlan    # a stored mission as MISSION (AUTO / MISSION) flies it
     CommandArgs(param1..param4, x, y, z, frame, is_int)   # a COMMAND_LONG / COMMAND_INT's
     CommandArgs.of(msg)
     reposition(core, index, args) -> MAV_RESULT
@@ -23,10 +24,12 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from fdm.core import FleetCore
+from fdm.core import FleetCore, MissionPlan
 from fdm.goto import DEFAULT_LOITER_RADIUS_M
 from scenarios import frames
+from scenarios.links import MODE_MISSION
 from scenarios.modes import Encoding
+from scenarios.route import Route
 
 M = mavlink2
 _AMSL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
@@ -34,12 +37,21 @@ _RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE
 
 
 def set_mode(core: FleetCore, index: int, encoding: Encoding, base_mode: int, custom: int,
-             sub: int = 0) -> int:
-    """A mode request (DO_SET_MODE param1..3, or SET_MODE's base / custom mode)."""
+             sub: int = 0, mission: Route | None = None) -> int:
+    """A mode request (DO_SET_MODE param1..3, or SET_MODE's base / custom mode). ``mission``:
+    the vehicle's stored mission, flown by MISSION (DENIED without one)."""
     mode = encoding.parse(base_mode, custom, sub)
     if mode is None:
         return int(M.MAV_RESULT_UNSUPPORTED)  # a mode this vehicle does not have
+    if mode == MODE_MISSION:
+        core.plans[index] = None if mission is None else mission_plan(mission)
     return core.request_mode(index, mode)  # FAILSAFE: DENIED (it cannot be requested)
+
+
+def mission_plan(route: Route) -> MissionPlan:
+    """A stored mission (local route) as MISSION flies it."""
+    return MissionPlan(frames.local_to_ned(route.points_m), route.speeds_mps.copy(),
+                       loop=route.end == "loop", loiter_radius_m=route.loiter_radius_m)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,8 @@ Interface:
         .set_mode / .set_armed / .set_velocity / .set_attitude / .reject / .apply(inputs)
         .request_mode(i, mode) -> MAV_RESULT  # a ground station's or agent's request, by rules
         .reposition(i, target_ned_m, radius_m, speed_mps, change_mode) -> MAV_RESULT (go-to)
+        .plans[i]: MissionPlan | None     # the mission MISSION flies (set by the MAVLink layer)
+        .mission_index(i) -> int | None   # the point MISSION flies to now
     ModeRules, PX4_RULES, GENERIC_RULES   # which mode requests an autopilot convention honours
         .events[i]                        # queued (severity, text) of aircraft i
         .relay(payloads_by_sysid) -> [(to_sysid, payload)]   # the radio, once per tick
@@ -55,6 +57,7 @@ from scenarios.links import (
     MODE_FAILSAFE,
     MODE_GUIDED,
     MODE_HOLD,
+    MODE_MISSION,
     MODE_NAMES,
     PHYSICS_DT_S,
     SIM_EPOCH_US,
@@ -95,6 +98,21 @@ class ModeRules:
 
 GENERIC_RULES = ModeRules()
 PX4_RULES = ModeRules(offboard_window_s=0.5, failsafe_holds=True)
+# MISSION: the next point is taken within this horizontal distance of the current one (PX4's
+# fixed-wing acceptance is about the turn radius; the go-to's circle, 80 m, turns onto it)
+MISSION_ACCEPT_M = 80.0
+
+
+@dataclass
+class MissionPlan:
+    """A mission as the vehicle flies it in MISSION: points in NED, each leg's speed (NaN:
+    cruise; speeds_mps[k] is flown from point k on), what follows the last point."""
+
+    points_ned_m: FloatArray  # (K, 3)
+    speeds_mps: FloatArray  # (K,)
+    loop: bool = False  # else circle the last point (PX4 loiters at a mission's end)
+    loiter_radius_m: float = DEFAULT_LOITER_RADIUS_M
+    index: int = 0  # the point flown to
 
 
 @dataclass
@@ -224,6 +242,7 @@ class FleetCore:
         self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
         # the latest setpoint of each aircraft, replayed on entering GUIDED (ModeRules)
         self._kept: list[VelocityInput | AttitudeInput | None] = [None] * n
+        self.plans: list[MissionPlan | None] = [None] * n
         # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
         self.loops.prime(self.state, self._commands())
         self.params = ParamTable(self._param_specs())
@@ -441,6 +460,8 @@ class FleetCore:
         c = self.control
         old = int(c.mode[i])
         window = self.rules.offboard_window_s
+        if mode == MODE_MISSION:
+            return self._start_mission(i)
         if mode not in (MODE_HOLD, MODE_GUIDED):
             return int(M.MAV_RESULT_DENIED)
         if mode == MODE_GUIDED and old == MODE_FAILSAFE and not self.rules.failsafe_holds:
@@ -456,6 +477,48 @@ class FleetCore:
         self._fly(kept)
         c.sp_time_s[i] = seen_s  # the stream's age counts from the setpoint, not the switch
         return int(M.MAV_RESULT_ACCEPTED)
+
+    def _start_mission(self, i: int) -> int:
+        """MISSION from the first point of ``plans[i]``; DENIED without a mission."""
+        plan = self.plans[i]
+        if plan is None or len(plan.points_ned_m) == 0:
+            return int(M.MAV_RESULT_DENIED)
+        self.set_mode(i, MODE_MISSION, "request")
+        plan.index = 0
+        self._aim(i, plan)
+        return int(M.MAV_RESULT_ACCEPTED)
+
+    def _aim(self, i: int, plan: MissionPlan) -> None:
+        """MISSION steers with the go-to's law, to the plan's current point."""
+        c = self.control
+        k = plan.index
+        last = k == len(plan.points_ned_m) - 1 and not plan.loop
+        c.goto_active[i] = True
+        c.goto_ne_m[i] = plan.points_ned_m[k, :2]
+        c.hold_alt_m[i] = -plan.points_ned_m[k, 2]
+        # a point passed on the way: a small circle, so the field points at it until taken
+        c.goto_radius_m[i] = plan.loiter_radius_m if last else MISSION_ACCEPT_M / 4
+        c.goto_speed_mps[i] = plan.speeds_mps[k - 1] if k > 0 else math.nan
+
+    def mission_index(self, i: int) -> int | None:
+        plan = self.plans[i]
+        if int(self.control.mode[i]) != MODE_MISSION or plan is None:
+            return None
+        return plan.index
+
+    def _advance_missions(self) -> None:
+        for k in np.flatnonzero(self.control.mode == MODE_MISSION):
+            i = int(k)
+            plan = self.plans[i]
+            if plan is None:
+                continue
+            n = len(plan.points_ned_m)
+            if plan.index == n - 1 and not plan.loop:
+                continue  # circling the last point
+            d = float(np.hypot(*(self.state.pos_ned_m[i, :2] - plan.points_ned_m[plan.index, :2])))
+            if d < MISSION_ACCEPT_M:
+                plan.index = (plan.index + 1) % n
+                self._aim(i, plan)
 
     def _fly(self, inp: VelocityInput | AttitudeInput) -> None:
         if isinstance(inp, VelocityInput):
@@ -566,6 +629,7 @@ class FleetCore:
     def step(self) -> None:
         """One control period: failsafe, commands, loops and physics substeps, time."""
         self._apply_failsafe()
+        self._advance_missions()
         self._physics()
         self.t_us += PERIOD_US
 

@@ -23,6 +23,7 @@ Interface:
         .poll(now_s) -> list[tuple[origin, Message]]   # re-requests / cancel of an upload
         .mission_current() -> Message
         .route, .items, .mission_id, .current, .rejected, .uploading
+        .point_seqs                     # item seq of each route point (None: no mission)
 `origin` is whatever the caller needs to reply later (fdm/vehicle.py: the link and address).
 """
 
@@ -78,6 +79,7 @@ class MissionServer(Generic[O]):
         self.home = home
         self._event = event
         self.route: Route | None = None
+        self.point_seqs: tuple[int, ...] | None = None
         self.items: list[mi.MissionItem] = []
         self.mission_id = 0
         self.current = 0
@@ -98,6 +100,8 @@ class MissionServer(Generic[O]):
         self.items = items
         self.mission_id = mi.mission_id(items)
         self.current = 0
+        # the item seq of each route point: what MISSION_CURRENT names while MISSION flies it
+        self.point_seqs = None if route is None else mi.decode_with_seqs(items, self.home)[1]
 
     def mission_current(self) -> Message:
         state = M.MISSION_STATE_ACTIVE if self.items else M.MISSION_STATE_NO_MISSION

@@ -237,7 +237,13 @@ class Vehicle:
         self.events.clear()
 
     def _mission_current(self) -> tm.Message | None:
-        return None if self.mission is None else self.mission.mission_current()
+        if self.mission is None:
+            return None
+        k = self.core.mission_index(self.index)
+        seqs = self.mission.point_seqs
+        if k is not None and seqs is not None and k < len(seqs):
+            self.mission.current = seqs[k]  # MISSION: the item the vehicle flies to
+        return self.mission.mission_current()
 
     def poll_mission(self) -> None:
         """Upload timeouts: re-request a missing item or cancel; never waits."""
@@ -318,7 +324,8 @@ class Vehicle:
             # no ACK is due for SET_MODE, but PX4 answers it as a DO_SET_MODE: clients that
             # wait for one (or log it) see the truth
             result = commands.set_mode(self.core, self.index, self.ctx.encoding,
-                                       int(msg.base_mode), int(msg.custom_mode))
+                                       int(msg.base_mode), int(msg.custom_mode),
+                                       mission=self._stored_route())
             link.reply(self._ack(M.MAV_CMD_DO_SET_MODE, result, msg), addr)
         elif mtype == "PARAM_REQUEST_LIST":
             for k in range(self.core.params.count):
@@ -402,7 +409,10 @@ class Vehicle:
         if not all(math.isfinite(p) for p in (args.param1, args.param2, args.param3)):
             return int(M.MAV_RESULT_DENIED)
         return commands.set_mode(self.core, self.index, self.ctx.encoding, int(args.param1),
-                                 int(args.param2), int(args.param3))
+                                 int(args.param2), int(args.param3), self._stored_route())
+
+    def _stored_route(self) -> Route | None:
+        return None if self.mission is None else self.mission.route
 
     def set_mode(self, mode: int, why: str) -> None:
         self.core.set_mode(self.index, mode, why)

@@ -27,7 +27,9 @@ SIM_EPOCH_US: Final = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z, origin of s
 MODE_HOLD: Final = 1
 MODE_GUIDED: Final = 2
 MODE_FAILSAFE: Final = 3
-MODE_NAMES: Final = {MODE_HOLD: "HOLD", MODE_GUIDED: "GUIDED", MODE_FAILSAFE: "FAILSAFE"}
+MODE_MISSION: Final = 4  # the vehicle flies its stored mission itself (PX4's AUTO / MISSION)
+MODE_NAMES: Final = {MODE_HOLD: "HOLD", MODE_GUIDED: "GUIDED", MODE_FAILSAFE: "FAILSAFE",
+                     MODE_MISSION: "MISSION"}
 
 # Parameters the vehicle serves (<= 16 characters, MAVLink's limit).
 PARAM_NAMES: Final = (

@@ -1,17 +1,17 @@
 """Flight modes on the wire: how each autopilot convention encodes fsitl's modes.
 
-fsitl's vehicle has three modes (scenarios.links MODE_HOLD / MODE_GUIDED / MODE_FAILSAFE).
+fsitl's vehicle has four modes (scenarios.links MODE_HOLD / GUIDED / FAILSAFE / MISSION).
 A HEARTBEAT carries them in the encoding of the autopilot it names, and a mode request
 (MAV_CMD_DO_SET_MODE, SET_MODE) is read in the vehicle's encoding. Both ends (the fdm's
 vehicle, the agent, the ground tools that decode heartbeats) use this one module.
 
 - ``px4`` (MAV_AUTOPILOT_PX4, the default): PX4's px4_custom_mode.h layout, main mode in
   bits 16-23 and sub mode in bits 24-31 of custom_mode. HOLD is AUTO / LOITER, GUIDED is
-  OFFBOARD. A failsafe is PX4's: the vehicle leaves OFFBOARD for AUTO / LOITER, and
-  system_status CRITICAL tells the failsafe hold from a requested one. DO_SET_MODE carries
-  main and sub mode in param2 / param3 (as MAVSDK, MAVProxy and QGroundControl send it);
-  SET_MODE carries the whole custom_mode.
-- ``generic`` (MAV_AUTOPILOT_GENERIC): fsitl's own numbers, custom_mode 1 / 2 / 3.
+  OFFBOARD, MISSION is AUTO / MISSION. A failsafe is PX4's: the vehicle leaves OFFBOARD for
+  AUTO / LOITER, and system_status CRITICAL tells the failsafe hold from a requested one.
+  DO_SET_MODE carries main and sub mode in param2 / param3 (as MAVSDK, MAVProxy and
+  QGroundControl send it); SET_MODE carries the whole custom_mode.
+- ``generic`` (MAV_AUTOPILOT_GENERIC): fsitl's own numbers, custom_mode 1 / 2 / 3 / 4.
 
 Either way, a request without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED selects GUIDED when
 MAV_MODE_FLAG_GUIDED_ENABLED is set and HOLD otherwise (the generic MAVLink request).
@@ -33,7 +33,7 @@ import argparse
 from dataclasses import dataclass
 from typing import Final
 
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_NAMES
+from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION, MODE_NAMES
 
 # MAVLink common.xml values, repeated so that decoding a heartbeat needs no pymavlink import
 MAV_AUTOPILOT_GENERIC: Final = 0
@@ -58,6 +58,16 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
     return ((sub & 0xFF) << 24) | ((main & 0xFF) << 16)
 
 
+# fsitl's mode -> PX4 (main, sub); FAILSAFE is PX4's failsafe hold, told apart by CRITICAL
+_PX4_MODES: Final = {
+    MODE_HOLD: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+    MODE_GUIDED: (PX4_MAIN_OFFBOARD, 0),
+    MODE_MISSION: (PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION),
+    MODE_FAILSAFE: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+}
+_FROM_PX4: Final = {_PX4_MODES[m]: m for m in (MODE_HOLD, MODE_GUIDED, MODE_MISSION)}
+
+
 @dataclass(frozen=True)
 class Encoding:
     name: str
@@ -70,9 +80,7 @@ class Encoding:
     def custom_mode(self, mode: int) -> int:
         if not self.px4:
             return mode
-        if mode == MODE_GUIDED:
-            return px4_custom_mode(PX4_MAIN_OFFBOARD)
-        return px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)  # HOLD, and FAILSAFE's hold
+        return px4_custom_mode(*_PX4_MODES[mode])
 
     def base_flags(self, mode: int) -> int:
         """base_mode flags of a mode (arming apart), as the autopilot sets them."""
@@ -82,6 +90,8 @@ class Encoding:
             return flags | FLAG_AUTO_ENABLED | FLAG_GUIDED_ENABLED
         if mode in (MODE_GUIDED, MODE_FAILSAFE):
             flags |= FLAG_GUIDED_ENABLED
+        if mode == MODE_MISSION:
+            flags |= FLAG_AUTO_ENABLED
         return flags
 
     def parse(self, base_mode: int, custom: int, sub: int = 0) -> int | None:
@@ -95,17 +105,14 @@ class Encoding:
         if custom > 0xFF:  # a whole custom_mode (SET_MODE, or a DO_SET_MODE sent that way)
             custom, sub = (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
         if custom == PX4_MAIN_OFFBOARD:
-            return MODE_GUIDED
-        if custom == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_LOITER:
-            return MODE_HOLD
-        return None
+            sub = 0  # OFFBOARD has no sub mode: whatever param3 says
+        return _FROM_PX4.get((custom, sub))
 
     def request(self, mode: int) -> tuple[float, float, float]:
         """DO_SET_MODE param1..3 that select ``mode`` on a vehicle of this encoding."""
         if not self.px4:
             return (float(self.base_flags(mode)), float(mode), 0.0)
-        main = PX4_MAIN_OFFBOARD if mode == MODE_GUIDED else PX4_MAIN_AUTO
-        sub = 0 if mode == MODE_GUIDED else PX4_SUB_AUTO_LOITER
+        main, sub = _PX4_MODES[mode]
         return (float(FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub))
 
 
@@ -131,11 +138,10 @@ def decode_heartbeat(autopilot: int, base_mode: int, custom_mode: int,
     if not enc.px4:
         return custom_mode if custom_mode in MODE_NAMES else None
     main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    if main == PX4_MAIN_OFFBOARD:
-        return MODE_GUIDED
-    if main == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_LOITER:
-        return MODE_FAILSAFE if system_status == MAV_STATE_CRITICAL else MODE_HOLD
-    return None
+    mode = _FROM_PX4.get((main, 0 if main == PX4_MAIN_OFFBOARD else sub))
+    if mode == MODE_HOLD and system_status == MAV_STATE_CRITICAL:
+        return MODE_FAILSAFE
+    return mode
 
 
 def mode_name(autopilot: int, base_mode: int, custom_mode: int, system_status: int) -> str:

@@ -17,7 +17,7 @@ from fdm import commands
 from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore, VelocityInput
 from fdm.goto import goto_course
 from scenarios import frames, load_scenario
-from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD
+from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION
 from scenarios.modes import (
     ENCODINGS,
     MAV_AUTOPILOT_GENERIC,
@@ -25,6 +25,7 @@ from scenarios.modes import (
     decode_heartbeat,
     mode_name,
 )
+from scenarios.route import Route
 
 M = mavlink2
 PX4 = ENCODINGS["px4"]
@@ -48,7 +49,7 @@ def test_px4_encoding_is_px4_custom_mode_layout() -> None:
     assert GENERIC.custom_mode(MODE_FAILSAFE) == 3
 
 
-@pytest.mark.parametrize("mode", [MODE_HOLD, MODE_GUIDED])
+@pytest.mark.parametrize("mode", [MODE_HOLD, MODE_GUIDED, MODE_MISSION])
 @pytest.mark.parametrize("enc", [PX4, GENERIC])
 def test_request_parse_and_heartbeat_decode_round_trip(enc: object, mode: int) -> None:
     assert enc is PX4 or enc is GENERIC
@@ -66,7 +67,8 @@ def test_generic_request_selects_guided_on_both_and_unknown_modes_are_none() -> 
         assert enc.parse(M.MAV_MODE_FLAG_STABILIZE_ENABLED, 0) == MODE_HOLD
     flag = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert PX4.parse(flag, 3, 0) is None  # POSCTL
-    assert PX4.parse(flag, 4, 4) is None  # AUTO / MISSION: fsitl's vehicle flies no mission
+    assert PX4.parse(flag, 4, 4) == MODE_MISSION  # AUTO / MISSION
+    assert PX4.parse(flag, 4, 5) is None  # AUTO / RTL
     assert PX4.parse(flag, 4, 0) is None
     assert PX4.parse(flag, 2) is None  # fsitl's old GUIDED number is PX4's ALTCTL
     assert GENERIC.parse(flag, 15) is None  # ArduPlane's GUIDED (MAVProxy's `mode GUIDED`)
@@ -201,3 +203,26 @@ def test_reposition_frames_and_set_mode_results() -> None:
     assert commands.set_mode(core, 0, GENERIC, flag, 15) == UNSUPPORTED
     core.apply([VelocityInput(0, (18.0, 0.0, 0.0))])
     assert commands.set_mode(core, 0, PX4, flag, 6, 0) == ACCEPTED
+
+
+def test_mission_flies_the_stored_mission_point_by_point_then_circles_the_last() -> None:
+    core = _core()
+    flag = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert commands.set_mode(core, 1, PX4, flag, 4, 4, mission=None) == DENIED  # no mission
+    start = core.scenario.start_positions_m()[1]
+    pts = start + np.array([[400.0, 0.0, 0.0], [400.0, 400.0, 20.0], [0.0, 400.0, 20.0]])
+    route = Route(pts, np.full(3, np.nan), "hold", 100.0)
+    assert commands.set_mode(core, 1, PX4, flag, 4, 4, mission=route) == ACCEPTED
+    assert int(core.control.mode[1]) == MODE_MISSION
+    seen = []
+    for _ in range(150 * PERIODS_PER_S):
+        core.step()
+        k = core.mission_index(1)
+        if not seen or seen[-1] != k:
+            seen.append(k)
+    assert seen == [0, 1, 2]  # every point in order, none skipped
+    last_ne = frames.local_to_ned(pts)[2, :2]
+    d = float(np.hypot(*(core.state.pos_ned_m[1, :2] - last_ne)))
+    assert 60.0 < d < 140.0, d  # circling the last point at its loiter radius
+    assert abs(float(core.snapshot().rel_alt_m[1]) - pts[2, 2]) < 3.0
+    assert core.request_mode(1, MODE_HOLD) == ACCEPTED and core.mission_index(1) is None
