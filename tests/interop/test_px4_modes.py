@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_tools.ports import free_udp_port
 from scenarios import frames, load_scenario
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD
+from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION
 from scenarios.modes import decode_heartbeat
 
 from .conftest import FdmProcess, GcsRelay, wait_until
@@ -146,6 +146,28 @@ def test_mavsdk_goto_location_flies_toward_the_point(
     # bearing to the point is about east: the vehicle turns onto it and closes on it
     wait_until(lambda: distance_m() < d0 - 150.0, 30, "150 m closer to the point", fdm)
     assert _angle_deg(_heading_deg(relay, 3), 90.0) < 30.0
+
+
+def test_mavsdk_start_mission_flies_the_stored_mission_in_auto_mission(
+    sdk: Any, start_fdm: StartFdm, make_relay: MakeRelay
+) -> None:
+    """MissionRaw.start_mission (DO_SET_MODE AUTO / MISSION): MISSION in MAVSDK and in the
+    heartbeat, and the vehicle flies the mission it holds (the scenario's route, A -> B)."""
+    fdm, relay, system = _system(sdk, start_fdm, make_relay, 1)
+    tel = telemetry_mod.Telemetry(system)
+    wait_until(lambda: tel.flight_mode() == FlightMode.HOLD, 10, "MAVSDK flight_mode HOLD", fdm)
+    mission_raw = pytest.importorskip("mavsdk.plugins.mission_raw")
+    mission_raw.MissionRaw(system).start_mission()  # raises unless ACCEPTED
+    wait_until(lambda: tel.flight_mode() == FlightMode.MISSION, 5, "MAVSDK MISSION", fdm)
+    assert _mode(relay, 1) == MODE_MISSION
+    # vehicle 1 starts on point A (item 0): it takes it at once and flies to B, item 1, which
+    # MISSION_CURRENT names, on the leg's course (the paper route runs north-east, 45 deg)
+    def current_seq() -> int | None:
+        seen = relay.latest(1, "MISSION_CURRENT")
+        return None if seen is None else int(seen.msg.seq)
+
+    wait_until(lambda: current_seq() == 1, 5, "MISSION_CURRENT seq 1 (B)", fdm)
+    wait_until(lambda: _angle_deg(_heading_deg(relay, 1), 45.0) < 10.0, 20, "on the leg", fdm)
 
 
 @pytest.mark.skipif(MAVPROXY is None, reason="mavproxy.py not on PATH")
