@@ -10,7 +10,8 @@ the core to t_k+1.
 
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
-              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s, autopilot)
+              duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s,
+              signing_key, link_faults, radio, autopilot)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
@@ -29,6 +30,7 @@ from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
 from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
+from fdm.linkfaults import LinkFaults
 from fdm.radio import packets_from_telemetry
 from fdm.vehicle import Link, Vehicle, VehicleContext
 from scenarios import Scenario
@@ -37,7 +39,8 @@ from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 
 Address = tuple[str, int]
-MARKER_RESEND_S = 0.5  # lockstep: wall seconds between marker resends to silent agents
+MARKER_RESEND_S = 0.5  # lockstep wait: wall s between marker resends (silent agents) and
+# keepalive heartbeats (agents that answered)
 __all__ = ["ALT_HOLD_KP", "ALT_HOLD_PITCH_MAX_RAD", "LockstepTimeoutError", "Sim", "SimConfig",
            "SimResult"]
 
@@ -57,6 +60,9 @@ class SimConfig:
     seed: int | None = None
     gains: str | None = None  # table2 | tuned; None: the scenario's vehicle.gains
     lockstep_timeout_s: float = 30.0
+    signing_key: bytes | None = None  # commands must be MAVLink 2 signed (fdm/auth.py)
+    link_faults: LinkFaults | None = None  # on every agent -> vehicle link
+    radio: bool = True  # False: agents hear each other elsewhere (MQTT); relay nothing
     autopilot: str = DEFAULT_AUTOPILOT  # px4 | generic: identity, mode encoding and rules
 
 
@@ -103,6 +109,9 @@ class Sim:
             # every vehicle starts with the scenario's route: a follower's agent can read the
             # formation's route from its own vehicle, as from an autopilot loaded before flight
             route=Route.from_scenario(sc),
+            signing_key=cfg.signing_key,
+            link_faults=cfg.link_faults,
+            seed=sc.seed if cfg.seed is None else cfg.seed,
             encoding=encoding,
         )
         self.vehicles: list[Vehicle] = []
@@ -147,10 +156,11 @@ class Sim:
             v0 = self.vehicles[0]
             v0.send_adsb([tm.build_adsb(intruders, k) for k in range(len(intruders.icao))])
             v0.gcs.flush()
-        for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
-            k = core.index_of.get(to_sysid)
-            if k is not None:
-                self.vehicles[k].agent.send_raw(packet)
+        if self.config.radio:
+            for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
+                k = core.index_of.get(to_sysid)
+                if k is not None:
+                    self.vehicles[k].agent.send_raw(packet)
         for v in self.vehicles:
             if self.lockstep:
                 v.send_marker(tel)  # last: the agent answers the tick once it has read it
@@ -187,10 +197,16 @@ class Sim:
                 )
             if now - last_marker >= MARKER_RESEND_S:
                 last_marker = now
-                for k in silent:
-                    agent = self.vehicles[k]
-                    agent.send_marker(self.core.telemetry)
-                    agent.agent.flush()
+                tel = self.core.telemetry
+                waiting = set(silent.tolist())
+                for k, v in enumerate(self.vehicles):
+                    if k in waiting:
+                        v.send_marker(tel)
+                    else:
+                        # An agent that answered hears nothing while the slowest host
+                        # computes; its lost-vehicle watchdog (wall time) must not fire.
+                        v.send_keepalive(tel)
+                    v.agent.flush()
             self.serve(min(0.05, MARKER_RESEND_S))
 
     # ----- main loop ----------------------------------------------------------------------
@@ -207,6 +223,8 @@ class Sim:
                 self.serve(0.0)  # behind schedule the clock does not sleep: still read input
             if stop():
                 break
+            for v in self.vehicles:
+                v.release_uplink()
             self.core.step()
             self.clock.advance(CONTROL_PERIOD_S)
             self.ticks += 1

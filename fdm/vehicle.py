@@ -13,9 +13,11 @@ request first flushes what is queued, so each socket's byte stream keeps its ord
 
 Interface:
     Link(name, sock, default_dest, sysid, lockstep)  .send(msg) queues; .flush(); .reply(msg, addr)
-    VehicleContext(core, wall_s)
+    VehicleContext(core, wall_s, signing_key=None, link_faults=None, seed=0)
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
-        .poll(link) -> int                # read and handle everything waiting on a link
+        .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams), admit
+                                          # (fdm/auth.py: signatures) and handle
+        .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
         .send_adsb(messages)              # ADSB_VEHICLE for the intruders (vehicle 1)
@@ -23,6 +25,12 @@ Interface:
         .mission                          # fdm/mission.py MissionServer (None without home)
 Mission protocol messages go to the vehicle's MissionServer; its replies go to the sender,
 its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemetry (1 Hz).
+
+Receive path: a datagram not starting with a MAVLink magic byte is counted and dropped
+unparsed (cheap under a flood); with a signing key, only admitted messages act (refusals in
+SYS_STATUS errors_comm, the first one by STATUSTEXT); with link faults the agent link's
+admitted messages go through fdm/linkfaults.py first. A setpoint older (time_boot_ms) than
+the last one applied from the same sender is ignored and counted (SYS_STATUS errors_count3).
 """
 
 from __future__ import annotations
@@ -40,8 +48,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import commands
 from fdm import telemetry as tm
+from fdm.auth import Authoriser
 from fdm.core import FleetControl, FleetCore
+from fdm.linkfaults import LinkFaults, UplinkFaults
 from fdm.mission import MissionServer, is_mission_message
+from fdm.streams import STREAM_IDS, STREAM_INDEX, StreamSchedule
 from scenarios.frames import HomeLike
 from scenarios.links import VEHICLE_COMPID
 from scenarios.modes import ENCODINGS, Encoding
@@ -56,13 +67,11 @@ Address = tuple[str, int]
 # A datagram of queued frames stays well below loopback's 64 KiB and a typical 1500 byte
 # MTU's fragmentation cost matters little on loopback; a real network would want <= 1472.
 MAX_DATAGRAM_BYTES = 8192
+MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock
+_MAGIC = (M.PROTOCOL_MARKER_V1, M.PROTOCOL_MARKER_V2)
+_SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
-STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
-DEFAULT_INTERVAL_US = np.array(
-    [round(1e6 / hz) if hz > 0 else -1 for _, hz in tm.STREAMED], dtype=np.int64
-)
-_STREAM_INDEX = {m: k for k, m in enumerate(STREAM_IDS)}
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
 _IGNORE_VEL = 8 | 16 | 32
@@ -81,11 +90,15 @@ class VehicleContext:
     home: HomeLike | None = None  # None: no mission protocol (MISSION_* ignored)
     route: Route | None = None  # every vehicle's initial mission (the scenario's route)
     wall_s: Callable[[], float] = time.monotonic  # mission protocol timeouts (link time)
+    signing_key: bytes | None = None  # MAVLink 2 signing required for commands (fdm/auth.py)
+    link_faults: LinkFaults | None = None  # on every agent link (fdm/linkfaults.py)
+    seed: int = 0  # of the link faults
     encoding: Encoding = ENCODINGS["generic"]  # the autopilot convention (fdm --autopilot)
 
 
-class Link:
-    """One UDP socket of one vehicle: parser, encoder (own sequence), destinations, rates."""
+class Link(StreamSchedule):
+    """One UDP socket of one vehicle: parser, encoder (own sequence), destinations, rates
+    (its StreamSchedule: due, set_interval, interval_of)."""
 
     def __init__(
         self, name: str, sock: socket.socket, default_dest: Address, sysid: int, lockstep: bool
@@ -97,11 +110,10 @@ class Link:
         self.parser.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
         self.dests: list[Address] = [default_dest]
-        self.interval_us = DEFAULT_INTERVAL_US.copy()
-        self.next_due_us = np.zeros(len(STREAM_IDS), dtype=np.int64)
+        super().__init__()
         if lockstep and name == "agent":
             # the tick marker already carries SYSTEM_TIME every tick on the agent link
-            self.interval_us[_STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
+            self.interval_us[STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
         self._queued: list[bytes] = []  # frames for self.dests, sent as one datagram by flush()
         self._queued_len = 0
 
@@ -143,33 +155,6 @@ class Link:
         if addr not in self.dests and len(self.dests) < MAX_PEERS:
             self.dests.append(addr)
 
-    def due(self, t_us: int) -> list[int]:
-        """Stream indices due at t_us; advances their schedule."""
-        mask = (self.interval_us > 0) & (self.next_due_us <= t_us)
-        if not mask.any():
-            return []
-        nxt = self.next_due_us[mask] + self.interval_us[mask]
-        # after a long gap (or a new, faster rate) restart from now rather than bursting
-        self.next_due_us[mask] = np.where(nxt <= t_us, t_us + self.interval_us[mask], nxt)
-        return [int(k) for k in np.flatnonzero(mask)]
-
-    def set_interval(self, msgid: int, interval_us: float, t_us: int) -> bool:
-        k = _STREAM_INDEX.get(msgid)
-        if k is None:
-            return False
-        if interval_us == 0:
-            self.interval_us[k] = DEFAULT_INTERVAL_US[k]
-        elif interval_us < 0:
-            self.interval_us[k] = -1
-        else:
-            self.interval_us[k] = max(1, round(interval_us))
-        self.next_due_us[k] = t_us
-        return True
-
-    def interval_of(self, msgid: int) -> int:
-        k = _STREAM_INDEX.get(msgid)
-        return -1 if k is None else int(self.interval_us[k])
-
 
 @dataclass
 class Vehicle:
@@ -190,6 +175,14 @@ class Vehicle:
         self.events = self.core.events[self.index]
         if self.ctx.home is not None:
             self.mission = MissionServer(self.sysid, self.ctx.home, self.ctx.route, self.event)
+        self.auth = Authoriser(self.ctx.signing_key)
+        faults = self.ctx.link_faults
+        self.uplink: UplinkFaults[tuple[tm.Message, Address]] | None = (
+            UplinkFaults(faults, self.sysid, self.ctx.seed)
+            if faults is not None and faults.active else None)
+        # time_boot_ms of the last setpoint applied, per sender (sysid, compid): each sender
+        # stamps with its own clock
+        self._setpoint_ms: dict[tuple[int, int], int] = {}
 
     @property
     def links(self) -> tuple[Link, Link]:
@@ -206,6 +199,7 @@ class Vehicle:
             int(c.parse_errors[i]),
             int(c.rejected_setpoints[i]),
             self.mission.rejected if self.mission is not None else 0,
+            self.auth.rejected,
             self.ctx.encoding,
         )
 
@@ -255,6 +249,12 @@ class Vehicle:
     def send_marker(self, tel: tm.FleetTelemetry) -> None:
         self.agent.send(M.MAVLink_system_time_message(tel.time_usec, tel.time_boot_ms))
 
+    def send_keepalive(self, tel: tm.FleetTelemetry) -> None:
+        """A HEARTBEAT on the agent link outside the telemetry schedule (the lockstep wait)."""
+        msg = tm.build(M.MAVLINK_MSG_ID_HEARTBEAT, tel, self.index, self.status())
+        assert msg is not None
+        self.agent.send(msg)
+
     def send_adsb(self, messages: list[tm.Message]) -> None:
         for msg in messages:
             for link in self.links:
@@ -262,9 +262,10 @@ class Vehicle:
 
     # ----- incoming -----------------------------------------------------------------------
     def poll(self, link: Link) -> int:
-        """Read every datagram waiting on the link and handle its messages."""
+        """Read the datagrams waiting on the link (at most MAX_READS_PER_POLL: the selector
+        reports the rest) and handle their messages."""
         handled = 0
-        while True:
+        for _ in range(MAX_READS_PER_POLL):
             try:
                 data, addr = link.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -273,6 +274,10 @@ class Vehicle:
                 # e.g. ICMP port unreachable reported on the next recv: not our input
                 continue
             handled += 1
+            if not data or data[0] not in _MAGIC:
+                # every datagram of a MAVLink peer starts with a frame: not worth parsing
+                self.control.parse_errors[self.index] += 1
+                continue
             try:
                 msgs = link.parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises assorted errors on hostile input
@@ -287,23 +292,54 @@ class Vehicle:
             self.poll_mission()
             for msg in msgs:
                 try:
-                    self._handle(msg, link, (str(addr[0]), int(addr[1])))
+                    self._receive(msg, link, (str(addr[0]), int(addr[1])))
                 except Exception:  # a well-formed but absurd message must not stop the fleet
                     self.control.parse_errors[self.index] += 1
+        return handled
+
+    def _receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
+        """Admit (signing), note a lockstep answer, then act now or after the link faults."""
+        if msg.get_type() == "BAD_DATA":
+            self.control.parse_errors[self.index] += 1
+            return
+        if self.auth.admit(msg) is not None:
+            first = self.auth.first_refusal()
+            if first is not None:
+                self.event(M.MAV_SEVERITY_WARNING, first)
+            return
+        if msg.get_type() in _SETPOINTS and getattr(msg, "target_system", None) == self.sysid:
+            # the lockstep answer: taken on arrival, before any simulated link fault
+            self.control.answer_ms[self.index] = int(msg.time_boot_ms)
+        if self.uplink is not None and link is self.agent:
+            self.uplink.arrive((msg, addr))
+        else:
+            self._handle(msg, link, addr)
+
+    def release_uplink(self) -> None:
+        """End of a control period: act on what the faulted agent link delivers now."""
+        if self.uplink is None:
+            return
+        for msg, addr in self.uplink.release(self.core.t_s):
+            try:
+                self._handle(msg, self.agent, addr)
+            except Exception:  # as in poll: absurd input never stops the fleet
+                self.control.parse_errors[self.index] += 1
 
     def _handle(self, msg: tm.Message, link: Link, addr: Address) -> None:
         c = self.control
         i = self.index
         mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            c.parse_errors[i] += 1
-            return
         target = getattr(msg, "target_system", None)
-        if mtype in ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET"):
+        if mtype in _SETPOINTS:
             if target != self.sysid:
                 c.foreign_count[i] += 1
                 return
-            c.answer_ms[i] = int(msg.time_boot_ms)
+            sender = (msg.get_srcSystem(), msg.get_srcComponent())
+            t_ms = int(msg.time_boot_ms)
+            if t_ms < self._setpoint_ms.get(sender, -1):
+                self.core.reject(i)  # older than the one applied: never fly back in time
+                return
+            self._setpoint_ms[sender] = t_ms
             if mtype == "SET_POSITION_TARGET_LOCAL_NED":
                 self._velocity_setpoint(msg)
             else:
