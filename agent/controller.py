@@ -10,11 +10,12 @@ Interface:
     OwnView                              # the latest state of the agent's own vehicle
     AgentController(scenario, sysid, method="improved", output="velocity", topology=None)
         inputs:  .own_position(time_boot_ms, pos, vel), .own_attitude(time_boot_ms, r, p, y),
-                 .own_hud(airspeed_mps, throttle), .own_status(armed, custom_mode),
+                 .own_hud(airspeed_mps, throttle), .own_status(armed, mode, autopilot),
                  .neighbour(sysid, t_s, pos, vel), .set_param(name, value), .clock(ms)
         set-up:  .needed_params(), .ready()
         control: .mission_step(now_s) -> [messages to the vehicle]  (adopts a download)
-                 .engage_needed() -> (arm, guided)   # requests to send before the setpoint
+                 .engage_needed() -> (arm, guided)   # requests the vehicle still needs
+                 .guided_request() -> DO_SET_MODE params; .request_order() -> (before, after)
                  .compute(t_s) -> setpoint values     # velocity NED or roll/pitch/yaw/thrust
                  .progress_message() -> MISSION_SET_CURRENT | None  (leader, when it changes)
 """
@@ -41,7 +42,8 @@ from agent.summary import TickTimes
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
-from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED
+from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED
+from scenarios.modes import FLAG_GUIDED_ENABLED, Encoding, encoding_of
 from scenarios.route import Route
 
 # The yaw gains give the heading loop's lag, which sets the slot-keeping bandwidth.
@@ -70,7 +72,9 @@ class OwnView:
     airspeed_mps: float = 0.0
     throttle: float = 0.5
     armed: bool = False
-    custom_mode: int = -1
+    autopilot: int | None = None  # HEARTBEAT.autopilot: which mode encoding it speaks
+    mode: int | None = None  # scenarios.links MODE_*, decoded; None: unknown / another mode
+    was_guided: bool = False  # seen GUIDED once: a later HOLD is a pilot's (engage_needed)
     last_heartbeat_wall: float | None = None
 
 
@@ -141,8 +145,11 @@ class AgentController:
     def own_hud(self, airspeed_mps: float, throttle: float) -> None:
         self.own.airspeed_mps, self.own.throttle = airspeed_mps, throttle
 
-    def own_status(self, armed: bool, custom_mode: int) -> None:
-        self.own.armed, self.own.custom_mode = armed, custom_mode
+    def own_status(self, armed: bool, mode: int | None, autopilot: int | None = None) -> None:
+        """A heartbeat: arming, the mode decoded (scenarios.modes), the autopilot it names."""
+        self.own.armed, self.own.mode, self.own.autopilot = armed, mode, autopilot
+        if mode == MODE_GUIDED:
+            self.own.was_guided = True
 
     def neighbour(self, sysid: int, t_s: float, pos_ned_m: NDArray[np.float64],
                   vel_ned_mps: NDArray[np.float64]) -> None:
@@ -168,9 +175,31 @@ class AgentController:
         return True
 
     def engage_needed(self) -> tuple[bool, bool]:
-        """(arm, guided): the requests the agent sends before its setpoint, as its view of
-        the vehicle says they are still needed."""
-        return (not self.own.armed, self.own.custom_mode != MODE_GUIDED)
+        """(arm, guided): the requests its view of the vehicle says are still needed. GUIDED
+        (OFFBOARD) at start and after a failsafe took the vehicle out of it; not when a
+        pilot chose another mode after the agent flew (a GCS's HOLD, go-to or mission): an
+        offboard program leaves a pilot's choice to the pilot."""
+        mode = self.own.mode
+        guided = mode != MODE_GUIDED and (mode == MODE_FAILSAFE or not self.own.was_guided)
+        return (not self.own.armed, guided)
+
+    def _encoding(self) -> Encoding | None:
+        return None if self.own.autopilot is None else encoding_of(self.own.autopilot)
+
+    def guided_request(self) -> tuple[float, float, float]:
+        """DO_SET_MODE param1..3 for GUIDED in the encoding the vehicle's heartbeat names;
+        before any heartbeat, the generic request (GUIDED_ENABLED, no custom mode), which
+        fsitl reads either way."""
+        enc = self._encoding()
+        return enc.request(MODE_GUIDED) if enc is not None else (FLAG_GUIDED_ENABLED, 0.0, 0.0)
+
+    def request_order(self) -> tuple[bool, bool]:
+        """(before, after) the setpoint of its tick, where the GUIDED request goes: a generic
+        vehicle is switched first and flies the setpoint; PX4 enters OFFBOARD only with a
+        setpoint received, so after it (and flies that setpoint at once). Not knowing yet,
+        both: either way the tick flies the same."""
+        enc = self._encoding()
+        return (enc is None or not enc.px4, enc is None or enc.px4)
 
     # -- mission ------------------------------------------------------------------------
     def mission_step(self, now_s: float) -> list[mavlink.MAVLink_message]:

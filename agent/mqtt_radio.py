@@ -118,7 +118,7 @@ def own_state(agent: Agent) -> VehicleState | None:
     if gpi is None or pos is None:
         return None
     local = ned_to_local(pos)
-    mode = agent.own.custom_mode
+    mode = agent.own.mode  # decoded from the heartbeat in its own encoding
     return VehicleState.model_validate({
         **gpi_fields(gpi.time_boot_ms, gpi.lat, gpi.lon, gpi.alt, gpi.vx, gpi.vy, gpi.vz),
         "sysid": agent.cfg.sysid, "source": "agent",
@@ -126,7 +126,7 @@ def own_state(agent: Agent) -> VehicleState | None:
         "roll_deg": math.degrees(agent.own.roll_rad),
         "pitch_deg": math.degrees(agent.own.pitch_rad),
         "yaw_deg": math.degrees(agent.own.yaw_rad), "airspeed_mps": float(agent.own.airspeed_mps),
-        "mode": MODE_NAMES.get(mode, "UNKNOWN"), "armed": agent.own.armed,
+        "mode": "UNKNOWN" if mode is None else MODE_NAMES[mode], "armed": agent.own.armed,
         "failsafe": mode == MODE_FAILSAFE})
 
 

@@ -75,7 +75,8 @@ from agent.summary import summary_line
 from agent.topology import Topology, topology_for
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned
-from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
+from scenarios.modes import decode_heartbeat
 
 # Streams the agent needs at the control rate, requested like any offboard program does.
 STREAMS = (
@@ -175,6 +176,7 @@ class Agent:
         self._last_retry_wall = -math.inf
         self._last_own_heartbeat_s = -math.inf
         self._streams_requested = False
+        self._was_guided = False  # seen GUIDED once: a later HOLD is a pilot's (see _wants_guided)
         self.stop_reason: str | None = None
         self.bad_input = 0  # messages that raised in handle() (run_agents drops them)
 
@@ -256,7 +258,8 @@ class Agent:
         if kind == "HEARTBEAT":
             self.own.last_heartbeat_wall = time.monotonic()
             ctl.own_status(bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-                           msg.custom_mode)
+                           decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
+                                            msg.system_status), msg.autopilot)
         elif kind == "ATTITUDE":
             ctl.own_attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw)
         elif kind == "VFR_HUD":
@@ -296,13 +299,12 @@ class Agent:
             self._streams_requested = True
         self._engage()
 
-    def _engage(self) -> None:
-        arm, guided = self.ctl.engage_needed()
+    def _engage(self, guided: bool = True) -> None:
+        arm, wanted = self.ctl.engage_needed()
         if arm:
             self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if guided:
-            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-            self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, base, MODE_GUIDED)
+        if guided and wanted:
+            self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *self.ctl.guided_request())
 
     # -- control ------------------------------------------------------------------------
     def poll_free_running(self) -> None:
@@ -346,8 +348,10 @@ class Agent:
         if time_boot_ms == self.last_answered_ms and self.last_setpoint is not None:
             self._send(*self.last_setpoint)  # the marker was resent: answer it again
             return
+        # the requests share the setpoint's datagram, in the order the vehicle needs
+        before, after = self.ctl.request_order()
         if any(self.ctl.engage_needed()):
-            self._engage()  # precedes the setpoint on the same socket, so it is applied first
+            self._engage(guided=before)
         values = self.ctl.compute(time_boot_ms * 1e-3)
         progress = self.ctl.progress_message()  # before the setpoint: applied this tick
         if progress is not None:
@@ -355,6 +359,8 @@ class Agent:
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
         self._send(time_boot_ms, values)
+        if after and self.ctl.engage_needed()[1]:
+            self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *self.ctl.guided_request())
 
     def _send(self, time_boot_ms: int, values: tuple[float, ...]) -> None:
         if self.cfg.output == "velocity":

@@ -48,11 +48,12 @@ from agent.methods import get_method
 from agent.process import STREAMS, position_ints_to_ned
 from agent.topology import topology_for
 from fdm import telemetry as tm
-from fdm.core import FleetCore
+from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.mission import MissionServer
 from fdm.streams import STREAM_IDS, StreamSchedule
 from scenarios import Scenario
 from scenarios.links import AGENT_COMPID, CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 from scenarios.schema import MAVLINK_MAX_SYSID
 
@@ -81,6 +82,7 @@ class BatchConfig:
     method: str = "improved"
     output: str = "velocity"  # velocity | attitude
     duration_s: float | None = None  # None: the scenario's
+    autopilot: str = DEFAULT_AUTOPILOT  # the vehicles' convention, as fdm --autopilot
 
 
 @dataclass(frozen=True)
@@ -136,7 +138,8 @@ class BatchFlight:
         GCS link's GLOBAL_POSITION_INT fields of the whole fleet each time it is due."""
         sc = self.scenario = cfg.scenario
         self.cfg = cfg
-        self.core = core = FleetCore(sc)
+        self.encoding = ENCODINGS[cfg.autopilot]
+        self.core = core = FleetCore(sc, rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
         self.sysids = core.sysids
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
         topology = topology_for(sc, get_method(cfg.method))
@@ -203,7 +206,9 @@ class BatchFlight:
                 self._send_gcs(k, gcs_due, tel)
             for msgid in agent_due:
                 if msgid == _HB:
-                    ctl.own_status(bool(c.armed[k]), int(c.mode[k]))
+                    # the heartbeat's mode, decoded: the core's own (FAILSAFE included)
+                    ctl.own_status(bool(c.armed[k]), int(c.mode[k]),
+                                   self.encoding.mav_autopilot)
                 elif msgid == _GPI:
                     ctl.own_position(t_ms, pos[k], vel[k])
                 elif msgid == _ATT:
@@ -231,7 +236,8 @@ class BatchFlight:
         c = core.control
         status = tm.VehicleStatus(self.sysids[k], int(c.mode[k]), bool(c.armed[k]),
                                   int(c.foreign_count[k]), int(c.parse_errors[k]),
-                                  int(c.rejected_setpoints[k]), 0)
+                                  int(c.rejected_setpoints[k]), 0,
+                                  encoding=self.encoding)
         frames: list[bytes] = []
         for msgid in due:
             msg = (self._server(k).mission_current() if msgid == _MC
@@ -243,11 +249,11 @@ class BatchFlight:
         if frames:
             gcs.sink(b"".join(frames))
 
-    def _engage(self, k: int) -> None:
-        arm, guided = self.controllers[k].engage_needed()
+    def _engage(self, k: int, guided: bool = True) -> None:
+        arm, wanted = self.controllers[k].engage_needed()
         if arm:
             self.core.set_armed(k, True)
-        if guided:
+        if guided and wanted:
             self.core.request_mode(k, MODE_GUIDED)
 
     def _start(self) -> None:
@@ -273,8 +279,9 @@ class BatchFlight:
         for k, ctl in enumerate(self.controllers):
             if k == self.leader:
                 self._to_leader_vehicle(ctl.mission_step(t_s))
+            before, after = ctl.request_order()  # as agent/process.py orders them
             if any(ctl.engage_needed()):
-                self._engage(k)
+                self._engage(k, guided=before)
             values = ctl.compute(t_s)
             progress = ctl.progress_message()
             if progress is not None:
@@ -285,6 +292,8 @@ class BatchFlight:
             else:
                 q = _f32(euler_to_quaternion(values[0], values[1], values[2]))
                 core.set_attitude(k, tuple(float(x) for x in q), float(np.float32(values[3])))
+            if after and ctl.engage_needed()[1]:
+                core.request_mode(k, MODE_GUIDED)
 
     def run(self, stop: Callable[[], bool] = lambda: False) -> BatchResult:
         wall0 = time.monotonic()

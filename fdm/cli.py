@@ -25,6 +25,7 @@ from scenarios.links import (
     port_arg,
     positive_arg,
 )
+from scenarios.modes import add_autopilot_argument
 from scenarios.signing import add_signing_arguments, key_from_args
 
 
@@ -52,6 +53,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_signing_arguments(parser)
     parser.add_argument("--no-radio", action="store_true",
                         help="relay no neighbour states to the agents (they use --radio mqtt)")
+    add_autopilot_argument(parser)
 
 
 def _fail(message: str) -> int:
@@ -92,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         lockstep_timeout_s=args.lockstep_timeout, signing_key=signing_key,
         link_faults=LinkFaults(args.link_loss, args.link_latency_ms, args.link_duplicate,
                                args.link_reorder_ms), radio=not args.no_radio,
+        autopilot=args.autopilot,
     )  # fmt: skip
     try:
         sim = Sim(config)

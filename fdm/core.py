@@ -20,6 +20,11 @@ Interface:
         .loops, .airframe, .radio, .wind_ned_mps, .home, .fs_timeout_s
         .snapshot() -> FleetTelemetry     # also kept as .telemetry (what set_mode reads)
         .set_mode / .set_armed / .set_velocity / .set_attitude / .reject / .apply(inputs)
+        .request_mode(i, mode) -> MAV_RESULT  # a ground station's or agent's request, by rules
+        .reposition(i, target_ned_m, radius_m, speed_mps, change_mode) -> MAV_RESULT (go-to)
+        .plans[i]: MissionPlan | None     # the mission MISSION flies (set by the MAVLink layer)
+        .mission_index(i) -> int | None   # the point MISSION flies to now
+    ModeRules, PX4_RULES, GENERIC_RULES   # which mode requests an autopilot convention honours
         .events[i]                        # queued (severity, text) of aircraft i
         .relay(payloads_by_sysid) -> [(to_sysid, payload)]   # the radio, once per tick
         .intruders_due() -> IntruderTelemetry | None          # ADSB_VEHICLE schedule
@@ -41,6 +46,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops
 from fdm.model import Actuators, FleetState, initial_state, step
 from fdm.params import ParamSpec, ParamTable
@@ -51,6 +57,7 @@ from scenarios.links import (
     MODE_FAILSAFE,
     MODE_GUIDED,
     MODE_HOLD,
+    MODE_MISSION,
     MODE_NAMES,
     PHYSICS_DT_S,
     SIM_EPOCH_US,
@@ -73,6 +80,41 @@ PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
 
 
+@dataclass(frozen=True)
+class ModeRules:
+    """What an autopilot convention demands of a mode change (fdm --autopilot).
+
+    offboard_window_s: entering GUIDED needs a setpoint received within this many seconds,
+    else the request is TEMPORARILY_REJECTED; setpoints received outside GUIDED are kept
+    (not flown, not counted as rejected) and the latest is flown on entry, as PX4 keeps the
+    offboard setpoint. None: no condition, setpoints outside GUIDED are rejected.
+    failsafe_holds: a lost stream leaves GUIDED for a hold that only a new GUIDED request
+    ends (PX4); False: the next setpoint resumes GUIDED by itself.
+    """
+
+    offboard_window_s: float | None = None
+    failsafe_holds: bool = False
+
+
+GENERIC_RULES = ModeRules()
+PX4_RULES = ModeRules(offboard_window_s=0.5, failsafe_holds=True)
+# MISSION: the next point is taken within this horizontal distance of the current one (PX4's
+# fixed-wing acceptance is about the turn radius; the go-to's circle, 80 m, turns onto it)
+MISSION_ACCEPT_M = 80.0
+
+
+@dataclass
+class MissionPlan:
+    """A mission as the vehicle flies it in MISSION: points in NED, each leg's speed (NaN:
+    cruise; speeds_mps[k] is flown from point k on), what follows the last point."""
+
+    points_ned_m: FloatArray  # (K, 3)
+    speeds_mps: FloatArray  # (K,)
+    loop: bool = False  # else circle the last point (PX4 loiters at a mission's end)
+    loiter_radius_m: float = DEFAULT_LOITER_RADIUS_M
+    index: int = 0  # the point flown to
+
+
 @dataclass
 class FleetControl:
     """Per-aircraft mode, arming and latest setpoint, as arrays the core reads in one go."""
@@ -92,6 +134,11 @@ class FleetControl:
     foreign_count: IntArray
     parse_errors: IntArray
     rejected_setpoints: IntArray
+    sp_seen_s: FloatArray  # sim time of the latest well-formed setpoint, flown or not
+    goto_active: BoolArray  # HOLD flies to (and circles) a point: a go-to (DO_REPOSITION)
+    goto_ne_m: FloatArray  # (N, 2) its north / east, local NED
+    goto_radius_m: FloatArray  # signed: > 0 clockwise
+    goto_speed_mps: FloatArray  # NaN: cruise
 
     @classmethod
     def create(cls, heading_rad: FloatArray, alt_m: FloatArray, cruise_mps: float) -> FleetControl:
@@ -116,6 +163,11 @@ class FleetControl:
             foreign_count=zeros(),
             parse_errors=zeros(),
             rejected_setpoints=zeros(),
+            sp_seen_s=np.full(n, -np.inf),
+            goto_active=np.zeros(n, dtype=bool),
+            goto_ne_m=np.zeros((n, 2)),
+            goto_radius_m=np.full(n, DEFAULT_LOITER_RADIUS_M),
+            goto_speed_mps=np.full(n, np.nan),
         )
 
 
@@ -162,8 +214,10 @@ class FleetCore:
         loss: float | None = None,
         latency_ms: float | None = None,
         seed: int | None = None,
+        rules: ModeRules = GENERIC_RULES,
     ) -> None:
         sc = self.scenario = scenario
+        self.rules = rules
         self.sysids: list[int] = list(sc.drone_ids)
         n = self.n = len(self.sysids)
         self.index_of = {s: k for k, s in enumerate(self.sysids)}
@@ -186,6 +240,9 @@ class FleetCore:
         )
         self.act = Actuators(np.zeros(n), np.zeros(n), self.state.throttle.copy())
         self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
+        # the latest setpoint of each aircraft, replayed on entering GUIDED (ModeRules)
+        self._kept: list[VelocityInput | AttitudeInput | None] = [None] * n
+        self.plans: list[MissionPlan | None] = [None] * n
         # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
         self.loops.prime(self.state, self._commands())
         self.params = ParamTable(self._param_specs())
@@ -376,6 +433,7 @@ class FleetCore:
         if old == mode:
             return
         tel = self.telemetry
+        c.goto_active[i] = False  # a go-to ends with any mode change (reposition sets it after)
         if mode in (MODE_HOLD, MODE_FAILSAFE):
             c.hold_heading_rad[i] = tel.yaw_rad[i]
             c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
@@ -394,12 +452,102 @@ class FleetCore:
         else:
             self.event(i, M.MAV_SEVERITY_INFO, f"Mode {MODE_NAMES[mode]} ({why})")
 
-    def request_mode(self, i: int, mode: int) -> None:
-        """A ground station's or agent's mode change: GUIDED during a failsafe is already
-        guided (the next setpoint ends the failsafe)."""
-        if mode == MODE_GUIDED and int(self.control.mode[i]) == MODE_FAILSAFE:
-            return
+    def request_mode(self, i: int, mode: int) -> int:
+        """A ground station's or agent's mode change, by the rules; the MAV_RESULT that says
+        what happened. FAILSAFE cannot be requested. Generic rules: GUIDED during a failsafe
+        is already guided (the next setpoint ends the failsafe). PX4 rules: GUIDED needs a
+        setpoint within offboard_window_s and flies the latest one at once."""
+        c = self.control
+        old = int(c.mode[i])
+        window = self.rules.offboard_window_s
+        if mode == MODE_MISSION:
+            return self._start_mission(i)
+        if mode not in (MODE_HOLD, MODE_GUIDED):
+            return int(M.MAV_RESULT_DENIED)
+        if mode == MODE_GUIDED and old == MODE_FAILSAFE and not self.rules.failsafe_holds:
+            return int(M.MAV_RESULT_ACCEPTED)
+        if mode != MODE_GUIDED or window is None or old == MODE_GUIDED:
+            self.set_mode(i, mode, "request")
+            return int(M.MAV_RESULT_ACCEPTED)
+        kept = self._kept[i]
+        seen_s = float(c.sp_seen_s[i])
+        if kept is None or self.t_s - seen_s > window:
+            return int(M.MAV_RESULT_TEMPORARILY_REJECTED)
         self.set_mode(i, mode, "request")
+        self._fly(kept)
+        c.sp_time_s[i] = seen_s  # the stream's age counts from the setpoint, not the switch
+        return int(M.MAV_RESULT_ACCEPTED)
+
+    def _start_mission(self, i: int) -> int:
+        """MISSION from the first point of ``plans[i]``; DENIED without a mission."""
+        plan = self.plans[i]
+        if plan is None or len(plan.points_ned_m) == 0:
+            return int(M.MAV_RESULT_DENIED)
+        self.set_mode(i, MODE_MISSION, "request")
+        plan.index = 0
+        self._aim(i, plan)
+        return int(M.MAV_RESULT_ACCEPTED)
+
+    def _aim(self, i: int, plan: MissionPlan) -> None:
+        """MISSION steers with the go-to's law, to the plan's current point."""
+        c = self.control
+        k = plan.index
+        last = k == len(plan.points_ned_m) - 1 and not plan.loop
+        c.goto_active[i] = True
+        c.goto_ne_m[i] = plan.points_ned_m[k, :2]
+        c.hold_alt_m[i] = -plan.points_ned_m[k, 2]
+        # a point passed on the way: a small circle, so the field points at it until taken
+        c.goto_radius_m[i] = plan.loiter_radius_m if last else MISSION_ACCEPT_M / 4
+        c.goto_speed_mps[i] = plan.speeds_mps[k - 1] if k > 0 else math.nan
+
+    def mission_index(self, i: int) -> int | None:
+        plan = self.plans[i]
+        if int(self.control.mode[i]) != MODE_MISSION or plan is None:
+            return None
+        return plan.index
+
+    def _advance_missions(self) -> None:
+        for k in np.flatnonzero(self.control.mode == MODE_MISSION):
+            i = int(k)
+            plan = self.plans[i]
+            if plan is None:
+                continue
+            n = len(plan.points_ned_m)
+            if plan.index == n - 1 and not plan.loop:
+                continue  # circling the last point
+            d = float(np.hypot(*(self.state.pos_ned_m[i, :2] - plan.points_ned_m[plan.index, :2])))
+            if d < MISSION_ACCEPT_M:
+                plan.index = (plan.index + 1) % n
+                self._aim(i, plan)
+
+    def _fly(self, inp: VelocityInput | AttitudeInput) -> None:
+        if isinstance(inp, VelocityInput):
+            self.set_velocity(inp.index, inp.v_ned_mps)
+        else:
+            self.set_attitude(inp.index, inp.q_wxyz, inp.thrust)
+
+    def reposition(self, i: int, target_ned_m: npt.ArrayLike, radius_m: float,
+                   speed_mps: float | None, change_mode: bool) -> int:
+        """Fly to a point and circle it (radius > 0 clockwise), in HOLD: the go-to of
+        MAV_CMD_DO_REPOSITION. Outside HOLD it needs ``change_mode`` (the command's
+        MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), else DENIED: never accepted without effect."""
+        c = self.control
+        target = np.array(target_ned_m, dtype=np.float64)
+        if target.shape != (3,) or not np.isfinite(target).all() or not math.isfinite(radius_m):
+            return int(M.MAV_RESULT_DENIED)
+        if int(c.mode[i]) != MODE_HOLD:
+            if not change_mode:
+                return int(M.MAV_RESULT_DENIED)
+            self.set_mode(i, MODE_HOLD, "reposition")
+        c.goto_active[i] = True
+        c.goto_ne_m[i] = target[:2]
+        c.hold_alt_m[i] = -target[2]
+        c.goto_radius_m[i] = radius_m
+        c.goto_speed_mps[i] = math.nan if speed_mps is None else speed_mps
+        pos = self.telemetry.pos_ned_m[i]
+        self.event(i, M.MAV_SEVERITY_INFO,
+                   f"Reposition: {math.hypot(*(target[:2] - pos[:2])):.0f} m away")
+        return int(M.MAV_RESULT_ACCEPTED)
 
     def set_armed(self, i: int, armed: bool) -> None:
         c = self.control
@@ -410,16 +558,22 @@ class FleetCore:
     def reject(self, i: int) -> None:
         self.control.rejected_setpoints[i] += 1
 
-    def _accept(self, i: int) -> bool:
+    def _accept(self, i: int, inp: VelocityInput | AttitudeInput) -> bool:
+        """Whether a well-formed setpoint is flown now (see ModeRules for the others)."""
         c = self.control
         mode = int(c.mode[i])
-        if mode not in (MODE_GUIDED, MODE_FAILSAFE):
+        keep = self.rules.offboard_window_s is not None
+        if keep:
+            c.sp_seen_s[i] = self.t_s
+            self._kept[i] = inp
+        if mode == MODE_GUIDED or (mode == MODE_FAILSAFE and not self.rules.failsafe_holds):
+            c.sp_time_s[i] = self.t_s
+            if mode == MODE_FAILSAFE:
+                self.set_mode(i, MODE_GUIDED, "stream resumed")
+            return True
+        if not keep:
             self.reject(i)
-            return False
-        c.sp_time_s[i] = self.t_s
-        if mode == MODE_FAILSAFE:
-            self.set_mode(i, MODE_GUIDED, "stream resumed")
-        return True
+        return False
 
     def set_velocity(self, i: int, v_ned_mps: Sequence[float]) -> bool:
         """A ground-velocity setpoint: flown as airspeed, heading and pitch (air-relative)."""
@@ -427,7 +581,7 @@ class FleetCore:
         if not np.isfinite(v).all():
             self.reject(i)
             return False
-        if not self._accept(i):
+        if not self._accept(i, VelocityInput(i, (float(v[0]), float(v[1]), float(v[2])))):
             return False
         air = v - self.wind_ned_mps  # the loops track airspeed: make it air-relative
         c = self.control
@@ -448,7 +602,8 @@ class FleetCore:
                                                       and not math.isfinite(thrust)):
             self.reject(i)
             return False
-        if not self._accept(i):
+        if not self._accept(i, AttitudeInput(i, (float(q[0]), float(q[1]), float(q[2]),
+                                                  float(q[3])), thrust)):
             return False
         w, x, y, z = q / norm
         c = self.control
@@ -474,6 +629,7 @@ class FleetCore:
     def step(self) -> None:
         """One control period: failsafe, commands, loops and physics substeps, time."""
         self._apply_failsafe()
+        self._advance_missions()
         self._physics()
         self.t_us += PERIOD_US
 
@@ -497,11 +653,19 @@ class FleetCore:
             ALT_HOLD_PITCH_MAX_RAD,
         )
         throttle = np.where(np.isnan(c.sp_throttle), s.throttle, c.sp_throttle)
+        hold_heading: FloatArray = c.hold_heading_rad
+        hold_airspeed: FloatArray | float = af.airspeed_cruise_mps
+        going = c.goto_active & ~guided
+        if going.any():  # only with a go-to set: other flights compute exactly as before
+            course = goto_course(s.pos_ned_m[:, :2], c.goto_ne_m, c.goto_radius_m)
+            hold_heading = np.where(going, course, hold_heading)
+            speed = np.clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+            hold_airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
         return Commands(
             attitude_mode=guided & c.sp_attitude,
-            airspeed_mps=np.where(guided, c.sp_airspeed_mps, af.airspeed_cruise_mps),
+            airspeed_mps=np.where(guided, c.sp_airspeed_mps, hold_airspeed),
             pitch_rad=np.where(guided, c.sp_pitch_rad, hold_pitch),
-            heading_rad=np.where(guided, c.sp_heading_rad, c.hold_heading_rad),
+            heading_rad=np.where(guided, c.sp_heading_rad, hold_heading),
             roll_rad=np.where(guided, c.sp_roll_rad, 0.0),
             throttle=throttle,
         )

@@ -11,7 +11,7 @@ the core to t_k+1.
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
               duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s,
-              signing_key, link_faults, radio)
+              signing_key, link_faults, radio, autopilot)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
@@ -29,12 +29,13 @@ from dataclasses import dataclass
 from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
-from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, FleetCore
+from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.linkfaults import LinkFaults
 from fdm.radio import packets_from_telemetry
 from fdm.vehicle import Link, Vehicle, VehicleContext
 from scenarios import Scenario
 from scenarios.links import CONTROL_PERIOD_S
+from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 
 Address = tuple[str, int]
@@ -62,6 +63,7 @@ class SimConfig:
     signing_key: bytes | None = None  # commands must be MAVLink 2 signed (fdm/auth.py)
     link_faults: LinkFaults | None = None  # on every agent -> vehicle link
     radio: bool = True  # False: agents hear each other elsewhere (MQTT); relay nothing
+    autopilot: str = DEFAULT_AUTOPILOT  # px4 | generic: identity, mode encoding and rules
 
 
 @dataclass(frozen=True)
@@ -88,8 +90,10 @@ class Sim:
         self.config = cfg = config
         sc = cfg.scenario
         self.scenario = sc
+        encoding = ENCODINGS[cfg.autopilot]
         self.core = core = FleetCore(sc, gains=cfg.gains, loss=cfg.loss,
-                                     latency_ms=cfg.latency_ms, seed=cfg.seed)
+                                     latency_ms=cfg.latency_ms, seed=cfg.seed,
+                                     rules=PX4_RULES if encoding.px4 else GENERIC_RULES)
         self.sysids = core.sysids
         self.n = core.n
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
@@ -108,6 +112,7 @@ class Sim:
             signing_key=cfg.signing_key,
             link_faults=cfg.link_faults,
             seed=sc.seed if cfg.seed is None else cfg.seed,
+            encoding=encoding,
         )
         self.vehicles: list[Vehicle] = []
         try:

@@ -48,6 +48,7 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm import commands
 from fdm import telemetry as tm
 from fdm.auth import Authoriser
 from fdm.core import FleetControl, FleetCore
@@ -56,7 +57,8 @@ from fdm.mission import MissionServer, is_mission_message
 from fdm.streams import STREAM_IDS, STREAM_INDEX, StreamSchedule
 from scenarios.datagrams import DatagramParser
 from scenarios.frames import HomeLike
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, VEHICLE_COMPID
+from scenarios.links import VEHICLE_COMPID
+from scenarios.modes import ENCODINGS, Encoding
 from scenarios.route import Route
 
 M = mavlink2
@@ -78,6 +80,8 @@ MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed send
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
 _IGNORE_VEL = 8 | 16 | 32
 _VELOCITY_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED)
+# forward / right / down, rotated by the heading as PX4 reads them (MAVProxy's `velocity`)
+_BODY_FRAMES = (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD)
 _IGNORE_THRUST = 64
 _IGNORE_ATTITUDE = 128
 
@@ -93,6 +97,7 @@ class VehicleContext:
     signing_key: bytes | None = None  # MAVLink 2 signing required for commands (fdm/auth.py)
     link_faults: LinkFaults | None = None  # on every agent link (fdm/linkfaults.py)
     seed: int = 0  # of the link faults
+    encoding: Encoding = ENCODINGS["generic"]  # the autopilot convention (fdm --autopilot)
 
 
 class Link(StreamSchedule):
@@ -199,6 +204,7 @@ class Vehicle:
             int(c.rejected_setpoints[i]),
             self.mission.rejected if self.mission is not None else 0,
             self.auth.rejected,
+            self.ctx.encoding,
         )
 
     # ----- outgoing -----------------------------------------------------------------------
@@ -234,7 +240,13 @@ class Vehicle:
         self.events.clear()
 
     def _mission_current(self) -> tm.Message | None:
-        return None if self.mission is None else self.mission.mission_current()
+        if self.mission is None:
+            return None
+        k = self.core.mission_index(self.index)
+        seqs = self.mission.point_seqs
+        if k is not None and seqs is not None and k < len(seqs):
+            self.mission.current = seqs[k]  # MISSION: the item the vehicle flies to
+        return self.mission.mission_current()
 
     def poll_mission(self) -> None:
         """Upload timeouts: re-request a missing item or cancel; never waits."""
@@ -348,9 +360,14 @@ class Vehicle:
         elif mtype == "COMMAND_LONG":
             self._command(msg, link, addr)
         elif mtype == "COMMAND_INT":
-            link.reply(self._ack(int(msg.command), M.MAV_RESULT_UNSUPPORTED, msg), addr)
+            self._command_int(msg, link, addr)
         elif mtype == "SET_MODE":
-            self._mode_request(int(msg.base_mode), int(msg.custom_mode))
+            # no ACK is due for SET_MODE, but PX4 answers it as a DO_SET_MODE: clients that
+            # wait for one (or log it) see the truth
+            result = commands.set_mode(self.core, self.index, self.ctx.encoding,
+                                       int(msg.base_mode), int(msg.custom_mode),
+                                       mission=self._stored_route())
+            link.reply(self._ack(M.MAV_CMD_DO_SET_MODE, result, msg), addr)
         elif mtype == "PARAM_REQUEST_LIST":
             for k in range(self.core.params.count):
                 link.reply(self._param_value(k), addr)
@@ -376,9 +393,8 @@ class Vehicle:
         t_us = self.core.t_us
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             self.set_armed(msg.param1 >= 0.5)
-        elif cmd == M.MAV_CMD_DO_SET_MODE:
-            if not self._mode_request(int(msg.param1), int(msg.param2)):
-                result = M.MAV_RESULT_DENIED
+        elif cmd in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION):
+            result = self._mode_command(cmd, commands.CommandArgs.of(msg))
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not math.isfinite(msg.param2) or not link.set_interval(
                 int(msg.param1), float(msg.param2), t_us
@@ -418,18 +434,26 @@ class Vehicle:
         for f in followups:
             link.reply(f, addr)
 
+    def _command_int(self, msg: tm.Message, link: Link, addr: Address) -> None:
+        """COMMAND_INT: the commands that take a position or a mode; the rest are COMMAND_LONG
+        only (UNSUPPORTED here, as MAVLink has it)."""
+        cmd = int(msg.command)
+        result = M.MAV_RESULT_UNSUPPORTED
+        if cmd in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION):
+            result = self._mode_command(cmd, commands.CommandArgs.of(msg))
+        link.reply(self._ack(cmd, result, msg), addr)
+
     # ----- mode / arming ------------------------------------------------------------------
-    def _mode_request(self, base: int, custom: int) -> bool:
-        """DO_SET_MODE / SET_MODE: custom_mode HOLD / GUIDED selects directly; otherwise
-        GUIDED_ENABLED in base_mode means GUIDED, else HOLD. FAILSAFE cannot be requested."""
-        if base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and custom in (MODE_HOLD, MODE_GUIDED):
-            target = custom
-        elif base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and custom == MODE_FAILSAFE:
-            return False
-        else:
-            target = MODE_GUIDED if base & M.MAV_MODE_FLAG_GUIDED_ENABLED else MODE_HOLD
-        self.core.request_mode(self.index, target)
-        return True
+    def _mode_command(self, cmd: int, args: commands.CommandArgs) -> int:
+        if cmd == M.MAV_CMD_DO_REPOSITION:
+            return commands.reposition(self.core, self.index, args)
+        if not all(math.isfinite(p) for p in (args.param1, args.param2, args.param3)):
+            return int(M.MAV_RESULT_DENIED)
+        return commands.set_mode(self.core, self.index, self.ctx.encoding, int(args.param1),
+                                 int(args.param2), int(args.param3), self._stored_route())
+
+    def _stored_route(self) -> Route | None:
+        return None if self.mission is None else self.mission.route
 
     def set_mode(self, mode: int, why: str) -> None:
         self.core.set_mode(self.index, mode, why)
@@ -439,13 +463,16 @@ class Vehicle:
 
     # ----- setpoints ----------------------------------------------------------------------
     def _velocity_setpoint(self, msg: tm.Message) -> None:
-        if (
-            int(msg.type_mask) & _IGNORE_VEL
-            or int(msg.coordinate_frame) not in _VELOCITY_FRAMES
-        ):
+        frame = int(msg.coordinate_frame)
+        if int(msg.type_mask) & _IGNORE_VEL or frame not in _VELOCITY_FRAMES + _BODY_FRAMES:
             self.core.reject(self.index)
             return
-        self.core.set_velocity(self.index, (msg.vx, msg.vy, msg.vz))
+        vx, vy = float(msg.vx), float(msg.vy)
+        if frame in _BODY_FRAMES:
+            yaw = float(self.core.telemetry.yaw_rad[self.index])
+            vx, vy = (vx * math.cos(yaw) - vy * math.sin(yaw),
+                      vx * math.sin(yaw) + vy * math.cos(yaw))
+        self.core.set_velocity(self.index, (vx, vy, msg.vz))
 
     def _attitude_setpoint(self, msg: tm.Message) -> None:
         mask = int(msg.type_mask)

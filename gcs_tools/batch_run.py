@@ -37,7 +37,8 @@ def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
     recorder = TlogRecorder(result.tlog) if as_tlog else None
     positions = None if as_tlog else PositionRecord()
     try:
-        flight = BatchFlight(BatchConfig(scenario, cfg.method, cfg.output, cfg.duration_s),
+        flight = BatchFlight(BatchConfig(scenario, cfg.method, cfg.output, cfg.duration_s,
+                                         cfg.autopilot),
                              recorder.datagram if recorder is not None else None, positions)
         flight.run()
         agent_summary.record(cfg.out_dir, [

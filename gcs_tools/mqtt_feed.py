@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.metrics import all_pairs, formation_error_m, pair_distances
 from scenarios.links import MODE_FAILSAFE, MODE_NAMES, VEHICLE_COMPID
+from scenarios.modes import decode_heartbeat
 from scenarios.mqtt import (
     SwarmState,
     VehicleEvent,
@@ -55,18 +56,18 @@ class VehicleView:
     local_m: tuple[float, float, float] | None = None  # x north, y east, alt up
     attitude_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     airspeed_mps: float = 0.0
-    custom_mode: int | None = None
+    heard: bool = False  # a heartbeat seen
+    mode_id: int | None = None  # scenarios.links MODE_*, decoded in the heartbeat's encoding
     armed: bool = False
     next_state_s: float = 0.0
 
     @property
     def mode(self) -> str:
-        return "UNKNOWN" if self.custom_mode is None else MODE_NAMES.get(self.custom_mode,
-                                                                        "UNKNOWN")
+        return "UNKNOWN" if self.mode_id is None else MODE_NAMES[self.mode_id]
 
     @property
     def failsafe(self) -> bool:
-        return self.custom_mode == MODE_FAILSAFE
+        return self.mode_id == MODE_FAILSAFE
 
 
 def _text(value: object) -> str:
@@ -145,9 +146,11 @@ class FeedCore:
         return out
 
     def _heartbeat(self, v: VehicleView, msg: mavlink.MAVLink_message) -> None:
-        previous_mode, previous_fs = (v.mode if v.custom_mode is not None else None), v.failsafe
+        previous_mode, previous_fs = (v.mode if v.heard else None), v.failsafe
         v.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        v.custom_mode = int(msg.custom_mode)
+        v.heard = True
+        v.mode_id = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
+                                     msg.system_status)
         if v.mode != previous_mode:
             self._events.append((v, {"kind": "mode", "mode": v.mode,
                                      "previous_mode": previous_mode,

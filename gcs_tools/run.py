@@ -39,6 +39,7 @@ from scenarios.links import (
     positive_int_arg,
 )
 from scenarios.loader import DEFAULT_SCENARIO
+from scenarios.modes import DEFAULT_AUTOPILOT, add_autopilot_argument
 from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
 
 if TYPE_CHECKING:
@@ -75,6 +76,7 @@ class RunConfig:
     mqtt_feed: tuple[str, int] | None = None  # run `fsitl mqtt-bridge` to this broker
     engine: str = "mavlink"  # mavlink | batch (in process, lockstep, batch/engine.py)
     lockstep_timeout_s: float | None = None  # None: the fdm's default
+    autopilot: str = DEFAULT_AUTOPILOT  # the fdm's --autopilot (px4 | generic)
 
 
 @dataclass
@@ -240,7 +242,7 @@ def prepare_run_dir(cfg: RunConfig) -> Path:
         {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
          "speedup": cfg.speedup, "seed": cfg.scenario.seed,
          "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
-         "engine": cfg.engine}, indent=2) + "\n")
+         "engine": cfg.engine, "autopilot": cfg.autopilot}, indent=2) + "\n")
     return scenario_path
 
 
@@ -308,7 +310,8 @@ def fly(cfg: RunConfig) -> RunResult:
             raise _AbortError
         fdm_cmd = [py, "-m", "fdm", str(scenario_path), *clock_args,
                    "--gcs", f"127.0.0.1:{relay.port}", "--agent-base-port", str(base),
-                   *(["--no-radio"] if cfg.radio == "mqtt" else [])]
+                   *(["--no-radio"] if cfg.radio == "mqtt" else []),
+                   "--autopilot", cfg.autopilot]
         if cfg.duration_s is not None:
             fdm_cmd += ["--duration", f"{cfg.duration_s:g}"]
         fdm_cmd += cfg.fdm_args
@@ -424,6 +427,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--engine", choices=("mavlink", "batch"), default="mavlink",
                         help="mavlink: fdm and agent processes over UDP (default); batch: "
                              "the same lockstep flight in this process, no sockets")
+    add_autopilot_argument(parser)
     parser.add_argument("--agents-per-process", type=positive_int_arg, default=None, metavar="K",
                         help="agents carried by one process (default: 1 up to "
                              f"{ONE_PER_PROCESS_MAX} drones, else about {HOSTS_PER_CORE} "
@@ -548,7 +552,8 @@ def run(args: argparse.Namespace) -> int:
                     agents_per_process=args.agents_per_process, signing_key=signing_key,
                     fdm_args=_link_fault_args(args), radio=args.radio,
                     broker=args.broker, mqtt_prefix=args.mqtt_prefix, mqtt_feed=args.mqtt,
-                    engine=args.engine, lockstep_timeout_s=args.lockstep_timeout)
+                    engine=args.engine, lockstep_timeout_s=args.lockstep_timeout,
+                    autopilot=args.autopilot)
     from agent.cli import radio_arguments_error
 
     radio_error = radio_arguments_error(args)

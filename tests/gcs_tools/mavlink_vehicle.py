@@ -38,7 +38,8 @@ class ScriptedVehicle:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
             mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         return self._pack(mavlink.MAVLink_heartbeat_message(
-            mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_PX4, base, custom_mode,
+            # fsitl's generic numbers (custom_mode = MODE_*): decoded as such by the feed
+            mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_GENERIC, base, custom_mode,
             mavlink.MAV_STATE_ACTIVE, 3))
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> bytes:
