@@ -50,7 +50,7 @@ from agent.slots import (
     max_formation_turn_rate,
     slot_offsets_frd,
 )
-from agent.topology import TopologyRow
+from agent.topology_row import TopologyRow
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
 from scenarios.route import Route

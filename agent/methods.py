@@ -43,7 +43,7 @@ from agent.cbf import CbfConfig, CbfFilter, barriers
 from agent.field import obstacle_corrections, pair_corrections
 from agent.limits import Limits
 from agent.orca import OrcaConfig, bound_to_fixed_wing, orca_velocity
-from agent.topology import TopologyRow
+from agent.topology_row import TopologyRow
 from scenarios import Scenario
 
 FloatArray = NDArray[np.float64]

@@ -2,8 +2,9 @@
 
 Interface
 ---------
-- ``TopologyRow``: what agent i needs for its correction: neighbour ``ids`` (sorted), weights
-  a_ij, desired distances d_ij, attraction constants k_ij, and the field parameters.
+- ``TopologyRow`` (in ``agent.topology_row``, which ``agent.methods`` imports): what agent i
+  needs for its correction: neighbour ``ids`` (sorted), weights a_ij, desired distances
+  d_ij, attraction constants k_ij, and the field parameters.
 - ``Topology``: all rows; ``row(i)``, ``weight_matrix()``, ``k_matrix()`` (N x N in
   ``ids`` order, for ``field.batch_pair_corrections``).
 - ``topology_for(scenario, method)``: ``method`` is a name or any object with ``name``,
@@ -23,6 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.field import ObstacleFieldParams, PairFieldParams, k_balance
+from agent.methods import get_method
+from agent.topology_row import TopologyRow
 from scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -39,30 +42,6 @@ class TopologyRule(Protocol):
     def uses_weights(self) -> bool: ...
 
     def neighbours(self, scenario: Scenario, i: int) -> list[int]: ...
-
-
-@dataclass(frozen=True)
-class TopologyRow:
-    """Agent ``own_id``'s view: arrays aligned with the sorted neighbour ``ids``."""
-
-    own_id: int
-    is_leader: bool
-    ids: IntArray  # (M,) neighbours this agent hears, sorted
-    weights: FloatArray  # (M,) a_ij
-    desired_distances_m: FloatArray  # (M,)
-    k: FloatArray  # (M,) k_ij
-    pair_params: PairFieldParams
-    obstacle_params: ObstacleFieldParams
-    max_correction_mps: float
-
-    def index_of(self, nbr_ids: NDArray[np.int64]) -> IntArray:
-        """Positions of ``nbr_ids`` in ``ids``; -1 for an id this row does not hear."""
-        nbr = np.asarray(nbr_ids, dtype=np.int64)
-        if self.ids.size == 0:
-            return np.full(nbr.shape, -1, dtype=np.int64)
-        pos = np.clip(np.searchsorted(self.ids, nbr), 0, self.ids.size - 1)
-        result: IntArray = np.where(self.ids[pos] == nbr, pos, -1).astype(np.int64)
-        return result
 
 
 @dataclass(frozen=True)
@@ -130,8 +109,6 @@ def _k_for(d_m: float, scenario: Scenario, params: PairFieldParams) -> float:
 def topology_for(scenario: Scenario, method: TopologyRule | str) -> Topology:
     """The rows of every drone as ``method`` flies the scenario."""
     if isinstance(method, str):
-        from agent.methods import get_method  # methods imports this module
-
         method = get_method(method)
     pair = pair_params_of(scenario)
     obstacle = obstacle_params_of(scenario)
