@@ -236,8 +236,9 @@ class ClosedLoopResult:
 
 def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopResult:
     """One lockstep flight over MAVLink: the paper scenario for n = 3, else a grid."""
-    from gcs_tools.run import RunConfig, fly, write_scenario
+    from gcs_tools.run import RunConfig, fly
     from scenarios import load_scenario
+    from scenarios.variants import write_scenario
 
     if n == 3:
         base = load_scenario("paper_three_drones")

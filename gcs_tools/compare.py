@@ -9,7 +9,7 @@ over the runs of the report.json metrics (docs/metrics.md) and the collision rat
 at least one collision) with its 95 % Wilson interval; a second table gives formation keeping
 after the first 10 s and the recovery after the leader's manoeuvres.
 
-Interface: ``perturbed(scenario, seed, sigma_m)``, ``wilson_interval(k, n)``,
+Interface: ``collision_distance_m()``, ``wilson_interval(k, n)``,
 ``render_table(rows, header)``, ``compare(scenario, methods, runs, seed, out_dir, ...) ->
 CompareResult``; ``configure(parser)`` / ``run(args)``.
 """
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from gcs_tools import agent_summary
-from gcs_tools.run import METHOD_CHOICES, effective_scenario, write_scenario
+from gcs_tools.run import METHOD_CHOICES
 from gcs_tools.rundir import REPORT_JSON, TLOG, atomic_write
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
@@ -43,59 +43,15 @@ from scenarios.links import (
     positive_arg,
     positive_int_arg,
 )
-from scenarios.loader import DEFAULT_SCENARIO, parse_scenario
+from scenarios.loader import DEFAULT_SCENARIO
+from scenarios.variants import effective_scenario, perturbed, write_scenario
 
 
-def _collision_distance_m() -> float:
+def collision_distance_m() -> float:
+    """Twice the airframe's collision radius: perturbed starts stay at least this far apart."""
     from fdm.airframe import DEFAULT_AIRFRAME
 
     return 2.0 * DEFAULT_AIRFRAME.collision_radius_m
-
-
-_ALL_PAIRS_MAX_N = 200  # above, the closest pairs come from a KD-tree: no N x N matrix
-
-
-def _all_apart(points: np.ndarray, floor_m: float,
-               iu: tuple[np.ndarray, np.ndarray] | None) -> bool:
-    """No pair closer than floor_m (the same distances either way: numpy's norm)."""
-    if iu is not None:
-        gaps = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)[iu]
-        return bool(gaps.size == 0 or gaps.min() >= floor_m)
-    from scenarios.neighbourhood import pairs_within
-
-    ii, jj = pairs_within(points, floor_m)
-    return not bool(np.any(np.linalg.norm(points[ii] - points[jj], axis=1) < floor_m))
-
-
-def perturbed(scenario: Scenario, seed: int, sigma_m: float,
-              min_separation_m: float | None = None, max_draws: int = 1000) -> Scenario:
-    """The scenario with each drone's start moved by N(0, sigma^2) per axis (seeded), and its
-    seed (radio loss) set to ``seed``.
-
-    A draw that puts two drones closer than ``min_separation_m`` (default: the collision
-    distance, twice the airframe's collision radius) is redrawn from the same generator: a run
-    that starts in a collision would charge the method with the perturbation's collision.
-    """
-    floor_m = _collision_distance_m() if min_separation_m is None else min_separation_m
-    rng = np.random.default_rng(seed)
-    starts = scenario.start_positions_m()
-    moved = starts
-    if sigma_m > 0:
-        iu = np.triu_indices(len(starts), 1) if len(starts) <= _ALL_PAIRS_MAX_N else None
-        for _ in range(max_draws):
-            moved = starts + rng.normal(0.0, sigma_m, starts.shape)
-            if _all_apart(moved, floor_m, iu):
-                break
-        else:
-            raise ValueError(f"no start perturbation with sigma {sigma_m:g} m keeps every pair "
-                             f">= {floor_m:g} m apart in {max_draws} draws (seed {seed})")
-    data = scenario.model_dump(mode="json", exclude_none=True)
-    by_id = dict(zip(scenario.drone_ids, moved.tolist(), strict=True))
-    for drone in data["drones"]:
-        x, y, alt = by_id[drone["id"]]
-        drone["start"].update(x_m=x, y_m=y, alt_m=alt)
-    data["seed"] = seed
-    return parse_scenario(data, source=f"perturbation seed {seed}")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -136,7 +92,7 @@ class CompareHeader:
         return (f"Scenario `{self.scenario}`; methods {', '.join(self.methods)}; "
                 f"{self.runs} run{'s' if self.runs != 1 else ''} per method, seeds {seeds} "
                 f"(start perturbed by N(0, {self.sigma_m:g} m) per axis, redrawn while a pair "
-                f"starts closer than the {_collision_distance_m():g} m collision distance; the "
+                f"starts closer than the {collision_distance_m():g} m collision distance; the "
                 f"same starts for every method); lockstep, {self.duration_s:g} s simulated per "
                 f"run; radio loss {self.loss:g}, latency {self.latency_ms:g} ms. "
                 "Mean ± sample std over the runs.")
@@ -424,7 +380,7 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
     # One perturbed scenario per seed, shared by every method.
     scen_paths: dict[int, tuple[Scenario, Path]] = {}
     for k in range(seed, seed + runs):
-        scen = perturbed(scenario, k, sigma_m)
+        scen = perturbed(scenario, k, sigma_m, collision_distance_m())
         path = out_dir / f"scenario-seed{k}.yaml"
         write_scenario(scen, path)
         scen_paths[k] = (scen, path)

@@ -26,8 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import yaml
-
 from gcs_tools.ports import free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
@@ -40,6 +38,7 @@ from scenarios.links import (
 )
 from scenarios.loader import DEFAULT_SCENARIO
 from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
+from scenarios.variants import effective_scenario, scenario_for_rule, write_scenario
 
 if TYPE_CHECKING:
     from gcs_tools.metrics import MetricContext, Report
@@ -111,55 +110,11 @@ def _die_with_parent() -> None:
     os.setpgrp()  # our own group: a terminal's Ctrl-C reaches `run`, which stops them in order
 
 
-def effective_scenario(scenario: Scenario, *, seed: int | None = None,
-                       loss: float | None = None, latency_ms: float | None = None,
-                       duration_s: float | None = None, gains: str | None = None,
-                       guidance: str | None = None) -> Scenario:
-    """The scenario with command-line overrides applied (validated like a file)."""
-    data = scenario.model_dump(mode="json", exclude_none=True)
-    if seed is not None:
-        data["seed"] = seed
-    if duration_s is not None:
-        data["duration_s"] = duration_s
-    if gains is not None:
-        data.setdefault("vehicle", {})["gains"] = gains
-    if guidance is not None:
-        data["guidance"] = guidance
-    radio = data.setdefault("radio", {})
-    if loss is not None:
-        radio["loss"] = loss
-    if latency_ms is not None:
-        radio["latency_ms"] = latency_ms
-    from scenarios.loader import parse_scenario
-
-    return parse_scenario(data, source="command line")
-
-
 def scenario_for_method(scenario: Scenario, method: str) -> Scenario:
-    """The scenario whose topology is what the method hears, so the fdm's radio relays
-    exactly that (e.g. `traditional`: every drone hears every drone, a complete graph)."""
+    """The scenario whose topology is what the named method hears (``scenarios.variants``)."""
     from agent.methods import get_method
 
-    m = get_method(method)
-    hears = {i: m.neighbours(scenario, i) for i in scenario.drone_ids}
-    if all(hears[i] == scenario.neighbours(i) for i in scenario.drone_ids):
-        return scenario
-    from scenarios.loader import parse_scenario
-
-    data = scenario.model_dump(mode="json", exclude_none=True)
-    topo = data.setdefault("topology", {})
-    topo["edges"] = [[i, j] for i, js in hears.items() for j in js]
-    edges = {(i, j) for i, js in hears.items() for j in js}
-    if "edge_weights" in topo:
-        topo["edge_weights"] = [w for w in topo["edge_weights"] if (w[0], w[1]) in edges]
-    return parse_scenario(data, source=f"topology of method {method}")
-
-
-def write_scenario(scenario: Scenario, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(yaml.safe_dump(scenario.model_dump(mode="json", exclude_none=True),
-                                  sort_keys=False))
-    tmp.replace(path)
+    return scenario_for_rule(scenario, get_method(method))
 
 
 def _spawn(cmd: list[str], log_path: Path,

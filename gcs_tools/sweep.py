@@ -43,8 +43,9 @@ class RunTask:
 
 def fly_and_report(task: RunTask) -> dict[str, Any] | None:
     from gcs_tools.report import build_report
-    from gcs_tools.run import RunConfig, effective_scenario, fly
+    from gcs_tools.run import RunConfig, fly
     from scenarios.loader import parse_scenario
+    from scenarios.variants import effective_scenario
 
     # the same steps as `fsitl run SCENARIO.yaml --duration D` in a MAVLink compare
     scenario = parse_scenario(yaml.safe_load(task.scenario_yaml), source=f"seed {task.seed}")

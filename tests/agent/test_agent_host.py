@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from gcs_tools.ports import free_udp_block
-from gcs_tools.run import RunConfig, effective_scenario, fly
+from gcs_tools.run import RunConfig, fly
 from scenarios import load_scenario
+from scenarios.variants import effective_scenario
 
 pytestmark = pytest.mark.closedloop
 

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs_tools.run import RunConfig, effective_scenario, fly
+from gcs_tools.run import RunConfig, fly
 from gcs_tools.tlog import FlightLog
 from scenarios import load_scenario
 from scenarios.loader import parse_scenario
+from scenarios.variants import effective_scenario
 
 RENUMBER = {1: 1, 2: 1000, 3: 70000}  # monotone: the radio's edge order is unchanged
 

@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs_tools.run import RunConfig, effective_scenario, fly
+from gcs_tools.run import RunConfig, fly
 from gcs_tools.tlog import read_tlog
 from scenarios import load_scenario
 from scenarios.loader import shipped_scenarios
+from scenarios.variants import effective_scenario
 
 # one MAVLink flight per case, at most ~25 s simulated, but a loaded 2-core machine may run
 # it at 0.1x real time

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from gcs_tools.metrics import MetricContext, compute_report, fleet_track, pair_distances
-from gcs_tools.run import RunConfig, RunResult, effective_scenario, fly
+from gcs_tools.run import RunConfig, RunResult, fly
 from gcs_tools.tlog import FlightLog
 from scenarios import load_scenario
+from scenarios.variants import effective_scenario
 
 pytestmark = pytest.mark.closedloop
 

@@ -25,9 +25,10 @@ from gcs_tools.metrics import (
     obstacle_clearance_series_m,
     pair_distances,
 )
-from gcs_tools.run import RunConfig, effective_scenario, fly
+from gcs_tools.run import RunConfig, fly
 from gcs_tools.tlog import FlightLog
 from scenarios import Scenario, load_scenario
+from scenarios.variants import effective_scenario
 
 pytestmark = pytest.mark.closedloop
 

@@ -72,8 +72,8 @@ def test_closed_loop_grid_scenarios_are_valid_scenarios(n: int, tmp_path: Path) 
     every follower, every other edge within r_max (the flights are `fsitl bench
     --closed-loop`'s, not a test's)."""
     from gcs_tools.bench import GRID_HEARING_M, grid_scenario
-    from gcs_tools.run import write_scenario
     from scenarios import load_scenario
+    from scenarios.variants import write_scenario
 
     path = tmp_path / f"grid_{n}.yaml"
     write_scenario(grid_scenario(n, 10.0), path)

@@ -21,12 +21,13 @@ from gcs_tools.compare import (
     FORMATION_COLUMNS,
     CompareHeader,
     MethodRow,
-    perturbed,
+    collision_distance_m,
     render_table,
     wilson_interval,
 )
 from gcs_tools.run import METHOD_CHOICES
 from scenarios import load_scenario
+from scenarios.variants import perturbed
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = os.environ | {"PYTHONPATH": os.pathsep.join(
@@ -158,9 +159,9 @@ def test_wilson_interval_contains_p_and_narrows_with_n() -> None:
 
 def test_perturbed_is_seeded_and_moves_starts_by_sigma() -> None:
     base = load_scenario("swarm_50")
-    a = perturbed(base, 3, 0.5)
-    b = perturbed(base, 3, 0.5)
-    c = perturbed(base, 4, 0.5)
+    a = perturbed(base, 3, 0.5, collision_distance_m())
+    b = perturbed(base, 3, 0.5, collision_distance_m())
+    c = perturbed(base, 4, 0.5, collision_distance_m())
     assert np.array_equal(a.start_positions_m(), b.start_positions_m())
     assert not np.allclose(a.start_positions_m(), c.start_positions_m())
     offsets = a.start_positions_m() - base.start_positions_m()
@@ -180,7 +181,7 @@ def test_perturbed_never_starts_in_a_collision() -> None:
     base = load_scenario("paper_three_drones")
     gaps = []
     for seed in range(40):
-        p = perturbed(base, seed, 0.3).start_positions_m()
+        p = perturbed(base, seed, 0.3, collision_distance_m()).start_positions_m()
         gaps.append(min(np.linalg.norm(p[i] - p[j]) for i, j in ((0, 1), (0, 2), (1, 2))))
     assert min(gaps) >= 1.5
     assert min(gaps) < 1.98  # still perturbed: some pairs start closer than the article's
@@ -190,7 +191,7 @@ def test_perturbed_never_starts_in_a_collision() -> None:
 
 def test_perturbed_sigma_zero_keeps_starts() -> None:
     base = load_scenario("paper_three_drones")
-    same = perturbed(base, 9, 0.0)
+    same = perturbed(base, 9, 0.0, collision_distance_m())
     assert np.array_equal(same.start_positions_m(), base.start_positions_m())
     assert same.seed == 9
 
