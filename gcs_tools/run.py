@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from agent.methods import METHODS
 from gcs_tools.ports import free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
@@ -44,9 +45,7 @@ if TYPE_CHECKING:
     from gcs_tools.metrics import MetricContext, Report
     from gcs_tools.tlog import FlightLog
 
-# agent.methods.METHODS' names, spelled out so that `fsitl` starts without the agent's imports
-# (scipy); tests/agent/test_methods.py holds the two equal.
-METHOD_CHOICES = ("improved", "traditional", "no-weights", "no-velocity-term", "orca", "cbf")
+METHOD_CHOICES = tuple(METHODS)  # the agent's method table is the one list of names
 # Up to this many drones every agent gets its own process (the DESIGN default).
 ONE_PER_PROCESS_MAX = 10
 HOSTS_PER_CORE = 2

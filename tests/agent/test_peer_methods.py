@@ -17,7 +17,6 @@ from agent.cbf import CbfConfig, CbfFilter, barriers
 from agent.guidance import commands_from_velocity
 from agent.limits import Limits, max_turn_rate_radps
 from agent.methods import (
-    METHODS,
     CbfMethod,
     Envelope,
     NeighbourStates,
@@ -29,7 +28,6 @@ from agent.methods import (
 from agent.orca import bound_to_fixed_wing
 from agent.summary import TickTimes, parse_summary_lines, summary_line
 from agent.topology import topology_for
-from gcs_tools.run import METHOD_CHOICES
 from scenarios import Scenario
 
 LIMITS = Limits(airspeed_min_mps=13.0, airspeed_max_mps=25.0,
@@ -120,10 +118,6 @@ def test_field_methods_fly_v_nav_plus_correction_exactly() -> None:
         got = m.velocity(v_nav, own, nbrs, obstacles, row, ENVELOPE)
         assert np.array_equal(got, expected), name  # bit for bit: lockstep flights unchanged
         assert m.stats() == {}
-
-
-def test_cli_choices_are_the_registry() -> None:
-    assert tuple(METHODS) == METHOD_CHOICES
 
 
 def test_new_method_gives_each_agent_its_own_state() -> None:
