@@ -149,7 +149,12 @@ class AgentController:
         self.neighbours.update(sysid, t_s, pos_ned_m, vel_ned_mps)
 
     def set_param(self, name: str, value: float) -> None:
+        """A PARAM_VALUE: the vehicle announces a changed parameter on every link, so a
+        ground station's PARAM_SET reaches the limits (and gains) flown from then on."""
+        changed = self.params.get(name) != value
         self.params[name] = value
+        if changed and self.limits is not None and name in self.needed_params():
+            self._build_limits()
 
     # -- set-up -------------------------------------------------------------------------
     def needed_params(self) -> tuple[str, ...]:
@@ -161,11 +166,19 @@ class AgentController:
             return True
         if any(p not in self.params for p in self.needed_params()):
             return False
-        p = self.params
-        self.limits = Limits.from_params(p)
-        if self.output == "attitude":
-            self.attitude = AttitudeController.from_params(p, self.limits.roll_limit_rad)
+        self._build_limits()
         return True
+
+    def _build_limits(self) -> None:
+        self.limits = Limits.from_params(self.params)
+        if self.output == "attitude":
+            previous = self.attitude
+            self.attitude = AttitudeController.from_params(self.params,
+                                                           self.limits.roll_limit_rad)
+            if previous is not None and previous.initialised:
+                # new gains and bank limit, the same trim: no thrust step at the change
+                self.attitude.thrust_trim = previous.thrust_trim
+                self.attitude.initialised = True
 
     def engage_needed(self) -> tuple[bool, bool]:
         """(arm, guided): the requests the agent sends before its setpoint, as its view of

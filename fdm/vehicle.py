@@ -147,6 +147,14 @@ class Link(StreamSchedule):
         self.flush()  # what was queued first leaves first
         self._sendto(self.pack(msg), addr)
 
+    def send_now(self, msg: tm.Message, skip: Address | None = None) -> None:
+        """msg now to every destination but ``skip`` (who already had it as a reply)."""
+        self.flush()  # what was queued first leaves first
+        buf = self.pack(msg)
+        for addr in self.dests:
+            if addr != skip:
+                self._sendto(buf, addr)
+
     def note_sender(self, addr: Address) -> None:
         if addr not in self.dests and len(self.dests) < MAX_PEERS:
             self.dests.append(addr)
@@ -457,10 +465,17 @@ class Vehicle:
         if k is None:
             self.event(M.MAV_SEVERITY_WARNING, f"PARAM_SET: unknown {name}")
             return
+        before = self.core.params.get(self.index, k)
         result = self.core.params.set(self.index, name, float(msg.param_value))
         if not result.accepted:
             self.event(M.MAV_SEVERITY_WARNING, f"Rejected {result.reason}")
-        link.reply(self._param_value(k), addr)
+        value = self._param_value(k)
+        link.reply(value, addr)
+        if result.accepted and result.value != before:
+            # a changed parameter is announced on every link, as the parameter protocol
+            # and ArduPilot do: the agent and other ground stations fly the new value
+            for other in self.links:
+                other.send_now(value, skip=addr if other is link else None)
 
 
 def _param_name(raw: str | bytes) -> str:

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from agent.controller import LIMIT_PARAMS, AgentController
+from agent.controller import ATTITUDE_PARAMS, LIMIT_PARAMS, AgentController
 from fdm.core import FleetCore
 from scenarios import load_scenario
 
@@ -16,7 +16,7 @@ SC = load_scenario("paper_three_drones")
 def _params(core: FleetCore) -> dict[str, float]:
     # float32, as PARAM_VALUE carries them
     return {name: float(np.float32(core.params.get(0, core.params.index_of(name) or 0)))
-            for name in LIMIT_PARAMS}
+            for name in LIMIT_PARAMS + ATTITUDE_PARAMS}
 
 
 def test_controller_needs_every_limit_before_it_commands() -> None:
@@ -55,3 +55,26 @@ def test_controller_setpoint_is_saturated_to_the_vehicle_limits() -> None:
     v2, v3 = np.array(ctls[2].compute(0.0)), np.array(ctls[3].compute(0.0))
     away = tel.pos_ned_m[1] - tel.pos_ned_m[2]
     assert float(np.dot(v2 - v3, away)) > 0.0
+
+
+def test_a_changed_parameter_rebuilds_limits_and_gains() -> None:
+    """A PARAM_VALUE after start-up (a GCS's PARAM_SET, announced by the vehicle) is flown."""
+    ctl = AgentController(SC, 1, output="attitude")
+    for name, value in _params(FleetCore(SC)).items():
+        ctl.set_param(name, value)
+    assert ctl.ready() and ctl.limits is not None and ctl.attitude is not None
+    first_limits, attitude = ctl.limits, ctl.attitude
+    attitude.update(18.0, 0.5, 0.0, 18.0, 0.4, 0.37, 0.05)  # initialised at 37 % thrust
+    ctl.set_param("ASPD_MIN", first_limits.airspeed_min_mps)  # the same value: nothing rebuilt
+    assert ctl.limits is first_limits and ctl.attitude is attitude
+    ctl.set_param("ASPD_MAX", 21.0)
+    assert ctl.limits.airspeed_max_mps == 21.0
+    assert ctl.limits.airspeed_min_mps == first_limits.airspeed_min_mps
+    ctl.set_param("YAW_KP", 0.8)
+    ctl.set_param("LIM_ROLL_DEG", 30.0)
+    assert ctl.attitude is not attitude
+    assert ctl.attitude.heading_pid.kp == 0.8
+    assert math.isclose(float(ctl.attitude.heading_pid.out_max[0]), math.radians(30.0))
+    assert ctl.attitude.initialised and ctl.attitude.thrust_trim == 0.37  # no thrust step
+    ctl.set_param("SOME_OTHER", 1.0)  # not one the agent flies: limits untouched
+    assert ctl.limits.airspeed_max_mps == 21.0

@@ -101,6 +101,11 @@ def test_param_list_read_set_round_trip(fdm: Start) -> None:
     assert msg.param_id == "SPD_KP" and math.isclose(msg.param_value, 2.25, rel_tol=1e-6)
     gcs.send(M.MAVLink_param_request_read_message(1, 1, b"SPD_KP", -1), 1)
     assert math.isclose(gcs.wait_type("PARAM_VALUE", 1).param_value, 2.25, rel_tol=1e-6)
+    # the change is announced on the vehicle's other link too: its agent flies the new gain
+    on_agent_link = h.agents[1].wait(lambda m: m.get_type() == "PARAM_VALUE", 10.0,
+                                     "the announced SPD_KP")
+    assert on_agent_link.param_id == "SPD_KP"
+    assert math.isclose(on_agent_link.param_value, 2.25, rel_tol=1e-6)
 
     # out of range: rejected, the unchanged value comes back with a STATUSTEXT warning
     gcs.send(M.MAVLink_param_set_message(1, 1, b"ASPD_MAX", 500.0, M.MAV_PARAM_TYPE_REAL32), 1)
@@ -108,6 +113,12 @@ def test_param_list_read_set_round_trip(fdm: Start) -> None:
     assert math.isclose(msg.param_value, 25.0, rel_tol=1e-6)
     warn = gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "ASPD_MAX" in m.text, 10.0)
     assert warn.severity == M.MAV_SEVERITY_WARNING
+    # nothing changed, so nothing is announced: the next PARAM_VALUE the agent link hears is
+    # the next accepted change (the link keeps the vehicle's send order)
+    gcs.send(M.MAVLink_param_set_message(1, 1, b"YAW_KP", 1.1, M.MAV_PARAM_TYPE_REAL32), 1)
+    next_value = h.agents[1].wait(lambda m: m.get_type() == "PARAM_VALUE", 10.0,
+                                  "the announced YAW_KP")
+    assert next_value.param_id == "YAW_KP"
 
 
 def test_commands_ack_modes_and_requests(fdm: Start) -> None:
