@@ -19,6 +19,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -75,6 +76,31 @@ class Console:
         return m
 
 
+@dataclass
+class MavProxy:
+    proc: subprocess.Popen[bytes]
+    console: Console
+    client_port: int  # where it listens for the vehicles (udpin)
+    home: Path  # its HOME and state directory, under the test's tmp_path
+
+
+def start_mavproxy(tmp_path: Path, stop_process: Callable[[subprocess.Popen[bytes]], None],
+                   *args: str) -> MavProxy:
+    """MAVProxy listening on a free port, its files kept in tmp_path, stopped at teardown."""
+    assert MAVPROXY is not None
+    client_port = free_udp_port()
+    home = tmp_path / "mavproxy-home"
+    home.mkdir()
+    proc = subprocess.Popen(
+        [MAVPROXY, f"--master=udpin:127.0.0.1:{client_port}", f"--state-basedir={home}",
+         *args, "--cmd=set param_ftp 0"],
+        cwd=home, env={**os.environ, "HOME": str(home)}, stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+    stop_process(proc)
+    return MavProxy(proc, Console(proc), client_port, home)
+
+
 @pytest.mark.skipif(MAVPROXY is None, reason="mavproxy.py not on PATH")
 def test_mavproxy_detects_vehicles_and_shows_parameter(
     tmp_path: Path,
@@ -82,26 +108,8 @@ def test_mavproxy_detects_vehicles_and_shows_parameter(
     make_relay: Callable[..., GcsRelay],
     stop_process: Callable[[subprocess.Popen[bytes]], None],
 ) -> None:
-    assert MAVPROXY is not None
-    client_port = free_udp_port()
-    home = tmp_path / "mavproxy-home"
-    home.mkdir()
-    proc = subprocess.Popen(
-        [
-            MAVPROXY,
-            f"--master=udpin:127.0.0.1:{client_port}",
-            f"--state-basedir={home}",
-            "--cmd=set param_ftp 0",
-        ],
-        cwd=home,
-        env={**os.environ, "HOME": str(home)},
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    stop_process(proc)
-    console = Console(proc)
+    mp = start_mavproxy(tmp_path, stop_process)
+    proc, console, client_port, home = mp.proc, mp.console, mp.client_port, mp.home
 
     gcs_port = free_udp_port()
     relay = make_relay(gcs_port, client_port)

@@ -12,7 +12,6 @@ was (MISSION_CURRENT.mission_id unchanged). MAVProxy is driven as in test_mavpro
 from __future__ import annotations
 
 import math
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -28,7 +27,7 @@ from scenarios import mission_items as mi
 from scenarios.route import Route
 
 from .conftest import FdmProcess, GcsRelay, wait_until
-from .test_mavproxy import MAVPROXY, Console
+from .test_mavproxy import MAVPROXY, Console, start_mavproxy
 
 pytestmark = [pytest.mark.interop, pytest.mark.timeout(180)]
 M = mavlink2
@@ -97,17 +96,8 @@ def session(
 ) -> Session:
     if MAVPROXY is None:
         pytest.skip("mavproxy.py not on PATH")
-    client_port = free_udp_port()
-    home = tmp_path / "mavproxy-home"
-    home.mkdir()
-    proc = subprocess.Popen(
-        [MAVPROXY, f"--master=udpin:127.0.0.1:{client_port}", f"--state-basedir={home}",
-         "--target-system=1", "--cmd=set param_ftp 0"],
-        cwd=home, env={**os.environ, "HOME": str(home)}, stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-    )
-    stop_process(proc)
-    console = Console(proc)
+    mp = start_mavproxy(tmp_path, stop_process, "--target-system=1")
+    console, client_port = mp.console, mp.client_port
     gcs_port = free_udp_port()
     relay = make_relay(gcs_port, client_port)
     fdm = start_fdm(gcs_port=gcs_port)

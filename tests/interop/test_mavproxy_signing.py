@@ -10,7 +10,6 @@ key is set on the fdm's command line) makes MAVProxy sign, and the same `param s
 from __future__ import annotations
 
 import hashlib
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -21,7 +20,7 @@ import pytest
 from gcs_tools.ports import free_udp_port
 
 from .conftest import FdmProcess, GcsRelay, wait_until
-from .test_mavproxy import MAVPROXY, Console
+from .test_mavproxy import MAVPROXY, start_mavproxy
 
 pytestmark = [pytest.mark.interop, pytest.mark.timeout(120)]
 
@@ -44,17 +43,8 @@ def test_mavproxy_changes_a_parameter_only_when_signing(
     key_file = tmp_path / "signing.key"
     key_file.write_text(hashlib.sha256(PASSPHRASE.encode()).hexdigest() + "\n")
     key_file.chmod(0o600)
-    client_port = free_udp_port()
-    home = tmp_path / "mavproxy-home"
-    home.mkdir()
-    proc = subprocess.Popen(
-        [MAVPROXY, f"--master=udpin:127.0.0.1:{client_port}", f"--state-basedir={home}",
-         "--cmd=set param_ftp 0"],
-        cwd=home, env={**os.environ, "HOME": str(home)}, stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-    )
-    stop_process(proc)
-    console = Console(proc)
+    mp = start_mavproxy(tmp_path, stop_process)
+    console, client_port = mp.console, mp.client_port
     gcs_port = free_udp_port()
     relay = make_relay(gcs_port, client_port)
     fdm = start_fdm("paper_three_drones", "--signing-key-file", str(key_file),
