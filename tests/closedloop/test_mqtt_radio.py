@@ -17,6 +17,7 @@ import re
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jsonschema
@@ -50,6 +51,36 @@ def _run(out: Path, *extra: str, duration_s: float = LOCKSTEP_FLIGHT_S,
          f"{duration_s:g}", "--out", str(out), "--no-report", *extra],
         cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout_s)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _fly_through_outage(mosquitto: Mosquitto, out: Path, duration_s: float, kill_at_s: float,
+                        down_wall_s: float, extra: tuple[str, ...], *,
+                        under_way_timeout_s: float, exit_timeout_s: float,
+                        after_restart: Callable[[], None] | None = None) -> None:
+    """`fsitl run` over the MQTT radio, the broker killed once the flight passes
+    ``kill_at_s`` and started again ``down_wall_s`` later; the run must end with 0."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs_tools", "run", "paper_three_drones", "--duration",
+         f"{duration_s:g}", "--radio", "mqtt", "--broker", mosquitto.address, "--out",
+         str(out), "--no-report", *extra],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL, text=True)
+    lines = Lines(proc)
+    try:
+        with Subscriber(mosquitto.port, "fsitl/+/state") as sub:
+            sub.wait(lambda: any(json.loads(p)["time_s"] >= kill_at_s
+                                 for _, _, p in sub.snapshot()), under_way_timeout_s,
+                     "the flight under way")
+        mosquitto.kill()
+        time.sleep(down_wall_s)  # the outage itself: wall time is what is being tested
+        mosquitto.start()
+        if after_restart is not None:
+            after_restart()
+        assert proc.wait(timeout=exit_timeout_s) == 0, lines.rest()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def test_lockstep_flight_over_mqtt_equals_the_fdm_radios(mosquitto: Mosquitto,
@@ -89,28 +120,16 @@ def test_broker_killed_mid_flight_agents_fly_on_guided_and_rejoin(mosquitto: Mos
                                                                   tmp_path: Path) -> None:
     duration_s, kill_at_s, down_wall_s = 40.0, 10.0, 3.0
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "gcs_tools", "run", "paper_three_drones", "--speedup", "2",
-         "--duration", f"{duration_s:g}", "--radio", "mqtt", "--broker", mosquitto.address,
-         "--gcs", f"127.0.0.1:{free_udp_port()}", "--out", str(out), "--no-report"],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL, text=True)
-    lines = Lines(proc)
-    try:
-        with Subscriber(mosquitto.port, "fsitl/+/state") as sub:
-            sub.wait(lambda: any(json.loads(p)["time_s"] >= kill_at_s
-                                 for _, _, p in sub.snapshot()), 120, "the flight under way")
-        mosquitto.kill()
-        time.sleep(down_wall_s)  # the outage itself: wall time is what is being tested
-        mosquitto.start()
+
+    def every_agent_publishes_again() -> None:
         with Subscriber(mosquitto.port, "fsitl/+/state") as after:
             after.wait(lambda: {json.loads(p)["sysid"] for _, _, p in after.snapshot()}
                        == {1, 2, 3}, 30, "every agent publishing again")
-        assert proc.wait(timeout=240) == 0, lines.rest()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+
+    _fly_through_outage(mosquitto, out, duration_s, kill_at_s, down_wall_s,
+                        ("--speedup", "2", "--gcs", f"127.0.0.1:{free_udp_port()}"),
+                        under_way_timeout_s=120, exit_timeout_s=240,
+                        after_restart=every_agent_publishes_again)
     scenario = load_scenario("paper_three_drones")
     flight = FlightLog.load(out / "flight.tlog", scenario.home)
     assert sorted(flight.vehicles) == [1, 2, 3]
@@ -154,25 +173,8 @@ def test_broker_killed_in_lockstep_costs_one_wait_and_the_flight_ends(
         mosquitto: Mosquitto, tmp_path: Path) -> None:
     duration_s, kill_at_s = 20.0, 6.0
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "gcs_tools", "run", "paper_three_drones", "--duration",
-         f"{duration_s:g}", "--radio", "mqtt", "--broker", mosquitto.address, "--out",
-         str(out), "--no-report"],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL, text=True)
-    lines = Lines(proc)
-    try:
-        with Subscriber(mosquitto.port, "fsitl/+/state") as sub:
-            sub.wait(lambda: any(json.loads(p)["time_s"] >= kill_at_s
-                                 for _, _, p in sub.snapshot()), 300, "the flight under way")
-        mosquitto.kill()
-        time.sleep(3.0)
-        mosquitto.start()
-        assert proc.wait(timeout=600) == 0, lines.rest()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    _fly_through_outage(mosquitto, out, duration_s, kill_at_s, 3.0, (),
+                        under_way_timeout_s=300, exit_timeout_s=600)
     flight = FlightLog.load(out / "flight.tlog", load_scenario("paper_three_drones").home)
     assert min(v.last_time_s for v in flight.vehicles.values()) >= duration_s - 1.0
     _all_guided_after_engaging(flight)
