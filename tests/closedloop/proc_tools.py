@@ -7,6 +7,7 @@ no psutil, and never a broad name match that could touch a process the test did 
 from __future__ import annotations
 
 import contextlib
+import json
 import queue
 import signal
 import socket
@@ -15,11 +16,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from agent.process import Agent, AgentConfig, run_agents
 from gcs_tools.tlog import PacketDecoder, packet_length, split_packets
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -204,6 +206,48 @@ class GcsListener:
         self.sock.close()
 
 
+def agent_pid_once_under_way(out_dir: Path, sysid: int, tlog_bytes: int,
+                             timeout_s: float = 120.0) -> int:
+    """The pid of the agent process of ``sysid`` of the `fsitl run` writing to ``out_dir``,
+    once its flight.tlog holds ``tlog_bytes`` (the flight under way)."""
+    tlog = out_dir / "flight.tlog"
+    wait_until(lambda: tlog.exists() and tlog.stat().st_size > tlog_bytes, timeout_s,
+               "the flight under way")
+    pids = [pid for pid, cmd in live_pids_with(str(out_dir / "scenario.yaml")).items()
+            if "-m agent" in cmd and f"--id {sysid} " in cmd + " "]
+    assert len(pids) == 1, pids
+    return pids[0]
+
+
+@contextlib.contextmanager
+def agent_against_fdm(tmp_path: Path, gcs_port: int, speedup: float,
+                      heartbeat_timeout_s: float) -> Iterator[Agent]:
+    """The leader's agent of paper_three_drones flying in this process (its state open to
+    the test) against an fdm process on free ports; 2 and 3 have no agent and hold. The fdm
+    is stopped and the agent's thread joined on the way out."""
+    from gcs_tools.ports import free_udp_block
+    from scenarios import load_scenario
+
+    scenario = load_scenario("paper_three_drones")
+    base = free_udp_block(len(scenario.drone_ids))
+    agent = Agent(AgentConfig(scenario, 1, port=base, heartbeat_timeout_s=heartbeat_timeout_s))
+    log = (tmp_path / "fdm.log").open("wb")
+    fdm = subprocess.Popen(
+        [sys.executable, "-m", "fdm", "paper_three_drones", "--speedup", f"{speedup:g}",
+         "--gcs", f"127.0.0.1:{gcs_port}", "--agent-base-port", str(base)],
+        stdout=log, stderr=subprocess.STDOUT, cwd=REPO_ROOT)
+    flying = threading.Thread(target=run_agents, args=([agent], 30.0), daemon=True)
+    flying.start()
+    try:
+        yield agent
+    finally:
+        fdm.terminate()
+        fdm.wait(timeout=10)
+        log.close()
+        flying.join(timeout=heartbeat_timeout_s + 10.0)  # it stops on losing the fdm
+    assert not flying.is_alive()
+
+
 def tlog_frames_cleanly(path: Path) -> tuple[int, int]:
     """(records, last timestamp us) of a tlog; fails if any record is cut or unframed."""
     data = path.read_bytes()
@@ -216,6 +260,29 @@ def tlog_frames_cleanly(path: Path) -> tuple[int, int]:
         offset += _TS.size + n
         records += 1
     return records, last_us
+
+
+def flown_report(tlog: Path, ids: Sequence[int], duration_s: float) -> dict[str, Any]:
+    """`fsitl report --json` of a recorded flight, after checking from the tlog that every
+    vehicle in ``ids`` went GUIDED (its agent flew it) and was heard to the flight's end."""
+    from gcs_tools.tlog import read_tlog
+    from scenarios.links import MODE_GUIDED
+
+    last_ms: dict[int, int] = {}
+    guided: set[int] = set()
+    for _ts, msg in read_tlog(tlog):
+        s = msg.get_srcSystem()
+        if msg.get_type() == "GLOBAL_POSITION_INT":
+            last_ms[s] = max(last_ms.get(s, 0), msg.time_boot_ms)
+        elif msg.get_type() == "HEARTBEAT" and msg.custom_mode == MODE_GUIDED:
+            guided.add(s)
+    assert guided == set(ids)
+    assert all(last_ms.get(s, 0) >= (duration_s - 0.5) * 1000 for s in ids), last_ms
+    rep = subprocess.run([*FSITL, "report", str(tlog), "--scenario", "paper_three_drones",
+                          "--json"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 0, rep.stderr
+    report: dict[str, Any] = json.loads(rep.stdout)
+    return report
 
 
 def stop_all(procs: Sequence[subprocess.Popen[str]]) -> None:

@@ -17,11 +17,11 @@ import pytest
 from tests.closedloop.proc_tools import (
     FSITL,
     Lines,
+    agent_pid_once_under_way,
     live_pids_with,
     spawn,
     stop_all,
     tlog_frames_cleanly,
-    wait_until,
 )
 
 pytestmark = pytest.mark.closedloop
@@ -38,13 +38,9 @@ def test_lockstep_run_names_a_stopped_agent(tmp_path: Path) -> None:
     tlog = out_dir / "flight.tlog"
     stopped: list[int] = []
     try:
-        wait_until(lambda: tlog.exists() and tlog.stat().st_size > 60_000, 120.0,
-                   "the flight under way")
-        agent3 = [pid for pid, cmd in live_pids_with(scenario_yaml).items()
-                  if "-m agent" in cmd and "--id 3 " in cmd + " "]
-        assert len(agent3) == 1
-        os.kill(agent3[0], signal.SIGSTOP)  # by its pid: the run's own agent 3
-        stopped.append(agent3[0])
+        agent3 = agent_pid_once_under_way(out_dir, 3, 60_000)
+        os.kill(agent3, signal.SIGSTOP)  # by its pid: the run's own agent 3
+        stopped.append(agent3)
         hung = time.monotonic()
         run.wait(timeout=120)
         ended_s = time.monotonic() - hung

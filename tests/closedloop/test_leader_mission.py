@@ -9,11 +9,11 @@ forwarded to the test, the leader's track read back from the recorded tlog.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from agent.process import Agent, AgentConfig, run_agents, same_mission
-from gcs_tools.ports import free_udp_block
+from agent.process import same_mission
 from gcs_tools.tlog import FlightLog, read_tlog
 from scenarios import load_scenario
 from scenarios import mission_items as mi
 from scenarios.frames import geodetic_to_local
 from scenarios.route import Route
+from tests.closedloop.proc_tools import agent_against_fdm
 from tests.fdm.conftest import REPO_ROOT, MavClient
 
 pytestmark = pytest.mark.closedloop
@@ -80,16 +80,8 @@ def _wait_for(pred: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 def test_leader_agent_switches_to_an_uploaded_mission(tmp_path: Path) -> None:
     gcs = _gcs()
-    base = free_udp_block(len(SC.drone_ids))  # only the leader's agent runs: 2, 3 hold
-    agent = Agent(AgentConfig(SC, 1, port=base, heartbeat_timeout_s=2.0))
-    log = (tmp_path / "fdm.log").open("wb")
-    fdm = subprocess.Popen(
-        [sys.executable, "-m", "fdm", "paper_three_drones", "--speedup", "4", "--gcs",
-         f"127.0.0.1:{gcs.sock.getsockname()[1]}", "--agent-base-port", str(base)],
-        stdout=log, stderr=subprocess.STDOUT, cwd=REPO_ROOT)
-    flying = threading.Thread(target=run_agents, args=([agent], 30.0), daemon=True)
-    flying.start()
-    try:
+    with contextlib.closing(gcs.sock), agent_against_fdm(
+            tmp_path, gcs.sock.getsockname()[1], speedup=4, heartbeat_timeout_s=2.0) as agent:
         # The initial download equals the scenario's route: the tracker is left alone.
         _wait_for(lambda: agent.mission.downloads >= 1 and agent.guidance.tracker is not None,
                   20.0, "the initial download")
@@ -122,13 +114,6 @@ def test_leader_agent_switches_to_an_uploaded_mission(tmp_path: Path) -> None:
         # from 90 deg off: the turn-rate-limited command swings onto the new leg
         _wait_for(heads_down_the_new_leg, 20.0, "a command along the new first leg")
         assert agent.guidance.tracker is not None and agent.guidance.tracker.leg == 0
-    finally:
-        fdm.terminate()
-        fdm.wait(timeout=10)
-        log.close()
-        flying.join(timeout=10)
-        gcs.sock.close()
-    assert not flying.is_alive()
 
 
 # The leader turns onto the new first leg at the formation's turn rate (0.15 rad/s for the

@@ -14,11 +14,9 @@ Skips, with the reason, where namespaces cannot be made (not root, no `ip`, no C
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,12 +24,11 @@ from pathlib import Path
 import pytest
 
 from gcs_tools.ports import free_udp_block
-from gcs_tools.tlog import read_tlog
-from scenarios.links import MODE_GUIDED
 from tests.closedloop.proc_tools import (
     FSITL,
     REPO_ROOT,
     Lines,
+    flown_report,
     spawn,
     stop_all,
     tlog_frames_cleanly,
@@ -134,23 +131,8 @@ def test_paper_scenario_across_two_hosts_in_lockstep(hosts: Hosts, tmp_path: Pat
 
     records, _ = tlog_frames_cleanly(tlog)
     assert records > 1000
-    last_ms: dict[int, int] = {}
-    guided: set[int] = set()
-    for _ts, msg in read_tlog(tlog):
-        s = msg.get_srcSystem()
-        if msg.get_type() == "GLOBAL_POSITION_INT":
-            last_ms[s] = max(last_ms.get(s, 0), msg.time_boot_ms)
-        elif msg.get_type() == "HEARTBEAT" and msg.custom_mode == MODE_GUIDED:
-            guided.add(s)
     # every vehicle flown by its agent across the link, the whole flight
-    assert guided == {1, 2, 3}
-    assert all(last_ms.get(s, 0) >= (DURATION_S - 0.5) * 1000 for s in (1, 2, 3)), last_ms
-
-    rep = subprocess.run([sys.executable, "-m", "gcs_tools", "report", str(tlog), "--scenario",
-                          "paper_three_drones", "--json"], cwd=REPO_ROOT, capture_output=True,
-                         text=True, timeout=120)
-    assert rep.returncode == 0, rep.stderr
-    report = json.loads(rep.stdout)
+    report = flown_report(tlog, (1, 2, 3), DURATION_S)
     assert report["collisions"] == 0
     # the article's start has drones 2 and 3 at 1.98 m; the field separates them at once
     assert report["min_separation_m"] > 1.9

@@ -15,17 +15,13 @@ link; in lockstep with no loss no agent may ever have to give up waiting for a n
 
 from __future__ import annotations
 
-import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from gcs_tools.ports import free_udp_block
-from gcs_tools.tlog import read_tlog
-from scenarios.links import MODE_GUIDED
-from tests.closedloop.proc_tools import FSITL, REPO_ROOT, Lines, spawn, stop_all
+from tests.closedloop.proc_tools import FSITL, REPO_ROOT, Lines, flown_report, spawn, stop_all
 from tests.closedloop.test_netns import AGENT_ADDR, FDM_ADDR, Hosts, hosts  # noqa: F401
 from tests.mosquitto import MOSQUITTO, Mosquitto
 
@@ -70,20 +66,6 @@ def test_agents_on_another_host_hear_each_other_through_the_broker(
     assert fdm.returncode == 0, fdm.stdout + fdm.stderr + logs
     assert "Traceback" not in logs, logs
     assert "without waiting" not in logs, logs  # every neighbour's every tick came through
-    last_ms: dict[int, int] = {}
-    guided: set[int] = set()
-    for _ts, msg in read_tlog(tlog):
-        s = msg.get_srcSystem()
-        if msg.get_type() == "GLOBAL_POSITION_INT":
-            last_ms[s] = max(last_ms.get(s, 0), msg.time_boot_ms)
-        elif msg.get_type() == "HEARTBEAT" and msg.custom_mode == MODE_GUIDED:
-            guided.add(s)
-    assert guided == {1, 2, 3}
-    assert all(last_ms.get(s, 0) >= (DURATION_S - 0.5) * 1000 for s in (1, 2, 3)), last_ms
-    rep = subprocess.run([sys.executable, "-m", "gcs_tools", "report", str(tlog), "--scenario",
-                          "paper_three_drones", "--json"], cwd=REPO_ROOT, capture_output=True,
-                         text=True, timeout=120)
-    assert rep.returncode == 0, rep.stderr
-    report = json.loads(rep.stdout)
+    report = flown_report(tlog, (1, 2, 3), DURATION_S)
     # without the radio the article's start (2 and 3 at 1.98 m) would not be separated
     assert report["collisions"] == 0 and report["min_separation_m"] > 1.9

@@ -37,6 +37,7 @@ from tests.closedloop.proc_tools import (
     FSITL,
     GcsListener,
     Lines,
+    agent_pid_once_under_way,
     live_pids_with,
     spawn,
     stop_all,
@@ -107,12 +108,8 @@ def test_lockstep_run_with_a_dead_agent_exits_1_with_a_complete_log(tmp_path: Pa
     tlog = out_dir / "flight.tlog"
     try:
         # about 4 s simulated (three vehicles stream ~22 kB per simulated second)
-        wait_until(lambda: tlog.exists() and tlog.stat().st_size > 90_000, 120.0,
-                   "the flight under way")
-        agent2 = [pid for pid, cmd in live_pids_with(scenario_yaml).items()
-                  if "-m agent" in cmd and "--id 2 " in cmd + " "]
-        assert len(agent2) == 1
-        os.kill(agent2[0], signal.SIGKILL)  # by its pid: the run's own agent 2
+        agent2 = agent_pid_once_under_way(out_dir, 2, 90_000)
+        os.kill(agent2, signal.SIGKILL)  # by its pid: the run's own agent 2
         killed = time.monotonic()
         # the flight stops at once (the run stops the fdm and the living agents)
         stop_s = wait_until(lambda: not live_pids_with(scenario_yaml), 10.0,
