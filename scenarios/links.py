@@ -172,15 +172,14 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_link_fault_arguments(parser: argparse.ArgumentParser) -> None:
     """Faults of every agent -> vehicle link (fdm/linkfaults.py), seeded by --seed."""
-    parser.add_argument("--link-loss", type=probability_arg, default=0.0, metavar="P",
-                        help="agent -> vehicle link: probability a control period's traffic "
-                             "is lost, in [0, 1) (default 0)")
-    parser.add_argument("--link-latency-ms", type=non_negative_arg, default=0.0, metavar="MS",
-                        help="agent -> vehicle link latency in ms, in whole control periods "
-                             "(default 0)")
-    parser.add_argument("--link-duplicate", type=probability_arg, default=0.0, metavar="P",
-                        help="agent -> vehicle link: probability a period's traffic arrives "
-                             "twice (default 0)")
-    parser.add_argument("--link-reorder-ms", type=non_negative_arg, default=0.0, metavar="MS",
-                        help="agent -> vehicle link: extra uniform delay [0, MS) per period's "
-                             "traffic, so it may overtake (default 0)")
+    faults = (  # (flag, parse, metavar, what it does)
+        ("loss", probability_arg, "P", "probability a control period's traffic is lost, "
+         "in [0, 1)"),
+        ("latency-ms", non_negative_arg, "MS", "latency in ms, in whole control periods"),
+        ("duplicate", probability_arg, "P", "probability a period's traffic arrives twice"),
+        ("reorder-ms", non_negative_arg, "MS", "extra uniform delay [0, MS) per period's "
+         "traffic, so it may overtake"),
+    )
+    for flag, parse, metavar, what in faults:
+        parser.add_argument(f"--link-{flag}", type=parse, default=0.0, metavar=metavar,
+                            help=f"agent -> vehicle link: {what} (default 0)")
