@@ -69,6 +69,11 @@ ALT_HOLD_KD = 0.01  # rad of pitch per m/s of climb: damps the flight-path lag
 ALT_HOLD_PITCH_MAX_RAD = math.radians(10.0)
 ADSB_INTERVAL_US = round(1e6 / tm.ADSB_RATE_HZ)
 ICAO_BASE = 0xF00000  # ICAO address of intruder k = ICAO_BASE + k (obstacle index)
+# SERVO_OUTPUT_RAW: aileron and elevator [-1, 1] about 1500 us, throttle [0, 1] from 1000 us
+_SERVO_MIN = np.array([-1.0, -1.0, 0.0])
+_SERVO_CENTRE_US = np.array([1500.0, 1500.0, 1000.0])
+_SERVO_HALF_US = np.array([500.0, 500.0, 1000.0])
+_LLA_TO_E7_E7_MM = np.array([1e7, 1e7, 1e3])  # degrees, degrees, metres -> MAVLink ints
 PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
 
@@ -287,14 +292,11 @@ class FleetCore:
         ground = np.hypot(vel[:, 0], vel[:, 1])
         loops = self.loops
         home_lla = (self.home.lat_deg, self.home.lon_deg, self.home.alt_m)
-        servo = np.stack(
-            (
-                1500.0 + 500.0 * np.clip(self.act.aileron, -1.0, 1.0),
-                1500.0 + 500.0 * np.clip(self.act.elevator, -1.0, 1.0),
-                1000.0 + 1000.0 * np.clip(s.throttle, 0.0, 1.0),
-            ),
-            axis=1,
-        )
+        # aileron, elevator, throttle as (N, 3), clipped to their travel in one operation
+        surfaces = np.clip(np.stack((self.act.aileron, self.act.elevator, s.throttle), axis=1),
+                           _SERVO_MIN, 1.0)
+        throttle = surfaces[:, 2]
+        servo = _SERVO_CENTRE_US + _SERVO_HALF_US * surfaces
         pf = tm.position_fields(lla[:, 0], lla[:, 1], lla[:, 2], rel_alt, vel, s.heading_rad)
         self.telemetry = tm.FleetTelemetry(
             time_boot_ms=t_us // 1000,
@@ -322,7 +324,7 @@ class FleetCore:
             heading_deg=tm.wrap_deg_int(s.heading_rad),
             hdg_cdeg=pf.hdg_cdeg,
             cog_cdeg=tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
-            throttle_pct=np.round(np.clip(s.throttle, 0.0, 1.0) * 100.0).astype(np.int64),
+            throttle_pct=np.round(throttle * 100.0).astype(np.int64),
             nav_roll_deg=np.degrees(loops.last_roll_cmd_rad),
             nav_pitch_deg=np.degrees(loops.last_pitch_cmd_rad),
             nav_bearing_deg=tm.wrap_deg_int(loops.last_heading_cmd_rad),
@@ -342,14 +344,15 @@ class FleetCore:
         self._next_adsb_us = self.t_us + ADSB_INTERVAL_US
         idx = self._intruders
         centers = self.scenario.obstacle_center_at(self.t_s)[idx]
-        lla = frames.local_to_geodetic(centers, self.home)
+        lla_int = np.round(frames.local_to_geodetic(centers, self.home) * _LLA_TO_E7_E7_MM
+                           ).astype(np.int64)
         vel = self._intruder_vel
         return tm.IntruderTelemetry(
             icao=ICAO_BASE + idx,
             callsign=self._intruder_callsigns,
-            lat_e7=np.round(lla[:, 0] * 1e7).astype(np.int64),
-            lon_e7=np.round(lla[:, 1] * 1e7).astype(np.int64),
-            alt_mm=np.round(lla[:, 2] * 1e3).astype(np.int64),
+            lat_e7=lla_int[:, 0],
+            lon_e7=lla_int[:, 1],
+            alt_mm=lla_int[:, 2],
             heading_cdeg=tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
             hor_velocity_cms=np.clip(np.round(np.hypot(vel[:, 0], vel[:, 1]) * 100), 0, 65535)
             .astype(np.int64),
