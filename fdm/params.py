@@ -11,6 +11,8 @@ Interface:
         .count; .names; .index_of(name) -> int | None
         .get(vehicle_index, param_index) -> float
         .set(vehicle_index, name, value) -> SetResult(accepted, value, reason)
+        .changes                                     # accepted sets so far: a vehicle that
+                                                     # saw another count announces its values
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ class ParamTable:
             raise ValueError(f"parameter table mismatch: missing {missing}, unknown {extra}")
         self._specs = tuple(by_name[n] for n in PARAM_NAMES)
         self._index = {s.name: k for k, s in enumerate(self._specs)}
+        self.changes = 0
 
     @property
     def count(self) -> int:
@@ -90,4 +93,5 @@ class ParamTable:
             spec.set(vehicle_index, float(value))
         except ValueError as exc:  # e.g. ASPD_MIN above ASPD_CRUISE: the airframe refuses it
             return SetResult(False, current, f"{name}: {exc}")
+        self.changes += 1
         return SetResult(True, float(spec.get(vehicle_index)), "")

@@ -187,6 +187,10 @@ class Vehicle:
         # time_boot_ms of the last setpoint applied, per sender (sysid, compid): each sender
         # stamps with its own clock
         self._setpoint_ms: dict[tuple[int, int], int] = {}
+        # parameter values as last announced, and the table's change count then
+        params = self.core.params
+        self._params_seen = params.changes
+        self._announced = [params.get(self.index, k) for k in range(params.count)]
 
     @property
     def links(self) -> tuple[Link, Link]:
@@ -213,6 +217,8 @@ class Vehicle:
         self.core.event(self.index, severity, text)
 
     def send_due(self, t_us: int, tel: tm.FleetTelemetry) -> None:
+        if self.core.params.changes != self._params_seen:
+            self.announce_params()  # a PARAM_SET on another vehicle (the fleet shares them)
         built: dict[int, tm.Message | None] = {}
         st = self.status()
         for link in self.links:
@@ -465,17 +471,31 @@ class Vehicle:
         if k is None:
             self.event(M.MAV_SEVERITY_WARNING, f"PARAM_SET: unknown {name}")
             return
-        before = self.core.params.get(self.index, k)
         result = self.core.params.set(self.index, name, float(msg.param_value))
         if not result.accepted:
             self.event(M.MAV_SEVERITY_WARNING, f"Rejected {result.reason}")
-        value = self._param_value(k)
-        link.reply(value, addr)
-        if result.accepted and result.value != before:
-            # a changed parameter is announced on every link, as the parameter protocol
-            # and ArduPilot do: the agent and other ground stations fly the new value
-            for other in self.links:
-                other.send_now(value, skip=addr if other is link else None)
+        link.reply(self._param_value(k), addr)
+        self.announce_params(now_from=(link, addr))
+
+
+    def announce_params(self, now_from: tuple[Link, Address] | None = None) -> None:
+        """PARAM_VALUE of every parameter changed since the last announcement, on every
+        link, as the parameter protocol and ArduPilot do: the agent and other ground
+        stations then fly the new value. ``now_from``: the PARAM_SET's requester, who has
+        had the reply; the others get it now rather than with the next telemetry."""
+        params = self.core.params
+        self._params_seen = params.changes
+        for k in range(params.count):
+            value = params.get(self.index, k)
+            if value == self._announced[k]:
+                continue
+            self._announced[k] = value
+            msg = self._param_value(k)
+            for link in self.links:
+                if now_from is None:
+                    link.send(msg)
+                else:
+                    link.send_now(msg, skip=now_from[1] if link is now_from[0] else None)
 
 
 def _param_name(raw: str | bytes) -> str:

@@ -106,6 +106,11 @@ def test_param_list_read_set_round_trip(fdm: Start) -> None:
                                      "the announced SPD_KP")
     assert on_agent_link.param_id == "SPD_KP"
     assert math.isclose(on_agent_link.param_value, 2.25, rel_tol=1e-6)
+    # the fleet shares its gains: vehicle 2's value changed as well, and it says so
+    other = h.agents[2].wait(lambda m: m.get_type() == "PARAM_VALUE", 10.0,
+                             "vehicle 2's announced SPD_KP")
+    assert (other.get_srcSystem(), other.param_id) == (2, "SPD_KP")
+    assert math.isclose(other.param_value, 2.25, rel_tol=1e-6)
 
     # out of range: rejected, the unchanged value comes back with a STATUSTEXT warning
     gcs.send(M.MAVLink_param_set_message(1, 1, b"ASPD_MAX", 500.0, M.MAV_PARAM_TYPE_REAL32), 1)
