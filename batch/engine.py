@@ -77,7 +77,7 @@ _SYSTEM_TIME = M.MAVLINK_MSG_ID_SYSTEM_TIME
 
 @dataclass(frozen=True)
 class BatchConfig:
-    scenario: Scenario  # the scenario the method flies (gcs_tools.run.scenario_for_method)
+    scenario: Scenario  # the scenario the method flies (scenarios.variants.scenario_for_rule)
     method: str = "improved"
     output: str = "velocity"  # velocity | attitude
     duration_s: float | None = None  # None: the scenario's
