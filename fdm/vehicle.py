@@ -154,6 +154,14 @@ class Link(StreamSchedule):
         self.flush()  # what was queued first leaves first
         self._sendto(self.pack(msg), addr)
 
+    def send_now(self, msg: tm.Message, skip: Address | None = None) -> None:
+        """msg now to every destination but ``skip`` (who already had it as a reply)."""
+        self.flush()  # what was queued first leaves first
+        buf = self.pack(msg)
+        for addr in self.dests:
+            if addr != skip:
+                self._sendto(buf, addr)
+
     def note_sender(self, addr: Address) -> None:
         if addr not in self.dests and len(self.dests) < MAX_PEERS:
             self.dests.append(addr)
@@ -187,6 +195,10 @@ class Vehicle:
         # stamps with its own clock
         self._setpoint_ms: dict[tuple[int, int], int] = {}
         self.events_dropped = 0  # protocol STATUSTEXTs not queued (MAX_PROTOCOL_EVENTS)
+        # parameter values as last announced, and the table's change count then
+        params = self.core.params
+        self._params_seen = params.changes
+        self._announced = [params.get(self.index, k) for k in range(params.count)]
 
     @property
     def links(self) -> tuple[Link, Link]:
@@ -219,6 +231,8 @@ class Vehicle:
         self.core.event(self.index, severity, text)
 
     def send_due(self, t_us: int, tel: tm.FleetTelemetry) -> None:
+        if self.core.params.changes != self._params_seen:
+            self.announce_params()  # a PARAM_SET on another vehicle (the fleet shares them)
         built: dict[int, tm.Message | None] = {}
         st = self.status()
         for link in self.links:
@@ -499,6 +513,27 @@ class Vehicle:
         if not result.accepted:
             self.event(M.MAV_SEVERITY_WARNING, f"Rejected {result.reason}")
         link.reply(self._param_value(k), addr)
+        self.announce_params(now_from=(link, addr))
+
+
+    def announce_params(self, now_from: tuple[Link, Address] | None = None) -> None:
+        """PARAM_VALUE of every parameter changed since the last announcement, on every
+        link, as the parameter protocol and ArduPilot do: the agent and other ground
+        stations then fly the new value. ``now_from``: the PARAM_SET's requester, who has
+        had the reply; the others get it now rather than with the next telemetry."""
+        params = self.core.params
+        self._params_seen = params.changes
+        for k in range(params.count):
+            value = params.get(self.index, k)
+            if value == self._announced[k]:
+                continue
+            self._announced[k] = value
+            msg = self._param_value(k)
+            for link in self.links:
+                if now_from is None:
+                    link.send(msg)
+                else:
+                    link.send_now(msg, skip=now_from[1] if link is now_from[0] else None)
 
 
 def _param_name(raw: str | bytes) -> str:

@@ -30,6 +30,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from scenarios import frames
 from scenarios.datagrams import frame_length
+from scenarios.links import MODE_FAILSAFE
+from scenarios.modes import decode_heartbeat
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -39,7 +41,6 @@ _TS = struct.Struct(">Q")
 
 MAV_TYPE_GCS = 6
 MAV_STATE_CRITICAL = 5
-MODE_FAILSAFE = 3  # scenarios.links.MODE_FAILSAFE; repeated so tlog parsing needs no import
 
 
 class TlogWriter:
@@ -220,7 +221,7 @@ class ServoSeries:
 @dataclass(frozen=True)
 class HeartbeatSeries:
     time_s: FloatArray
-    custom_mode: IntArray
+    mode: IntArray  # fsitl's mode (scenarios.links MODE_*), decoded per autopilot; -1: other
     armed: BoolArray
     failsafe: BoolArray
 
@@ -365,8 +366,10 @@ class _VehicleBuilder:
             )
         elif name == "HEARTBEAT" and msg.type != MAV_TYPE_GCS:
             armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            fs = msg.custom_mode == MODE_FAILSAFE or msg.system_status == MAV_STATE_CRITICAL
-            self.hb.append((t, float(msg.custom_mode), float(armed), float(fs)))
+            mode = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
+                                    msg.system_status)
+            fs = mode == MODE_FAILSAFE or msg.system_status == MAV_STATE_CRITICAL
+            self.hb.append((t, float(-1 if mode is None else mode), float(armed), float(fs)))
 
     def build(self, home: Home) -> VehicleLog:
         t, lat, lon, alt, vn, ve, vd = _cols(self.pos, 7)
