@@ -35,6 +35,7 @@ import pytest
 from gcs_tools.ports import free_udp_block, free_udp_port
 from gcs_tools.tlog import PacketDecoder, read_tlog, split_packets
 from scenarios.links import MODE_GUIDED
+from scenarios.modes import decode_heartbeat
 from tests.closedloop.attacker import udp_ports_of
 from tests.closedloop.proc_tools import FSITL, REPO_ROOT, spawn, stop_all, wait_until
 
@@ -79,7 +80,9 @@ class FanOut:
                 if msg is None:
                     continue
                 if msg.get_type() == "HEARTBEAT":
-                    self.mode[msg.get_srcSystem()] = msg.custom_mode
+                    mode = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
+                                            msg.system_status)
+                    self.mode[msg.get_srcSystem()] = -1 if mode is None else mode
                 t = getattr(msg, "time_boot_ms", None)
                 if t is not None:
                     self.sim_s[msg.get_srcSystem()] = t * 1e-3
