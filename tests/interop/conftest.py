@@ -28,6 +28,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -261,3 +262,16 @@ def make_relay() -> Iterator[Callable[..., GcsRelay]]:
     yield _make
     for relay in relays:
         relay.close()
+
+
+@pytest.fixture
+def sdk() -> Iterator[Any]:
+    """A MAVSDK ground station (mavsdk 4.x, the in-process C++ core); skipped without it."""
+    mavsdk = pytest.importorskip("mavsdk")
+    instance = mavsdk.Mavsdk(
+        mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)
+    )
+    # the C++ core logs every discovery at info level; keep the test output readable
+    mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.Warn)
+    yield instance
+    instance.destroy()

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -37,17 +37,6 @@ def _horizontal_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     dn = math.radians(lat2 - lat1) * EARTH_RADIUS_M
     de = math.radians(lon2 - lon1) * EARTH_RADIUS_M * math.cos(math.radians(lat1))
     return math.hypot(dn, de)
-
-
-@pytest.fixture
-def sdk() -> Iterator[Any]:
-    instance = mavsdk.Mavsdk(
-        mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)
-    )
-    # the C++ core logs every discovery at info level; keep the test output readable
-    mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.Warn)
-    yield instance
-    instance.destroy()
 
 
 StartFdm = Callable[..., FdmProcess]

@@ -12,7 +12,7 @@ import math
 import os
 import subprocess
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -56,16 +56,6 @@ def _heading_deg(relay: GcsRelay, sysid: int) -> float:
 
 def _angle_deg(a: float, b: float) -> float:
     return abs((a - b + 180.0) % 360.0 - 180.0)
-
-
-@pytest.fixture
-def sdk() -> Iterator[Any]:
-    instance = mavsdk.Mavsdk(
-        mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)
-    )
-    mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.Warn)
-    yield instance
-    instance.destroy()
 
 
 def _system(sdk: Any, start_fdm: StartFdm, make_relay: MakeRelay,
