@@ -8,7 +8,8 @@ Interface
   object with ``name`` and ``neighbours(scenario, i)``, such as an ``agent.methods`` method), so
   the fdm's radio relays exactly that; the scenario itself when nothing changes.
 - ``perturbed(scenario, seed, sigma_m, min_separation_m)``: seeded Gaussian start offsets,
-  redrawn while a pair would start closer than ``min_separation_m``.
+  redrawn while a pair would start closer than ``min_separation_m``; ``all_apart(points,
+  floor_m, pairs)`` is its check (all pairs below 200 points, a KD-tree above).
 - ``write_scenario(scenario, path)``: the YAML a child process loads, written atomically.
 
 Every variant goes back through ``parse_scenario``, so a rewrite is checked like a file.
@@ -74,7 +75,7 @@ def scenario_for_rule(scenario: Scenario, rule: NeighbourRule) -> Scenario:
     return parse_scenario(data, source=f"topology of method {rule.name}")
 
 
-def _all_apart(points: np.ndarray, floor_m: float,
+def all_apart(points: np.ndarray, floor_m: float,
                iu: tuple[np.ndarray, np.ndarray] | None) -> bool:
     """No pair closer than floor_m (the same distances either way: numpy's norm)."""
     if iu is not None:
@@ -102,7 +103,7 @@ def perturbed(scenario: Scenario, seed: int, sigma_m: float, min_separation_m: f
         iu = np.triu_indices(len(starts), 1) if len(starts) <= _ALL_PAIRS_MAX_N else None
         for _ in range(max_draws):
             moved = starts + rng.normal(0.0, sigma_m, starts.shape)
-            if _all_apart(moved, min_separation_m, iu):
+            if all_apart(moved, min_separation_m, iu):
                 break
         else:
             raise ValueError(f"no start perturbation with sigma {sigma_m:g} m keeps every pair "

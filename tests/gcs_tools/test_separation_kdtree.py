@@ -28,10 +28,10 @@ def test_kdtree_separation_equals_all_pairs(seed: int) -> None:
 
 @pytest.mark.parametrize("seed", range(6))
 def test_perturbation_check_without_the_pair_matrix_agrees(seed: int) -> None:
-    from gcs_tools.compare import _all_apart
+    from scenarios.variants import all_apart
 
     rng = np.random.default_rng(seed)
     pts = rng.uniform(0.0, 40.0, size=(300, 3))
     iu = np.triu_indices(len(pts), 1)
     for floor_m in (0.2, 0.5, 1.0, 1.5):
-        assert _all_apart(pts, floor_m, None) == _all_apart(pts, floor_m, iu)
+        assert all_apart(pts, floor_m, None) == all_apart(pts, floor_m, iu)
