@@ -9,7 +9,6 @@ The fdm runs in real time: MAVSDK's offboard stream and its timeouts are wall-cl
 from __future__ import annotations
 
 import math
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -26,7 +25,7 @@ from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION
 from scenarios.modes import decode_heartbeat
 
 from .conftest import FdmProcess, GcsRelay, wait_until
-from .test_mavproxy import MAVPROXY, Console
+from .test_mavproxy import MAVPROXY, start_mavproxy
 
 M = mavlink2
 mavsdk = pytest.importorskip("mavsdk")
@@ -169,18 +168,8 @@ def test_mavproxy_shows_px4_mode_names_and_long_do_set_mode_works(
     `velocity` setpoint enters OFFBOARD; an unknown mode (POSCTL) gets UNSUPPORTED, never
     ACCEPTED; without a stream the vehicle fails safe back to LOITER, and `long DO_SET_MODE
     1 4 3` (AUTO / LOITER) ends the failsafe."""
-    assert MAVPROXY is not None
-    client_port = free_udp_port()
-    home = tmp_path / "mavproxy-home"
-    home.mkdir()
-    proc = subprocess.Popen(
-        [MAVPROXY, f"--master=udpin:127.0.0.1:{client_port}", f"--state-basedir={home}",
-         "--cmd=set param_ftp 0", "--target-system=1"],
-        cwd=home, env={**os.environ, "HOME": str(home)}, stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-    )  # fmt: skip
-    stop_process(proc)
-    console = Console(proc)
+    mp = start_mavproxy(tmp_path, stop_process, "--target-system=1")
+    proc, console, client_port = mp.proc, mp.console, mp.client_port
     gcs_port = free_udp_port()
     relay = make_relay(gcs_port, client_port)
     fdm = start_fdm(gcs_port=gcs_port)
