@@ -5,6 +5,8 @@ Interface
 - ``PairFieldParams``, ``k_balance(d_m, p)``, ``equilibrium_distance(k, p)``,
   ``restoring_stiffness(r_m, k, p)``
 - ``pair_speed(r, k, p)`` signed magnitude f(r); ``pair_potential(r, k, p)`` J(r), -dJ/dr = f
+- ``pair_vectors(rho (P, 3), weights, k, p, own_ids, nbr_ids)`` -> (P, 3): a_ij f rho / r
+  per pair, what every pair-field sum below (and agent/vector.py's) adds up
 - ``pair_corrections(own_pos, nbr_pos, weights, k, p, own_id=, nbr_ids=)`` -> (3,)
 - ``batch_pair_corrections(pos, weights, k, p, ids=, use_kdtree=)`` -> (N, 3)
 - ``ObstacleFieldParams``, ``closing_speed_mps``, ``obstacle_factor``,
@@ -188,7 +190,7 @@ def coincident_direction(own_ids: ArrayLike, nbr_ids: ArrayLike) -> FloatArray:
     return out
 
 
-def _pair_vectors(
+def pair_vectors(
     diff: FloatArray,
     weights: FloatArray,
     k: FloatArray,
@@ -226,7 +228,7 @@ def pair_corrections(
     if m == 0:
         return np.zeros(3)
     own_ids = np.full(m, own_id, dtype=np.int64)
-    vec = _pair_vectors(own[None, :] - nbr, w, kk, params, own_ids, ids)
+    vec = pair_vectors(own[None, :] - nbr, w, kk, params, own_ids, ids)
     result: FloatArray = vec.sum(axis=0)
     return result
 
@@ -266,7 +268,7 @@ def batch_pair_corrections(
         hearer, source = np.nonzero(~np.eye(n, dtype=bool))
     heard = w[hearer, source] != 0.0
     hearer, source = hearer[heard], source[heard]
-    vec = _pair_vectors(
+    vec = pair_vectors(
         p[hearer] - p[source],
         w[hearer, source],
         kk[hearer, source],

@@ -8,8 +8,8 @@ Interface
 - ``commands_from_velocity(v_ned, limits) -> Commands(airspeed_mps, heading_rad, pitch_rad)``,
   ``max_turn_rate_radps(airspeed, limits)`` (it and ``Limits`` live in ``agent.limits``).
 - The article's consensus pieces, kept for ``guidance: consensus``: ``consensus_velocity``,
-  ``rejoin_velocity``, ``route_velocity`` (the old closest-leg carrot, no longer flown by a
-  leader) and the stateless ``navigation_velocity``.
+  ``rejoin_velocity``, ``route_velocity`` (the closest-leg carrot, flown by a consensus
+  leader; ``route_velocities`` for M leaders at once) and the stateless ``navigation_velocity``.
 
 Roles. The leader flies its mission in order (``agent.mission.RouteTracker``) at a turn rate
 the formation can follow (``agent.slots.max_formation_turn_rate``). Followers, by the
@@ -100,35 +100,53 @@ def _unit(v: FloatArray) -> FloatArray | None:
 def route_velocity(
     pos_ned_m: ArrayLike, route_ned_m: ArrayLike, cruise_speed_mps: float, cfg: GuidanceConfig
 ) -> FloatArray:
-    """Leader velocity along the route polyline (P >= 2 points, NED), see module doc."""
-    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
+    """Leader velocity along the route polyline (P >= 2 points, NED), see module doc: the
+    closest leg's foot, a carrot ``lookahead_m`` further along it (the last leg extended),
+    the route's altitude there."""
+    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(1, 3)
+    result: FloatArray = route_velocities(p, np.asarray(route_ned_m, dtype=np.float64),
+                                          cruise_speed_mps, cfg)[0]
+    return result
+
+
+def route_velocities(
+    pos_ned_m: FloatArray, route_ned_m: FloatArray, cruise_speed_mps: float, cfg: GuidanceConfig
+) -> FloatArray:
+    """``route_velocity`` for M positions (M, 3) -> (M, 3), the same arithmetic row by row
+    (tests/agent/test_vector.py checks it bit for bit); for many leaders at once."""
+    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(-1, 3)
     route = np.asarray(route_ned_m, dtype=np.float64).reshape(-1, 3)
+    m = p.shape[0]
     a, b = route[:-1, :2], route[1:, :2]
     seg = b - a
     length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
     cum = np.concatenate([[0.0], np.cumsum(length)])
-    t = np.einsum("li,li->l", p[:2] - a, seg) / length**2
-    lo = np.zeros_like(t)
-    hi = np.ones_like(t)
-    lo[0], hi[-1] = -np.inf, np.inf  # the first leg extends back, the last leg forward
+    rel = p[:, None, :2] - a[None]  # (M, L, 2)
+    t = (rel[..., 0] * seg[:, 0] + rel[..., 1] * seg[:, 1]) / length**2
+    lo = np.zeros(t.shape[1])
+    hi = np.ones(t.shape[1])
+    lo[0], hi[-1] = -np.inf, np.inf
     t = np.clip(t, lo, hi)
-    dist = np.linalg.norm(a + t[:, None] * seg - p[:2], axis=1)
-    leg = len(t) - 1 - int(np.argmin(dist[::-1]))  # ties -> the later leg
-    s_closest = cum[leg] + t[leg] * length[leg]
-
-    # Carrot: arc length s + lookahead along the polyline, the last leg extended.
+    foot = a[None] + t[..., None] * seg[None] - p[:, None, :2]
+    dist = np.linalg.norm(foot, axis=2)
+    n_legs = t.shape[1]
+    leg = n_legs - 1 - np.argmin(dist[:, ::-1], axis=1)  # ties -> the later leg
+    rows = np.arange(m)
+    s_closest = cum[leg] + t[rows, leg] * length[leg]
     s_carrot = s_closest + cfg.lookahead_m
-    k = int(np.clip(np.searchsorted(cum, s_carrot, side="right") - 1, 0, len(length) - 1))
-    carrot = a[k] + (s_carrot - cum[k]) / length[k] * seg[k]
-    direction = _unit(carrot - p[:2])
-    if direction is None:
-        direction = seg[leg] / length[leg]
-
-    alt_route = float(np.interp(s_closest, cum, -route[:, 2]))  # ends hold their altitude
+    k = np.clip(np.searchsorted(cum, s_carrot, side="right") - 1, 0, len(length) - 1)
+    carrot = a[k] + ((s_carrot - cum[k]) / length[k])[:, None] * seg[k]
+    to_carrot = carrot - p[:, :2]
+    norm = np.linalg.norm(to_carrot, axis=1)
+    flat = norm < 1e-9
+    direction = to_carrot / np.where(flat, 1.0, norm)[:, None]
+    direction[flat] = (seg[leg] / length[leg][:, None])[flat]
+    alt_route = np.interp(s_closest, cum, -route[:, 2])
     climb_max = min(cfg.max_climb_mps, 0.5 * cruise_speed_mps)
-    v_up = float(np.clip(cfg.altitude_gain_per_s * (alt_route + p[2]), -climb_max, climb_max))
-    v_h = math.sqrt(cruise_speed_mps**2 - v_up**2)
-    return np.array([v_h * direction[0], v_h * direction[1], -v_up])
+    v_up = np.clip(cfg.altitude_gain_per_s * (alt_route + p[:, 2]), -climb_max, climb_max)
+    v_h = np.sqrt(cruise_speed_mps**2 - v_up**2)
+    result: FloatArray = np.column_stack((v_h * direction[:, 0], v_h * direction[:, 1], -v_up))
+    return result
 
 
 def consensus_velocity(

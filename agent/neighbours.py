@@ -8,7 +8,9 @@ last two samples, else straight, and never further than ``max_extrapolation_s``.
 
 Interface: ``NeighbourTable`` with ``update(sysid, t_s, pos, vel)`` (a state older than the one
 held is ignored) and ``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) ->
-NeighbourStates`` (states older than ``timeout_s`` are dropped; ids ascending).
+NeighbourStates`` (states older than ``timeout_s`` are dropped; ids ascending);
+``turn_rates_radps`` and ``propagate_arc``, the table's arithmetic on plain arrays (the
+vectorized agents of agent/vector.py share it).
 """
 
 from __future__ import annotations
@@ -82,19 +84,10 @@ class NeighbourTable:
 
     def turn_rate_radps(self) -> FloatArray:
         """Horizontal turn rate d(heading)/dt of every row (0 where unknown), bounded."""
-        v1, v0 = self.vel_ned_mps[:, :2], self.prev_vel_ned_mps[:, :2]
-        dt = self.t_s - self.prev_t_s  # inf for a row with one sample: rate 0 below
-        # signed angle v0 -> v1 by atan2(cross, dot): wrap-free and exact for any turn < pi
-        cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-        dot = np.einsum("ij,ij->i", v0, v1)
-        speed = np.hypot(v1[:, 0], v1[:, 1])
-        known = (dt > 0.0) & (dt <= self.turn_rate_window_s) & (speed >= self.min_turn_speed_mps) \
-            & (np.hypot(v0[:, 0], v0[:, 1]) >= self.min_turn_speed_mps)
-        rate = np.zeros(len(self.ids))
-        rate[known] = np.arctan2(cross[known], dot[known]) / dt[known]
-        bound = np.zeros(len(self.ids))
-        bound[known] = GRAVITY_MPS2 * math.tan(self.max_bank_rad) / speed[known]
-        return np.clip(rate, -bound, bound)
+        return turn_rates_radps(self.t_s, self.prev_t_s, self.vel_ned_mps, self.prev_vel_ned_mps,
+                                max_bank_rad=self.max_bank_rad,
+                                window_s=self.turn_rate_window_s,
+                                min_speed_mps=self.min_turn_speed_mps)
 
     def fresh(self, now_s: float, timeout_s: float, allowed: Set[int], *,
               max_extrapolation_s: float) -> NeighbourStates:
@@ -115,6 +108,27 @@ class NeighbourTable:
         omega = self.turn_rate_radps()[keep]
         pos, vel = propagate_arc(self.pos_ned_m[keep], self.vel_ned_mps[keep], omega, dt)
         return NeighbourStates(self.ids[keep].copy(), pos, vel)
+
+
+def turn_rates_radps(t_s: FloatArray, prev_t_s: FloatArray, vel_ned_mps: FloatArray,
+                     prev_vel_ned_mps: FloatArray, *, max_bank_rad: float, window_s: float,
+                     min_speed_mps: float) -> FloatArray:
+    """Horizontal turn rates (M,) from each row's last two samples (see NeighbourTable)."""
+    v1, v0 = vel_ned_mps[:, :2], prev_vel_ned_mps[:, :2]
+    with np.errstate(invalid="ignore"):  # a row never heard: -inf - -inf, "not known" below
+        dt = t_s - prev_t_s  # inf for a row with one sample: rate 0 below
+    # signed angle v0 -> v1 by atan2(cross, dot): wrap-free and exact for any turn < pi
+    cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    dot = np.einsum("ij,ij->i", v0, v1)
+    speed = np.hypot(v1[:, 0], v1[:, 1])
+    known = (dt > 0.0) & (dt <= window_s) & (speed >= min_speed_mps) \
+        & (np.hypot(v0[:, 0], v0[:, 1]) >= min_speed_mps)
+    rate = np.zeros(len(t_s))
+    rate[known] = np.arctan2(cross[known], dot[known]) / dt[known]
+    bound = np.zeros(len(t_s))
+    bound[known] = GRAVITY_MPS2 * math.tan(max_bank_rad) / speed[known]
+    result: FloatArray = np.clip(rate, -bound, bound)
+    return result
 
 
 def propagate_arc(pos_ned_m: FloatArray, vel_ned_mps: FloatArray, turn_rate_radps: FloatArray,

@@ -20,6 +20,7 @@ Interface:
         .loops, .airframe, .radio, .wind_ned_mps, .home, .fs_timeout_s
         .snapshot() -> FleetTelemetry     # also kept as .telemetry (what set_mode reads)
         .set_mode / .set_armed / .set_velocity / .set_attitude / .reject / .apply(inputs)
+        .set_velocities(v_ned_mps (N, 3))  # every aircraft's setpoint at once (batch stacks)
         .request_mode(i, mode) -> MAV_RESULT  # a ground station's or agent's request, by rules
         .reposition(i, target_ned_m, radius_m, speed_mps, change_mode) -> MAV_RESULT (go-to)
         .plans[i]: MissionPlan | None     # the mission MISSION flies (set by the MAVLink layer)
@@ -247,6 +248,10 @@ class FleetCore:
         self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
         # the latest setpoint of each aircraft, replayed on entering GUIDED (ModeRules)
         self._kept: list[VelocityInput | AttitudeInput | None] = [None] * n
+        # set_velocities keeps the fleet's setpoints as one array; a row marked here is the
+        # kept setpoint of its aircraft instead of _kept[i] (materialised only on a replay)
+        self._kept_v = np.zeros((n, 3))
+        self._kept_in_array = np.zeros(n, dtype=bool)
         self.plans: list[MissionPlan | None] = [None] * n
         # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
         self.loops.prime(self.state, self._commands())
@@ -472,7 +477,7 @@ class FleetCore:
         if mode != MODE_GUIDED or window is None or old == MODE_GUIDED:
             self.set_mode(i, mode, "request")
             return int(M.MAV_RESULT_ACCEPTED)
-        kept = self._kept[i]
+        kept = self._kept_input(i)
         seen_s = float(c.sp_seen_s[i])
         if kept is None or self.t_s - seen_s > window:
             return int(M.MAV_RESULT_TEMPORARILY_REJECTED)
@@ -569,6 +574,7 @@ class FleetCore:
         if keep:
             c.sp_seen_s[i] = self.t_s
             self._kept[i] = inp
+            self._kept_in_array[i] = False
         if mode == MODE_GUIDED or (mode == MODE_FAILSAFE and not self.rules.failsafe_holds):
             c.sp_time_s[i] = self.t_s
             if mode == MODE_FAILSAFE:
@@ -596,6 +602,36 @@ class FleetCore:
         # else: a vertical-only (or zero) vector has no heading: keep the last one
         c.sp_pitch_rad[i] = math.atan2(-air[2], horizontal)
         return True
+
+    def set_velocities(self, v_ned_mps: FloatArray) -> None:
+        """Every aircraft's ground-velocity setpoint at once, (N, 3): what N set_velocity
+        calls do, vectorized for the common case (every aircraft in GUIDED, every value
+        finite); any other case goes aircraft by aircraft through set_velocity."""
+        c = self.control
+        v = np.asarray(v_ned_mps, dtype=np.float64).reshape(self.n, 3)
+        if not (np.all(c.mode == MODE_GUIDED) and np.isfinite(v).all()):
+            for i in range(self.n):
+                self.set_velocity(i, (float(v[i, 0]), float(v[i, 1]), float(v[i, 2])))
+            return
+        if self.rules.offboard_window_s is not None:
+            c.sp_seen_s[:] = self.t_s
+            self._kept_v[:] = v
+            self._kept_in_array[:] = True
+        c.sp_time_s[:] = self.t_s
+        air = v - self.wind_ned_mps
+        horizontal = np.hypot(air[:, 0], air[:, 1])
+        c.sp_attitude[:] = False
+        c.sp_airspeed_mps[:] = np.sqrt(np.einsum("ij,ij->i", air, air))
+        turning = horizontal > 1e-6  # else no heading: keep the last one, as set_velocity
+        c.sp_heading_rad[:] = np.where(turning, np.arctan2(air[:, 1], air[:, 0]),
+                                       c.sp_heading_rad)
+        c.sp_pitch_rad[:] = np.arctan2(-air[:, 2], horizontal)
+
+    def _kept_input(self, i: int) -> VelocityInput | AttitudeInput | None:
+        if self._kept_in_array[i]:
+            v = self._kept_v[i]
+            return VelocityInput(i, (float(v[0]), float(v[1]), float(v[2])))
+        return self._kept[i]
 
     def set_attitude(self, i: int, q_wxyz: Sequence[float], thrust: float | None) -> bool:
         """An attitude setpoint (quaternion, thrust 0..1 or None to keep the speed loop)."""

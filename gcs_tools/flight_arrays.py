@@ -8,6 +8,8 @@ have positions only, so the report, the plots of positions and compare work on i
 Interface:
     PositionRecord()  .add(time_boot_ms, lat_e7, lon_e7, alt_mm, vel_cms); .save(path, sysids)
     load_npz(path, home) -> FlightLog       # FlightLog.load does this for a .npz path
+    flight_from_arrays(path, sysids, t_s, gpi, home, hud=, servo=, messages=) -> FlightLog
+        # the same from arrays in memory (batch/stack.py's runs, with HUD and servo series)
 """
 
 from __future__ import annotations
@@ -61,7 +63,20 @@ def _empty(k: int) -> list[npt.NDArray[np.float64]]:
 def load_npz(path: str | os.PathLike[str], home: frames.HomeLike | None = None) -> FlightLog:
     with np.load(path) as data:
         sysids, t_ms, gpi = data["sysids"], data["time_boot_ms"], data["gpi"]
-    t = t_ms * 1e-3
+    return flight_from_arrays(Path(path), sysids.tolist(), t_ms * 1e-3, gpi, home)
+
+
+def flight_from_arrays(path: Path, sysids: list[int], t_s: npt.NDArray[np.float64],
+                       gpi: npt.NDArray[np.int64] | npt.NDArray[np.int32],
+                       home: frames.HomeLike | None = None,
+                       hud: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None,
+                       servo: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None
+                       = None,
+                       messages: npt.NDArray[np.int64] | None = None) -> FlightLog:
+    """A FlightLog from a fleet's arrays: GLOBAL_POSITION_INT fields (T, N, 6) at t_s, and
+    optionally VFR_HUD (times, (T', N, 4): airspeed, groundspeed, throttle %, climb),
+    SERVO_OUTPUT_RAW (times, (T'', N, 3) microseconds) and each vehicle's message count."""
+    t = np.asarray(t_s, dtype=np.float64)
     lat, lon, alt = gpi[..., 0] * 1e-7, gpi[..., 1] * 1e-7, gpi[..., 2] * 1e-3
     if home is None:
         home_v = (Home(float(lat[0, 0]), float(lon[0, 0]), float(alt[0, 0])) if len(t)
@@ -73,21 +88,30 @@ def load_npz(path: str | os.PathLike[str], home: frames.HomeLike | None = None) 
     vel = gpi[..., 3:] * 1e-2
     vehicles: dict[int, VehicleLog] = {}
     if len(t):
-        for k, s in enumerate(sysids.tolist()):
+        for k, s in enumerate(sysids):
+            hud_k = (HudSeries(hud[0], *(hud[1][:, k, c].astype(np.float64) for c in range(2)),
+                               hud[1][:, k, 2].astype(np.float64),
+                               hud[1][:, k, 3].astype(np.float64))
+                     if hud is not None else HudSeries(*_empty(5)))
+            servo_k = (ServoSeries(servo[0], (servo[1][:, k, 0] - 1500) / 500.0,
+                                   (servo[1][:, k, 1] - 1500) / 500.0,
+                                   (servo[1][:, k, 2] - 1000) / 1000.0)
+                       if servo is not None else ServoSeries(*_empty(4)))
+            count = int(messages[k]) if messages is not None else len(t)
             vehicles[s] = VehicleLog(
                 sysid=s,
                 position=PositionSeries(t, lat[:, k], lon[:, k], alt[:, k], local[:, k, 0],
                                         local[:, k, 1], local[:, k, 2], vel[:, k, 0],
                                         vel[:, k, 1], vel[:, k, 2]),
                 attitude=AttitudeSeries(*_empty(4)),
-                hud=HudSeries(*_empty(5)),
+                hud=hud_k,
                 nav=NavSeries(*_empty(5)),
-                servo=ServoSeries(*_empty(4)),
+                servo=servo_k,
                 heartbeat=HeartbeatSeries(np.zeros(0), np.zeros(0, dtype=np.int64),
                                           np.zeros(0, dtype=bool), np.zeros(0, dtype=bool)),
                 message_counts={"GLOBAL_POSITION_INT": len(t)},
-                messages=len(t),
+                messages=count,
                 first_time_s=float(t[0]),
                 last_time_s=float(t[-1]),
             )
-    return FlightLog(path=Path(path), home=home_v, vehicles=vehicles, records=len(t) * len(sysids))
+    return FlightLog(path=path, home=home_v, vehicles=vehicles, records=len(t) * len(sysids))

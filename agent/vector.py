@@ -1,0 +1,240 @@
+"""Many agents' control step in one set of arrays: R copies of a scenario's fleet at once.
+
+One concern: what ``AgentController.compute`` decides, for M = R x N agents per call, where
+the fleets (runs of a sweep) never hear each other. It covers the field methods (improved,
+traditional, no-weights, no-velocity-term) under ``guidance: consensus`` with velocity
+output, which is every paper-style scenario of Table 3; ``unsupported(...)`` names what it
+does not cover (ORCA, CBF, slots guidance, attitude output), which AgentController flies.
+
+The same pieces as the per-agent path, on arrays:
+- the neighbour table (agent/neighbours.py's rule: the newest sample and the one before it
+  in time, an older one ignored), one row per radio edge; ``fresh`` as there: dropped past
+  the timeout, propagated along the arc by ``turn_rates_radps`` and ``propagate_arc``;
+- consensus guidance (agent/guidance.py): the leader on the route carrot
+  (``route_velocities``, bit for bit ``route_velocity``), followers the a_ij-weighted mean of
+  the fresh neighbours' velocities plus the rejoin pull beyond r_max;
+- the method's correction (agent/methods.py FieldMethod): the pair field through
+  agent/field.py's ``pair_vectors``, bounded per agent, plus ``batch_obstacle_corrections``;
+- velocity -> (airspeed, heading, pitch) saturated as ``commands_from_velocity`` -> the
+  velocity setpoint the agent sends.
+Sums over neighbours run in another order than the per-agent code, so results agree to
+rounding, not bit for bit (tests/batch/test_stack.py bounds the difference in flight).
+
+Interface:
+    unsupported(scenario, method, output="velocity") -> str | None   # None: covered
+    VectorAgents(scenario, method, runs, limits)
+        .radio_edges -> (E0, 2) (hearer index, source index) within one fleet, the fdm
+                        radio's edge order (loss draws are made per edge in this order)
+        .hear(delivered (R, E0) bool, t_s (R,), pos (R*N, 3), vel (R*N, 3))  # at sample time
+        .setpoints(t_s, pos (R*N, 3), vel (R*N, 3), yaw (R*N,)) -> (R*N, 3) velocity NED
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.field import batch_obstacle_corrections, pair_vectors
+from agent.guidance import GuidanceConfig, route_velocities
+from agent.limits import Limits
+from agent.methods import FieldMethod, get_method
+from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
+from agent.topology import topology_for
+from scenarios import Scenario
+from scenarios.frames import local_to_ned
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+# The per-agent field methods this module reproduces (ORCA and CBF solve per agent).
+VECTOR_METHODS = ("improved", "traditional", "no-weights", "no-velocity-term")
+
+
+def unsupported(scenario: Scenario, method: str, output: str = "velocity") -> str | None:
+    """Why these agents cannot fly ``scenario`` with ``method`` (None: they can)."""
+    if method not in VECTOR_METHODS:
+        return f"method {method} (vectorized: {', '.join(VECTOR_METHODS)})"
+    if scenario.guidance != "consensus":
+        return f"guidance {scenario.guidance} (vectorized: consensus)"
+    if output != "velocity":
+        return f"output {output} (vectorized: velocity)"
+    if GuidanceConfig().slot_gain_per_s > 0.0:
+        return "a slot gain in the consensus guidance"
+    return None
+
+
+def _bincount3(index: IntArray, values: FloatArray, n: int) -> FloatArray:
+    """Row sums of (P, 3) values into n bins."""
+    return np.stack([np.bincount(index, weights=values[:, a], minlength=n) for a in range(3)],
+                    axis=1)
+
+
+def _bound_rows(v: FloatArray, max_norm: float) -> FloatArray:
+    """Each row scaled down (direction kept) to |v| <= max_norm, as methods.bound_norm."""
+    n = np.sqrt(np.einsum("ij,ij->i", v, v))
+    scale = np.where(n <= max_norm, 1.0, max_norm / np.where(n > 0.0, n, 1.0))
+    result: FloatArray = v * scale[:, None]
+    return result
+
+
+class VectorAgents:
+    """R fleets of one scenario's agents, flying one field method (module doc)."""
+
+    def __init__(self, scenario: Scenario, method: str, runs: int, limits: Limits) -> None:
+        why = unsupported(scenario, method)
+        if why is not None:
+            raise ValueError(f"vectorized agents do not fly {why}")
+        self.scenario = sc = scenario
+        self.method = m = get_method(method)
+        assert isinstance(m, FieldMethod)
+        self.limits = limits
+        self.cfg = GuidanceConfig()
+        self.runs = runs
+        ids = sc.drone_ids
+        n = self.n = len(ids)
+        index = {s: k for k, s in enumerate(ids)}
+        topology = topology_for(sc, m)
+        rows = [topology.row(s) for s in ids]
+        # The fdm radio's edges (fdm/radio.py radio_edges: i hears j, the scenario's rule),
+        # in its order; the table keeps those the method's row hears (others are ignored by
+        # the per-agent ``fresh`` too, but still cost a loss draw each).
+        radio = [(index[i], index[j]) for i in ids for j in sc.neighbours(i)]
+        self.radio_edges = np.array(radio, dtype=np.int64).reshape(-1, 2)
+        used, w, k, d = [], [], [], []
+        for e, (hi, sj) in enumerate(radio):
+            row = rows[hi]
+            pos = np.flatnonzero(row.ids == ids[sj])
+            if pos.size:
+                used.append(e)
+                w.append(row.weights[pos[0]])
+                k.append(row.k[pos[0]])
+                d.append(row.desired_distances_m[pos[0]])
+        self._used = np.array(used, dtype=np.int64)
+        e0 = len(used)
+        offsets = (np.arange(runs, dtype=np.int64) * n)[:, None]  # (R, 1)
+        self.hearer = (self.radio_edges[self._used, 0][None, :] + offsets).ravel()
+        self.source = (self.radio_edges[self._used, 1][None, :] + offsets).ravel()
+        ids_arr = np.array(ids, dtype=np.int64)
+        self._hearer_id = np.tile(ids_arr[self.radio_edges[self._used, 0]], runs)
+        self._source_id = np.tile(ids_arr[self.radio_edges[self._used, 1]], runs)
+        self.w = np.tile(np.array(w, dtype=np.float64), runs)
+        self.k = np.tile(np.array(k, dtype=np.float64), runs)
+        self.desired_m = np.tile(np.array(d, dtype=np.float64), runs)
+        self.pair_params = rows[0].pair_params
+        self.obstacle_params = rows[0].obstacle_params
+        self.max_correction_mps = rows[0].max_correction_mps
+        self.leader = np.tile(np.array([r.is_leader for r in rows]), runs)
+        self.m = runs * n
+        # the table: newest sample and the one before it, per edge (NeighbourTable's fields)
+        total = runs * e0
+        self.t_s = np.full(total, -math.inf)
+        self.pos = np.zeros((total, 3))
+        self.vel = np.zeros((total, 3))
+        self.prev_t_s = np.full(total, -math.inf)
+        self.prev_vel = np.zeros((total, 3))
+        self._rules = NeighbourTable()  # its bank, window and speed constants
+        route = local_to_ned(np.array([p.as_array() for p in sc.route])).reshape(-1, 3)
+        self.route_ned = route
+        first_leg = route[1] - route[0]
+        self.fallback = sc.cruise_speed_mps * first_leg / np.linalg.norm(first_leg)
+        obs = sc.obstacles or []
+        self._obstacle_radii = np.array([o.radius_m for o in obs])
+        self._obstacle_vel = local_to_ned(np.array([
+            o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
+        ]).reshape(-1, 3))
+
+    # -- the radio's deliveries -------------------------------------------------------------
+    def hear(self, delivered: BoolArray, t_s: FloatArray, pos: FloatArray,
+             vel: FloatArray) -> None:
+        """States sampled at t_s[r] (the fleets' positions then), delivered on the radio
+        edges marked (R, E0): NeighbourTable.update's rule, per edge."""
+        mask = np.asarray(delivered, dtype=bool)[:, self._used].ravel()
+        if not mask.any():
+            return
+        e = np.flatnonzero(mask)
+        e0 = len(self._used)
+        t_new = np.asarray(t_s, dtype=np.float64)[e // e0] if e0 else np.zeros(0)
+        held = self.t_s[e]
+        newer = t_new > held
+        take = t_new >= held  # an equal time refreshes the sample, keeps the previous one
+        en = e[newer]
+        self.prev_t_s[en] = held[newer]
+        self.prev_vel[en] = self.vel[en]
+        et = e[take]
+        src = self.source[et]
+        self.t_s[et] = t_new[take]
+        self.pos[et] = pos[src]
+        self.vel[et] = vel[src]
+
+    # -- the control step -----------------------------------------------------------------------
+    def setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,
+                  yaw: FloatArray) -> FloatArray:
+        """Every agent's velocity setpoint at t_s from its own state and its table."""
+        radio = self.scenario.radio
+        m = self.m
+        age = t_s - self.t_s
+        keep = np.flatnonzero(age <= radio.neighbour_timeout_s)
+        dt = np.clip(age[keep], -radio.max_extrapolation_s, radio.max_extrapolation_s)
+        rules = self._rules
+        omega = turn_rates_radps(self.t_s[keep], self.prev_t_s[keep], self.vel[keep],
+                                 self.prev_vel[keep], max_bank_rad=rules.max_bank_rad,
+                                 window_s=rules.turn_rate_window_s,
+                                 min_speed_mps=rules.min_turn_speed_mps)
+        n_pos, n_vel = propagate_arc(self.pos[keep], self.vel[keep], omega, dt)
+        hearer = self.hearer[keep]
+        w = self.w[keep]
+        v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, keep)
+        # the field: pair part bounded per agent, then the obstacles' own bounded part
+        pair = pair_vectors(pos[hearer] - n_pos, w, self.k[keep], self.pair_params,
+                            self._hearer_id[keep], self._source_id[keep])
+        v_corr = _bound_rows(_bincount3(hearer, pair, m), self.max_correction_mps)
+        if self._obstacle_radii.size:
+            centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
+            v_corr = v_corr + batch_obstacle_corrections(
+                pos, vel, centers, self._obstacle_radii, self._obstacle_vel,
+                self.obstacle_params, self.method.uses_velocity_term)
+        return self._velocity_setpoint(v_nav + v_corr, yaw)
+
+    def _guidance(self, pos: FloatArray, vel: FloatArray, hearer: IntArray, w: FloatArray,
+                  n_pos: FloatArray, n_vel: FloatArray, keep: IntArray) -> FloatArray:
+        """Consensus guidance: leaders on the route carrot, followers consensus + rejoin."""
+        m, cfg = self.m, self.cfg
+        w_sum = np.bincount(hearer, weights=w, minlength=m)
+        mean = _bincount3(hearer, w[:, None] * n_vel, m) / np.where(w_sum > 0.0, w_sum,
+                                                                     1.0)[:, None]
+        own_moving = np.sqrt(np.einsum("ij,ij->i", vel, vel)) >= 1e-9
+        alone = np.where(own_moving[:, None], vel, self.fallback[None, :])
+        v = np.where((w_sum > 0.0)[:, None], mean, alone)
+        if cfg.rejoin_gain_per_s > 0.0:
+            r_max = self.pair_params.r_max_m
+            to_j = n_pos - pos[hearer]
+            r = np.sqrt(np.einsum("mi,mi->m", to_j, to_j))
+            w_rejoin = w * (self.desired_m[keep] <= r_max)
+            pull = np.where(r > r_max, r - r_max, 0.0) / np.maximum(r, 1e-9)
+            total = np.bincount(hearer, weights=w_rejoin, minlength=m)
+            rejoin = cfg.rejoin_gain_per_s * _bincount3(hearer, (w_rejoin * pull)[:, None]
+                                                        * to_j, m)
+            rejoin = rejoin / np.where(total > 0.0, total, 1.0)[:, None]
+            v = v + _bound_rows(rejoin, cfg.max_rejoin_speed_mps)
+        lead = np.flatnonzero(self.leader)
+        v[lead] = route_velocities(pos[lead], self.route_ned, self.scenario.cruise_speed_mps,
+                                   cfg)
+        return v
+
+    def _velocity_setpoint(self, v: FloatArray, yaw: FloatArray) -> FloatArray:
+        """commands_from_velocity's saturation, then the velocity the agent sends."""
+        lim = self.limits
+        north, east, up = v[:, 0], v[:, 1], -v[:, 2]
+        horizontal = np.hypot(north, east)
+        heading = np.where(horizontal > 1e-9, np.arctan2(east, north), yaw)
+        pitch = np.where(np.hypot(horizontal, up) > 1e-9, np.arctan2(up, horizontal), 0.0)
+        pitch = np.clip(pitch, -lim.pitch_limit_rad, lim.pitch_limit_rad)
+        speed = np.clip(np.sqrt(north * north + east * east + up * up), lim.airspeed_min_mps,
+                        lim.airspeed_max_mps)
+        flat = speed * np.cos(pitch)
+        result: FloatArray = np.column_stack((flat * np.cos(heading), flat * np.sin(heading),
+                                              -speed * np.sin(pitch)))
+        return result
