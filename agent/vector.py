@@ -27,11 +27,13 @@ Interface:
                         radio's edge order (loss draws are made per edge in this order)
         .hear(delivered (R, E0) bool, t_s (R,), pos (R*N, 3), vel (R*N, 3))  # at sample time
         .setpoints(t_s, pos (R*N, 3), vel (R*N, 3), yaw (R*N,)) -> (R*N, 3) velocity NED
+        .ticks, .compute_cpu_s, .avoidance_cpu_s   # CPU of all agents' steps / field part
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from numpy.typing import NDArray
@@ -128,6 +130,10 @@ class VectorAgents:
         self.max_correction_mps = rows[0].max_correction_mps
         self.leader = np.tile(np.array([r.is_leader for r in rows]), runs)
         self.m = runs * n
+        # CPU of setpoints() (all agents) and of its method part, for the runs' summaries
+        self.compute_cpu_s = 0.0
+        self.avoidance_cpu_s = 0.0
+        self.ticks = 0
         # the table: newest sample and the one before it, per edge (NeighbourTable's fields)
         total = runs * e0
         self.t_s = np.full(total, -math.inf)
@@ -173,6 +179,15 @@ class VectorAgents:
     def setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,
                   yaw: FloatArray) -> FloatArray:
         """Every agent's velocity setpoint at t_s from its own state and its table."""
+        started = time.thread_time()
+        try:
+            return self._setpoints(t_s, pos, vel, yaw)
+        finally:
+            self.ticks += 1
+            self.compute_cpu_s += time.thread_time() - started
+
+    def _setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,
+                   yaw: FloatArray) -> FloatArray:
         radio = self.scenario.radio
         m = self.m
         age = t_s - self.t_s
@@ -188,6 +203,7 @@ class VectorAgents:
         w = self.w[keep]
         v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, keep)
         # the field: pair part bounded per agent, then the obstacles' own bounded part
+        field_started = time.thread_time()
         pair = pair_vectors(pos[hearer] - n_pos, w, self.k[keep], self.pair_params,
                             self._hearer_id[keep], self._source_id[keep])
         v_corr = _bound_rows(_bincount3(hearer, pair, m), self.max_correction_mps)
@@ -196,6 +212,7 @@ class VectorAgents:
             v_corr = v_corr + batch_obstacle_corrections(
                 pos, vel, centers, self._obstacle_radii, self._obstacle_vel,
                 self.obstacle_params, self.method.uses_velocity_term)
+        self.avoidance_cpu_s += time.thread_time() - field_started
         return self._velocity_setpoint(v_nav + v_corr, yaw)
 
     def _guidance(self, pos: FloatArray, vel: FloatArray, hearer: IntArray, w: FloatArray,

@@ -107,7 +107,7 @@ class RunStack:
         self.scenarios = list(scenarios)
         self.method = method
         self.runs = r = len(scenarios)
-        self.n = n = len(base.drone_ids)
+        self.n = len(base.drone_ids)
         self.duration_us = round(duration_s * 1e6)
         self.encoding = ENCODINGS[autopilot]
         self.core = core = FleetCore(self._merged(), loss=0.0, latency_ms=0.0,

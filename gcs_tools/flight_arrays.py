@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -69,15 +70,15 @@ def load_npz(path: str | os.PathLike[str], home: frames.HomeLike | None = None) 
 def flight_from_arrays(path: Path, sysids: list[int], t_s: npt.NDArray[np.float64],
                        gpi: npt.NDArray[np.int64] | npt.NDArray[np.int32],
                        home: frames.HomeLike | None = None,
-                       hud: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None,
-                       servo: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None
-                       = None,
+                       hud: tuple[npt.NDArray[np.float64], npt.NDArray[Any]] | None = None,
+                       servo: tuple[npt.NDArray[np.float64], npt.NDArray[Any]] | None = None,
                        messages: npt.NDArray[np.int64] | None = None) -> FlightLog:
     """A FlightLog from a fleet's arrays: GLOBAL_POSITION_INT fields (T, N, 6) at t_s, and
     optionally VFR_HUD (times, (T', N, 4): airspeed, groundspeed, throttle %, climb),
     SERVO_OUTPUT_RAW (times, (T'', N, 3) microseconds) and each vehicle's message count."""
     t = np.asarray(t_s, dtype=np.float64)
-    lat, lon, alt = gpi[..., 0] * 1e-7, gpi[..., 1] * 1e-7, gpi[..., 2] * 1e-3
+    fields = np.asarray(gpi, dtype=np.float64)
+    lat, lon, alt = fields[..., 0] * 1e-7, fields[..., 1] * 1e-7, fields[..., 2] * 1e-3
     if home is None:
         home_v = (Home(float(lat[0, 0]), float(lon[0, 0]), float(alt[0, 0])) if len(t)
                   else Home(0.0, 0.0, 0.0))
@@ -85,14 +86,14 @@ def flight_from_arrays(path: Path, sysids: list[int], t_s: npt.NDArray[np.float6
         home_v = Home(float(home.lat_deg), float(home.lon_deg), float(home.alt_m))
     local = frames.geodetic_to_local(np.stack((lat, lon, alt), axis=-1).reshape(-1, 3),
                                      home_v).reshape(len(t), len(sysids), 3)
-    vel = gpi[..., 3:] * 1e-2
+    vel = fields[..., 3:] * 1e-2
     vehicles: dict[int, VehicleLog] = {}
     if len(t):
         for k, s in enumerate(sysids):
-            hud_k = (HudSeries(hud[0], *(hud[1][:, k, c].astype(np.float64) for c in range(2)),
-                               hud[1][:, k, 2].astype(np.float64),
-                               hud[1][:, k, 3].astype(np.float64))
-                     if hud is not None else HudSeries(*_empty(5)))
+            hud_k = HudSeries(*_empty(5))
+            if hud is not None:
+                h = hud[1][:, k].astype(np.float64)
+                hud_k = HudSeries(hud[0], h[:, 0], h[:, 1], h[:, 2], h[:, 3])
             servo_k = (ServoSeries(servo[0], (servo[1][:, k, 0] - 1500) / 500.0,
                                    (servo[1][:, k, 1] - 1500) / 500.0,
                                    (servo[1][:, k, 2] - 1000) / 1000.0)

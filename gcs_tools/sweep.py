@@ -6,13 +6,18 @@ scenario (as YAML text, so a remote worker needs no shared disk) flown by ``fsit
 MAVLink runs' code), reduced to its report.json dict. Runs go in chunks (fewer, larger
 tasks: a batch run of the paper scenario is far shorter than a task's scheduling cost on a
 cluster), to a local process pool or, with ``scheduler``, to a Dask distributed cluster
-(``dask scheduler`` / ``dask worker``). A run's result depends only on its scenario,
-method and seed, so a cluster gives the local results exactly.
+(``dask scheduler`` / ``dask worker``). Within a chunk, the runs a run stack covers
+(batch/stack.py: the field methods under consensus guidance) fly as stacks, one per method
+when there are at least STACK_MIN_RUNS of them, and are reported from the stack's arrays
+(they keep report.json, no tlog); the others fly one by one with full run directories. A stacked run flies
+the flight it would fly alone (tests/batch/test_stack.py), so a run's result depends only
+on its scenario, method and seed, and a cluster gives the local results exactly.
 
 Interface:
     RunTask(method, seed, scenario_yaml, duration_s, run_dir)   # run_dir None: a temp dir
     fly_and_report(task) -> dict | None        # None: the flight failed
     fly_chunk(tasks) -> [(method, seed, report | None)]
+    fly_stack(tasks) -> [(method, seed, report | None)]   # one method and duration
     run_sweep(tasks, jobs, scheduler=None, chunk=None) -> iterator of (method, seed, report)
 """
 
@@ -25,11 +30,22 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
+if TYPE_CHECKING:
+    from scenarios import Scenario
+
 Outcome = tuple[str, int, dict[str, Any] | None]
+# Runs a stack covers fly together (batch/stack.py), at most this many per stack: beyond a
+# few hundred the arrays are long enough that numpy's per-call cost no longer shows.
+STACK_RUNS = True
+# A stacked run keeps only its report (no tlog, no plots), so a small sweep flies its runs
+# one by one with full run directories; stacks pay from a few tens of runs.
+STACK_MIN_RUNS = 16
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's: 10x the pure-Python one
+MAX_STACK = 1000
 
 
 @dataclass(frozen=True)
@@ -60,7 +76,74 @@ def fly_and_report(task: RunTask) -> dict[str, Any] | None:
 
 
 def fly_chunk(tasks: Sequence[RunTask]) -> list[Outcome]:
-    return [(t.method, t.seed, fly_and_report(t)) for t in tasks]
+    """The chunk's runs: those a run stack flies (batch/stack.py), per method and duration
+    together; the others one by one."""
+    from batch.stack import unsupported
+    from scenarios.loader import parse_scenario
+
+    out: list[Outcome] = []
+    groups: dict[tuple[str, float], list[tuple[RunTask, Scenario]]] = {}
+    for t in tasks:
+        scenario = parse_scenario(yaml.load(t.scenario_yaml, Loader=_LOADER),
+                                  source=f"seed {t.seed}")
+        if STACK_RUNS and unsupported(scenario, t.method) is None:
+            groups.setdefault((t.method, t.duration_s), []).append((t, scenario))
+        else:
+            out.append((t.method, t.seed, fly_and_report(t)))
+    for group in groups.values():
+        if len(group) < STACK_MIN_RUNS:
+            out.extend((t.method, t.seed, fly_and_report(t)) for t, _ in group)
+            continue
+        for k in range(0, len(group), MAX_STACK):
+            part = group[k:k + MAX_STACK]
+            out.extend(fly_stack([t for t, _ in part], [sc for _, sc in part]))
+    return out
+
+
+def fly_stack(tasks: Sequence[RunTask],
+              scenarios: Sequence[Scenario] | None = None) -> list[Outcome]:
+    """Runs of one method and duration as one stack; each run's report from its arrays.
+
+    A stacked run keeps its report.json (no tlog, no plots): ``fsitl run`` of its
+    scenario-seedK.yaml with ``--engine batch`` flies the same flight and records it."""
+    from agent.summary import TickTimes, summary_record
+    from batch.stack import RunStack
+    from gcs_tools.flight_arrays import flight_from_arrays
+    from gcs_tools.metrics import compute_report, context_for
+    from gcs_tools.run import scenario_for_method
+    from scenarios.loader import parse_scenario
+    from scenarios.variants import effective_scenario
+
+    method, duration = tasks[0].method, tasks[0].duration_s
+    if scenarios is None:
+        scenarios = [parse_scenario(yaml.load(t.scenario_yaml, Loader=_LOADER),
+                                    source=f"seed {t.seed}") for t in tasks]
+    flown = [scenario_for_method(effective_scenario(sc, duration_s=duration), method)
+             for sc in scenarios]
+    try:
+        stack = RunStack(flown, method, duration)
+        result = stack.run()
+    except (ValueError, FloatingPointError):
+        return [(t.method, t.seed, None) for t in tasks]
+    agents = stack.agents
+    per_agent_ticks = max(1, agents.ticks)
+    share = 1.0 / (stack.runs * stack.n)  # each agent's share of the vectorized step
+    times = TickTimes(per_agent_ticks, agents.compute_cpu_s * share,
+                      agents.avoidance_cpu_s * share)
+    out: list[Outcome] = []
+    for k, (task, sc) in enumerate(zip(tasks, scenarios, strict=True)):
+        flight = flight_from_arrays(
+            Path(f"stack-seed{task.seed}"), sc.drone_ids, result.t_s, result.gpi[:, k],
+            sc.home, hud=(result.hud_t_s, result.hud[:, k]),
+            servo=(result.servo_t_s, result.servo[:, k]), messages=result.messages[k])
+        report = compute_report(flight, context_for(sc, flight), method, task.seed)
+        record = report.to_json_dict()
+        record["agents"] = [summary_record(s, method, times, {}) for s in sc.drone_ids]
+        record["engine"] = "batch-stack"
+        if task.run_dir is not None:  # compare writes the report there
+            Path(task.run_dir).mkdir(parents=True, exist_ok=True)
+        out.append((task.method, task.seed, record))
+    return out
 
 
 def chunks(tasks: Sequence[RunTask], size: int) -> list[list[RunTask]]:
@@ -68,9 +151,9 @@ def chunks(tasks: Sequence[RunTask], size: int) -> list[list[RunTask]]:
 
 
 def default_chunk(n_tasks: int, workers: int) -> int:
-    """About four chunks per worker: large enough to amortise a task, small enough to
-    balance the load when runs differ in cost."""
-    return max(1, math.ceil(n_tasks / (4 * max(1, workers))))
+    """One chunk per worker: a chunk's runs of one method fly as one stack, which gets
+    faster per run the more runs it holds (batch/stack.py)."""
+    return max(1, math.ceil(n_tasks / max(1, workers)))
 
 
 def run_sweep(tasks: Sequence[RunTask], jobs: int, scheduler: str | None = None,

@@ -153,3 +153,18 @@ def test_rejoin_pulls_a_follower_back_into_field_range() -> None:
     assert v_far[2] < 0.0  # the leader is 1 km above: climb (NED down negative)
     with_consensus = navigation_velocity(s, own, split, row)
     np.testing.assert_allclose(with_consensus, vel[0] + v, atol=1e-12)
+
+
+def test_route_velocities_is_route_velocity_row_by_row_bit_for_bit() -> None:
+    # the vectorized agents (agent/vector.py) fly many leaders with it; route_velocity is
+    # its one-row case, so the two must not differ by one ulp
+    from agent.guidance import GuidanceConfig, route_velocities, route_velocity
+
+    rng = np.random.default_rng(7)
+    cfg = GuidanceConfig()
+    for _ in range(50):
+        route = rng.normal(0.0, 500.0, (int(rng.integers(2, 6)), 3))
+        points = np.concatenate([rng.normal(0.0, 600.0, (10, 3)), route[:2]])  # on the route too
+        together = route_velocities(points, route, 18.0, cfg)
+        for k, p in enumerate(points):
+            assert np.array_equal(route_velocity(p, route, 18.0, cfg), together[k])

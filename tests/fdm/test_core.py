@@ -13,6 +13,8 @@ import pytest
 
 from fdm.core import (
     ALT_HOLD_PITCH_MAX_RAD,
+    GENERIC_RULES,
+    PX4_RULES,
     ArmInput,
     AttitudeInput,
     FleetCore,
@@ -180,3 +182,40 @@ def test_two_cores_step_identically() -> None:
             core.set_velocity(0, (15.0, 5.0, -0.5))
             core.step()
     assert np.array_equal(a.state.pos_ned_m, b.state.pos_ned_m)
+
+
+def test_set_velocities_is_set_velocity_for_every_aircraft() -> None:
+    # the vectorized setter (batch/stack.py) against one set_velocity per aircraft, in
+    # GUIDED under the generic rules and under PX4's (where the kept setpoint is replayed on
+    # re-entering OFFBOARD); and the slow path: one aircraft not in GUIDED
+    sc = load_scenario("dense_ten")
+    rng = np.random.default_rng(4)
+    for rules in (GENERIC_RULES, PX4_RULES):
+        a, b = FleetCore(sc, rules=rules), FleetCore(sc, rules=rules)
+        for core in (a, b):
+            for i in range(core.n):
+                core.set_velocity(i, (18.0, 0.0, 0.0))
+                core.request_mode(i, MODE_GUIDED)
+        for _ in range(5):
+            v = rng.normal(0.0, 10.0, (a.n, 3))
+            v[0, :2] = 0.0  # no horizontal part: the heading is kept
+            a.set_velocities(v)
+            for i in range(b.n):
+                b.set_velocity(i, tuple(float(x) for x in v[i]))
+            for name in ("sp_airspeed_mps", "sp_heading_rad", "sp_pitch_rad", "sp_time_s",
+                         "sp_seen_s", "rejected_setpoints"):
+                np.testing.assert_allclose(getattr(a.control, name), getattr(b.control, name),
+                                           rtol=1e-12, atol=1e-12, err_msg=name)
+            a.step()
+            b.step()
+        for core in (a, b):
+            core.set_mode(2, MODE_HOLD, "test")
+            core.request_mode(2, MODE_GUIDED)  # PX4: flies the kept setpoint at once
+        assert a.control.sp_heading_rad[2] == pytest.approx(b.control.sp_heading_rad[2])
+        v = np.full((a.n, 3), 15.0)
+        a.set_mode(1, MODE_HOLD, "test")
+        a.set_velocities(v)  # aircraft 1 outside GUIDED: rejected or kept, as set_velocity
+        assert a.control.sp_airspeed_mps[0] == pytest.approx(np.sqrt(3) * 15.0)
+        expect_rejected = 0 if rules.offboard_window_s is not None else 1
+        assert a.control.rejected_setpoints[1] - b.control.rejected_setpoints[1] == \
+            expect_rejected
