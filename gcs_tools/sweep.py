@@ -9,9 +9,10 @@ cluster), to a local process pool or, with ``scheduler``, to a Dask distributed 
 (``dask scheduler`` / ``dask worker``). Within a chunk, the runs a run stack covers
 (batch/stack.py: the field methods under consensus guidance) fly as stacks, one per method
 when there are at least STACK_MIN_RUNS of them, and are reported from the stack's arrays
-(they keep report.json, no tlog); the others fly one by one with full run directories. A stacked run flies
-the flight it would fly alone (tests/batch/test_stack.py), so a run's result depends only
-on its scenario, method and seed, and a cluster gives the local results exactly.
+(they keep report.json, no tlog); the others fly one by one with full run directories. A
+stacked run flies the flight it would fly alone (tests/batch/test_stack.py), so a run's
+result depends only on its scenario, method and seed, and a cluster gives the local
+results exactly (the agents' CPU times aside: a measurement of the machine).
 
 Interface:
     RunTask(method, seed, scenario_yaml, duration_s, run_dir)   # run_dir None: a temp dir
