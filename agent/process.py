@@ -35,6 +35,8 @@ each agent independent (own link, state and setpoints), so the bytes each vehicl
 are the same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one
 loop pass drains, over all agents, go through one vectorized frame conversion. What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
+The followers' setpoints of a pass are computed together (``TickBatch``, agent/vector.py)
+where the method and guidance allow; each link's bytes are those of one agent at a time.
 
 With the MQTT radio (``agent.mqtt_radio``, ``run_agents(..., radio=...)``) neighbour states
 come from beside the links instead of from them, and in lockstep a ``TickGate`` holds each
@@ -58,6 +60,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
+from agent import vector
 from agent.controller import (  # noqa: F401 - re-exported: the names' home before the split
     ATTITUDE_PARAMS,
     LIMIT_PARAMS,
@@ -67,12 +70,14 @@ from agent.controller import (  # noqa: F401 - re-exported: the names' home befo
     OwnView,
     same_mission,
 )
+from agent.limits import Limits
 from agent.link import AgentLink
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
 from agent.neighbours import NeighbourTable
 from agent.summary import summary_line
 from agent.topology import Topology, topology_for
+from agent.vector import VectorAgents
 from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
@@ -179,6 +184,10 @@ class Agent:
         self._was_guided = False  # seen GUIDED once: a later HOLD is a pilot's (see _wants_guided)
         self.stop_reason: str | None = None
         self.bad_input = 0  # messages that raised in handle() (run_agents drops them)
+        # a host's TickBatch computes its followers' setpoints together (see run_agents);
+        # a tick begun but waiting for it is deferred (time_boot_ms, GUIDED-after flag)
+        self.batch: TickBatch | None = None
+        self.deferred: tuple[int, bool] | None = None
 
     # -- the controller's state, under the names it had before the split ----------------
     @property
@@ -232,6 +241,8 @@ class Agent:
     # -- inputs -------------------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message, state_ned: StateNed | None = None) -> None:
         """One message from the link; ``state_ned``: a GLOBAL_POSITION_INT already converted."""
+        if self.deferred is not None and self.batch is not None:
+            self.batch.resolve()  # a message after our tick: the tick must see the state before
         src = msg.get_srcSystem()
         kind = msg.get_type()
         ctl = self.ctl
@@ -323,6 +334,8 @@ class Agent:
             self._tick(self.pending_marker_ms)
 
     def _tick(self, time_boot_ms: int) -> None:
+        if self.deferred is not None and self.batch is not None:
+            self.batch.resolve()
         # the gate only once we could answer: an agent without its own state must first ask
         # for it (below), or its neighbours would wait for a state it cannot publish
         if (self.gate is not None and time_boot_ms != self.last_answered_ms
@@ -352,7 +365,14 @@ class Agent:
         before, after = self.ctl.request_order()
         if any(self.ctl.engage_needed()):
             self._engage(guided=before)
-        values = self.ctl.compute(time_boot_ms * 1e-3)
+        if self.batch is not None and self.batch.takes(self):
+            self.deferred = (time_boot_ms, after)  # finished by the host's batch
+            return
+        self.finish_tick(time_boot_ms, self.ctl.compute(time_boot_ms * 1e-3), after)
+
+    def finish_tick(self, time_boot_ms: int, values: tuple[float, ...], after: bool) -> None:
+        """The tick's setpoint computed: progress report, setpoint, GUIDED (PX4: after)."""
+        self.deferred = None
         progress = self.ctl.progress_message()  # before the setpoint: applied this tick
         if progress is not None:
             self.link.send_message(progress)
@@ -402,6 +422,63 @@ class AgentBindError(Exception):
         super().__init__(f"agent {cfg.sysid}: cannot listen on {cfg.listen_host}:{cfg.port}: "
                          f"{err.strerror or err}")
         self.cfg = cfg
+
+
+class TickBatch:
+    """An agent host's followers computed together (agent/vector.py), where they can be:
+    the field methods under consensus guidance with velocity output. Each such agent's tick
+    begins as alone (gate, mission step, engage requests), defers its compute here, and is
+    finished by ``resolve`` with the setpoint ``ctl.compute`` would give, before anything
+    else of that agent happens (its next message, its housekeeping), so every link carries
+    what it carried with the agents computed one by one (tests/batch/test_equivalence.py
+    flies hosts of many agents against the batch engine's per-agent controllers)."""
+
+    def __init__(self) -> None:
+        self.pending: list[Agent] = []
+        self._vectors: dict[tuple[int, str, Limits], VectorAgents] = {}
+
+    def takes(self, agent: Agent) -> bool:
+        ctl = agent.ctl
+        if ctl.limits is None or vector.unsupported(agent.scenario, ctl.method.name,
+                                                    ctl.output) is not None:
+            return False
+        if not vector.host_eligible(self._vector(agent, ctl.limits), ctl):
+            return False
+        self.pending.append(agent)
+        return True
+
+    def _vector(self, agent: Agent, limits: Limits) -> VectorAgents:
+        key = (id(agent.scenario), agent.ctl.method.name, limits)
+        vec = self._vectors.get(key)
+        if vec is None:
+            vec = self._vectors[key] = VectorAgents(agent.scenario, agent.ctl.method.name, 1,
+                                                    limits)
+        return vec
+
+    def resolve(self) -> None:
+        """Compute and finish every deferred tick (grouped by scenario, method, limits and
+        tick time)."""
+        pending, self.pending = self.pending, []
+        groups: dict[tuple[int, str, Limits, int], list[Agent]] = {}
+        for agent in pending:
+            if agent.deferred is None:
+                continue
+            limits = agent.ctl.limits
+            assert limits is not None
+            groups.setdefault((id(agent.scenario), agent.ctl.method.name, limits,
+                               agent.deferred[0]), []).append(agent)
+        for (_, _, limits, time_boot_ms), agents in groups.items():
+            if len(agents) == 1:  # alone: the per-agent path is cheaper
+                values: list[tuple[float, ...]] = [agents[0].ctl.compute(time_boot_ms * 1e-3)]
+            else:
+                out = vector.controllers_setpoints(self._vector(agents[0], limits),
+                                                   [a.ctl for a in agents],
+                                                   time_boot_ms * 1e-3)
+                values = [(float(v[0]), float(v[1]), float(v[2])) for v in out]
+            for agent, value in zip(agents, values, strict=True):
+                deferred = agent.deferred
+                assert deferred is not None
+                agent.finish_tick(deferred[0], value, deferred[1])
 
 
 def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
@@ -467,6 +544,9 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
         for signum in (signal.SIGTERM, signal.SIGINT):
             previous[signum] = signal.signal(signum, _stop)
     active = list(agents)
+    batch = TickBatch() if len(agents) > 1 else None
+    for agent in agents:
+        agent.batch = batch
     rc = 0
     # epoll where there is one: select() cannot watch descriptors above 1024
     selector = selectors.DefaultSelector()
@@ -497,10 +577,15 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                                   file=sys.stderr, flush=True)
             if radio is not None:
                 radio.after_pass(active)
-            still: list[Agent] = []
+            if batch is not None:
+                batch.resolve()  # the ticks of this pass, before any agent's housekeeping
             for agent in active:
                 agent.housekeeping()
                 agent.poll_free_running()
+            if batch is not None:
+                batch.resolve()  # free-running ticks (each agent's after its housekeeping)
+            still: list[Agent] = []
+            for agent in active:
                 agent.link.flush()  # this pass's frames, one datagram
                 code = agent.check_stop(started, wait_first_s)
                 if code is None:

@@ -51,9 +51,13 @@ class Topology:
     rows: tuple[TopologyRow, ...]  # aligned with ids
 
     def row(self, i: int) -> TopologyRow:
+        index: dict[int, int] | None = self.__dict__.get("_index")
+        if index is None:  # built once: a 10,000-drone fleet asks for every row
+            index = {s: k for k, s in enumerate(self.ids)}
+            object.__setattr__(self, "_index", index)
         try:
-            return self.rows[self.ids.index(i)]
-        except ValueError:
+            return self.rows[index[i]]
+        except KeyError:
             raise KeyError(f"no drone with id {i} (known: {list(self.ids)})") from None
 
     def _matrix(self, values: str) -> FloatArray:

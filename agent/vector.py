@@ -17,8 +17,12 @@ The same pieces as the per-agent path, on arrays:
   agent/field.py's ``pair_vectors``, bounded per agent, plus ``batch_obstacle_corrections``;
 - velocity -> (airspeed, heading, pitch) saturated as ``commands_from_velocity`` -> the
   velocity setpoint the agent sends.
-Sums over neighbours run in another order than the per-agent code, so results agree to
-rounding, not bit for bit (tests/batch/test_stack.py bounds the difference in flight).
+The arithmetic is the per-agent code's, element by element, except one sum: the per-agent
+weight sum over neighbours is numpy's pairwise sum, exact-order only up to 8 terms, where
+the step's bincount adds in order. So setpoints are bit for bit the per-agent ones for up
+to 8 neighbours, and equal to rounding beyond (tests/agent/test_vector.py); in flight the
+GLOBAL_POSITION_INT integers have been identical in every case tested
+(tests/batch/test_stack.py).
 
 Interface:
     unsupported(scenario, method, output="velocity") -> str | None   # None: covered
@@ -28,12 +32,18 @@ Interface:
         .hear(delivered (R, E0) bool, t_s (R,), pos (R*N, 3), vel (R*N, 3))  # at sample time
         .setpoints(t_s, pos (R*N, 3), vel (R*N, 3), yaw (R*N,)) -> (R*N, 3) velocity NED
         .ticks, .compute_cpu_s, .avoidance_cpu_s   # CPU of all agents' steps / field part
+        .step(t_s, pos, vel, yaw, table: EdgeTable, leader) -> (M, 3)   # any M agents' edges
+    controllers_setpoints(agents, ctls, t_s) -> (M, 3)   # several AgentControllers at once
+    host_eligible(agents, ctl) -> bool                   # (an agent host's followers)
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +56,9 @@ from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
 from agent.topology import topology_for
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
+
+if TYPE_CHECKING:
+    from agent.controller import AgentController
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -66,6 +79,24 @@ def unsupported(scenario: Scenario, method: str, output: str = "velocity") -> st
     if GuidanceConfig().slot_gain_per_s > 0.0:
         return "a slot gain in the consensus guidance"
     return None
+
+
+@dataclass
+class EdgeTable:
+    """Neighbour samples per (hearer, source) edge, NeighbourTable's fields as columns, with
+    the hearer's topology row values for that source."""
+
+    hearer: IntArray  # (E,) index of the hearing agent in the step's arrays
+    hearer_id: IntArray  # (E,) its sysid (orients coincident pairs)
+    source_id: IntArray  # (E,)
+    w: FloatArray  # a_ij
+    k: FloatArray  # k_ij
+    desired_m: FloatArray  # d_ij
+    t_s: FloatArray  # newest sample's time (-inf: never heard)
+    pos: FloatArray  # (E, 3)
+    vel: FloatArray  # (E, 3)
+    prev_t_s: FloatArray  # the sample before it
+    prev_vel: FloatArray  # (E, 3)
 
 
 def _bincount3(index: IntArray, values: FloatArray, n: int) -> FloatArray:
@@ -116,15 +147,19 @@ class VectorAgents:
                 d.append(row.desired_distances_m[pos[0]])
         self._used = np.array(used, dtype=np.int64)
         e0 = len(used)
-        offsets = (np.arange(runs, dtype=np.int64) * n)[:, None]  # (R, 1)
-        self.hearer = (self.radio_edges[self._used, 0][None, :] + offsets).ravel()
-        self.source = (self.radio_edges[self._used, 1][None, :] + offsets).ravel()
+        total = runs * e0
         ids_arr = np.array(ids, dtype=np.int64)
-        self._hearer_id = np.tile(ids_arr[self.radio_edges[self._used, 0]], runs)
-        self._source_id = np.tile(ids_arr[self.radio_edges[self._used, 1]], runs)
-        self.w = np.tile(np.array(w, dtype=np.float64), runs)
-        self.k = np.tile(np.array(k, dtype=np.float64), runs)
-        self.desired_m = np.tile(np.array(d, dtype=np.float64), runs)
+        offsets = (np.arange(runs, dtype=np.int64) * n)[:, None]  # (R, 1)
+        self.table = EdgeTable(
+            hearer=(self.radio_edges[self._used, 0][None, :] + offsets).ravel(),
+            hearer_id=np.tile(ids_arr[self.radio_edges[self._used, 0]], runs),
+            source_id=np.tile(ids_arr[self.radio_edges[self._used, 1]], runs),
+            w=np.tile(np.array(w, dtype=np.float64), runs),
+            k=np.tile(np.array(k, dtype=np.float64), runs),
+            desired_m=np.tile(np.array(d, dtype=np.float64), runs),
+            t_s=np.full(total, -math.inf), pos=np.zeros((total, 3)), vel=np.zeros((total, 3)),
+            prev_t_s=np.full(total, -math.inf), prev_vel=np.zeros((total, 3)))
+        self.source = (self.radio_edges[self._used, 1][None, :] + offsets).ravel()
         self.pair_params = rows[0].pair_params
         self.obstacle_params = rows[0].obstacle_params
         self.max_correction_mps = rows[0].max_correction_mps
@@ -134,13 +169,6 @@ class VectorAgents:
         self.compute_cpu_s = 0.0
         self.avoidance_cpu_s = 0.0
         self.ticks = 0
-        # the table: newest sample and the one before it, per edge (NeighbourTable's fields)
-        total = runs * e0
-        self.t_s = np.full(total, -math.inf)
-        self.pos = np.zeros((total, 3))
-        self.vel = np.zeros((total, 3))
-        self.prev_t_s = np.full(total, -math.inf)
-        self.prev_vel = np.zeros((total, 3))
         self._rules = NeighbourTable()  # its bank, window and speed constants
         route = local_to_ned(np.array([p.as_array() for p in sc.route])).reshape(-1, 3)
         self.route_ned = route
@@ -163,17 +191,18 @@ class VectorAgents:
         e = np.flatnonzero(mask)
         e0 = len(self._used)
         t_new = np.asarray(t_s, dtype=np.float64)[e // e0] if e0 else np.zeros(0)
-        held = self.t_s[e]
+        tab = self.table
+        held = tab.t_s[e]
         newer = t_new > held
         take = t_new >= held  # an equal time refreshes the sample, keeps the previous one
         en = e[newer]
-        self.prev_t_s[en] = held[newer]
-        self.prev_vel[en] = self.vel[en]
+        tab.prev_t_s[en] = held[newer]
+        tab.prev_vel[en] = tab.vel[en]
         et = e[take]
         src = self.source[et]
-        self.t_s[et] = t_new[take]
-        self.pos[et] = pos[src]
-        self.vel[et] = vel[src]
+        tab.t_s[et] = t_new[take]
+        tab.pos[et] = pos[src]
+        tab.vel[et] = vel[src]
 
     # -- the control step -----------------------------------------------------------------------
     def setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,
@@ -181,31 +210,33 @@ class VectorAgents:
         """Every agent's velocity setpoint at t_s from its own state and its table."""
         started = time.thread_time()
         try:
-            return self._setpoints(t_s, pos, vel, yaw)
+            return self.step(t_s, pos, vel, yaw, self.table, self.leader)
         finally:
             self.ticks += 1
             self.compute_cpu_s += time.thread_time() - started
 
-    def _setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,
-                   yaw: FloatArray) -> FloatArray:
+    def step(self, t_s: float, pos: FloatArray, vel: FloatArray, yaw: FloatArray,
+             tab: EdgeTable, leader: BoolArray) -> FloatArray:
+        """Velocity setpoints of M agents (pos, vel, yaw: (M, ...)) whose neighbours are
+        ``tab``'s edges (hearer indices into the M); ``leader`` (M,) marks the leaders."""
         radio = self.scenario.radio
-        m = self.m
-        age = t_s - self.t_s
+        m = len(pos)
+        age = t_s - tab.t_s
         keep = np.flatnonzero(age <= radio.neighbour_timeout_s)
         dt = np.clip(age[keep], -radio.max_extrapolation_s, radio.max_extrapolation_s)
         rules = self._rules
-        omega = turn_rates_radps(self.t_s[keep], self.prev_t_s[keep], self.vel[keep],
-                                 self.prev_vel[keep], max_bank_rad=rules.max_bank_rad,
+        omega = turn_rates_radps(tab.t_s[keep], tab.prev_t_s[keep], tab.vel[keep],
+                                 tab.prev_vel[keep], max_bank_rad=rules.max_bank_rad,
                                  window_s=rules.turn_rate_window_s,
                                  min_speed_mps=rules.min_turn_speed_mps)
-        n_pos, n_vel = propagate_arc(self.pos[keep], self.vel[keep], omega, dt)
-        hearer = self.hearer[keep]
-        w = self.w[keep]
-        v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, keep)
+        n_pos, n_vel = propagate_arc(tab.pos[keep], tab.vel[keep], omega, dt)
+        hearer = tab.hearer[keep]
+        w = tab.w[keep]
+        v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, tab.desired_m[keep], leader)
         # the field: pair part bounded per agent, then the obstacles' own bounded part
         field_started = time.thread_time()
-        pair = pair_vectors(pos[hearer] - n_pos, w, self.k[keep], self.pair_params,
-                            self._hearer_id[keep], self._source_id[keep])
+        pair = pair_vectors(pos[hearer] - n_pos, w, tab.k[keep], self.pair_params,
+                            tab.hearer_id[keep], tab.source_id[keep])
         v_corr = _bound_rows(_bincount3(hearer, pair, m), self.max_correction_mps)
         if self._obstacle_radii.size:
             centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
@@ -216,9 +247,10 @@ class VectorAgents:
         return self._velocity_setpoint(v_nav + v_corr, yaw)
 
     def _guidance(self, pos: FloatArray, vel: FloatArray, hearer: IntArray, w: FloatArray,
-                  n_pos: FloatArray, n_vel: FloatArray, keep: IntArray) -> FloatArray:
+                  n_pos: FloatArray, n_vel: FloatArray, desired_m: FloatArray,
+                  leader: BoolArray) -> FloatArray:
         """Consensus guidance: leaders on the route carrot, followers consensus + rejoin."""
-        m, cfg = self.m, self.cfg
+        m, cfg = len(pos), self.cfg
         w_sum = np.bincount(hearer, weights=w, minlength=m)
         mean = _bincount3(hearer, w[:, None] * n_vel, m) / np.where(w_sum > 0.0, w_sum,
                                                                      1.0)[:, None]
@@ -229,14 +261,14 @@ class VectorAgents:
             r_max = self.pair_params.r_max_m
             to_j = n_pos - pos[hearer]
             r = np.sqrt(np.einsum("mi,mi->m", to_j, to_j))
-            w_rejoin = w * (self.desired_m[keep] <= r_max)
+            w_rejoin = w * (desired_m <= r_max)
             pull = np.where(r > r_max, r - r_max, 0.0) / np.maximum(r, 1e-9)
             total = np.bincount(hearer, weights=w_rejoin, minlength=m)
             rejoin = cfg.rejoin_gain_per_s * _bincount3(hearer, (w_rejoin * pull)[:, None]
                                                         * to_j, m)
             rejoin = rejoin / np.where(total > 0.0, total, 1.0)[:, None]
             v = v + _bound_rows(rejoin, cfg.max_rejoin_speed_mps)
-        lead = np.flatnonzero(self.leader)
+        lead = np.flatnonzero(leader)
         v[lead] = route_velocities(pos[lead], self.route_ned, self.scenario.cruise_speed_mps,
                                    cfg)
         return v
@@ -255,3 +287,61 @@ class VectorAgents:
         result: FloatArray = np.column_stack((flat * np.cos(heading), flat * np.sin(heading),
                                               -speed * np.sin(pitch)))
         return result
+
+
+def controllers_setpoints(agents: VectorAgents, ctls: Sequence[AgentController],
+                          t_s: float) -> FloatArray:
+    """``ctl.compute(t_s)`` of several followers at once (an agent host's), from their own
+    views and neighbour tables: (M, 3) velocity setpoints. Each controller's tick count and
+    CPU get its share. Callers pass only followers flying velocity output with ``agents``'
+    limits (``host_eligible``); a leader's route tracker keeps state, so it computes alone."""
+    started = time.thread_time()
+    m = len(ctls)
+    parts: list[tuple[int, AgentController, IntArray]] = []
+    for a, ctl in enumerate(ctls):
+        nb = ctl.neighbours
+        if len(nb.ids):
+            allowed = np.fromiter((int(i) in ctl.hears for i in nb.ids), dtype=bool,
+                                  count=len(nb.ids))
+            parts.append((a, ctl, np.flatnonzero(allowed)))
+    if parts:
+        def cat(f: str) -> FloatArray:
+            result: FloatArray = np.concatenate([getattr(c.neighbours, f)[r]
+                                                 for _, c, r in parts])
+            return result
+        ids = np.concatenate([c.neighbours.ids[r] for _, c, r in parts])
+        idx = [c.row.index_of(c.neighbours.ids[r]) for _, c, r in parts]
+        tab = EdgeTable(
+            hearer=np.concatenate([np.full(len(r), a, dtype=np.int64) for a, _, r in parts]),
+            hearer_id=np.concatenate([np.full(len(r), c.sysid, dtype=np.int64)
+                                      for _, c, r in parts]),
+            source_id=ids,
+            w=np.concatenate([c.row.weights[i] for (_, c, _), i in zip(parts, idx, strict=True)]),
+            k=np.concatenate([c.row.k[i] for (_, c, _), i in zip(parts, idx, strict=True)]),
+            desired_m=np.concatenate([c.row.desired_distances_m[i]
+                                      for (_, c, _), i in zip(parts, idx, strict=True)]),
+            t_s=cat("t_s"), pos=cat("pos_ned_m"), vel=cat("vel_ned_mps"),
+            prev_t_s=cat("prev_t_s"), prev_vel=cat("prev_vel_ned_mps"))
+    else:
+        none, no_rows = np.zeros(0), np.zeros((0, 3))
+        no_ids = np.zeros(0, dtype=np.int64)
+        tab = EdgeTable(no_ids, no_ids, no_ids, none, none, none, none, no_rows, no_rows,
+                        none, no_rows)
+    pos = np.array([c.own.pos_ned_m for c in ctls], dtype=np.float64).reshape(m, 3)
+    vel = np.array([c.own.vel_ned_mps for c in ctls], dtype=np.float64).reshape(m, 3)
+    yaw = np.array([c.own.yaw_rad for c in ctls], dtype=np.float64)
+    avoidance0 = agents.avoidance_cpu_s
+    out = agents.step(t_s, pos, vel, yaw, tab, np.zeros(m, dtype=bool))
+    share = 1.0 / max(1, m)
+    spent = time.thread_time() - started
+    for ctl in ctls:
+        ctl.times.ticks += 1
+        ctl.times.compute_cpu_s += spent * share
+        ctl.times.avoidance_cpu_s += (agents.avoidance_cpu_s - avoidance0) * share
+    return out
+
+
+def host_eligible(agents: VectorAgents, ctl: AgentController) -> bool:
+    """Whether ``controllers_setpoints`` computes what ``ctl.compute`` would."""
+    return (not ctl.row.is_leader and ctl.output == "velocity" and ctl.limits == agents.limits
+            and ctl.own.pos_ned_m is not None and ctl.method.name == agents.method.name)

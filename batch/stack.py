@@ -128,11 +128,11 @@ class RunStack:
         """One scenario holding every run's drones (ids 1..R*N), for the core only: the
         core's own radio is not used (the runs' radios are drawn here) and no topology."""
         base = self.scenarios[0]
+        slot = {s: k for k, s in enumerate(base.drone_ids)}
         drones = []
         for k, sc in enumerate(self.scenarios):
             for d in sc.drones:
-                drones.append(d.model_copy(update={"id": k * self.n + base.drone_ids.index(d.id)
-                                                   + 1}))
+                drones.append(d.model_copy(update={"id": k * self.n + slot[d.id] + 1}))
         topology = base.topology.model_copy(update={"edges": [], "range_m": None,
                                                     "edge_weights": None})
         return base.model_copy(update={"drones": drones, "topology": topology})

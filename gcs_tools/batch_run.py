@@ -5,7 +5,9 @@ written by gcs_tools.run.prepare_run_dir), and its GCS datagrams go through the 
 recording (gcs_tools.relay.TlogRecorder), so flight.tlog, the report and the plots come from
 exactly the same code as for a MAVLink run. A fleet beyond MAVLink's 255 sysids cannot be
 a tlog: its GLOBAL_POSITION_INT stream goes to DIR/flight.npz instead (gcs_tools.flight_arrays),
-which the report, plots and compare read like a tlog.
+which the report, plots and compare read like a tlog. Such a fleet, when agent/vector.py
+covers its guidance and method, flies as a one-run stack (batch/stack.py): its agents
+vectorized over the fleet, the same GLOBAL_POSITION_INT stream recorded.
 """
 
 from __future__ import annotations
@@ -14,12 +16,14 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agent.summary import summary_record
+from agent.summary import TickTimes, summary_record
 from batch.engine import BatchConfig, BatchFlight
+from batch.stack import RunStack, unsupported
 from gcs_tools import agent_summary
 from gcs_tools.flight_arrays import PositionRecord
 from gcs_tools.relay import TlogRecorder
-from scenarios import load_scenario
+from scenarios import Scenario, load_scenario
+from scenarios.modes import DEFAULT_AUTOPILOT
 from scenarios.schema import mavlink_limit_error
 
 if TYPE_CHECKING:
@@ -31,6 +35,9 @@ def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
 
     scenario = load_scenario(str(scenario_path))
     as_tlog = mavlink_limit_error(scenario.drone_ids) is None
+    if not as_tlog and cfg.autopilot == DEFAULT_AUTOPILOT and unsupported(
+            scenario, cfg.method, cfg.output) is None:
+        return _fly_stack(cfg, scenario)
     result = RunResult(out_dir=cfg.out_dir,
                        tlog=cfg.out_dir / ("flight.tlog" if as_tlog else "flight.npz"))
     started = time.monotonic()
@@ -54,5 +61,34 @@ def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
             recorder.close()
         if positions is not None:
             positions.save(result.tlog, scenario.drone_ids)
+    result.wall_s = time.monotonic() - started
+    return result
+
+
+def _fly_stack(cfg: RunConfig, scenario: Scenario) -> RunResult:
+    """A fleet beyond 255 sysids that agent/vector.py covers: one run stack (batch/stack.py),
+    vectorized over the fleet; it records what flight.npz holds (GLOBAL_POSITION_INT)."""
+    from gcs_tools.run import RunResult
+
+    result = RunResult(out_dir=cfg.out_dir, tlog=cfg.out_dir / "flight.npz")
+    started = time.monotonic()
+    try:
+        stack = RunStack([scenario], cfg.method, cfg.duration_s or scenario.duration_s)
+        flown = stack.run()
+        record = PositionRecord()
+        record.time_ms = [round(t * 1000) for t in flown.t_s]
+        record.rows = list(flown.gpi[:, 0])
+        record.save(result.tlog, scenario.drone_ids)
+        agents = stack.agents
+        share = 1.0 / stack.n
+        times = TickTimes(agents.ticks, agents.compute_cpu_s * share,
+                          agents.avoidance_cpu_s * share)
+        agent_summary.record(cfg.out_dir, [summary_record(s, cfg.method, times, {})
+                                           for s in scenario.drone_ids])
+    except KeyboardInterrupt:
+        result.interrupted = True
+    except FloatingPointError as err:
+        result.failed.append("batch")
+        result.reasons["batch"] = f"simulation failed: {err}"
     result.wall_s = time.monotonic() - started
     return result

@@ -331,8 +331,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", action="store_true",
                         help="time the batch engine (sizes default 3,1000,10000) and a sweep "
                              "of --sweep-runs paper runs (gcs_tools.bench_batch)")
-    parser.add_argument("--sweep-runs", type=int, default=8, metavar="R",
-                        help="with --batch: runs in the sweep figure (0: none; default 8)")
+    parser.add_argument("--sweep-runs", type=int, default=1000, metavar="R",
+                        help="with --batch: runs in the sweep figures (0: none; default 1000)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--check", action="store_true", help="exit 1 if any target is missed")
 

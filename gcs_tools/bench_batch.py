@@ -2,8 +2,10 @@
 
 One concern: measuring batch/engine.py (no sockets) on the paper scenario (N = 3) and on
 generated grids with a range topology (N = 1,000 and 10,000, a few control ticks each: the
-real-time factor is per tick, so a short flight measures it), and the sweep throughput of
-``fsitl compare --engine batch`` in run-seconds per wall second. Each figure is wall time
+real-time factor is per tick, so a short flight measures it), the same grids with consensus
+guidance as one-run stacks (batch/stack.py, agents vectorized over the fleet), and the
+sweep throughput of ``fsitl compare --engine batch`` in run-seconds per wall second (the
+improved APF, stacked; ORCA, which flies one run at a time). Each figure is wall time
 on this machine, with the process's CPU time beside it (a loaded machine shares its cores).
 
 Interface: ``run_batch_benchmarks(sizes, sweep_runs, as_json) -> int``
@@ -76,25 +78,48 @@ def bench_flight(n: int, sim_s: float) -> BatchBench:
                       TARGETS.get(n))
 
 
-def bench_sweep(runs: int, sim_s: float) -> BatchBench:
+def bench_sweep(runs: int, sim_s: float, method: str = "improved") -> BatchBench:
+    """``fsitl compare --engine batch`` of ``runs`` paper runs, reports included: the field
+    methods fly as run stacks (batch/stack.py), ORCA and CBF one flight at a time."""
     from gcs_tools.compare import compare
     from scenarios import load_scenario
 
     jobs = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2
     with tempfile.TemporaryDirectory(prefix="fsitl-bench-sweep-") as tmp:
         w0, c0 = time.perf_counter(), time.process_time()
-        compare(load_scenario("paper_three_drones"), ["improved"], runs, 0, Path(tmp),
+        compare(load_scenario("paper_three_drones"), [method], runs, 0, Path(tmp),
                 duration_s=sim_s, progress=False, engine="batch", jobs=jobs)
         wall = time.perf_counter() - w0
     # target: 4,000 runs of 150 s in 5 minutes
-    return BatchBench(f"sweep, {runs} paper runs x {sim_s:g} s, {jobs} processes",
+    return BatchBench(f"sweep ({method}), {runs} paper runs x {sim_s:g} s, {jobs} processes",
                       runs * sim_s, wall, time.process_time() - c0, 0.0, 4000 * 150.0 / 300.0)
+
+
+def bench_stack_grid(n: int, sim_s: float) -> BatchBench:
+    """One n-drone grid (range topology, consensus guidance) as a one-run stack: the agents
+    vectorized over the fleet (agent/vector.py), as `fsitl run --engine batch` flies it."""
+    from batch.stack import RunStack
+    from scenarios.loader import parse_scenario
+
+    t0 = time.perf_counter()
+    data = yaml.safe_load(grid_yaml(n))
+    data["guidance"] = "consensus"
+    scenario = parse_scenario(data, source=f"grid {n}")
+    stack = RunStack([scenario], "improved", sim_s)
+    setup = time.perf_counter() - t0
+    w0, c0 = time.perf_counter(), time.process_time()
+    result = stack.run()
+    return BatchBench(f"stack flight N={n} (grid, range {GRID_RANGE_M:g} m, consensus)",
+                      result.ticks * 0.05, time.perf_counter() - w0,
+                      time.process_time() - c0, setup, TARGETS.get(n))
 
 
 def run_batch_benchmarks(sizes: list[int], sweep_runs: int, as_json: bool) -> int:
     results = [bench_flight(n, 10.0 if n <= 10 else 0.1) for n in sizes]
+    results += [bench_stack_grid(n, 2.0) for n in sizes if n > 10]
     if sweep_runs > 0:
-        results.append(bench_sweep(sweep_runs, 10.0))
+        results.append(bench_sweep(sweep_runs, 20.0))
+        results.append(bench_sweep(max(1, sweep_runs // 100), 20.0, "orca"))
     if as_json:
         print(json.dumps({"machine": machine_name(),
                           "results": [asdict(r) | {"realtime_factor": r.realtime_factor}
