@@ -168,7 +168,10 @@ NOTES = """
   method's part of each control period (APF field; ORCA; APF + CBF-QP), mean over the
   agents of a run, then mean ± std over the runs; from each agent's exit summary in run.json.
   Measured with the other processes of the flight (and whatever else the machine runs) on
-  the same cores, so it is an upper bound of what the method costs alone.
+  the same cores, so it is an upper bound of what the method costs alone. Runs flown as a
+  run stack (batch/stack.py; report.json "engine": "batch-stack") give each agent its
+  share of the vectorized step over every agent of the stack: a fraction of a microsecond,
+  not comparable with a method computed one agent at a time.
 - *CBF infeasible periods*: control periods in which the CBF-QP had no solution and the
   least-violating one was flown, summed over the agents of a run ("n/a" for other methods).
 - Formation table, all over formation pairs after the first 10 s of each run: *formation
@@ -263,7 +266,8 @@ def render_table(rows: dict[str, MethodRow], header: CompareHeader,
             _mean_std([_per_drone_mean(r, "messages_per_s_per_agent") for r in reps], ".1f"),
             f"{radio_rates[row.method]:.0f}" if radio_rates and row.method in radio_rates
             else "n/a",
-            _mean_std([_agent_mean(r, "avoidance_cpu_us_per_tick") for r in reps], ".0f"),
+            _mean_std(cpu := [_agent_mean(r, "avoidance_cpu_us_per_tick") for r in reps],
+                      ".2f" if max((c for c in cpu if c is not None), default=0.0) < 10 else ".0f"),
             _mean_std([_agent_sum(r, "cbf_infeasible_ticks") for r in reps], ".1f"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
