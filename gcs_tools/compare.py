@@ -47,6 +47,18 @@ from scenarios.loader import DEFAULT_SCENARIO
 from scenarios.variants import effective_scenario, perturbed, write_scenario
 
 
+# Starts are kept this much farther apart than the collision distance: the recorded
+# GLOBAL_POSITION_INT (1e-7 deg, ~1.1 cm) can put a pair that starts 1.501 m apart at
+# 1.499 m in the tlog, which the report counts as a collision at t = 0 (3 of 1,000 paper runs
+# did, the same 3 for every method, before this margin).
+START_MARGIN_M = 0.05
+
+
+def start_separation_m() -> float:
+    """The least distance a perturbed start keeps between two drones."""
+    return collision_distance_m() + START_MARGIN_M
+
+
 def collision_distance_m() -> float:
     """Twice the airframe's collision radius: perturbed starts stay at least this far apart."""
     from fdm.airframe import DEFAULT_AIRFRAME
@@ -92,7 +104,8 @@ class CompareHeader:
         return (f"Scenario `{self.scenario}`; methods {', '.join(self.methods)}; "
                 f"{self.runs} run{'s' if self.runs != 1 else ''} per method, seeds {seeds} "
                 f"(start perturbed by N(0, {self.sigma_m:g} m) per axis, redrawn while a pair "
-                f"starts closer than the {collision_distance_m():g} m collision distance; the "
+                f"starts closer than the {collision_distance_m():g} m collision distance + "
+                f"{START_MARGIN_M:g} m; the "
                 f"same starts for every method); lockstep, {self.duration_s:g} s simulated per "
                 f"run; radio loss {self.loss:g}, latency {self.latency_ms:g} ms. "
                 "Mean ± sample std over the runs.")
@@ -196,8 +209,11 @@ def _agent_sum(report: dict[str, Any], key: str) -> float | None:
 
 
 def _rate(k: int, n: int) -> str:
+    if not n:
+        return "n/a"
     lo, hi = wilson_interval(k, n)
-    return f"{100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] %" if n else "n/a"
+    spec = ".1f" if n >= 100 else ".0f"  # 0 of 1,000 is [0, 0.4] %, not [0, 0] %
+    return f"{100 * k / n:{spec}} % [{100 * lo:{spec}}, {100 * hi:{spec}}] %"
 
 
 def _formation_cells(row: MethodRow) -> list[str]:
@@ -384,7 +400,7 @@ def compare(scenario: Scenario, methods: Sequence[str], runs: int, seed: int, ou
     # One perturbed scenario per seed, shared by every method.
     scen_paths: dict[int, tuple[Scenario, Path]] = {}
     for k in range(seed, seed + runs):
-        scen = perturbed(scenario, k, sigma_m, collision_distance_m())
+        scen = perturbed(scenario, k, sigma_m, start_separation_m())
         path = out_dir / f"scenario-seed{k}.yaml"
         write_scenario(scen, path)
         scen_paths[k] = (scen, path)
