@@ -75,3 +75,22 @@ def test_dask_cluster_gives_the_local_results(tmp_path: Path, cluster: str) -> N
         "min_separation_m"]
     # the local runs keep their run directories, as MAVLink compare runs do
     assert (tmp_path / "local" / "improved" / "seed4" / "flight.tlog").stat().st_size > 10_000
+
+    # enough runs to fly as run stacks (gcs_tools.sweep.STACK_MIN_RUNS), split into other
+    # chunks on the cluster (two workers: two stacks of 16) than locally (one process: one
+    # stack of 32): the same reports
+    from gcs_tools.sweep import STACK_MIN_RUNS
+
+    many = dict(args, methods=["improved"], runs=2 * STACK_MIN_RUNS, duration_s=3.0, jobs=1)
+    compare(scenario, out_dir=tmp_path / "local-stack", **many)  # type: ignore[arg-type]
+    compare(scenario, out_dir=tmp_path / "dask-stack", scheduler=cluster,
+            **many)  # type: ignore[arg-type]
+    stacked = []
+    for side in ("local-stack", "dask-stack"):
+        reports = json.loads((tmp_path / side / "runs.json").read_text())["runs"]["improved"]
+        assert len(reports) == 2 * STACK_MIN_RUNS
+        assert all(r["engine"] == "batch-stack" for r in reports)
+        for r in reports:  # CPU per tick: a measurement of the machine, not of the flight
+            assert all(a["compute_cpu_us_per_tick"] >= 0.0 for a in r.pop("agents"))
+        stacked.append(reports)
+    assert stacked[0] == stacked[1]
