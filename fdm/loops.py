@@ -18,6 +18,7 @@ Commanded airspeed is clamped to [airspeed_min, airspeed_max], pitch to the pitc
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +28,7 @@ from fdm.airframe import DEFAULT_AIRFRAME, Airframe
 from fdm.model import Actuators, FleetState, trim_throttle
 from scenarios.fastnp import clip
 from scenarios.frames import wrap_pi
-from scenarios.pid import VectorPid
+from scenarios.pid import PidBank, PidLimits
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -137,6 +138,16 @@ class Targets:
     trim_throttle: FloatArray  # level trim of airspeed_mps: the speed loop's feed-forward
     throttle: FloatArray  # attitude-mode throttle, clamped
     roll_rad: FloatArray  # attitude-mode roll, clamped
+    # the PID bank's (3, N) rows (_PITCH, _SPEED, _YAW): setpoints, feed-forward, limits
+    pid_setpoint: FloatArray
+    pid_feedforward: FloatArray
+    pid_limits: PidLimits
+
+
+# Rows of the inner loops' PID bank: pitch first, so the two loops that attitude mode holds
+# reset (speed, yaw) are the adjacent rows _HELD, and yaw last (its error wraps).
+_PITCH, _SPEED, _YAW = 0, 1, 2
+_HELD = slice(_SPEED, _YAW + 1)
 
 
 @dataclass
@@ -148,12 +159,14 @@ class InnerLoops:
     def __post_init__(self) -> None:
         if self.n < 1:
             raise ValueError(f"InnerLoops needs n >= 1, got {self.n}")
-        g = self.gains
-        self._speed = VectorPid(self.n, g.speed.kp, g.speed.ki, g.speed.kd, g.deriv_tau_s)
-        self._pitch = VectorPid(self.n, g.pitch.kp, g.pitch.ki, g.pitch.kd, g.deriv_tau_s,
-                                -1.0, 1.0)
-        self._yaw = VectorPid(self.n, g.yaw.kp, g.yaw.ki, g.yaw.kd, g.deriv_tau_s,
-                              wrap_error=True)
+        # speed, pitch and yaw run as the rows of one bank: the law of scenarios.pid, a row
+        # bit for bit the VectorPid it stands for, at a third of the array operations
+        self._bank = PidBank(self.n, 3, wrap_rows=(_YAW,))
+        self._sync_gains()
+        self._unit = (np.broadcast_to(np.float64(-1.0), (self.n,)),
+                      np.broadcast_to(np.float64(1.0), (self.n,)))
+        self._roll_gains: tuple[float, float] = (math.nan, math.nan)
+        self._roll_kp = self._roll_kd = self._unit[1]
         # Placeholders until prime() or update() records real commands.
         self.last_roll_cmd_rad = np.zeros(self.n)
         self.last_pitch_cmd_rad = np.zeros(self.n)
@@ -162,14 +175,13 @@ class InnerLoops:
 
     def _sync_gains(self) -> None:
         g = self.gains
-        for pid, pg in ((self._speed, g.speed), (self._pitch, g.pitch), (self._yaw, g.yaw)):
-            pid.kp, pid.ki, pid.kd = pg.kp, pg.ki, pg.kd
-            pid.deriv_tau_s = g.deriv_tau_s
+        p, s, y = g.pitch, g.speed, g.yaw
+        self._bank.set_gains((p.kp, s.kp, y.kp), (p.ki, s.ki, y.ki), (p.kd, s.kd, y.kd),
+                             g.deriv_tau_s)
 
     def reset(self, mask: NDArray[np.bool_] | None = None) -> None:
         """Clear the PID memories of the aircraft in mask (all if None)."""
-        for pid in (self._speed, self._pitch, self._yaw):
-            pid.reset(mask)
+        self._bank.reset(slice(None), mask)
 
     def _targets(self, cmd: Commands) -> tuple[BoolArray, FloatArray, FloatArray]:
         """(velocity-mode mask, airspeed command, pitch command), clamped to the airframe."""
@@ -208,11 +220,19 @@ class InnerLoops:
         vel, v_cmd, theta_cmd = self._targets(cmd)
         att = ~vel
         lim = af.roll_limit_rad
+        trim = trim_throttle(v_cmd, af)
+        n = self.n
+        setpoint = np.empty((3, n))
+        setpoint[_PITCH], setpoint[_SPEED], setpoint[_YAW] = theta_cmd, v_cmd, cmd.heading_rad
+        feedforward = np.zeros((3, n))  # the pitch and yaw loops have none (0 + kp e as 0.0 + )
+        feedforward[_SPEED] = trim
+        limits = self._bank.limits((-1.0, af.throttle_min, -lim), (1.0, af.throttle_max, lim))
         return Targets(
             airframe=af, vel=vel, att=att, any_att=bool(att.any()), airspeed_mps=v_cmd,
-            pitch_rad=theta_cmd, trim_throttle=trim_throttle(v_cmd, af),
+            pitch_rad=theta_cmd, trim_throttle=trim,
             throttle=clip(cmd.throttle, af.throttle_min, af.throttle_max),
-            roll_rad=clip(cmd.roll_rad, -lim, lim),
+            roll_rad=clip(cmd.roll_rad, -lim, lim), pid_setpoint=setpoint,
+            pid_feedforward=feedforward, pid_limits=limits,
         )  # fmt: skip
 
     def update(
@@ -223,31 +243,32 @@ class InnerLoops:
         self._sync_gains()
         af = self.airframe
         tg = targets if targets is not None and targets.airframe is af else self.targets(cmd)
-        vel = tg.vel
 
-        # Speed: feed-forward the level trim of the target speed, PID the remainder.
-        thr_pid = self._speed.update(
-            tg.airspeed_mps, state.airspeed_mps, dt_s, feedforward=tg.trim_throttle,
-            out_min=af.throttle_min, out_max=af.throttle_max,
-        )
-        bank_pid = self._yaw.update(
-            cmd.heading_rad, state.heading_rad, dt_s,
-            out_min=-af.roll_limit_rad, out_max=af.roll_limit_rad,
-        )
-        elevator = self._pitch.update(tg.pitch_rad, state.pitch_rad, dt_s)
-        # Loops not flown in attitude mode keep no memory (no windup while unused).
+        # Speed: feed-forward the level trim of the target speed, PID the remainder. Pitch
+        # -> elevator within -1..1, yaw -> bank within the roll limit.
+        measured = np.array((state.pitch_rad, state.airspeed_mps, state.heading_rad))
+        u = self._bank.update(tg.pid_setpoint, measured, dt_s, tg.pid_feedforward,
+                              tg.pid_limits)
+        elevator, thr_pid, bank_pid = u[_PITCH], u[_SPEED], u[_YAW]
+
+        g = self.gains
+        if (g.roll_kp, g.roll_kd) != self._roll_gains:
+            self._roll_gains = (g.roll_kp, g.roll_kd)
+            self._roll_kp = np.broadcast_to(np.float64(g.roll_kp), (self.n,))
+            self._roll_kd = np.broadcast_to(np.float64(g.roll_kd), (self.n,))
         if tg.any_att:
-            self._speed.reset(tg.att)
-            self._yaw.reset(tg.att)
-
-        roll_cmd = np.where(vel, bank_pid, tg.roll_rad)
-        aileron = self.gains.roll_kp * (roll_cmd - state.roll_rad) \
-            - self.gains.roll_kd * state.roll_rate_rps
-        throttle = np.where(vel, thr_pid, tg.throttle)
-
-        self._record(state, cmd, vel, tg.airspeed_mps, tg.pitch_rad, roll_cmd)
-        return Actuators(
-            aileron=clip(aileron, -1.0, 1.0),
-            elevator=elevator,
-            throttle=throttle,
-        )
+            # Loops not flown in attitude mode keep no memory (no windup while unused).
+            self._bank.reset(_HELD, tg.att)
+            vel = tg.vel
+            roll_cmd = np.where(vel, bank_pid, tg.roll_rad)
+            throttle = np.where(vel, thr_pid, tg.throttle)
+            self._record(state, cmd, vel, tg.airspeed_mps, tg.pitch_rad, roll_cmd)
+        else:  # every aircraft in velocity mode: np.where(vel, ...) would pick the loops'
+            roll_cmd, throttle = bank_pid, thr_pid
+            self.last_roll_cmd_rad = roll_cmd
+            self.last_pitch_cmd_rad = tg.pitch_rad
+            self.last_heading_cmd_rad = np.array(cmd.heading_rad, dtype=np.float64)
+            self.last_airspeed_cmd_mps = tg.airspeed_mps
+        aileron = self._roll_kp * (roll_cmd - state.roll_rad) - self._roll_kd * state.roll_rate_rps
+        lo, hi = self._unit
+        return Actuators(aileron=clip(aileron, lo, hi), elevator=elevator, throttle=throttle)

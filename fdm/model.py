@@ -24,13 +24,13 @@ which is unconditionally stable for the lags and accurate for the slow states.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
-from scenarios.fastnp import clip
+from scenarios.fastnp import clip, clip_ufunc
 from scenarios.frames import wrap_pi
 
 FloatArray = NDArray[np.float64]
@@ -218,20 +218,69 @@ def initial_state(
     )
 
 
-def _lag(x: FloatArray, a: FloatArray, b_u: FloatArray, dt_s: float) -> FloatArray:
-    """Exact ZOH step of x' = -a x + b_u (a > 0)."""
-    e = np.exp(-a * dt_s)
-    return np.asarray(x * e + b_u / a * (1.0 - e), dtype=np.float64)
+class _StepConstants:
+    """The airframe's numbers as read-only arrays of the fleet's shape, for one dt.
+
+    At a few aircraft a ufunc's cost is its call, not its arithmetic, and a Python float
+    operand is converted on every call. These hold the very floats the scalar formulas used,
+    the single ones as stride-0 views, on which numpy runs its scalar-operand loops (np.clip's
+    differs from its array loop on signed zeros), so the results are bit for bit the
+    building blocks'.
+    """
+
+    def __init__(self, af: Airframe, dt_s: float, n: int) -> None:
+        self.airframe, self.dt_s, self.n = af, dt_s, n
+
+        def full(*rows: float) -> FloatArray:
+            if len(rows) == 1:
+                return np.broadcast_to(np.float64(rows[0]), (n,))
+            # a (2, N) operand with stride-0 rows costs two calls' worth (no loop coalescing):
+            # these pairs only meet arithmetic, comparisons and a clip to nonzero bounds,
+            # where the array loops agree with the scalar ones
+            a = np.repeat(np.array(rows, dtype=np.float64)[:, None], n, axis=1)
+            a.flags.writeable = False
+            return a
+
+        g = af.gravity_mps2
+        a0_p, a0_q = 1.0 / af.roll_rate_tau_s, 1.0 / af.pitch_rate_tau_s
+        self.v_min = full(_MIN_AIRSPEED_MPS)
+        self.minus_one, self.one, self.zero = full(-1.0), full(1.0), full(0.0)
+        self.thr_min, self.thr_max = full(af.throttle_min), full(af.throttle_max)
+        self.cruise = full(af.airspeed_cruise_mps)
+        # (roll, pitch) pairs: _rate_coefficients' a0 and a0 * rate_max, the attitude limits
+        self.a0_pq = full(a0_p, a0_q)
+        self.b0_pq = full(a0_p * af.roll_rate_max_rps, a0_q * af.pitch_rate_max_rps)
+        self.dt_pq, self.minus_dt_pq = full(dt_s, dt_s), full(-dt_s, -dt_s)
+        self.one_pq, self.zero_pq = full(1.0, 1.0), full(0.0, 0.0)
+        self.limit_pq = full(af.roll_limit_rad, af.pitch_limit_rad)
+        self.minus_limit_pq = full(-af.roll_limit_rad, -af.pitch_limit_rad)
+        # the motor lag's a is the constant 1 / tau: its exp(-a dt) once, as _lag computes it
+        e_m = np.exp(-np.full(1, 1.0 / af.motor_tau_s) * dt_s)
+        self.motor_tau, self.motor_inv_tau = full(af.motor_tau_s), full(1.0 / af.motor_tau_s)
+        self.motor_e, self.motor_one_minus_e = full(float(e_m[0])), full(float(1.0 - e_m[0]))
+        self.dt, self.minus_dt = full(dt_s), full(-dt_s)
+        self.flight_path_tau = full(af.flight_path_tau_s)
+        self.load_floor, self.stall_1g = full(1e-6), full(stall_speed_mps(af))
+        self.g = full(g)
+        self.half_pi, self.minus_half_pi = full(np.pi / 2), full(-np.pi / 2)
+        self.prop_zero = full(af.prop_zero_thrust_speed_mps)
+        self.thrust_max = full(af.thrust_max_n)
+        self.half_rho, self.wing_area = full(0.5 * af.air_density_kgpm3), full(af.wing_area_m2)
+        self.weight, self.cd0, self.k_induced = full(af.weight_n), full(af.cd0), full(af.k_induced)
+        self.mass = full(af.mass_kg)
 
 
-def _limit_angle(
-    angle: FloatArray, rate: FloatArray, limit_rad: float
-) -> tuple[FloatArray, FloatArray]:
-    """Hold an attitude angle inside +-limit; a rate pushing outward at the limit is zeroed."""
-    hi = angle >= limit_rad
-    lo = angle <= -limit_rad
-    rate = np.where((hi & (rate > 0.0)) | (lo & (rate < 0.0)), 0.0, rate)
-    return clip(angle, -limit_rad, limit_rad), rate
+_constants: list[_StepConstants] = []  # the last few (airframe, dt, n), newest last
+
+
+def _step_constants(af: Airframe, dt_s: float, n: int) -> _StepConstants:
+    for k in reversed(_constants):
+        if k.airframe is af and k.dt_s == dt_s and k.n == n:
+            return k
+    k = _StepConstants(af, dt_s, n)
+    _constants.append(k)
+    del _constants[:-8]  # a few fleets or airframes in one process; a PARAM_SET makes a new one
+    return k
 
 
 def step(
@@ -241,55 +290,87 @@ def step(
     dt_s: float = 0.01,
     wind_ned_mps: ArrayLike = (0.0, 0.0, 0.0),
 ) -> FleetState:
-    """Advance every aircraft by dt_s; returns a new state (the input is not modified)."""
+    """Advance every aircraft by dt_s; returns a new state (the input is not modified).
+
+    The building blocks above, inlined: every elementwise operation is theirs, in their
+    order, on operands of the same values (tests/fdm/test_model.py holds them composed as
+    the reference), with roll and pitch stacked as (2, N) pairs and repeated subexpressions
+    computed once.
+    """
     if not dt_s > 0.0:
         raise ValueError(f"dt_s must be > 0, got {dt_s}")
-    af = airframe
-    g = af.gravity_mps2
-    v0 = np.maximum(state.airspeed_mps, _MIN_AIRSPEED_MPS)
+    n = state.airspeed_mps.shape[0]
+    k = _step_constants(airframe, dt_s, n)
+    v0 = np.maximum(state.airspeed_mps, k.v_min)
 
-    aileron = clip(_f64(act.aileron), -1.0, 1.0)
-    elevator = clip(_f64(act.elevator), -1.0, 1.0)
-    thr_cmd = clip(_f64(act.throttle), af.throttle_min, af.throttle_max)
+    surf = np.empty((2, n))  # aileron, elevator
+    clip_ufunc(act.aileron, k.minus_one, k.one, out=surf[0])
+    clip_ufunc(act.elevator, k.minus_one, k.one, out=surf[1])
+    thr_cmd = clip_ufunc(act.throttle, k.thr_min, k.thr_max)
 
-    # Lags first (exact), so the angles below integrate the end-of-step rates.
-    a_p, b_p = roll_coefficients(v0, af)
-    a_q, b_q = pitch_coefficients(v0, af)
-    p = _lag(state.roll_rate_rps, a_p, b_p * aileron, dt_s)
-    q = _lag(state.pitch_rate_rps, a_q, b_q * elevator, dt_s)
-    thr = _lag(state.throttle, np.full_like(v0, 1.0 / af.motor_tau_s), thr_cmd / af.motor_tau_s,
-               dt_s)
+    # Lags first (exact), so the angles below integrate the end-of-step rates. _cruise_ratio's
+    # floor is v0's own: max(max(v, 1), 1) == max(v, 1).
+    ratio = np.empty((2, n))
+    np.divide(v0, k.cruise, out=ratio[0])
+    ratio[1] = ratio[0]
+    a_pq = k.a0_pq * ratio
+    bu_pq = k.b0_pq * (ratio * ratio) * surf
+    e_pq = np.exp(a_pq * k.minus_dt_pq)  # (-a) dt: negation is exact
+    rates0 = np.array((state.roll_rate_rps, state.pitch_rate_rps))
+    pq = rates0 * e_pq + bu_pq / a_pq * (k.one_pq - e_pq)
+    thr = state.throttle * k.motor_e + thr_cmd / k.motor_tau / k.motor_inv_tau \
+        * k.motor_one_minus_e
 
-    phi, p = _limit_angle(state.roll_rad + p * dt_s, p, af.roll_limit_rad)
-    theta, q = _limit_angle(state.pitch_rad + q * dt_s, q, af.pitch_limit_rad)
+    # _limit_angle on both: |angle| >= limit is (angle >= limit) | (angle <= -limit), and
+    # below the limits the clip and the rate mask change nothing
+    angles = np.array((state.roll_rad, state.pitch_rad)) + pq * k.dt_pq
+    if np.count_nonzero(np.abs(angles) >= k.limit_pq):
+        outward = ((angles >= k.limit_pq) & (pq > k.zero_pq)) \
+            | ((angles <= k.minus_limit_pq) & (pq < k.zero_pq))
+        np.putmask(pq, outward, 0.0)
+        angles = clip_ufunc(angles, k.minus_limit_pq, k.limit_pq)
+    phi, theta = angles[0], angles[1]
+    p, q = pq[0], pq[1]
 
     # Flight path relaxes toward pitch (exact ZOH with the new theta); below the stall speed
     # for the current load factor the wing cannot carry the weight and the path sags.
-    k_gamma = flight_path_gain(v0, af)
-    gamma = theta + (state.flight_path_rad - theta) * np.exp(-k_gamma * dt_s)
-    load = np.cos(gamma) / np.cos(phi)
-    v_stall = stall_speed_mps(af) * np.sqrt(np.maximum(load, 1e-6))
-    lift_deficit = clip(1.0 - (v0 / v_stall) ** 2, 0.0, 1.0)
-    gamma = gamma - g * np.cos(gamma) * lift_deficit / v0 * dt_s
-    gamma = clip(gamma, -np.pi / 2, np.pi / 2)
+    k_gamma = ratio[0] / k.flight_path_tau
+    gamma = theta + (state.flight_path_rad - theta) * np.exp(k_gamma * k.minus_dt)
+    cos_gamma = np.cos(gamma)
+    cos_phi = np.cos(phi)
+    load = cos_gamma / cos_phi
+    v_stall = k.stall_1g * np.sqrt(np.maximum(load, k.load_floor))
+    v_ratio = v0 / v_stall
+    lift_deficit = clip_ufunc(k.one - v_ratio * v_ratio, k.zero, k.one)
+    # a zero deficit everywhere leaves gamma as it is: the sag term is then +-0 with cos(gamma)
+    # finite, and -0 only where |gamma| > pi/2, never at a gamma of zero
+    if np.count_nonzero(lift_deficit):
+        gamma = gamma - k.g * cos_gamma * lift_deficit / v0 * k.dt
+    gamma = clip_ufunc(gamma, k.minus_half_pi, k.half_pi)
 
-    v_dot = airspeed_rate_mps2(thr, v0, gamma, phi, af)
-    v1 = np.maximum(v0 + v_dot * dt_s, _MIN_AIRSPEED_MPS)
+    # airspeed_rate_mps2(thr, v0, gamma, phi): thrust_n and drag_n inlined
+    cos_gamma = np.cos(gamma)
+    sin_gamma = np.sin(gamma)
+    n_load = cos_gamma / cos_phi
+    thrust_per_fall = k.thrust_max * clip_ufunc(thr, k.zero, k.one)
+    thrust = thrust_per_fall * clip_ufunc(k.one - v0 / k.prop_zero, k.zero, k.one)
+    qs = k.half_rho * (v0 * v0) * k.wing_area
+    cl = n_load * k.weight / qs
+    drag = qs * (k.cd0 + k.k_induced * (cl * cl))
+    v_dot = (thrust - drag) / k.mass - k.g * sin_gamma
+    v1 = np.maximum(v0 + v_dot * k.dt, k.v_min)
 
-    psi = wrap_pi(state.heading_rad + g * np.tan(phi) / v1 * dt_s)
+    psi = wrap_pi(state.heading_rad + k.g * np.tan(phi) / v1 * k.dt)
 
-    new = replace(
-        state,
-        airspeed_mps=v1,
-        flight_path_rad=gamma,
-        heading_rad=psi,
-        roll_rad=phi,
-        roll_rate_rps=p,
-        pitch_rad=theta,
-        pitch_rate_rps=q,
-        throttle=thr,
-    )
-    vel = new.velocity_ned_mps(wind_ned_mps)
-    new.pos_ned_m = state.pos_ned_m + vel * dt_s
-    new.energy_j = state.energy_j + thrust_n(thr, v1, af) * v1 * dt_s
-    return new
+    # velocity_ned_mps of the new state, as (3, N) rows
+    air = np.empty((3, n))
+    v_cos_gamma = v1 * cos_gamma
+    np.multiply(v_cos_gamma, np.cos(psi), out=air[0])
+    np.multiply(v_cos_gamma, np.sin(psi), out=air[1])
+    np.multiply(np.negative(v1), sin_gamma, out=air[2])
+    vel = air.T + np.asarray(wind_ned_mps, dtype=np.float64)
+    pos = np.empty((n, 3))
+    np.add(state.pos_ned_m, vel * dt_s, out=pos)
+    fall1 = clip_ufunc(k.one - v1 / k.prop_zero, k.zero, k.one)
+    energy = state.energy_j + thrust_per_fall * fall1 * v1 * k.dt
+    return FleetState(pos, v1, gamma, psi, phi, p, theta, q, thr, energy)

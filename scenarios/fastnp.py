@@ -5,7 +5,8 @@ wrappers, not the arithmetic, set the cost. ``np.clip`` spends ~4 us in argument
 before calling its ufunc, ``np.broadcast_to`` ~5 us building a view; these call the same
 ufunc directly and skip the view when the shape already matches, bit for bit the same.
 
-Interface: ``clip(x, lo, hi)``, ``as_fleet(x, n)``.
+Interface: ``clip(x, lo, hi)``, ``clip_ufunc`` (that ufunc itself, for ``out=``),
+``as_fleet(x, n)``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 # the ufunc np.clip dispatches to (NaN propagates, same rounding); numpy's stubs omit it
-_CLIP: Callable[..., Any] = umath.clip  # type: ignore[attr-defined]
+clip_ufunc: Callable[..., Any] = umath.clip  # type: ignore[attr-defined]
+_CLIP = clip_ufunc
 
 
 def clip(x: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> FloatArray:

@@ -37,6 +37,12 @@ class HomeLike(Protocol):
     def alt_m(self) -> float: ...
 
 
+# From this size two reductions cost less than the remainder they can skip (np.mod is ~30x
+# an addition per element); below it the reductions' calls cost more.
+_WRAP_CHECK_MIN_SIZE = 64
+_WRAP_CONSTANTS: dict[tuple[int, ...], tuple[FloatArray, FloatArray]] = {}
+
+
 @overload
 def wrap_pi(angle_rad: float) -> float: ...
 
@@ -49,7 +55,25 @@ def wrap_pi(angle_rad: float | npt.NDArray[np.floating]) -> float | FloatArray:
     """Wrap to (-pi, pi]."""
     if isinstance(angle_rad, float | int):
         return math.pi - (math.pi - angle_rad) % (2.0 * math.pi)
-    return np.asarray(np.pi - np.mod(np.pi - angle_rad, 2.0 * np.pi), dtype=np.float64)
+    if (angle_rad.size < _WRAP_CHECK_MIN_SIZE and type(angle_rad) is np.ndarray
+            and angle_rad.dtype == np.float64):
+        # pi and 2 pi as arrays of the shape, since a Python float is converted on every
+        # call: the same subtraction and remainder (np.mod's array and scalar loops agree)
+        c = _WRAP_CONSTANTS.get(angle_rad.shape)
+        if c is None:
+            if len(_WRAP_CONSTANTS) > 64:
+                _WRAP_CONSTANTS.clear()
+            c = _WRAP_CONSTANTS[angle_rad.shape] = (
+                np.full(angle_rad.shape, np.pi), np.full(angle_rad.shape, 2.0 * np.pi))
+        pi, two_pi = c
+        return np.asarray(np.subtract(pi, np.mod(np.subtract(pi, angle_rad), two_pi)),
+                          dtype=np.float64)
+    shifted = np.pi - angle_rad
+    if shifted.min() >= 0.0 and shifted.max() < 2.0 * np.pi:
+        # np.mod(y, 2 pi) is y itself for every y in [0, 2 pi) (fmod exact, no sign fix):
+        # the same bits without the remainder. NaN fails the test and takes the full path.
+        return np.asarray(np.pi - shifted, dtype=np.float64)
+    return np.asarray(np.pi - np.mod(shifted, 2.0 * np.pi), dtype=np.float64)
 
 
 def _points(p: npt.ArrayLike) -> FloatArray:

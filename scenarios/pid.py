@@ -8,6 +8,13 @@ Interface: ``VectorPid(n, kp, ki, kd, deriv_tau_s, out_min, out_max, wrap_error=
 ``update(setpoint, measurement, dt_s, feedforward=0, out_min=None, out_max=None) -> u`` and
 ``reset(mask=None)``. ``kp``, ``ki``, ``kd``, ``deriv_tau_s`` are plain attributes: a GCS
 parameter change takes effect at the next update.
+``PidBank(n, rows, wrap_rows=())``: R loops over N aircraft as (R, N) arrays, each row its own
+gains and output limits, in one set of array operations (the vehicle's speed, pitch and yaw
+loops); ``set_gains(kp, ki, kd, deriv_tau_s)`` (one value per row, the next update uses them),
+``update(setpoint, measurement, dt_s, feedforward, limits) -> u`` ((R, N) each; ``limits``
+a ``PidLimits`` from ``limits(out_min, out_max)``), ``reset(rows, mask=None)``. Row r
+computes bit for bit what a VectorPid with row r's gains and limits computes: both run
+``_law``.
 
 Continuous law: C(s) = Kp + Ki/s + Kd s / (tau s + 1).
 Discretization (sample dt):
@@ -25,6 +32,10 @@ output is saturated in the direction the error pushes.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -33,6 +44,30 @@ from scenarios.frames import wrap_pi
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+Operand = FloatArray | float  # a law operand: a float or an array of the same values
+
+
+def _law(
+    err: FloatArray, dy: FloatArray, integral: FloatArray, derivative: FloatArray,
+    kp: Operand, ki: Operand, kd: Operand, tau: Operand, tau_dt: Operand, dt: Operand,
+    ff: Operand, lo: Operand, hi: Operand, zero: Operand, clip_lo: Operand, clip_hi: Operand,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One sample of the law: (u, integral, derivative). tau_dt is tau + dt; the operands
+    may be floats or arrays of the same values (the same IEEE operations either way);
+    clip_lo / clip_hi are lo / hi for the final clip, whose loop for float bounds differs
+    from its array loop on signed zeros."""
+    derivative = (tau * derivative - kd * dy) / tau_dt
+    push = ki * err  # direction the integrator would move
+    i_candidate = integral + push * dt
+    proportional = ff + kp * err
+    u_free = proportional + i_candidate + derivative
+    blocked = ((u_free > hi) & (push > zero)) | ((u_free < lo) & (push < zero))
+    if np.count_nonzero(blocked):
+        integral = np.where(blocked, integral, i_candidate)
+        u = proportional + integral + derivative
+    else:  # nothing blocked: the integral is the candidate and u is u_free itself
+        integral, u = i_candidate, u_free
+    return np.asarray(clip(u, clip_lo, clip_hi), dtype=np.float64), integral, derivative
 
 
 class VectorPid:
@@ -97,16 +132,110 @@ class VectorPid:
         dy = np.where(self._has_prev, dy, 0.0)
 
         tau = max(self.deriv_tau_s, 0.0)
-        self.derivative = (tau * self.derivative - self.kd * dy) / (tau + dt_s)
-
-        i_candidate = self.integral + self.ki * err * dt_s
-        u_free = ff + self.kp * err + i_candidate + self.derivative
-        push = self.ki * err  # direction the integrator would move
-        blocked = ((u_free > hi) & (push > 0.0)) | ((u_free < lo) & (push < 0.0))
-        self.integral = np.where(blocked, self.integral, i_candidate)
-
+        u, self.integral, self.derivative = _law(
+            err, dy, self.integral, self.derivative, self.kp, self.ki, self.kd, tau,
+            tau + dt_s, dt_s, ff, lo, hi, 0.0, lo, hi,
+        )
         self._prev_meas = y.copy()
         self._has_prev[:] = True
         self.last_error = err.copy()
-        u = ff + self.kp * err + self.integral + self.derivative
-        return np.asarray(clip(u, lo, hi), dtype=np.float64)
+        return u
+
+
+class PidLimits(NamedTuple):
+    """A PidBank's (R, N) output limits; clip_lo / clip_hi the same values as stride-0 rows."""
+
+    lo: FloatArray
+    hi: FloatArray
+    clip_lo: FloatArray
+    clip_hi: FloatArray
+
+
+class PidBank:
+    """R loops over N aircraft, (R, N) arrays; ``wrap_rows`` wrap their errors (headings).
+
+    At a few aircraft each array operation costs its call, so one (R, N) operation in place
+    of R (N,) ones divides the loops' cost by about R. Gains and limits are (R, N) arrays of
+    the row's float (``rows_of``); the final clip gets them as stride-0 rows, so numpy runs
+    the scalar-bound loop a VectorPid given floats runs (it differs from the array loop on
+    signed zeros).
+    """
+
+    def __init__(self, n: int, rows: int, wrap_rows: Sequence[int] = ()) -> None:
+        if n < 1 or rows < 1:
+            raise ValueError(f"PidBank needs n >= 1 and rows >= 1, got {n}, {rows}")
+        self.n, self.rows = n, rows
+        self.wrap_rows = tuple(wrap_rows)
+        self.integral = np.zeros((rows, n))
+        self.derivative = np.zeros((rows, n))
+        self.prev_meas = np.zeros((rows, n))
+        self.has_prev = np.zeros((rows, n), dtype=np.bool_)
+        self._all_prev = False  # has_prev is all True: its np.where changes nothing
+        self.last_error = np.zeros((rows, n))
+        self._gains: tuple[tuple[float, ...], ...] = ()
+        self._dt_s = math.nan
+        self._zero = self.rows_of([0.0] * rows)
+
+    def rows_of(self, values: Sequence[float]) -> FloatArray:
+        """(len(values), n) read-only array, row r all values[r]."""
+        a = np.repeat(np.array(values, dtype=np.float64)[:, None], self.n, axis=1)
+        a.flags.writeable = False
+        return a
+
+    def limits(self, out_min: Sequence[float], out_max: Sequence[float]) -> PidLimits:
+        """The output limits of update() from one (min, max) per row."""
+        def stride0(values: Sequence[float]) -> FloatArray:
+            return np.broadcast_to(np.array(values, dtype=np.float64)[:, None],
+                                   (len(values), self.n))
+
+        return PidLimits(self.rows_of(out_min), self.rows_of(out_max), stride0(out_min),
+                         stride0(out_max))
+
+    def set_gains(self, kp: Sequence[float], ki: Sequence[float], kd: Sequence[float],
+                  deriv_tau_s: float) -> None:
+        gains = (tuple(kp), tuple(ki), tuple(kd), (deriv_tau_s,))
+        if gains != self._gains:
+            self._gains = gains
+            self._dt_s = math.nan  # tau + dt is rebuilt at the next update
+            self._kp, self._ki, self._kd = self.rows_of(kp), self.rows_of(ki), self.rows_of(kd)
+            self._tau_f = max(deriv_tau_s, 0.0)
+            self._tau = self.rows_of([self._tau_f] * self.rows)
+
+    def reset(self, rows: slice | int, mask: ArrayLike | None = None) -> None:
+        """Clear the history of rows for the aircraft in mask (all if None)."""
+        m = slice(None) if mask is None else np.asarray(mask, dtype=np.bool_)
+        for a in (self.integral, self.derivative, self.last_error):
+            a[rows, m] = 0.0
+        self.has_prev[rows, m] = False
+        self._all_prev = False
+
+    def update(self, setpoint: FloatArray, measurement: FloatArray, dt_s: float,
+               feedforward: FloatArray, limits: PidLimits) -> FloatArray:
+        """u, (R, N), for setpoint and measurement (R, N); measurement is kept, not copied."""
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        if not self._gains:
+            raise RuntimeError("PidBank.set_gains must be called before update")
+        if dt_s != self._dt_s:
+            self._dt_s = dt_s
+            self._dt = self.rows_of([dt_s] * self.rows)
+            self._tau_dt = self.rows_of([self._tau_f + dt_s] * self.rows)
+        y = measurement
+        err = setpoint - y
+        dy = y - self.prev_meas
+        for r in self.wrap_rows:
+            err[r] = wrap_pi(err[r])
+            dy[r] = wrap_pi(dy[r])
+        if not self._all_prev:
+            dy = np.where(self.has_prev, dy, 0.0)
+        u, self.integral, self.derivative = _law(
+            err, dy, self.integral, self.derivative, self._kp, self._ki, self._kd, self._tau,
+            self._tau_dt, self._dt, feedforward, limits.lo, limits.hi, self._zero,
+            limits.clip_lo, limits.clip_hi,
+        )
+        self.prev_meas = y
+        if not self._all_prev:
+            self.has_prev[:] = True
+            self._all_prev = True
+        self.last_error = err
+        return u

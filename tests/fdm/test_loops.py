@@ -15,7 +15,7 @@ from fdm.airframe import DEFAULT_AIRFRAME
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, LoopGains
 from fdm.model import FleetState, initial_state, step
 from scenarios.frames import wrap_pi
-from scenarios.pid import VectorPid
+from scenarios.pid import PidBank, VectorPid
 
 AF = DEFAULT_AIRFRAME
 DT = 0.01
@@ -240,3 +240,36 @@ def test_prime_records_the_commands_before_any_update() -> None:
     for name in ("aileron", "elevator", "throttle"):
         assert getattr(a, name) == pytest.approx(getattr(b, name))
     assert loops.last_roll_cmd_rad == pytest.approx(fresh.last_roll_cmd_rad)
+
+
+def test_pid_bank_rows_give_the_bits_of_vector_pids() -> None:
+    # the vehicle's three loops as one bank: each row must be the VectorPid it stands for,
+    # through saturation (a zero lower limit), heading wraps, resets and live gain changes
+    rng = np.random.default_rng(5)
+    n = 4
+    lo, hi = (-1.0, 0.0, -0.7), (1.0, 1.0, 0.7)
+    gains = [[1.5, 0.1, 0.8], [1.0, 0.5, 0.05], [1.2, 0.05, 0.6]]
+    pids = [VectorPid(n, gains[r][0], gains[r][1], gains[r][2], 0.05, wrap_error=r == 2)
+            for r in range(3)]
+    bank = PidBank(n, 3, wrap_rows=(2,))
+    limits = bank.limits(lo, hi)
+    for k in range(400):
+        if k % 97 == 50:
+            gains[1][0] *= 1.3
+            pids[1].kp = gains[1][0]
+        kp, ki, kd = ([g[j] for g in gains] for j in range(3))
+        bank.set_gains(kp, ki, kd, 0.05)
+        sp = rng.uniform(-4, 4, (3, n))
+        y = rng.uniform(-4, 4, (3, n))
+        ff = np.zeros((3, n))
+        ff[1] = rng.uniform(0, 1, n)
+        u = bank.update(sp, y.copy(), 0.01, ff, limits)
+        for r, pid in enumerate(pids):
+            ref = pid.update(sp[r], y[r], 0.01, feedforward=ff[r] if r == 1 else 0.0,
+                             out_min=lo[r], out_max=hi[r])
+            assert ref.tobytes() == u[r].tobytes(), (k, r)
+        if k % 31 == 7:
+            mask = rng.random(n) < 0.5
+            bank.reset(slice(1, 3), mask)
+            pids[1].reset(mask)
+            pids[2].reset(mask)

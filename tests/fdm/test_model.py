@@ -3,15 +3,112 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from numpy.typing import ArrayLike
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
-from fdm.model import Actuators, FleetState, initial_state, step, trim_throttle
+from fdm.model import (
+    Actuators,
+    FleetState,
+    FloatArray,
+    airspeed_rate_mps2,
+    flight_path_gain,
+    initial_state,
+    pitch_coefficients,
+    roll_coefficients,
+    step,
+    trim_throttle,
+)
+from scenarios.frames import wrap_pi
 
 AF = DEFAULT_AIRFRAME
 DT = 0.01
+
+
+def _lag(x: FloatArray, a: FloatArray, b_u: FloatArray, dt_s: float) -> FloatArray:
+    e = np.exp(-a * dt_s)
+    return np.asarray(x * e + b_u / a * (1.0 - e), dtype=np.float64)
+
+
+def _limit_angle(
+    angle: FloatArray, rate: FloatArray, limit_rad: float
+) -> tuple[FloatArray, FloatArray]:
+    hi = angle >= limit_rad
+    lo = angle <= -limit_rad
+    rate = np.where((hi & (rate > 0.0)) | (lo & (rate < 0.0)), 0.0, rate)
+    return np.clip(angle, -limit_rad, limit_rad), rate
+
+
+def reference_step(state: FleetState, act: Actuators, af: Airframe, dt_s: float,
+                   wind_ned_mps: ArrayLike) -> FleetState:
+    """fdm.model.step as the building blocks compose it (the step before it was inlined):
+    the fast step must give these bits."""
+    g = af.gravity_mps2
+    v0 = np.maximum(state.airspeed_mps, 1.0)
+    aileron = np.clip(act.aileron, -1.0, 1.0)
+    elevator = np.clip(act.elevator, -1.0, 1.0)
+    thr_cmd = np.clip(act.throttle, af.throttle_min, af.throttle_max)
+    a_p, b_p = roll_coefficients(v0, af)
+    a_q, b_q = pitch_coefficients(v0, af)
+    p = _lag(state.roll_rate_rps, a_p, b_p * aileron, dt_s)
+    q = _lag(state.pitch_rate_rps, a_q, b_q * elevator, dt_s)
+    thr = _lag(state.throttle, np.full_like(v0, 1.0 / af.motor_tau_s), thr_cmd / af.motor_tau_s,
+               dt_s)
+    phi, p = _limit_angle(state.roll_rad + p * dt_s, p, af.roll_limit_rad)
+    theta, q = _limit_angle(state.pitch_rad + q * dt_s, q, af.pitch_limit_rad)
+    gamma = theta + (state.flight_path_rad - theta) * np.exp(-flight_path_gain(v0, af) * dt_s)
+    load = np.cos(gamma) / np.cos(phi)
+    v_stall = stall_speed_mps(af) * np.sqrt(np.maximum(load, 1e-6))
+    lift_deficit = np.clip(1.0 - (v0 / v_stall) ** 2, 0.0, 1.0)
+    gamma = gamma - g * np.cos(gamma) * lift_deficit / v0 * dt_s
+    gamma = np.clip(gamma, -np.pi / 2, np.pi / 2)
+    v_dot = airspeed_rate_mps2(thr, v0, gamma, phi, af)
+    v1 = np.maximum(v0 + v_dot * dt_s, 1.0)
+    psi = wrap_pi(state.heading_rad + g * np.tan(phi) / v1 * dt_s)
+    new = replace(state, airspeed_mps=v1, flight_path_rad=gamma, heading_rad=psi, roll_rad=phi,
+                  roll_rate_rps=p, pitch_rad=theta, pitch_rate_rps=q, throttle=thr)
+    new.pos_ned_m = state.pos_ned_m + new.velocity_ned_mps(wind_ned_mps) * dt_s
+    new.energy_j = state.energy_j + thrust_n(thr, v1, af) * v1 * dt_s
+    return new
+
+
+FIELDS = ("pos_ned_m", "airspeed_mps", "flight_path_rad", "heading_rad", "roll_rad",
+          "roll_rate_rps", "pitch_rad", "pitch_rate_rps", "throttle", "energy_j")
+
+
+def test_step_gives_the_bits_of_the_building_blocks() -> None:
+    # random states with the edge values the branches and clips meet: exact limits, signed
+    # zeros, stall, airspeed below the floor, throttle outside its range
+    rng = np.random.default_rng(7)
+    frames = [AF, replace(AF, airspeed_cruise_mps=20.0, roll_limit_rad=0.5, throttle_max=0.8)]
+    for trial in range(300):
+        n = int(rng.integers(1, 12))
+        af = frames[trial % 2]
+        edges = [0.0, -0.0, af.roll_limit_rad, -af.roll_limit_rad, af.pitch_limit_rad, 1.0]
+
+        def draw(lo: float, hi: float, n: int = n, edges: list[float] = edges) -> FloatArray:
+            x = rng.uniform(lo, hi, n)
+            m = rng.random(n) < 0.15
+            x[m] = rng.choice(edges, int(m.sum()))
+            return x
+
+        s = FleetState(rng.uniform(-500, 500, (n, 3)), draw(-2, 35), draw(-1.7, 1.7),
+                       draw(-4, 4), draw(-1, 1), draw(-4, 4), draw(-0.5, 0.5), draw(-3, 3),
+                       draw(-0.2, 1.2), draw(0, 1e5))
+        ref = s.copy()
+        act = Actuators(draw(-1.5, 1.5), draw(-1.5, 1.5), draw(-0.3, 1.3))
+        winds: list[ArrayLike] = [(0.0, 0.0, 0.0), np.array([3.0, -2.0, 0.5]),
+                                  rng.uniform(-5, 5, (n, 3))]
+        wind = winds[trial % 3]
+        dt = [0.01, 0.02, 0.005][trial % 3]
+        for _ in range(3):
+            s, ref = step(s, act, af, dt, wind), reference_step(ref, act, af, dt, wind)
+            for name in FIELDS:
+                a, b = getattr(s, name), getattr(ref, name)
+                assert a.shape == b.shape and a.tobytes() == b.tobytes(), (trial, name)
 
 
 def fly(state: FleetState, act: Actuators, seconds: float, wind: object = (0, 0, 0)) -> FleetState:
