@@ -163,6 +163,7 @@ class InnerLoops:
         # bit for bit the VectorPid it stands for, at a third of the array operations
         self._bank = PidBank(self.n, 3, wrap_rows=(_YAW,))
         self._sync_gains()
+        self._limits: tuple[Airframe | None, PidLimits] = (None, self._bank.limits((), ()))
         self._unit = (np.broadcast_to(np.float64(-1.0), (self.n,)),
                       np.broadcast_to(np.float64(1.0), (self.n,)))
         self._roll_gains: tuple[float, float] = (math.nan, math.nan)
@@ -226,7 +227,10 @@ class InnerLoops:
         setpoint[_PITCH], setpoint[_SPEED], setpoint[_YAW] = theta_cmd, v_cmd, cmd.heading_rad
         feedforward = np.zeros((3, n))  # the pitch and yaw loops have none (0 + kp e as 0.0 + )
         feedforward[_SPEED] = trim
-        limits = self._bank.limits((-1.0, af.throttle_min, -lim), (1.0, af.throttle_max, lim))
+        if self._limits[0] is not af:  # they depend on the airframe alone
+            self._limits = (af, self._bank.limits((-1.0, af.throttle_min, -lim),
+                                                  (1.0, af.throttle_max, lim)))
+        limits = self._limits[1]
         return Targets(
             airframe=af, vel=vel, att=att, any_att=bool(att.any()), airspeed_mps=v_cmd,
             pitch_rad=theta_cmd, trim_throttle=trim,

@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
-from scenarios.fastnp import clip, clip_ufunc
-from scenarios.frames import wrap_pi
+from scenarios.fastnp import clip, clip_ufunc, count_nonzero
+from scenarios.frames import wrap_pi, wrap_pi_array
 
 FloatArray = NDArray[np.float64]
 
@@ -268,6 +268,7 @@ class _StepConstants:
         self.half_rho, self.wing_area = full(0.5 * af.air_density_kgpm3), full(af.wing_area_m2)
         self.weight, self.cd0, self.k_induced = full(af.weight_n), full(af.cd0), full(af.k_induced)
         self.mass = full(af.mass_kg)
+        self.pi, self.two_pi = full(np.pi), full(2.0 * np.pi)
 
 
 _constants: list[_StepConstants] = []  # the last few (airframe, dt, n), newest last
@@ -324,7 +325,7 @@ def step(
     # _limit_angle on both: |angle| >= limit is (angle >= limit) | (angle <= -limit), and
     # below the limits the clip and the rate mask change nothing
     angles = np.array((state.roll_rad, state.pitch_rad)) + pq * k.dt_pq
-    if np.count_nonzero(np.abs(angles) >= k.limit_pq):
+    if count_nonzero(np.abs(angles) >= k.limit_pq):
         outward = ((angles >= k.limit_pq) & (pq > k.zero_pq)) \
             | ((angles <= k.minus_limit_pq) & (pq < k.zero_pq))
         np.putmask(pq, outward, 0.0)
@@ -344,7 +345,7 @@ def step(
     lift_deficit = clip_ufunc(k.one - v_ratio * v_ratio, k.zero, k.one)
     # a zero deficit everywhere leaves gamma as it is: the sag term is then +-0 with cos(gamma)
     # finite, and -0 only where |gamma| > pi/2, never at a gamma of zero
-    if np.count_nonzero(lift_deficit):
+    if count_nonzero(lift_deficit):
         gamma = gamma - k.g * cos_gamma * lift_deficit / v0 * k.dt
     gamma = clip_ufunc(gamma, k.minus_half_pi, k.half_pi)
 
@@ -360,17 +361,17 @@ def step(
     v_dot = (thrust - drag) / k.mass - k.g * sin_gamma
     v1 = np.maximum(v0 + v_dot * k.dt, k.v_min)
 
-    psi = wrap_pi(state.heading_rad + k.g * np.tan(phi) / v1 * k.dt)
+    psi = wrap_pi_array(state.heading_rad + k.g * np.tan(phi) / v1 * k.dt, k.pi, k.two_pi)
 
-    # velocity_ned_mps of the new state, as (3, N) rows
-    air = np.empty((3, n))
+    # velocity_ned_mps of the new state, column by column, then (air + wind) * dt in place
+    vel = np.empty((n, 3))
     v_cos_gamma = v1 * cos_gamma
-    np.multiply(v_cos_gamma, np.cos(psi), out=air[0])
-    np.multiply(v_cos_gamma, np.sin(psi), out=air[1])
-    np.multiply(np.negative(v1), sin_gamma, out=air[2])
-    vel = air.T + np.asarray(wind_ned_mps, dtype=np.float64)
-    pos = np.empty((n, 3))
-    np.add(state.pos_ned_m, vel * dt_s, out=pos)
+    np.multiply(v_cos_gamma, np.cos(psi), out=vel[:, 0])
+    np.multiply(v_cos_gamma, np.sin(psi), out=vel[:, 1])
+    np.multiply(np.negative(v1), sin_gamma, out=vel[:, 2])
+    vel += np.asarray(wind_ned_mps, dtype=np.float64)
+    vel *= dt_s
+    pos = state.pos_ned_m + vel
     fall1 = clip_ufunc(k.one - v1 / k.prop_zero, k.zero, k.one)
     energy = state.energy_j + thrust_per_fall * fall1 * v1 * k.dt
     return FleetState(pos, v1, gamma, psi, phi, p, theta, q, thr, energy)

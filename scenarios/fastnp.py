@@ -6,7 +6,8 @@ before calling its ufunc, ``np.broadcast_to`` ~5 us building a view; these call 
 ufunc directly and skip the view when the shape already matches, bit for bit the same.
 
 Interface: ``clip(x, lo, hi)``, ``clip_ufunc`` (that ufunc itself, for ``out=``),
-``as_fleet(x, n)``.
+``as_fleet(x, n)``, ``count_nonzero(a)`` (np.count_nonzero's C function, without its Python
+wrapper's axis handling: ~0.2 us less per call).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numpy._core import umath
+from numpy._core import _multiarray_umath, umath  # type: ignore[attr-defined]
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
@@ -23,6 +24,7 @@ FloatArray = NDArray[np.float64]
 # the ufunc np.clip dispatches to (NaN propagates, same rounding); numpy's stubs omit it
 clip_ufunc: Callable[..., Any] = umath.clip  # type: ignore[attr-defined]
 _CLIP = clip_ufunc
+count_nonzero: Callable[[ArrayLike], int] = _multiarray_umath.count_nonzero
 
 
 def clip(x: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> FloatArray:

@@ -6,7 +6,9 @@ of the same shape): ``local_to_ned``, ``ned_to_local``, ``ned_to_geodetic(ned, h
 ``geodetic_to_local(lla, home)``. Geodetic points are (lat_deg, lon_deg, alt_m) on WGS84;
 ``home`` is anything with ``lat_deg``, ``lon_deg``, ``alt_m`` (e.g. ``schema.Home``).
 ``wrap_pi(angle_rad)``: the one angle wrap, to (-pi, pi], for floats and arrays alike (the
-vehicle's heading state, its heading loop and the agents' course laws must agree on it).
+vehicle's heading state, its heading loop and the agents' course laws must agree on it);
+``wrap_pi_array(angle, pi, two_pi, out=None)`` the same for hot paths that hold pi and 2 pi
+as arrays.
 NED and local are about home, alt measured from home's altitude along home's vertical: the
 local frame is home's tangent plane, so a point at local alt h, r metres away, is about
 r^2 / (2 R_earth) higher above the ellipsoid than h + home.alt_m (1.5 m at the paper's 4.4 km).
@@ -20,6 +22,8 @@ from typing import Protocol, overload
 import numpy as np
 import numpy.typing as npt
 import pymap3d
+
+from scenarios.fastnp import count_nonzero
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -57,23 +61,35 @@ def wrap_pi(angle_rad: float | npt.NDArray[np.floating]) -> float | FloatArray:
         return math.pi - (math.pi - angle_rad) % (2.0 * math.pi)
     if (angle_rad.size < _WRAP_CHECK_MIN_SIZE and type(angle_rad) is np.ndarray
             and angle_rad.dtype == np.float64):
-        # pi and 2 pi as arrays of the shape, since a Python float is converted on every
-        # call: the same subtraction and remainder (np.mod's array and scalar loops agree)
         c = _WRAP_CONSTANTS.get(angle_rad.shape)
         if c is None:
             if len(_WRAP_CONSTANTS) > 64:
                 _WRAP_CONSTANTS.clear()
             c = _WRAP_CONSTANTS[angle_rad.shape] = (
                 np.full(angle_rad.shape, np.pi), np.full(angle_rad.shape, 2.0 * np.pi))
-        pi, two_pi = c
-        return np.asarray(np.subtract(pi, np.mod(np.subtract(pi, angle_rad), two_pi)),
-                          dtype=np.float64)
-    shifted = np.pi - angle_rad
-    if shifted.min() >= 0.0 and shifted.max() < 2.0 * np.pi:
+        return wrap_pi_array(angle_rad, c[0], c[1])
+    return np.asarray(wrap_pi_array(angle_rad, np.pi, 2.0 * np.pi), dtype=np.float64)
+
+
+def wrap_pi_array(
+    angle_rad: npt.NDArray[np.floating], pi: FloatArray | float, two_pi: FloatArray | float,
+    out: FloatArray | None = None,
+) -> FloatArray:
+    """wrap_pi of an array, given pi and 2 pi as floats or as arrays of its shape (cheaper at
+    a few elements: a float operand is converted on every call), into out if given.
+
+    The same operations either way (np.mod's array and scalar loops agree); from
+    _WRAP_CHECK_MIN_SIZE elements np.mod is skipped where it changes nothing.
+    """
+    shifted = np.subtract(pi, angle_rad)
+    if (shifted.size >= _WRAP_CHECK_MIN_SIZE and shifted.min() >= 0.0
+            and shifted.max() < 2.0 * np.pi):
         # np.mod(y, 2 pi) is y itself for every y in [0, 2 pi) (fmod exact, no sign fix):
         # the same bits without the remainder. NaN fails the test and takes the full path.
-        return np.asarray(np.pi - shifted, dtype=np.float64)
-    return np.asarray(np.pi - np.mod(shifted, 2.0 * np.pi), dtype=np.float64)
+        result: FloatArray = np.subtract(pi, shifted, out=out)
+    else:
+        result = np.subtract(pi, np.mod(shifted, two_pi), out=out)
+    return result
 
 
 def _points(p: npt.ArrayLike) -> FloatArray:
@@ -95,14 +111,89 @@ def ned_to_local(ned: npt.ArrayLike) -> FloatArray:
     return local_to_ned(ned)
 
 
+def _columns(c0: npt.ArrayLike, c1: npt.ArrayLike, c2: npt.ArrayLike) -> FloatArray:
+    """(..., 3) float64 from three arrays of one shape: np.stack(axis=-1)'s values, cheaper."""
+    first = np.asarray(c0)
+    out = np.empty((*first.shape, 3))
+    out[..., 0], out[..., 1], out[..., 2] = first, c1, c2
+    return out
+
+
+class _GeodeticFrame:
+    """pymap3d.ned2geodetic's numbers that depend on home and the ellipsoid alone (WGS84),
+    computed by the same calls, once."""
+
+    def __init__(self, lat0_deg: float, lon0_deg: float, h0_m: float) -> None:
+        ell = pymap3d.Ellipsoid.from_name("wgs84")
+        self.a, self.b = a, b = ell.semimajor_axis, ell.semiminor_axis
+        self.x0, self.y0, self.z0 = pymap3d.geodetic2ecef(lat0_deg, lon0_deg, h0_m, ell)
+        lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
+        self.cos_lat0, self.sin_lat0 = np.cos(lat0), np.sin(lat0)
+        self.cos_lon0, self.sin_lon0 = np.cos(lon0), np.sin(lon0)
+        self.e = e = np.sqrt(a**2 - b**2)
+        self.e2, self.two_e = e**2, 2 * e
+        self.a_over_b = a / b
+        self.lim_pi2 = math.pi / 2 - np.finfo(np.float64).eps
+        self.a2, self.b2 = a**2, b**2
+
+
+_GEODETIC_FRAMES: dict[tuple[float, float, float], _GeodeticFrame] = {}
+
+
+def _ned2geodetic(n: FloatArray, e: FloatArray, d: FloatArray, home: HomeLike
+                  ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """pymap3d.ned2geodetic (3.2, WGS84, degrees) for float64 points: its operations in its
+    order, home's terms cached, its boolean-index writes as whole-array operations. None
+    where it would take a special branch (a point at the centre or on the polar axis)."""
+    key = (float(home.lat_deg), float(home.lon_deg), float(home.alt_m))
+    f = _GEODETIC_FRAMES.get(key)
+    if f is None:
+        if len(_GEODETIC_FRAMES) > 16:
+            _GEODETIC_FRAMES.clear()
+        f = _GEODETIC_FRAMES[key] = _GeodeticFrame(*key)
+    a, b, e2 = f.a, f.b, f.e2
+    # enu2ecef(e, n, -d): enu2uvw, then home's ECEF added
+    up = -d
+    t = f.cos_lat0 * up - f.sin_lat0 * n
+    w = f.sin_lat0 * up + f.cos_lat0 * n
+    u = f.cos_lon0 * t - f.sin_lon0 * e
+    v = f.sin_lon0 * t + f.cos_lon0 * e
+    x, y, z = f.x0 + u, f.y0 + v, f.z0 + w
+    # ecef2geodetic (You 2000)
+    r = np.sqrt(x**2 + y**2 + z**2)
+    r2_e2 = r**2 - e2
+    u = np.sqrt(0.5 * r2_e2 + 0.5 * np.hypot(r2_e2, f.two_e * z))
+    hxy = np.hypot(x, y)
+    hue = np.hypot(u, f.e)
+    # isclose(u, 0) | isclose(hxy, 0): |.| <= atol 1e-8 (NaN and inf are not close)
+    if count_nonzero((np.abs(u) <= 1e-8) | (np.abs(hxy) <= 1e-8)):
+        return None
+    beta = np.arctan(hue / u * z / hxy)
+    # a * huE * 1 / cos(Beta): x * 1 is x, exactly
+    beta = beta + ((b * u - a * hue + e2) * np.sin(beta)) / (
+        a * hue / np.cos(beta) - e2 * np.cos(beta))
+    lat = np.arctan(f.a_over_b * np.tan(beta))
+    lon = np.arctan2(y, x)
+    cos_beta = np.cos(beta)
+    if count_nonzero(np.abs(beta) >= f.lim_pi2):  # the float32 patches: never at our sizes
+        lat = np.where(beta >= f.lim_pi2, math.pi / 2, lat)
+        lat = np.where(beta <= -f.lim_pi2, -math.pi / 2, lat)
+        cos_beta = np.where(beta >= f.lim_pi2, 0, cos_beta)
+        cos_beta = np.where(beta <= -f.lim_pi2, 0, cos_beta)
+    alt = np.hypot(z - b * np.sin(beta), hxy - a * cos_beta)
+    inside = x**2 / f.a2 + y**2 / f.a2 + z**2 / f.b2 < 1
+    if inside.any():
+        alt[inside] = -alt[inside]
+    return np.degrees(lat), np.degrees(lon), alt
+
+
 def ned_to_geodetic(ned: npt.ArrayLike, home: HomeLike) -> FloatArray:
     a = _points(ned)
-    lat, lon, alt = pymap3d.ned2geodetic(
-        a[..., 0], a[..., 1], a[..., 2], home.lat_deg, home.lon_deg, home.alt_m
-    )
-    return np.stack([np.asarray(lat), np.asarray(lon), np.asarray(alt)], axis=-1).astype(
-        np.float64
-    )
+    n, e, d = a[..., 0], a[..., 1], a[..., 2]
+    fast = _ned2geodetic(n, e, d, home) if a.ndim == 2 and a.shape[0] > 0 else None
+    if fast is None:
+        fast = pymap3d.ned2geodetic(n, e, d, home.lat_deg, home.lon_deg, home.alt_m)
+    return _columns(*fast)
 
 
 def geodetic_to_ned(lla: npt.ArrayLike, home: HomeLike) -> FloatArray:
@@ -110,7 +201,7 @@ def geodetic_to_ned(lla: npt.ArrayLike, home: HomeLike) -> FloatArray:
     n, e, d = pymap3d.geodetic2ned(
         a[..., 0], a[..., 1], a[..., 2], home.lat_deg, home.lon_deg, home.alt_m
     )
-    return np.stack([np.asarray(n), np.asarray(e), np.asarray(d)], axis=-1).astype(np.float64)
+    return _columns(n, e, d)
 
 
 def local_to_geodetic(local: npt.ArrayLike, home: HomeLike) -> FloatArray:

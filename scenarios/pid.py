@@ -39,8 +39,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from scenarios.fastnp import as_fleet, clip
-from scenarios.frames import wrap_pi
+from scenarios.fastnp import as_fleet, clip, count_nonzero
+from scenarios.frames import wrap_pi, wrap_pi_array
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -62,7 +62,7 @@ def _law(
     proportional = ff + kp * err
     u_free = proportional + i_candidate + derivative
     blocked = ((u_free > hi) & (push > zero)) | ((u_free < lo) & (push < zero))
-    if np.count_nonzero(blocked):
+    if count_nonzero(blocked):
         integral = np.where(blocked, integral, i_candidate)
         u = proportional + integral + derivative
     else:  # nothing blocked: the integral is the candidate and u is u_free itself
@@ -175,6 +175,7 @@ class PidBank:
         self._gains: tuple[tuple[float, ...], ...] = ()
         self._dt_s = math.nan
         self._zero = self.rows_of([0.0] * rows)
+        self._pi, self._two_pi = np.full(n, np.pi), np.full(n, 2.0 * np.pi)
 
     def rows_of(self, values: Sequence[float]) -> FloatArray:
         """(len(values), n) read-only array, row r all values[r]."""
@@ -224,8 +225,8 @@ class PidBank:
         err = setpoint - y
         dy = y - self.prev_meas
         for r in self.wrap_rows:
-            err[r] = wrap_pi(err[r])
-            dy[r] = wrap_pi(dy[r])
+            wrap_pi_array(err[r], self._pi, self._two_pi, out=err[r])
+            wrap_pi_array(dy[r], self._pi, self._two_pi, out=dy[r])
         if not self._all_prev:
             dy = np.where(self.has_prev, dy, 0.0)
         u, self.integral, self.derivative = _law(

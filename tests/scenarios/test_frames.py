@@ -57,3 +57,38 @@ def test_single_point_and_home_itself() -> None:
 def test_bad_shape_rejected() -> None:
     with pytest.raises(ValueError, match="shape"):
         frames.local_to_ned([1.0, 2.0])
+
+
+def test_ned_to_geodetic_gives_pymap3d_bits() -> None:
+    # the fast path replays pymap3d.ned2geodetic's operations: it must give its very bits
+    # (the lockstep tlogs depend on them), near home and far, at the centre (its branch)
+    import pymap3d
+
+    rng = np.random.default_rng(2)
+    for trial in range(300):
+        home = Home(lat_deg=float(rng.uniform(-89.0, 89.0)),
+                    lon_deg=float(rng.uniform(-180.0, 180.0)), alt_m=float(rng.uniform(0, 3e3)))
+        scale = [10.0, 1e3, 1e5, 1e6][trial % 4]
+        ned = rng.uniform(-scale, scale, (int(rng.integers(1, 40)), 3))
+        lat, lon, alt = pymap3d.ned2geodetic(ned[:, 0], ned[:, 1], ned[:, 2], home.lat_deg,
+                                             home.lon_deg, home.alt_m)
+        expected = np.stack([lat, lon, alt], axis=-1)
+        assert frames.ned_to_geodetic(ned, home).tobytes() == expected.tobytes(), trial
+
+
+def test_wrap_pi_paths_give_the_formula_bits() -> None:
+    # below 64 elements cached pi arrays, above a range check that skips np.mod: both must
+    # give pi - mod(pi - x, 2 pi) exactly, wraps, boundaries, signed zeros and NaN included
+    rng = np.random.default_rng(3)
+    specials = [np.pi, -np.pi, 0.0, -0.0, np.nextafter(-np.pi, 0.0), 3 * np.pi, np.nan]
+    for trial in range(400):
+        n = int(rng.integers(1, 200))
+        x = rng.uniform(-10.0, 10.0, n) * (1.0 if trial % 2 else 0.3)
+        m = rng.random(n) < 0.1
+        x[m] = rng.choice(specials, int(m.sum()))
+        with np.errstate(invalid="ignore"):
+            expected = np.pi - np.mod(np.pi - x, 2.0 * np.pi)
+            assert frames.wrap_pi(x).tobytes() == expected.tobytes(), trial
+            out = x.copy()
+            frames.wrap_pi_array(out, np.full(n, np.pi), 2.0 * np.pi, out=out)
+            assert out.tobytes() == expected.tobytes(), trial
