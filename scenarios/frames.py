@@ -120,8 +120,8 @@ def _columns(c0: npt.ArrayLike, c1: npt.ArrayLike, c2: npt.ArrayLike) -> FloatAr
 
 
 class _GeodeticFrame:
-    """pymap3d.ned2geodetic's numbers that depend on home and the ellipsoid alone (WGS84),
-    computed by the same calls, once."""
+    """The numbers of pymap3d's ned2geodetic / geodetic2ned that depend on home and the
+    ellipsoid alone (WGS84), computed by the same calls, once."""
 
     def __init__(self, lat0_deg: float, lon0_deg: float, h0_m: float) -> None:
         ell = pymap3d.Ellipsoid.from_name("wgs84")
@@ -140,17 +140,22 @@ class _GeodeticFrame:
 _GEODETIC_FRAMES: dict[tuple[float, float, float], _GeodeticFrame] = {}
 
 
-def _ned2geodetic(n: FloatArray, e: FloatArray, d: FloatArray, home: HomeLike
-                  ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
-    """pymap3d.ned2geodetic (3.2, WGS84, degrees) for float64 points: its operations in its
-    order, home's terms cached, its boolean-index writes as whole-array operations. None
-    where it would take a special branch (a point at the centre or on the polar axis)."""
+def _frame(home: HomeLike) -> _GeodeticFrame:
     key = (float(home.lat_deg), float(home.lon_deg), float(home.alt_m))
     f = _GEODETIC_FRAMES.get(key)
     if f is None:
         if len(_GEODETIC_FRAMES) > 16:
             _GEODETIC_FRAMES.clear()
         f = _GEODETIC_FRAMES[key] = _GeodeticFrame(*key)
+    return f
+
+
+def _ned2geodetic(n: FloatArray, e: FloatArray, d: FloatArray, home: HomeLike
+                  ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """pymap3d.ned2geodetic (3.2, WGS84, degrees) for float64 points: its operations in its
+    order, home's terms cached, its boolean-index writes as whole-array operations. None
+    where it would take a special branch (a point at the centre or on the polar axis)."""
+    f = _frame(home)
     a, b, e2 = f.a, f.b, f.e2
     # enu2ecef(e, n, -d): enu2uvw, then home's ECEF added
     up = -d
@@ -196,8 +201,30 @@ def ned_to_geodetic(ned: npt.ArrayLike, home: HomeLike) -> FloatArray:
     return _columns(*fast)
 
 
+def _geodetic2ned(lat: FloatArray, lon: FloatArray, h: FloatArray, home: HomeLike
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """pymap3d.geodetic2ned (3.2, WGS84, degrees): geodetic2ecef of the points, minus home's,
+    uvw2enu; its operations in its order, home's terms cached."""
+    f = _frame(home)
+    a, b = f.a, f.b
+    lat, lon = np.radians(lat), np.radians(lon)
+    cos_lat = np.cos(lat)
+    n_curv = a**2 / np.hypot(a * cos_lat, b * np.sin(lat))
+    n_alt = n_curv + h
+    u = n_alt * cos_lat * np.cos(lon) - f.x0
+    v = n_alt * cos_lat * np.sin(lon) - f.y0
+    w = (n_curv * (b / a) ** 2 + h) * np.sin(lat) - f.z0
+    t = f.cos_lon0 * u + f.sin_lon0 * v
+    east = -f.sin_lon0 * u + f.cos_lon0 * v
+    up = f.cos_lat0 * t + f.sin_lat0 * w
+    north = -f.sin_lat0 * t + f.cos_lat0 * w
+    return north, east, -up
+
+
 def geodetic_to_ned(lla: npt.ArrayLike, home: HomeLike) -> FloatArray:
     a = _points(lla)
+    if a.ndim == 2 and a.dtype == np.float64:
+        return _columns(*_geodetic2ned(a[..., 0], a[..., 1], a[..., 2], home))
     n, e, d = pymap3d.geodetic2ned(
         a[..., 0], a[..., 1], a[..., 2], home.lat_deg, home.lon_deg, home.alt_m
     )

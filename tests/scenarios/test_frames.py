@@ -59,8 +59,8 @@ def test_bad_shape_rejected() -> None:
         frames.local_to_ned([1.0, 2.0])
 
 
-def test_ned_to_geodetic_gives_pymap3d_bits() -> None:
-    # the fast path replays pymap3d.ned2geodetic's operations: it must give its very bits
+def test_geodetic_conversions_give_pymap3d_bits() -> None:
+    # the fast paths replay pymap3d's operations: they must give its very bits
     # (the lockstep tlogs depend on them), near home and far, at the centre (its branch)
     import pymap3d
 
@@ -74,6 +74,10 @@ def test_ned_to_geodetic_gives_pymap3d_bits() -> None:
                                              home.lon_deg, home.alt_m)
         expected = np.stack([lat, lon, alt], axis=-1)
         assert frames.ned_to_geodetic(ned, home).tobytes() == expected.tobytes(), trial
+        # and back: geodetic_to_ned replays pymap3d.geodetic2ned
+        n, e, d = pymap3d.geodetic2ned(lat, lon, alt, home.lat_deg, home.lon_deg, home.alt_m)
+        back = np.stack([n, e, d], axis=-1)
+        assert frames.geodetic_to_ned(expected, home).tobytes() == back.tobytes(), trial
 
 
 def test_wrap_pi_paths_give_the_formula_bits() -> None:
