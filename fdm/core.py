@@ -52,6 +52,7 @@ from fdm.model import Actuators, FleetState, initial_state, step
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
+from scenarios.fastnp import clip
 from scenarios.links import (
     CONTROL_PERIOD_S,
     MODE_FAILSAFE,
@@ -350,8 +351,10 @@ class FleetCore:
         loops = self.loops
         home_lla = (self.home.lat_deg, self.home.lon_deg, self.home.alt_m)
         # aileron, elevator, throttle as (N, 3), clipped to their travel in one operation
-        surfaces = np.clip(np.stack((self.act.aileron, self.act.elevator, s.throttle), axis=1),
-                           _SERVO_MIN, 1.0)
+        surfaces = np.empty((self.n, 3))
+        surfaces[:, 0], surfaces[:, 1], surfaces[:, 2] = (self.act.aileron, self.act.elevator,
+                                                          s.throttle)
+        surfaces = clip(surfaces, _SERVO_MIN, 1.0)
         throttle = surfaces[:, 2]
         servo = _SERVO_CENTRE_US + _SERVO_HALF_US * surfaces
         pf = tm.position_fields(lla[:, 0], lla[:, 1], lla[:, 2], rel_alt, vel, s.heading_rad)
@@ -650,7 +653,7 @@ class FleetCore:
         guided = c.mode == MODE_GUIDED
         alt_m = -s.pos_ned_m[:, 2]
         climb_mps = s.airspeed_mps * np.sin(s.flight_path_rad)
-        hold_pitch = np.clip(
+        hold_pitch = clip(
             ALT_HOLD_KP * (c.hold_alt_m - alt_m) - ALT_HOLD_KD * climb_mps,
             -ALT_HOLD_PITCH_MAX_RAD,
             ALT_HOLD_PITCH_MAX_RAD,
@@ -662,7 +665,7 @@ class FleetCore:
         if going.any():  # only with a go-to set: other flights compute exactly as before
             course = goto_course(s.pos_ned_m[:, :2], c.goto_ne_m, c.goto_radius_m)
             hold_heading = np.where(going, course, hold_heading)
-            speed = np.clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+            speed = clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
             hold_airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
         return Commands(
             attitude_mode=guided & c.sp_attitude,

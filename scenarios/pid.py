@@ -61,8 +61,13 @@ def _law(
     i_candidate = integral + push * dt
     proportional = ff + kp * err
     u_free = proportional + i_candidate + derivative
-    blocked = ((u_free > hi) & (push > zero)) | ((u_free < lo) & (push < zero))
-    if count_nonzero(blocked):
+    above, below = u_free > hi, u_free < lo
+    # blocked: saturated and pushing further; with nothing saturated nothing is blocked
+    if count_nonzero(above) or count_nonzero(below):
+        blocked = (above & (push > zero)) | (below & (push < zero))
+    else:
+        blocked = None
+    if blocked is not None and count_nonzero(blocked):
         integral = np.where(blocked, integral, i_candidate)
         u = proportional + integral + derivative
     else:  # nothing blocked: the integral is the candidate and u is u_free itself
