@@ -35,6 +35,9 @@ from scenarios.frames import wrap_pi, wrap_pi_array
 
 FloatArray = NDArray[np.float64]
 
+# From this fleet size the per-call cost is small beside the arithmetic: the constant pairs
+# stay stride-0 views (no N-sized copies, 160 bytes per aircraft less)
+_STRIDE0_PAIRS_FROM = 256
 _MIN_AIRSPEED_MPS = 1.0  # numerical floor: keeps g tan(phi)/V and q S finite in a deep stall
 
 
@@ -234,10 +237,13 @@ class _StepConstants:
         def full(*rows: float) -> FloatArray:
             if len(rows) == 1:
                 return np.broadcast_to(np.float64(rows[0]), (n,))
-            # a (2, N) operand with stride-0 rows costs two calls' worth (no loop coalescing):
-            # these pairs only meet arithmetic, comparisons and a clip to nonzero bounds,
-            # where the array loops agree with the scalar ones
-            a = np.repeat(np.array(rows, dtype=np.float64)[:, None], n, axis=1)
+            col = np.array(rows, dtype=np.float64)[:, None]
+            if n >= _STRIDE0_PAIRS_FROM:
+                return np.broadcast_to(col, (len(rows), n))
+            # a (2, N) operand with stride-0 rows costs two calls' worth at a few aircraft (no
+            # loop coalescing): copies then. These pairs only meet arithmetic, comparisons and
+            # a clip to nonzero bounds, where the array loops agree with the scalar ones.
+            a = np.repeat(col, n, axis=1)
             a.flags.writeable = False
             return a
 

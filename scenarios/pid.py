@@ -183,8 +183,12 @@ class PidBank:
         self._pi, self._two_pi = np.full(n, np.pi), np.full(n, 2.0 * np.pi)
 
     def rows_of(self, values: Sequence[float]) -> FloatArray:
-        """(len(values), n) read-only array, row r all values[r]."""
-        a = np.repeat(np.array(values, dtype=np.float64)[:, None], self.n, axis=1)
+        """(len(values), n) read-only array, row r all values[r]: a copy at a few aircraft,
+        where a stride-0 operand costs more per call, a stride-0 view from 256 on."""
+        col = np.array(values, dtype=np.float64)[:, None]
+        if self.n >= 256:
+            return np.broadcast_to(col, (len(values), self.n))
+        a = np.repeat(col, self.n, axis=1)
         a.flags.writeable = False
         return a
 

@@ -242,11 +242,11 @@ def test_prime_records_the_commands_before_any_update() -> None:
     assert loops.last_roll_cmd_rad == pytest.approx(fresh.last_roll_cmd_rad)
 
 
-def test_pid_bank_rows_give_the_bits_of_vector_pids() -> None:
+@pytest.mark.parametrize("n", [4, 300])  # 300: the bank's constants are stride-0 views
+def test_pid_bank_rows_give_the_bits_of_vector_pids(n: int) -> None:
     # the vehicle's three loops as one bank: each row must be the VectorPid it stands for,
     # through saturation (a zero lower limit), heading wraps, resets and live gain changes
     rng = np.random.default_rng(5)
-    n = 4
     lo, hi = (-1.0, 0.0, -0.7), (1.0, 1.0, 0.7)
     gains = [[1.5, 0.1, 0.8], [1.0, 0.5, 0.05], [1.2, 0.05, 0.6]]
     pids = [VectorPid(n, gains[r][0], gains[r][1], gains[r][2], 0.05, wrap_error=r == 2)

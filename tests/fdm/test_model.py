@@ -85,7 +85,7 @@ def test_step_gives_the_bits_of_the_building_blocks() -> None:
     rng = np.random.default_rng(7)
     frames = [AF, replace(AF, airspeed_cruise_mps=20.0, roll_limit_rad=0.5, throttle_max=0.8)]
     for trial in range(300):
-        n = int(rng.integers(1, 12))
+        n = 300 if trial % 50 == 0 else int(rng.integers(1, 12))  # 300: stride-0 constants
         af = frames[trial % 2]
         edges = [0.0, -0.0, af.roll_limit_rad, -af.roll_limit_rad, af.pitch_limit_rad, 1.0]
 
