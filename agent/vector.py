@@ -2,9 +2,10 @@
 
 One concern: what ``AgentController.compute`` decides, for M = R x N agents per call, where
 the fleets (runs of a sweep) never hear each other. It covers the field methods (improved,
-traditional, no-weights, no-velocity-term) under ``guidance: consensus`` with velocity
-output, which is every paper-style scenario of Table 3; ``unsupported(...)`` names what it
-does not cover (ORCA, CBF, slots guidance, attitude output), which AgentController flies.
+traditional, no-weights, no-velocity-term) under ``guidance: consensus`` or ``slots`` with
+velocity output, which is every paper-style scenario of Table 3 and the turning ones;
+``unsupported(...)`` names what it does not cover (ORCA, CBF, attitude output), which
+AgentController flies.
 
 The same pieces as the per-agent path, on arrays:
 - the neighbour table (agent/neighbours.py's rule: the newest sample and the one before it
@@ -13,6 +14,10 @@ The same pieces as the per-agent path, on arrays:
 - consensus guidance (agent/guidance.py): the leader on the route carrot
   (``route_velocities``, bit for bit ``route_velocity``), followers the a_ij-weighted mean of
   the fresh neighbours' velocities plus the rejoin pull beyond r_max;
+- slots guidance (FormationGuidance): the leaders on their route trackers, the followers
+  hearing their leader in their slots, frozen from the converged shape when the scenario
+  gives none, the others on consensus (agent/vector_slots.py, row by row the per-agent
+  RouteTracker and SlotFollower);
 - the method's correction (agent/methods.py FieldMethod): the pair field through
   agent/field.py's ``pair_vectors``, bounded per agent, plus ``batch_obstacle_corrections``;
 - velocity -> (airspeed, heading, pitch) saturated as ``commands_from_velocity`` -> the
@@ -22,7 +27,8 @@ rounding, not bit for bit (tests/batch/test_stack.py bounds the difference in fl
 
 Interface:
     unsupported(scenario, method, output="velocity") -> str | None   # None: covered
-    VectorAgents(scenario, method, runs, limits)
+    VectorAgents(scenario, method, runs, limits, params=None)  # params: YAW_KP, YAW_KD
+                        (the heading lag; needed for slots guidance)
         .radio_edges -> (E0, 2) (hearer index, source index) within one fleet, the fdm
                         radio's edge order (loss draws are made per edge in this order)
         .hear(delivered (R, E0) bool, t_s (R,), pos (R*N, 3), vel (R*N, 3))  # at sample time
@@ -34,18 +40,23 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agent.field import batch_obstacle_corrections, pair_vectors
-from agent.guidance import GuidanceConfig, route_velocities
+from agent.guidance import FormationGuidance, GuidanceConfig, route_velocities
 from agent.limits import Limits
 from agent.methods import FieldMethod, get_method
 from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
+from agent.slots import heading_time_constant_s, slot_offsets_frd
 from agent.topology import topology_for
+from agent.topology_row import TopologyRow
+from agent.vector_slots import VectorSlotFollowers, VectorTracker
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
+from scenarios.route import Route
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -59,8 +70,8 @@ def unsupported(scenario: Scenario, method: str, output: str = "velocity") -> st
     """Why these agents cannot fly ``scenario`` with ``method`` (None: they can)."""
     if method not in VECTOR_METHODS:
         return f"method {method} (vectorized: {', '.join(VECTOR_METHODS)})"
-    if scenario.guidance != "consensus":
-        return f"guidance {scenario.guidance} (vectorized: consensus)"
+    if scenario.guidance not in ("consensus", "slots"):
+        return f"guidance {scenario.guidance} (vectorized: consensus, slots)"
     if output != "velocity":
         return f"output {output} (vectorized: velocity)"
     if GuidanceConfig().slot_gain_per_s > 0.0:
@@ -85,7 +96,8 @@ def _bound_rows(v: FloatArray, max_norm: float) -> FloatArray:
 class VectorAgents:
     """R fleets of one scenario's agents, flying one field method (module doc)."""
 
-    def __init__(self, scenario: Scenario, method: str, runs: int, limits: Limits) -> None:
+    def __init__(self, scenario: Scenario, method: str, runs: int, limits: Limits,
+                 params: Mapping[str, float] | None = None) -> None:
         why = unsupported(scenario, method)
         if why is not None:
             raise ValueError(f"vectorized agents do not fly {why}")
@@ -151,6 +163,42 @@ class VectorAgents:
         self._obstacle_vel = local_to_ned(np.array([
             o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
         ]).reshape(-1, 3))
+        self.slots = sc.guidance == "slots"
+        if self.slots:
+            self._init_slots(rows, ids, params or {})
+
+    def _init_slots(self, rows: list[TopologyRow], ids: list[int],
+                    params: Mapping[str, float]) -> None:
+        """The slots guidance's state: one tracker per leader, one slot per follower."""
+        sc, n, runs = self.scenario, self.n, self.runs
+        missing = [p for p in ("YAW_KP", "YAW_KD") if p not in params]
+        if missing:
+            raise ValueError(f"slots guidance needs the parameter(s) {', '.join(missing)}")
+        # AgentController._compute's heading lag and FormationGuidance's turn-rate limit
+        self.heading_tau_s = heading_time_constant_s(params["YAW_KP"], params["YAW_KD"],
+                                                     sc.cruise_speed_mps)
+        leader = ids.index(sc.leader_id)
+        rate = FormationGuidance(sc, rows[leader], sc.leader_id)._turn_limit(self.limits)
+        self.tracker = VectorTracker(Route.from_scenario(sc), sc.cruise_speed_mps, rate,
+                                     int(self.leader.sum()))
+        given = slot_offsets_frd(sc)
+        offsets = np.array([given.get(i, np.full(3, np.nan)) for i in ids])
+        has_slot = np.array([i in given and not r.is_leader for i, r in zip(ids, rows,
+                                                                             strict=True)])
+        self.followers = VectorSlotFollowers(np.tile(offsets, (runs, 1)),
+                                             np.tile(has_slot, runs), self.limits,
+                                             self.heading_tau_s)
+        # each follower's table row of its leader (-1: it does not hear the leader)
+        e0 = len(self._used)
+        local = np.full(n, -1, dtype=np.int64)
+        for e, u in enumerate(self._used):
+            hi, sj = self.radio_edges[u]
+            if sj == leader and hi != leader:
+                local[hi] = e
+        edge = np.where(local >= 0, np.arange(runs, dtype=np.int64)[:, None] * e0 + local,
+                        -1).ravel()
+        self._leader_edge = edge
+        self._hear_leader = np.flatnonzero(edge >= 0)
 
     # -- the radio's deliveries -------------------------------------------------------------
     def hear(self, delivered: BoolArray, t_s: FloatArray, pos: FloatArray,
@@ -202,6 +250,13 @@ class VectorAgents:
         hearer = self.hearer[keep]
         w = self.w[keep]
         v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, keep)
+        lead = np.flatnonzero(self.leader)
+        if self.slots:
+            v_nav[lead] = self.tracker.update(pos[lead], t_s, self.heading_tau_s, vel[lead])
+            self._slot_followers(v_nav, t_s, pos, hearer, n_pos, n_vel, keep)
+        else:
+            v_nav[lead] = route_velocities(pos[lead], self.route_ned,
+                                           self.scenario.cruise_speed_mps, self.cfg)
         # the field: pair part bounded per agent, then the obstacles' own bounded part
         field_started = time.thread_time()
         pair = pair_vectors(pos[hearer] - n_pos, w, self.k[keep], self.pair_params,
@@ -236,10 +291,36 @@ class VectorAgents:
                                                         * to_j, m)
             rejoin = rejoin / np.where(total > 0.0, total, 1.0)[:, None]
             v = v + _bound_rows(rejoin, cfg.max_rejoin_speed_mps)
-        lead = np.flatnonzero(self.leader)
-        v[lead] = route_velocities(pos[lead], self.route_ned, self.scenario.cruise_speed_mps,
-                                   cfg)
-        return v
+        return v  # the leaders' rows: set by the caller
+
+    def _slot_followers(self, v: FloatArray, t_s: float, pos: FloatArray, hearer: IntArray,
+                        n_pos: FloatArray, n_vel: FloatArray, keep: IntArray) -> None:
+        """Slots guidance of the followers that hear their leader, into v (the others keep
+        consensus): FormationGuidance.velocity's follower branch."""
+        cand = self._hear_leader
+        edge = self._leader_edge[cand]
+        heard = np.isin(edge, keep, assume_unique=True)
+        rows = cand[heard]
+        if not rows.size:
+            return
+        at = np.searchsorted(keep, edge[heard])
+        lpos, lvel = n_pos[at], n_vel[at]
+        f = self.followers
+        f.observe(rows, lvel, t_s)
+        open_ = ~f.frozen[rows]
+        if open_.any():
+            # each one's heard formation pairs' relative errors, the largest (-inf: none)
+            d = np.linalg.norm(n_pos - pos[hearer], axis=1)
+            desired = self.desired_m[keep]
+            formation = desired <= self.pair_params.r_max_m
+            worst = np.full(self.m, -np.inf)
+            np.maximum.at(worst, hearer[formation],
+                          (np.abs(d - desired) / desired)[formation])
+            u = rows[open_]
+            f.freeze(u, pos[u], lpos[open_], lvel[open_], worst[u], t_s)
+        fly = f.frozen[rows]
+        r = rows[fly]
+        v[r] = f.velocity(r, pos[r], lpos[fly], lvel[fly], t_s)
 
     def _velocity_setpoint(self, v: FloatArray, yaw: FloatArray) -> FloatArray:
         """commands_from_velocity's saturation, then the velocity the agent sends."""

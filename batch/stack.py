@@ -56,7 +56,7 @@ FloatArray = npt.NDArray[np.float64]
 _GPI = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 _HUD = M.MAVLINK_MSG_ID_VFR_HUD
 _SERVO = M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
-_LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "LIM_ROLL_DEG", "LIM_PTCH_DEG")
+_LIMIT_PARAMS = ("ASPD_MIN", "ASPD_MAX", "LIM_ROLL_DEG", "LIM_PTCH_DEG", "YAW_KP", "YAW_KD")
 _SLACK_S = 1e-6  # fdm/radio.py's: a latency of k periods lands exactly k periods later
 
 
@@ -112,10 +112,9 @@ class RunStack:
         self.encoding = ENCODINGS[autopilot]
         self.core = core = FleetCore(self._merged(), loss=0.0, latency_ms=0.0,
                                      rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
-        limits = Limits.from_params({
-            p: float(np.float32(core.params.get(0, found)))
-            for p in _LIMIT_PARAMS if (found := core.params.index_of(p)) is not None})
-        self.agents = VectorAgents(base, method, r, limits)
+        params = {p: float(np.float32(core.params.get(0, found)))
+                  for p in _LIMIT_PARAMS if (found := core.params.index_of(p)) is not None}
+        self.agents = VectorAgents(base, method, r, Limits.from_params(params), params)
         radio = base.radio
         self.loss = float(radio.loss)
         # fdm/radio.py: delivered at the first tick t with t_sent + latency <= t + slack

@@ -5,14 +5,17 @@ must be the flight `fsitl run --engine batch` flies for that run's scenario (its
 MAVLink lockstep flight byte for byte, tests/batch/test_equivalence.py). Measured here: the
 GLOBAL_POSITION_INT integers of every vehicle at every GCS sample are identical, on every
 shipped scenario the stack covers, for every field method, and through radio loss and
-latency (each run's own seeded draws). The vectorized sums run in another order than the
-per-agent ones, so identity is not guaranteed by construction; the test holds it.
+latency (each run's own seeded draws), and through the leaders' turns of ``guidance: slots``
+(route trackers, slot keeping, the slotless freeze: agent/vector_slots.py). The vectorized
+sums run in another order than the per-agent ones, so identity is not guaranteed by
+construction; the test holds it.
 Also: reports from the stack's arrays agree with reports from the run's tlog, and what the
 stack does not fly is refused with the reason.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +24,7 @@ import yaml
 
 from agent.methods import get_method
 from batch.engine import BatchConfig, BatchFlight
-from batch.stack import RunStack, unsupported
+from batch.stack import RunStack, StackResult, unsupported
 from gcs_tools.flight_arrays import PositionRecord
 from gcs_tools.sweep import RunTask, fly_and_report, fly_stack
 from scenarios import Scenario, load_scenario
@@ -35,9 +38,10 @@ COVERED = [n for n in shipped_scenarios()
 DURATION_S = {"swarm_50": 4.0, "dense_ten": 8.0}
 
 
-def _runs(name: str, method: str, runs: int, duration_s: float,
+def _runs(name: str | Scenario, method: str, runs: int, duration_s: float,
           **overrides: float) -> list[Scenario]:
-    base = effective_scenario(load_scenario(name), duration_s=duration_s,
+    scenario = load_scenario(name) if isinstance(name, str) else name
+    base = effective_scenario(scenario, duration_s=duration_s,
                               **overrides)  # type: ignore[arg-type]
     return [scenario_for_rule(perturbed(base, k, 0.5, 1.5), get_method(method))
             for k in range(runs)]
@@ -49,14 +53,27 @@ def _alone(scenario: Scenario, method: str) -> np.ndarray:
     return np.stack(rec.rows)
 
 
-def _assert_stack_is_alone(scenarios: list[Scenario], method: str, duration_s: float) -> None:
-    result = RunStack(scenarios, method, duration_s).run()
+def _assert_stack_is_alone(scenarios: list[Scenario], method: str, duration_s: float
+                           ) -> tuple[RunStack, StackResult]:
+    stack = RunStack(scenarios, method, duration_s)
+    result = stack.run()
     for k, sc in enumerate(scenarios):
         alone = _alone(sc, method)
         assert alone.shape == result.gpi[:, k].shape
         diff = np.abs(alone.astype(np.int64) - result.gpi[:, k].astype(np.int64))
         first = int(np.argmax(diff.max(axis=(1, 2)) > 0))
         assert diff.max() == 0, f"run {k}: first differing sample {first}"
+    return stack, result
+
+
+def _shrunk(name: str, scale: float) -> Scenario:
+    """The scenario with its route shrunk about the first waypoint (altitudes kept): the
+    shipped routes turn after 60 s or more, this one within a short test flight."""
+    sc = load_scenario(name)
+    x0, y0 = sc.route[0].x_m, sc.route[0].y_m
+    route = [p.model_copy(update={"x_m": x0 + scale * (p.x_m - x0),
+                                  "y_m": y0 + scale * (p.y_m - y0)}) for p in sc.route]
+    return sc.model_copy(update={"route": route})
 
 
 @pytest.mark.parametrize("name", COVERED)
@@ -64,6 +81,21 @@ def test_stack_flies_each_run_as_alone(name: str) -> None:
     assert "paper_three_drones" in COVERED and "paper_obstacle" in COVERED
     duration = DURATION_S.get(name, 12.0)
     _assert_stack_is_alone(_runs(name, "improved", 2, duration), "improved", duration)
+
+
+@pytest.mark.parametrize("name", ["paper_turns", "paper_turns_slotless"])
+def test_stack_flies_the_leaders_turns_as_alone(name: str) -> None:
+    # the route at a fifth: the right 90-degree turn from about 11 s, the left one by 28 s
+    duration = 28.0
+    sc = _shrunk(name, 0.2)
+    stack, result = _assert_stack_is_alone(_runs(sc, "improved", 2, duration), "improved",
+                                           duration)
+    leader = sc.drone_ids.index(sc.leader_id)
+    course = np.arctan2(result.gpi[:, :, leader, 4], result.gpi[:, :, leader, 3])
+    turned = np.abs(np.angle(np.exp(1j * (course - course[0]))))
+    assert np.all(turned.max(axis=0) > math.radians(60.0))  # every run's leader turned
+    # the followers flew their slots (slotless: frozen from the shape reached)
+    assert stack.agents.followers.frozen.sum() == 2 * (len(sc.drone_ids) - 1)
 
 
 @pytest.mark.parametrize("method", ["traditional", "no-weights", "no-velocity-term"])
@@ -104,7 +136,7 @@ def test_unsupported_cases_are_named() -> None:
     assert unsupported(paper, "improved") is None
     assert "orca" in (unsupported(paper, "orca") or "")
     assert "cbf" in (unsupported(paper, "cbf") or "")
-    assert "slots" in (unsupported(load_scenario("paper_turns"), "improved") or "")
+    assert unsupported(load_scenario("paper_turns"), "improved") is None  # slots: flown
     assert "attitude" in (unsupported(paper, "improved", output="attitude") or "")
     with pytest.raises(ValueError, match="orca"):
         RunStack([paper], "orca", 1.0)
