@@ -299,7 +299,7 @@ class VectorAgents:
         consensus): FormationGuidance.velocity's follower branch."""
         cand = self._hear_leader
         edge = self._leader_edge[cand]
-        heard = np.isin(edge, keep, assume_unique=True)
+        heard = t_s - self.t_s[edge] <= self.scenario.radio.neighbour_timeout_s  # in keep
         rows = cand[heard]
         if not rows.size:
             return
