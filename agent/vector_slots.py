@@ -46,8 +46,18 @@ def _rot(angle_rad: FloatArray) -> FloatArray:
 
 
 def _matvec(m: FloatArray, v: FloatArray) -> FloatArray:
-    """(C, 2, 2) @ (C, 2) as numpy's 2 x 2 @ 2 product, row by row (the same rounding)."""
+    """(C, 2, 2) @ (C, 2) as numpy's 2 x 2 @ 2 product, row by row (the same rounding: its
+    BLAS fuses multiply-adds, so the stacked product, not the sum of products)."""
     result: FloatArray = (m @ v[:, :, None])[:, :, 0]
+    return result
+
+
+def _rot_t_times(angle_rad: FloatArray, v: FloatArray) -> FloatArray:
+    """_rot(angle).T @ v row by row: numpy multiplies a transposed 2 x 2 without BLAS,
+    as the plain sum of products (cheaper here than the stacked product)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    result: FloatArray = np.column_stack((c * v[:, 0] + s * v[:, 1],
+                                          -s * v[:, 0] + c * v[:, 1]))
     return result
 
 
@@ -235,7 +245,7 @@ class VectorSlotFollowers:
             v_l = leader_vel[f]
             course = np.arctan2(v_l[:, 1], v_l[:, 0])
             d = own[f] - leader_pos[f]
-            fr = _matvec(_rot(course).swapaxes(1, 2), np.ascontiguousarray(d[:, :2]))
+            fr = _rot_t_times(course, d)
             self.offset_frd[rows[f]] = np.column_stack((fr, d[:, 2]))
             self.frozen[rows[f]] = True
             done[f] = True
@@ -247,7 +257,8 @@ class VectorSlotFollowers:
         cfg, tau, gain = self.cfg, self.tau, self._gain
         offset = self.offset_frd[rows]
         w = self.turn_rate[rows]
-        rot = _rot(self._course[rows])
+        course = self._course[rows]
+        rot = _rot(course)
         o_h = _matvec(rot, np.ascontiguousarray(offset[:, :2]))
         slot = leader_pos.copy()
         slot[:, :2] += o_h
@@ -256,7 +267,7 @@ class VectorSlotFollowers:
         v_ff = _matvec(lead, leader_vel[:, :2] + w[:, None] * np.column_stack((-o_h[:, 1],
                                                                                o_h[:, 0])))
         err = slot - own
-        e_fr = _matvec(rot.swapaxes(1, 2), np.ascontiguousarray(err[:, :2]))
+        e_fr = _rot_t_times(course, err)
         prev = self._prev_t_s[rows]
         dt = np.where(np.isnan(prev), 0.0, np.maximum(t_s - prev, 0.0))
         self._prev_t_s[rows] = t_s
