@@ -83,17 +83,21 @@ def test_stack_flies_each_run_as_alone(name: str) -> None:
     _assert_stack_is_alone(_runs(name, "improved", 2, duration), "improved", duration)
 
 
-@pytest.mark.parametrize("name", ["paper_turns", "paper_turns_slotless"])
-def test_stack_flies_the_leaders_turns_as_alone(name: str) -> None:
-    # the route at a fifth: the right 90-degree turn from about 11 s, the left one by 28 s
+@pytest.mark.parametrize(("name", "scale"), [("paper_turns", 0.2),
+                                           ("paper_turns_slotless", 0.2),
+                                           ("racetrack_ten", 0.15)])
+def test_stack_flies_the_leaders_turns_as_alone(name: str, scale: float) -> None:
+    # paper_turns at a fifth: the right 90-degree turn from about 11 s, the left one by
+    # 28 s; the racetrack's loop: its first reversal, some 60 degrees into it by 28 s
     duration = 28.0
-    sc = _shrunk(name, 0.2)
+    sc = _shrunk(name, scale)
     stack, result = _assert_stack_is_alone(_runs(sc, "improved", 2, duration), "improved",
                                            duration)
     leader = sc.drone_ids.index(sc.leader_id)
     course = np.arctan2(result.gpi[:, :, leader, 4], result.gpi[:, :, leader, 3])
     turned = np.abs(np.angle(np.exp(1j * (course - course[0]))))
-    assert np.all(turned.max(axis=0) > math.radians(60.0))  # every run's leader turned
+    assert np.all(turned.max(axis=0) > math.radians(45.0))  # every run's leader turned
+    assert np.all(stack.agents.tracker.leg >= 1)  # on a later leg of its route
     # the followers flew their slots (slotless: frozen from the shape reached)
     assert stack.agents.followers.frozen.sum() == 2 * (len(sc.drone_ids) - 1)
 
