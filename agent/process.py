@@ -426,7 +426,8 @@ class AgentBindError(Exception):
 
 class TickBatch:
     """An agent host's followers computed together (agent/vector.py), where they can be:
-    the field methods under consensus guidance with velocity output. Each such agent's tick
+    the field methods under consensus guidance with velocity output (slot followers keep
+    state in their controllers, so they compute one by one). Each such agent's tick
     begins as alone (gate, mission step, engage requests), defers its compute here, and is
     finished by ``resolve`` with the setpoint ``ctl.compute`` would give, before anything
     else of that agent happens (its next message, its housekeeping), so every link carries
@@ -439,9 +440,9 @@ class TickBatch:
 
     def takes(self, agent: Agent) -> bool:
         ctl = agent.ctl
-        if ctl.limits is None or vector.unsupported(agent.scenario, ctl.method.name,
-                                                    ctl.output) is not None:
-            return False
+        if ctl.limits is None or agent.scenario.guidance != "consensus" or vector.unsupported(
+                agent.scenario, ctl.method.name, ctl.output) is not None:
+            return False  # (a slot follower's state lives in its own controller)
         if not vector.host_eligible(self._vector(agent, ctl.limits), ctl):
             return False
         self.pending.append(agent)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from agent import vector
+from agent.controller import AgentController
 from agent.process import TickBatch
 from batch.engine import BatchConfig, BatchFlight
 from scenarios import load_scenario
@@ -60,8 +61,8 @@ def test_a_host_batches_only_what_the_vector_step_computes() -> None:
     flight.run()
 
     class _Agent:  # what TickBatch reads of an agent.process.Agent
-        def __init__(self, ctl: object) -> None:
-            self.ctl, self.scenario, self.deferred = ctl, sc, None
+        def __init__(self, ctl: AgentController) -> None:
+            self.ctl, self.scenario, self.deferred = ctl, ctl.scenario, None
 
     leader = next(c for c in flight.controllers if c.row.is_leader)
     follower = next(c for c in flight.controllers if not c.row.is_leader)
@@ -71,4 +72,7 @@ def test_a_host_batches_only_what_the_vector_step_computes() -> None:
     orca = BatchFlight(BatchConfig(sc, "orca"))
     orca.run()
     assert not batch.takes(_Agent(orca.controllers[1]))  # type: ignore[arg-type]
-    assert vector.unsupported(load_scenario("paper_turns"), "improved") is not None
+    turns = BatchFlight(BatchConfig(effective_scenario(load_scenario("paper_turns"),
+                                                       duration_s=0.5), "improved"))
+    turns.run()
+    assert not batch.takes(_Agent(turns.controllers[1]))  # type: ignore[arg-type]
