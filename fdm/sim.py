@@ -26,19 +26,24 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
+
 from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
 from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.linkfaults import LinkFaults
+from fdm.outbox import Outbox
 from fdm.radio import packets_from_telemetry
 from fdm.vehicle import Link, Vehicle, VehicleContext
 from scenarios import Scenario
-from scenarios.links import CONTROL_PERIOD_S
+from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 
 Address = tuple[str, int]
+IntArray = npt.NDArray[np.int64]
 MARKER_RESEND_S = 0.5  # lockstep wait: wall s between marker resends (silent agents) and
 # keepalive heartbeats (agents that answered)
 __all__ = ["ALT_HOLD_KP", "ALT_HOLD_PITCH_MAX_RAD", "LockstepTimeoutError", "Sim", "SimConfig",
@@ -115,11 +120,15 @@ class Sim:
             encoding=encoding,
         )
         self.vehicles: list[Vehicle] = []
+        # every link's streams framed at once (rows 2k, 2k + 1: aircraft k's GCS, agent link)
+        self.outbox = Outbox(self.sysids, VEHICLE_COMPID)
         try:
             for k, sysid in enumerate(self.sysids):
-                gcs = Link("gcs", self._socket(), cfg.gcs, sysid, self.lockstep)
+                gcs = Link("gcs", self._socket(), cfg.gcs, sysid, self.lockstep,
+                           self.outbox.schedule_rows(2 * k))
                 agent_dest = (cfg.agent_host, cfg.agent_base_port + sysid - 1)
-                agent = Link("agent", self._socket(), agent_dest, sysid, self.lockstep)
+                agent = Link("agent", self._socket(), agent_dest, sysid, self.lockstep,
+                             self.outbox.schedule_rows(2 * k + 1))
                 v = Vehicle(k, sysid, gcs, agent, ctx)
                 self.vehicles.append(v)
                 for link in (gcs, agent):
@@ -128,6 +137,7 @@ class Sim:
             self.close()
             raise
         self.ticks = 0
+        self.links = [link for v in self.vehicles for link in v.links]  # outbox row order
 
     def _socket(self) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -144,13 +154,40 @@ class Sim:
         return self.core.airframe
 
     # ----- telemetry ----------------------------------------------------------------------
+    def _seqs(self) -> IntArray:
+        return np.fromiter((link.encoder.seq for link in self.links), dtype=np.int64,
+                           count=len(self.links))
+
+    def _set_seqs(self, seqs: IntArray) -> None:
+        for link, s in zip(self.links, seqs.tolist(), strict=True):
+            link.encoder.seq = s
+
+    def _messages(self, msgid: int, aircraft: IntArray) -> list[tm.Message | None]:
+        tel = self.core.telemetry
+        return [self.vehicles[k].stream_message(msgid, tel) for k in aircraft.tolist()]
+
+    def _send_streams(self, t_us: int, tel: tm.FleetTelemetry) -> None:
+        """Every vehicle's send_due, with the streams of all links framed at once."""
+        if any(v.needs_announcement() for v in self.vehicles):
+            # a PARAM_SET: PARAM_VALUEs go first on every link (rare): the per-vehicle path
+            for v in self.vehicles:
+                v.send_due(t_us, tel)
+                v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
+            return
+        seqs = self._seqs()
+        frames = self.outbox.streams(t_us, tel, seqs, self._messages)
+        self._set_seqs(seqs)
+        for k, v in enumerate(self.vehicles):
+            v.gcs.send_frames(*frames.row(2 * k))
+            v.agent.send_frames(*frames.row(2 * k + 1))
+            v.send_protocol()
+            v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
+
     def _send_tick(self) -> None:
         core = self.core
         t_us = core.t_us
         tel = core.snapshot()
-        for v in self.vehicles:
-            v.send_due(t_us, tel)
-            v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
+        self._send_streams(t_us, tel)
         intruders = core.intruders_due()
         if intruders is not None:
             v0 = self.vehicles[0]

@@ -6,7 +6,7 @@ one per link kind for the whole fleet when every vehicle's link is configured al
 
 Interface:
     STREAM_IDS, DEFAULT_INTERVAL_US, STREAM_INDEX
-    StreamSchedule()  .interval_us / .next_due_us (arrays over STREAM_IDS)
+    StreamSchedule(rows=None)  .interval_us / .next_due_us (arrays over STREAM_IDS)
         .due(t_us) -> [stream index]   # advances the schedule
         .set_interval(msgid, interval_us, t_us) -> bool
         .interval_of(msgid) -> int
@@ -15,6 +15,7 @@ Interface:
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from fdm import telemetry as tm
 
@@ -25,10 +26,20 @@ DEFAULT_INTERVAL_US = np.array(
 STREAM_INDEX = {m: k for k, m in enumerate(STREAM_IDS)}
 
 
+IntArray = npt.NDArray[np.int64]
+
+
 class StreamSchedule:
-    def __init__(self) -> None:
-        self.interval_us = DEFAULT_INTERVAL_US.copy()
-        self.next_due_us = np.zeros(len(STREAM_IDS), dtype=np.int64)
+    def __init__(self, rows: tuple[IntArray, IntArray] | None = None) -> None:
+        """rows: (interval_us, next_due_us) arrays to keep the schedule in (e.g. one row of
+        fdm/outbox.py's fleet matrices), reset to the defaults; None: own arrays."""
+        if rows is None:
+            self.interval_us = DEFAULT_INTERVAL_US.copy()
+            self.next_due_us = np.zeros(len(STREAM_IDS), dtype=np.int64)
+        else:
+            self.interval_us, self.next_due_us = rows
+            self.interval_us[:] = DEFAULT_INTERVAL_US
+            self.next_due_us[:] = 0
 
     def due(self, t_us: int) -> list[int]:
         """Stream indices due at t_us; advances their schedule."""

@@ -10,6 +10,8 @@ Interface:
     STREAMED                           # (msgid, default rate Hz) streamed per link
     ON_REQUEST                         # msgids sent only on request
     build(msgid, tel, i, status) -> MAVLink_message | None
+    VECTOR_STREAMED, fleet_payloads(msgid, tel, idx, out)   # build()'s fields over aircraft
+    position_payloads(time_boot_ms, fields, idx, out)       # GLOBAL_POSITION_INT's
     position_fields(lat_deg, lon_deg, alt_msl_m, rel_alt_m, vel_ned_mps, heading_rad)
         -> PositionFields                # the one unit conversion of GLOBAL_POSITION_INT
     global_position_int(time_boot_ms, fields, i)   # the one GLOBAL_POSITION_INT builder
@@ -31,6 +33,7 @@ from scenarios.modes import ENCODINGS, Encoding
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
+StructArray = npt.NDArray[np.void]  # a payload array of fdm/wire.py's FrameKind layout
 Message: TypeAlias = Any  # pymavlink is untyped: a mavlink2.MAVLink_message
 
 M = mavlink2
@@ -317,6 +320,100 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
             [0] * 8, [0] * 8, [0] * 8, 0, 0, st.sysid, [0] * 18,
         )  # fmt: skip
     return None
+
+
+# The streamed messages whose payloads fleet_payloads() builds from the arrays; the others
+# (HEARTBEAT, SYS_STATUS, MISSION_CURRENT, ...) need per-vehicle state and go through build().
+VECTOR_STREAMED = (
+    M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_VFR_HUD,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, M.MAVLINK_MSG_ID_BATTERY_STATUS,
+)  # fmt: skip
+
+
+def fleet_payloads(msgid: int, tel: FleetTelemetry, idx: IntArray, out: StructArray) -> None:
+    """Fill ``out`` (a zeroed payload array of msgid's wire layout, one row per aircraft of
+    ``idx``) with what build() gives those aircraft: the same fields, as one array operation
+    per field. Only for VECTOR_STREAMED; fields build() leaves at 0 stay 0."""
+    t_ms = tel.time_boot_ms & 0xFFFFFFFF
+    if msgid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
+        out["time_unix_usec"] = tel.time_usec
+        out["time_boot_ms"] = t_ms
+    elif msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+        position_payloads(t_ms, tel, idx, out)
+    elif msgid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        p = tel.pos_ned_m[idx]
+        u = tel.vel_ned_mps[idx]
+        out["time_boot_ms"] = t_ms
+        for k, (a, b) in enumerate((("x", "vx"), ("y", "vy"), ("z", "vz"))):
+            out[a] = p[:, k]
+            out[b] = u[:, k]
+    elif msgid == M.MAVLINK_MSG_ID_ATTITUDE:
+        out["time_boot_ms"] = t_ms
+        out["roll"] = tel.roll_rad[idx]
+        out["pitch"] = tel.pitch_rad[idx]
+        out["yaw"] = tel.yaw_rad[idx]
+        out["rollspeed"] = tel.rollspeed_rps[idx]
+        out["pitchspeed"] = tel.pitchspeed_rps[idx]
+        out["yawspeed"] = tel.yawspeed_rps[idx]
+    elif msgid == M.MAVLINK_MSG_ID_VFR_HUD:
+        out["airspeed"] = tel.airspeed_mps[idx]
+        out["groundspeed"] = tel.groundspeed_mps[idx]
+        out["heading"] = tel.heading_deg[idx]
+        out["throttle"] = tel.throttle_pct[idx]
+        out["alt"] = tel.alt_msl_m[idx]
+        out["climb"] = tel.climb_mps[idx]
+    elif msgid == M.MAVLINK_MSG_ID_GPS_RAW_INT:
+        out["time_usec"] = tel.time_usec
+        out["fix_type"] = M.GPS_FIX_TYPE_3D_FIX
+        out["lat"] = tel.lat_e7[idx]
+        out["lon"] = tel.lon_e7[idx]
+        out["alt"] = tel.alt_msl_mm[idx]
+        out["eph"] = 80
+        out["epv"] = 120
+        # build()'s _u16(round(x)): numpy rounds half to even, as round() does
+        out["vel"] = np.clip(np.round(tel.groundspeed_mps[idx] * 100.0), 0, 65535)
+        out["cog"] = tel.cog_cdeg[idx]
+        out["satellites_visible"] = 12
+    elif msgid == M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT:
+        out["nav_roll"] = tel.nav_roll_deg[idx]
+        out["nav_pitch"] = tel.nav_pitch_deg[idx]
+        out["nav_bearing"] = tel.nav_bearing_deg[idx]
+        out["target_bearing"] = tel.nav_bearing_deg[idx]
+        out["aspd_error"] = tel.aspd_error_mps[idx]
+    elif msgid == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+        s = tel.servo_us[idx]
+        out["time_usec"] = (tel.time_boot_ms * 1000) & 0xFFFFFFFF
+        out["servo1_raw"] = s[:, 0]
+        out["servo2_raw"] = s[:, 1]
+        out["servo3_raw"] = s[:, 2]
+    elif msgid == M.MAVLINK_MSG_ID_BATTERY_STATUS:
+        out["battery_function"] = M.MAV_BATTERY_FUNCTION_ALL
+        out["type"] = M.MAV_BATTERY_TYPE_LIPO
+        out["temperature"] = 32767
+        out["voltages"] = [12600] + [65535] * 9
+        out["current_battery"] = -1
+        out["current_consumed"] = -1
+        out["energy_consumed"] = np.minimum(tel.energy_hj[idx], 2**31 - 1)
+        out["battery_remaining"] = -1
+    else:
+        raise ValueError(f"no fleet payload for message {msgid}")
+
+
+def position_payloads(time_boot_ms: int, f: HasPositionFields, idx: IntArray,
+                      out: StructArray) -> None:
+    """GLOBAL_POSITION_INT payloads of aircraft idx: global_position_int()'s fields."""
+    v = f.vel_cms[idx]
+    out["time_boot_ms"] = time_boot_ms
+    out["lat"] = f.lat_e7[idx]
+    out["lon"] = f.lon_e7[idx]
+    out["alt"] = f.alt_msl_mm[idx]
+    out["relative_alt"] = f.rel_alt_mm[idx]
+    out["vx"] = v[:, 0]
+    out["vy"] = v[:, 1]
+    out["vz"] = v[:, 2]
+    out["hdg"] = f.hdg_cdeg[idx]
 
 
 def build_adsb(intr: IntruderTelemetry, k: int) -> Message:

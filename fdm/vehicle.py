@@ -12,13 +12,17 @@ it (MAVLink frames may share a UDP datagram; every parser reads them in order); 
 request first flushes what is queued, so each socket's byte stream keeps its order.
 
 Interface:
-    Link(name, sock, default_dest, sysid, lockstep)  .send(msg) queues; .flush(); .reply(msg, addr)
+    Link(name, sock, default_dest, sysid, lockstep, schedule_rows=None)
+        .send(msg) queues; .send_frames(buf, lengths) queues packed frames; .flush();
+        .reply(msg, addr)
     VehicleContext(core, wall_s, signing_key=None, link_faults=None, seed=0)
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
         .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams) and
         .datagram(link, data, addr)       # handle each: parse, admit (fdm/auth.py), act
         .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
+        .needs_announcement(), .stream_message(msgid, tel), .send_protocol()
+                                          # send_due's parts, for fdm/outbox.py's fleet path
         .send_marker(tel)                 # lockstep tick marker (SYSTEM_TIME) on the agent link
         .send_heartbeat()                 # HEARTBEAT on the agent link (lockstep keep-alive)
         .send_adsb(messages)              # ADSB_VEHICLE for the intruders (vehicle 1)
@@ -105,7 +109,8 @@ class Link(StreamSchedule):
     (its StreamSchedule: due, set_interval, interval_of)."""
 
     def __init__(
-        self, name: str, sock: socket.socket, default_dest: Address, sysid: int, lockstep: bool
+        self, name: str, sock: socket.socket, default_dest: Address, sysid: int, lockstep: bool,
+        schedule_rows: tuple[IntArray, IntArray] | None = None,
     ) -> None:
         self.name = name
         self.sock = sock
@@ -113,7 +118,7 @@ class Link(StreamSchedule):
         self.parser = DatagramParser()  # drops (and counts) what is not MAVLink
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
         self.dests: list[Address] = [default_dest]
-        super().__init__()
+        super().__init__(schedule_rows)
         if lockstep and name == "agent":
             # the tick marker already carries SYSTEM_TIME every tick on the agent link
             self.interval_us[STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
@@ -139,6 +144,19 @@ class Link(StreamSchedule):
             self.flush()
         self._queued.append(buf)
         self._queued_len += len(buf)
+
+    def send_frames(self, buf: bytes, lengths: IntArray) -> None:
+        """Queue frames already packed back to back (``lengths``: each one's), exactly as
+        send_raw() of each in turn would."""
+        if self._queued_len + len(buf) <= MAX_DATAGRAM_BYTES:
+            if buf:
+                self._queued.append(buf)
+                self._queued_len += len(buf)
+            return
+        start = 0
+        for n in lengths.tolist():
+            self.send_raw(buf[start:start + n])
+            start += n
 
     def flush(self) -> None:
         """Send what is queued as one datagram to each destination."""
@@ -246,6 +264,20 @@ class Vehicle:
                 msg = built[msgid]
                 if msg is not None:
                     link.send(msg)
+        self.send_protocol()
+
+    def needs_announcement(self) -> bool:
+        """A parameter changed since this vehicle last announced them (send_due will)."""
+        return self.core.params.changes != self._params_seen
+
+    def stream_message(self, msgid: int, tel: tm.FleetTelemetry) -> tm.Message | None:
+        """The streamed message msgid of this vehicle now, as send_due builds it."""
+        if msgid == M.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return self._mission_current()
+        return tm.build(msgid, tel, self.index, self.status())
+
+    def send_protocol(self) -> None:
+        """After the streams: mission upload timeouts, then the queued STATUSTEXTs."""
         self.poll_mission()
         for severity, text in self.events:
             msg = M.MAVLink_statustext_message(severity, text.encode(), 0, 0)

@@ -1,0 +1,152 @@
+"""The fleet's streamed telemetry for one tick, framed for every link at once.
+
+One concern: what fdm/vehicle.py's Vehicle.send_due streams on each of its links (the due
+streams in stream order, each frame with the link's next sequence number), computed for all
+links together: one schedule matrix over links, one payload array per message type for the
+aircraft it is due on, one framing call (fdm/wire.py) per type. The bytes are those the
+per-vehicle path packs through pymavlink, frame for frame.
+
+Links are rows 2 k (GCS) and 2 k + 1 (agent) of aircraft k. Their StreamSchedule arrays are
+views of this object's matrices (`schedule_rows`), so MAV_CMD_SET_MESSAGE_INTERVAL on a link
+and the per-vehicle path act on the same schedule.
+
+Interface:
+    Outbox(sysids, compid)
+        .schedule_rows(row) -> (interval_us, next_due_us)   # views, for a Link's schedule
+        .streams(t_us, tel, seqs, messages) -> Frames        # advances the schedules
+        .frames_of(msgid, payloads, rows, seqs) -> Frames    # one message per row (markers)
+    Frames  .buf (all frames back to back, row by row), .row(r) -> (bytes, frame lengths)
+    messages(msgid, aircraft) -> [message or None]: the per-vehicle builder of the types
+        outside tm.VECTOR_STREAMED (None: not sent, as build() / MISSION_CURRENT give)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
+
+from fdm import telemetry as tm
+from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS
+from fdm.wire import FrameKind
+
+IntArray = npt.NDArray[np.int64]
+U8Array = npt.NDArray[np.uint8]
+Messages = Callable[[int, IntArray], Sequence[Any]]
+
+_KINDS: dict[int, FrameKind] = {}
+
+
+def kind(msgid: int) -> FrameKind:
+    """The framing tables of a message type (built once per process)."""
+    k = _KINDS.get(msgid)
+    if k is None:
+        k = _KINDS[msgid] = FrameKind(mavlink2.mavlink_map[msgid])
+    return k
+
+
+@dataclass
+class Frames:
+    """Frames for rows (links): ``buf`` holds them back to back, row after row."""
+
+    buf: U8Array
+    offsets: IntArray  # row r's bytes: buf[offsets[r]:offsets[r + 1]]
+    lengths: IntArray  # (rows, columns): each frame's length, 0 where none, in send order
+
+    def row(self, r: int) -> tuple[bytes, IntArray]:
+        a, b = int(self.offsets[r]), int(self.offsets[r + 1])
+        lengths = self.lengths[r]
+        return self.buf[a:b].tobytes(), lengths[lengths > 0]
+
+
+class Outbox:
+    def __init__(self, sysids: Sequence[int], compid: int) -> None:
+        self.n = len(sysids)
+        self.sysids = np.asarray(sysids, dtype=np.int64)
+        self.compid = compid
+        rows = 2 * self.n
+        self.interval_us = np.tile(DEFAULT_INTERVAL_US, (rows, 1))
+        self.next_due_us = np.zeros((rows, len(STREAM_IDS)), dtype=np.int64)
+        self._row_sysid = np.repeat(self.sysids, 2)
+
+    def schedule_rows(self, row: int) -> tuple[IntArray, IntArray]:
+        return self.interval_us[row], self.next_due_us[row]
+
+    def _due(self, t_us: int) -> npt.NDArray[np.bool_]:
+        """StreamSchedule.due over every link at once (same advance rule)."""
+        iv, nd = self.interval_us, self.next_due_us
+        mask = (iv > 0) & (nd <= t_us)
+        if mask.any():
+            nxt = nd + iv
+            nd[mask] = np.where(nxt <= t_us, t_us + iv, nxt)[mask]
+        return mask
+
+    def streams(self, t_us: int, tel: tm.FleetTelemetry, seqs: IntArray,
+                messages: Messages) -> Frames:
+        """Every link's due streams at t_us, framed; ``seqs`` (per row, the links' next
+        sequence numbers) is advanced past them."""
+        due = self._due(t_us)
+        cols = np.flatnonzero(due.any(axis=0))  # stream indices due somewhere
+        built: list[tuple[IntArray, U8Array, FrameKind]] = []
+        sent = np.zeros((due.shape[0], cols.size), dtype=bool)
+        for c, k in enumerate(cols):
+            msgid = STREAM_IDS[k]
+            fk = kind(msgid)
+            rows_due = due[:, k]
+            aircraft = np.flatnonzero(rows_due[0::2] | rows_due[1::2])
+            if msgid in tm.VECTOR_STREAMED:
+                struct = fk.payloads(aircraft.size)
+                tm.fleet_payloads(msgid, tel, aircraft, struct)
+                payloads = struct.view(np.uint8).reshape(aircraft.size, fk.size)
+                have = aircraft
+            else:
+                msgs = messages(msgid, aircraft)
+                keep = [j for j, m in enumerate(msgs) if m is not None]
+                payloads = fk.payload_bytes_of([msgs[j] for j in keep])
+                have = aircraft[keep]
+            # payload row of each aircraft (-1: nothing to send)
+            slot = np.full(self.n, -1, dtype=np.int64)
+            slot[have] = np.arange(have.size)
+            sent[:, c] = rows_due & (np.repeat(slot, 2) >= 0)
+            built.append((slot, payloads, fk))
+        # each link's frames take its next sequence numbers in stream order
+        rank = np.cumsum(sent, axis=1) - 1
+        width = max((p.shape[1] + 12 for _, p, _ in built), default=0)
+        out = np.zeros((due.shape[0], cols.size, width), dtype=np.uint8)
+        lengths = np.zeros((due.shape[0], cols.size), dtype=np.int64)
+        for c, (slot, payloads, fk) in enumerate(built):
+            rows = np.flatnonzero(sent[:, c])
+            if rows.size == 0:
+                continue
+            seq = (seqs[rows] + rank[rows, c]) % 256
+            frames, flen = fk.frames_of_bytes(payloads[slot[rows // 2]], seq,
+                                              self._row_sysid[rows], self.compid)
+            out[rows, c, :frames.shape[1]] = frames
+            lengths[rows, c] = flen
+        seqs += sent.sum(axis=1)
+        seqs %= 256
+        return _pack(out, lengths)
+
+    def frames_of(self, msgid: int, payloads: npt.NDArray[np.void], rows: IntArray,
+                  seqs: IntArray) -> Frames:
+        """One frame of msgid per row of ``rows`` (payload row j for rows[j]), each with its
+        row's sequence number, which is advanced."""
+        fk = kind(msgid)
+        frames, flen = fk.frames(payloads, seqs[rows], self._row_sysid[rows], self.compid)
+        seqs[rows] = (seqs[rows] + 1) % 256
+        out = np.zeros((2 * self.n, 1, frames.shape[1]), dtype=np.uint8)
+        lengths = np.zeros((2 * self.n, 1), dtype=np.int64)
+        out[rows, 0] = frames
+        lengths[rows, 0] = flen
+        return _pack(out, lengths)
+
+
+def _pack(out: U8Array, lengths: IntArray) -> Frames:
+    keep = np.arange(out.shape[2]) < lengths[:, :, None]
+    offsets = np.zeros(out.shape[0] + 1, dtype=np.int64)
+    np.cumsum(lengths.sum(axis=1), out=offsets[1:])
+    return Frames(out[keep], offsets, lengths)

@@ -1,0 +1,168 @@
+"""MAVLink 2 frames of one message type for many senders at once, as pymavlink packs them.
+
+One concern: the wire format without a per-frame Python call. A FrameKind is built from a
+pymavlink message class (its wire-order fields, struct format and CRC_EXTRA); it turns a
+numpy structured array of payloads (one row per frame) and per-row sequence / system ids into
+the frames' bytes: MAVLink 2 header, the payload with its trailing zero bytes truncated (at
+least one byte kept, as pymavlink does), and the CRC-16/MCRF4XX (X.25) over header, payload
+and CRC_EXTRA. Frames are never signed here (the fdm's outgoing frames are not).
+
+The CRC is linear over GF(2) in its input bytes, so a frame's CRC register before CRC_EXTRA
+is the XOR of one table entry per byte (indexed by the byte's distance from the frame's end
+and its value) and of the initial value's share, which depends only on the length: a few
+array operations over all rows whatever the payload length, instead of a loop over bytes.
+
+Interface:
+    frames(msgid, crc_extra, payload_bytes (n, size), seq, sysid, compid)
+        -> (frames uint8 (n, size + 12), left-aligned; lengths (n,))
+    FrameKind(message_class)   .dtype (payload, wire order), .msgid, .crc_extra, .size
+        .payloads(n) -> zeroed structured array to fill; .frames(payloads, seq, sysid, compid)
+        .payload_bytes_of(messages) -> (n, size) bytes of pymavlink message objects' payloads
+        .frames_of_bytes(payload_bytes, seq, sysid, compid)
+    join_rows(frames, lengths) -> the frames back to back
+    x25(data: bytes) -> int    # the plain CRC, for tests
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
+
+U8Array = npt.NDArray[np.uint8]
+IntArray = npt.NDArray[np.int64]
+StructArray = npt.NDArray[np.void]
+
+MAGIC_V2 = 0xFD
+HEADER_LEN = 10  # magic, len, incompat, compat, seq, sysid, compid, msgid (3)
+_FORMAT = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4",
+           "Q": "<u8", "q": "<i8", "f": "<f4", "d": "<f8"}
+
+
+def _g(x: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """One X.25 byte step from a zero register: pymavlink's accumulate, linear in x."""
+    t = (x ^ (x << 4)) & 0xFF
+    return ((t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+
+
+_G = _g(np.arange(256, dtype=np.int64))  # register after one byte b from 0
+_ALL = np.arange(1 << 16, dtype=np.int64)
+_ZERO_STEP = (_ALL >> 8) ^ _G[_ALL & 0xFF]  # the register after one zero byte, for any register
+
+
+def x25(data: bytes, crc: int = 0xFFFF) -> int:
+    for b in data:
+        crc = (crc >> 8) ^ int(_G[(b ^ crc) & 0xFF])
+    return crc
+
+
+_SPAN = 9 + 255  # CRC'd bytes before CRC_EXTRA at most: header without magic, payload
+# _WEIGHT[q, b]: the CRC register's share of byte b followed by q more bytes (linear: from 0)
+_WEIGHT = np.empty((_SPAN, 256), dtype=np.int64)
+_WEIGHT[0] = _G
+for _q in range(1, _SPAN):
+    _WEIGHT[_q] = _ZERO_STEP[_WEIGHT[_q - 1]]
+_INIT = np.empty(_SPAN + 1, dtype=np.int64)  # the 0xFFFF start's share after L bytes
+_INIT[0] = 0xFFFF
+for _q in range(1, _SPAN + 1):
+    _INIT[_q] = _ZERO_STEP[_INIT[_q - 1]]
+_POSITIONS = np.arange(_SPAN, dtype=np.int64)
+_SCRATCH = mavlink2.MAVLink(None)  # packs a payload whose header is not used
+
+
+def frames(msgid: int, crc_extra: int, payload: U8Array, seq: npt.ArrayLike,
+           sysid: npt.ArrayLike, compid: int) -> tuple[U8Array, IntArray]:
+    """MAVLink 2 frames of one message type, one per row of ``payload`` ((n, size) bytes,
+    untruncated): (frames, (n, size + 12) left-aligned, and each frame's length)."""
+    n, size = payload.shape
+    body = np.zeros((n, HEADER_LEN + size + 2), dtype=np.uint8)
+    data = body[:, HEADER_LEN:HEADER_LEN + size]
+    data[:] = payload
+    nonzero = data != 0
+    # MAVLink 2 zero truncation: up to the last non-zero byte, at least one byte
+    plen = np.where(nonzero.any(axis=1), size - np.argmax(nonzero[:, ::-1], axis=1), 1)
+    body[:, 0] = MAGIC_V2
+    body[:, 1] = plen
+    body[:, 4] = seq
+    body[:, 5] = sysid
+    body[:, 6] = compid
+    body[:, 7] = msgid & 0xFF
+    body[:, 8] = (msgid >> 8) & 0xFF
+    body[:, 9] = msgid >> 16
+    crced = 9 + plen  # bytes under the CRC before CRC_EXTRA
+    # each byte's distance from the frame's end; bytes past the end are truncated zeros,
+    # which add nothing whatever their weight
+    dist = np.maximum(crced[:, None] - 1 - _POSITIONS[:9 + size], 0)
+    terms = _WEIGHT[dist, body[:, 1:HEADER_LEN + size]]
+    reg = np.bitwise_xor.reduce(terms, axis=1) ^ _INIT[crced]
+    crc = (reg >> 8) ^ _G[(reg ^ crc_extra) & 0xFF]
+    rows = np.arange(n)
+    body[rows, HEADER_LEN + plen] = crc & 0xFF
+    body[rows, HEADER_LEN + 1 + plen] = crc >> 8
+    return body, HEADER_LEN + 2 + plen.astype(np.int64)
+
+
+class FrameKind:
+    """One message type: its payload layout (wire order) and identity."""
+
+    def __init__(self, cls: Any) -> None:
+        self.cls = cls
+        self.msgid = int(cls.id)
+        self.crc_extra = int(cls.crc_extra)
+        fmt = bytes(cls.native_format).decode()[1:]  # wire order, one char per field
+        fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
+        for name, ch, n in zip(cls.ordered_fieldnames, fmt, cls.array_lengths, strict=True):
+            fields.append((name, _FORMAT[ch], (n,)) if n else (name, _FORMAT[ch]))
+        self.dtype = np.dtype(fields)
+        self.size = self.dtype.itemsize
+        if self.size != cls.unpacker.size:
+            raise ValueError(f"{cls.msgname}: payload layout differs from pymavlink's")
+        self._fields = [(name, n > 0) for name, n in
+                        zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]
+
+    def payloads(self, n: int) -> StructArray:
+        return np.zeros(n, dtype=self.dtype)
+
+    def frames(self, payload: StructArray, seq: npt.ArrayLike, sysid: npt.ArrayLike,
+               compid: int) -> tuple[U8Array, IntArray]:
+        raw = np.ascontiguousarray(payload).view(np.uint8).reshape(payload.shape[0], self.size)
+        return frames(self.msgid, self.crc_extra, raw, seq, sysid, compid)
+
+    def payload_bytes_of(self, messages: Sequence[Any]) -> U8Array:
+        """The untruncated payloads of pymavlink message objects of this type as pack() has
+        them, (n, size) bytes: the class's struct packing, or for a subclass with its own
+        pack() (which may carry more fields) what that pack() puts in the frame."""
+        rows: list[bytes] = []
+        for m in messages:
+            if type(m) is self.cls:
+                values: list[Any] = []
+                for name, is_array in self._fields:
+                    v = getattr(m, name)
+                    if is_array:
+                        values.extend(v)
+                    else:
+                        values.append(v)
+                rows.append(self.cls.unpacker.pack(*values))
+            else:
+                buf = m.pack(_SCRATCH)
+                rows.append(buf[HEADER_LEN:HEADER_LEN + buf[1]])
+        size = max((len(r) for r in rows), default=self.size)
+        size = max(size, self.size)
+        out = np.zeros((len(rows), size), dtype=np.uint8)
+        for j, r in enumerate(rows):
+            out[j, :len(r)] = np.frombuffer(r, dtype=np.uint8)
+        return out
+
+    def frames_of_bytes(self, payload: U8Array, seq: npt.ArrayLike, sysid: npt.ArrayLike,
+                        compid: int) -> tuple[U8Array, IntArray]:
+        return frames(self.msgid, self.crc_extra, payload, seq, sysid, compid)
+
+
+def join_rows(frames: U8Array, lengths: IntArray) -> U8Array:
+    """The rows' frames back to back (each row's first `lengths` bytes), one flat array."""
+    keep = np.arange(frames.shape[1]) < lengths[:, None]
+    out: U8Array = frames[keep]
+    return out
