@@ -32,6 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
 from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS
+from fdm import wire
 from fdm.wire import FrameKind
 
 IntArray = npt.NDArray[np.int64]
@@ -55,12 +56,12 @@ class Frames:
 
     buf: U8Array
     offsets: IntArray  # row r's bytes: buf[offsets[r]:offsets[r + 1]]
-    lengths: IntArray  # (rows, columns): each frame's length, 0 where none, in send order
+    lengths: IntArray  # each frame's length, in send order
+    first: IntArray  # row r's frames: lengths[first[r]:first[r + 1]]
 
     def row(self, r: int) -> tuple[bytes, IntArray]:
-        a, b = int(self.offsets[r]), int(self.offsets[r + 1])
-        lengths = self.lengths[r]
-        return self.buf[a:b].tobytes(), lengths[lengths > 0]
+        return (self.buf[self.offsets[r]:self.offsets[r + 1]].tobytes(),
+                self.lengths[self.first[r]:self.first[r + 1]])
 
 
 class Outbox:
@@ -91,62 +92,62 @@ class Outbox:
         sequence numbers) is advanced past them."""
         due = self._due(t_us)
         cols = np.flatnonzero(due.any(axis=0))  # stream indices due somewhere
-        built: list[tuple[IntArray, U8Array, FrameKind]] = []
-        sent = np.zeros((due.shape[0], cols.size), dtype=bool)
-        for c, k in enumerate(cols):
+        payloads: list[U8Array] = []
+        slots = np.full((self.n, cols.size), -1, dtype=np.int64)  # payload row per aircraft
+        for c, k in enumerate(cols.tolist()):
             msgid = STREAM_IDS[k]
             fk = kind(msgid)
-            rows_due = due[:, k]
-            aircraft = np.flatnonzero(rows_due[0::2] | rows_due[1::2])
+            aircraft = np.flatnonzero(due[0::2, k] | due[1::2, k])
             if msgid in tm.VECTOR_STREAMED:
                 struct = fk.payloads(aircraft.size)
                 tm.fleet_payloads(msgid, tel, aircraft, struct)
-                payloads = struct.view(np.uint8).reshape(aircraft.size, fk.size)
+                payloads.append(struct.view(np.uint8).reshape(aircraft.size, fk.size))
                 have = aircraft
             else:
                 msgs = messages(msgid, aircraft)
                 keep = [j for j, m in enumerate(msgs) if m is not None]
-                payloads = fk.payload_bytes_of([msgs[j] for j in keep])
+                payloads.append(fk.payload_bytes_of([msgs[j] for j in keep]))
                 have = aircraft[keep]
-            # payload row of each aircraft (-1: nothing to send)
-            slot = np.full(self.n, -1, dtype=np.int64)
-            slot[have] = np.arange(have.size)
-            sent[:, c] = rows_due & (np.repeat(slot, 2) >= 0)
-            built.append((slot, payloads, fk))
-        # each link's frames take its next sequence numbers in stream order
-        rank = np.cumsum(sent, axis=1) - 1
-        width = max((p.shape[1] + 12 for _, p, _ in built), default=0)
-        out = np.zeros((due.shape[0], cols.size, width), dtype=np.uint8)
-        lengths = np.zeros((due.shape[0], cols.size), dtype=np.int64)
-        for c, (slot, payloads, fk) in enumerate(built):
-            rows = np.flatnonzero(sent[:, c])
-            if rows.size == 0:
-                continue
-            seq = (seqs[rows] + rank[rows, c]) % 256
-            frames, flen = fk.frames_of_bytes(payloads[slot[rows // 2]], seq,
-                                              self._row_sysid[rows], self.compid)
-            out[rows, c, :frames.shape[1]] = frames
-            lengths[rows, c] = flen
-        seqs += sent.sum(axis=1)
+            slots[have, c] = np.arange(have.size)
+        sent = due[:, cols] & (np.repeat(slots, 2, axis=0) >= 0)
+        # the frames in send order (link by link, streams in order), each with its link's
+        # next sequence numbers in turn
+        row, col = np.nonzero(sent)
+        rank = (np.cumsum(sent, axis=1) - 1)[row, col]
+        count = sent.sum(axis=1)
+        width = max((p.shape[1] for p in payloads), default=1)
+        data = np.zeros((row.size, width), dtype=np.uint8)
+        msgid = np.empty(row.size, dtype=np.int64)
+        extra = np.empty(row.size, dtype=np.int64)
+        for c, k in enumerate(cols.tolist()):
+            f = np.flatnonzero(col == c)
+            p = payloads[c]
+            data[f, :p.shape[1]] = p[slots[row[f] // 2, c]]
+            fk = kind(STREAM_IDS[k])
+            msgid[f] = fk.msgid
+            extra[f] = fk.crc_extra
+        frames, lengths = wire.frames(msgid, extra, data, (seqs[row] + rank) % 256,
+                                      self._row_sysid[row], self.compid)
+        seqs += count
         seqs %= 256
-        return _pack(out, lengths)
+        return _frames(frames, lengths, count)
 
     def frames_of(self, msgid: int, payloads: npt.NDArray[np.void], rows: IntArray,
                   seqs: IntArray) -> Frames:
-        """One frame of msgid per row of ``rows`` (payload row j for rows[j]), each with its
-        row's sequence number, which is advanced."""
+        """One frame of msgid per row of ``rows`` (increasing; payload row j for rows[j]),
+        each with its row's sequence number, which is advanced."""
         fk = kind(msgid)
-        frames, flen = fk.frames(payloads, seqs[rows], self._row_sysid[rows], self.compid)
+        frames, lengths = fk.frames(payloads, seqs[rows], self._row_sysid[rows], self.compid)
         seqs[rows] = (seqs[rows] + 1) % 256
-        out = np.zeros((2 * self.n, 1, frames.shape[1]), dtype=np.uint8)
-        lengths = np.zeros((2 * self.n, 1), dtype=np.int64)
-        out[rows, 0] = frames
-        lengths[rows, 0] = flen
-        return _pack(out, lengths)
+        count = np.zeros(2 * self.n, dtype=np.int64)
+        count[rows] = 1
+        return _frames(frames, lengths, count)
 
 
-def _pack(out: U8Array, lengths: IntArray) -> Frames:
-    keep = np.arange(out.shape[2]) < lengths[:, :, None]
-    offsets = np.zeros(out.shape[0] + 1, dtype=np.int64)
-    np.cumsum(lengths.sum(axis=1), out=offsets[1:])
-    return Frames(out[keep], offsets, lengths)
+def _frames(frames: U8Array, lengths: IntArray, count: IntArray) -> Frames:
+    """Frames in send order, ``count[r]`` of them for row r."""
+    first = np.zeros(count.size + 1, dtype=np.int64)
+    np.cumsum(count, out=first[1:])
+    byte_at = np.zeros(lengths.size + 1, dtype=np.int64)
+    np.cumsum(lengths, out=byte_at[1:])
+    return Frames(wire.join_rows(frames, lengths), byte_at[first], lengths, first)

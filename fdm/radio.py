@@ -15,9 +15,13 @@ Interface:
     encode_global_positions(sysids, t_s, lat_deg, lon_deg, alt_msl_m, relative_alt_m,
                             velocity_ned_mps, heading_rad) -> dict[int, bytes]
         # the same conversion and builder from raw arrays (tests, tools)
+    relay_frames(sysids, tel) -> RelayFrames     # the same packets as one array (fleet path)
     Radio[P](edges, loss, latency_s, seed, duplicate=0.0, jitter_s=0.0)  # P: the packet type
         .submit(t_s, packets_by_sysid) -> None
         .due(t_s) -> list[tuple[int, bytes]]               # (to_sysid i, packet of j)
+        .plain: no duplication nor jitter, then also:
+        .submit_batch(t_s, sysids, payload); .due_batches(t_s) -> [Batch(to, from, payload)]
+            # the same draws and deliveries as index arrays over edges, one object per tick
         .stats -> RadioStats(submitted, delivered, dropped)
 """
 
@@ -29,17 +33,19 @@ import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
+from fdm import wire
 from scenarios.links import VEHICLE_COMPID
 from scenarios.schema import Scenario
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 P = TypeVar("P")
 
 # Deliveries due "at" t_s are those stamped no later than t_s; the slack absorbs float error
@@ -65,22 +71,32 @@ def radio_for(
 
 
 class _Encoders:
-    """One pymavlink encoder per sysid so each relayed source keeps its own sequence."""
+    """Each relayed source's own sequence (one counter per sysid, shared by the pymavlink
+    path and the fleet path of relay_frames)."""
 
     def __init__(self) -> None:
         self._by_sysid: dict[int, mavlink2.MAVLink] = {}
+        self.seq = np.zeros(256, dtype=np.int64)  # by sysid
 
     def pack(self, sysid: int, msg: mavlink2.MAVLink_message) -> bytes:
         mav = self._by_sysid.get(sysid)
         if mav is None:
             mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
             self._by_sysid[sysid] = mav
+        mav.seq = int(self.seq[sysid])
         packet = bytes(msg.pack(mav))
-        mav.seq = (mav.seq + 1) % 256  # pack() does not advance the sequence; send() would
+        self.seq[sysid] = (mav.seq + 1) % 256  # pack() does not advance the sequence
         return packet
+
+    def take(self, sysids: IntArray) -> IntArray:
+        """The next sequence number of each of sysids (distinct), advanced."""
+        out = self.seq[sysids].copy()
+        self.seq[sysids] = (out + 1) % 256
+        return out
 
 
 _ENCODERS = _Encoders()
+_GPI = wire.FrameKind(mavlink2.MAVLink_global_position_int_message)
 
 
 def encode_global_positions(
@@ -125,6 +141,28 @@ def packets_from_telemetry(sysids: Sequence[int], tel: tm.FleetTelemetry) -> dic
     }
 
 
+@dataclass(frozen=True)
+class RelayFrames:
+    """One tick's GLOBAL_POSITION_INT frame of every vehicle, back to back in fleet order."""
+
+    buf: npt.NDArray[np.uint8]
+    starts: IntArray  # vehicle k's frame: buf[starts[k]:starts[k] + lengths[k]]
+    lengths: IntArray
+
+
+def relay_frames(sysids: IntArray, tel: tm.FleetTelemetry) -> RelayFrames:
+    """packets_from_telemetry's packets as one array: the same bytes (and the same per-source
+    sequence numbers), framed for the whole fleet at once (fdm/wire.py)."""
+    kind = _GPI
+    n = len(sysids)
+    payloads = kind.payloads(n)
+    tm.position_payloads(tel.time_boot_ms & 0xFFFFFFFF, tel, np.arange(n), payloads)
+    frames, lengths = kind.frames(payloads, _ENCODERS.take(sysids), sysids, VEHICLE_COMPID)
+    starts = np.zeros(n, dtype=np.int64)
+    np.cumsum(lengths[:-1], out=starts[1:])
+    return RelayFrames(wire.join_rows(frames, lengths), starts, lengths)
+
+
 @dataclass
 class RadioStats:
     """Counters over edges: submitted + duplicated = delivered + dropped + still in flight."""
@@ -140,6 +178,26 @@ class _InFlight(Generic[P]):
     deliver_at_s: float
     to_sysid: int
     packet: P
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """One submit's deliveries on a radio without duplication or jitter, in edge order."""
+
+    deliver_at_s: float
+    to_sysid: IntArray
+    from_sysid: IntArray
+    source: Any  # submit(): each edge's packet; submit_batch(): the caller's payload
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What due_batches() hands back: edge k delivers source from_sysid[k]'s packet of
+    ``payload`` (as submitted) to to_sysid[k], in submission then edge order."""
+
+    to_sysid: IntArray
+    from_sysid: IntArray
+    payload: Any
 
 
 @dataclass
@@ -181,30 +239,42 @@ class Radio(Generic[P]):
         self._rng = np.random.default_rng(seed)
         self._extra_rng = np.random.default_rng(
             [*(seed if isinstance(seed, list) else [seed]), 0x0D0B])
-        # constant latency: submission order is delivery order and a FIFO suffices; with
-        # jitter, a heap ordered by (delivery time, submission count)
-        self._queue: deque[_InFlight[P]] = deque()
+        # constant latency: submission order is delivery order and a FIFO of one batch per
+        # submit suffices; with jitter, a heap ordered by (delivery time, submission count)
+        self._queue: deque[_Batch] = deque()
+        self._queued = 0  # packets in the FIFO's batches
         self._heap: list[tuple[float, int, _InFlight[P]]] = []
         self._count = itertools.count()
+
+    @property
+    def plain(self) -> bool:
+        """No duplication nor jitter: submit_batch / due_batches may be used."""
+        return self.duplicate == 0.0 and self.jitter_s == 0.0
+
+    def _draw(self, t_s: float, present: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
+        """This submit's loss draws and counts; the edges that deliver."""
+        kept = self._rng.random(len(self.edges)) >= self.loss
+        self.stats.submitted += int(present.sum())
+        self.stats.dropped += int((present & ~kept).sum())
+        return np.flatnonzero(present & kept)
+
+    def _push(self, deliver_at_s: float, sent: npt.NDArray[np.intp], source: Any) -> None:
+        self._queue.append(_Batch(deliver_at_s, self._to[sent], self._from[sent], source))
+        self._queued += sent.size
 
     def submit(self, t_s: float, packets_by_sysid: Mapping[int, P]) -> None:
         """Queue this period's packets on every edge whose source sent one."""
         n_edges = len(self.edges)
         if n_edges == 0:
             return
-        kept = self._rng.random(n_edges) >= self.loss
         present = np.fromiter(
             (int(j) in packets_by_sysid for j in self._from), dtype=bool, count=n_edges
         )
-        self.stats.submitted += int(present.sum())
-        self.stats.dropped += int((present & ~kept).sum())
+        sent = self._draw(t_s, present)
         deliver_at_s = t_s + self.latency_s
-        sent = np.flatnonzero(present & kept)
-        if self.duplicate == 0.0 and self.jitter_s == 0.0:
-            for k in sent:
-                self._queue.append(
-                    _InFlight(deliver_at_s, int(self._to[k]), packets_by_sysid[int(self._from[k])])
-                )
+        if self.plain:
+            # the packets as submitted (looked up now, as the caller may reuse its mapping)
+            self._push(deliver_at_s, sent, [packets_by_sysid[j] for j in self._from[sent].tolist()])
             return
         # one (duplicate, jitter, jitter) triple per edge per submit, like the loss draws
         extra = self._extra_rng.random((n_edges, 3))
@@ -216,12 +286,34 @@ class Radio(Generic[P]):
                 item = _InFlight(at, int(self._to[k]), packets_by_sysid[int(self._from[k])])
                 heapq.heappush(self._heap, (at, next(self._count), item))
 
+    def submit_batch(self, t_s: float, sysids: IntArray, payload: Any) -> None:
+        """submit() of one packet from each of ``sysids`` (the same draws, counts and
+        deliveries), the packets standing together as ``payload``: due_batches() hands it
+        back with the edges that deliver it. Only for a plain radio."""
+        if not self.plain:
+            raise ValueError("submit_batch: the radio duplicates or reorders")
+        if not self.edges:
+            return
+        sent = self._draw(t_s, np.isin(self._from, sysids))
+        self._push(t_s + self.latency_s, sent, payload)
+
+    def due_batches(self, t_s: float) -> list[Batch]:
+        """Pop every batch deliverable at t_s (a plain radio's), in submission order."""
+        out: list[Batch] = []
+        while self._queue and self._queue[0].deliver_at_s <= t_s + _TIME_SLACK_S:
+            b = self._queue.popleft()
+            self._queued -= b.to_sysid.size
+            self.stats.delivered += b.to_sysid.size
+            out.append(Batch(b.to_sysid, b.from_sysid, b.source))
+        return out
+
     def due(self, t_s: float) -> list[tuple[int, P]]:
         """Pop every packet deliverable at t_s, as (to_sysid, packet), in submission order."""
         out: list[tuple[int, P]] = []
         while self._queue and self._queue[0].deliver_at_s <= t_s + _TIME_SLACK_S:
-            item = self._queue.popleft()
-            out.append((item.to_sysid, item.packet))
+            b = self._queue.popleft()
+            self._queued -= b.to_sysid.size
+            out.extend(zip(b.to_sysid.tolist(), b.source, strict=True))
         while self._heap and self._heap[0][0] <= t_s + _TIME_SLACK_S:
             item = heapq.heappop(self._heap)[2]
             out.append((item.to_sysid, item.packet))
@@ -230,4 +322,4 @@ class Radio(Generic[P]):
 
     @property
     def in_flight(self) -> int:
-        return len(self._queue) + len(self._heap)
+        return self._queued + len(self._heap)

@@ -35,8 +35,11 @@ from fdm.clock import Clock
 from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.linkfaults import LinkFaults
 from fdm.outbox import Outbox
-from fdm.radio import packets_from_telemetry
+from fdm.outbox import kind as outbox_kind
+from fdm.radio import RelayFrames, packets_from_telemetry, relay_frames
 from fdm.vehicle import Link, Vehicle, VehicleContext
+from pymavlink.dialects.v20 import common as M
+
 from scenarios import Scenario
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
@@ -138,6 +141,12 @@ class Sim:
             raise
         self.ticks = 0
         self.links = [link for v in self.vehicles for link in v.links]  # outbox row order
+        self._agent_rows = 2 * np.arange(self.n, dtype=np.int64) + 1
+        self._sysid_array = np.asarray(self.sysids, dtype=np.int64)
+        # vehicle index by sysid (-1: none), for the radio's index arrays
+        self._index_of_sysid = np.full(max(256, max(self.sysids, default=0) + 1), -1,
+                                       dtype=np.int64)
+        self._index_of_sysid[self._sysid_array] = np.arange(self.n)
 
     def _socket(self) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -194,14 +203,66 @@ class Sim:
             v0.send_adsb([tm.build_adsb(intruders, k) for k in range(len(intruders.icao))])
             v0.gcs.flush()
         if self.config.radio:
-            for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
-                k = core.index_of.get(to_sysid)
-                if k is not None:
-                    self.vehicles[k].agent.send_raw(packet)
+            if core.radio.plain:
+                self._relay(tel)
+            else:
+                for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
+                    k = core.index_of.get(to_sysid)
+                    if k is not None:
+                        self.vehicles[k].agent.send_raw(packet)
+        if self.lockstep:
+            self._send_markers(tel)  # last: the agent answers the tick once it has read it
         for v in self.vehicles:
-            if self.lockstep:
-                v.send_marker(tel)  # last: the agent answers the tick once it has read it
             v.agent.flush()
+
+    def _relay(self, tel: tm.FleetTelemetry) -> None:
+        """core.relay of packets_from_telemetry, the radio's deliveries as index arrays: each
+        agent link gets its sources' frames (already built, once per tick) in one join."""
+        radio = self.core.radio
+        radio.submit_batch(self.core.t_s, self._sysid_array, relay_frames(self._sysid_array, tel))
+        batches = radio.due_batches(self.core.t_s)
+        if not batches:
+            return
+        bufs, to_k, start, length = [], [], [], []
+        base = 0
+        for b in batches:
+            frames: RelayFrames = b.payload
+            src = self._index_of_sysid[b.from_sysid]
+            dst = self._index_of_sysid[b.to_sysid]
+            ok = (dst >= 0) & (src >= 0)  # deliveries to or from no vehicle of the fleet
+            bufs.append(frames.buf)
+            to_k.append(dst[ok])
+            start.append(base + frames.starts[src[ok]])
+            length.append(frames.lengths[src[ok]])
+            base += frames.buf.size
+        dest = np.concatenate(to_k)
+        order = np.argsort(dest, kind="stable")  # per destination, in delivery order
+        dest = dest[order]
+        lengths = np.concatenate(length)[order]
+        starts = np.concatenate(start)[order]
+        buf = bufs[0] if len(bufs) == 1 else np.concatenate(bufs)
+        byte_at = np.zeros(lengths.size + 1, dtype=np.int64)  # each delivery's bytes out
+        np.cumsum(lengths, out=byte_at[1:])
+        # byte j of delivery d comes from buf[starts[d] + j]: one gather for every delivery
+        gathered = buf[np.repeat(starts - byte_at[:-1], lengths) + np.arange(byte_at[-1])]
+        per_dest = np.searchsorted(dest, np.arange(self.n + 1))  # each vehicle's deliveries
+        for k in np.flatnonzero(np.diff(per_dest)).tolist():
+            a, b = per_dest[k], per_dest[k + 1]
+            self.vehicles[k].agent.send_frames(
+                gathered[byte_at[a]:byte_at[b]].tobytes(), lengths[a:b])
+
+    def _send_markers(self, tel: tm.FleetTelemetry) -> None:
+        """Every vehicle's send_marker at once: SYSTEM_TIME on each agent link."""
+        kind = outbox_kind(M.MAVLINK_MSG_ID_SYSTEM_TIME)
+        payloads = kind.payloads(self.n)
+        payloads["time_unix_usec"] = tel.time_usec
+        payloads["time_boot_ms"] = tel.time_boot_ms
+        rows = self._agent_rows
+        seqs = self._seqs()
+        frames = self.outbox.frames_of(M.MAVLINK_MSG_ID_SYSTEM_TIME, payloads, rows, seqs)
+        self._set_seqs(seqs)
+        for k, v in enumerate(self.vehicles):
+            v.agent.send_frames(*frames.row(2 * k + 1))
 
     # ----- waiting ------------------------------------------------------------------------
     def serve(self, timeout_s: float) -> None:

@@ -18,7 +18,6 @@ Interface:
     FrameKind(message_class)   .dtype (payload, wire order), .msgid, .crc_extra, .size
         .payloads(n) -> zeroed structured array to fill; .frames(payloads, seq, sysid, compid)
         .payload_bytes_of(messages) -> (n, size) bytes of pymavlink message objects' payloads
-        .frames_of_bytes(payload_bytes, seq, sysid, compid)
     join_rows(frames, lengths) -> the frames back to back
     x25(data: bytes) -> int    # the plain CRC, for tests
 """
@@ -73,10 +72,11 @@ _POSITIONS = np.arange(_SPAN, dtype=np.int64)
 _SCRATCH = mavlink2.MAVLink(None)  # packs a payload whose header is not used
 
 
-def frames(msgid: int, crc_extra: int, payload: U8Array, seq: npt.ArrayLike,
-           sysid: npt.ArrayLike, compid: int) -> tuple[U8Array, IntArray]:
-    """MAVLink 2 frames of one message type, one per row of ``payload`` ((n, size) bytes,
-    untruncated): (frames, (n, size + 12) left-aligned, and each frame's length)."""
+def frames(msgid: npt.ArrayLike, crc_extra: npt.ArrayLike, payload: U8Array,
+           seq: npt.ArrayLike, sysid: npt.ArrayLike, compid: int) -> tuple[U8Array, IntArray]:
+    """MAVLink 2 frames, one per row of ``payload`` ((n, size) bytes, untruncated, zero
+    padded): (frames, (n, size + 12) left-aligned, and each frame's length). msgid and
+    crc_extra: one for all rows or one per row (frames of several types at once)."""
     n, size = payload.shape
     body = np.zeros((n, HEADER_LEN + size + 2), dtype=np.uint8)
     data = body[:, HEADER_LEN:HEADER_LEN + size]
@@ -89,16 +89,17 @@ def frames(msgid: int, crc_extra: int, payload: U8Array, seq: npt.ArrayLike,
     body[:, 4] = seq
     body[:, 5] = sysid
     body[:, 6] = compid
-    body[:, 7] = msgid & 0xFF
-    body[:, 8] = (msgid >> 8) & 0xFF
-    body[:, 9] = msgid >> 16
+    ids = np.asarray(msgid, dtype=np.int64)
+    body[:, 7] = ids & 0xFF
+    body[:, 8] = (ids >> 8) & 0xFF
+    body[:, 9] = ids >> 16
     crced = 9 + plen  # bytes under the CRC before CRC_EXTRA
     # each byte's distance from the frame's end; bytes past the end are truncated zeros,
     # which add nothing whatever their weight
     dist = np.maximum(crced[:, None] - 1 - _POSITIONS[:9 + size], 0)
     terms = _WEIGHT[dist, body[:, 1:HEADER_LEN + size]]
     reg = np.bitwise_xor.reduce(terms, axis=1) ^ _INIT[crced]
-    crc = (reg >> 8) ^ _G[(reg ^ crc_extra) & 0xFF]
+    crc = (reg >> 8) ^ _G[(reg ^ np.asarray(crc_extra, dtype=np.int64)) & 0xFF]
     rows = np.arange(n)
     body[rows, HEADER_LEN + plen] = crc & 0xFF
     body[rows, HEADER_LEN + 1 + plen] = crc >> 8
@@ -155,10 +156,6 @@ class FrameKind:
         for j, r in enumerate(rows):
             out[j, :len(r)] = np.frombuffer(r, dtype=np.uint8)
         return out
-
-    def frames_of_bytes(self, payload: U8Array, seq: npt.ArrayLike, sysid: npt.ArrayLike,
-                        compid: int) -> tuple[U8Array, IntArray]:
-        return frames(self.msgid, self.crc_extra, payload, seq, sysid, compid)
 
 
 def join_rows(frames: U8Array, lengths: IntArray) -> U8Array:
