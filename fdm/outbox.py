@@ -31,8 +31,8 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
-from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS
 from fdm import wire
+from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS
 from fdm.wire import FrameKind
 
 IntArray = npt.NDArray[np.int64]
@@ -117,16 +117,16 @@ class Outbox:
         count = sent.sum(axis=1)
         width = max((p.shape[1] for p in payloads), default=1)
         data = np.zeros((row.size, width), dtype=np.uint8)
-        msgid = np.empty(row.size, dtype=np.int64)
+        ids = np.empty(row.size, dtype=np.int64)
         extra = np.empty(row.size, dtype=np.int64)
         for c, k in enumerate(cols.tolist()):
             f = np.flatnonzero(col == c)
             p = payloads[c]
             data[f, :p.shape[1]] = p[slots[row[f] // 2, c]]
             fk = kind(STREAM_IDS[k])
-            msgid[f] = fk.msgid
+            ids[f] = fk.msgid
             extra[f] = fk.crc_extra
-        frames, lengths = wire.frames(msgid, extra, data, (seqs[row] + rank) % 256,
+        frames, lengths = wire.frames(ids, extra, data, (seqs[row] + rank) % 256,
                                       self._row_sysid[row], self.compid)
         seqs += count
         seqs %= 256

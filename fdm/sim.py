@@ -13,6 +13,9 @@ Interface:
               duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s,
               signing_key, link_faults, radio, autopilot)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
+                     .fleet_frames (default True): the tick's frames built for the whole
+                     fleet at once (fdm/outbox.py, fdm/radio.py relay_frames); False: each
+                     vehicle packs its own through pymavlink, the same bytes
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
 """
@@ -28,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
 from fdm.airframe import Airframe
@@ -38,8 +42,6 @@ from fdm.outbox import Outbox
 from fdm.outbox import kind as outbox_kind
 from fdm.radio import RelayFrames, packets_from_telemetry, relay_frames
 from fdm.vehicle import Link, Vehicle, VehicleContext
-from pymavlink.dialects.v20 import common as M
-
 from scenarios import Scenario
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
@@ -47,6 +49,7 @@ from scenarios.route import Route
 
 Address = tuple[str, int]
 IntArray = npt.NDArray[np.int64]
+M = mavlink2
 MARKER_RESEND_S = 0.5  # lockstep wait: wall s between marker resends (silent agents) and
 # keepalive heartbeats (agents that answered)
 __all__ = ["ALT_HOLD_KP", "ALT_HOLD_PITCH_MAX_RAD", "LockstepTimeoutError", "Sim", "SimConfig",
@@ -140,6 +143,9 @@ class Sim:
             self.close()
             raise
         self.ticks = 0
+        # False: every vehicle packs its own frames through pymavlink (the reference the
+        # fleet path is tested against, byte for byte)
+        self.fleet_frames = True
         self.links = [link for v in self.vehicles for link in v.links]  # outbox row order
         self._agent_rows = 2 * np.arange(self.n, dtype=np.int64) + 1
         self._sysid_array = np.asarray(self.sysids, dtype=np.int64)
@@ -177,7 +183,7 @@ class Sim:
 
     def _send_streams(self, t_us: int, tel: tm.FleetTelemetry) -> None:
         """Every vehicle's send_due, with the streams of all links framed at once."""
-        if any(v.needs_announcement() for v in self.vehicles):
+        if not self.fleet_frames or any(v.needs_announcement() for v in self.vehicles):
             # a PARAM_SET: PARAM_VALUEs go first on every link (rare): the per-vehicle path
             for v in self.vehicles:
                 v.send_due(t_us, tel)
@@ -203,16 +209,18 @@ class Sim:
             v0.send_adsb([tm.build_adsb(intruders, k) for k in range(len(intruders.icao))])
             v0.gcs.flush()
         if self.config.radio:
-            if core.radio.plain:
+            if core.radio.plain and self.fleet_frames:
                 self._relay(tel)
             else:
                 for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
                     k = core.index_of.get(to_sysid)
                     if k is not None:
                         self.vehicles[k].agent.send_raw(packet)
-        if self.lockstep:
+        if self.lockstep and self.fleet_frames:
             self._send_markers(tel)  # last: the agent answers the tick once it has read it
         for v in self.vehicles:
+            if self.lockstep and not self.fleet_frames:
+                v.send_marker(tel)
             v.agent.flush()
 
     def _relay(self, tel: tm.FleetTelemetry) -> None:

@@ -116,13 +116,18 @@ class FrameKind:
         fmt = bytes(cls.native_format).decode()[1:]  # wire order, one char per field
         fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
         for name, ch, n in zip(cls.ordered_fieldnames, fmt, cls.array_lengths, strict=True):
-            fields.append((name, _FORMAT[ch], (n,)) if n else (name, _FORMAT[ch]))
+            if ch == "c":  # char[n]: one bytes value, NUL padded
+                fields.append((name, f"S{max(n, 1)}"))
+            else:
+                fields.append((name, _FORMAT[ch], (n,)) if n else (name, _FORMAT[ch]))
         self.dtype = np.dtype(fields)
         self.size = self.dtype.itemsize
         if self.size != cls.unpacker.size:
             raise ValueError(f"{cls.msgname}: payload layout differs from pymavlink's")
         self._fields = [(name, n > 0) for name, n in
                         zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]
+        # pymavlink's pack() encodes char fields (held as str) itself: use it for those
+        self._struct_packs = "c" not in fmt
 
     def payloads(self, n: int) -> StructArray:
         return np.zeros(n, dtype=self.dtype)
@@ -138,7 +143,7 @@ class FrameKind:
         pack() (which may carry more fields) what that pack() puts in the frame."""
         rows: list[bytes] = []
         for m in messages:
-            if type(m) is self.cls:
+            if type(m) is self.cls and self._struct_packs:
                 values: list[Any] = []
                 for name, is_array in self._fields:
                     v = getattr(m, name)
