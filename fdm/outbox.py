@@ -54,13 +54,13 @@ def kind(msgid: int) -> FrameKind:
 class Frames:
     """Frames for rows (links): ``buf`` holds them back to back, row after row."""
 
-    buf: U8Array
-    offsets: IntArray  # row r's bytes: buf[offsets[r]:offsets[r + 1]]
+    buf: bytes
+    offsets: list[int]  # row r's bytes: buf[offsets[r]:offsets[r + 1]]
     lengths: IntArray  # each frame's length, in send order
-    first: IntArray  # row r's frames: lengths[first[r]:first[r + 1]]
+    first: list[int]  # row r's frames: lengths[first[r]:first[r + 1]]
 
     def row(self, r: int) -> tuple[bytes, IntArray]:
-        return (self.buf[self.offsets[r]:self.offsets[r + 1]].tobytes(),
+        return (self.buf[self.offsets[r]:self.offsets[r + 1]],
                 self.lengths[self.first[r]:self.first[r + 1]])
 
 
@@ -150,4 +150,6 @@ def _frames(frames: U8Array, lengths: IntArray, count: IntArray) -> Frames:
     np.cumsum(count, out=first[1:])
     byte_at = np.zeros(lengths.size + 1, dtype=np.int64)
     np.cumsum(lengths, out=byte_at[1:])
-    return Frames(wire.join_rows(frames, lengths), byte_at[first], lengths, first)
+    # one bytes object, sliced per row (plain bytes slices cost less than array ones)
+    return Frames(wire.join_rows(frames, lengths).tobytes(), byte_at[first].tolist(), lengths,
+                  first.tolist())

@@ -245,6 +245,8 @@ class Radio(Generic[P]):
         self._queued = 0  # packets in the FIFO's batches
         self._heap: list[tuple[float, int, _InFlight[P]]] = []
         self._count = itertools.count()
+        self._present_key = b""  # submit_batch: the senders of the cached edge mask
+        self._present = np.zeros(len(self.edges), dtype=bool)
 
     @property
     def plain(self) -> bool:
@@ -294,7 +296,10 @@ class Radio(Generic[P]):
             raise ValueError("submit_batch: the radio duplicates or reorders")
         if not self.edges:
             return
-        sent = self._draw(t_s, np.isin(self._from, sysids))
+        key = sysids.tobytes()
+        if key != self._present_key:  # the same senders every tick: the mask once
+            self._present_key, self._present = key, np.isin(self._from, sysids)
+        sent = self._draw(t_s, self._present)
         self._push(t_s + self.latency_s, sent, payload)
 
     def due_batches(self, t_s: float) -> list[Batch]:

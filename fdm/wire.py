@@ -68,7 +68,10 @@ _INIT = np.empty(_SPAN + 1, dtype=np.int64)  # the 0xFFFF start's share after L 
 _INIT[0] = 0xFFFF
 for _q in range(1, _SPAN + 1):
     _INIT[_q] = _ZERO_STEP[_INIT[_q - 1]]
-_POSITIONS = np.arange(_SPAN, dtype=np.int64)
+# _DIST[L, p]: byte p's distance from the end of L CRC'd bytes (0 past the end)
+_DIST = np.maximum(np.arange(_SPAN + 1)[:, None] - 1 - np.arange(_SPAN)[None, :], 0)
+_RANK = np.arange(1, 256, dtype=np.uint8)  # payload byte k's length if it is the last
+_ID_SHIFTS = np.array([0, 8, 16], dtype=np.int64)
 _SCRATCH = mavlink2.MAVLink(None)  # packs a payload whose header is not used
 
 
@@ -79,31 +82,27 @@ def frames(msgid: npt.ArrayLike, crc_extra: npt.ArrayLike, payload: U8Array,
     crc_extra: one for all rows or one per row (frames of several types at once)."""
     n, size = payload.shape
     body = np.zeros((n, HEADER_LEN + size + 2), dtype=np.uint8)
-    data = body[:, HEADER_LEN:HEADER_LEN + size]
-    data[:] = payload
-    nonzero = data != 0
+    body[:, HEADER_LEN:HEADER_LEN + size] = payload
     # MAVLink 2 zero truncation: up to the last non-zero byte, at least one byte
-    plen = np.where(nonzero.any(axis=1), size - np.argmax(nonzero[:, ::-1], axis=1), 1)
+    plen = np.maximum((payload != 0) * _RANK[:size], 1).max(axis=1).astype(np.int64)
+    ids = np.asarray(msgid, dtype=np.int64)
     body[:, 0] = MAGIC_V2
     body[:, 1] = plen
     body[:, 4] = seq
     body[:, 5] = sysid
     body[:, 6] = compid
-    ids = np.asarray(msgid, dtype=np.int64)
-    body[:, 7] = ids & 0xFF
-    body[:, 8] = (ids >> 8) & 0xFF
-    body[:, 9] = ids >> 16
+    body[:, 7:10] = (ids[..., None] >> _ID_SHIFTS) & 0xFF
     crced = 9 + plen  # bytes under the CRC before CRC_EXTRA
     # each byte's distance from the frame's end; bytes past the end are truncated zeros,
     # which add nothing whatever their weight
-    dist = np.maximum(crced[:, None] - 1 - _POSITIONS[:9 + size], 0)
-    terms = _WEIGHT[dist, body[:, 1:HEADER_LEN + size]]
+    terms = _WEIGHT[_DIST[crced, :9 + size], body[:, 1:HEADER_LEN + size]]
     reg = np.bitwise_xor.reduce(terms, axis=1) ^ _INIT[crced]
-    crc = (reg >> 8) ^ _G[(reg ^ np.asarray(crc_extra, dtype=np.int64)) & 0xFF]
+    crc = (reg >> 8) ^ _G[(reg ^ crc_extra) & 0xFF]
     rows = np.arange(n)
-    body[rows, HEADER_LEN + plen] = crc & 0xFF
-    body[rows, HEADER_LEN + 1 + plen] = crc >> 8
-    return body, HEADER_LEN + 2 + plen.astype(np.int64)
+    at = HEADER_LEN + plen
+    body[rows, at] = crc & 0xFF
+    body[rows, at + 1] = crc >> 8
+    return body, at + 2
 
 
 class FrameKind:
