@@ -2,10 +2,11 @@
 
 One concern: seeded delivery faults (loss, latency, duplication, reordering) of packets on
 directed edges. The fdm's radio relays neighbour states with it; fdm/linkfaults.py uses the
-same model for each agent -> vehicle link. Each control period
-the fdm encodes every vehicle's GLOBAL_POSITION_INT once (`packets_from_telemetry`, with
-fdm.telemetry's one builder), hands the packets to `Radio.submit` (fdm/core.py's `relay`), and
-sends whatever `Radio.due` returns to agent i's link.
+same model for each agent -> vehicle link. Each control period the fdm frames every
+vehicle's GLOBAL_POSITION_INT once for the whole fleet (`relay_frames`: the bytes of
+`packets_from_telemetry`, fdm.telemetry's one field conversion), hands them to
+`Radio.submit_batch`, and sends to each agent link the frames of the edges `Radio.due_batches`
+returns (index arrays over edges, one object per tick instead of one per edge).
 
 Interface:
     radio_edges(scenario) -> list[tuple[int, int]]        # (i, j): i hears j

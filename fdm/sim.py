@@ -8,6 +8,12 @@ link, one datagram per link; (2) waits — for the wall moment of t_k+1 (realtim
 serving sockets meanwhile) or, in lockstep, for one setpoint per agent stamped t_k; (3) steps
 the core to t_k+1.
 
+The frames of (1) are built for the whole fleet at once (fdm/outbox.py: every link's due
+streams, fdm/wire.py's vectorised framing; fdm/radio.py relay_frames and index-array
+deliveries; the markers), the same bytes each Vehicle packs through pymavlink on its own
+(tests/fdm/test_wire.py holds the two paths equal); a tick with PARAM_VALUEs to announce, or
+a radio that duplicates or reorders, takes the per-vehicle path.
+
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
               duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s,
