@@ -8,11 +8,20 @@ link, one datagram per link; (2) waits — for the wall moment of t_k+1 (realtim
 serving sockets meanwhile) or, in lockstep, for one setpoint per agent stamped t_k; (3) steps
 the core to t_k+1.
 
+The frames of (1) are built for the whole fleet at once (fdm/outbox.py: every link's due
+streams, fdm/wire.py's vectorised framing; fdm/radio.py relay_frames and index-array
+deliveries; the markers), the same bytes each Vehicle packs through pymavlink on its own
+(tests/fdm/test_wire.py holds the two paths equal); a tick with PARAM_VALUEs to announce, or
+a radio that duplicates or reorders, takes the per-vehicle path.
+
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
               duration_s, loss, latency_ms, seed, gains, lockstep_timeout_s,
               signing_key, link_faults, radio, autopilot)
     Sim(config)      .core; .run(stop=lambda: False) -> SimResult; .close()
+                     .fleet_frames (default True): the tick's frames built for the whole
+                     fleet at once (fdm/outbox.py, fdm/radio.py relay_frames); False: each
+                     vehicle packs its own through pymavlink, the same bytes
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
 """
@@ -26,19 +35,27 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
+
 from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
 from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.linkfaults import LinkFaults
-from fdm.radio import packets_from_telemetry
+from fdm.outbox import Outbox
+from fdm.outbox import kind as outbox_kind
+from fdm.radio import RelayFrames, packets_from_telemetry, relay_frames
 from fdm.vehicle import Link, Vehicle, VehicleContext
 from scenarios import Scenario
-from scenarios.links import CONTROL_PERIOD_S
+from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 
 Address = tuple[str, int]
+IntArray = npt.NDArray[np.int64]
+M = mavlink2
 MARKER_RESEND_S = 0.5  # lockstep wait: wall s between marker resends (silent agents) and
 # keepalive heartbeats (agents that answered)
 __all__ = ["ALT_HOLD_KP", "ALT_HOLD_PITCH_MAX_RAD", "LockstepTimeoutError", "Sim", "SimConfig",
@@ -115,11 +132,15 @@ class Sim:
             encoding=encoding,
         )
         self.vehicles: list[Vehicle] = []
+        # every link's streams framed at once (rows 2k, 2k + 1: aircraft k's GCS, agent link)
+        self.outbox = Outbox(self.sysids, VEHICLE_COMPID)
         try:
             for k, sysid in enumerate(self.sysids):
-                gcs = Link("gcs", self._socket(), cfg.gcs, sysid, self.lockstep)
+                gcs = Link("gcs", self._socket(), cfg.gcs, sysid, self.lockstep,
+                           self.outbox.schedule_rows(2 * k))
                 agent_dest = (cfg.agent_host, cfg.agent_base_port + sysid - 1)
-                agent = Link("agent", self._socket(), agent_dest, sysid, self.lockstep)
+                agent = Link("agent", self._socket(), agent_dest, sysid, self.lockstep,
+                             self.outbox.schedule_rows(2 * k + 1))
                 v = Vehicle(k, sysid, gcs, agent, ctx)
                 self.vehicles.append(v)
                 for link in (gcs, agent):
@@ -128,6 +149,16 @@ class Sim:
             self.close()
             raise
         self.ticks = 0
+        # False: every vehicle packs its own frames through pymavlink (the reference the
+        # fleet path is tested against, byte for byte)
+        self.fleet_frames = True
+        self.links = [link for v in self.vehicles for link in v.links]  # outbox row order
+        self._agent_rows = 2 * np.arange(self.n, dtype=np.int64) + 1
+        self._sysid_array = np.asarray(self.sysids, dtype=np.int64)
+        # vehicle index by sysid (-1: none), for the radio's index arrays
+        self._index_of_sysid = np.full(max(256, max(self.sysids, default=0) + 1), -1,
+                                       dtype=np.int64)
+        self._index_of_sysid[self._sysid_array] = np.arange(self.n)
 
     def _socket(self) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -144,27 +175,108 @@ class Sim:
         return self.core.airframe
 
     # ----- telemetry ----------------------------------------------------------------------
+    def _seqs(self) -> IntArray:
+        return np.fromiter((link.encoder.seq for link in self.links), dtype=np.int64,
+                           count=len(self.links))
+
+    def _set_seqs(self, seqs: IntArray) -> None:
+        for link, s in zip(self.links, seqs.tolist(), strict=True):
+            link.encoder.seq = s
+
+    def _messages(self, msgid: int, aircraft: IntArray) -> list[tm.Message | None]:
+        tel = self.core.telemetry
+        return [self.vehicles[k].stream_message(msgid, tel) for k in aircraft.tolist()]
+
+    def _send_streams(self, t_us: int, tel: tm.FleetTelemetry) -> None:
+        """Every vehicle's send_due, with the streams of all links framed at once."""
+        if not self.fleet_frames or any(v.needs_announcement() for v in self.vehicles):
+            # a PARAM_SET: PARAM_VALUEs go first on every link (rare): the per-vehicle path
+            for v in self.vehicles:
+                v.send_due(t_us, tel)
+                v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
+            return
+        seqs = self._seqs()
+        frames = self.outbox.streams(t_us, tel, seqs, self._messages)
+        self._set_seqs(seqs)
+        for k, v in enumerate(self.vehicles):
+            v.gcs.send_frames(*frames.row(2 * k))
+            v.agent.send_frames(*frames.row(2 * k + 1))
+            v.send_protocol()
+            v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
+
     def _send_tick(self) -> None:
         core = self.core
         t_us = core.t_us
         tel = core.snapshot()
-        for v in self.vehicles:
-            v.send_due(t_us, tel)
-            v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
+        self._send_streams(t_us, tel)
         intruders = core.intruders_due()
         if intruders is not None:
             v0 = self.vehicles[0]
             v0.send_adsb([tm.build_adsb(intruders, k) for k in range(len(intruders.icao))])
             v0.gcs.flush()
         if self.config.radio:
-            for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
-                k = core.index_of.get(to_sysid)
-                if k is not None:
-                    self.vehicles[k].agent.send_raw(packet)
+            if core.radio.plain and self.fleet_frames:
+                self._relay(tel)
+            else:
+                for to_sysid, packet in core.relay(packets_from_telemetry(self.sysids, tel)):
+                    k = core.index_of.get(to_sysid)
+                    if k is not None:
+                        self.vehicles[k].agent.send_raw(packet)
+        if self.lockstep and self.fleet_frames:
+            self._send_markers(tel)  # last: the agent answers the tick once it has read it
         for v in self.vehicles:
-            if self.lockstep:
-                v.send_marker(tel)  # last: the agent answers the tick once it has read it
+            if self.lockstep and not self.fleet_frames:
+                v.send_marker(tel)
             v.agent.flush()
+
+    def _relay(self, tel: tm.FleetTelemetry) -> None:
+        """core.relay of packets_from_telemetry, the radio's deliveries as index arrays: each
+        agent link gets its sources' frames (already built, once per tick) in one join."""
+        radio = self.core.radio
+        radio.submit_batch(self.core.t_s, self._sysid_array, relay_frames(self._sysid_array, tel))
+        batches = radio.due_batches(self.core.t_s)
+        if not batches:
+            return
+        bufs, to_k, start, length = [], [], [], []
+        base = 0
+        for b in batches:
+            frames: RelayFrames = b.payload
+            src = self._index_of_sysid[b.from_sysid]
+            dst = self._index_of_sysid[b.to_sysid]
+            ok = (dst >= 0) & (src >= 0)  # deliveries to or from no vehicle of the fleet
+            bufs.append(frames.buf)
+            to_k.append(dst[ok])
+            start.append(base + frames.starts[src[ok]])
+            length.append(frames.lengths[src[ok]])
+            base += frames.buf.size
+        dest = np.concatenate(to_k)
+        order = np.argsort(dest, kind="stable")  # per destination, in delivery order
+        dest = dest[order]
+        lengths = np.concatenate(length)[order]
+        starts = np.concatenate(start)[order]
+        buf = bufs[0] if len(bufs) == 1 else np.concatenate(bufs)
+        byte_at = np.zeros(lengths.size + 1, dtype=np.int64)  # each delivery's bytes out
+        np.cumsum(lengths, out=byte_at[1:])
+        # byte j of delivery d comes from buf[starts[d] + j]: one gather for every delivery
+        gathered = buf[np.repeat(starts - byte_at[:-1], lengths) + np.arange(byte_at[-1])]
+        per_dest = np.searchsorted(dest, np.arange(self.n + 1))  # each vehicle's deliveries
+        for k in np.flatnonzero(np.diff(per_dest)).tolist():
+            a, b = per_dest[k], per_dest[k + 1]
+            self.vehicles[k].agent.send_frames(
+                gathered[byte_at[a]:byte_at[b]].tobytes(), lengths[a:b])
+
+    def _send_markers(self, tel: tm.FleetTelemetry) -> None:
+        """Every vehicle's send_marker at once: SYSTEM_TIME on each agent link."""
+        kind = outbox_kind(M.MAVLINK_MSG_ID_SYSTEM_TIME)
+        payloads = kind.payloads(self.n)
+        payloads["time_unix_usec"] = tel.time_usec
+        payloads["time_boot_ms"] = tel.time_boot_ms
+        rows = self._agent_rows
+        seqs = self._seqs()
+        frames = self.outbox.frames_of(M.MAVLINK_MSG_ID_SYSTEM_TIME, payloads, rows, seqs)
+        self._set_seqs(seqs)
+        for k, v in enumerate(self.vehicles):
+            v.agent.send_frames(*frames.row(2 * k + 1))
 
     # ----- waiting ------------------------------------------------------------------------
     def serve(self, timeout_s: float) -> None:
