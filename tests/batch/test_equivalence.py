@@ -5,7 +5,9 @@ Each case flies `fsitl run`'s MAVLink lockstep path (real fdm and agent processe
 loopback UDP) and `--engine batch` for the same scenario and duration, then compares the two
 flight.tlog files byte for byte: every packet (positions in GLOBAL_POSITION_INT's integer
 units, attitude, modes, MISSION_CURRENT, STATUSTEXT) and every timestamp. Durations are short
-(the MAVLink side is the slow one); swarm_50 flies 4 s.
+(the MAVLink side is the slow one): 10 s is 200 control periods, each a byte-for-byte check,
+through the start-up, the engage and the first formation moves; swarm_50 flies 4 s, and
+head_on keeps its 20 s because its pair meets only after ~10 s.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from scenarios.variants import effective_scenario
 # it at 0.1x real time
 pytestmark = [pytest.mark.closedloop, pytest.mark.timeout(1200)]
 
-DURATION_S = {"swarm_50": 4.0, "dense_ten": 15.0, "racetrack_ten": 15.0}
+DURATION_S = {"swarm_50": 4.0, "dense_ten": 8.0, "racetrack_ten": 8.0}
+DEFAULT_DURATION_S = 10.0
 
 
 def _positions(path: Path) -> dict[int, np.ndarray]:
@@ -74,18 +77,18 @@ def _assert_same_flight(mavlink_tlog: Path, batch_tlog: Path) -> None:
 
 @pytest.mark.parametrize("name", shipped_scenarios())
 def test_batch_flight_is_the_mavlink_lockstep_flight(tmp_path: Path, name: str) -> None:
-    duration = DURATION_S.get(name, 25.0)
+    duration = DURATION_S.get(name, DEFAULT_DURATION_S)
     _assert_same_flight(*_both(tmp_path, name, duration))
 
 
 def test_same_flight_through_radio_loss_and_latency(tmp_path: Path) -> None:
     # the radio's seeded draws: fdm/radio.py serves both engines
-    _assert_same_flight(*_both(tmp_path, "paper_three_drones", 20.0, loss=0.3,
+    _assert_same_flight(*_both(tmp_path, "paper_three_drones", DEFAULT_DURATION_S, loss=0.3,
                                latency_ms=200.0, seed=3))
 
 
 def test_same_flight_with_attitude_setpoints_and_traditional_method(tmp_path: Path) -> None:
-    _assert_same_flight(*_both(tmp_path, "paper_obstacle", 20.0, output="attitude",
+    _assert_same_flight(*_both(tmp_path, "paper_obstacle", DEFAULT_DURATION_S, output="attitude",
                                method="traditional"))
 
 

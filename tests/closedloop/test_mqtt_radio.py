@@ -171,7 +171,10 @@ def _all_guided_after_engaging(flight: FlightLog) -> None:
 
 def test_broker_killed_in_lockstep_costs_one_wait_and_the_flight_ends(
         mosquitto: Mosquitto, tmp_path: Path) -> None:
-    duration_s, kill_at_s = 20.0, 6.0
+    # Flying on without a radio, lockstep runs at the UDP pace (~8 simulated s per wall s on
+    # an idle machine), and the agents' reconnect back-off (0.5, 1, 2 s) reaches the broker
+    # 3.5 s after the kill: 20 s ended the flight first on an idle machine, 60 s does not.
+    duration_s, kill_at_s = 60.0, 6.0
     out = tmp_path / "run"
     _fly_through_outage(mosquitto, out, duration_s, kill_at_s, 3.0, (),
                         under_way_timeout_s=300, exit_timeout_s=600)

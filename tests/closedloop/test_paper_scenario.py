@@ -25,9 +25,9 @@ DURATION_S = 120.0
 CONVERGED_BY_S = {"velocity": 80.0, "attitude": 110.0}
 
 
-def _fly(tmp_path: Path, name: str, output: str = "velocity",
-         method: str = "improved") -> tuple[RunResult, FlightLog]:
-    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=DURATION_S)
+def _fly(tmp_path: Path, name: str, output: str = "velocity", method: str = "improved",
+         duration_s: float = DURATION_S) -> tuple[RunResult, FlightLog]:
+    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=duration_s)
     result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / name, method=method,
                            output=output))
     assert result.ok, f"processes failed: {result.failed} {result.returncodes}"
@@ -74,9 +74,17 @@ def test_paper_scenario_attitude_output(tmp_path: Path) -> None:
                      CONVERGED_BY_S["attitude"])
 
 
+AGAIN_S = 30.0
+
+
 def test_lockstep_runs_are_identical(velocity_run: tuple[RunResult, FlightLog],
                                      tmp_path: Path) -> None:
-    again, _ = _fly(tmp_path, "again")
+    # The second run is shorter: a lockstep flight's tlog only grows with its duration (the
+    # shorter flight's file is the longer one's first bytes), so any difference between two
+    # runs within these 30 s (600 control periods) shows as a byte that differs.
+    again, _ = _fly(tmp_path, "again", duration_s=AGAIN_S)
     first = velocity_run[0].tlog.read_bytes()
-    assert len(first) > 100_000
-    assert again.tlog.read_bytes() == first
+    second = again.tlog.read_bytes()
+    assert len(first) > 100_000 and len(second) > 100_000
+    assert len(second) < len(first)
+    assert first[:len(second)] == second

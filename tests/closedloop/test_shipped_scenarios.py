@@ -169,10 +169,12 @@ def _manoeuvre_checks(f: Flight, recovery_bound_s: float) -> None:
         assert m.recovery_s <= recovery_bound_s, m
 
 
-@pytest.mark.timeout(900)  # 400 s simulated: ~1 min idle, several on a loaded machine
+@pytest.mark.timeout(900)  # 300 s simulated: ~45 s idle, several minutes on a loaded machine
 def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None:
-    # Measured (400 s, tuned gains as the scenario declares): see README "Manoeuvres".
-    f = _fly(root, "paper_turns", 400.0)
+    # Measured (400 s, tuned gains as the scenario declares): see README "Manoeuvres". The
+    # reversal, the last manoeuvre, ends at 260.7 s (recovered 2 s later): 300 s leaves the
+    # whole 30 s recovery bound after it (`fsitl run paper_turns --duration 300`).
+    f = _fly(root, "paper_turns", 300.0)
     _manoeuvre_checks(f, 30.0)
     headings = sorted(round(m.heading_change_deg) for m in f.report.manoeuvres
                       if m.kind != "climb" and abs(m.heading_change_deg) > 45.0)
@@ -186,8 +188,10 @@ def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None
 
 @pytest.mark.timeout(900)
 def test_climb_turn_climbs_and_turns_in_formation(root: Path) -> None:
-    # Measured (200 s): see README "Manoeuvres". The leader ends 50 m up, heading east.
-    f = _fly(root, "climb_turn", 200.0)
+    # Measured (200 s): see README "Manoeuvres". The leader ends 50 m up, heading east. The
+    # climbing turn ends at 109 s (recovered 12.7 s later), all three within 0.1 m of 350 m
+    # from 120 s on: 150 s leaves the whole 30 s recovery bound after it.
+    f = _fly(root, "climb_turn", 150.0)
     _manoeuvre_checks(f, 30.0)
     alt = f.track.positions_m[:, :, 2]
     assert float(np.min(alt[-1])) > 345.0, alt[-1]

@@ -129,6 +129,13 @@ def stop_process() -> Iterator[Callable[[subprocess.Popen[bytes]], None]]:
     procs: list[subprocess.Popen[bytes]] = []
     yield procs.append
     for proc in procs:
+        # a client reading commands from a pipe (MAVProxy) quits on EOF but ignores SIGINT:
+        # without this, _stop waited its whole 5 s before the SIGKILL
+        if proc.stdin is not None and not proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                proc.stdin.close()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=5)
         _stop(proc)
 
 
