@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.flights import SharedFlights
 from tests.mosquitto import MOSQUITTO, Mosquitto
 
 
@@ -21,3 +22,9 @@ def mosquitto(tmp_path: Path) -> Iterator[Mosquitto]:
         yield broker
     finally:
         broker.stop()
+
+
+@pytest.fixture(scope="session")
+def shared_flights(tmp_path_factory: pytest.TempPathFactory) -> SharedFlights:
+    """MAVLink lockstep flights flown once per session (tests/flights.py)."""
+    return SharedFlights(tmp_path_factory.mktemp("shared-flights"))

@@ -3,11 +3,14 @@ scenario (and through radio loss + latency, and with attitude setpoints).
 
 Each case flies `fsitl run`'s MAVLink lockstep path (real fdm and agent processes over
 loopback UDP) and `--engine batch` for the same scenario and duration, then compares the two
-flight.tlog files byte for byte: every packet (positions in GLOBAL_POSITION_INT's integer
-units, attitude, modes, MISSION_CURRENT, STATUSTEXT) and every timestamp. Durations are short
-(the MAVLink side is the slow one): 10 s is 200 control periods, each a byte-for-byte check,
-through the start-up, the engage and the first formation moves; swarm_50 flies 4 s, and
-head_on keeps its 20 s because its pair meets only after ~10 s.
+flight.tlog files byte for byte (for the scenarios test_shipped_scenarios flies anyway, the
+MAVLink side is that longer flight of the session, tests/flights.py, and the batch tlog must
+be its first bytes: a lockstep tlog only grows with the duration): every packet (positions
+in GLOBAL_POSITION_INT's integer units, attitude, modes, MISSION_CURRENT, STATUSTEXT) and
+every timestamp. Durations are short (the MAVLink side is the slow one): 10 s is 200
+control periods, each a byte-for-byte check, through the start-up, the engage and the first
+formation moves; swarm_50 flies 4 s, and head_on keeps its 20 s because its pair meets only
+after ~10 s.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from gcs_tools.tlog import read_tlog
 from scenarios import load_scenario
 from scenarios.loader import shipped_scenarios
 from scenarios.variants import effective_scenario
+from tests.flights import SHIPPED_FLIGHT_S, SharedFlights, tlog_prefix_of
 
 # one MAVLink flight per case, at most ~25 s simulated, but a loaded 2-core machine may run
 # it at 0.1x real time
@@ -76,9 +80,22 @@ def _assert_same_flight(mavlink_tlog: Path, batch_tlog: Path) -> None:
 
 
 @pytest.mark.parametrize("name", shipped_scenarios())
-def test_batch_flight_is_the_mavlink_lockstep_flight(tmp_path: Path, name: str) -> None:
+def test_batch_flight_is_the_mavlink_lockstep_flight(tmp_path: Path, name: str,
+                                                    shared_flights: SharedFlights) -> None:
     duration = DURATION_S.get(name, DEFAULT_DURATION_S)
-    _assert_same_flight(*_both(tmp_path, name, duration))
+    if name not in SHIPPED_FLIGHT_S:
+        _assert_same_flight(*_both(tmp_path, name, duration))
+        return
+    scenario = effective_scenario(load_scenario(name), duration_s=duration)
+    batch = fly(RunConfig(scenario=scenario, out_dir=tmp_path / "batch", engine="batch"))
+    assert batch.ok, f"{name} batch: {batch.failed} {batch.reasons}"
+    # the whole duration flown, so the prefix compared is not a truncated flight's
+    ends_ms = [int(p[-1, 0]) for p in _positions(batch.tlog).values()]
+    assert len(ends_ms) == len(scenario.drone_ids)
+    assert min(ends_ms) >= (duration - 1.0) * 1000, ends_ms
+    mavlink = shared_flights.get(name, SHIPPED_FLIGHT_S[name]).tlog
+    _assert_same_flight(tlog_prefix_of(mavlink, batch.tlog, tmp_path / "mavlink-prefix.tlog"),
+                        batch.tlog)
 
 
 def test_same_flight_through_radio_loss_and_latency(tmp_path: Path) -> None:

@@ -38,6 +38,8 @@ from scenarios.links import MODE_GUIDED
 from scenarios.modes import decode_heartbeat
 from tests.closedloop.attacker import udp_ports_of
 from tests.closedloop.proc_tools import FSITL, REPO_ROOT, spawn, stop_all, wait_until
+from tests.hostile import corpus as hostile_corpus
+from tests.hostile import flood as send_paced
 
 pytestmark = [pytest.mark.closedloop, pytest.mark.mqtt]
 
@@ -168,8 +170,13 @@ def test_every_port_survives_hostile_input_and_a_flood(tmp_path: Path) -> None:
         ports = {**{f"fdm:{p}": p for p in fdm_ports},
                  **{f"agent{s}": base + s - 1 for s in (1, 2, 3)},
                  "record": rec_port, "monitor": mon_port, "bridge": br_port}
-        for port in ports.values():
-            _flood(port, 0.0, "corpus")
+        # the corpus, each datagram once at the flooders' pace, from here: it takes
+        # milliseconds, so a sender process per port would only add 12 interpreter start-ups
+        data = hostile_corpus()
+        rate_hz = FLOOD_HZ / FLOODERS
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+            for port in ports.values():
+                send_paced(sender, ("127.0.0.1", port), rate_hz, len(data) / rate_hz, data)
         wait_until(lambda: all(p.poll() is None for p in procs.values()), 1.0,
                    "everything alive after the corpus")
         results = []

@@ -31,10 +31,20 @@ from scenarios import load_scenario
 from scenarios.links import MODE_GUIDED
 from scenarios.mqtt import SCHEMA_DIR
 from tests.closedloop.proc_tools import REPO_ROOT, Lines
+from tests.flights import SHIPPED_FLIGHT_S, SharedFlights
 from tests.mosquitto import Mosquitto, Subscriber, free_tcp_port
 
 pytestmark = [pytest.mark.closedloop, pytest.mark.mqtt]
 LOCKSTEP_FLIGHT_S = 15.0
+PAPER_FLIGHT_S = SHIPPED_FLIGHT_S["paper_three_drones"]
+
+
+def _fdm_radio_flight(shared_flights: SharedFlights) -> FlightLog:
+    """The same scenario flown lockstep on the fdm's radio: the session's longer flight
+    (tests/flights.py), whose first seconds are the shorter flights'. Fetched before any
+    Subscriber thread runs: a flight not flown yet forks its processes here."""
+    result = shared_flights.get("paper_three_drones", PAPER_FLIGHT_S)
+    return FlightLog.load(result.tlog, load_scenario("paper_three_drones").home)
 
 
 def _positions(flight: FlightLog) -> dict[int, np.ndarray]:
@@ -83,19 +93,21 @@ def _fly_through_outage(mosquitto: Mosquitto, out: Path, duration_s: float, kill
             proc.wait()
 
 
-def test_lockstep_flight_over_mqtt_equals_the_fdm_radios(mosquitto: Mosquitto,
-                                                         tmp_path: Path) -> None:
+def test_lockstep_flight_over_mqtt_equals_the_fdm_radios(mosquitto: Mosquitto, tmp_path: Path,
+                                                         shared_flights: SharedFlights) -> None:
     scenario = load_scenario("paper_three_drones")
-    _run(tmp_path / "udp")
+    udp = _fdm_radio_flight(shared_flights)
     with Subscriber(mosquitto.port, "fsitl/#") as sub:
         _run(tmp_path / "mqtt", "--radio", "mqtt", "--broker", mosquitto.address,
              "--mqtt", mosquitto.address)
         got = sub.snapshot()
     assert (tmp_path / "mqtt" / "logs" / "mqtt-bridge.log").exists()
-    a = _positions(FlightLog.load(tmp_path / "udp" / "flight.tlog", scenario.home))
+    a = _positions(udp)
     b = _positions(FlightLog.load(tmp_path / "mqtt" / "flight.tlog", scenario.home))
     assert sorted(a) == sorted(b) == [1, 2, 3]
     for s in a:
+        # the fdm radio's flight for as long as the MQTT one: its samples up to 15 s
+        a[s] = a[s][a[s][:, 0] <= LOCKSTEP_FLIGHT_S - 0.05]
         assert a[s].shape == b[s].shape and len(a[s]) >= 10 * LOCKSTEP_FLIGHT_S
         assert np.array_equal(a[s][:, 0], b[s][:, 0])  # the same sample times
         worst = float(np.max(np.linalg.norm(a[s][:, 1:] - b[s][:, 1:], axis=1)))
@@ -116,10 +128,12 @@ def test_lockstep_flight_over_mqtt_equals_the_fdm_radios(mosquitto: Mosquitto,
     assert by_source["bridge"] >= 3 * 2 * LOCKSTEP_FLIGHT_S * 0.9
 
 
-def test_broker_killed_mid_flight_agents_fly_on_guided_and_rejoin(mosquitto: Mosquitto,
-                                                                  tmp_path: Path) -> None:
+def test_broker_killed_mid_flight_agents_fly_on_guided_and_rejoin(
+        mosquitto: Mosquitto, tmp_path: Path, shared_flights: SharedFlights) -> None:
     duration_s, kill_at_s, down_wall_s = 40.0, 10.0, 3.0
     out = tmp_path / "run"
+    reference = _fdm_radio_flight(shared_flights)
+    assert duration_s <= PAPER_FLIGHT_S
 
     def every_agent_publishes_again() -> None:
         with Subscriber(mosquitto.port, "fsitl/+/state") as after:
@@ -142,12 +156,11 @@ def test_broker_killed_mid_flight_agents_fly_on_guided_and_rejoin(mosquitto: Mos
     t, d = _pair_distances(flight)
     assert float(d[t >= 5.0].min()) > scenario.apf.r_min_m  # clear of r_min throughout
     # back in formation: the shape the same flight takes without an outage (the paper's
-    # triangle settles at about 3.9 / 3.9 / 4.8 m, not at its 4 m: it is a compromise)
-    _run(tmp_path / "reference", duration_s=duration_s)
-    t_ref, d_ref = _pair_distances(FlightLog.load(tmp_path / "reference" / "flight.tlog",
-                                                  scenario.home))
-    end, end_ref = d[t >= duration_s - 3.0].mean(axis=0), d_ref[t_ref >= duration_s - 3.0].mean(
-        axis=0)
+    # triangle settles at about 3.9 / 3.9 / 4.8 m, not at its 4 m: it is a compromise), the
+    # reference's same 3 s of flight
+    t_ref, d_ref = _pair_distances(reference)
+    end = d[t >= duration_s - 3.0].mean(axis=0)
+    end_ref = d_ref[(t_ref >= duration_s - 3.0) & (t_ref <= t[-1])].mean(axis=0)
     assert np.all(np.abs(end - end_ref) <= 0.25), (end, end_ref)
 
 

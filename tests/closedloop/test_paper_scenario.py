@@ -15,6 +15,7 @@ from gcs_tools.run import RunConfig, RunResult, fly
 from gcs_tools.tlog import FlightLog
 from scenarios import load_scenario
 from scenarios.variants import effective_scenario
+from tests.flights import SHIPPED_FLIGHT_S, SharedFlights
 
 pytestmark = pytest.mark.closedloop
 
@@ -35,8 +36,11 @@ def _fly(tmp_path: Path, name: str, output: str = "velocity", method: str = "imp
 
 
 @pytest.fixture(scope="module")
-def velocity_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunResult, FlightLog]:
-    return _fly(tmp_path_factory.mktemp("paper"), "velocity")
+def velocity_run(shared_flights: SharedFlights) -> tuple[RunResult, FlightLog]:
+    # the session's flight: test_shipped_scenarios and test_equivalence use it too
+    assert SHIPPED_FLIGHT_S["paper_three_drones"] == DURATION_S
+    result = shared_flights.get("paper_three_drones", DURATION_S)
+    return result, FlightLog.load(result.tlog, load_scenario("paper_three_drones").home)
 
 
 def _check_formation(flight: FlightLog, converged_by_s: float) -> None:

@@ -1,7 +1,9 @@
 """Every shipped scenario flown closed loop (fdm + agents over loopback UDP, lockstep).
 
 One flight per scenario (two for the intruder: improved vs no-velocity-term), shortened with
-``RunConfig.duration_s`` so the file stays well under 3 minutes on 2 cores. The bounds are
+``RunConfig.duration_s`` (tests/flights.py SHIPPED_FLIGHT_S) so the file stays well under 3
+minutes on 2 cores; the flights are shared for the session (test_paper_scenario and
+tests/batch/test_equivalence fly them too). The bounds are
 the measured figures (lockstep is deterministic) with a margin, stated next to each:
 `python3 -m gcs_tools run SCENARIO --duration S [--method M]` reproduces them.
 """
@@ -9,7 +11,6 @@ the measured figures (lockstep is deterministic) with a margin, stated next to e
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,10 +26,10 @@ from gcs_tools.metrics import (
     obstacle_clearance_series_m,
     pair_distances,
 )
-from gcs_tools.run import RunConfig, fly
 from gcs_tools.tlog import FlightLog
 from scenarios import Scenario, load_scenario
 from scenarios.variants import effective_scenario
+from tests.flights import SHIPPED_FLIGHT_S, SharedFlights
 
 pytestmark = pytest.mark.closedloop
 
@@ -43,11 +44,10 @@ class Flight:
     min_pair_m: np.ndarray  # closest pair at each grid time, m
 
 
-def _fly(root: Path, name: str, duration_s: float, method: str = "improved") -> Flight:
+def _fly(flights: SharedFlights, name: str, method: str = "improved") -> Flight:
+    duration_s = SHIPPED_FLIGHT_S[name]
     scenario = effective_scenario(load_scenario(name), duration_s=duration_s)
-    result = fly(RunConfig(scenario=scenario, out_dir=root / f"{name}-{method}", method=method,
-                           ))
-    assert result.ok, f"{name}: processes failed: {result.failed} {result.returncodes}"
+    result = flights.get(name, duration_s, method)
     flight = FlightLog.load(result.tlog, scenario.home)
     track = fleet_track(flight, scenario.leader_id)
     assert track.sysids == tuple(sorted(scenario.drone_ids))
@@ -72,25 +72,21 @@ def _no_collisions(flight: Flight) -> None:
     assert flight.report.min_separation_m > COLLISION_DISTANCE_M
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("shipped")
-
-
-def test_paper_three_drones_separates_from_its_close_start(root: Path) -> None:
-    # Measured (15 s): min separation 1.977 m (the 1.98 m start), below r_min until 0.2 s,
-    # every pair above 3 m from 0.9 s on. The long-run formation is test_paper_scenario's.
-    f = _fly(root, "paper_three_drones", 15.0)
+def test_paper_three_drones_separates_from_its_close_start(shared_flights: SharedFlights) -> None:
+    # Measured (15 s, 40 s): min separation 1.977 m (the 1.98 m start), below r_min until
+    # 0.2 s, every pair above 3 m from 0.9 s on (3.85 m from 3 s to 40 s). Flown on
+    # test_paper_scenario's 120 s flight, whose converged formation that file checks.
+    f = _fly(shared_flights, "paper_three_drones")
     _no_collisions(f)
     assert f.report.min_separation_m == pytest.approx(1.98, abs=0.02)  # never worse than start
     assert _last_time_below(f, f.scenario.apf.r_min_m) <= 1.0
     assert _last_time_below(f, 3.0) <= 3.0
 
 
-def test_paper_obstacle_formation_passes_the_sphere(root: Path) -> None:
+def test_paper_obstacle_formation_passes_the_sphere(shared_flights: SharedFlights) -> None:
     # Measured (45 s, sphere reached ~33 s): clearance 4.15 m from the surface (r_min_o 3 m);
     # no-velocity-term, same seed, enters it (-3.7 m; `--method no-velocity-term`).
-    f = _fly(root, "paper_obstacle", 45.0)
+    f = _fly(shared_flights, "paper_obstacle")
     _no_collisions(f)
     clearance = f.report.obstacle_clearance_m
     assert clearance is not None
@@ -104,11 +100,11 @@ def _intruder_clearance(f: Flight) -> float:
     return f.report.obstacle_clearance_m
 
 
-def test_intruder_velocity_term_keeps_the_formation_out(root: Path) -> None:
+def test_intruder_velocity_term_keeps_the_formation_out(shared_flights: SharedFlights) -> None:
     # Measured (42 s; the 25 m/s intruder meets the formation at ~35 s, closing at 43 m/s):
     # improved 1.74 m clearance, no-velocity-term -0.34 m (inside the sphere), same seed.
-    improved = _fly(root, "intruder", 42.0)
-    ablated = _fly(root, "intruder", 42.0, method="no-velocity-term")
+    improved = _fly(shared_flights, "intruder")
+    ablated = _fly(shared_flights, "intruder", method="no-velocity-term")
     for f in (improved, ablated):
         _no_collisions(f)
     c_on, c_off = _intruder_clearance(improved), _intruder_clearance(ablated)
@@ -122,11 +118,12 @@ def test_intruder_velocity_term_keeps_the_formation_out(root: Path) -> None:
     assert 0 < k < series.shape[0] - 1
 
 
-def test_dense_ten_opens_out_without_collisions_and_settles(root: Path) -> None:
+def test_dense_ten_opens_out_without_collisions_and_settles(
+        shared_flights: SharedFlights) -> None:
     # Measured (25 s): start 1.80 m (two pairs below r_min), last below r_min at 0.4 s,
     # closest pair above 3 m from 5.7 s; formation-pair error max |d - d_ij| / d_ij 0.66 at
     # 10 s -> 0.42 at 25 s (-> 0.17 at 60 s: the article's k gives a ~26 s time constant).
-    f = _fly(root, "dense_ten", 25.0)
+    f = _fly(shared_flights, "dense_ten")
     _no_collisions(f)
     assert _last_time_below(f, f.scenario.apf.r_min_m) <= 2.0
     assert _last_time_below(f, 3.0) <= 8.0
@@ -142,17 +139,16 @@ def test_dense_ten_opens_out_without_collisions_and_settles(root: Path) -> None:
     assert at_end < 0.75 * at_10, (at_10, at_end)
 
 
-def test_swarm_50_flies_without_collisions(root: Path) -> None:
+def test_swarm_50_flies_without_collisions(shared_flights: SharedFlights) -> None:
     # Measured (10 s, 50 agents in 4 host processes; also 20 s): min separation 2.83 m (the
     # start's closest pair, 2.84 m), never below r_min, no collision.
-    f = _fly(root, "swarm_50", SWARM_DURATION_S)
+    f = _fly(shared_flights, "swarm_50")
     _no_collisions(f)
     assert f.report.min_separation_m is not None
     assert f.report.min_separation_m > SWARM_MIN_SEPARATION_M
     assert _last_time_below(f, f.scenario.apf.r_min_m) < 0.0  # never below r_min
 
 
-SWARM_DURATION_S = 10.0  # 50 agents: ~35 s of wall time on 2 cores
 SWARM_MIN_SEPARATION_M = 2.5
 
 
@@ -170,11 +166,12 @@ def _manoeuvre_checks(f: Flight, recovery_bound_s: float) -> None:
 
 
 @pytest.mark.timeout(900)  # 300 s simulated: ~45 s idle, several minutes on a loaded machine
-def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None:
+def test_paper_turns_keeps_its_slots_through_every_manoeuvre(
+        shared_flights: SharedFlights) -> None:
     # Measured (400 s, tuned gains as the scenario declares): see README "Manoeuvres". The
     # reversal, the last manoeuvre, ends at 260.7 s (recovered 2 s later): 300 s leaves the
     # whole 30 s recovery bound after it (`fsitl run paper_turns --duration 300`).
-    f = _fly(root, "paper_turns", 300.0)
+    f = _fly(shared_flights, "paper_turns")
     _manoeuvre_checks(f, 30.0)
     headings = sorted(round(m.heading_change_deg) for m in f.report.manoeuvres
                       if m.kind != "climb" and abs(m.heading_change_deg) > 45.0)
@@ -187,11 +184,11 @@ def test_paper_turns_keeps_its_slots_through_every_manoeuvre(root: Path) -> None
 
 
 @pytest.mark.timeout(900)
-def test_climb_turn_climbs_and_turns_in_formation(root: Path) -> None:
+def test_climb_turn_climbs_and_turns_in_formation(shared_flights: SharedFlights) -> None:
     # Measured (200 s): see README "Manoeuvres". The leader ends 50 m up, heading east. The
     # climbing turn ends at 109 s (recovered 12.7 s later), all three within 0.1 m of 350 m
     # from 120 s on: 150 s leaves the whole 30 s recovery bound after it.
-    f = _fly(root, "climb_turn", 150.0)
+    f = _fly(shared_flights, "climb_turn")
     _manoeuvre_checks(f, 30.0)
     alt = f.track.positions_m[:, :, 2]
     assert float(np.min(alt[-1])) > 345.0, alt[-1]

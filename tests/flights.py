@@ -1,0 +1,63 @@
+"""MAVLink lockstep flights flown once per test session, for every test that needs the same one.
+
+One concern: a closed-loop flight (`fsitl run`'s ``fly``: fdm and agent processes over
+loopback UDP, lockstep, default agent topology) costs seconds of wall time per simulated
+second on 2 cores, and several test files fly the very same flight. ``SharedFlights.get``
+flies each (scenario, duration, method, output) once and hands every caller the result.
+Lockstep makes that sound: the same flight twice gives the same tlog, byte for byte
+(tests/closedloop/test_paper_scenario.py), and a shorter flight's tlog is the longer one's
+first bytes, which ``tlog_prefix_of`` lets a test compare with.
+
+Interface (fixture ``shared_flights`` in tests/conftest.py):
+    SharedFlights(root).get(name, duration_s, method="improved", output="velocity")
+        -> RunResult (asserted ok)
+    SHIPPED_FLIGHT_S[name]  # the duration tests/closedloop/test_shipped_scenarios.py flies
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from gcs_tools.run import RunConfig, RunResult, fly
+from scenarios import load_scenario
+from scenarios.variants import effective_scenario
+
+# The closed-loop flight of each shipped scenario that test_shipped_scenarios flies (the
+# reasons for each duration are there); test_equivalence compares the batch engine with them.
+SHIPPED_FLIGHT_S: dict[str, float] = {
+    "paper_three_drones": 120.0,  # test_paper_scenario's flight: its formation converges
+    "paper_obstacle": 45.0,
+    "intruder": 42.0,
+    "dense_ten": 25.0,
+    "swarm_50": 10.0,
+    "paper_turns": 300.0,
+    "climb_turn": 150.0,
+}
+
+
+class SharedFlights:
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._flown: dict[tuple[str, float, str, str], RunResult] = {}
+
+    def get(self, name: str, duration_s: float, method: str = "improved",
+            output: str = "velocity") -> RunResult:
+        key = (name, duration_s, method, output)
+        if key not in self._flown:
+            scenario = effective_scenario(load_scenario(name), duration_s=duration_s)
+            result = fly(RunConfig(scenario=scenario,
+                                   out_dir=self.root / f"{name}-{duration_s:g}s-{method}-{output}",
+                                   method=method, output=output))
+            assert result.ok, f"{name}: processes failed: {result.failed} {result.reasons}"
+            self._flown[key] = result
+        return self._flown[key]
+
+
+def tlog_prefix_of(longer: Path, shorter: Path, out: Path) -> Path:
+    """``longer``'s first len(shorter) bytes, written to ``out``: what the shorter flight's
+    tlog is if both are the same lockstep flight."""
+    data = longer.read_bytes()
+    n = shorter.stat().st_size
+    assert len(data) >= n, f"{longer} ({len(data)} B) is shorter than {shorter} ({n} B)"
+    out.write_bytes(data[:n])
+    return out
