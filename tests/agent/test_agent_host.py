@@ -15,9 +15,11 @@ from pathlib import Path
 import pytest
 
 from gcs_tools.ports import free_udp_block
-from gcs_tools.run import RunConfig, fly
+from gcs_tools.run import RunConfig, RunResult, fly
+from gcs_tools.tlog import FlightLog
 from scenarios import load_scenario
 from scenarios.variants import effective_scenario
+from tests.flights import SHIPPED_FLIGHT_S, SharedFlights
 
 pytestmark = pytest.mark.closedloop
 
@@ -25,22 +27,30 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 SHORT_FLIGHT_S = 10.0
 
 
-def _fly(out: Path, agents_per_process: int) -> bytes:
-    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=SHORT_FLIGHT_S)
-    result = fly(RunConfig(scenario=scenario, out_dir=out, agents_per_process=agents_per_process))
+def _check_hosts(result: RunResult, agents_per_process: int) -> None:
     assert result.ok, (result.failed, result.returncodes)
     expected = ({"agent1": [1], "agent2": [2], "agent3": [3]} if agents_per_process == 1
                 else {"agents1-3": [1, 2, 3]})
     assert result.hosts == expected
     assert set(result.returncodes) == {*expected, "fdm"}
-    return result.tlog.read_bytes()
 
 
-def test_one_host_flies_like_three_processes(tmp_path: Path) -> None:
-    separate = _fly(tmp_path / "k1", 1)
-    hosted = _fly(tmp_path / "k3", 3)
-    # 10 s of telemetry from 3 vehicles: far more than a stalled lockstep would record
-    assert len(separate) > 50_000
+def test_one_host_flies_like_three_processes(tmp_path: Path,
+                                             shared_flights: SharedFlights) -> None:
+    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=SHORT_FLIGHT_S)
+    result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / "k3", agents_per_process=3))
+    _check_hosts(result, 3)
+    hosted = result.tlog.read_bytes()
+    # one process per agent: the session's longer lockstep flight (tests/flights.py), whose
+    # first bytes are this 10 s flight's
+    longer = shared_flights.get("paper_three_drones", SHIPPED_FLIGHT_S["paper_three_drones"])
+    _check_hosts(longer, 1)
+    separate = longer.tlog.read_bytes()[:len(hosted)]
+    # 10 s of telemetry from 3 vehicles: far more than a stalled lockstep would record, and
+    # the whole 10 s (the prefix compared is not a stalled flight's)
+    assert len(hosted) > 50_000
+    flown = FlightLog.load(result.tlog, scenario.home)
+    assert min(v.position.time_s[-1] for v in flown.vehicles.values()) >= SHORT_FLIGHT_S - 0.2
     assert hosted == separate
 
 
