@@ -38,17 +38,17 @@ def _check_hosts(result: RunResult, agents_per_process: int) -> None:
 def test_one_host_flies_like_three_processes(tmp_path: Path,
                                              shared_flights: SharedFlights) -> None:
     scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=SHORT_FLIGHT_S)
-    result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / "k3", agents_per_process=3))
-    _check_hosts(result, 3)
-    hosted = result.tlog.read_bytes()
-    # one process per agent: the session's longer lockstep flight (tests/flights.py), whose
-    # first bytes are this 10 s flight's
+    result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / "k1", agents_per_process=1))
+    _check_hosts(result, 1)
+    separate = result.tlog.read_bytes()
+    # one host: the session's longer lockstep flight (tests/flights.py flies its agents in
+    # one host), whose first bytes are this 10 s flight's
     longer = shared_flights.get("paper_three_drones", SHIPPED_FLIGHT_S["paper_three_drones"])
-    _check_hosts(longer, 1)
-    separate = longer.tlog.read_bytes()[:len(hosted)]
+    _check_hosts(longer, 3)
+    hosted = longer.tlog.read_bytes()[:len(separate)]
     # 10 s of telemetry from 3 vehicles: far more than a stalled lockstep would record, and
     # the whole 10 s (the prefix compared is not a stalled flight's)
-    assert len(hosted) > 50_000
+    assert len(separate) > 50_000
     flown = FlightLog.load(result.tlog, scenario.home)
     assert min(v.position.time_s[-1] for v in flown.vehicles.values()) >= SHORT_FLIGHT_S - 0.2
     assert hosted == separate

@@ -16,7 +16,6 @@ after ~10 s.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,12 @@ from gcs_tools.tlog import read_tlog
 from scenarios import load_scenario
 from scenarios.loader import shipped_scenarios
 from scenarios.variants import effective_scenario
-from tests.flights import SHIPPED_FLIGHT_S, SharedFlights, tlog_prefix_of
+from tests.flights import (
+    SHIPPED_FLIGHT_S,
+    SharedFlights,
+    hosted_agents_per_process,
+    tlog_prefix_of,
+)
 
 # one MAVLink flight per case, at most ~25 s simulated, but a loaded 2-core machine may run
 # it at 0.1x real time
@@ -53,10 +57,9 @@ def _both(tmp_path: Path, name: str, duration_s: float, **overrides: object) -> 
                                   **overrides)  # type: ignore[arg-type]
     tlogs = []
     for engine in ("mavlink", "batch"):
-        # two agent hosts above three drones: byte-identical to one process per agent
-        # (README), and far fewer interpreters to start on a loaded machine
-        per_process = None if len(scenario.drone_ids) <= 3 else math.ceil(
-            len(scenario.drone_ids) / 2)
+        # agent hosts (one for three drones, two above): byte-identical to one process per
+        # agent (README, tests/agent/test_agent_host.py), and fewer interpreters to start
+        per_process = hosted_agents_per_process(len(scenario.drone_ids))
         result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / engine, method=method,
                                output=output, engine=engine,
                                agents_per_process=per_process))

@@ -35,7 +35,9 @@ from tests.flights import SHIPPED_FLIGHT_S, SharedFlights
 from tests.mosquitto import Mosquitto, Subscriber, free_tcp_port
 
 pytestmark = [pytest.mark.closedloop, pytest.mark.mqtt]
-LOCKSTEP_FLIGHT_S = 15.0
+# 160 lockstep periods, each waiting for the neighbours' states through the broker (the slow
+# part of this file: MQTT lockstep runs far slower than the fdm radio's)
+LOCKSTEP_FLIGHT_S = 8.0
 PAPER_FLIGHT_S = SHIPPED_FLIGHT_S["paper_three_drones"]
 
 
@@ -184,12 +186,14 @@ def _all_guided_after_engaging(flight: FlightLog) -> None:
 
 def test_broker_killed_in_lockstep_costs_one_wait_and_the_flight_ends(
         mosquitto: Mosquitto, tmp_path: Path) -> None:
-    # Flying on without a radio, lockstep runs at the UDP pace (~8 simulated s per wall s on
-    # an idle machine), and the agents' reconnect back-off (0.5, 1, 2 s) reaches the broker
-    # 3.5 s after the kill: 20 s ended the flight first on an idle machine, 60 s does not.
-    duration_s, kill_at_s = 60.0, 6.0
+    # The agents' reconnect attempts come 0.5, 1.5, 3.5 s after the kill (back-off 0.5, 1,
+    # 2 s), and once a wait has timed out (1 s) lockstep flies on at the UDP pace, ~8
+    # simulated s per wall s on an idle machine: a 3 s outage (reconnect at 3.5 s) let the
+    # 14 s left end before the reconnection. Down 1.1 s, longer than the wait, the
+    # reconnection comes at 1.5 s, about 4 simulated s later.
+    duration_s, kill_at_s, down_wall_s = 20.0, 6.0, 1.1
     out = tmp_path / "run"
-    _fly_through_outage(mosquitto, out, duration_s, kill_at_s, 3.0, (),
+    _fly_through_outage(mosquitto, out, duration_s, kill_at_s, down_wall_s, (),
                         under_way_timeout_s=300, exit_timeout_s=600)
     flight = FlightLog.load(out / "flight.tlog", load_scenario("paper_three_drones").home)
     assert min(v.last_time_s for v in flight.vehicles.values()) >= duration_s - 1.0

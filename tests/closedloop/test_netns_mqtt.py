@@ -26,7 +26,9 @@ from tests.closedloop.test_netns import AGENT_ADDR, FDM_ADDR, Hosts, hosts  # no
 from tests.mosquitto import MOSQUITTO, Mosquitto
 
 pytestmark = [pytest.mark.closedloop, pytest.mark.netns, pytest.mark.mqtt]
-DURATION_S = 15.0
+# the start's 1.98 m pair is separated within the first second (test_shipped_scenarios), and
+# every period waits for the broker: 8 s (160 periods) shows both
+DURATION_S = 8.0
 
 
 def test_agents_on_another_host_hear_each_other_through_the_broker(

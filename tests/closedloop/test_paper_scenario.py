@@ -15,7 +15,7 @@ from gcs_tools.run import RunConfig, RunResult, fly
 from gcs_tools.tlog import FlightLog
 from scenarios import load_scenario
 from scenarios.variants import effective_scenario
-from tests.flights import SHIPPED_FLIGHT_S, SharedFlights
+from tests.flights import SHIPPED_FLIGHT_S, SharedFlights, hosted_agents_per_process
 
 pytestmark = pytest.mark.closedloop
 
@@ -26,21 +26,17 @@ DURATION_S = 120.0
 CONVERGED_BY_S = {"velocity": 80.0, "attitude": 110.0}
 
 
-def _fly(tmp_path: Path, name: str, output: str = "velocity", method: str = "improved",
-         duration_s: float = DURATION_S) -> tuple[RunResult, FlightLog]:
-    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=duration_s)
-    result = fly(RunConfig(scenario=scenario, out_dir=tmp_path / name, method=method,
-                           output=output))
-    assert result.ok, f"processes failed: {result.failed} {result.returncodes}"
-    return result, FlightLog.load(result.tlog, scenario.home)
+def _shared(flights: SharedFlights, output: str) -> tuple[RunResult, FlightLog]:
+    # the session's flights (tests/flights.py): test_shipped_scenarios, test_equivalence and
+    # the MQTT radio's tests use the velocity one too
+    result = flights.get("paper_three_drones", DURATION_S, output=output)
+    return result, FlightLog.load(result.tlog, load_scenario("paper_three_drones").home)
 
 
 @pytest.fixture(scope="module")
 def velocity_run(shared_flights: SharedFlights) -> tuple[RunResult, FlightLog]:
-    # the session's flight: test_shipped_scenarios and test_equivalence use it too
     assert SHIPPED_FLIGHT_S["paper_three_drones"] == DURATION_S
-    result = shared_flights.get("paper_three_drones", DURATION_S)
-    return result, FlightLog.load(result.tlog, load_scenario("paper_three_drones").home)
+    return _shared(shared_flights, "velocity")
 
 
 def _check_formation(flight: FlightLog, converged_by_s: float) -> None:
@@ -73,9 +69,8 @@ def test_paper_scenario_velocity_output(velocity_run: tuple[RunResult, FlightLog
     _check_formation(velocity_run[1], CONVERGED_BY_S["velocity"])
 
 
-def test_paper_scenario_attitude_output(tmp_path: Path) -> None:
-    _check_formation(_fly(tmp_path, "attitude", output="attitude")[1],
-                     CONVERGED_BY_S["attitude"])
+def test_paper_scenario_attitude_output(shared_flights: SharedFlights) -> None:
+    _check_formation(_shared(shared_flights, "attitude")[1], CONVERGED_BY_S["attitude"])
 
 
 AGAIN_S = 30.0
@@ -85,8 +80,13 @@ def test_lockstep_runs_are_identical(velocity_run: tuple[RunResult, FlightLog],
                                      tmp_path: Path) -> None:
     # The second run is shorter: a lockstep flight's tlog only grows with its duration (the
     # shorter flight's file is the longer one's first bytes), so any difference between two
-    # runs within these 30 s (600 control periods) shows as a byte that differs.
-    again, _ = _fly(tmp_path, "again", duration_s=AGAIN_S)
+    # runs within these 30 s (600 control periods) shows as a byte that differs. The agents
+    # fly in the hosts the first run's did: one run twice, nothing else changed.
+    scenario = effective_scenario(load_scenario("paper_three_drones"), duration_s=AGAIN_S)
+    again = fly(RunConfig(scenario=scenario, out_dir=tmp_path / "again",
+                          agents_per_process=hosted_agents_per_process(3)))
+    assert again.ok, f"processes failed: {again.failed} {again.returncodes}"
+    assert again.hosts == velocity_run[0].hosts
     first = velocity_run[0].tlog.read_bytes()
     second = again.tlog.read_bytes()
     assert len(first) > 100_000 and len(second) > 100_000
