@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
-from tests.flights import SharedFlights
 from tests.mosquitto import MOSQUITTO, Mosquitto
+
+if TYPE_CHECKING:
+    from tests.flights import SharedFlights
 
 
 @pytest.fixture
@@ -27,4 +30,7 @@ def mosquitto(tmp_path: Path) -> Iterator[Mosquitto]:
 @pytest.fixture(scope="session")
 def shared_flights(tmp_path_factory: pytest.TempPathFactory) -> SharedFlights:
     """MAVLink lockstep flights flown once per session (tests/flights.py)."""
+    # imported here: gcs_tools.run costs ~1 s to import, and most sessions never fly
+    from tests.flights import SharedFlights
+
     return SharedFlights(tmp_path_factory.mktemp("shared-flights"))
