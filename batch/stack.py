@@ -15,12 +15,14 @@ there) and its constant latency; tick 0 arms and engages each vehicle as an agen
 float32 as on the wire. The GCS link's GLOBAL_POSITION_INT, VFR_HUD and SERVO_OUTPUT_RAW
 streams are kept as arrays at their rates, and each run is reported from them (FlightLog via
 gcs_tools' flight_from_arrays, in the caller). It is not bit for bit the per-run flight:
-agent/vector.py sums neighbours in another order, so runs agree to rounding and then to
-whatever the flight's dynamics make of it (tests/batch/test_stack.py bounds it).
+agent/vector.py sums a neighbourhood's weights in another order above 8 neighbours, so in
+general runs agree to rounding and then to whatever the flight's dynamics make of it; in
+every case tests/batch/test_stack.py flies, the integers are identical.
 
-Not covered, by ``unsupported``: what agent/vector.py does not fly, radio duplication or
-jitter (not scenario options), mission uploads (the leader of a consensus scenario flies its
-route's carrot, whatever the vehicle's mission).
+Not covered, by ``unsupported``: what agent/vector.py does not fly (ORCA, CBF, attitude
+output), radio duplication or jitter (not scenario options), mission uploads (a stacked
+leader flies the scenario's route, which is what the vehicle's mission is unless a GCS
+uploads another).
 
 Interface:
     unsupported(scenario, method, output="velocity") -> str | None
