@@ -146,7 +146,11 @@ class FleetTrack:
     positions_m: FloatArray
 
     def index(self, sysid: int) -> int:
-        return self.sysids.index(sysid)
+        index: dict[int, int] | None = self.__dict__.get("_index")
+        if index is None:  # built once: a 10,000-drone report asks for every pair's indices
+            index = {s: k for k, s in enumerate(self.sysids)}
+            object.__setattr__(self, "_index", index)
+        return index[sysid]
 
 
 def fleet_track(flight: FlightLog, ref_sysid: int | None = None) -> FleetTrack:
@@ -583,7 +587,8 @@ def compute_report(
     collisions = sep.collisions
     d_all = sep.min_m[:, None] if n >= 2 else np.zeros((len(t), 0))  # manoeuvres' minimum
 
-    known = [p for p in ctx.pairs if p[0] in track.sysids and p[1] in track.sysids]
+    present = set(track.sysids)
+    known = [p for p in ctx.pairs if p[0] in present and p[1] in present]
     fi = [track.index(p[0]) for p in known]
     fj = [track.index(p[1]) for p in known]
     desired = np.array([p[2] for p in known], dtype=np.float64)
