@@ -27,7 +27,9 @@ import numpy as np
 from matplotlib.patches import Circle
 
 from gcs_tools.metrics import (
+    BRUTE_FORCE_MAX_N,
     FleetTrack,
+    FloatArray,
     MetricContext,
     all_pairs,
     context_for,
@@ -35,11 +37,13 @@ from gcs_tools.metrics import (
     fleet_track,
     obstacle_clearance_series_m,
     pair_distances,
+    separation,
 )
 from gcs_tools.rundir import load_inputs, method_beside
 from gcs_tools.tlog import FlightLog
 
 MAX_PAIR_LINES = 12
+MAX_TRAJECTORY_DRONES = 100  # above, an evenly spaced sample (and the leader) is drawn
 MAX_TRACKING_DRONES = 8
 MAX_LEGEND = 10
 
@@ -92,7 +96,13 @@ def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: P
     leader = flight.vehicles.get(ctx.leader_id) if ctx.leader_id is not None else None
     xs: list[float] = []
     ys: list[float] = []
-    for s, v in flight.vehicles.items():
+    shown = list(flight.vehicles)
+    if n > MAX_TRAJECTORY_DRONES:  # a line per drone of 10,000 takes minutes and shows ink
+        keep = set(np.linspace(0, n - 1, MAX_TRAJECTORY_DRONES).round().astype(int).tolist())
+        shown = [s for k, s in enumerate(shown) if k in keep or s == ctx.leader_id]
+        title = f"{title} ({len(shown)} of {n} drones, evenly spaced in id order)"
+    for s in shown:
+        v = flight.vehicles[s]
         p = v.position
         (line,) = top.plot(p.y_m, p.x_m, lw=1.2, label=_label(ctx, s))
         color = line.get_color()
@@ -163,16 +173,30 @@ def plot_pair_distances(
     fig, ax = plt.subplots(figsize=(11, 5))
     shade_manoeuvres(ax, manoeuvres_s or [])
     t = track.time_s
-    ii, jj = all_pairs(len(track.sysids))
+    n = len(track.sysids)
+    closest: FloatArray | None = None
+    if n <= BRUTE_FORCE_MAX_N:
+        ii, jj = all_pairs(n)
+    else:  # all N(N-1)/2 series would not fit (10,000 drones: 50 M pairs): the formation's
+        # pairs for the band, the closest pair of all from a KD-tree per sample
+        present = set(track.sysids)
+        known = [p for p in ctx.pairs if p[0] in present and p[1] in present]
+        ii = np.array([track.index(p[0]) for p in known], dtype=np.intp)
+        jj = np.array([track.index(p[1]) for p in known], dtype=np.intp)
+        closest = separation(track.positions_m, ctx.r_min_m,
+                             2 * ctx.collision_radius_m).min_m
     d = pair_distances(track.positions_m, ii, jj)
-    if d.shape[1] <= MAX_PAIR_LINES:
+    if d.shape[1] <= MAX_PAIR_LINES and closest is None:
         for p in range(d.shape[1]):
             ax.plot(t, d[:, p], lw=1.2,
                     label=f"{track.sysids[ii[p]]}-{track.sysids[jj[p]]}")
     elif d.size:
-        ax.fill_between(t, d.min(axis=1), d.max(axis=1), alpha=0.25, label="min..max of pairs")
-        ax.plot(t, np.median(d, axis=1), lw=1.2, label="median pair")
-        ax.plot(t, d.min(axis=1), lw=1.0, color="C3", label="closest pair")
+        which = "formation pairs" if closest is not None else "pairs"
+        ax.fill_between(t, d.min(axis=1), d.max(axis=1), alpha=0.25,
+                        label=f"min..max of {which}")
+        ax.plot(t, np.median(d, axis=1), lw=1.2, label=f"median of {which}")
+        ax.plot(t, d.min(axis=1) if closest is None else closest, lw=1.0, color="C3",
+                label="closest pair")
     ax.axhline(ctx.r_min_m, color="red", ls="--", lw=1, label=f"r_min {ctx.r_min_m:g} m")
     ax.axhline(2 * ctx.collision_radius_m, color="black", ls=":", lw=1,
                label=f"collision {2 * ctx.collision_radius_m:g} m")

@@ -106,3 +106,38 @@ def test_fifty_drones_envelope(tmp_path: Path) -> None:
     assert rep.min_separation_m == pytest.approx(chord, abs=0.03)
     assert rep.convergence_time_s == 0.0 and len(rep.control_effort) == n
     assert (tmp_path / "o" / "pair_distances.png").read_bytes().startswith(PNG)
+
+
+def test_plots_of_a_fleet_beyond_the_brute_force_limit(tmp_path: Path) -> None:
+    # 300 drones: all N(N-1)/2 pair series are not computed (at 10,000 they would need
+    # 112 GiB), trajectories show an evenly spaced sample; every figure is still written
+    import numpy as np
+
+    from gcs_tools.flight_arrays import flight_from_arrays
+    from gcs_tools.metrics import BRUTE_FORCE_MAX_N, context_for
+    from gcs_tools.plot import MAX_TRAJECTORY_DRONES, write_plots
+    from scenarios.loader import parse_scenario
+
+    n = 300
+    assert n > BRUTE_FORCE_MAX_N and n > MAX_TRAJECTORY_DRONES
+    sc = parse_scenario({
+        "name": "grid300", "duration_s": 2.0,
+        "home": {"lat_deg": 30.0, "lon_deg": 120.0, "alt_m": 0.0},
+        "route": [{"x_m": 0.0, "y_m": 0.0, "alt_m": 300.0},
+                  {"x_m": 5000.0, "y_m": 0.0, "alt_m": 300.0}],
+        "topology": {"range_m": 4.5},
+        "formation": {"generate": {"shape": "grid", "count": n, "spacing_m": 4.0}}},
+        source="test")
+    t = np.arange(20) * 0.1
+    start = sc.start_positions_m()
+    lat = 30.0 + start[:, 0] / 111_000.0
+    lon = 120.0 + start[:, 1] / 96_000.0
+    gpi = np.zeros((len(t), n, 6), dtype=np.int64)
+    gpi[..., 0] = np.round(lat * 1e7)
+    gpi[..., 1] = np.round(lon * 1e7)[None, :] + (t[:, None] * 18.0 / 96_000.0 * 1e7).astype(int)
+    gpi[..., 2] = 300_000
+    gpi[..., 4] = 1800
+    flight = flight_from_arrays(tmp_path / "f.npz", sc.drone_ids, t, gpi, sc.home)
+    write_plots(flight, context_for(sc, flight), tmp_path, "improved", 0)
+    for name in ("trajectories.png", "pair_distances.png", "tracking.png"):
+        assert (tmp_path / name).stat().st_size > 10_000, name
