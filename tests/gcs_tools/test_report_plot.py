@@ -128,7 +128,7 @@ def test_plots_of_a_fleet_beyond_the_brute_force_limit(tmp_path: Path) -> None:
         "topology": {"range_m": 4.5},
         "formation": {"generate": {"shape": "grid", "count": n, "spacing_m": 4.0}}},
         source="test")
-    t = np.arange(20) * 0.1
+    t = np.arange(20, dtype=np.float64) * 0.1
     start = sc.start_positions_m()
     lat = 30.0 + start[:, 0] / 111_000.0
     lon = 120.0 + start[:, 1] / 96_000.0
