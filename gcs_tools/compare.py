@@ -46,7 +46,6 @@ from scenarios.links import (
 from scenarios.loader import DEFAULT_SCENARIO
 from scenarios.variants import effective_scenario, perturbed, write_scenario
 
-
 # Starts are kept this much farther apart than the collision distance: the recorded
 # GLOBAL_POSITION_INT (1e-7 deg, ~1.1 cm) can put a pair that starts 1.501 m apart at
 # 1.499 m in the tlog, which the report counts as a collision at t = 0 (3 of 1,000 paper runs
@@ -501,6 +500,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Ctrl-C interrupts a sweep (its runs stopped, the table of the finished ones written):
+    # installed explicitly, since a shell's background job (CI's, nohup's) starts with SIGINT
+    # ignored and Python then leaves it ignored, so a SIGINT would never reach the sweep
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     name = args.scenario or DEFAULT_SCENARIO
     try:
         scenario = effective_scenario(load_scenario(name), loss=args.loss,
