@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import sys
 import tempfile
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -34,6 +35,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import yaml
+
+from scenarios.loader import ScenarioError
 
 if TYPE_CHECKING:
     from scenarios import Scenario
@@ -76,9 +79,26 @@ def fly_and_report(task: RunTask) -> dict[str, Any] | None:
         return build_report(result.tlog, scenario, task.method, task.seed)
 
 
+def _failed(tasks: Sequence[RunTask], err: Exception) -> list[Outcome]:
+    """Runs that could not be flown: failed runs in the table, said once, not a crash."""
+    for line in str(err).splitlines()[:3]:
+        print(f"{tasks[0].method} seed {tasks[0].seed}"
+              f"{f' (+{len(tasks) - 1} runs)' if len(tasks) > 1 else ''}: {line}",
+              file=sys.stderr, flush=True)
+    return [(t.method, t.seed, None) for t in tasks]
+
+
+def _alone(task: RunTask) -> Outcome:
+    try:
+        return (task.method, task.seed, fly_and_report(task))
+    except (ScenarioError, ValueError) as err:
+        return _failed([task], err)[0]
+
+
 def fly_chunk(tasks: Sequence[RunTask]) -> list[Outcome]:
     """The chunk's runs: those a run stack flies (batch/stack.py), per method and duration
-    together; the others one by one."""
+    together; the others one by one. A run whose scenario cannot be flown (the method's
+    topology refused, say) is a failed run, reported on stderr."""
     from batch.stack import unsupported
     from scenarios.loader import parse_scenario
 
@@ -90,14 +110,17 @@ def fly_chunk(tasks: Sequence[RunTask]) -> list[Outcome]:
         if STACK_RUNS and unsupported(scenario, t.method) is None:
             groups.setdefault((t.method, t.duration_s), []).append((t, scenario))
         else:
-            out.append((t.method, t.seed, fly_and_report(t)))
+            out.append(_alone(t))
     for group in groups.values():
         if len(group) < STACK_MIN_RUNS:
-            out.extend((t.method, t.seed, fly_and_report(t)) for t, _ in group)
+            out.extend(_alone(t) for t, _ in group)
             continue
         for k in range(0, len(group), MAX_STACK):
-            part = group[k:k + MAX_STACK]
-            out.extend(fly_stack([t for t, _ in part], [sc for _, sc in part]))
+            part = [t for t, _ in group[k:k + MAX_STACK]]
+            try:
+                out.extend(fly_stack(part, [sc for _, sc in group[k:k + MAX_STACK]]))
+            except (ScenarioError, ValueError) as err:
+                out.extend(_failed(part, err))
     return out
 
 

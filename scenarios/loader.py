@@ -36,6 +36,11 @@ class ScenarioError(Exception):
         prefix = f"{source}: " if source else ""
         super().__init__("\n".join(prefix + e for e in self.errors))
 
+    def __reduce__(self) -> tuple[type[ScenarioError], tuple[list[str], str]]:
+        # rebuilt from its errors (a sweep's worker process sends it back pickled), not from
+        # the joined message, which the default would split into characters
+        return (ScenarioError, (self.errors, self.source))
+
 
 # libyaml's parser where PyYAML was built with it: a 10,000-drone file parses in a second
 # instead of ~40 s with the pure-Python one (same constructors, so the same data)

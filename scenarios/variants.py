@@ -69,6 +69,10 @@ def scenario_for_rule(scenario: Scenario, rule: NeighbourRule) -> Scenario:
     data = scenario.model_dump(mode="json", exclude_none=True)
     topo = data.setdefault("topology", {})
     topo["edges"] = [[i, j] for i, js in hears.items() for j in js]
+    # the edges say everything the rule hears: a range rule (and its hear_leader) would
+    # contradict them, and the schema takes one or the other
+    topo.pop("range_m", None)
+    topo.pop("hear_leader", None)
     edges = {(i, j) for i, js in hears.items() for j in js}
     if "edge_weights" in topo:
         topo["edge_weights"] = [w for w in topo["edge_weights"] if (w[0], w[1]) in edges]

@@ -120,3 +120,35 @@ def test_mavlink_engine_refuses_more_than_255_vehicles(tmp_path: Path) -> None:
         assert proc.returncode == 2, proc.stderr
         assert "sysid is one byte" in proc.stderr and "Traceback" not in proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_a_range_topology_flown_by_a_rule_that_hears_everyone() -> None:
+    # `traditional` on a generated grid: the rule's edges replace the range (the schema takes
+    # one or the other; keeping both made every such run fail to load)
+    from agent.methods import get_method
+    from scenarios.loader import parse_scenario
+    from scenarios.variants import scenario_for_rule
+
+    sc = parse_scenario({
+        "name": "g", "duration_s": 5.0, "home": {"lat_deg": 30.0, "lon_deg": 120.0, "alt_m": 0.0},
+        "route": [{"x_m": 0.0, "y_m": 0.0, "alt_m": 300.0},
+                  {"x_m": 5000.0, "y_m": 0.0, "alt_m": 300.0}],
+        "topology": {"range_m": 4.5, "hear_leader": True},
+        "formation": {"generate": {"shape": "grid", "count": 16, "spacing_m": 4.0}}},
+        source="test")
+    assert len(sc.neighbours(16)) < 15
+    flown = scenario_for_rule(sc, get_method("traditional"))
+    assert flown.topology.range_m is None
+    assert all(flown.neighbours(i) == [j for j in flown.drone_ids if j != i]
+               for i in flown.drone_ids)
+    assert scenario_for_rule(sc, get_method("improved")) is sc  # its own rule: unchanged
+
+
+def test_a_scenario_error_survives_a_process_boundary() -> None:
+    # a sweep's worker sends it back pickled: the errors must stay whole lines
+    import pickle
+
+    from scenarios.loader import ScenarioError
+
+    err = pickle.loads(pickle.dumps(ScenarioError(["topology.range_m: bad", "x: y"], "s")))
+    assert err.errors == ["topology.range_m: bad", "x: y"] and err.source == "s"
