@@ -27,6 +27,7 @@ uploads another).
 Interface:
     unsupported(scenario, method, output="velocity") -> str | None
     RunStack(scenarios, method, duration_s, autopilot=DEFAULT_AUTOPILOT)   # R scenarios
+        .agent_times() -> TickTimes   # each agent's share, after run()
         .run() -> StackResult(t_s, gpi (T, R, N, 6) int32, hud_t_s, hud (T', R, N, 4),
                               servo_t_s, servo (T'', R, N, 3), messages (R, N),
                               wall_s, agent_wall_s, ticks)
@@ -46,6 +47,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from agent import vector
 from agent.limits import Limits
 from agent.process import position_ints_to_ned
+from agent.summary import TickTimes
 from agent.vector import VectorAgents
 from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.streams import STREAM_IDS, StreamSchedule
@@ -124,6 +126,13 @@ class RunStack:
         self.delay_ticks = max(0, math.ceil((latency_s - _SLACK_S) / CONTROL_PERIOD_S - 1e-9))
         self.rngs = [np.random.default_rng(sc.seed) for sc in scenarios]
         self.n_radio_edges = len(self.agents.radio_edges)
+
+    def agent_times(self) -> TickTimes:
+        """One agent's tick count and its share of the vectorized step's CPU (the step over
+        every agent of every run), for the runs' exit summaries (agent.summary)."""
+        a = self.agents
+        share = 1.0 / (self.runs * self.n)
+        return TickTimes(a.ticks, a.compute_cpu_s * share, a.avoidance_cpu_s * share)
 
     def _merged(self) -> Scenario:
         """One scenario holding every run's drones (ids 1..R*N), for the core only: the

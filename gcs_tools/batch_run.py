@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agent.summary import TickTimes, summary_record
+from agent.summary import summary_record
 from batch.engine import BatchConfig, BatchFlight
 from batch.stack import RunStack, unsupported
 from gcs_tools import agent_summary
@@ -79,10 +79,7 @@ def _fly_stack(cfg: RunConfig, scenario: Scenario) -> RunResult:
         record.time_ms = [round(t * 1000) for t in flown.t_s]
         record.rows = list(flown.gpi[:, 0])
         record.save(result.tlog, scenario.drone_ids)
-        agents = stack.agents
-        share = 1.0 / stack.n
-        times = TickTimes(agents.ticks, agents.compute_cpu_s * share,
-                          agents.avoidance_cpu_s * share)
+        times = stack.agent_times()
         agent_summary.record(cfg.out_dir, [summary_record(s, cfg.method, times, {})
                                            for s in scenario.drone_ids])
     except KeyboardInterrupt:

@@ -176,6 +176,17 @@ def fleet_track(flight: FlightLog, ref_sysid: int | None = None) -> FleetTrack:
 # --- array-level definitions ------------------------------------------------------------
 
 
+def formation_pair_indices(track: FleetTrack, ctx: MetricContext) -> tuple[
+        npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray]:
+    """The formation pairs both of whose drones are in the track: their column indices
+    (i, j) and desired distances."""
+    present = set(track.sysids)
+    known = [p for p in ctx.pairs if p[0] in present and p[1] in present]
+    fi = np.array([track.index(p[0]) for p in known], dtype=np.intp)
+    fj = np.array([track.index(p[1]) for p in known], dtype=np.intp)
+    return fi, fj, np.array([p[2] for p in known], dtype=np.float64)
+
+
 def pair_distances(positions_m: FloatArray, ii: npt.ArrayLike, jj: npt.ArrayLike) -> FloatArray:
     """(T, P) distances between columns ii[p] and jj[p] of positions (T, N, 3)."""
     i = np.asarray(ii, dtype=np.intp)
@@ -587,11 +598,7 @@ def compute_report(
     collisions = sep.collisions
     d_all = sep.min_m[:, None] if n >= 2 else np.zeros((len(t), 0))  # manoeuvres' minimum
 
-    present = set(track.sysids)
-    known = [p for p in ctx.pairs if p[0] in present and p[1] in present]
-    fi = [track.index(p[0]) for p in known]
-    fj = [track.index(p[1]) for p in known]
-    desired = np.array([p[2] for p in known], dtype=np.float64)
+    fi, fj, desired = formation_pair_indices(track, ctx)
     d_form = pair_distances(pos, fi, fj)
     conv = convergence_time_s(t, d_form, desired)
 

@@ -35,6 +35,7 @@ from gcs_tools.metrics import (
     context_for,
     detect_manoeuvres,
     fleet_track,
+    formation_pair_indices,
     obstacle_clearance_series_m,
     pair_distances,
     separation,
@@ -179,10 +180,7 @@ def plot_pair_distances(
         ii, jj = all_pairs(n)
     else:  # all N(N-1)/2 series would not fit (10,000 drones: 50 M pairs): the formation's
         # pairs for the band, the closest pair of all from a KD-tree per sample
-        present = set(track.sysids)
-        known = [p for p in ctx.pairs if p[0] in present and p[1] in present]
-        ii = np.array([track.index(p[0]) for p in known], dtype=np.intp)
-        jj = np.array([track.index(p[1]) for p in known], dtype=np.intp)
+        ii, jj, _ = formation_pair_indices(track, ctx)
         closest = separation(track.positions_m, ctx.r_min_m,
                              2 * ctx.collision_radius_m).min_m
     d = pair_distances(track.positions_m, ii, jj)

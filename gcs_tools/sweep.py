@@ -130,7 +130,7 @@ def fly_stack(tasks: Sequence[RunTask],
 
     A stacked run keeps its report.json (no tlog, no plots): ``fsitl run`` of its
     scenario-seedK.yaml with ``--engine batch`` flies the same flight and records it."""
-    from agent.summary import TickTimes, summary_record
+    from agent.summary import summary_record
     from batch.stack import RunStack
     from gcs_tools.flight_arrays import flight_from_arrays
     from gcs_tools.metrics import compute_report, context_for
@@ -149,11 +149,7 @@ def fly_stack(tasks: Sequence[RunTask],
         result = stack.run()
     except (ValueError, FloatingPointError):
         return [(t.method, t.seed, None) for t in tasks]
-    agents = stack.agents
-    per_agent_ticks = max(1, agents.ticks)
-    share = 1.0 / (stack.runs * stack.n)  # each agent's share of the vectorized step
-    times = TickTimes(per_agent_ticks, agents.compute_cpu_s * share,
-                      agents.avoidance_cpu_s * share)
+    times = stack.agent_times()
     out: list[Outcome] = []
     for k, (task, sc) in enumerate(zip(tasks, scenarios, strict=True)):
         flight = flight_from_arrays(
