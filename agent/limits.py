@@ -1,7 +1,8 @@
 """The airframe limits an agent flies within, as its vehicle's parameters state them.
 
 Interface: ``Limits`` (from ASPD_MIN, ASPD_MAX, LIM_PTCH_DEG, LIM_ROLL_DEG via
-``Limits.from_params``), ``GRAVITY_MPS2`` and ``max_turn_rate_radps(airspeed, limits)``.
+``Limits.from_params``), ``GRAVITY_MPS2`` and ``max_turn_rate_radps(airspeed, limits)``
+(airspeed a float or an array of them).
 """
 
 from __future__ import annotations
@@ -9,6 +10,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import overload
+
+import numpy as np
+from numpy.typing import NDArray
 
 GRAVITY_MPS2 = 9.80665
 
@@ -50,6 +55,16 @@ class Limits:
         )
 
 
-def max_turn_rate_radps(airspeed_mps: float, limits: Limits) -> float:
+@overload
+def max_turn_rate_radps(airspeed_mps: float, limits: Limits) -> float: ...
+@overload
+def max_turn_rate_radps(airspeed_mps: NDArray[np.float64],
+                        limits: Limits) -> NDArray[np.float64]: ...
+def max_turn_rate_radps(airspeed_mps: float | NDArray[np.float64],
+                        limits: Limits) -> float | NDArray[np.float64]:
     """Coordinated-turn rate at the bank limit: g tan(phi_max) / V."""
-    return GRAVITY_MPS2 * math.tan(limits.roll_limit_rad) / max(airspeed_mps, 1e-6)
+    g_tan = GRAVITY_MPS2 * math.tan(limits.roll_limit_rad)
+    if isinstance(airspeed_mps, np.ndarray):
+        result: NDArray[np.float64] = g_tan / np.maximum(airspeed_mps, 1e-6)
+        return result
+    return g_tan / max(airspeed_mps, 1e-6)

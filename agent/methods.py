@@ -33,16 +33,17 @@ overriding ``neighbours`` / ``correction`` / ``velocity``) plus one line in ``ME
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.cbf import CbfConfig, CbfFilter, barriers
+from agent.cbf import CbfConfig, CbfFilter, barriers, filter_many
 from agent.field import obstacle_corrections, pair_corrections
 from agent.limits import Limits
-from agent.orca import OrcaConfig, bound_to_fixed_wing, orca_velocity
+from agent.orca import OrcaConfig, bound_to_fixed_wing, orca_velocities
 from agent.topology_row import TopologyRow
 from scenarios import Scenario
 
@@ -78,6 +79,33 @@ class Obstacles:
     @staticmethod
     def empty() -> Obstacles:
         return Obstacles(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+
+
+@dataclass(frozen=True)
+class Others:
+    """What M agents avoid, as rows: agent a's neighbours (ids ascending, as
+    NeighbourTable.fresh gives them) then the obstacles are rows bounds[a]:bounds[a + 1]."""
+
+    owner: NDArray[np.int64]  # (P,) the agent of each row
+    pos_ned_m: FloatArray  # (P, 3)
+    vel_ned_mps: FloatArray  # (P, 3)
+    obstacle_radius_m: FloatArray  # (P,) NaN: a neighbour
+    bounds: NDArray[np.int64]  # (M + 1,)
+
+    @property
+    def is_obstacle(self) -> NDArray[np.bool_]:
+        result: NDArray[np.bool_] = ~np.isnan(self.obstacle_radius_m)
+        return result
+
+    @staticmethod
+    def of(nbrs: NeighbourStates, obstacles: Obstacles) -> Others:
+        """One agent's."""
+        m, k = nbrs.ids.size, obstacles.radii_m.size
+        return Others(np.zeros(m + k, dtype=np.int64),
+                      np.vstack([nbrs.pos_ned_m, obstacles.centers_ned_m]).reshape(-1, 3),
+                      np.vstack([nbrs.vel_ned_mps, obstacles.vel_ned_mps]).reshape(-1, 3),
+                      np.concatenate([np.full(m, np.nan), obstacles.radii_m]),
+                      np.array([0, m + k], dtype=np.int64))
 
 
 @dataclass(frozen=True)
@@ -209,17 +237,23 @@ class OrcaMethod(FieldMethod):
 
     def velocity(self, v_nav: FloatArray, own: OwnState, nbrs: NeighbourStates,
                  obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray:
+        out: FloatArray = self.velocities(
+            np.asarray(v_nav, dtype=np.float64)[None, :], own.pos_ned_m[None, :],
+            own.vel_ned_mps[None, :], Others.of(nbrs, obstacles), row, envelope)[0]
+        return out
+
+    def velocities(self, v_nav: FloatArray, pos: FloatArray, vel: FloatArray, others: Others,
+                   row: TopologyRow, envelope: Envelope) -> FloatArray:
+        """``velocity`` of M agents ((M, 3) each) sharing ``row``'s field parameters."""
         own_radius = 0.5 * row.pair_params.r_min_m
-        pos = np.asarray(own.pos_ned_m, dtype=np.float64)
-        rel = np.vstack([nbrs.pos_ned_m - pos, obstacles.centers_ned_m - pos])
-        vel = np.vstack([nbrs.vel_ned_mps, obstacles.vel_ned_mps])
-        radii = np.concatenate([
-            np.full(nbrs.ids.size, own_radius),
-            np.maximum(obstacles.radii_m + row.obstacle_params.r_min_m - own_radius, 1e-3)])
+        radii = np.where(others.is_obstacle, np.maximum(
+            others.obstacle_radius_m + row.obstacle_params.r_min_m - own_radius, 1e-3),
+            own_radius)
         limits = envelope.limits
-        v = orca_velocity(np.asarray(v_nav, dtype=np.float64), own.vel_ned_mps, rel, vel,
-                          radii, own_radius, limits.airspeed_max_mps, self.cfg)
-        return bound_to_fixed_wing(v, own.vel_ned_mps, limits, envelope.heading_tau_s)
+        v = orca_velocities(v_nav, vel, others.pos_ned_m - pos[others.owner],
+                            others.vel_ned_mps, radii, others.bounds, own_radius,
+                            limits.airspeed_max_mps, self.cfg)
+        return bound_to_fixed_wing(v, vel, limits, envelope.heading_tau_s)
 
 
 class CbfMethod(FieldMethod):
@@ -233,17 +267,34 @@ class CbfMethod(FieldMethod):
     def velocity(self, v_nav: FloatArray, own: OwnState, nbrs: NeighbourStates,
                  obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray:
         v_nom = super().velocity(v_nav, own, nbrs, obstacles, row, envelope)
-        safe = np.concatenate([np.full(nbrs.ids.size, row.pair_params.r_min_m),
-                               obstacles.radii_m + row.obstacle_params.r_min_m])
-        barrier = barriers(own.pos_ned_m, np.vstack([nbrs.pos_ned_m, obstacles.centers_ned_m]),
-                           np.vstack([nbrs.vel_ned_mps, obstacles.vel_ned_mps]), safe,
-                           self.filter.cfg.alpha_per_s)
-        return self.filter.filter(v_nom, own.vel_ned_mps, barrier, envelope.limits)
+        return self.filtered(v_nom, own, nbrs, obstacles, row, envelope)
+
+    def filtered(self, v_nom: FloatArray, own: OwnState, nbrs: NeighbourStates,
+                 obstacles: Obstacles, row: TopologyRow, envelope: Envelope) -> FloatArray:
+        """The filter's part alone, on the nominal velocity."""
+        out: FloatArray = cbf_filtered(
+            [self], np.asarray(v_nom, dtype=np.float64)[None, :], own.pos_ned_m[None, :],
+            own.vel_ned_mps[None, :], Others.of(nbrs, obstacles), row, envelope)[0]
+        return out
 
     def stats(self) -> dict[str, float]:
         f = self.filter
         return {"cbf_ticks": float(f.ticks), "cbf_infeasible_ticks": float(f.infeasible_ticks),
                 "cbf_max_violation_mps": f.max_violation_mps}
+
+
+def cbf_filtered(methods: Sequence[CbfMethod], v_nom: FloatArray, pos: FloatArray,
+                 vel: FloatArray, others: Others, row: TopologyRow,
+                 envelope: Envelope) -> FloatArray:
+    """M agents' CBF filters (agent a: ``methods[a]``'s, its state) on their nominal
+    velocities ((M, 3); the field's, computed for all at once by agent/vector.py): h against
+    neighbours with d = r_min, obstacles with d = radius + the obstacle field's r_min."""
+    safe = np.where(others.is_obstacle, others.obstacle_radius_m + row.obstacle_params.r_min_m,
+                    row.pair_params.r_min_m)
+    alpha = methods[0].filter.cfg.alpha_per_s if methods else 0.0
+    barrier = barriers(pos[others.owner], others.pos_ned_m, others.vel_ned_mps, safe, alpha)
+    return filter_many([m.filter for m in methods], v_nom, vel, barrier, others.bounds,
+                       envelope.limits)
 
 
 METHODS: dict[str, Method] = {

@@ -6,8 +6,9 @@ Interface
 - ``orca_velocity(pref, own_vel, rel_pos, nbr_vel, nbr_radii, own_radius, max_speed, cfg)``:
   the velocity ORCA picks for a drone at the origin (NED, m/s) among neighbours at
   ``rel_pos`` flying ``nbr_vel``.
-- ``bound_to_fixed_wing(v, own_vel, limits, horizon_s)``: speed into [ASPD_MIN, ASPD_MAX] and
-  heading within omega_max(V) x horizon of the current course.
+- ``orca_velocities(...)``: the same for M drones, each with its rows of neighbours.
+- ``bound_to_fixed_wing(v, own_vel, limits, horizon_s)`` ((3,) or (M, 3)): speed into
+  [ASPD_MIN, ASPD_MAX] and heading within omega_max(V) x horizon of the current course.
 
 How it is used (``agent.methods.OrcaMethod``): each control period the agent builds a small
 RVO2-3D simulator with itself at the origin, the neighbours it hears and the obstacles, its
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 import rvo23d
@@ -57,52 +59,87 @@ def orca_velocity(pref_ned_mps: FloatArray, own_vel_ned_mps: FloatArray,
                   nbr_radii_m: FloatArray, own_radius_m: float, max_speed_mps: float,
                   cfg: OrcaConfig) -> FloatArray:
     """ORCA's new velocity for the drone at the origin (see the module doc)."""
-    m = int(rel_pos_ned_m.shape[0])
+    m = int(np.asarray(rel_pos_ned_m).shape[0])
+    out: FloatArray = orca_velocities(
+        np.asarray(pref_ned_mps, dtype=np.float64)[None, :],
+        np.asarray(own_vel_ned_mps, dtype=np.float64)[None, :],
+        np.asarray(rel_pos_ned_m, dtype=np.float64).reshape(-1, 3),
+        np.asarray(nbr_vel_ned_mps, dtype=np.float64).reshape(-1, 3),
+        np.asarray(nbr_radii_m, dtype=np.float64), np.array([0, m]), own_radius_m,
+        max_speed_mps, cfg)[0]
+    return out
+
+
+def orca_velocities(pref_ned_mps: FloatArray, own_vel_ned_mps: FloatArray,
+                    rel_pos_ned_m: FloatArray, nbr_vel_ned_mps: FloatArray,
+                    nbr_radii_m: FloatArray, bounds: NDArray[np.int64], own_radius_m: float,
+                    max_speed_mps: float, cfg: OrcaConfig) -> FloatArray:
+    """``orca_velocity`` of M drones (pref, own_vel: (M, 3)), drone a's neighbours the rows
+    ``bounds[a]:bounds[a + 1]`` of rel_pos, nbr_vel, nbr_radii. One RVO2 solve per drone
+    (the library's); the array work around it is done once for all."""
     pref = np.asarray(pref_ned_mps, dtype=np.float64)
-    if m == 0:
-        n = float(np.linalg.norm(pref))
-        # what RVO2 does with no neighbour: the preferred velocity within max speed
-        return pref if n <= max_speed_mps else pref * (max_speed_mps / n)
-    reach = float(np.max(np.linalg.norm(rel_pos_ned_m, axis=1))) + 1.0
-    sim = rvo23d.PyRVOSimulator(cfg.time_step_s, reach, m, cfg.time_horizon_s, own_radius_m,
-                                max_speed_mps, (0.0, 0.0, 0.0))
-    own = sim.addAgent((0.0, 0.0, 0.0))
-    sim.setAgentVelocity(own, tuple(map(float, own_vel_ned_mps)))
-    sim.setAgentPrefVelocity(own, tuple(map(float, pref)))
-    for k in range(m):
-        vel = tuple(map(float, nbr_vel_ned_mps[k]))
-        speed = max(float(np.linalg.norm(nbr_vel_ned_mps[k])), max_speed_mps)
-        j = sim.addAgent(tuple(map(float, rel_pos_ned_m[k])), reach, m, cfg.time_horizon_s,
-                         float(nbr_radii_m[k]), speed, vel)
-        sim.setAgentPrefVelocity(j, vel)  # their intent is unknown: assume they hold it
-    sim.doStep()
-    return np.array(sim.getAgentVelocity(own), dtype=np.float64)
+    rel = np.asarray(rel_pos_ned_m, dtype=np.float64)
+    nbr_vel = np.asarray(nbr_vel_ned_mps, dtype=np.float64)
+    dist = np.sqrt(np.einsum("ki,ki->k", rel, rel)).tolist()
+    speeds = np.maximum(np.sqrt(np.einsum("ki,ki->k", nbr_vel, nbr_vel)),
+                        max_speed_mps).tolist()
+    pref_speed = np.sqrt(np.einsum("ki,ki->k", pref, pref))
+    # what RVO2 does with no neighbour: the preferred velocity within max speed
+    out: FloatArray = pref * np.minimum(1.0, max_speed_mps
+                                        / np.maximum(pref_speed, 1e-300))[:, None]
+    rel_l, vel_l = rel.tolist(), nbr_vel.tolist()
+    radii_l = np.asarray(nbr_radii_m, dtype=np.float64).tolist()
+    own_vel_l, pref_l = np.asarray(own_vel_ned_mps, dtype=np.float64).tolist(), pref.tolist()
+    horizon = cfg.time_horizon_s
+    for a, (lo, hi) in enumerate(pairwise(np.asarray(bounds).tolist())):
+        if lo == hi:
+            continue
+        reach = max(dist[lo:hi]) + 1.0
+        sim = rvo23d.PyRVOSimulator(cfg.time_step_s, reach, hi - lo, horizon, own_radius_m,
+                                    max_speed_mps, (0.0, 0.0, 0.0))
+        own = sim.addAgent((0.0, 0.0, 0.0))
+        sim.setAgentVelocity(own, tuple(own_vel_l[a]))
+        sim.setAgentPrefVelocity(own, tuple(pref_l[a]))
+        # The neighbours search no neighbours of their own (distance 0, none): doStep solves
+        # every agent's ORCA and only ours is used; ours depends on their position, velocity
+        # and radius alone, so it is the same as with full neighbours, at a tenth of the
+        # cost in a ten-drone neighbourhood.
+        for k in range(lo, hi):
+            vel = tuple(vel_l[k])
+            j = sim.addAgent(tuple(rel_l[k]), 0.0, 0, horizon, radii_l[k], speeds[k], vel)
+            sim.setAgentPrefVelocity(j, vel)  # their intent is unknown: assume they hold it
+        sim.doStep()
+        out[a] = sim.getAgentVelocity(own)
+    return out
 
 
 def bound_to_fixed_wing(v_ned_mps: FloatArray, own_vel_ned_mps: FloatArray, limits: Limits,
                         horizon_s: float) -> FloatArray:
     """``v`` with its speed in [ASPD_MIN, ASPD_MAX] and its heading at most
-    omega_max(V) x ``horizon_s`` from the current course (climb angle kept)."""
-    v = np.asarray(v_ned_mps, dtype=np.float64)
-    speed = float(np.linalg.norm(v))
-    bounded = min(max(speed, limits.airspeed_min_mps), limits.airspeed_max_mps)
-    if speed < 1e-9:
-        # no direction asked: keep the current one at the slowest flyable speed
-        cur = np.asarray(own_vel_ned_mps, dtype=np.float64)
-        n = float(np.linalg.norm(cur))
-        direction = cur / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
-        out: FloatArray = direction * bounded
-        return out
-    v = v * (bounded / speed)
-    course = math.atan2(float(own_vel_ned_mps[1]), float(own_vel_ned_mps[0]))
-    horizontal = math.hypot(float(v[0]), float(v[1]))
-    if horizontal < 1e-9 or math.hypot(float(own_vel_ned_mps[0]),
-                                       float(own_vel_ned_mps[1])) < 1e-9:
-        return v
-    heading = math.atan2(float(v[1]), float(v[0]))
-    turn = math.remainder(heading - course, math.tau)
+    omega_max(V) x ``horizon_s`` from the current course (climb angle kept); ``v`` and
+    ``own_vel`` (3,) or one row per drone (M, 3)."""
+    one = np.ndim(v_ned_mps) == 1
+    v = np.atleast_2d(np.asarray(v_ned_mps, dtype=np.float64))
+    cur = np.atleast_2d(np.asarray(own_vel_ned_mps, dtype=np.float64))
+    speed = np.sqrt(np.einsum("ki,ki->k", v, v))
+    bounded = np.clip(speed, limits.airspeed_min_mps, limits.airspeed_max_mps)
+    still = speed < 1e-9
+    # no direction asked: keep the current one at the slowest flyable speed
+    n = np.sqrt(np.einsum("ki,ki->k", cur, cur))
+    direction = np.where((n > 1e-9)[:, None], cur / np.where(n > 1e-9, n, 1.0)[:, None],
+                         np.array([1.0, 0.0, 0.0]))
+    v = np.where(still[:, None], direction * bounded[:, None],
+                 v * (bounded / np.where(still, 1.0, speed))[:, None])
+    course = np.arctan2(cur[:, 1], cur[:, 0])
+    horizontal = np.hypot(v[:, 0], v[:, 1])
+    free = still | (horizontal < 1e-9) | (np.hypot(cur[:, 0], cur[:, 1]) < 1e-9)
+    heading = np.arctan2(v[:, 1], v[:, 0])
+    turn = heading - course
+    turn = turn - math.tau * np.round(turn / math.tau)  # into [-pi, pi], as math.remainder
     max_turn = max_turn_rate_radps(bounded, limits) * horizon_s
-    if abs(turn) <= max_turn:
-        return v
-    heading = course + math.copysign(max_turn, turn)
-    return np.array([horizontal * math.cos(heading), horizontal * math.sin(heading), v[2]])
+    free |= np.abs(turn) <= max_turn
+    heading = course + np.copysign(max_turn, turn)
+    out: FloatArray = np.where(free[:, None], v, np.column_stack(
+        (horizontal * np.cos(heading), horizontal * np.sin(heading), v[:, 2])))
+    result: FloatArray = out[0] if one else out
+    return result

@@ -441,8 +441,11 @@ class TickBatch:
     def takes(self, agent: Agent) -> bool:
         ctl = agent.ctl
         if ctl.limits is None or agent.scenario.guidance != "consensus" or vector.unsupported(
-                agent.scenario, ctl.method.name, ctl.output) is not None:
-            return False  # (a slot follower's state lives in its own controller)
+                agent.scenario, ctl.method.name, ctl.output) is not None \
+                or ctl.method.name in vector.PER_AGENT_METHODS:
+            # (a slot follower's state lives in its own controller, a solver's answer is
+            # per agent anyway)
+            return False
         if not vector.host_eligible(self._vector(agent, ctl.limits), ctl):
             return False
         self.pending.append(agent)

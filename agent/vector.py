@@ -3,9 +3,11 @@
 One concern: what ``AgentController.compute`` decides, for M = R x N agents per call, where
 the fleets (runs of a sweep) never hear each other. It covers the field methods (improved,
 traditional, no-weights, no-velocity-term) under ``guidance: consensus`` or ``slots`` with
-velocity output, which is every paper-style scenario of Table 3 and the turning ones;
-``unsupported(...)`` names what it does not cover (ORCA, CBF, attitude output), which
-AgentController flies.
+velocity output, which is every paper-style scenario of Table 3 and the turning ones, and
+ORCA and CBF, whose solvers answer one agent at a time (``PER_AGENT_METHODS``: the same
+method objects as AgentController's, called on each agent's slice of the vectorized
+neighbour states and guidance); ``unsupported(...)`` names what it does not cover
+(attitude output), which AgentController flies.
 
 The same pieces as the per-agent path, on arrays:
 - the neighbour table (agent/neighbours.py's rule: the newest sample and the one before it
@@ -38,6 +40,7 @@ Interface:
         .hear(delivered (R, E0) bool, t_s (R,), pos (R*N, 3), vel (R*N, 3))  # at sample time
         .setpoints(t_s, pos (R*N, 3), vel (R*N, 3), yaw (R*N,)) -> (R*N, 3) velocity NED
         .ticks, .compute_cpu_s, .avoidance_cpu_s   # CPU of all agents' steps / field part
+        .method_stats() -> [dict] (M,)   # each agent's method counters (CBF's infeasible ticks)
         .step(t_s, pos, vel, yaw, table: EdgeTable, leader) -> (M, 3)   # any M agents' edges
     controllers_setpoints(agents, ctls, t_s) -> (M, 3)   # several AgentControllers at once
     host_eligible(agents, ctl) -> bool                   # (an agent host's followers)
@@ -57,7 +60,16 @@ from numpy.typing import NDArray
 from agent.field import batch_obstacle_corrections, pair_vectors
 from agent.guidance import FormationGuidance, GuidanceConfig, route_velocities
 from agent.limits import Limits
-from agent.methods import FieldMethod, get_method
+from agent.methods import (
+    CbfMethod,
+    Envelope,
+    FieldMethod,
+    OrcaMethod,
+    Others,
+    cbf_filtered,
+    get_method,
+    new_method,
+)
 from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
 from agent.slots import heading_time_constant_s, slot_offsets_frd
 from agent.topology import topology_for
@@ -74,14 +86,19 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-# The per-agent field methods this module reproduces (ORCA and CBF solve per agent).
+# The per-agent field methods this module reproduces on arrays.
 VECTOR_METHODS = ("improved", "traditional", "no-weights", "no-velocity-term")
+# Methods whose answer is a solver's, one agent at a time (RVO2-3D, a QP): everything before
+# it (neighbour table, guidance) is vectorized, the method's own ``velocity`` is called per
+# agent on that agent's slice, with one method instance (its warm start, counters) per agent.
+PER_AGENT_METHODS = ("orca", "cbf")
 
 
 def unsupported(scenario: Scenario, method: str, output: str = "velocity") -> str | None:
     """Why these agents cannot fly ``scenario`` with ``method`` (None: they can)."""
-    if method not in VECTOR_METHODS:
-        return f"method {method} (vectorized: {', '.join(VECTOR_METHODS)})"
+    if method not in VECTOR_METHODS + PER_AGENT_METHODS:
+        known = ", ".join(VECTOR_METHODS + PER_AGENT_METHODS)
+        return f"method {method} (vectorized: {known})"
     if scenario.guidance not in ("consensus", "slots"):
         return f"guidance {scenario.guidance} (vectorized: consensus, slots)"
     if output != "velocity":
@@ -134,6 +151,7 @@ class VectorAgents:
         self.scenario = sc = scenario
         self.method = m = get_method(method)
         assert isinstance(m, FieldMethod)
+        params = params or {}
         self.limits = limits
         self.cfg = GuidanceConfig()
         self.runs = runs
@@ -191,19 +209,25 @@ class VectorAgents:
             o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
         ]).reshape(-1, 3))
         self.slots = sc.guidance == "slots"
+        self.per_agent = method in PER_AGENT_METHODS
+        if self.slots or self.per_agent:
+            missing = [p for p in ("YAW_KP", "YAW_KD") if p not in params]
+            if missing:
+                why = "slots guidance" if self.slots else f"method {method}"
+                raise ValueError(f"{why} needs the parameter(s) {', '.join(missing)}")
+            # AgentController._compute's heading lag (the slots' turn model, ORCA's bound)
+            self.heading_tau_s = heading_time_constant_s(params["YAW_KP"], params["YAW_KD"],
+                                                         sc.cruise_speed_mps)
         if self.slots:
-            self._init_slots(rows, ids, params or {})
+            self._init_slots(rows, ids)
+        self._rows = rows
+        self._ids = ids_arr
+        # one instance per agent, as each AgentController has its own (CBF's state)
+        self._solvers = [new_method(method) for _ in range(self.m)] if self.per_agent else []
 
-    def _init_slots(self, rows: list[TopologyRow], ids: list[int],
-                    params: Mapping[str, float]) -> None:
+    def _init_slots(self, rows: list[TopologyRow], ids: list[int]) -> None:
         """The slots guidance's state: one tracker per leader, one slot per follower."""
         sc, n, runs = self.scenario, self.n, self.runs
-        missing = [p for p in ("YAW_KP", "YAW_KD") if p not in params]
-        if missing:
-            raise ValueError(f"slots guidance needs the parameter(s) {', '.join(missing)}")
-        # AgentController._compute's heading lag and FormationGuidance's turn-rate limit
-        self.heading_tau_s = heading_time_constant_s(params["YAW_KP"], params["YAW_KD"],
-                                                     sc.cruise_speed_mps)
         leader = ids.index(sc.leader_id)
         rate = FormationGuidance(sc, rows[leader], sc.leader_id)._turn_limit(self.limits)
         self.tracker = VectorTracker(Route.from_scenario(sc), sc.cruise_speed_mps, rate,
@@ -289,8 +313,14 @@ class VectorAgents:
         else:
             v_nav[lead] = route_velocities(pos[lead], self.route_ned,
                                            self.scenario.cruise_speed_mps, self.cfg)
-        # the field: pair part bounded per agent, then the obstacles' own bounded part
         field_started = time.thread_time()
+        if self.method.name == "orca":  # ORCA replaces the field
+            assert tab is self.table, "per-agent methods step only the stack's own agents"
+            v_cmd = self._per_agent_velocities(t_s, pos, vel, v_nav, hearer,
+                                               tab.source_id[keep], n_pos, n_vel)
+            self.avoidance_cpu_s += time.thread_time() - field_started
+            return self._velocity_setpoint(v_cmd, yaw)
+        # the field: pair part bounded per agent, then the obstacles' own bounded part
         pair = pair_vectors(pos[hearer] - n_pos, w, tab.k[keep], self.pair_params,
                             tab.hearer_id[keep], tab.source_id[keep])
         v_corr = _bound_rows(_bincount3(hearer, pair, m), self.max_correction_mps)
@@ -299,8 +329,50 @@ class VectorAgents:
             v_corr = v_corr + batch_obstacle_corrections(
                 pos, vel, centers, self._obstacle_radii, self._obstacle_vel,
                 self.obstacle_params, self.method.uses_velocity_term)
+        v_cmd = v_nav + v_corr
+        if self.per_agent:  # CBF: the field's velocity through each agent's filter
+            assert tab is self.table, "per-agent methods step only the stack's own agents"
+            v_cmd = self._per_agent_velocities(t_s, pos, vel, v_cmd, hearer,
+                                               tab.source_id[keep], n_pos, n_vel)
         self.avoidance_cpu_s += time.thread_time() - field_started
-        return self._velocity_setpoint(v_nav + v_corr, yaw)
+        return self._velocity_setpoint(v_cmd, yaw)
+
+    def _per_agent_velocities(self, t_s: float, pos: FloatArray, vel: FloatArray,
+                              v_in: FloatArray, hearer: IntArray, source_id: IntArray,
+                              n_pos: FloatArray, n_vel: FloatArray) -> FloatArray:
+        """Each agent's solver on its own neighbour states, in the order NeighbourTable.fresh
+        gives them (ids ascending), as AgentController._compute calls the method: ORCA's
+        ``velocity`` on the navigation velocity ``v_in``, CBF's ``filtered`` on the field's
+        (``v_in``: CbfMethod.velocity's nominal velocity, bit for bit up to 8 neighbours)."""
+        m = len(pos)
+        k = self._obstacle_radii.size
+        owner, o_pos, o_vel = hearer, n_pos, n_vel
+        key = source_id
+        radius = np.full(len(hearer), np.nan)
+        if k:  # every agent's obstacles after its neighbours
+            centers = local_to_ned(self.scenario.obstacle_center_at(t_s)).reshape(-1, 3)
+            owner = np.concatenate([hearer, np.repeat(np.arange(m, dtype=np.int64), k)])
+            o_pos = np.concatenate([n_pos, np.tile(centers, (m, 1))])
+            o_vel = np.concatenate([n_vel, np.tile(self._obstacle_vel, (m, 1))])
+            key = np.concatenate([source_id, (1 << 40) + np.tile(np.arange(k), m)])
+            radius = np.concatenate([radius, np.tile(self._obstacle_radii, m)])
+        order = np.lexsort((key, owner))
+        others = Others(owner[order], o_pos[order], o_vel[order], radius[order],
+                        np.searchsorted(owner[order], np.arange(m + 1)).astype(np.int64))
+        envelope = Envelope(self.limits, self.heading_tau_s)
+        row = self._rows[0]  # the field parameters, the same in every row
+        if self.method.name == "cbf":
+            solvers = [s for s in self._solvers if isinstance(s, CbfMethod)]
+            return cbf_filtered(solvers, v_in, pos, vel, others, row, envelope)
+        orca = self.method
+        assert isinstance(orca, OrcaMethod)
+        return orca.velocities(v_in, pos, vel, others, row, envelope)
+
+    def method_stats(self) -> list[dict[str, float]]:
+        """Each agent's method counters (AgentController's ``method.stats()``), (M,)."""
+        if self._solvers:
+            return [s.stats() for s in self._solvers]
+        return [{} for _ in range(self.m)]
 
     def _guidance(self, pos: FloatArray, vel: FloatArray, hearer: IntArray, w: FloatArray,
                   n_pos: FloatArray, n_vel: FloatArray, desired_m: FloatArray) -> FloatArray:
@@ -426,4 +498,5 @@ def host_eligible(agents: VectorAgents, ctl: AgentController) -> bool:
     """Whether ``controllers_setpoints`` computes what ``ctl.compute`` would."""
     return (not ctl.row.is_leader and ctl.output == "velocity" and ctl.limits == agents.limits
             and ctl.own.pos_ned_m is not None and ctl.method.name == agents.method.name
-            and not agents.slots)  # a slot follower's state lives in its controller
+            and not agents.slots  # a slot follower's state lives in its controller
+            and not agents.per_agent)  # so does a solver's (CBF's warm start)

@@ -19,15 +19,17 @@ agent/vector.py sums a neighbourhood's weights in another order above 8 neighbou
 general runs agree to rounding and then to whatever the flight's dynamics make of it; in
 every case tests/batch/test_stack.py flies, the integers are identical.
 
-Not covered, by ``unsupported``: what agent/vector.py does not fly (ORCA, CBF, attitude
-output), radio duplication or jitter (not scenario options), mission uploads (a stacked
-leader flies the scenario's route, which is what the vehicle's mission is unless a GCS
-uploads another).
+ORCA and CBF fly too: their solvers answer per agent (agent/vector.py PER_AGENT_METHODS),
+on the vectorized neighbour states and guidance. Not covered, by ``unsupported``: what
+agent/vector.py does not fly (attitude output), radio duplication or jitter (not scenario
+options), mission uploads (a stacked leader flies the scenario's route, which is what the
+vehicle's mission is unless a GCS uploads another).
 
 Interface:
     unsupported(scenario, method, output="velocity") -> str | None
     RunStack(scenarios, method, duration_s, autopilot=DEFAULT_AUTOPILOT)   # R scenarios
         .agent_times() -> TickTimes   # each agent's share, after run()
+        .agent_stats(k) -> [dict] (N,)  # run k's agents' method counters (CBF), after run()
         .run() -> StackResult(t_s, gpi (T, R, N, 6) int32, hud_t_s, hud (T', R, N, 4),
                               servo_t_s, servo (T'', R, N, 3), messages (R, N),
                               wall_s, agent_wall_s, ticks)
@@ -133,6 +135,10 @@ class RunStack:
         a = self.agents
         share = 1.0 / (self.runs * self.n)
         return TickTimes(a.ticks, a.compute_cpu_s * share, a.avoidance_cpu_s * share)
+
+    def agent_stats(self, run: int) -> list[dict[str, float]]:
+        """Run ``run``'s agents' method counters (``method.stats()``), in drone order."""
+        return self.agents.method_stats()[run * self.n:(run + 1) * self.n]
 
     def _merged(self) -> Scenario:
         """One scenario holding every run's drones (ids 1..R*N), for the core only: the

@@ -158,7 +158,8 @@ def fly_stack(tasks: Sequence[RunTask],
             servo=(result.servo_t_s, result.servo[:, k]), messages=result.messages[k])
         report = compute_report(flight, context_for(sc, flight), method, task.seed)
         record = report.to_json_dict()
-        record["agents"] = [summary_record(s, method, times, {}) for s in sc.drone_ids]
+        record["agents"] = [summary_record(s, method, times, stats) for s, stats in
+                            zip(sc.drone_ids, stack.agent_stats(k), strict=True)]
         record["engine"] = "batch-stack"
         if task.run_dir is not None:  # compare writes the report there
             Path(task.run_dir).mkdir(parents=True, exist_ok=True)

@@ -217,3 +217,121 @@ def test_summary_line_round_trip() -> None:
     assert records == [{"sysid": 3, "method": "cbf", "ticks": 4,
                         "compute_cpu_us_per_tick": 500.0, "avoidance_cpu_us_per_tick": 250.0,
                         "cbf_infeasible_ticks": 1.0}]
+
+
+def _random_neighbourhoods(seed: int, agents: int) -> tuple[np.ndarray, ...]:
+    """M agents' own states and their rows of neighbours (1-6 each), for the batch calls."""
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(0, 7, size=agents)
+    bounds = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    p = int(bounds[-1])
+    pos = rng.normal(size=(agents, 3)) * 100.0
+    vel = np.array([18.0, 0.0, 0.0]) + rng.normal(size=(agents, 3)) * 3.0
+    owner = np.repeat(np.arange(agents), counts)
+    o_pos = pos[owner] + rng.normal(size=(p, 3)) * rng.uniform(1.0, 30.0, size=(p, 1))
+    o_vel = np.array([18.0, 0.0, 0.0]) + rng.normal(size=(p, 3)) * 5.0
+    v_nav = vel + rng.normal(size=(agents, 3)) * 4.0
+    return pos, vel, v_nav, owner, o_pos, o_vel, bounds
+
+
+def test_orca_for_many_agents_is_each_agents_own_answer() -> None:
+    from agent.methods import OrcaMethod, Others
+
+    pos, vel, v_nav, owner, o_pos, o_vel, bounds = _random_neighbourhoods(3, 40)
+    radius = np.full(len(owner), np.nan)
+    last = bounds[1:][np.diff(bounds) > 0] - 1
+    radius[last[::2]] = 4.0  # every other agent's last row is an obstacle (they come last)
+    row = topology_for(two_drones(), "orca").row(1)
+    orca = OrcaMethod()
+    many = orca.velocities(v_nav, pos, vel, Others(owner, o_pos, o_vel, radius, bounds), row,
+                           ENVELOPE)
+    for a in range(len(pos)):
+        lo, hi = bounds[a], bounds[a + 1]
+        obstacle = ~np.isnan(radius[lo:hi])
+        nbrs = NeighbourStates(np.arange(int((~obstacle).sum())), o_pos[lo:hi][~obstacle],
+                               o_vel[lo:hi][~obstacle])
+        obs = Obstacles(o_pos[lo:hi][obstacle], radius[lo:hi][obstacle], o_vel[lo:hi][obstacle])
+        alone = orca.velocity(v_nav[a], OwnState(1, pos[a], vel[a]), nbrs, obs, row, ENVELOPE)
+        np.testing.assert_array_equal(many[a], alone)
+
+
+def test_orca_neighbours_without_neighbours_of_their_own_change_nothing() -> None:
+    # agent.orca gives the other agents of its one-step simulator no neighbour search (only
+    # the own agent's answer is used); with full searches the answer is the same.
+    import rvo23d
+
+    from agent.orca import OrcaConfig, orca_velocity
+
+    rng = np.random.default_rng(5)
+    cfg = OrcaConfig()
+    for _ in range(200):
+        m = int(rng.integers(1, 10))
+        rel = rng.normal(size=(m, 3)) * rng.uniform(2.0, 40.0)
+        nv = np.array([18.0, 0.0, 0.0]) + rng.normal(size=(m, 3)) * 5.0
+        radii = rng.uniform(0.5, 3.0, size=m)
+        pref, own_vel = np.array([18.0, 1.0, 0.0]), np.array([18.0, -1.0, 0.5])
+        reach = float(np.max(np.linalg.norm(rel, axis=1))) + 1.0
+        sim = rvo23d.PyRVOSimulator(cfg.time_step_s, reach, m, cfg.time_horizon_s, 1.0, 25.0,
+                                    (0.0, 0.0, 0.0))
+        own = sim.addAgent((0.0, 0.0, 0.0))
+        sim.setAgentVelocity(own, tuple(own_vel.tolist()))
+        sim.setAgentPrefVelocity(own, tuple(pref.tolist()))
+        for k in range(m):
+            v = tuple(nv[k].tolist())
+            j = sim.addAgent(tuple(rel[k].tolist()), reach, m, cfg.time_horizon_s,
+                             float(radii[k]), max(float(np.linalg.norm(nv[k])), 25.0), v)
+            sim.setAgentPrefVelocity(j, v)
+        sim.doStep()
+        full = np.array(sim.getAgentVelocity(own))
+        np.testing.assert_array_equal(orca_velocity(pref, own_vel, rel, nv, radii, 1.0, 25.0,
+                                                    cfg), full)
+
+
+def test_bound_to_fixed_wing_rows_are_each_rows_own_bound() -> None:
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(200, 3)) * 20.0
+    v[:5] = 0.0  # no direction asked
+    cur = np.array([18.0, 0.0, 0.0]) + rng.normal(size=(200, 3)) * 4.0
+    cur[5:8] = 0.0  # not moving
+    rows = bound_to_fixed_wing(v, cur, LIMITS, 1.0)
+    for k in range(len(v)):
+        np.testing.assert_array_equal(rows[k], bound_to_fixed_wing(v[k], cur[k], LIMITS, 1.0))
+    speed = np.linalg.norm(rows, axis=1)
+    assert np.all(speed >= LIMITS.airspeed_min_mps - 1e-9)
+    assert np.all(speed <= LIMITS.airspeed_max_mps + 1e-9)
+
+
+def test_cbf_for_many_agents_is_each_agents_own_filter() -> None:
+    from agent.cbf import filter_many
+
+    pos, vel, v_nav, owner, o_pos, o_vel, bounds = _random_neighbourhoods(11, 60)
+    for a in range(0, 60, 6):  # squeezed: held 1 m either side (infeasible, as above)
+        lo, hi = bounds[a], bounds[a + 1]
+        if hi - lo >= 2:
+            o_pos[lo], o_pos[lo + 1] = pos[a] + [0.0, 1.0, 0.0], pos[a] - [0.0, 1.0, 0.0]
+            o_vel[lo:lo + 2] = 0.0
+    safe = np.full(len(owner), 2.0)
+    cfg = CbfConfig()
+    batch = barriers(pos[owner], o_pos, o_vel, safe, cfg.alpha_per_s)
+    many_filters = [CbfFilter(cfg) for _ in pos]
+    alone_filters = [CbfFilter(cfg) for _ in pos]
+    for _ in range(2):  # twice: the warm starts and counters carry over alike
+        many = filter_many(many_filters, v_nav, vel, batch, bounds, LIMITS)
+        for a in range(len(pos)):
+            lo, hi = bounds[a], bounds[a + 1]
+            b = barriers(pos[a], o_pos[lo:hi], o_vel[lo:hi], safe[lo:hi], cfg.alpha_per_s)
+            np.testing.assert_array_equal(many[a], alone_filters[a].filter(v_nav[a], vel[a], b,
+                                                                           LIMITS))
+    for f, g in zip(many_filters, alone_filters, strict=True):
+        assert (f.ticks, f.infeasible_ticks, f.max_violation_mps) == (
+            g.ticks, g.infeasible_ticks, g.max_violation_mps)
+    solved = sum(f.infeasible_ticks for f in many_filters)
+    assert solved > 0  # the sample holds infeasible periods too
+    # a safe nominal is the answer itself, unsolved
+    safe_rows = barriers(np.zeros(3), np.array([[500.0, 0.0, 0.0]]), np.zeros((1, 3)),
+                         np.array([2.0]), 1.0)
+    f = CbfFilter(cfg)
+    own = np.array([[18.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(filter_many([f], own, own, safe_rows, np.array([0, 1]),
+                                              LIMITS), own)
+    assert f.ticks == 1 and f.infeasible_ticks == 0

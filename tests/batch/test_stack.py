@@ -135,15 +135,32 @@ def test_stack_reports_agree_with_the_tlog_reports(tmp_path: Path) -> None:
         assert len(report["agents"]) == len(base.drone_ids)
 
 
+@pytest.mark.parametrize(("name", "method", "duration_s"),
+                         [("head_on", "orca", 20.0), ("head_on", "cbf", 20.0),
+                          ("paper_obstacle", "cbf", 15.0), ("paper_obstacle", "orca", 15.0),
+                          ("dense_ten", "orca", 6.0)])
+def test_stack_flies_orca_and_cbf_as_alone(name: str, method: str, duration_s: float) -> None:
+    # the solvers answer per agent on the vectorized neighbour states; head_on makes both
+    # act (the CBF's infeasible periods included), the sphere adds obstacle rows
+    stack, _ = _assert_stack_is_alone(_runs(name, method, 2, duration_s), method, duration_s)
+    stats = stack.agent_stats(1)
+    if method == "cbf":
+        assert all(s["cbf_ticks"] == stack.agents.ticks for s in stats)
+        if name == "head_on":  # the closing pair inside its reaction distance
+            assert sum(s["cbf_infeasible_ticks"] for s in stats) > 0
+    else:
+        assert stats == [{}] * len(stats)
+
+
 def test_unsupported_cases_are_named() -> None:
     paper = load_scenario("paper_three_drones")
     assert unsupported(paper, "improved") is None
-    assert "orca" in (unsupported(paper, "orca") or "")
-    assert "cbf" in (unsupported(paper, "cbf") or "")
+    assert unsupported(paper, "orca") is None and unsupported(paper, "cbf") is None
     assert unsupported(load_scenario("paper_turns"), "improved") is None  # slots: flown
     assert "attitude" in (unsupported(paper, "improved", output="attitude") or "")
-    with pytest.raises(ValueError, match="orca"):
-        RunStack([paper], "orca", 1.0)
+    assert "nonesuch" in (unsupported(paper, "nonesuch") or "")
+    with pytest.raises(ValueError, match="nonesuch"):
+        RunStack([paper], "nonesuch", 1.0)
 
 
 def test_a_stack_refuses_runs_of_different_scenarios() -> None:
@@ -165,7 +182,7 @@ def test_a_chunk_stacks_large_groups_and_flies_small_ones_alone(tmp_path: Path) 
         return RunTask(method, k, text, 2.0, str(tmp_path / method / f"seed{k}"))
 
     many = [task("improved", k) for k in range(sweep.STACK_MIN_RUNS)]
-    few = [task("no-weights", 0), task("orca", 0)]  # too few to stack; not stackable
+    few = [task("no-weights", 0), task("orca", 0)]  # too few to stack
     out = {(m, s): r for m, s, r in sweep.fly_chunk(many + few)}
     assert len(out) == len(many) + len(few)
     assert all(r is not None and r["engine"] == "batch-stack"
