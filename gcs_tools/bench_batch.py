@@ -79,8 +79,8 @@ def bench_flight(n: int, sim_s: float) -> BatchBench:
 
 
 def bench_sweep(runs: int, sim_s: float, method: str = "improved") -> BatchBench:
-    """``fsitl compare --engine batch`` of ``runs`` paper runs, reports included: the field
-    methods fly as run stacks (batch/stack.py), ORCA and CBF one flight at a time."""
+    """``fsitl compare --engine batch`` of ``runs`` paper runs, reports included: every
+    method flies as run stacks (batch/stack.py; ORCA's and CBF's solvers per agent)."""
     from gcs_tools.compare import compare
     from scenarios import load_scenario
 
@@ -119,7 +119,8 @@ def run_batch_benchmarks(sizes: list[int], sweep_runs: int, as_json: bool) -> in
     results += [bench_stack_grid(n, 2.0) for n in sizes if n > 10]
     if sweep_runs > 0:
         results.append(bench_sweep(sweep_runs, 20.0))
-        results.append(bench_sweep(max(1, sweep_runs // 100), 20.0, "orca"))
+        for method in ("orca", "cbf"):
+            results.append(bench_sweep(max(1, sweep_runs // 10), 20.0, method))
     if as_json:
         print(json.dumps({"machine": machine_name(),
                           "results": [asdict(r) | {"realtime_factor": r.realtime_factor}

@@ -7,7 +7,8 @@ MAVLink runs' code), reduced to its report.json dict. Runs go in chunks (fewer, 
 tasks: a batch run of the paper scenario is far shorter than a task's scheduling cost on a
 cluster), to a local process pool or, with ``scheduler``, to a Dask distributed cluster
 (``dask scheduler`` / ``dask worker``). Within a chunk, the runs a run stack covers
-(batch/stack.py: the field methods, consensus or slot guidance) fly as stacks, one per method
+(batch/stack.py: every method, consensus or slot guidance, velocity output) fly as stacks,
+one per method
 when there are at least STACK_MIN_RUNS of them, and are reported from the stack's arrays
 (they keep report.json, no tlog); the others fly one by one with full run directories. A
 stacked run flies the flight it would fly alone (tests/batch/test_stack.py), so a run's
