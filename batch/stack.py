@@ -176,10 +176,11 @@ class RunStack:
                                    tel.vel_cms), axis=1)
             pos, vel = position_ints_to_ned(ints.astype(np.float64), home)
             due = [STREAM_IDS[k] for k in gcs.due(core.t_us)]
-            messages += len(due) + np.fromiter((len(e) for e in core.events), dtype=np.int64,
-                                               count=r * n)
-            for e in core.events:
-                e.clear()
+            messages += len(due)
+            for i in core.eventful:  # the STATUSTEXTs each would have sent
+                messages[i] += len(core.events[i])
+                core.events[i].clear()
+            core.eventful.clear()
             now = tel.time_boot_ms * 1e-3
             if _GPI in due:
                 gpi_t.append(now)
@@ -242,8 +243,7 @@ class RunStack:
             core.set_armed(i, True)
             if not px4:
                 core.request_mode(i, MODE_GUIDED)
-        for i in range(core.n):
-            core.set_velocity(i, (float(v[i, 0]), float(v[i, 1]), float(v[i, 2])))
+        core.set_velocities(v)
         if px4:
             for i in range(core.n):
                 core.request_mode(i, MODE_GUIDED)

@@ -27,6 +27,7 @@ Interface:
         .mission_index(i) -> int | None   # the point MISSION flies to now
     ModeRules, PX4_RULES, GENERIC_RULES   # which mode requests an autopilot convention honours
         .events[i]                        # queued (severity, text) of aircraft i
+        .eventful                         # indices queued to since the caller last cleared it
         .relay(payloads_by_sysid) -> [(to_sysid, payload)]   # the radio, once per tick
         .intruders_due() -> IntruderTelemetry | None          # ADSB_VEHICLE schedule
         .silent(time_boot_ms) -> indices without an answer for that tick (lockstep)
@@ -265,6 +266,8 @@ class FleetCore:
             sc.seed if seed is None else seed,
         )
         self.events: list[list[tuple[int, str]]] = [[] for _ in range(n)]
+        # who queued any: a fleet's consumer visits those, not every aircraft every tick
+        self.eventful: set[int] = set()
         # moving obstacles: indices and velocities never change, so build their arrays once
         self._intruders = np.array(
             [k for k, o in enumerate(sc.obstacles) if o.velocity is not None], dtype=np.int64
@@ -437,6 +440,7 @@ class FleetCore:
     def event(self, i: int, severity: int, text: str) -> None:
         """Queue a STATUSTEXT of aircraft i (the vehicle layer sends and clears them)."""
         self.events[i].append((severity, text[:50]))
+        self.eventful.add(i)
 
     def set_mode(self, i: int, mode: int, why: str) -> None:
         c = self.control
