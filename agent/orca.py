@@ -33,6 +33,7 @@ What ORCA assumes and a fixed wing breaks (the bound makes this explicit):
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -94,23 +95,54 @@ def orca_velocities(pref_ned_mps: FloatArray, own_vel_ned_mps: FloatArray,
     for a, (lo, hi) in enumerate(pairwise(np.asarray(bounds).tolist())):
         if lo == hi:
             continue
-        reach = max(dist[lo:hi]) + 1.0
-        sim = rvo23d.PyRVOSimulator(cfg.time_step_s, reach, hi - lo, horizon, own_radius_m,
-                                    max_speed_mps, (0.0, 0.0, 0.0))
-        own = sim.addAgent((0.0, 0.0, 0.0))
-        sim.setAgentVelocity(own, tuple(own_vel_l[a]))
-        sim.setAgentPrefVelocity(own, tuple(pref_l[a]))
+        m = hi - lo
+        sim = _simulator(m, cfg)
+        # Every parameter an agent's answer depends on is set, so a reused simulator answers
+        # as a new one would (doStep rebuilds its neighbour tree from these each time).
+        sim.setAgentNeighborDist(0, max(dist[lo:hi]) + 1.0)
+        sim.setAgentPosition(0, (0.0, 0.0, 0.0))
+        sim.setAgentVelocity(0, tuple(own_vel_l[a]))
+        sim.setAgentPrefVelocity(0, tuple(pref_l[a]))
+        sim.setAgentRadius(0, own_radius_m)
+        sim.setAgentMaxSpeed(0, max_speed_mps)
         # The neighbours search no neighbours of their own (distance 0, none): doStep solves
         # every agent's ORCA and only ours is used; ours depends on their position, velocity
         # and radius alone, so it is the same as with full neighbours, at a tenth of the
         # cost in a ten-drone neighbourhood.
-        for k in range(lo, hi):
+        for j, k in enumerate(range(lo, hi), start=1):
             vel = tuple(vel_l[k])
-            j = sim.addAgent(tuple(rel_l[k]), 0.0, 0, horizon, radii_l[k], speeds[k], vel)
+            sim.setAgentPosition(j, tuple(rel_l[k]))
+            sim.setAgentVelocity(j, vel)
             sim.setAgentPrefVelocity(j, vel)  # their intent is unknown: assume they hold it
+            sim.setAgentRadius(j, radii_l[k])
+            sim.setAgentMaxSpeed(j, speeds[k])
         sim.doStep()
-        out[a] = sim.getAgentVelocity(own)
+        out[a] = sim.getAgentVelocity(0)
     return out
+
+
+_POOL = threading.local()  # this thread's simulators by neighbour count (an agent host's
+# agents may run in threads; one simulator must not be stepped by two at once)
+
+
+def _simulator(m: int, cfg: OrcaConfig) -> rvo23d.PyRVOSimulator:
+    """This thread's RVO2-3D simulator of one own agent and ``m`` others, made once: the
+    library does not free a simulator's memory (about 1.2 kB lost per simulator made), and
+    a sweep makes one per agent per control period."""
+    pool: dict[tuple[int, float, float], rvo23d.PyRVOSimulator] | None = getattr(
+        _POOL, "sims", None)
+    if pool is None:
+        pool = _POOL.sims = {}
+    key = (m, cfg.time_step_s, cfg.time_horizon_s)
+    sim = pool.get(key)
+    if sim is None:
+        sim = pool[key] = rvo23d.PyRVOSimulator(cfg.time_step_s, 0.0, m, cfg.time_horizon_s,
+                                                1.0, 1.0, (0.0, 0.0, 0.0))
+        sim.addAgent((0.0, 0.0, 0.0))
+        for _ in range(m):
+            sim.addAgent((0.0, 0.0, 0.0), 0.0, 0, cfg.time_horizon_s, 1.0, 1.0,
+                         (0.0, 0.0, 0.0))
+    return sim
 
 
 def bound_to_fixed_wing(v_ned_mps: FloatArray, own_vel_ned_mps: FloatArray, limits: Limits,
