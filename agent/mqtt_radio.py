@@ -38,7 +38,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,9 +54,8 @@ from scenarios.mqtt import (
     state_topic,
     sysid_of_topic,
 )
+from scenarios.mqtt_session import keep_connected
 
-BACKOFF_FIRST_S = 0.5
-BACKOFF_MAX_S = 5.0
 # A state not superseded for this long is published again: in lockstep the fleet may stand
 # at one tick, and a host that subscribed after the first copy would otherwise wait for it.
 REPUBLISH_S = 0.5
@@ -278,39 +277,38 @@ class MqttRadio:
         import aiomqtt
 
         self._loop = asyncio.get_running_loop()
-        self._queue = asyncio.Queue(maxsize=MAX_QUEUED)
+        queue: asyncio.Queue[VehicleState] = asyncio.Queue(maxsize=MAX_QUEUED)
+        self._queue = queue
         self._stop = stop = asyncio.Event()
-        backoff_s = BACKOFF_FIRST_S
         host, port = self.broker
-        while not stop.is_set():
-            try:
-                async with aiomqtt.Client(host, port, identifier=self.name,
-                                          keepalive=5) as client:
-                    for j in sorted(self.hears):
-                        await client.subscribe(state_topic(self.prefix, j), qos=QOS)
-                    self.stats.connects += 1
-                    if self.stats.connects > 1:
-                        print(f"{self.name}: radio: reconnected to {host}:{port}",
-                              file=sys.stderr, flush=True)
-                    self._connected.set()
-                    backoff_s = BACKOFF_FIRST_S
-                    await self._serve(client, stop)
-            except aiomqtt.MqttError as err:
-                was_connected = self._connected.is_set()
-                self._connected.clear()
-                self._first_error = self._first_error or str(err)
-                while not self._queue.empty():
-                    self._queue.get_nowait()
-                    self.stats.dropped += 1
-                if was_connected:
-                    print(f"{self.name}: radio: broker {host}:{port}: {err}; neighbours go "
-                          f"stale; retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
-                elif self.stats.connects:
-                    print(f"{self.name}: radio: broker {host}:{port} still away ({err}); "
-                          f"retrying in {backoff_s:g} s", file=sys.stderr, flush=True)
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), timeout=backoff_s)
-                backoff_s = min(backoff_s * 2, BACKOFF_MAX_S)
+
+        async def serve(client: aiomqtt.Client, connected: Callable[[], None]) -> None:
+            for j in sorted(self.hears):
+                await client.subscribe(state_topic(self.prefix, j), qos=QOS)
+            self.stats.connects += 1
+            if self.stats.connects > 1:
+                print(f"{self.name}: radio: reconnected to {host}:{port}", file=sys.stderr,
+                      flush=True)
+            self._connected.set()
+            connected()
+            await self._serve(client, stop)
+
+        def lost(err: Exception, retry_s: float) -> None:
+            was_connected = self._connected.is_set()
+            self._connected.clear()
+            self._first_error = self._first_error or str(err)
+            while not queue.empty():
+                queue.get_nowait()
+                self.stats.dropped += 1
+            if was_connected:
+                print(f"{self.name}: radio: broker {host}:{port}: {err}; neighbours go "
+                      f"stale; retrying in {retry_s:g} s", file=sys.stderr, flush=True)
+            elif self.stats.connects:
+                print(f"{self.name}: radio: broker {host}:{port} still away ({err}); "
+                      f"retrying in {retry_s:g} s", file=sys.stderr, flush=True)
+
+        await keep_connected(lambda: aiomqtt.Client(host, port, identifier=self.name,
+                                                    keepalive=5), serve, lost, stop)
 
     async def _serve(self, client: object, stop: asyncio.Event) -> None:
         import aiomqtt

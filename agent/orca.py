@@ -91,7 +91,6 @@ def orca_velocities(pref_ned_mps: FloatArray, own_vel_ned_mps: FloatArray,
     rel_l, vel_l = rel.tolist(), nbr_vel.tolist()
     radii_l = np.asarray(nbr_radii_m, dtype=np.float64).tolist()
     own_vel_l, pref_l = np.asarray(own_vel_ned_mps, dtype=np.float64).tolist(), pref.tolist()
-    horizon = cfg.time_horizon_s
     for a, (lo, hi) in enumerate(pairwise(np.asarray(bounds).tolist())):
         if lo == hi:
             continue

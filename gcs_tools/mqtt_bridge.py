@@ -20,18 +20,17 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import signal
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from gcs_tools.mqtt_feed import FeedCore, Outgoing
 from scenarios.datagrams import DatagramParser
 from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg, positive_arg
 from scenarios.mqtt import DEFAULT_PREFIX, QOS, Online, online_topic
+from scenarios.mqtt_session import keep_connected
 
-BACKOFF_FIRST_S = 0.5
-BACKOFF_MAX_S = 5.0
 QUEUE_MAX = 10_000
 
 
@@ -77,38 +76,35 @@ class Publisher:
         import aiomqtt
 
         host, port = self.broker
-        backoff_s = BACKOFF_FIRST_S
         will = None
         if self.presence is not None:
             will = aiomqtt.Will(self.presence[0], self._online(False, "bridge lost (last will)"),
                                 qos=1, retain=True)
-        while not stop.is_set():
-            try:
-                async with aiomqtt.Client(host, port, identifier=self.client_id, will=will,
-                                          keepalive=5) as client:
-                    if self.presence is not None:
-                        await client.publish(self.presence[0], self._online(True, "bridge up"),
-                                             qos=1, retain=True)
-                    self.down = False
-                    backoff_s = BACKOFF_FIRST_S
-                    self.connections += 1
-                    print(f"mqtt-bridge: {self.label}: connected to {host}:{port} (connection "
-                          f"{self.connections})", flush=True)
-                    await self._drain(client, stop)
-                    if self.presence is not None:  # a clean goodbye: the will is not sent
-                        await client.publish(self.presence[0],
-                                             self._online(False, "bridge stopped"),
-                                             qos=1, retain=True)
-            except aiomqtt.MqttError as err:
-                self.down = True
-                while not self.queue.empty():  # stale by the time the broker is back
-                    self.queue.get_nowait()
-                    self.stats.dropped += 1
-                print(f"mqtt-bridge: {self.label}: broker {host}:{port}: {err}; retrying in "
-                      f"{backoff_s:g} s", flush=True)
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), timeout=backoff_s)
-                backoff_s = min(backoff_s * 2, BACKOFF_MAX_S)
+
+        async def serve(client: aiomqtt.Client, connected: Callable[[], None]) -> None:
+            if self.presence is not None:
+                await client.publish(self.presence[0], self._online(True, "bridge up"),
+                                     qos=1, retain=True)
+            self.down = False
+            connected()
+            self.connections += 1
+            print(f"mqtt-bridge: {self.label}: connected to {host}:{port} (connection "
+                  f"{self.connections})", flush=True)
+            await self._drain(client, stop)
+            if self.presence is not None:  # a clean goodbye: the will is not sent
+                await client.publish(self.presence[0], self._online(False, "bridge stopped"),
+                                     qos=1, retain=True)
+
+        def lost(err: Exception, retry_s: float) -> None:
+            self.down = True
+            while not self.queue.empty():  # stale by the time the broker is back
+                self.queue.get_nowait()
+                self.stats.dropped += 1
+            print(f"mqtt-bridge: {self.label}: broker {host}:{port}: {err}; retrying in "
+                  f"{retry_s:g} s", flush=True)
+
+        await keep_connected(lambda: aiomqtt.Client(host, port, identifier=self.client_id,
+                                                    will=will, keepalive=5), serve, lost, stop)
 
     async def _drain(self, client: object, stop: asyncio.Event) -> None:
         import aiomqtt
