@@ -92,7 +92,8 @@ def bench_sweep(runs: int, sim_s: float, method: str = "improved") -> BatchBench
         wall = time.perf_counter() - w0
     # target: 4,000 runs of 150 s in 5 minutes
     return BatchBench(f"sweep ({method}), {runs} paper runs x {sim_s:g} s, {jobs} processes",
-                      runs * sim_s, wall, time.process_time() - c0, 0.0, 4000 * 150.0 / 300.0)
+                      runs * sim_s, wall, time.process_time() - c0, 0.0,
+                      4000 * 150.0 / 300.0 if method == "improved" else None)
 
 
 def bench_stack_grid(n: int, sim_s: float) -> BatchBench:
