@@ -169,7 +169,12 @@ def fly_stack(tasks: Sequence[RunTask],
 
 
 def chunks(tasks: Sequence[RunTask], size: int) -> list[list[RunTask]]:
-    return [list(tasks[k:k + size]) for k in range(0, len(tasks), size)]
+    """Chunks of at most ``size`` tasks, each dealt every n-th task: a compare lists its
+    tasks method by method, and methods differ in cost (ORCA's solver per agent against a
+    vectorized field), so consecutive slices would leave one worker the dearest method
+    alone while the others idle. Every chunk gets its share of each method instead."""
+    n = max(1, math.ceil(len(tasks) / max(1, size)))
+    return [list(tasks[k::n]) for k in range(n) if tasks[k::n]]
 
 
 def default_chunk(n_tasks: int, workers: int) -> int:

@@ -94,3 +94,17 @@ def test_dask_cluster_gives_the_local_results(tmp_path: Path, cluster: str) -> N
             assert all(a["compute_cpu_us_per_tick"] >= 0.0 for a in r.pop("agents"))
         stacked.append(reports)
     assert stacked[0] == stacked[1]
+
+
+def test_chunks_share_every_method_and_keep_every_task() -> None:
+    from gcs_tools.sweep import RunTask, chunks
+
+    tasks = [RunTask(m, k, "", 1.0, None) for m in ("orca", "cbf", "improved")
+             for k in range(10)]
+    parts = chunks(tasks, 8)
+    assert len(parts) == 4 and all(len(p) <= 8 for p in parts)
+    assert sorted((t.method, t.seed) for p in parts for t in p) == sorted(
+        (t.method, t.seed) for t in tasks)
+    for p in parts:  # each worker flies some of every method, not one method alone
+        assert {t.method for t in p} == {"orca", "cbf", "improved"}
+    assert chunks(tasks[:3], 8) == [tasks[:3]]
