@@ -7,10 +7,8 @@ the frames' bytes: MAVLink 2 header, the payload with its trailing zero bytes tr
 least one byte kept, as pymavlink does), and the CRC-16/MCRF4XX (X.25) over header, payload
 and CRC_EXTRA. Frames are never signed here (the fdm's outgoing frames are not).
 
-The CRC is linear over GF(2) in its input bytes, so a frame's CRC register before CRC_EXTRA
-is the XOR of one table entry per byte (indexed by the byte's distance from the frame's end
-and its value) and of the initial value's share, which depends only on the length: a few
-array operations over all rows whatever the payload length, instead of a loop over bytes.
+The CRC is scenarios/mavwire.py's, column-wise over all rows (its receive side, the split
+and decode of many frames, is this framing's inverse).
 
 Interface:
     frames(msgid, crc_extra, payload_bytes (n, size), seq, sysid, compid)
@@ -31,45 +29,15 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from scenarios import mavwire
+
 U8Array = npt.NDArray[np.uint8]
 IntArray = npt.NDArray[np.int64]
 StructArray = npt.NDArray[np.void]
 
-MAGIC_V2 = 0xFD
-HEADER_LEN = 10  # magic, len, incompat, compat, seq, sysid, compid, msgid (3)
-_FORMAT = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4",
-           "Q": "<u8", "q": "<i8", "f": "<f4", "d": "<f8"}
-
-
-def _g(x: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
-    """One X.25 byte step from a zero register: pymavlink's accumulate, linear in x."""
-    t = (x ^ (x << 4)) & 0xFF
-    return ((t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
-
-
-_G = _g(np.arange(256, dtype=np.int64))  # register after one byte b from 0
-_ALL = np.arange(1 << 16, dtype=np.int64)
-_ZERO_STEP = (_ALL >> 8) ^ _G[_ALL & 0xFF]  # the register after one zero byte, for any register
-
-
-def x25(data: bytes, crc: int = 0xFFFF) -> int:
-    for b in data:
-        crc = (crc >> 8) ^ int(_G[(b ^ crc) & 0xFF])
-    return crc
-
-
-_SPAN = 9 + 255  # CRC'd bytes before CRC_EXTRA at most: header without magic, payload
-# _WEIGHT[q, b]: the CRC register's share of byte b followed by q more bytes (linear: from 0)
-_WEIGHT = np.empty((_SPAN, 256), dtype=np.int64)
-_WEIGHT[0] = _G
-for _q in range(1, _SPAN):
-    _WEIGHT[_q] = _ZERO_STEP[_WEIGHT[_q - 1]]
-_INIT = np.empty(_SPAN + 1, dtype=np.int64)  # the 0xFFFF start's share after L bytes
-_INIT[0] = 0xFFFF
-for _q in range(1, _SPAN + 1):
-    _INIT[_q] = _ZERO_STEP[_INIT[_q - 1]]
-# _DIST[L, p]: byte p's distance from the end of L CRC'd bytes (0 past the end)
-_DIST = np.maximum(np.arange(_SPAN + 1)[:, None] - 1 - np.arange(_SPAN)[None, :], 0)
+MAGIC_V2 = mavwire.MAGIC_V2
+HEADER_LEN = mavwire.HEADER_LEN
+x25 = mavwire.x25
 _RANK = np.arange(1, 256, dtype=np.uint8)  # payload byte k's length if it is the last
 _ID_SHIFTS = np.array([0, 8, 16], dtype=np.int64)
 _SCRATCH = mavlink2.MAVLink(None)  # packs a payload whose header is not used
@@ -92,12 +60,8 @@ def frames(msgid: npt.ArrayLike, crc_extra: npt.ArrayLike, payload: U8Array,
     body[:, 5] = sysid
     body[:, 6] = compid
     body[:, 7:10] = (ids[..., None] >> _ID_SHIFTS) & 0xFF
-    crced = 9 + plen  # bytes under the CRC before CRC_EXTRA
-    # each byte's distance from the frame's end; bytes past the end are truncated zeros,
-    # which add nothing whatever their weight
-    terms = _WEIGHT[_DIST[crced, :9 + size], body[:, 1:HEADER_LEN + size]]
-    reg = np.bitwise_xor.reduce(terms, axis=1) ^ _INIT[crced]
-    crc = (reg >> 8) ^ _G[(reg ^ crc_extra) & 0xFF]
+    # bytes past each frame's end are its truncated zeros
+    crc = mavwire.crcs(body[:, 1:HEADER_LEN + size], 9 + plen, crc_extra)
     rows = np.arange(n)
     at = HEADER_LEN + plen
     body[rows, at] = crc & 0xFF
@@ -112,17 +76,9 @@ class FrameKind:
         self.cls = cls
         self.msgid = int(cls.id)
         self.crc_extra = int(cls.crc_extra)
-        fmt = bytes(cls.native_format).decode()[1:]  # wire order, one char per field
-        fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
-        for name, ch, n in zip(cls.ordered_fieldnames, fmt, cls.array_lengths, strict=True):
-            if ch == "c":  # char[n]: one bytes value, NUL padded
-                fields.append((name, f"S{max(n, 1)}"))
-            else:
-                fields.append((name, _FORMAT[ch], (n,)) if n else (name, _FORMAT[ch]))
-        self.dtype = np.dtype(fields)
+        self.dtype = mavwire.payload_dtype(cls)
         self.size = self.dtype.itemsize
-        if self.size != cls.unpacker.size:
-            raise ValueError(f"{cls.msgname}: payload layout differs from pymavlink's")
+        fmt = bytes(cls.native_format).decode()[1:]  # wire order, one char per field
         self._fields = [(name, n > 0) for name, n in
                         zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]
         # pymavlink's pack() encodes char fields (held as str) itself: use it for those
