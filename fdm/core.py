@@ -20,7 +20,8 @@ Interface:
         .loops, .airframe, .radio, .wind_ned_mps, .home, .fs_timeout_s
         .snapshot() -> FleetTelemetry     # also kept as .telemetry (what set_mode reads)
         .set_mode / .set_armed / .set_velocity / .set_attitude / .reject / .apply(inputs)
-        .set_velocities(v_ned_mps (N, 3))  # every aircraft's setpoint at once (batch stacks)
+        .set_velocities(v_ned_mps (k, 3), index=None)  # many aircraft's setpoints at once, as
+                                          # set_velocity each (batch stacks, fdm/inbox.py)
         .request_mode(i, mode) -> MAV_RESULT  # a ground station's or agent's request, by rules
         .reposition(i, target_ned_m, radius_m, speed_mps, change_mode) -> MAV_RESULT (go-to)
         .plans[i]: MissionPlan | None     # the mission MISSION flies (set by the MAVLink layer)
@@ -53,7 +54,7 @@ from fdm.model import Actuators, FleetState, initial_state, step
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
-from scenarios.fastnp import clip
+from scenarios.fastnp import clip, hypot
 from scenarios.links import (
     CONTROL_PERIOD_S,
     MODE_FAILSAFE,
@@ -606,29 +607,36 @@ class FleetCore:
         c.sp_pitch_rad[i] = math.atan2(-air[2], horizontal)
         return True
 
-    def set_velocities(self, v_ned_mps: FloatArray) -> None:
-        """Every aircraft's ground-velocity setpoint at once, (N, 3): what N set_velocity
-        calls do, vectorized for the common case (every aircraft in GUIDED, every value
-        finite); any other case goes aircraft by aircraft through set_velocity."""
+    def set_velocities(self, v_ned_mps: FloatArray, index: npt.ArrayLike | None = None) -> None:
+        """Ground-velocity setpoints of the aircraft ``index`` (distinct; default every
+        aircraft), (k, 3): what one set_velocity per row does, bit for bit (tests/fdm/
+        test_core.py), vectorized for the rows in GUIDED with finite values; the other rows
+        go one by one through set_velocity."""
         c = self.control
-        v = np.asarray(v_ned_mps, dtype=np.float64).reshape(self.n, 3)
-        if not (np.all(c.mode == MODE_GUIDED) and np.isfinite(v).all()):
-            for i in range(self.n):
-                self.set_velocity(i, (float(v[i, 0]), float(v[i, 1]), float(v[i, 2])))
-            return
+        rows = (np.arange(self.n) if index is None
+                else np.asarray(index, dtype=np.int64).reshape(-1))
+        v = np.asarray(v_ned_mps, dtype=np.float64).reshape(rows.size, 3)
+        common = (c.mode[rows] == MODE_GUIDED) & np.isfinite(v).all(axis=1)
+        if not common.all():
+            for k in np.flatnonzero(~common).tolist():
+                self.set_velocity(int(rows[k]), (float(v[k, 0]), float(v[k, 1]),
+                                                 float(v[k, 2])))
+            rows, v = rows[common], v[common]
         if self.rules.offboard_window_s is not None:
-            c.sp_seen_s[:] = self.t_s
-            self._kept_v[:] = v
-            self._kept_in_array[:] = True
-        c.sp_time_s[:] = self.t_s
+            c.sp_seen_s[rows] = self.t_s
+            self._kept_v[rows] = v
+            self._kept_in_array[rows] = True
+        c.sp_time_s[rows] = self.t_s
         air = v - self.wind_ned_mps
-        horizontal = np.hypot(air[:, 0], air[:, 1])
-        c.sp_attitude[:] = False
-        c.sp_airspeed_mps[:] = np.sqrt(np.einsum("ij,ij->i", air, air))
+        north, east, down = air[:, 0], air[:, 1], air[:, 2]
+        # set_velocity's functions, element by element: math.hypot's own algorithm, the
+        # norm's dot as its sum in order, libm's atan2 (np.arctan2 calls it)
+        horizontal = hypot(north, east)
+        c.sp_attitude[rows] = False
+        c.sp_airspeed_mps[rows] = np.sqrt(north * north + east * east + down * down)
         turning = horizontal > 1e-6  # else no heading: keep the last one, as set_velocity
-        c.sp_heading_rad[:] = np.where(turning, np.arctan2(air[:, 1], air[:, 0]),
-                                       c.sp_heading_rad)
-        c.sp_pitch_rad[:] = np.arctan2(-air[:, 2], horizontal)
+        c.sp_heading_rad[rows[turning]] = np.arctan2(east[turning], north[turning])
+        c.sp_pitch_rad[rows] = np.arctan2(-down, horizontal)
 
     def _kept_input(self, i: int) -> VelocityInput | AttitudeInput | None:
         if self._kept_in_array[i]:

@@ -22,7 +22,8 @@ from fdm.core import (
     VelocityInput,
 )
 from fdm.loops import TABLE2_GAINS
-from scenarios import load_scenario
+from gcs_tools.bench import grid_scenario
+from scenarios import fastnp, load_scenario
 from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD
 
 PERIODS_PER_S = round(1.0 / CONTROL_PERIOD_S)
@@ -184,6 +185,46 @@ def test_two_cores_step_identically() -> None:
     assert np.array_equal(a.state.pos_ned_m, b.state.pos_ned_m)
 
 
+def test_set_velocities_of_some_aircraft_is_set_velocity_bit_for_bit() -> None:
+    """Rows of many aircraft at once (fdm/inbox.py: the setpoints of one read), against one
+    set_velocity each: every value they set, to the bit, over many random setpoints (float32
+    values as on the wire), some vertical-only, some not finite, some aircraft outside GUIDED."""
+    sc = grid_scenario(600, 10.0)  # past fastnp.hypot's one-by-one size
+    rng = np.random.default_rng(11)
+    for rules in (GENERIC_RULES, PX4_RULES):
+        a, b = FleetCore(sc, rules=rules), FleetCore(sc, rules=rules)
+        for core in (a, b):
+            core.wind_ned_mps = np.array([1.25, -3.5, 0.1])
+            for i in range(core.n):
+                core.set_velocity(i, (18.0, 0.0, 0.0))
+                core.request_mode(i, MODE_GUIDED)
+            core.set_mode(7, MODE_HOLD, "test")
+        for _ in range(40):
+            index = rng.choice(a.n, size=int(rng.integers(1, a.n)), replace=False)
+            v = rng.normal(0.0, 10.0 ** rng.integers(-3, 3), (index.size, 3))
+            v = v.astype(np.float32).astype(np.float64)
+            v[::17, :2] = 0.0
+            v[::29, 2] = np.nan
+            a.set_velocities(v, index)
+            for k, i in enumerate(index.tolist()):
+                b.set_velocity(i, tuple(float(x) for x in v[k]))
+            for name in ("sp_airspeed_mps", "sp_heading_rad", "sp_pitch_rad", "sp_time_s",
+                         "sp_seen_s", "rejected_setpoints", "sp_attitude", "mode"):
+                np.testing.assert_array_equal(getattr(a.control, name),
+                                              getattr(b.control, name), err_msg=name)
+        assert [a._kept_input(i) for i in range(a.n)] == [b._kept_input(i) for i in range(b.n)]
+
+
+def test_fastnp_hypot_is_math_hypot() -> None:
+    rng = np.random.default_rng(5)
+    for scale in (1e-310, 1e-200, 1e-3, 1.0, 30.0, 1e5, 1e200):
+        for size in (3, 600, 20000):  # math.hypot itself below 512 rows, the algorithm above
+            x, y = rng.normal(0.0, scale, size), rng.normal(0.0, scale, size)
+            x[::5], y[::7], y[::11] = 0.0, 0.0, x[::11]
+            ref = [math.hypot(p, q) for p, q in zip(x.tolist(), y.tolist(), strict=True)]
+            assert fastnp.hypot(x, y).tolist() == ref
+
+
 def test_set_velocities_is_set_velocity_for_every_aircraft() -> None:
     # the vectorized setter (batch/stack.py) against one set_velocity per aircraft, in
     # GUIDED under the generic rules and under PX4's (where the kept setpoint is replayed on
@@ -203,9 +244,9 @@ def test_set_velocities_is_set_velocity_for_every_aircraft() -> None:
             for i in range(b.n):
                 b.set_velocity(i, tuple(float(x) for x in v[i]))
             for name in ("sp_airspeed_mps", "sp_heading_rad", "sp_pitch_rad", "sp_time_s",
-                         "sp_seen_s", "rejected_setpoints"):
-                np.testing.assert_allclose(getattr(a.control, name), getattr(b.control, name),
-                                           rtol=1e-12, atol=1e-12, err_msg=name)
+                         "sp_seen_s", "rejected_setpoints"):  # bit for bit
+                np.testing.assert_array_equal(getattr(a.control, name),
+                                              getattr(b.control, name), err_msg=name)
             a.step()
             b.step()
         for core in (a, b):
