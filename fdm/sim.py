@@ -12,7 +12,10 @@ The frames of (1) are built for the whole fleet at once (fdm/outbox.py: every li
 streams, fdm/wire.py's vectorised framing; fdm/radio.py relay_frames and index-array
 deliveries; the markers), the same bytes each Vehicle packs through pymavlink on its own
 (tests/fdm/test_wire.py holds the two paths equal); a tick with PARAM_VALUEs to announce, or
-a radio that duplicates or reorders, takes the per-vehicle path.
+a radio that duplicates or reorders, takes the per-vehicle path. What arrives in (2) is read
+for every ready link at once (fdm/inbox.py): the agents' plain velocity setpoints decoded
+column-wise and flown by one FleetCore.set_velocities call, everything else through each
+Vehicle's own parser and handlers (tests/fdm/test_inbox.py holds the two paths equal).
 
 Interface:
     SimConfig(scenario, clock_mode, speedup, gcs, agent_host, agent_base_port, bind_host,
@@ -22,6 +25,9 @@ Interface:
                      .fleet_frames (default True): the tick's frames built for the whole
                      fleet at once (fdm/outbox.py, fdm/radio.py relay_frames); False: each
                      vehicle packs its own through pymavlink, the same bytes
+                     .fleet_inbox (default True): what the ready links received handled
+                     together (fdm/inbox.py: plain setpoints decoded column-wise, flown by
+                     one FleetCore.set_velocities); False: each vehicle polls its own
     LockstepTimeoutError(silent_sysids)
     ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD   # the hold-course-and-altitude law (fdm.core)
 """
@@ -43,6 +49,7 @@ from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
 from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
+from fdm.inbox import Inbox
 from fdm.linkfaults import LinkFaults
 from fdm.outbox import Outbox
 from fdm.outbox import kind as outbox_kind
@@ -152,6 +159,10 @@ class Sim:
         # False: every vehicle packs its own frames through pymavlink (the reference the
         # fleet path is tested against, byte for byte)
         self.fleet_frames = True
+        # False: every vehicle parses and applies its own datagrams one by one (the reference
+        # the fleet's receive path, fdm/inbox.py, is tested against)
+        self.fleet_inbox = True
+        self.inbox = Inbox(self.vehicles)
         self.links = [link for v in self.vehicles for link in v.links]  # outbox row order
         self._agent_rows = 2 * np.arange(self.n, dtype=np.int64) + 1
         self._sysid_array = np.asarray(self.sysids, dtype=np.int64)
@@ -281,8 +292,11 @@ class Sim:
     # ----- waiting ------------------------------------------------------------------------
     def serve(self, timeout_s: float) -> None:
         """Handle whatever arrives within timeout_s (0: only what is already waiting)."""
-        for key, _ in self.selector.select(max(0.0, timeout_s)):
-            v, link = key.data
+        ready = [key.data for key, _ in self.selector.select(max(0.0, timeout_s))]
+        if self.fleet_inbox:
+            self.inbox.receive(ready)
+            return
+        for v, link in ready:
             v.poll(link)
 
     def _serve_for(self, duration_s: float) -> None:

@@ -19,6 +19,10 @@ Interface:
     Vehicle(index, sysid, gcs: Link, agent: Link, ctx)
         .poll(link) -> int                # read (at most MAX_READS_PER_POLL datagrams) and
         .datagram(link, data, addr)       # handle each: parse, admit (fdm/auth.py), act
+        .read(link) -> iterator of (data, addr)    # poll's reading, bounds included
+        .arrived(link, addr, bad, decoded) -> bool # datagram's bookkeeping; .receive(msg, ...)
+        .plain_setpoints, .velocity_arrived(t_ms, sender) -> bool   # for fdm/inbox.py
+    velocity_as_sent(frame, type_mask)    # a setpoint's velocity flown as it is (ints, arrays)
         .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
         .needs_announcement(), .stream_message(msgid, tel), .send_protocol()
@@ -45,8 +49,9 @@ import contextlib
 import math
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -83,11 +88,17 @@ MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed send
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
 _IGNORE_VEL = 8 | 16 | 32
-_VELOCITY_FRAMES = (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED)
 # forward / right / down, rotated by the heading as PX4 reads them (MAVProxy's `velocity`)
 _BODY_FRAMES = (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD)
 _IGNORE_THRUST = 64
 _IGNORE_ATTITUDE = 128
+
+
+def velocity_as_sent(frame: Any, type_mask: Any) -> Any:
+    """Whether a SET_POSITION_TARGET_LOCAL_NED's velocity is flown as it is (a local NED
+    frame, velocity not ignored): for ints, or element-wise for arrays (fdm/inbox.py)."""
+    local = (frame == M.MAV_FRAME_LOCAL_NED) | (frame == M.MAV_FRAME_LOCAL_OFFSET_NED)
+    return local & ((type_mask & _IGNORE_VEL) == 0)
 
 
 @dataclass
@@ -320,35 +331,76 @@ class Vehicle:
         """Read the datagrams waiting on the link (at most MAX_READS_PER_POLL, for at most
         MAX_POLL_S: the selector reports the rest) and handle their messages."""
         handled = 0
+        for data, addr in self.read(link):
+            handled += 1
+            self.datagram(link, data, addr)
+        return handled
+
+    @staticmethod
+    def read(link: Link) -> Iterator[tuple[bytes, Address]]:
+        """The datagrams waiting on the link, as they are taken (poll's bounds: at most
+        MAX_READS_PER_POLL, none after MAX_POLL_S once one was taken, the time spent between
+        them included)."""
         until = time.monotonic() + MAX_POLL_S
+        taken = 0
         for _ in range(MAX_READS_PER_POLL):
-            if handled and time.monotonic() > until:
-                return handled
+            if taken and time.monotonic() > until:
+                return
             try:
                 data, addr = link.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
-                return handled
+                return
             except OSError:
                 # e.g. ICMP port unreachable reported on the next recv: not our input
                 continue
-            handled += 1
-            self.datagram(link, data, (str(addr[0]), int(addr[1])))
-        return handled
+            taken += 1
+            yield data, (str(addr[0]), int(addr[1]))
 
     def datagram(self, link: Link, data: bytes, addr: Address) -> None:
         """One datagram received on ``link`` from ``addr``: parsed, admitted, acted on. Never
         raises: whatever cannot be used is counted (SYS_STATUS) and dropped."""
         msgs, bad = link.parser.parse(data)
+        if self.arrived(link, addr, bad, len(msgs)):
+            for msg in msgs:
+                self.receive(msg, link, addr)
+
+    def arrived(self, link: Link, addr: Address, bad: int, decoded: int) -> bool:
+        """A datagram's bookkeeping before its messages: its bad pieces counted; the sender
+        of anything decodable becomes a peer, and mission timeouts are served. False:
+        nothing decodable (its sender is not a peer to stream to)."""
         self.control.parse_errors[self.index] += bad
-        if not msgs:
-            return  # nothing decodable: its sender is not a peer to stream to
+        if not decoded:
+            return False
         link.note_sender(addr)
         self.poll_mission()
-        for msg in msgs:
-            try:
-                self._receive(msg, link, addr)
-            except Exception:  # a well-formed but absurd message must not stop the fleet
-                self.control.parse_errors[self.index] += 1
+        return True
+
+    def receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
+        try:
+            self._receive(msg, link, addr)
+        except Exception:  # a well-formed but absurd message must not stop the fleet
+            self.control.parse_errors[self.index] += 1
+
+    @property
+    def plain_setpoints(self) -> bool:
+        """Whether fdm/inbox.py may take this vehicle's plain velocity setpoints column-wise:
+        no signing to check, no link faults to delay them."""
+        return not self.auth.signing and self.uplink is None
+
+    def velocity_arrived(self, t_ms: int, sender: tuple[int, int]) -> bool:
+        """What _receive and _handle do with an admitted SET_POSITION_TARGET_LOCAL_NED
+        addressed to this vehicle, short of flying it, for fdm/inbox.py: the lockstep answer,
+        then the sender's time order. True: its velocity is to be flown as sent (the caller
+        has checked velocity_as_sent)."""
+        self.control.answer_ms[self.index] = t_ms
+        return self._in_order(sender, t_ms)
+
+    def _in_order(self, sender: tuple[int, int], t_ms: int) -> bool:
+        if t_ms < self._setpoint_ms.get(sender, -1):
+            self.core.reject(self.index)  # older than the one applied: never fly back in time
+            return False
+        self._setpoint_ms[sender] = t_ms
+        return True
 
     def _receive(self, msg: tm.Message, link: Link, addr: Address) -> None:
         """Admit (signing), note a lockstep answer, then act now or after the link faults."""
@@ -385,12 +437,9 @@ class Vehicle:
             if target != self.sysid:
                 c.foreign_count[i] += 1
                 return
-            sender = (msg.get_srcSystem(), msg.get_srcComponent())
-            t_ms = int(msg.time_boot_ms)
-            if t_ms < self._setpoint_ms.get(sender, -1):
-                self.core.reject(i)  # older than the one applied: never fly back in time
+            if not self._in_order((msg.get_srcSystem(), msg.get_srcComponent()),
+                                  int(msg.time_boot_ms)):
                 return
-            self._setpoint_ms[sender] = t_ms
             if mtype == "SET_POSITION_TARGET_LOCAL_NED":
                 self._velocity_setpoint(msg)
             else:
@@ -509,12 +558,12 @@ class Vehicle:
 
     # ----- setpoints ----------------------------------------------------------------------
     def _velocity_setpoint(self, msg: tm.Message) -> None:
-        frame = int(msg.coordinate_frame)
-        if int(msg.type_mask) & _IGNORE_VEL or frame not in _VELOCITY_FRAMES + _BODY_FRAMES:
-            self.core.reject(self.index)
-            return
+        frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
         vx, vy = float(msg.vx), float(msg.vy)
-        if frame in _BODY_FRAMES:
+        if not velocity_as_sent(frame, mask):
+            if mask & _IGNORE_VEL or frame not in _BODY_FRAMES:
+                self.core.reject(self.index)
+                return
             yaw = float(self.core.telemetry.yaw_rad[self.index])
             vx, vy = (vx * math.cos(yaw) - vy * math.sin(yaw),
                       vx * math.sin(yaw) + vy * math.cos(yaw))

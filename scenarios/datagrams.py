@@ -13,6 +13,8 @@ Interface:
     frame_length(buf, offset=0) -> int | None      # length of the frame starting there
     split_frames(data) -> (frames, rest)           # whole frames, and bytes that do not frame
     DatagramParser()  .parse(data) -> (messages, dropped: int)   .dropped (running total)
+                      .decode(frame) -> message | None   # one frame (scenarios/mavwire.py's
+                                                         # callers: the frames it leaves)
 """
 
 from __future__ import annotations
@@ -64,9 +66,18 @@ class DatagramParser:
         bad = 1 if rest or not data else 0
         msgs = []
         for frame in frames:
-            try:
-                msgs.append(self._mav.decode(bytearray(frame)))
-            except Exception:  # pymavlink raises assorted errors on hostile input
+            msg = self.decode(frame)
+            if msg is None:
                 bad += 1
+            else:
+                msgs.append(msg)
         self.dropped += bad
         return msgs, bad
+
+    def decode(self, frame: bytes) -> Any | None:
+        """One whole frame as pymavlink decodes it (checksum, known message); None if it
+        does not. Not counted: the caller counts what it drops."""
+        try:
+            return self._mav.decode(bytearray(frame))
+        except Exception:  # pymavlink raises assorted errors on hostile input
+            return None

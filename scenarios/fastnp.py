@@ -13,10 +13,9 @@ element, its bits: np.hypot is libm's, which differs from CPython's in ~0.5 % of
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
-
-import math
 
 import numpy as np
 from numpy._core import _multiarray_umath, umath  # type: ignore[attr-defined]
