@@ -5,7 +5,10 @@ ArduPlane or the fsitl fdm. The agent identifies itself as the vehicle's onboard
 sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 
 Interface: ``AgentLink(sysid, listen_host, port, signing_key=None)``; ``drain() -> list[message]``
-(no wait; ``fileno()`` lets a host wait on many links); ``send_*`` helpers and ``send_message(msg)``
+(no wait; ``fileno()`` lets a host wait on many links), or ``read()`` its datagrams and
+``receive([(link, datagrams)...]) -> Received`` for many links at once, the same messages
+with the GLOBAL_POSITION_INTs decoded column-wise (rows, ``GlobalPosition``); ``send_*``
+helpers and ``send_message(msg)``
 queue frames that ``flush()`` sends as one datagram (MAVLink frames may share a UDP datagram:
 the vehicle parses them in order, and one send per control tick instead of one per message
 is most of the link's cost); ``vehicle_addr`` is learnt from the first packet of the vehicle.
@@ -20,9 +23,15 @@ import contextlib
 import math
 import socket
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
 
+import numpy as np
+import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink
 
+from scenarios import mavwire
 from scenarios.datagrams import DatagramParser
 from scenarios.links import AGENT_COMPID, VEHICLE_COMPID
 from scenarios.signing import refresh_timestamp, sign_outgoing
@@ -91,13 +100,25 @@ class AgentLink:
 
     def drain(self, max_datagrams: int = 4096,
               max_s: float = 0.005) -> list[mavlink.MAVLink_message]:
-        """Every message already queued on the socket, without waiting.
+        """Every message already queued on the socket, without waiting, each decoded by
+        pymavlink (the reference ``receive`` is tested against; what ``read`` bounds)."""
+        out: list[mavlink.MAVLink_message] = []
+        for data, addr in self.read(max_datagrams, max_s):
+            msgs, _ = self._rx.parse(data)  # every frame of the datagram; garbage dropped
+            for msg in msgs:
+                self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
+                out.append(msg)
+        return out
+
+    def read(self, max_datagrams: int = 4096,
+             max_s: float = 0.005) -> list[tuple[bytes, tuple[str, int]]]:
+        """The datagrams already queued on the socket, without waiting.
 
         ``max_datagrams`` and ``max_s`` bound one call so a flooded link cannot starve the
         other links of a host or the agent's own control tick; what is left stays queued for
         the next call (or is dropped by the kernel when the socket's buffer is full).
         """
-        out: list[mavlink.MAVLink_message] = []
+        out: list[tuple[bytes, tuple[str, int]]] = []
         until = time.monotonic() + max_s
         for k in range(max_datagrams):
             if k and time.monotonic() > until:
@@ -108,12 +129,12 @@ class AgentLink:
                 break
             except OSError:
                 break  # ICMP unreachable bounced from an earlier send: not fatal
-            msgs, _ = self._rx.parse(data)  # every frame of the datagram; garbage dropped
-            for msg in msgs:
-                if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == VEHICLE_COMPID:
-                    self.vehicle_addr = addr
-                out.append(msg)
+            out.append((data, addr))
         return out
+
+    def _heard(self, src: int, compid: int, addr: tuple[str, int]) -> None:
+        if src == self.sysid and compid == VEHICLE_COMPID:
+            self.vehicle_addr = addr
 
     def _send(self, msg: mavlink.MAVLink_message) -> None:
         if self.vehicle_addr is None:
@@ -172,3 +193,74 @@ class AgentLink:
                 0.0, 0.0, 0.0, thrust,
             )
         )
+
+
+class GlobalPosition(NamedTuple):
+    """A GLOBAL_POSITION_INT decoded column-wise, with the fields pymavlink's message has."""
+
+    time_boot_ms: int
+    lat: int
+    lon: int
+    alt: int
+    relative_alt: int
+    vx: int
+    vy: int
+    vz: int
+    hdg: int
+
+
+_GPI = mavwire.Decoder(mavlink.MAVLink_global_position_int_message)
+_GPI_FIELDS = GlobalPosition._fields
+
+
+@dataclass
+class Received:
+    """What a host's links received in one pass (``receive``): per link, its messages in
+    arrival order, where a GLOBAL_POSITION_INT decoded column-wise stands as its row (an
+    int) of ``positions`` (the payloads), ``sysid`` and ``compid``."""
+
+    items: list[list[mavlink.MAVLink_message | int]]
+    positions: npt.NDArray[np.void]
+    sysid: list[int]
+    compid: list[int]
+    time_boot_ms: list[int]
+
+    def position(self, row: int) -> GlobalPosition:
+        p = self.positions[row]
+        return GlobalPosition(*(int(p[name]) for name in _GPI_FIELDS))
+
+
+def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]]]) -> Received:
+    """The messages of many links' datagrams (``AgentLink.read``), what ``drain`` would give
+    each link (and its vehicle address, its dropped count), with the GLOBAL_POSITION_INTs
+    that need no pymavlink (unsigned MAVLink 2, good CRC) decoded at once (scenarios/
+    mavwire.py): an agent host hears ~20 neighbours' positions per agent per tick."""
+    datagrams = [data for _, got in reads for data, _ in got]
+    split = mavwire.split(datagrams)
+    take, payload, sysid_a, compid_a = _GPI.decode(split)
+    row_of = dict(zip(take.tolist(), range(take.size), strict=True))
+    sysid, compid = sysid_a.tolist(), compid_a.tolist()
+    first = np.searchsorted(split.datagram, np.arange(len(datagrams) + 1)).tolist()
+    bad_pieces = split.bad.tolist()
+    items: list[list[mavlink.MAVLink_message | int]] = []
+    d = 0
+    for link, got in reads:
+        out: list[mavlink.MAVLink_message | int] = []
+        for _, addr in got:
+            bad = bad_pieces[d]
+            for k in range(first[d], first[d + 1]):
+                row = row_of.get(k)
+                if row is not None:
+                    link._heard(sysid[row], compid[row], addr)
+                    out.append(row)
+                    continue
+                msg = link._rx.decode(split.frame_bytes(k))
+                if msg is None:
+                    bad += 1
+                    continue
+                link._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
+                out.append(msg)
+            link._rx.dropped += bad
+            d += 1
+        items.append(out)
+    return Received(items, payload, sysid, compid, payload["time_boot_ms"].tolist())

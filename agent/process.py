@@ -32,8 +32,12 @@ uses the wall clock (a vanished vehicle stops sending simulation time).
 
 One process may carry many agents (``run_agents``): one selector (epoll) over all their links,
 each agent independent (own link, state and setpoints), so the bytes each vehicle receives
-are the same as with one process per agent. Positions of every GLOBAL_POSITION_INT that one
-loop pass drains, over all agents, go through one vectorized frame conversion. What an agent
+are the same as with one process per agent. What one loop pass reads on all its links is
+decoded together (agent.link.receive: the GLOBAL_POSITION_INTs column-wise, the rest by
+pymavlink, each link's messages in arrival order, as drain gives them), and the positions
+of every GLOBAL_POSITION_INT of the pass go through one vectorized frame conversion
+(``PassStates``); a decoded row reaches the agent as ``Agent.position``, what ``handle``
+does with a GLOBAL_POSITION_INT message. What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
 The followers' setpoints of a pass are computed together (``TickBatch``, agent/vector.py)
 where the method and guidance allow; each link's bytes are those of one agent at a time.
@@ -53,6 +57,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from types import FrameType
 from typing import Any, Protocol
 
@@ -71,7 +76,7 @@ from agent.controller import (  # noqa: F401 - re-exported: the names' home befo
     same_mission,
 )
 from agent.limits import Limits
-from agent.link import AgentLink
+from agent.link import AgentLink, Received, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
 from agent.neighbours import NeighbourTable
@@ -118,7 +123,7 @@ def position_ints_to_ned(raw: NDArray[np.float64], home: HomeLike) -> StateNed:
     return pos, raw[:, 3:] * _GPI_VEL_SCALE
 
 
-def global_positions_to_ned(msgs: Sequence[mavlink.MAVLink_message], home: HomeLike) -> tuple[
+def global_positions_to_ned(msgs: Sequence[PositionFields], home: HomeLike) -> tuple[
         NDArray[np.float64], NDArray[np.float64]]:
     """NED positions and velocities (n, 3) of GLOBAL_POSITION_INT messages, in one conversion.
 
@@ -130,9 +135,28 @@ def global_positions_to_ned(msgs: Sequence[mavlink.MAVLink_message], home: HomeL
     return position_ints_to_ned(raw, home)
 
 
-def _global_position_to_ned(scenario: Scenario, msg: mavlink.MAVLink_message) -> StateNed:
+def _global_position_to_ned(scenario: Scenario, msg: PositionFields) -> StateNed:
     pos, vel = global_positions_to_ned([msg], scenario.home)
     return pos[0], vel[0]
+
+
+class PositionFields(Protocol):
+    """A GLOBAL_POSITION_INT's fields (pymavlink's message, agent.link.GlobalPosition)."""
+
+    @property
+    def time_boot_ms(self) -> int: ...
+    @property
+    def lat(self) -> int: ...
+    @property
+    def lon(self) -> int: ...
+    @property
+    def alt(self) -> int: ...
+    @property
+    def vx(self) -> int: ...
+    @property
+    def vy(self) -> int: ...
+    @property
+    def vz(self) -> int: ...
 
 
 class TickGate(Protocol):
@@ -172,7 +196,7 @@ class Agent:
         # not from the link; in lockstep the gate holds a tick until they are in.
         self.external_radio = False
         self.gate: TickGate | None = None
-        self.own_gpi: mavlink.MAVLink_message | None = None
+        self.own_gpi: PositionFields | None = None
         self.own_gpi_fresh = False  # a new own GLOBAL_POSITION_INT since the radio last looked
         self.next_due_s = 0.0
         self.last_answered_ms = -1
@@ -241,28 +265,15 @@ class Agent:
     # -- inputs -------------------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message, state_ned: StateNed | None = None) -> None:
         """One message from the link; ``state_ned``: a GLOBAL_POSITION_INT already converted."""
-        if self.deferred is not None and self.batch is not None:
-            self.batch.resolve()  # a message after our tick: the tick must see the state before
         src = msg.get_srcSystem()
         kind = msg.get_type()
+        if kind == "GLOBAL_POSITION_INT":
+            self.position(src, msg.get_srcComponent(), msg.time_boot_ms, state_ned, lambda: msg)
+            return
+        self._heard(src)
         ctl = self.ctl
-        if src == self.cfg.sysid:
-            # any message of our vehicle proves it alive: heartbeats alone (1 Hz) would let a
-            # killed fdm go unnoticed for up to a second longer than the watchdog's timeout
-            self.own.last_heartbeat_wall = time.monotonic()
         if kind.startswith("MISSION_"):
             ctl.mission.handle(msg)  # it keeps only its own vehicle's
-            return
-        if kind == "GLOBAL_POSITION_INT" and msg.get_srcComponent() == VEHICLE_COMPID:
-            pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
-                self.scenario, msg)
-            if src == self.cfg.sysid:
-                ctl.own_position(msg.time_boot_ms, pos, vel)
-                self.own_gpi, self.own_gpi_fresh = msg, True
-                if self.pending_marker_ms is not None and ctl.ready():
-                    self._tick(self.pending_marker_ms)
-            elif not self.external_radio:
-                ctl.neighbour(src, msg.time_boot_ms * 1e-3, pos, vel)
             return
         if src != self.cfg.sysid or msg.get_srcComponent() != VEHICLE_COMPID:
             return
@@ -287,6 +298,35 @@ class Agent:
                 # markers prove the vehicle is alive just as well.
                 self.own.last_heartbeat_wall = time.monotonic()
                 self._tick(msg.time_boot_ms)
+
+    def position(self, src: int, compid: int, time_boot_ms: int, state_ned: StateNed | None,
+                 gpi: Callable[[], PositionFields]) -> None:
+        """A GLOBAL_POSITION_INT; ``state_ned``: already converted (else from its fields);
+        ``gpi``: its fields (pymavlink's message, or agent.link's GlobalPosition of a row
+        decoded column-wise), asked for only when needed."""
+        self._heard(src)
+        if compid != VEHICLE_COMPID:
+            return
+        pos, vel = state_ned if state_ned is not None else _global_position_to_ned(
+            self.scenario, gpi())
+        ctl = self.ctl
+        if src == self.cfg.sysid:
+            ctl.own_position(time_boot_ms, pos, vel)
+            self.own_gpi, self.own_gpi_fresh = gpi(), True
+            if self.pending_marker_ms is not None and ctl.ready():
+                self._tick(self.pending_marker_ms)
+        elif not self.external_radio:
+            ctl.neighbour(src, time_boot_ms * 1e-3, pos, vel)
+
+    def _heard(self, src: int) -> None:
+        """What every message does first: a tick deferred to the host's batch is finished
+        (the tick must see the state before the message), and our vehicle is alive."""
+        if self.deferred is not None and self.batch is not None:
+            self.batch.resolve()
+        if src == self.cfg.sysid:
+            # any message of our vehicle proves it alive: heartbeats alone (1 Hz) would let a
+            # killed fdm go unnoticed for up to a second longer than the watchdog's timeout
+            self.own.last_heartbeat_wall = time.monotonic()
 
     # -- set-up -------------------------------------------------------------------------
     def housekeeping(self) -> None:
@@ -502,6 +542,35 @@ def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
     return agents
 
 
+class PassStates:
+    """The NED states of every GLOBAL_POSITION_INT one pass received: rows decoded
+    column-wise (``rows``: positions and velocities by row) and pymavlink's messages
+    (``of_message`` by (agent index, message index))."""
+
+    def __init__(self, agents: Sequence[Agent], got: Received) -> None:
+        self.rows: StateNed = (np.zeros((0, 3)), np.zeros((0, 3)))
+        n_rows = got.positions.size
+        homes = {id(a.scenario.home): a.scenario.home for a in agents}
+        if n_rows and len(homes) == 1:  # one scenario per host, as normally
+            self.rows = position_ints_to_ned(_rows_raw(got.positions), next(iter(homes.values())))
+        elif n_rows:  # agents of several homes: each row with its own agent's home
+            pos, vel = np.zeros((n_rows, 3)), np.zeros((n_rows, 3))
+            raw = _rows_raw(got.positions)
+            for key, home in homes.items():
+                rows = [r for agent, items in zip(agents, got.items, strict=True)
+                        if id(agent.scenario.home) == key for r in items if isinstance(r, int)]
+                pos[rows], vel[rows] = position_ints_to_ned(raw[rows], home)
+            self.rows = (pos, vel)
+        self.of_message = _convert_positions([
+            (agent, [m for m in items if not isinstance(m, int)])
+            for agent, items in zip(agents, got.items, strict=True)])
+
+
+def _rows_raw(positions: NDArray[np.void]) -> NDArray[np.float64]:
+    return np.stack([positions[name] for name in ("lat", "lon", "alt", "vx", "vy", "vz")],
+                    axis=1).astype(np.float64)
+
+
 def _convert_positions(inbox: Sequence[tuple[Agent, list[mavlink.MAVLink_message]]]) -> dict[
         tuple[int, int], StateNed]:
     """States of every GLOBAL_POSITION_INT in ``inbox`` keyed by (agent index, message index),
@@ -564,16 +633,27 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                 ready = []
             if radio is not None:
                 radio.deliver(active)
-            inbox = [(agent, agent.link.drain()) for agent in ready]
-            states = _convert_positions(inbox)
-            for a, (agent, msgs) in enumerate(inbox):
-                for m, msg in enumerate(msgs):
+            got = receive([(agent.link, agent.link.read()) for agent in ready])
+            states = PassStates(ready, got)
+            pos_rows, vel_rows = states.rows
+            for a, agent in enumerate(ready):
+                m = 0  # the message's index among the pymavlink-decoded ones
+                for item in got.items[a]:
                     try:
-                        agent.handle(msg, states.get((a, m)))
+                        if isinstance(item, int):
+                            agent.position(got.sysid[item], got.compid[item],
+                                           got.time_boot_ms[item],
+                                           (pos_rows[item], vel_rows[item]),
+                                           partial(got.position, item))
+                        else:
+                            m += 1
+                            agent.handle(item, states.of_message.get((a, m - 1)))
                     except Exception as err:  # hostile input (e.g. absurd values) never
                         agent.bad_input += 1   # stops the agent: counted, said once
                         if agent.bad_input == 1:
-                            print(f"agent {agent.cfg.sysid}: dropped a {msg.get_type()} it "
+                            kind = ("GLOBAL_POSITION_INT" if isinstance(item, int)
+                                    else item.get_type())
+                            print(f"agent {agent.cfg.sysid}: dropped a {kind} it "
                                   f"could not use ({err!r}); further ones only counted",
                                   file=sys.stderr, flush=True)
             if radio is not None:

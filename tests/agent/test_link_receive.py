@@ -1,0 +1,80 @@
+"""agent.link.receive (many links' datagrams, GLOBAL_POSITION_INT decoded column-wise) against
+AgentLink.drain (pymavlink, one link at a time), over real sockets: the same messages in the
+same order, the same vehicle address learnt, the same count of what was dropped, on the
+fdm's kind of datagrams (own telemetry and ~20 relayed neighbours) and on hostile ones."""
+
+from __future__ import annotations
+
+import socket
+from typing import Any
+
+import numpy as np
+
+from agent.link import AgentLink, GlobalPosition, receive
+from scenarios.signing import sign_outgoing
+from tests.scenarios.test_mavwire import _datagram, _position
+
+from pymavlink.dialects.v20 import common as mavlink2  # isort: skip
+
+M = mavlink2
+
+
+def _fdm_datagram(rng: np.random.Generator, own: int) -> bytes:
+    """Own telemetry, then neighbours' positions, as an fdm agent link carries them."""
+    mav = M.MAVLink(None, srcSystem=own, srcComponent=1)
+    out = [M.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0, 0, 0).pack(mav),
+           _position(rng).pack(mav)]
+    for j in rng.choice(np.arange(1, 200), size=int(rng.integers(0, 25)), replace=False):
+        nb = M.MAVLink(None, srcSystem=int(j), srcComponent=1)
+        nb.seq = int(rng.integers(0, 256))
+        out.append(_position(rng).pack(nb))
+    if rng.random() < 0.2:  # a signed one, and one from another component
+        signed = M.MAVLink(None, srcSystem=own, srcComponent=1)
+        sign_outgoing(signed, bytes(32), 0)
+        out.append(_position(rng).pack(signed))
+        out.append(_position(rng).pack(M.MAVLink(None, srcSystem=own, srcComponent=190)))
+    out.append(M.MAVLink_system_time_message(1, 5).pack(mav))
+    return b"".join(bytes(b) for b in out)
+
+
+def _same(a: Any, b: Any, got: Any) -> None:
+    """b: a drained pymavlink message; a: receive's item (a row or a message)."""
+    if isinstance(a, int):
+        assert b.get_type() == "GLOBAL_POSITION_INT" and not b._signed
+        assert (got.sysid[a], got.compid[a]) == (b.get_srcSystem(), b.get_srcComponent())
+        assert got.time_boot_ms[a] == b.time_boot_ms
+        assert got.position(a) == GlobalPosition(*(getattr(b, f) for f in GlobalPosition._fields))
+    else:
+        assert a.get_msgbuf() == b.get_msgbuf()
+
+
+def test_receive_is_drain() -> None:
+    rng = np.random.default_rng(21)
+    n = 6
+    pairs = [(AgentLink(s, "127.0.0.1", 0), AgentLink(s, "127.0.0.1", 0)) for s in range(1, n + 1)]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx.bind(("127.0.0.1", 0))
+        rows = 0
+        for _ in range(15):
+            for k, (a, b) in enumerate(pairs):
+                for _ in range(int(rng.integers(0, 4))):
+                    data = _fdm_datagram(rng, k + 1) if rng.random() < 0.7 else _datagram(rng)
+                    for link in (a, b):
+                        tx.sendto(data, link.sock.getsockname())
+            got = receive([(a, a.read()) for a, _ in pairs])
+            rows += got.positions.size
+            for (a, b), items in zip(pairs, got.items, strict=True):
+                ref = b.drain()
+                assert len(items) == len(ref)
+                for x, y in zip(items, ref, strict=True):
+                    _same(x, y, got)
+                assert a.vehicle_addr == b.vehicle_addr
+                assert a.dropped == b.dropped
+        assert rows > 500
+        assert all(a.vehicle_addr is not None and a.dropped > 0 for a, _ in pairs)
+    finally:
+        tx.close()
+        for a, b in pairs:
+            a.close()
+            b.close()
