@@ -4,7 +4,8 @@ Interface:
 - ``record_udp(listen_host, port, writer, stop_event, stamp="wall", heartbeat_s=1.0,
   on_bound=None) -> RecordStats``: the recorder loop (reusable by other tools). ``stamp`` is
   "wall" (Unix time now), "sim" (SIM_EPOCH_US + the newest time_boot_ms seen, see
-  ``SimStamp``) or a callable packet -> microseconds. Every ``heartbeat_s`` it sends a GCS
+  ``SimStamp``: one packet, or ``.stamped(datagrams)`` many at once) or a callable packet ->
+  microseconds. Every ``heartbeat_s`` it sends a GCS
   HEARTBEAT (sysid 255) to each address it has heard, so vehicles keep streaming.
 - ``configure(parser)`` / ``run(args)``: the command. Ctrl-C / SIGTERM close the file cleanly;
   a SIGKILL loses at most the last second (TlogWriter syncs every second).
@@ -19,15 +20,17 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Literal
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_tools.tlog import TlogWriter, split_packets
+from scenarios import mavwire
 from scenarios.links import DEFAULT_HOST, GCS_PORT, GCS_SYSID, listen_arg, sim_time_us
 
 MAX_PEERS = 64  # senders that get GCS heartbeats
@@ -42,6 +45,9 @@ class RecordStats:
     datagrams: int = 0
     peers: set[tuple[str, int]] = field(default_factory=set)
     sysids: set[int] = field(default_factory=set)
+
+
+_TIME_BOOT_MS = mavwire.U32Reader("time_boot_ms", mavlink.mavlink_map)
 
 
 class SimStamp:
@@ -62,6 +68,31 @@ class SimStamp:
         if isinstance(t_ms, int) and t_ms > self.latest_ms:
             self.latest_ms = t_ms
         return sim_time_us(self.latest_ms * 1e-3)
+
+    def stamped(self, datagrams: Sequence[bytes]) -> list[tuple[int, bytes]]:
+        """(stamp, packet) of every packet of the datagrams (split_packets), in order: what
+        calling this on each gives, with the MAVLink 2 frames' time_boot_ms read column-wise
+        (scenarios/mavwire.py U32Reader); MAVLink 1 and what does not frame go to pymavlink."""
+        frames = mavwire.split(datagrams)
+        times = _TIME_BOOT_MS.read(frames).tolist()
+        first = np.searchsorted(frames.datagram, np.arange(len(datagrams) + 1)).tolist()
+        out: list[tuple[int, bytes]] = []
+        for d, data in enumerate(datagrams):
+            end = 0
+            for k in range(first[d], first[d + 1]):
+                packet = frames.frame_bytes(k)
+                end += len(packet)
+                t_ms = times[k]
+                if t_ms == mavwire.UNDECIDED:
+                    out.append((self(packet), packet))
+                    continue
+                if t_ms > self.latest_ms:
+                    self.latest_ms = t_ms
+                out.append((sim_time_us(self.latest_ms * 1e-3), packet))
+            if end < len(data):  # what does not frame: one packet (split_packets)
+                rest = data[end:]
+                out.append((self(rest), rest))
+        return out
 
 
 def _wall_stamp(_packet: bytes) -> int:

@@ -22,6 +22,7 @@ from gcs_tools.record import SimStamp
 from gcs_tools.tlog import TlogWriter, split_packets
 
 MAX_VEHICLE_ADDRS = 512  # one GCS-link socket per vehicle: 255 sysids at most
+MAX_RECORDED_AT_ONCE = 1024  # datagrams stamped together (one tick of 255 vehicles: ~255)
 
 
 class TlogRecorder:
@@ -34,8 +35,16 @@ class TlogRecorder:
         self.packets = 0
 
     def datagram(self, data: bytes) -> None:
+        """One datagram (the batch engine's link: one at a time, pymavlink is cheaper)."""
         for packet in split_packets(data):
             self.writer.write(self._stamp(packet), packet)
+            self.packets += 1
+
+    def datagrams(self, datagrams: Sequence[bytes]) -> None:
+        """Datagrams received in this order, stamped together (SimStamp.stamped): the
+        relay's, one tick of every vehicle's GCS link at once."""
+        for stamp, packet in self._stamp.stamped(datagrams):
+            self.writer.write(stamp, packet)
             self.packets += 1
 
     def close(self) -> None:
@@ -96,7 +105,15 @@ class GcsRelay:
                 self._drain(s)
 
     def _drain(self, s: socket.socket) -> None:
-        while True:
+        recorded: list[bytes] = []  # the vehicles' datagrams, recorded together at the end
+        try:
+            self._drain_into(s, recorded)
+        finally:
+            if recorded:
+                self.recorder.datagrams(recorded)
+
+    def _drain_into(self, s: socket.socket, recorded: list[bytes]) -> None:
+        while len(recorded) < MAX_RECORDED_AT_ONCE:
             try:
                 data, addr = s.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -108,7 +125,7 @@ class GcsRelay:
             if s is self.sock:
                 if len(self._vehicle_addrs) < MAX_VEHICLE_ADDRS:  # bounded under a flood
                     self._vehicle_addrs[addr] = None
-                self.recorder.datagram(data)
+                recorded.append(data)
                 if self._gcs_sock is not None and self.forward_to is not None:
                     # no ground station listening: recording goes on
                     with contextlib.suppress(OSError):

@@ -30,11 +30,14 @@ Interface:
         (as DatagramParser counts them: a rest, or an empty datagram), .frame_bytes(k)
     Decoder(cls)  .decode(split) -> (frame indices, payloads structured array, sysid,
         compid) of the frames it takes; .msgid, .dtype
+    U32Reader(name, mavlink_map)  .read(split) -> per frame the uint32 field ``name`` as
+        pymavlink's decode gives it (NO_FIELD where it gives none: a type without it, an
+        unknown type, a bad CRC; UNDECIDED for MAVLink 1 frames, pymavlink's to decode)
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -198,3 +201,68 @@ class Decoder:
         take, rows = take[ok], rows[ok]
         payload = np.ascontiguousarray(rows[:, 9:]).view(self.dtype).reshape(-1)
         return (take, payload, rows[:, 4].astype(np.int64), rows[:, 5].astype(np.int64))
+
+
+NO_FIELD = -1
+UNDECIDED = -2
+
+
+class U32Reader:
+    """One uint32 field (e.g. time_boot_ms) of every message type of a dialect that has it,
+    read from MAVLink 2 frames, signed or not, where pymavlink's decode would give it: a
+    known type with the field and a good CRC (decode checks no signature without a key)."""
+
+    def __init__(self, name: str, mavlink_map: Mapping[int, Any]) -> None:
+        ids, offsets, extras = [], [], []
+        self._undecided: list[int] = []  # types whose layout is not plain: pymavlink's
+        for msgid, cls in mavlink_map.items():
+            if name not in cls.ordered_fieldnames:
+                continue
+            try:
+                dtype = payload_dtype(cls)
+            except (ValueError, KeyError):
+                self._undecided.append(int(msgid))
+                continue
+            if dtype.fields is None or dtype.fields[name][0] != np.dtype("<u4"):
+                self._undecided.append(int(msgid))
+                continue
+            ids.append(int(msgid))
+            offsets.append(int(dtype.fields[name][1]))
+            extras.append(int(cls.crc_extra))
+        order = np.argsort(ids)
+        self._ids = np.asarray(ids, dtype=np.int64)[order]
+        self._offsets = np.asarray(offsets, dtype=np.int64)[order]
+        self._extras = np.asarray(extras, dtype=np.int64)[order]
+
+    def read(self, frames: Split) -> IntArray:
+        buf, start = frames.buf, frames.start
+        out = np.full(start.size, NO_FIELD, dtype=np.int64)
+        if not start.size:
+            return out
+        head = buf[start[:, None] + np.arange(HEADER_LEN)].astype(np.int64)
+        v2 = head[:, 0] == MAGIC_V2
+        out[~v2] = UNDECIDED
+        msgid = head[:, 7] | (head[:, 8] << 8) | (head[:, 9] << 16)
+        out[v2 & np.isin(msgid, self._undecided)] = UNDECIDED
+        at = np.minimum(np.searchsorted(self._ids, msgid), max(self._ids.size - 1, 0))
+        cand = np.flatnonzero(v2 & (self._ids.size > 0) & (self._ids[at] == msgid)) \
+            if self._ids.size else np.zeros(0, dtype=np.int64)
+        if not cand.size:
+            return out
+        s = start[cand]
+        plen = head[cand, 1]
+        kind = at[cand]
+        cols = np.arange(9 + int(plen.max()))
+        crced = 9 + plen
+        rows = np.where(cols < crced[:, None], buf[np.minimum(s[:, None] + 1 + cols, buf.size - 1)],
+                        0).astype(np.uint8)
+        crc_at = s + 1 + crced
+        got = buf[crc_at].astype(np.int64) | (buf[crc_at + 1].astype(np.int64) << 8)
+        ok = crcs(rows, crced, self._extras[kind]) == got
+        # the field's four bytes, zero past the payload (MAVLink 2 truncation)
+        off = 9 + self._offsets[kind][:, None] + np.arange(4)
+        byte = np.where(off < crced[:, None], rows[np.arange(cand.size)[:, None],
+                                                   np.minimum(off, rows.shape[1] - 1)], 0)
+        value = (byte.astype(np.int64) << np.array([0, 8, 16, 24])).sum(axis=1)
+        out[cand] = np.where(ok, value, NO_FIELD)
+        return out
