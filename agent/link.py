@@ -211,6 +211,10 @@ class GlobalPosition(NamedTuple):
 
 _GPI = mavwire.Decoder(mavlink.MAVLink_global_position_int_message)
 _GPI_FIELDS = GlobalPosition._fields
+# the vehicle's own streams an agent reads each tick: built column-wise as pymavlink would
+_OWN_STREAMS = tuple(mavwire.Decoder(cls) for cls in (
+    mavlink.MAVLink_attitude_message, mavlink.MAVLink_vfr_hud_message,
+    mavlink.MAVLink_system_time_message, mavlink.MAVLink_heartbeat_message))
 
 
 @dataclass
@@ -234,11 +238,17 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     """The messages of many links' datagrams (``AgentLink.read``), what ``drain`` would give
     each link (and its vehicle address, its dropped count), with the GLOBAL_POSITION_INTs
     that need no pymavlink (unsigned MAVLink 2, good CRC) decoded at once (scenarios/
-    mavwire.py): an agent host hears ~20 neighbours' positions per agent per tick."""
+    mavwire.py): an agent host hears ~20 neighbours' positions per agent per tick. The own
+    streams (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT) of that kind are built column-wise
+    too, the very objects pymavlink's decode gives (mavwire.Decoder.messages)."""
     datagrams = [data for _, got in reads for data, _ in got]
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)
     row_of = dict(zip(take.tolist(), range(take.size), strict=True))
+    built: dict[int, mavlink.MAVLink_message] = {}
+    for decoder in _OWN_STREAMS:
+        at, msgs = decoder.messages(split)
+        built.update(zip(at.tolist(), msgs, strict=True))
     sysid, compid = sysid_a.tolist(), compid_a.tolist()
     first = np.searchsorted(split.datagram, np.arange(len(datagrams) + 1)).tolist()
     bad_pieces = split.bad.tolist()
@@ -254,7 +264,9 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
                     link._heard(sysid[row], compid[row], addr)
                     out.append(row)
                     continue
-                msg = link._rx.decode(split.frame_bytes(k))
+                msg = built.get(k)
+                if msg is None:
+                    msg = link._rx.decode(split.frame_bytes(k))
                 if msg is None:
                     bad += 1
                     continue

@@ -30,6 +30,7 @@ Interface:
         (as DatagramParser counts them: a rest, or an empty datagram), .frame_bytes(k)
     Decoder(cls)  .decode(split) -> (frame indices, payloads structured array, sysid,
         compid) of the frames it takes; .msgid, .dtype
+        .messages(split) -> (frame indices, pymavlink message objects as decode builds them)
     U32Reader(name, mavlink_map)  .read(split) -> per frame the uint32 field ``name`` as
         pymavlink's decode gives it (NO_FIELD where it gives none: a type without it, an
         unknown type, a bad CRC; UNDECIDED for MAVLink 1 frames, pymavlink's to decode)
@@ -37,6 +38,7 @@ Interface:
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -55,6 +57,7 @@ V1_OVERHEAD = 8  # stx, len, seq, sys, comp, msgid, crc(2)
 V2_OVERHEAD = 12  # stx, len, incompat, compat, seq, sys, comp, msgid(3), crc(2)
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
+_PER_FRAME = ("_header", "_msgbuf", "_payload", "_crc", "_signed")
 _FORMAT = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4",
            "Q": "<u8", "q": "<i8", "f": "<f4", "d": "<f8"}
 
@@ -171,15 +174,55 @@ class Decoder:
     """The frames of one message type that need no pymavlink: decoded column-wise."""
 
     def __init__(self, cls: Any) -> None:
+        self.cls = cls
         self.msgid = int(cls.id)
         self.crc_extra = int(cls.crc_extra)
         self.dtype = payload_dtype(cls)
         self.size = self.dtype.itemsize
         self._cols = np.arange(9 + self.size, dtype=np.int64)
+        self._plain = not any(cls.array_lengths) and "c" not in bytes(cls.native_format).decode()
+        self._template: dict[str, Any] | None = None
+        self._header = sys.modules[cls.__module__].MAVLink_header  # the dialect's own class
 
     def decode(self, frames: Split) -> tuple[IntArray, StructArray, IntArray, IntArray]:
         """(indices into frames, their payloads, sysids, compids) of this type's unsigned
         MAVLink 2 frames with a good CRC; every other frame is left out."""
+        take, rows, _ = self._take(frames)
+        payload = np.ascontiguousarray(rows[:, 9:]).view(self.dtype).reshape(-1)
+        return (take, payload, rows[:, 4].astype(np.int64), rows[:, 5].astype(np.int64))
+
+    def messages(self, frames: Split) -> tuple[IntArray, list[Any]]:
+        """(indices into frames, pymavlink messages) of the frames ``decode`` takes: each the
+        object pymavlink's decode builds for it, attribute for attribute, without its
+        per-frame unpacking and CRC. Types of plain layout only (no array or char field)."""
+        if not self._plain:
+            raise ValueError(f"{self.cls.msgname}: arrays or chars, not built column-wise")
+        take, rows, crc = self._take(frames)
+        if self._template is None:  # what the class's constructor sets besides its fields
+            blank = vars(self.cls(*([0] * len(self.cls.fieldnames))))
+            self._template = {k: v for k, v in blank.items()
+                              if k not in self.cls.fieldnames and k not in _PER_FRAME}
+        template, names, cls = self._template, self.dtype.names, self.cls
+        assert names is not None
+        header = rows[:, :6].tolist()  # len, incompat, compat, seq, sysid, compid
+        values = np.ascontiguousarray(rows[:, 9:]).view(self.dtype).reshape(-1).tolist()
+        out: list[Any] = []
+        for k, head, value, c in zip(take.tolist(), header, values, crc.tolist(), strict=True):
+            msg = cls.__new__(cls)
+            d = msg.__dict__
+            d.update(template)
+            d.update(zip(names, value, strict=True))
+            buf = bytearray(frames.frame_bytes(k))
+            d["_header"] = self._header(self.msgid, head[1], head[2], head[0], head[3], head[4],
+                                   head[5])
+            d["_msgbuf"] = buf
+            d["_payload"] = buf[6:-2]  # as pymavlink slices it
+            d["_crc"] = c
+            d["_signed"] = False
+            out.append(msg)
+        return take, out
+
+    def _take(self, frames: Split) -> tuple[IntArray, U8Array, IntArray]:
         buf, start = frames.buf, frames.start
         plen = frames.length - V2_OVERHEAD
         # a signed frame's length differs by the signature; incompat 0 also excludes it
@@ -198,9 +241,7 @@ class Decoder:
         at = s + 1 + crced  # the CRC's low byte
         got = buf[at].astype(np.int64) | (buf[at + 1].astype(np.int64) << 8)
         ok = crcs(rows, crced, self.crc_extra) == got
-        take, rows = take[ok], rows[ok]
-        payload = np.ascontiguousarray(rows[:, 9:]).view(self.dtype).reshape(-1)
-        return (take, payload, rows[:, 4].astype(np.int64), rows[:, 5].astype(np.int64))
+        return take[ok], rows[ok], got[ok]
 
 
 NO_FIELD = -1

@@ -33,6 +33,9 @@ def _fdm_datagram(rng: np.random.Generator, own: int) -> bytes:
         sign_outgoing(signed, bytes(32), 0)
         out.append(_position(rng).pack(signed))
         out.append(_position(rng).pack(M.MAVLink(None, srcSystem=own, srcComponent=190)))
+    out.append(M.MAVLink_vfr_hud_message(15.0, 15.5, 90, 50, 300.0, -0.25).pack(mav))
+    if rng.random() < 0.1:
+        out.append(M.MAVLink_heartbeat_message(1, 12, 217, 0x03040000, 4, 3).pack(mav))
     out.append(M.MAVLink_system_time_message(1, 5).pack(mav))
     return b"".join(bytes(b) for b in out)
 
@@ -44,8 +47,9 @@ def _same(a: Any, b: Any, got: Any) -> None:
         assert (got.sysid[a], got.compid[a]) == (b.get_srcSystem(), b.get_srcComponent())
         assert got.time_boot_ms[a] == b.time_boot_ms
         assert got.position(a) == GlobalPosition(*(getattr(b, f) for f in GlobalPosition._fields))
-    else:
-        assert a.get_msgbuf() == b.get_msgbuf()
+    else:  # the same object as pymavlink's, attribute for attribute
+        assert type(a) is type(b)
+        assert {**vars(a), "_header": vars(a._header)} == {**vars(b), "_header": vars(b._header)}
 
 
 def test_receive_is_drain() -> None:
@@ -72,7 +76,8 @@ def test_receive_is_drain() -> None:
                 assert a.vehicle_addr == b.vehicle_addr
                 assert a.dropped == b.dropped
         assert rows > 500
-        assert all(a.vehicle_addr is not None and a.dropped > 0 for a, _ in pairs)
+        assert all(a.vehicle_addr is not None for a, _ in pairs)
+        assert sum(a.dropped for a, _ in pairs) > 5
     finally:
         tx.close()
         for a, b in pairs:

@@ -157,3 +157,35 @@ def test_nothing_and_only_garbage() -> None:
     assert split.bad.tolist() == [1, 1, 1]
     take, payload, _, _ = mavwire.Decoder(SPT).decode(split)
     assert take.size == 0 and payload.size == 0
+
+
+def _as_decoded(msg: Any) -> dict[str, Any]:
+    out = dict(vars(msg))
+    out["_header"] = vars(out["_header"])
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_messages_are_pymavlinks_objects(seed: int) -> None:
+    """Decoder.messages builds what pymavlink's decode builds, attribute for attribute."""
+    rng = np.random.default_rng(300 + seed)
+    kinds = [M.MAVLink_attitude_message(5, 0.1, -0.2, 3.0, 0.0, 1e-3, 0.0),
+             M.MAVLink_vfr_hud_message(15.5, 16.0, 270, 55, 301.25, -0.5),
+             M.MAVLink_system_time_message(2**60, 123456), _position(rng),
+             M.MAVLink_heartbeat_message(1, 12, 217, 0x03040000, 4, 3)]
+    datagrams = []
+    for _ in range(200):
+        mav = M.MAVLink(None, srcSystem=int(rng.integers(1, 256)),
+                        srcComponent=int(rng.integers(0, 256)))
+        mav.seq = int(rng.integers(0, 256))
+        frames = [bytes(kinds[int(k)].pack(mav)) for k in rng.integers(0, len(kinds), 3)]
+        datagrams.append(b"".join(frames) if rng.random() < 0.8 else _datagram(rng))
+    split = mavwire.split(datagrams)
+    mav = M.MAVLink(None)
+    total = 0
+    for cls in {type(k) for k in kinds}:
+        take, msgs = mavwire.Decoder(cls).messages(split)
+        total += len(msgs)
+        for k, msg in zip(take.tolist(), msgs, strict=True):
+            assert _as_decoded(msg) == _as_decoded(mav.decode(bytearray(split.frame_bytes(k))))
+    assert total > 300
