@@ -210,7 +210,7 @@ class GlobalPosition(NamedTuple):
 
 
 _GPI = mavwire.Decoder(mavlink.MAVLink_global_position_int_message)
-_GPI_FIELDS = GlobalPosition._fields
+assert _GPI.dtype.names == GlobalPosition._fields  # wire order is the message's order
 # the vehicle's own streams an agent reads each tick: built column-wise as pymavlink would
 _OWN_STREAMS = tuple(mavwire.Decoder(cls) for cls in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_vfr_hud_message,
@@ -230,8 +230,7 @@ class Received:
     time_boot_ms: list[int]
 
     def position(self, row: int) -> GlobalPosition:
-        p = self.positions[row]
-        return GlobalPosition(*(int(p[name]) for name in _GPI_FIELDS))
+        return GlobalPosition._make(self.positions[row].tolist())
 
 
 def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]]]) -> Received:

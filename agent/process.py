@@ -492,8 +492,9 @@ class TickBatch:
         key = (id(agent.scenario), agent.ctl.method.name, limits)
         vec = self._vectors.get(key)
         if vec is None:
+            # the host's topology (build_agents): recomputing it costs ~1 s at N = 255
             vec = self._vectors[key] = VectorAgents(agent.scenario, agent.ctl.method.name, 1,
-                                                    limits)
+                                                    limits, topology=agent.ctl.topology)
         return vec
 
     def resolve(self) -> None:

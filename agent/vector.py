@@ -31,7 +31,8 @@ GLOBAL_POSITION_INT integers have been identical in every case tested
 
 Interface:
     unsupported(scenario, method, output="velocity") -> str | None   # None: covered
-    VectorAgents(scenario, method, runs, limits, params=None)  # params: YAW_KP, YAW_KD
+    VectorAgents(scenario, method, runs, limits, params=None, topology=None)
+        # params: YAW_KP, YAW_KD; topology: the method's rows when already built (a host's)
                         (the heading lag; needed for slots guidance)
         .radio_edges -> (E0, 2) (hearer index, source index) within one fleet, the fdm
                         radio's edge order (loss draws are made per edge in this order)
@@ -60,7 +61,7 @@ from agent.limits import Limits
 from agent.methods import FieldMethod, get_method
 from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
 from agent.slots import heading_time_constant_s, slot_offsets_frd
-from agent.topology import topology_for
+from agent.topology import Topology, topology_for
 from agent.topology_row import TopologyRow
 from agent.vector_slots import VectorSlotFollowers, VectorTracker
 from scenarios import Scenario
@@ -127,7 +128,8 @@ class VectorAgents:
     """R fleets of one scenario's agents, flying one field method (module doc)."""
 
     def __init__(self, scenario: Scenario, method: str, runs: int, limits: Limits,
-                 params: Mapping[str, float] | None = None) -> None:
+                 params: Mapping[str, float] | None = None,
+                 topology: Topology | None = None) -> None:
         why = unsupported(scenario, method)
         if why is not None:
             raise ValueError(f"vectorized agents do not fly {why}")
@@ -140,7 +142,8 @@ class VectorAgents:
         ids = sc.drone_ids
         n = self.n = len(ids)
         index = {s: k for k, s in enumerate(ids)}
-        topology = topology_for(sc, m)
+        if topology is None or topology.method != m.name or topology.ids != tuple(ids):
+            topology = topology_for(sc, m)
         rows = [topology.row(s) for s in ids]
         # The fdm radio's edges (fdm/radio.py radio_edges: i hears j, the scenario's rule),
         # in its order; the table keeps those the method's row hears (others are ignored by
