@@ -211,10 +211,14 @@ class GlobalPosition(NamedTuple):
 
 _GPI = mavwire.Decoder(mavlink.MAVLink_global_position_int_message)
 assert _GPI.dtype.names == GlobalPosition._fields  # wire order is the message's order
-# the vehicle's own streams an agent reads each tick: built column-wise as pymavlink would
+# the vehicle's own streams on an agent link (fdm/telemetry.py STREAMED, plain layouts):
+# built column-wise as pymavlink would
 _OWN_STREAMS = tuple(mavwire.Decoder(cls) for cls in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_vfr_hud_message,
-    mavlink.MAVLink_system_time_message, mavlink.MAVLink_heartbeat_message))
+    mavlink.MAVLink_system_time_message, mavlink.MAVLink_heartbeat_message,
+    mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_nav_controller_output_message,
+    mavlink.MAVLink_servo_output_raw_message, mavlink.MAVLink_gps_raw_int_message,
+    mavlink.MAVLink_sys_status_message, mavlink.MAVLink_mission_current_message))
 
 
 @dataclass
@@ -238,8 +242,9 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     each link (and its vehicle address, its dropped count), with the GLOBAL_POSITION_INTs
     that need no pymavlink (unsigned MAVLink 2, good CRC) decoded at once (scenarios/
     mavwire.py): an agent host hears ~20 neighbours' positions per agent per tick. The own
-    streams (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT) of that kind are built column-wise
-    too, the very objects pymavlink's decode gives (mavwire.Decoder.messages)."""
+    streams of that kind (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT and the others the fdm
+    streams) are built column-wise too, the very objects pymavlink's decode gives
+    (mavwire.Decoder.messages)."""
     datagrams = [data for _, got in reads for data, _ in got]
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)

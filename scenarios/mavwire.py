@@ -27,7 +27,8 @@ Interface:
     payload_dtype(cls) -> numpy dtype of the message's payload, wire order
     split(datagrams) -> Split: .buf (the datagrams back to back), .start / .length /
         .datagram of every frame in order, .bad (n,) pieces that did not frame per datagram
-        (as DatagramParser counts them: a rest, or an empty datagram), .frame_bytes(k)
+        (as DatagramParser counts them: a rest, or an empty datagram), .frame_bytes(k),
+        .head / .msgid (each frame's header bytes and MAVLink 2 message id, computed once)
     Decoder(cls)  .decode(split) -> (frame indices, payloads structured array, sysid,
         compid) of the frames it takes; .msgid, .dtype
         .messages(split) -> (frame indices, pymavlink message objects as decode builds them)
@@ -41,6 +42,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -131,6 +133,20 @@ class Split:
     def frame_bytes(self, k: int) -> bytes:
         s = int(self.start[k])
         return self.buf[s:s + int(self.length[k])].tobytes()
+
+    @cached_property
+    def head(self) -> U8Array:
+        """Each frame's first HEADER_LEN bytes (a MAVLink 2 header), computed once."""
+        out: U8Array = self.buf[np.minimum(self.start[:, None] + np.arange(HEADER_LEN),
+                                           self.buf.size - 1)]
+        return out
+
+    @cached_property
+    def msgid(self) -> IntArray:
+        """Each frame's message id read as MAVLink 2's (meaningless for MAVLink 1)."""
+        h = self.head.astype(np.int64)
+        out: IntArray = h[:, 7] | (h[:, 8] << 8) | (h[:, 9] << 16)
+        return out
 
 
 def split(datagrams: Sequence[bytes]) -> Split:
@@ -225,12 +241,10 @@ class Decoder:
     def _take(self, frames: Split) -> tuple[IntArray, U8Array, IntArray]:
         buf, start = frames.buf, frames.start
         plen = frames.length - V2_OVERHEAD
+        head = frames.head
         # a signed frame's length differs by the signature; incompat 0 also excludes it
-        head = buf[np.minimum(start[:, None] + np.arange(HEADER_LEN), buf.size - 1)]
-        msgid = (head[:, 7].astype(np.int64) | (head[:, 8].astype(np.int64) << 8)
-                 | (head[:, 9].astype(np.int64) << 16))
-        take = np.flatnonzero((head[:, 0] == MAGIC_V2) & (head[:, 2] == 0) & (msgid == self.msgid)
-                              & (plen >= 0) & (plen <= self.size)
+        take = np.flatnonzero((frames.msgid == self.msgid) & (head[:, 0] == MAGIC_V2)
+                              & (head[:, 2] == 0) & (plen >= 0) & (plen <= self.size)
                               & (plen == head[:, 1].astype(np.int64)))
         s = start[take]
         crced = 9 + plen[take]
@@ -280,10 +294,10 @@ class U32Reader:
         out = np.full(start.size, NO_FIELD, dtype=np.int64)
         if not start.size:
             return out
-        head = buf[start[:, None] + np.arange(HEADER_LEN)].astype(np.int64)
+        head = frames.head.astype(np.int64)
         v2 = head[:, 0] == MAGIC_V2
         out[~v2] = UNDECIDED
-        msgid = head[:, 7] | (head[:, 8] << 8) | (head[:, 9] << 16)
+        msgid = frames.msgid
         out[v2 & np.isin(msgid, self._undecided)] = UNDECIDED
         at = np.minimum(np.searchsorted(self._ids, msgid), max(self._ids.size - 1, 0))
         cand = np.flatnonzero(v2 & (self._ids.size > 0) & (self._ids[at] == msgid)) \

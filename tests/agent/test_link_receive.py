@@ -34,6 +34,11 @@ def _fdm_datagram(rng: np.random.Generator, own: int) -> bytes:
         out.append(_position(rng).pack(signed))
         out.append(_position(rng).pack(M.MAVLink(None, srcSystem=own, srcComponent=190)))
     out.append(M.MAVLink_vfr_hud_message(15.0, 15.5, 90, 50, 300.0, -0.25).pack(mav))
+    for extra in (M.MAVLink_local_position_ned_message(7, 1.5, -2.25, 3.0, 0.5, 0.0, -1e-3),
+                  M.MAVLink_servo_output_raw_message(9, 0, *range(1000, 2600, 100)),
+                  M.MAVLink_battery_status_message(0, 1, 2, 3, [4] * 10, 5, 6, 7, 8)):
+        if rng.random() < 0.5:
+            out.append(extra.pack(mav))
     if rng.random() < 0.1:
         out.append(M.MAVLink_heartbeat_message(1, 12, 217, 0x03040000, 4, 3).pack(mav))
     out.append(M.MAVLink_system_time_message(1, 5).pack(mav))

@@ -172,7 +172,13 @@ def test_messages_are_pymavlinks_objects(seed: int) -> None:
     kinds = [M.MAVLink_attitude_message(5, 0.1, -0.2, 3.0, 0.0, 1e-3, 0.0),
              M.MAVLink_vfr_hud_message(15.5, 16.0, 270, 55, 301.25, -0.5),
              M.MAVLink_system_time_message(2**60, 123456), _position(rng),
-             M.MAVLink_heartbeat_message(1, 12, 217, 0x03040000, 4, 3)]
+             M.MAVLink_heartbeat_message(1, 12, 217, 0x03040000, 4, 3),
+             M.MAVLink_local_position_ned_message(7, 1.5, -2.25, 3.0, 0.5, 0.0, -1e-3),
+             M.MAVLink_servo_output_raw_message(9, 0, *range(1000, 2600, 100)),
+             M.MAVLink_gps_raw_int_message(10, 3, 1, 2, 3, 4, 5, 6, 7, 8, 0, 0, 0, 0, 0, 0),
+             M.MAVLink_sys_status_message(1, 2, 3, 500, 12000, -1, 90, 0, 0, 0, 0, 0, 0),
+             M.MAVLink_nav_controller_output_message(0.5, -1.0, 90, 80, 3, 0.0, 0.0, 0.0),
+             M.MAVLink_mission_current_message(3)]
     datagrams = []
     for _ in range(200):
         mav = M.MAVLink(None, srcSystem=int(rng.integers(1, 256)),
