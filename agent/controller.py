@@ -11,7 +11,8 @@ Interface:
     AgentController(scenario, sysid, method="improved", output="velocity", topology=None)
         inputs:  .own_position(time_boot_ms, pos, vel), .own_attitude(time_boot_ms, r, p, y),
                  .own_hud(airspeed_mps, throttle), .own_status(armed, mode, autopilot),
-                 .neighbour(sysid, t_s, pos, vel), .set_param(name, value), .clock(ms)
+                 .neighbour(sysid, t_s, pos, vel), .neighbours_heard(sysids, t_s, pos, vel),
+                 .set_param(name, value), .clock(ms)
         set-up:  .needed_params(), .ready()
         control: .mission_step(now_s) -> [messages to the vehicle]  (adopts a download)
                  .engage_needed() -> (arm, guided)   # requests the vehicle still needs
@@ -25,6 +26,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -154,6 +156,11 @@ class AgentController:
     def neighbour(self, sysid: int, t_s: float, pos_ned_m: NDArray[np.float64],
                   vel_ned_mps: NDArray[np.float64]) -> None:
         self.neighbours.update(sysid, t_s, pos_ned_m, vel_ned_mps)
+
+    def neighbours_heard(self, sysids: Sequence[int], t_s: NDArray[np.float64],
+                         pos_ned_m: NDArray[np.float64], vel_ned_mps: NDArray[np.float64]) -> None:
+        """``neighbour`` of each row, in order (a host's pass: many at once)."""
+        self.neighbours.update_many(sysids, t_s, pos_ned_m, vel_ned_mps)
 
     def set_param(self, name: str, value: float) -> None:
         """A PARAM_VALUE: the vehicle announces a changed parameter on every link, so a

@@ -7,16 +7,17 @@ hearer's time: along a constant-turn-rate arc when the neighbour's turn rate is 
 last two samples, else straight, and never further than ``max_extrapolation_s``.
 
 Interface: ``NeighbourTable`` with ``update(sysid, t_s, pos, vel)`` (a state older than the one
-held is ignored) and ``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) ->
-NeighbourStates`` (states older than ``timeout_s`` are dropped; ids ascending);
-``turn_rates_radps`` and ``propagate_arc``, the table's arithmetic on plain arrays (the
-vectorized agents of agent/vector.py share it).
+held is ignored), ``update_many(sysids, t_s, pos, vel)`` (those updates at once) and
+``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) -> NeighbourStates`` (states
+older than ``timeout_s`` are dropped; ids ascending); ``turn_rates_radps`` and
+``propagate_arc``, the table's arithmetic on plain arrays (the vectorized agents of
+agent/vector.py share it).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Set
+from collections.abc import Sequence, Set
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,6 +70,47 @@ class NeighbourTable:
         self.t_s[k] = t_s
         self.pos_ned_m[k] = pos
         self.vel_ned_mps[k] = vel
+
+    def update_many(self, sysids: Sequence[int], t_s: FloatArray, pos: FloatArray,
+                    vel: FloatArray) -> None:
+        """``update`` of each row (sysid, t_s, pos, vel) in order, at once: the new ids
+        inserted together, the rows written in one pass (an id twice: one by one)."""
+        if len(set(sysids)) < len(sysids):
+            for r, sysid in enumerate(sysids):
+                self.update(sysid, float(t_s[r]), pos[r], vel[r])
+            return
+        new = [s for s in sysids if s not in self._row]
+        if new:
+            self._insert_many(new)
+        k = np.array([self._row[s] for s in sysids], dtype=np.int64)
+        held = self.t_s[k]
+        newer = t_s > held  # as update: an equal time is no "previous" sample
+        kn = k[newer]
+        self.prev_t_s[kn] = held[newer]
+        self.prev_vel_ned_mps[kn] = self.vel_ned_mps[kn]
+        keep = t_s >= held  # an older one is ignored
+        kk = k[keep]
+        self.t_s[kk] = t_s[keep]
+        self.pos_ned_m[kk] = pos[keep]
+        self.vel_ned_mps[kk] = vel[keep]
+
+    def _insert_many(self, sysids: Sequence[int]) -> None:
+        """New rows for ``sysids`` (not held), as many ``_insert`` calls leave them."""
+        ids = np.sort(np.concatenate([self.ids, np.asarray(sysids, dtype=np.int64)]))
+        old = np.searchsorted(ids, self.ids)
+
+        def grown(values: FloatArray, fill: float) -> FloatArray:
+            out = np.full((ids.size, *values.shape[1:]), fill)
+            out[old] = values
+            return out
+
+        self.t_s = grown(self.t_s, -math.inf)
+        self.pos_ned_m = grown(self.pos_ned_m, 0.0)
+        self.vel_ned_mps = grown(self.vel_ned_mps, 0.0)
+        self.prev_t_s = grown(self.prev_t_s, -math.inf)
+        self.prev_vel_ned_mps = grown(self.prev_vel_ned_mps, 0.0)
+        self.ids = ids
+        self._row = {int(i): r for r, i in enumerate(self.ids)}
 
     def _insert(self, sysid: int) -> int:
         """A new row for ``sysid``, keeping rows sorted by id (rare: once per neighbour)."""

@@ -318,6 +318,15 @@ class Agent:
         elif not self.external_radio:
             ctl.neighbour(src, time_boot_ms * 1e-3, pos, vel)
 
+    def neighbour_positions(self, sysids: Sequence[int], time_boot_ms: NDArray[np.int64],
+                            pos: NDArray[np.float64], vel: NDArray[np.float64]) -> None:
+        """Consecutive GLOBAL_POSITION_INTs of neighbours (component VEHICLE_COMPID, not our
+        sysid) heard over the link: what ``position`` does with each, at once."""
+        self._heard(sysids[0])  # (never our sysid)
+        if not self.external_radio:
+            t_s: NDArray[np.float64] = time_boot_ms.astype(np.float64) * 1e-3  # as int * 1e-3
+            self.ctl.neighbours_heard(sysids, t_s, pos, vel)
+
     def _heard(self, src: int) -> None:
         """What every message does first: a tick deferred to the host's batch is finished
         (the tick must see the state before the message), and our vehicle is alive."""
@@ -543,6 +552,20 @@ def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
     return agents
 
 
+def _neighbour_run(agent: Agent, items: Sequence[mavlink.MAVLink_message | int], j: int,
+                   got: Received) -> int:
+    """The end of the run of rows from items[j] that are neighbours' positions for this
+    agent (Agent.neighbour_positions), j itself if items[j] is not one."""
+    own = agent.cfg.sysid
+    end = j
+    while end < len(items):
+        r = items[end]
+        if not isinstance(r, int) or got.sysid[r] == own or got.compid[r] != VEHICLE_COMPID:
+            break
+        end += 1
+    return end
+
+
 class PassStates:
     """The NED states of every GLOBAL_POSITION_INT one pass received: rows decoded
     column-wise (``rows``: positions and velocities by row) and pymavlink's messages
@@ -638,10 +661,22 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             states = PassStates(ready, got)
             pos_rows, vel_rows = states.rows
             for a, agent in enumerate(ready):
+                items = got.items[a]
                 m = 0  # the message's index among the pymavlink-decoded ones
-                for item in got.items[a]:
+                j = 0
+                while j < len(items):
+                    item = items[j]
+                    j += 1
                     try:
                         if isinstance(item, int):
+                            end = _neighbour_run(agent, items, j - 1, got)
+                            if end > j:  # neighbours' positions in a row: all at once
+                                rows = np.array(items[j - 1:end], dtype=np.int64)
+                                j = end
+                                agent.neighbour_positions([got.sysid[r] for r in rows.tolist()],
+                                                          got.positions["time_boot_ms"][rows],
+                                                          pos_rows[rows], vel_rows[rows])
+                                continue
                             agent.position(got.sysid[item], got.compid[item],
                                            got.time_boot_ms[item],
                                            (pos_rows[item], vel_rows[item]),

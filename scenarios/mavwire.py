@@ -131,8 +131,34 @@ class Split:
     bad: IntArray  # per datagram: 1 if a piece did not frame (or it was empty), else 0
 
     def frame_bytes(self, k: int) -> bytes:
-        s = int(self.start[k])
-        return self.buf[s:s + int(self.length[k])].tobytes()
+        s = self._starts[k]
+        return self._raw[s:s + self._lengths[k]]
+
+    @cached_property
+    def _raw(self) -> bytes:
+        return self.buf.tobytes()
+
+    @cached_property
+    def _starts(self) -> list[int]:
+        out: list[int] = self.start.tolist()
+        return out
+
+    @cached_property
+    def _lengths(self) -> list[int]:
+        out: list[int] = self.length.tolist()
+        return out
+
+    def of_type(self, msgid: int) -> IntArray:
+        """The indices (ascending) of the frames whose MAVLink 2 message id is msgid."""
+        ids, order = self._by_msgid
+        lo, hi = np.searchsorted(ids, [msgid, msgid + 1]).tolist()
+        out: IntArray = order[lo:hi]
+        return out
+
+    @cached_property
+    def _by_msgid(self) -> tuple[IntArray, IntArray]:
+        order = np.argsort(self.msgid, kind="stable")  # within one id: frame order
+        return self.msgid[order], order
 
     @cached_property
     def head(self) -> U8Array:
@@ -240,14 +266,17 @@ class Decoder:
 
     def _take(self, frames: Split) -> tuple[IntArray, U8Array, IntArray]:
         buf, start = frames.buf, frames.start
-        plen = frames.length - V2_OVERHEAD
-        head = frames.head
+        take = frames.of_type(self.msgid)
+        if not take.size:
+            return take, np.zeros((0, 9 + self.size), dtype=np.uint8), take
+        plen = frames.length[take] - V2_OVERHEAD
+        head = frames.head[take]
         # a signed frame's length differs by the signature; incompat 0 also excludes it
-        take = np.flatnonzero((frames.msgid == self.msgid) & (head[:, 0] == MAGIC_V2)
-                              & (head[:, 2] == 0) & (plen >= 0) & (plen <= self.size)
-                              & (plen == head[:, 1].astype(np.int64)))
+        keep = ((head[:, 0] == MAGIC_V2) & (head[:, 2] == 0) & (plen >= 0) & (plen <= self.size)
+                & (plen == head[:, 1].astype(np.int64)))
+        take, plen = take[keep], plen[keep]
         s = start[take]
-        crced = 9 + plen[take]
+        crced = 9 + plen
         # bytes after the magic byte: header and payload, zero past each frame's end
         inside = self._cols < crced[:, None]
         rows = np.where(inside, buf[np.minimum(s[:, None] + 1 + self._cols, buf.size - 1)], 0)

@@ -193,3 +193,22 @@ def test_propagation_is_vectorized_over_neighbours() -> None:
         p, v = propagate_arc(pos[k:k + 1], vel[k:k + 1], omega[k:k + 1], dt[k:k + 1])
         np.testing.assert_allclose(all_pos[k], p[0], rtol=1e-12)
         np.testing.assert_allclose(all_vel[k], v[0], rtol=1e-12)
+
+
+def test_update_many_is_update_one_by_one() -> None:
+    """A host's pass hands an agent its neighbours' rows at once: the same table as one
+    update each, in order (new ids, older and equal times, an id twice)."""
+    rng = np.random.default_rng(2)
+    a, b = NeighbourTable(), NeighbourTable()
+    for _ in range(60):
+        n = int(rng.integers(1, 12))
+        ids = rng.integers(2, 30, size=n).tolist()
+        t = np.round(rng.uniform(0.0, 5.0, size=n), 2)
+        t[::4] = 1.0  # equal times
+        pos, vel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        a.update_many(ids, t, pos, vel)
+        for k, s in enumerate(ids):
+            b.update(s, float(t[k]), pos[k], vel[k])
+        for name in ("ids", "t_s", "pos_ned_m", "vel_ned_mps", "prev_t_s", "prev_vel_ned_mps"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert a._row == b._row
