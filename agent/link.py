@@ -104,11 +104,15 @@ class AgentLink:
         pymavlink (the reference ``receive`` is tested against; what ``read`` bounds)."""
         out: list[mavlink.MAVLink_message] = []
         for data, addr in self.read(max_datagrams, max_s):
-            msgs, _ = self._rx.parse(data)  # every frame of the datagram; garbage dropped
-            for msg in msgs:
-                self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
-                out.append(msg)
+            self._parse(data, addr, out)
         return out
+
+    def _parse(self, data: bytes, addr: tuple[str, int],
+               out: list[mavlink.MAVLink_message]) -> None:
+        msgs, _ = self._rx.parse(data)  # every frame of the datagram; garbage dropped
+        for msg in msgs:
+            self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
+            out.append(msg)
 
     def read(self, max_datagrams: int = 4096,
              max_s: float = 0.005) -> list[tuple[bytes, tuple[str, int]]]:
@@ -210,6 +214,9 @@ class GlobalPosition(NamedTuple):
 
 
 _GPI = mavwire.Decoder(mavlink.MAVLink_global_position_int_message)
+# below this many bytes in a pass, pymavlink frame by frame costs less than the ~30 array
+# operations of the column-wise decode (an agent alone hears ~6 frames a tick)
+COLUMN_WISE_FROM_BYTES = 1024
 assert _GPI.dtype.names == GlobalPosition._fields  # wire order is the message's order
 # the vehicle's own streams on an agent link (fdm/telemetry.py STREAMED, plain layouts):
 # built column-wise as pymavlink would
@@ -246,6 +253,15 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     streams) are built column-wise too, the very objects pymavlink's decode gives
     (mavwire.Decoder.messages)."""
     datagrams = [data for _, got in reads for data, _ in got]
+    if sum(map(len, datagrams)) < COLUMN_WISE_FROM_BYTES:  # drain's path is cheaper
+        items: list[list[mavlink.MAVLink_message | int]] = []
+        for link, got in reads:
+            msgs: list[mavlink.MAVLink_message] = []
+            for data, addr in got:
+                link._parse(data, addr, msgs)
+            items.append(list(msgs))
+        none = _GPI.decode(mavwire.split([]))[1]
+        return Received(items, none, [], [], [])
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)
     row_of = dict(zip(take.tolist(), range(take.size), strict=True))
@@ -256,7 +272,7 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     sysid, compid = sysid_a.tolist(), compid_a.tolist()
     first = np.searchsorted(split.datagram, np.arange(len(datagrams) + 1)).tolist()
     bad_pieces = split.bad.tolist()
-    items: list[list[mavlink.MAVLink_message | int]] = []
+    items = []
     d = 0
     for link, got in reads:
         out: list[mavlink.MAVLink_message | int] = []

@@ -13,6 +13,9 @@ parser and goes through Vehicle.receive exactly as poll would take it (signed fr
 CRCs, garbage, partial frames, commands, body-frame setpoints...); each datagram's counting,
 peer and mission bookkeeping is Vehicle.arrived's.
 
+A read of fewer than COLUMN_WISE_FROM_BYTES bytes (a few vehicles) goes datagram by datagram
+through Vehicle.datagram, which is cheaper there.
+
 Order: datagrams are handled in the order poll would (link by link, as read); a vehicle's
 pending velocities are flown before any other message of that vehicle is handled, and a
 vehicle's second plain setpoint of one read flies after its first, so every vehicle sees its
@@ -35,6 +38,9 @@ from scenarios import mavwire
 
 IntArray = npt.NDArray[np.int64]
 _SETPOINT = mavwire.Decoder(mavlink2.MAVLink_set_position_target_local_ned_message)
+# below this many bytes in a read (a few vehicles' setpoints), each vehicle's own parse
+# costs less than the column-wise decode's ~30 array operations
+COLUMN_WISE_FROM_BYTES = 1024
 
 
 class Inbox:
@@ -55,6 +61,10 @@ class Inbox:
                 datagrams.append(data)
         if not datagrams:
             return 0
+        if sum(map(len, datagrams)) < COLUMN_WISE_FROM_BYTES:  # poll's path is cheaper
+            for (v, link, addr), data in zip(got, datagrams, strict=True):
+                v.datagram(link, data, addr)
+            return len(got)
         split = mavwire.split(datagrams)
         plain = self._plain(split, got)
         first = np.searchsorted(split.datagram, np.arange(len(got) + 1)).tolist()

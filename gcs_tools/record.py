@@ -48,6 +48,7 @@ class RecordStats:
 
 
 _TIME_BOOT_MS = mavwire.U32Reader("time_boot_ms", mavlink.mavlink_map)
+COLUMN_WISE_FROM_BYTES = 1024  # fewer bytes stamped at once: packet by packet is cheaper
 
 
 class SimStamp:
@@ -73,6 +74,8 @@ class SimStamp:
         """(stamp, packet) of every packet of the datagrams (split_packets), in order: what
         calling this on each gives, with the MAVLink 2 frames' time_boot_ms read column-wise
         (scenarios/mavwire.py U32Reader); MAVLink 1 and what does not frame go to pymavlink."""
+        if sum(map(len, datagrams)) < COLUMN_WISE_FROM_BYTES:  # pymavlink is cheaper
+            return [(self(p), p) for d in datagrams for p in split_packets(d)]
         frames = mavwire.split(datagrams)
         times = _TIME_BOOT_MS.read(frames).tolist()
         first = np.searchsorted(frames.datagram, np.arange(len(datagrams) + 1)).tolist()

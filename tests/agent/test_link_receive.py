@@ -9,7 +9,9 @@ import socket
 from typing import Any
 
 import numpy as np
+import pytest
 
+from agent import link as link_module
 from agent.link import AgentLink, GlobalPosition, receive
 from scenarios.signing import sign_outgoing
 from tests.scenarios.test_mavwire import _datagram, _position
@@ -57,7 +59,10 @@ def _same(a: Any, b: Any, got: Any) -> None:
         assert {**vars(a), "_header": vars(a._header)} == {**vars(b), "_header": vars(b._header)}
 
 
-def test_receive_is_drain() -> None:
+@pytest.mark.parametrize("column_wise_from", [0, link_module.COLUMN_WISE_FROM_BYTES])
+def test_receive_is_drain(column_wise_from: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every pass column-wise (0), or as run (small passes by pymavlink)."""
+    monkeypatch.setattr(link_module, "COLUMN_WISE_FROM_BYTES", column_wise_from)
     rng = np.random.default_rng(21)
     n = 6
     pairs = [(AgentLink(s, "127.0.0.1", 0), AgentLink(s, "127.0.0.1", 0)) for s in range(1, n + 1)]

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm import inbox
 from fdm.sim import Sim, SimConfig
 from scenarios import load_scenario
 from scenarios.links import AGENT_COMPID
@@ -37,8 +38,9 @@ def _inputs(rng: np.random.Generator, tick: int, sysid: int, mav: Any, signed: A
             ) -> list[tuple[str, bytes]]:
     """(link, datagram) for one vehicle this tick."""
     t = tick * 50
-    v = tuple(float(np.float32(x)) for x in rng.normal([15.0, 3.0, -0.5], 4.0))
-    sp = _setpoint(mav, t, sysid, v)  # type: ignore[arg-type]
+    vx, vy, vz = (float(np.float32(x)) for x in rng.normal([15.0, 3.0, -0.5], 4.0))
+    v = (vx, vy, vz)
+    sp = _setpoint(mav, t, sysid, v)
     roll = rng.random()
     hb = bytes(M.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(mav))
     guided = bytes(M.MAVLink_command_long_message(
@@ -54,14 +56,15 @@ def _inputs(rng: np.random.Generator, tick: int, sysid: int, mav: Any, signed: A
     if roll < 0.63:
         return [("agent", hold + sp), ("agent", sp + guided)]
     if roll < 0.66:  # two in one datagram, and one older than the last applied
-        later = _setpoint(mav, t + 1, sysid, (v[1], v[0], v[2]))  # type: ignore[arg-type]
-        return [("agent", sp + later), ("agent", _setpoint(mav, max(t - 60, 0), sysid, (1.0, 2.0, 3.0)))]
+        later = _setpoint(mav, t + 1, sysid, (v[1], v[0], v[2]))
+        old = _setpoint(mav, max(t - 60, 0), sysid, (1.0, 2.0, 3.0))
+        return [("agent", sp + later), ("agent", old)]
     if roll < 0.69:
-        return [("agent", _setpoint(mav, t, sysid % 50 + 1, v) + sp)]  # type: ignore[arg-type]
+        return [("agent", _setpoint(mav, t, sysid % 50 + 1, v) + sp)]
     if roll < 0.72:
-        return [("agent", _setpoint(mav, t, sysid, v, M.MAV_FRAME_BODY_NED))]  # type: ignore[arg-type]
+        return [("agent", _setpoint(mav, t, sysid, v, M.MAV_FRAME_BODY_NED))]
     if roll < 0.74:
-        return [("agent", _setpoint(mav, t, sysid, v, mask=MASK | 8)), ("agent", sp)]  # type: ignore[arg-type]
+        return [("agent", _setpoint(mav, t, sysid, v, mask=MASK | 8)), ("agent", sp)]
     if roll < 0.76:
         return [("agent", _setpoint(mav, t, sysid, (float("nan"), 1.0, 0.0)))]
     if roll < 0.79:  # a bad CRC, then the good one
@@ -69,7 +72,7 @@ def _inputs(rng: np.random.Generator, tick: int, sysid: int, mav: Any, signed: A
         bad[-1] ^= 0x40
         return [("agent", bytes(bad)), ("agent", sp)]
     if roll < 0.82:
-        return [("agent", _setpoint(signed, t, sysid, v))]  # type: ignore[arg-type]
+        return [("agent", _setpoint(signed, t, sysid, v))]
     if roll < 0.85:
         return [("agent", b"\xfd\x35garbage" + sp), ("agent", sp + sp[:20])]
     if roll < 0.87:
@@ -153,7 +156,11 @@ def _fly(autopilot: str, fleet_inbox: bool, ticks: int) -> tuple[list[Any], list
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "generic"])
-def test_fleet_inbox_is_each_vehicle_polling(autopilot: str) -> None:
+@pytest.mark.parametrize("column_wise_from", [0, inbox.COLUMN_WISE_FROM_BYTES])
+def test_fleet_inbox_is_each_vehicle_polling(autopilot: str, column_wise_from: int,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every read column-wise (0: a read of a few vehicles too), or as flown."""
+    monkeypatch.setattr(inbox, "COLUMN_WISE_FROM_BYTES", column_wise_from)
     reference = _fly(autopilot, False, 40)
     fleet = _fly(autopilot, True, 40)
     ref_states, ref_replies = reference
@@ -178,7 +185,7 @@ def test_fleet_inbox_takes_the_plain_setpoints() -> None:
         calls.append(len(index))
         original(v, index)
 
-    sim.core.set_velocities = counting  # type: ignore[method-assign]
+    sim.core.set_velocities = counting  # type: ignore[method-assign,assignment]
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         s.bind(("127.0.0.1", 0))

@@ -6,8 +6,10 @@ that go back."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gcs_tools import record
 from gcs_tools.record import SimStamp
 from gcs_tools.tlog import split_packets
 from scenarios.signing import sign_outgoing
@@ -42,7 +44,9 @@ def _timed(rng: np.random.Generator, t_ms: int) -> bytes:
     return out
 
 
-def test_stamped_is_per_packet() -> None:
+@pytest.mark.parametrize("column_wise_from", [0, record.COLUMN_WISE_FROM_BYTES])
+def test_stamped_is_per_packet(column_wise_from: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(record, "COLUMN_WISE_FROM_BYTES", column_wise_from)
     rng = np.random.default_rng(8)
     fast, ref = SimStamp(), SimStamp()
     seen = 0

@@ -93,7 +93,7 @@ def test_split_is_split_frames(seed: int) -> None:
     got = mavwire.split(datagrams)
     for d, data in enumerate(datagrams):
         frames, rest = split_frames(data)
-        mine = [got.frame_bytes(k) for k in np.flatnonzero(got.datagram == d)]
+        mine = [got.frame_bytes(k) for k in np.flatnonzero(got.datagram == d).tolist()]
         assert mine == frames
         assert got.bad[d] == (1 if rest or not data else 0)
 
