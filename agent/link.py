@@ -217,6 +217,7 @@ _GPI = mavwire.Decoder(mavlink.MAVLink_global_position_int_message)
 # below this many bytes in a pass, pymavlink frame by frame costs less than the ~30 array
 # operations of the column-wise decode (an agent alone hears ~6 frames a tick)
 COLUMN_WISE_FROM_BYTES = 1024
+_NO_POSITIONS = np.zeros(0, dtype=_GPI.dtype)
 assert _GPI.dtype.names == GlobalPosition._fields  # wire order is the message's order
 # the vehicle's own streams on an agent link (fdm/telemetry.py STREAMED, plain layouts):
 # built column-wise as pymavlink would
@@ -260,8 +261,7 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
             for data, addr in got:
                 link._parse(data, addr, msgs)
             items.append(list(msgs))
-        none = _GPI.decode(mavwire.split([]))[1]
-        return Received(items, none, [], [], [])
+        return Received(items, _NO_POSITIONS, [], [], [])
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)
     row_of = dict(zip(take.tolist(), range(take.size), strict=True))

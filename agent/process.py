@@ -566,15 +566,18 @@ def _neighbour_run(agent: Agent, items: Sequence[mavlink.MAVLink_message | int],
     return end
 
 
+_NO_ROWS: StateNed = (np.zeros((0, 3)), np.zeros((0, 3)))
+
+
 class PassStates:
     """The NED states of every GLOBAL_POSITION_INT one pass received: rows decoded
     column-wise (``rows``: positions and velocities by row) and pymavlink's messages
     (``of_message`` by (agent index, message index))."""
 
     def __init__(self, agents: Sequence[Agent], got: Received) -> None:
-        self.rows: StateNed = (np.zeros((0, 3)), np.zeros((0, 3)))
+        self.rows: StateNed = _NO_ROWS
         n_rows = got.positions.size
-        homes = {id(a.scenario.home): a.scenario.home for a in agents}
+        homes = {id(a.scenario.home): a.scenario.home for a in agents} if n_rows else {}
         if n_rows and len(homes) == 1:  # one scenario per host, as normally
             self.rows = position_ints_to_ned(_rows_raw(got.positions), next(iter(homes.values())))
         elif n_rows:  # agents of several homes: each row with its own agent's home
