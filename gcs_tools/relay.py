@@ -6,7 +6,8 @@ so two lockstep runs give identical logs) and, when a ground station address is 
 forwards it there and relays the ground station's replies back to the vehicles. A private
 port means parallel runs never fight over 14550, yet QGC / MAVProxy still see the flight.
 ``mirror_to`` addresses get a one-way copy of the vehicles' datagrams (``fsitl run --mqtt``'s
-bridge), with nothing relayed back.
+bridge), with nothing relayed back. The datagrams one drain of the socket finds are stamped
+together (``TlogRecorder.datagrams``, SimStamp.stamped: the same stamps as one by one).
 """
 
 from __future__ import annotations
