@@ -49,7 +49,7 @@ from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
 from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops
-from fdm.model import Actuators, FleetState, initial_state, step
+from fdm.model import Actuators, FleetState, initial_state
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
@@ -713,15 +713,8 @@ class FleetCore:
         )
 
     def _physics(self) -> None:
-        cmd = self._commands()
-        targets = self.loops.targets(cmd)  # the same for every substep of the period
-        disarmed = ~self.control.armed
-        any_disarmed = bool(disarmed.any())
-        for _ in range(SUBSTEPS):
-            act = self.loops.update(self.state, cmd, PHYSICS_DT_S, targets)
-            if any_disarmed:
-                act.throttle = np.where(disarmed, 0.0, act.throttle)
-            self.act = act
-            self.state = step(self.state, act, self.airframe, PHYSICS_DT_S, self.wind_ned_mps)
+        # the period's SUBSTEPS x (loops, disarmed throttle 0, model step) in one compiled call
+        self.state, self.act = self.loops.fly(self.state, self._commands(), PHYSICS_DT_S,
+                                              SUBSTEPS, ~self.control.armed, self.wind_ned_mps)
         if not np.isfinite(self.state.pos_ned_m).all():
             raise FloatingPointError("aircraft state became non-finite")

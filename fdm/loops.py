@@ -22,13 +22,32 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe
-from fdm.model import Actuators, FleetState, trim_throttle
-from scenarios.fastnp import clip
+from fdm.model import (
+    _C_DT,
+    A_AILERON,
+    A_ELEVATOR,
+    A_THROTTLE,
+    X_AIRSPEED,
+    X_HEADING,
+    X_PITCH,
+    X_ROLL,
+    X_ROLL_RATE,
+    Actuators,
+    FleetState,
+    model_constants,
+    pack_state,
+    step_aircraft,
+    trim_throttle,
+    unpack_state,
+    wind_rows,
+)
+from scenarios.fastnp import clip, clip_ufunc
 from scenarios.frames import wrap_pi
-from scenarios.pid import PidBank, PidLimits
+from scenarios.kernels import clip_keep, jit
+from scenarios.pid import PidBank, PidLimits, pid_element, pid_reset_element
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -124,10 +143,20 @@ class Commands:
         )
 
 
+# Rows of a Targets' packed buffer tg (the loops' kernel reads it): the PID bank's setpoints,
+# feed-forwards and output limits (bank rows _PITCH, _SPEED, _YAW), then the attitude-mode
+# roll and throttle and the velocity-mode flag (1.0 / 0.0)
+_PITCH, _SPEED, _YAW = 0, 1, 2
+_T_SP, _T_FF, _T_LO, _T_HI = 0, 3, 6, 9
+_T_ROLL, _T_THROTTLE, _T_VEL, _T_ROWS = 12, 13, 14, 15
+_HELD = slice(_SPEED, _YAW + 1)
+
+
 @dataclass(frozen=True)
 class Targets:
     """What update() derives from one Commands alone: compute once per control period
-    (``InnerLoops.targets``) and pass it to every physics substep of that period."""
+    (``InnerLoops.targets``) and pass it to every physics substep of that period. The float
+    arrays are rows of ``tg``, the (15, N) buffer the kernel reads."""
 
     airframe: Airframe  # the airframe they were clamped to (a PARAM_SET replaces it)
     vel: BoolArray  # velocity mode
@@ -142,12 +171,76 @@ class Targets:
     pid_setpoint: FloatArray
     pid_feedforward: FloatArray
     pid_limits: PidLimits
+    tg: FloatArray
 
 
-# Rows of the inner loops' PID bank: pitch first, so the two loops that attitude mode holds
-# reset (speed, yaw) are the adjacent rows _HELD, and yaw last (its error wraps).
-_PITCH, _SPEED, _YAW = 0, 1, 2
-_HELD = slice(_SPEED, _YAW + 1)
+# Rows of the loops' last commands (4, N), InnerLoops.last_*
+_L_ROLL, _L_PITCH, _L_HEADING, _L_AIRSPEED = 0, 1, 2, 3
+
+
+@jit
+def loops_aircraft(i: int, x: FloatArray, tg: FloatArray, mem: FloatArray,
+                   has_prev: BoolArray, gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray,
+                   dt: float, act: FloatArray, last: FloatArray) -> None:
+    """Aircraft i's actuators act[:, i] and last commands last[:, i] for one substep from its
+    state x[:, i] (fdm.model X_* rows); the bank's memory (scenarios.pid) is updated."""
+    vel = tg[_T_VEL, i] != 0.0
+    # Speed: feed-forward the level trim of the target speed, PID the remainder. Pitch
+    # -> elevator within -1..1, yaw -> bank within the roll limit.
+    elevator = pid_element(mem, has_prev, gains, _PITCH, i, tg[_T_SP + _PITCH, i],
+                           x[X_PITCH, i], wrap[_PITCH], dt, tg[_T_FF + _PITCH, i],
+                           tg[_T_LO + _PITCH, i], tg[_T_HI + _PITCH, i], True)
+    thr_pid = pid_element(mem, has_prev, gains, _SPEED, i, tg[_T_SP + _SPEED, i],
+                          x[X_AIRSPEED, i], wrap[_SPEED], dt, tg[_T_FF + _SPEED, i],
+                          tg[_T_LO + _SPEED, i], tg[_T_HI + _SPEED, i], True)
+    bank_pid = pid_element(mem, has_prev, gains, _YAW, i, tg[_T_SP + _YAW, i],
+                           x[X_HEADING, i], wrap[_YAW], dt, tg[_T_FF + _YAW, i],
+                           tg[_T_LO + _YAW, i], tg[_T_HI + _YAW, i], True)
+    if vel:
+        roll_cmd, throttle = bank_pid, thr_pid
+        last[_L_HEADING, i] = tg[_T_SP + _YAW, i]
+        last[_L_AIRSPEED, i] = tg[_T_SP + _SPEED, i]
+    else:
+        # Loops not flown in attitude mode keep no memory (no windup while unused); no
+        # heading / speed target: report the flown values (zero error).
+        for r in range(_SPEED, _YAW + 1):
+            pid_reset_element(mem, has_prev, r, i)
+        roll_cmd, throttle = tg[_T_ROLL, i], tg[_T_THROTTLE, i]
+        last[_L_HEADING, i] = x[X_HEADING, i]
+        last[_L_AIRSPEED, i] = x[X_AIRSPEED, i]
+    last[_L_ROLL, i] = roll_cmd
+    last[_L_PITCH, i] = tg[_T_SP + _PITCH, i]
+    aileron = roll_pd[0] * (roll_cmd - x[X_ROLL, i]) - roll_pd[1] * x[X_ROLL_RATE, i]
+    act[A_AILERON, i] = clip_keep(aileron, -1.0, 1.0)
+    act[A_ELEVATOR, i] = elevator
+    act[A_THROTTLE, i] = throttle
+
+
+@jit
+def loops_fleet(x: FloatArray, tg: FloatArray, mem: FloatArray, has_prev: BoolArray,
+                gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray, dt: float,
+                act: FloatArray, last: FloatArray) -> None:
+    """loops_aircraft for every aircraft."""
+    for i in range(x.shape[1]):
+        loops_aircraft(i, x, tg, mem, has_prev, gains, wrap, roll_pd, dt, act, last)
+
+
+@jit
+def fly_fleet(x: FloatArray, pos: FloatArray, tg: FloatArray, mem: FloatArray,
+              has_prev: BoolArray, gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray,
+              c: FloatArray, wind: FloatArray, disarmed: BoolArray, substeps: int,
+              act: FloatArray, last: FloatArray) -> None:
+    """substeps x (loops_aircraft, disarmed throttle 0, fdm.model.step_aircraft) for every
+    aircraft, x and pos in place: each aircraft's substeps are those of the fleet's (the
+    aircraft do not interact within a control period)."""
+    dt = c[_C_DT]
+    for i in range(x.shape[1]):
+        for _ in range(substeps):
+            loops_aircraft(i, x, tg, mem, has_prev, gains, wrap, roll_pd, dt, act, last)
+            if disarmed[i]:
+                act[A_THROTTLE, i] = 0.0
+            step_aircraft(c, i, pos, x, act[A_AILERON, i], act[A_ELEVATOR, i],
+                          act[A_THROTTLE, i], wind, pos, x)
 
 
 @dataclass
@@ -164,10 +257,8 @@ class InnerLoops:
         self._bank = PidBank(self.n, 3, wrap_rows=(_YAW,))
         self._sync_gains()
         self._limits: tuple[Airframe | None, PidLimits] = (None, self._bank.limits((), ()))
-        self._unit = (np.broadcast_to(np.float64(-1.0), (self.n,)),
-                      np.broadcast_to(np.float64(1.0), (self.n,)))
         self._roll_gains: tuple[float, float] = (math.nan, math.nan)
-        self._roll_kp = self._roll_kd = self._unit[1]
+        self._roll_pd = np.array(self._roll_gains)  # roll_kp, roll_kd for the kernel
         # Placeholders until prime() or update() records real commands.
         self.last_roll_cmd_rad = np.zeros(self.n)
         self.last_pitch_cmd_rad = np.zeros(self.n)
@@ -221,58 +312,77 @@ class InnerLoops:
         vel, v_cmd, theta_cmd = self._targets(cmd)
         att = ~vel
         lim = af.roll_limit_rad
-        trim = trim_throttle(v_cmd, af)
         n = self.n
-        setpoint = np.empty((3, n))
-        setpoint[_PITCH], setpoint[_SPEED], setpoint[_YAW] = theta_cmd, v_cmd, cmd.heading_rad
-        feedforward = np.zeros((3, n))  # the pitch and yaw loops have none (0 + kp e as 0.0 + )
-        feedforward[_SPEED] = trim
+        tg = np.empty((_T_ROWS, n))
+        sp, ff = tg[_T_SP:_T_SP + 3], tg[_T_FF:_T_FF + 3]
+        sp[_PITCH], sp[_SPEED], sp[_YAW] = theta_cmd, v_cmd, cmd.heading_rad
+        ff[_PITCH] = ff[_YAW] = 0.0  # the pitch and yaw loops have none (0 + kp e as 0.0 + )
+        ff[_SPEED] = trim_throttle(v_cmd, af)
         if self._limits[0] is not af:  # they depend on the airframe alone
             self._limits = (af, self._bank.limits((-1.0, af.throttle_min, -lim),
                                                   (1.0, af.throttle_max, lim)))
         limits = self._limits[1]
+        tg[_T_LO:_T_LO + 3], tg[_T_HI:_T_HI + 3] = limits
+        clip_ufunc(cmd.throttle, af.throttle_min, af.throttle_max, out=tg[_T_THROTTLE])
+        clip_ufunc(cmd.roll_rad, -lim, lim, out=tg[_T_ROLL])
+        tg[_T_VEL] = vel
         return Targets(
-            airframe=af, vel=vel, att=att, any_att=bool(att.any()), airspeed_mps=v_cmd,
-            pitch_rad=theta_cmd, trim_throttle=trim,
-            throttle=clip(cmd.throttle, af.throttle_min, af.throttle_max),
-            roll_rad=clip(cmd.roll_rad, -lim, lim), pid_setpoint=setpoint,
-            pid_feedforward=feedforward, pid_limits=limits,
+            airframe=af, vel=vel, att=att, any_att=bool(att.any()), airspeed_mps=sp[_SPEED],
+            pitch_rad=sp[_PITCH], trim_throttle=ff[_SPEED], throttle=tg[_T_THROTTLE],
+            roll_rad=tg[_T_ROLL], pid_setpoint=sp, pid_feedforward=ff,
+            pid_limits=PidLimits(tg[_T_LO:_T_LO + 3], tg[_T_HI:_T_HI + 3]), tg=tg,
         )  # fmt: skip
+
+    def _prepare(self, cmd: Commands, targets: Targets | None) -> Targets:
+        self._sync_gains()
+        g = self.gains
+        if (g.roll_kp, g.roll_kd) != self._roll_gains:
+            self._roll_gains = (g.roll_kp, g.roll_kd)
+            self._roll_pd = np.array(self._roll_gains)
+        af = self.airframe
+        return targets if targets is not None and targets.airframe is af else self.targets(cmd)
+
+    def _set_last(self, last: FloatArray) -> None:
+        self.last_roll_cmd_rad, self.last_pitch_cmd_rad = last[_L_ROLL], last[_L_PITCH]
+        self.last_heading_cmd_rad, self.last_airspeed_cmd_mps = last[_L_HEADING], last[_L_AIRSPEED]
 
     def update(
         self, state: FleetState, cmd: Commands, dt_s: float, targets: Targets | None = None
     ) -> Actuators:
         """Actuators for one substep; ``targets``: ``self.targets(cmd)`` if already computed
         (recomputed when the airframe has changed since)."""
-        self._sync_gains()
-        af = self.airframe
-        tg = targets if targets is not None and targets.airframe is af else self.targets(cmd)
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        tg = self._prepare(cmd, targets).tg
+        b = self._bank
+        act, last = np.empty((3, self.n)), np.empty((4, self.n))
+        loops_fleet(pack_state(state), tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
+                    float(dt_s), act, last)
+        self._set_last(last)
+        return Actuators(aileron=act[A_AILERON], elevator=act[A_ELEVATOR],
+                         throttle=act[A_THROTTLE])
 
-        # Speed: feed-forward the level trim of the target speed, PID the remainder. Pitch
-        # -> elevator within -1..1, yaw -> bank within the roll limit.
-        measured = np.array((state.pitch_rad, state.airspeed_mps, state.heading_rad))
-        u = self._bank.update(tg.pid_setpoint, measured, dt_s, tg.pid_feedforward,
-                              tg.pid_limits)
-        elevator, thr_pid, bank_pid = u[_PITCH], u[_SPEED], u[_YAW]
-
-        g = self.gains
-        if (g.roll_kp, g.roll_kd) != self._roll_gains:
-            self._roll_gains = (g.roll_kp, g.roll_kd)
-            self._roll_kp = np.broadcast_to(np.float64(g.roll_kp), (self.n,))
-            self._roll_kd = np.broadcast_to(np.float64(g.roll_kd), (self.n,))
-        if tg.any_att:
-            # Loops not flown in attitude mode keep no memory (no windup while unused).
-            self._bank.reset(_HELD, tg.att)
-            vel = tg.vel
-            roll_cmd = np.where(vel, bank_pid, tg.roll_rad)
-            throttle = np.where(vel, thr_pid, tg.throttle)
-            self._record(state, cmd, vel, tg.airspeed_mps, tg.pitch_rad, roll_cmd)
-        else:  # every aircraft in velocity mode: np.where(vel, ...) would pick the loops'
-            roll_cmd, throttle = bank_pid, thr_pid
-            self.last_roll_cmd_rad = roll_cmd
-            self.last_pitch_cmd_rad = tg.pitch_rad
-            self.last_heading_cmd_rad = np.array(cmd.heading_rad, dtype=np.float64)
-            self.last_airspeed_cmd_mps = tg.airspeed_mps
-        aileron = self._roll_kp * (roll_cmd - state.roll_rad) - self._roll_kd * state.roll_rate_rps
-        lo, hi = self._unit
-        return Actuators(aileron=clip(aileron, lo, hi), elevator=elevator, throttle=throttle)
+    def fly(
+        self, state: FleetState, cmd: Commands, dt_s: float, substeps: int,
+        disarmed: BoolArray, wind_ned_mps: ArrayLike = (0.0, 0.0, 0.0),
+        targets: Targets | None = None,
+    ) -> tuple[FleetState, Actuators]:
+        """substeps x (update, disarmed aircraft's throttle 0, fdm.model.step with
+        self.airframe), in one compiled call: the new state and the last substep's actuators,
+        bit for bit the loop of those calls (tests/fdm/test_loops.py)."""
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        tg = self._prepare(cmd, targets).tg
+        b = self._bank
+        n = self.n
+        x = pack_state(state)
+        pos = np.array(state.pos_ned_m, dtype=np.float64, order="C")
+        act, last = np.zeros((3, n)), np.empty((4, n))
+        fly_fleet(x, pos, tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
+                  model_constants(self.airframe, float(dt_s)), wind_rows(wind_ned_mps),
+                  np.asarray(disarmed, dtype=np.bool_), int(substeps), act, last)
+        if substeps > 0:
+            self._set_last(last)
+        return unpack_state(pos, x), Actuators(aileron=act[A_AILERON],
+                                               elevator=act[A_ELEVATOR],
+                                               throttle=act[A_THROTTLE])

@@ -24,20 +24,20 @@ which is unconditionally stable for the lags and accurate for the slow states.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
-from scenarios.fastnp import clip, clip_ufunc, count_nonzero
-from scenarios.frames import wrap_pi, wrap_pi_array
+from scenarios.fastnp import clip
+from scenarios.frames import wrap_pi
+from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
+from scenarios.kernels import wrap_pi as wrap_pi_scalar
 
 FloatArray = NDArray[np.float64]
 
-# From this fleet size the per-call cost is small beside the arithmetic: the constant pairs
-# stay stride-0 views (no N-sized copies, 160 bytes per aircraft less)
-_STRIDE0_PAIRS_FROM = 256
 _MIN_AIRSPEED_MPS = 1.0  # numerical floor: keeps g tan(phi)/V and q S finite in a deep stall
 
 
@@ -221,73 +221,179 @@ def initial_state(
     )
 
 
-class _StepConstants:
-    """The airframe's numbers as read-only arrays of the fleet's shape, for one dt.
-
-    At a few aircraft a ufunc's cost is its call, not its arithmetic, and a Python float
-    operand is converted on every call. These hold the very floats the scalar formulas used,
-    the single ones as stride-0 views, on which numpy runs its scalar-operand loops (np.clip's
-    differs from its array loop on signed zeros), so the results are bit for bit the
-    building blocks'.
-    """
-
-    def __init__(self, af: Airframe, dt_s: float, n: int) -> None:
-        self.airframe, self.dt_s, self.n = af, dt_s, n
-
-        def full(*rows: float) -> FloatArray:
-            if len(rows) == 1:
-                return np.broadcast_to(np.float64(rows[0]), (n,))
-            col = np.array(rows, dtype=np.float64)[:, None]
-            if n >= _STRIDE0_PAIRS_FROM:
-                return np.broadcast_to(col, (len(rows), n))
-            # a (2, N) operand with stride-0 rows costs two calls' worth at a few aircraft (no
-            # loop coalescing): copies then. These pairs only meet arithmetic, comparisons and
-            # a clip to nonzero bounds, where the array loops agree with the scalar ones.
-            a = np.repeat(col, n, axis=1)
-            a.flags.writeable = False
-            return a
-
-        g = af.gravity_mps2
-        a0_p, a0_q = 1.0 / af.roll_rate_tau_s, 1.0 / af.pitch_rate_tau_s
-        self.v_min = full(_MIN_AIRSPEED_MPS)
-        self.minus_one, self.one, self.zero = full(-1.0), full(1.0), full(0.0)
-        self.thr_min, self.thr_max = full(af.throttle_min), full(af.throttle_max)
-        self.cruise = full(af.airspeed_cruise_mps)
-        # (roll, pitch) pairs: _rate_coefficients' a0 and a0 * rate_max, the attitude limits
-        self.a0_pq = full(a0_p, a0_q)
-        self.b0_pq = full(a0_p * af.roll_rate_max_rps, a0_q * af.pitch_rate_max_rps)
-        self.dt_pq, self.minus_dt_pq = full(dt_s, dt_s), full(-dt_s, -dt_s)
-        self.one_pq, self.zero_pq = full(1.0, 1.0), full(0.0, 0.0)
-        self.limit_pq = full(af.roll_limit_rad, af.pitch_limit_rad)
-        self.minus_limit_pq = full(-af.roll_limit_rad, -af.pitch_limit_rad)
-        # the motor lag's a is the constant 1 / tau: its exp(-a dt) once, as _lag computes it
-        e_m = np.exp(-np.full(1, 1.0 / af.motor_tau_s) * dt_s)
-        self.motor_tau, self.motor_inv_tau = full(af.motor_tau_s), full(1.0 / af.motor_tau_s)
-        self.motor_e, self.motor_one_minus_e = full(float(e_m[0])), full(float(1.0 - e_m[0]))
-        self.dt, self.minus_dt = full(dt_s), full(-dt_s)
-        self.flight_path_tau = full(af.flight_path_tau_s)
-        self.load_floor, self.stall_1g = full(1e-6), full(stall_speed_mps(af))
-        self.g = full(g)
-        self.half_pi, self.minus_half_pi = full(np.pi / 2), full(-np.pi / 2)
-        self.prop_zero = full(af.prop_zero_thrust_speed_mps)
-        self.thrust_max = full(af.thrust_max_n)
-        self.half_rho, self.wing_area = full(0.5 * af.air_density_kgpm3), full(af.wing_area_m2)
-        self.weight, self.cd0, self.k_induced = full(af.weight_n), full(af.cd0), full(af.k_induced)
-        self.mass = full(af.mass_kg)
-        self.pi, self.two_pi = full(np.pi), full(2.0 * np.pi)
+# The step's constants, one float64 vector per (airframe, dt) (model_constants): the very
+# floats the building blocks' formulas use, in these slots
+(_C_CRUISE, _C_A0P, _C_A0Q, _C_B0P, _C_B0Q, _C_THR_MIN, _C_THR_MAX, _C_MOTOR_E,
+ _C_MOTOR_1ME, _C_MOTOR_TAU, _C_MOTOR_INV_TAU, _C_ROLL_LIM, _C_PITCH_LIM, _C_FP_TAU,
+ _C_STALL_1G, _C_G, _C_PROP_ZERO, _C_THRUST_MAX, _C_HALF_RHO, _C_WING_AREA, _C_WEIGHT, _C_CD0,
+ _C_K_INDUCED, _C_MASS, _C_DT, _C_SIZE) = range(26)
+# Rows of the packed scalar state x (9, N) the kernels read and write (pos_ned_m apart, (N, 3))
+(X_AIRSPEED, X_FLIGHT_PATH, X_HEADING, X_ROLL, X_ROLL_RATE, X_PITCH, X_PITCH_RATE,
+ X_THROTTLE, X_ENERGY, X_ROWS) = range(10)
+# Rows of packed actuators (3, N)
+A_AILERON, A_ELEVATOR, A_THROTTLE = 0, 1, 2
+_HALF_PI = math.pi / 2
+_LOAD_FLOOR = 1e-6
 
 
-_constants: list[_StepConstants] = []  # the last few (airframe, dt, n), newest last
+def _constants_of(af: Airframe, dt_s: float) -> FloatArray:
+    c = np.empty(_C_SIZE)
+    a0_p, a0_q = 1.0 / af.roll_rate_tau_s, 1.0 / af.pitch_rate_tau_s
+    c[_C_CRUISE] = af.airspeed_cruise_mps
+    c[_C_A0P], c[_C_A0Q] = a0_p, a0_q
+    c[_C_B0P], c[_C_B0Q] = a0_p * af.roll_rate_max_rps, a0_q * af.pitch_rate_max_rps
+    c[_C_THR_MIN], c[_C_THR_MAX] = af.throttle_min, af.throttle_max
+    # the motor lag's a is the constant 1 / tau: its exp(-a dt) once, as _lag computes it
+    e_m = np.exp(-np.full(1, 1.0 / af.motor_tau_s) * dt_s)
+    c[_C_MOTOR_E], c[_C_MOTOR_1ME] = float(e_m[0]), float(1.0 - e_m[0])
+    c[_C_MOTOR_TAU], c[_C_MOTOR_INV_TAU] = af.motor_tau_s, 1.0 / af.motor_tau_s
+    c[_C_ROLL_LIM], c[_C_PITCH_LIM] = af.roll_limit_rad, af.pitch_limit_rad
+    c[_C_FP_TAU], c[_C_STALL_1G] = af.flight_path_tau_s, stall_speed_mps(af)
+    c[_C_G], c[_C_PROP_ZERO] = af.gravity_mps2, af.prop_zero_thrust_speed_mps
+    c[_C_THRUST_MAX], c[_C_HALF_RHO] = af.thrust_max_n, 0.5 * af.air_density_kgpm3
+    c[_C_WING_AREA], c[_C_WEIGHT] = af.wing_area_m2, af.weight_n
+    c[_C_CD0], c[_C_K_INDUCED], c[_C_MASS] = af.cd0, af.k_induced, af.mass_kg
+    c[_C_DT] = dt_s
+    c.flags.writeable = False
+    return c
 
 
-def _step_constants(af: Airframe, dt_s: float, n: int) -> _StepConstants:
-    for k in reversed(_constants):
-        if k.airframe is af and k.dt_s == dt_s and k.n == n:
-            return k
-    k = _StepConstants(af, dt_s, n)
-    _constants.append(k)
-    del _constants[:-8]  # a few fleets or airframes in one process; a PARAM_SET makes a new one
-    return k
+_constants: list[tuple[Airframe, float, FloatArray]] = []  # the last few, newest last
+
+
+def model_constants(af: Airframe, dt_s: float) -> FloatArray:
+    """The step kernel's constants for (airframe, dt), cached (a PARAM_SET makes a new one)."""
+    for a, d, c in reversed(_constants):
+        if a is af and d == dt_s:
+            return c
+    c = _constants_of(af, dt_s)
+    _constants.append((af, dt_s, c))
+    del _constants[:-8]
+    return c
+
+
+def pack_state(state: FleetState) -> FloatArray:
+    """The (9, N) scalar rows of state (X_* order), a new array."""
+    s = state
+    return np.array((s.airspeed_mps, s.flight_path_rad, s.heading_rad, s.roll_rad,
+                     s.roll_rate_rps, s.pitch_rad, s.pitch_rate_rps, s.throttle, s.energy_j))
+
+
+def unpack_state(pos_ned_m: FloatArray, x: FloatArray) -> FleetState:
+    """The FleetState whose arrays are pos_ned_m and the rows of x (views, no copies)."""
+    return FleetState(pos_ned_m, x[X_AIRSPEED], x[X_FLIGHT_PATH], x[X_HEADING], x[X_ROLL],
+                      x[X_ROLL_RATE], x[X_PITCH], x[X_PITCH_RATE], x[X_THROTTLE], x[X_ENERGY])
+
+
+def wind_rows(wind_ned_mps: ArrayLike) -> FloatArray:
+    """Wind as the kernels take it: C-contiguous (1, 3) for one wind, (N, 3) per aircraft."""
+    return np.ascontiguousarray(np.asarray(wind_ned_mps, dtype=np.float64).reshape(-1, 3))
+
+
+@jit
+def step_aircraft(c: FloatArray, i: int, pos: FloatArray, x: FloatArray, aileron: float,
+                  elevator: float, throttle: float, wind: FloatArray, pos_out: FloatArray,
+                  x_out: FloatArray) -> None:
+    """Advance aircraft i by c[_C_DT]: reads pos[i], x[:, i], writes pos_out[i], x_out[:, i]
+    (they may be pos and x: every read comes first).
+
+    The building blocks above, inlined: every operation is theirs, in their order
+    (tests/fdm/test_model.py holds them composed as the reference); clips and maxima with
+    numpy's tie rules (scenarios.kernels)."""
+    dt = c[_C_DT]
+    v0 = maximum(x[X_AIRSPEED, i], _MIN_AIRSPEED_MPS)
+    ail = clip_keep(aileron, -1.0, 1.0)
+    elev = clip_keep(elevator, -1.0, 1.0)
+    thr_cmd = clip_keep(throttle, c[_C_THR_MIN], c[_C_THR_MAX])
+
+    # Lags first (exact), so the angles below integrate the end-of-step rates. _cruise_ratio's
+    # floor is v0's own: max(max(v, 1), 1) == max(v, 1).
+    ratio = v0 / c[_C_CRUISE]
+    a_p = c[_C_A0P] * ratio
+    a_q = c[_C_A0Q] * ratio
+    bu_p = c[_C_B0P] * (ratio * ratio) * ail
+    bu_q = c[_C_B0Q] * (ratio * ratio) * elev
+    e_p = math.exp(a_p * -dt)  # (-a) dt: negation is exact
+    e_q = math.exp(a_q * -dt)
+    p = x[X_ROLL_RATE, i] * e_p + bu_p / a_p * (1.0 - e_p)
+    q = x[X_PITCH_RATE, i] * e_q + bu_q / a_q * (1.0 - e_q)
+    thr = x[X_THROTTLE, i] * c[_C_MOTOR_E] \
+        + thr_cmd / c[_C_MOTOR_TAU] / c[_C_MOTOR_INV_TAU] * c[_C_MOTOR_1ME]
+
+    # _limit_angle: at a limit the rate is zeroed if it points outward, the angle clipped
+    phi = x[X_ROLL, i] + p * dt
+    lim = c[_C_ROLL_LIM]
+    if abs(phi) >= lim:
+        if (phi >= lim and p > 0.0) or (phi <= -lim and p < 0.0):
+            p = 0.0
+        phi = clip_to_bound(phi, -lim, lim)
+    theta = x[X_PITCH, i] + q * dt
+    lim = c[_C_PITCH_LIM]
+    if abs(theta) >= lim:
+        if (theta >= lim and q > 0.0) or (theta <= -lim and q < 0.0):
+            q = 0.0
+        theta = clip_to_bound(theta, -lim, lim)
+
+    # Flight path relaxes toward pitch (exact ZOH with the new theta); below the stall speed
+    # for the current load factor the wing cannot carry the weight and the path sags.
+    k_gamma = ratio / c[_C_FP_TAU]
+    gamma = theta + (x[X_FLIGHT_PATH, i] - theta) * math.exp(k_gamma * -dt)
+    cos_gamma = math.cos(gamma)
+    cos_phi = math.cos(phi)
+    load = cos_gamma / cos_phi
+    v_stall = c[_C_STALL_1G] * math.sqrt(maximum(load, _LOAD_FLOOR))
+    v_ratio = v0 / v_stall
+    lift_deficit = clip_keep(1.0 - v_ratio * v_ratio, 0.0, 1.0)
+    # a zero deficit leaves gamma as it is (the sag term is +-0 with cos(gamma) finite, -0
+    # only where |gamma| > pi/2, never at a gamma of -0), and the clip to +-pi/2 changes
+    # nothing inside it: then gamma, its cosine and the load factor are the ones above
+    sags = lift_deficit != 0.0
+    if sags:
+        gamma = gamma - c[_C_G] * cos_gamma * lift_deficit / v0 * dt
+    if sags or abs(gamma) > _HALF_PI:
+        gamma = clip_keep(gamma, -_HALF_PI, _HALF_PI)
+        cos_gamma = math.cos(gamma)
+        n_load = cos_gamma / cos_phi
+    else:
+        n_load = load
+
+    # airspeed_rate_mps2(thr, v0, gamma, phi): thrust_n and drag_n inlined
+    sin_gamma = math.sin(gamma)
+    thrust_per_fall = c[_C_THRUST_MAX] * clip_keep(thr, 0.0, 1.0)
+    thrust = thrust_per_fall * clip_keep(1.0 - v0 / c[_C_PROP_ZERO], 0.0, 1.0)
+    qs = c[_C_HALF_RHO] * (v0 * v0) * c[_C_WING_AREA]
+    cl = n_load * c[_C_WEIGHT] / qs
+    drag = qs * (c[_C_CD0] + c[_C_K_INDUCED] * (cl * cl))
+    v_dot = (thrust - drag) / c[_C_MASS] - c[_C_G] * sin_gamma
+    v1 = maximum(v0 + v_dot * dt, _MIN_AIRSPEED_MPS)
+
+    psi = wrap_pi_scalar(x[X_HEADING, i] + c[_C_G] * math.tan(phi) / v1 * dt)
+
+    # velocity_ned_mps of the new state, plus wind, times dt
+    w = wind[i if wind.shape[0] > 1 else 0]
+    v_cos_gamma = v1 * cos_gamma
+    pos_out[i, 0] = pos[i, 0] + (v_cos_gamma * math.cos(psi) + w[0]) * dt
+    pos_out[i, 1] = pos[i, 1] + (v_cos_gamma * math.sin(psi) + w[1]) * dt
+    pos_out[i, 2] = pos[i, 2] + (-v1 * sin_gamma + w[2]) * dt
+    fall1 = clip_keep(1.0 - v1 / c[_C_PROP_ZERO], 0.0, 1.0)
+    x_out[X_ENERGY, i] = x[X_ENERGY, i] + thrust_per_fall * fall1 * v1 * dt
+    x_out[X_AIRSPEED, i] = v1
+    x_out[X_FLIGHT_PATH, i] = gamma
+    x_out[X_HEADING, i] = psi
+    x_out[X_ROLL, i] = phi
+    x_out[X_ROLL_RATE, i] = p
+    x_out[X_PITCH, i] = theta
+    x_out[X_PITCH_RATE, i] = q
+    x_out[X_THROTTLE, i] = thr
+
+
+@jit
+def step_fleet(c: FloatArray, pos: FloatArray, x: FloatArray, act: FloatArray,
+               wind: FloatArray, pos_out: FloatArray, x_out: FloatArray) -> None:
+    """step_aircraft for every aircraft, actuators act (3, N) (A_* rows)."""
+    for i in range(x.shape[1]):
+        step_aircraft(c, i, pos, x, act[A_AILERON, i], act[A_ELEVATOR, i], act[A_THROTTLE, i],
+                      wind, pos_out, x_out)
 
 
 def step(
@@ -297,93 +403,15 @@ def step(
     dt_s: float = 0.01,
     wind_ned_mps: ArrayLike = (0.0, 0.0, 0.0),
 ) -> FleetState:
-    """Advance every aircraft by dt_s; returns a new state (the input is not modified).
-
-    The building blocks above, inlined: every elementwise operation is theirs, in their
-    order, on operands of the same values (tests/fdm/test_model.py holds them composed as
-    the reference), with roll and pitch stacked as (2, N) pairs and repeated subexpressions
-    computed once.
-    """
+    """Advance every aircraft by dt_s; returns a new state (the input is not modified)."""
     if not dt_s > 0.0:
         raise ValueError(f"dt_s must be > 0, got {dt_s}")
     n = state.airspeed_mps.shape[0]
-    k = _step_constants(airframe, dt_s, n)
-    v0 = np.maximum(state.airspeed_mps, k.v_min)
-
-    surf = np.empty((2, n))  # aileron, elevator
-    clip_ufunc(act.aileron, k.minus_one, k.one, out=surf[0])
-    clip_ufunc(act.elevator, k.minus_one, k.one, out=surf[1])
-    thr_cmd = clip_ufunc(act.throttle, k.thr_min, k.thr_max)
-
-    # Lags first (exact), so the angles below integrate the end-of-step rates. _cruise_ratio's
-    # floor is v0's own: max(max(v, 1), 1) == max(v, 1).
-    ratio = np.empty((2, n))
-    np.divide(v0, k.cruise, out=ratio[0])
-    ratio[1] = ratio[0]
-    a_pq = k.a0_pq * ratio
-    bu_pq = k.b0_pq * (ratio * ratio) * surf
-    e_pq = np.exp(a_pq * k.minus_dt_pq)  # (-a) dt: negation is exact
-    rates0 = np.array((state.roll_rate_rps, state.pitch_rate_rps))
-    pq = rates0 * e_pq + bu_pq / a_pq * (k.one_pq - e_pq)
-    thr = state.throttle * k.motor_e + thr_cmd / k.motor_tau / k.motor_inv_tau \
-        * k.motor_one_minus_e
-
-    # _limit_angle on both: |angle| >= limit is (angle >= limit) | (angle <= -limit), and
-    # below the limits the clip and the rate mask change nothing
-    angles = np.array((state.roll_rad, state.pitch_rad)) + pq * k.dt_pq
-    if count_nonzero(np.abs(angles) >= k.limit_pq):
-        outward = ((angles >= k.limit_pq) & (pq > k.zero_pq)) \
-            | ((angles <= k.minus_limit_pq) & (pq < k.zero_pq))
-        np.putmask(pq, outward, 0.0)
-        angles = clip_ufunc(angles, k.minus_limit_pq, k.limit_pq)
-    phi, theta = angles[0], angles[1]
-    p, q = pq[0], pq[1]
-
-    # Flight path relaxes toward pitch (exact ZOH with the new theta); below the stall speed
-    # for the current load factor the wing cannot carry the weight and the path sags.
-    k_gamma = ratio[0] / k.flight_path_tau
-    gamma = theta + (state.flight_path_rad - theta) * np.exp(k_gamma * k.minus_dt)
-    cos_gamma = np.cos(gamma)
-    cos_phi = np.cos(phi)
-    load = cos_gamma / cos_phi
-    v_stall = k.stall_1g * np.sqrt(np.maximum(load, k.load_floor))
-    v_ratio = v0 / v_stall
-    lift_deficit = clip_ufunc(k.one - v_ratio * v_ratio, k.zero, k.one)
-    # a zero deficit everywhere leaves gamma as it is: the sag term is then +-0 with cos(gamma)
-    # finite, and -0 only where |gamma| > pi/2, never at a gamma of zero
-    sags = count_nonzero(lift_deficit)
-    if sags:
-        gamma = gamma - k.g * cos_gamma * lift_deficit / v0 * k.dt
-    # the clip to +-pi/2 changes nothing inside it: then gamma, its cosine and the load
-    # factor are the ones just computed (a cosine less per step, 100 us at N = 10,000)
-    if sags or count_nonzero(np.abs(gamma) > k.half_pi):
-        gamma = clip_ufunc(gamma, k.minus_half_pi, k.half_pi)
-        cos_gamma = np.cos(gamma)
-        n_load = cos_gamma / cos_phi
-    else:
-        n_load = load
-
-    # airspeed_rate_mps2(thr, v0, gamma, phi): thrust_n and drag_n inlined
-    sin_gamma = np.sin(gamma)
-    thrust_per_fall = k.thrust_max * clip_ufunc(thr, k.zero, k.one)
-    thrust = thrust_per_fall * clip_ufunc(k.one - v0 / k.prop_zero, k.zero, k.one)
-    qs = k.half_rho * (v0 * v0) * k.wing_area
-    cl = n_load * k.weight / qs
-    drag = qs * (k.cd0 + k.k_induced * (cl * cl))
-    v_dot = (thrust - drag) / k.mass - k.g * sin_gamma
-    v1 = np.maximum(v0 + v_dot * k.dt, k.v_min)
-
-    psi = wrap_pi_array(state.heading_rad + k.g * np.tan(phi) / v1 * k.dt, k.pi, k.two_pi)
-
-    # velocity_ned_mps of the new state, column by column, then (air + wind) * dt in place
-    vel = np.empty((n, 3))
-    v_cos_gamma = v1 * cos_gamma
-    np.multiply(v_cos_gamma, np.cos(psi), out=vel[:, 0])
-    np.multiply(v_cos_gamma, np.sin(psi), out=vel[:, 1])
-    np.multiply(np.negative(v1), sin_gamma, out=vel[:, 2])
-    vel += np.asarray(wind_ned_mps, dtype=np.float64)
-    vel *= dt_s
-    pos = state.pos_ned_m + vel
-    fall1 = clip_ufunc(k.one - v1 / k.prop_zero, k.zero, k.one)
-    energy = state.energy_j + thrust_per_fall * fall1 * v1 * k.dt
-    return FleetState(pos, v1, gamma, psi, phi, p, theta, q, thr, energy)
+    x_out = np.empty((X_ROWS, n))
+    pos_out = np.empty((n, 3))
+    a = np.empty((3, n))  # the actuators may be floats or (N,) arrays
+    a[A_AILERON], a[A_ELEVATOR], a[A_THROTTLE] = act.aileron, act.elevator, act.throttle
+    step_fleet(model_constants(airframe, float(dt_s)),
+               np.ascontiguousarray(state.pos_ned_m, dtype=np.float64), pack_state(state), a,
+               wind_rows(wind_ned_mps), pos_out, x_out)
+    return unpack_state(pos_out, x_out)

@@ -4,17 +4,19 @@ Shared by both sides of the link: the vehicle's inner loops (fdm.loops) and an a
 closes the speed and heading loops itself (agent.attitude, ``--output attitude``) run the
 same law with the same SPD_*/YAW_* gains, so both output modes fly the same loops.
 
-Interface: ``VectorPid(n, kp, ki, kd, deriv_tau_s, out_min, out_max, wrap_error=False)`` with
-``update(setpoint, measurement, dt_s, feedforward=0, out_min=None, out_max=None) -> u`` and
-``reset(mask=None)``. ``kp``, ``ki``, ``kd``, ``deriv_tau_s`` are plain attributes: a GCS
-parameter change takes effect at the next update.
-``PidBank(n, rows, wrap_rows=())``: R loops over N aircraft as (R, N) arrays, each row its own
-gains and output limits, in one set of array operations (the vehicle's speed, pitch and yaw
-loops); ``set_gains(kp, ki, kd, deriv_tau_s)`` (one value per row, the next update uses them),
+Interface: ``PidBank(n, rows, wrap_rows=())``: R loops over N aircraft as (R, N) arrays, each
+row its own gains and output limits (the vehicle's speed, pitch and yaw loops);
+``set_gains(kp, ki, kd, deriv_tau_s)`` (one value per row, the next update uses them),
 ``update(setpoint, measurement, dt_s, feedforward, limits) -> u`` ((R, N) each; ``limits``
-a ``PidLimits`` from ``limits(out_min, out_max)``), ``reset(rows, mask=None)``. Row r
-computes bit for bit what a VectorPid with row r's gains and limits computes: both run
-``_law``.
+a ``PidLimits`` from ``limits(out_min, out_max)``), ``reset(rows, mask=None)``; its memory
+``mem`` (4, R, N) with the views ``integral``, ``derivative``, ``prev_meas``, ``last_error``,
+and ``has_prev``. ``VectorPid(n, kp, ki, kd, deriv_tau_s, out_min, out_max, wrap_error=False)``
+is its one-row case: ``update(setpoint, measurement, dt_s, feedforward=0, out_min=None,
+out_max=None) -> u`` and ``reset(mask=None)``; ``kp``, ``ki``, ``kd``, ``deriv_tau_s`` are
+plain attributes: a GCS parameter change takes effect at the next update.
+The law itself is ``pid_element``, a compiled one-element function (numba, see
+scenarios.kernels) that ``bank_update`` loops over rows and aircraft and that fdm.loops'
+kernel calls for its three rows: one implementation for every caller.
 
 Continuous law: C(s) = Kp + Ki/s + Kd s / (tau s + 1).
 Discretization (sample dt):
@@ -28,54 +30,175 @@ actuator at every step; on the measurement the loop's damping is unchanged.
 Anti-windup by clamping (conditional integration): the integrator does not grow while the
 output is saturated in the direction the error pushes.
 ``wrap_error`` wraps the error and the measurement difference to (-pi, pi] (heading loops).
+The final clip keeps the tie rule of the numpy code this replaced (scenarios.kernels): a
+bank's limits and a VectorPid's array limits clip a tie to the bound, 0-d limits given to
+VectorPid.update keep u (the two differ only on signed zeros).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from scenarios.fastnp import as_fleet, clip, count_nonzero
-from scenarios.frames import wrap_pi, wrap_pi_array
+from scenarios.kernels import clip_keep, clip_to_bound, jit, wrap_pi
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-Operand = FloatArray | float  # a law operand: a float or an array of the same values
+
+# rows of a bank's memory, mem[k] (R, N): what the law keeps between samples, and the error
+_INTEGRAL, _DERIVATIVE, _PREV, _ERROR = 0, 1, 2, 3
+# columns of a bank's gains, (R, 4)
+_KP, _KI, _KD, _TAU = 0, 1, 2, 3
 
 
-def _law(
-    err: FloatArray, dy: FloatArray, integral: FloatArray, derivative: FloatArray,
-    kp: Operand, ki: Operand, kd: Operand, tau: Operand, tau_dt: Operand, dt: Operand,
-    ff: Operand, lo: Operand, hi: Operand, zero: Operand, clip_lo: Operand, clip_hi: Operand,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """One sample of the law: (u, integral, derivative). tau_dt is tau + dt; the operands
-    may be floats or arrays of the same values (the same IEEE operations either way);
-    clip_lo / clip_hi are lo / hi for the final clip, whose loop for float bounds differs
-    from its array loop on signed zeros."""
-    derivative = (tau * derivative - kd * dy) / tau_dt
+@jit
+def pid_element(mem: FloatArray, has_prev: BoolArray, gains: FloatArray, r: int, i: int,
+                setpoint: float, y: float, wrap: bool, dt: float, ff: float, lo: float,
+                hi: float, ties_to_bound: bool) -> float:
+    """One sample of loop r for aircraft i: updates mem[:, r, i] and has_prev[r, i], returns u.
+
+    The operations, in order, of the numpy law this replaced (tests/scenarios/test_kernels.py
+    holds it as the reference)."""
+    err = setpoint - y
+    dy = y - mem[_PREV, r, i]
+    if wrap:
+        err = wrap_pi(err)
+        dy = wrap_pi(dy)
+    if not has_prev[r, i]:
+        dy = 0.0
+    kp, ki, kd, tau = gains[r, _KP], gains[r, _KI], gains[r, _KD], gains[r, _TAU]
+    integral = mem[_INTEGRAL, r, i]
+    derivative = (tau * mem[_DERIVATIVE, r, i] - kd * dy) / (tau + dt)
     push = ki * err  # direction the integrator would move
     i_candidate = integral + push * dt
     proportional = ff + kp * err
-    u_free = proportional + i_candidate + derivative
-    above, below = u_free > hi, u_free < lo
-    # blocked: saturated and pushing further; with nothing saturated nothing is blocked
-    if count_nonzero(above) or count_nonzero(below):
-        blocked = (above & (push > zero)) | (below & (push < zero))
-    else:
-        blocked = None
-    if blocked is not None and count_nonzero(blocked):
-        integral = np.where(blocked, integral, i_candidate)
+    u = proportional + i_candidate + derivative
+    # blocked: saturated and pushing further
+    if (u > hi and push > 0.0) or (u < lo and push < 0.0):
         u = proportional + integral + derivative
-    else:  # nothing blocked: the integral is the candidate and u is u_free itself
-        integral, u = i_candidate, u_free
-    return np.asarray(clip(u, clip_lo, clip_hi), dtype=np.float64), integral, derivative
+    else:
+        integral = i_candidate
+    mem[_INTEGRAL, r, i] = integral
+    mem[_DERIVATIVE, r, i] = derivative
+    mem[_PREV, r, i] = y
+    mem[_ERROR, r, i] = err
+    has_prev[r, i] = True
+    return clip_to_bound(u, lo, hi) if ties_to_bound else clip_keep(u, lo, hi)
+
+
+@jit
+def pid_reset_element(mem: FloatArray, has_prev: BoolArray, r: int, i: int) -> None:
+    """PidBank.reset of loop r for aircraft i."""
+    mem[_INTEGRAL, r, i] = mem[_DERIVATIVE, r, i] = mem[_ERROR, r, i] = 0.0
+    has_prev[r, i] = False
+
+
+@jit
+def bank_update(mem: FloatArray, has_prev: BoolArray, gains: FloatArray, wrap: BoolArray,
+                setpoint: FloatArray, measurement: FloatArray, dt: float,
+                feedforward: FloatArray, lo: FloatArray, hi: FloatArray, ties_to_bound: bool,
+                u: FloatArray) -> None:
+    """pid_element over every row r and aircraft i, u[r, i] its output."""
+    for r in range(setpoint.shape[0]):
+        for i in range(setpoint.shape[1]):
+            u[r, i] = pid_element(mem, has_prev, gains, r, i, setpoint[r, i], measurement[r, i],
+                                  wrap[r], dt, feedforward[r, i], lo[r, i], hi[r, i],
+                                  ties_to_bound)
+
+
+class PidLimits(NamedTuple):
+    """A PidBank's (R, N) output limits."""
+
+    lo: FloatArray
+    hi: FloatArray
+
+
+class PidBank:
+    """R loops over N aircraft, (R, N) arrays; ``wrap_rows`` wrap their errors (headings)."""
+
+    def __init__(self, n: int, rows: int, wrap_rows: Sequence[int] = ()) -> None:
+        if n < 1 or rows < 1:
+            raise ValueError(f"PidBank needs n >= 1 and rows >= 1, got {n}, {rows}")
+        self.n, self.rows = n, rows
+        self.wrap_rows = tuple(wrap_rows)
+        self.wrap = np.zeros(rows, dtype=np.bool_)
+        self.wrap[list(self.wrap_rows)] = True
+        self.mem = np.zeros((4, rows, n))  # integral, derivative, prev_meas, last_error
+        self.has_prev = np.zeros((rows, n), dtype=np.bool_)
+        self.gains = np.zeros((rows, 4))  # kp, ki, kd, tau per row
+        self._gains: tuple[tuple[float, ...], ...] = ()
+
+    @property
+    def integral(self) -> FloatArray:
+        """Ki-weighted: the integral term's contribution to u."""
+        out: FloatArray = self.mem[_INTEGRAL]
+        return out
+
+    @property
+    def derivative(self) -> FloatArray:
+        """The filtered derivative term's contribution to u."""
+        out: FloatArray = self.mem[_DERIVATIVE]
+        return out
+
+    @property
+    def prev_meas(self) -> FloatArray:
+        out: FloatArray = self.mem[_PREV]
+        return out
+
+    @property
+    def last_error(self) -> FloatArray:
+        out: FloatArray = self.mem[_ERROR]
+        return out
+
+    def rows_of(self, values: Sequence[float]) -> FloatArray:
+        """(len(values), n) array, row r all values[r]."""
+        return np.repeat(np.array(values, dtype=np.float64)[:, None], self.n, axis=1)
+
+    def limits(self, out_min: Sequence[float], out_max: Sequence[float]) -> PidLimits:
+        """The output limits of update() from one (min, max) per row."""
+        return PidLimits(self.rows_of(out_min), self.rows_of(out_max))
+
+    def set_gains(self, kp: Sequence[float], ki: Sequence[float], kd: Sequence[float],
+                  deriv_tau_s: float) -> None:
+        gains = (tuple(kp), tuple(ki), tuple(kd), (deriv_tau_s,))
+        if gains != self._gains:
+            self._gains = gains
+            self.gains[:, _KP], self.gains[:, _KI], self.gains[:, _KD] = kp, ki, kd
+            self.gains[:, _TAU] = max(deriv_tau_s, 0.0)
+
+    def reset(self, rows: slice | int, mask: ArrayLike | None = None) -> None:
+        """Clear the history of rows for the aircraft in mask (all if None)."""
+        m = slice(None) if mask is None else np.asarray(mask, dtype=np.bool_)
+        for k in (_INTEGRAL, _DERIVATIVE, _ERROR):
+            self.mem[k, rows, m] = 0.0
+        self.has_prev[rows, m] = False
+
+    def update(self, setpoint: FloatArray, measurement: FloatArray, dt_s: float,
+               feedforward: FloatArray, limits: PidLimits,
+               ties_to_bound: bool = True) -> FloatArray:
+        """u, (R, N), for setpoint and measurement (R, N, C-contiguous float64);
+        ``ties_to_bound`` False: the final clip keeps u at a tie (float limits)."""
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        if not self._gains:
+            raise RuntimeError("PidBank.set_gains must be called before update")
+        u = np.empty((self.rows, self.n))
+        bank_update(self.mem, self.has_prev, self.gains, self.wrap, setpoint, measurement,
+                    float(dt_s), feedforward, limits.lo, limits.hi, ties_to_bound, u)
+        return u
+
+
+def _row(x: ArrayLike, n: int) -> FloatArray:
+    """x as a C-contiguous (1, n) float64 row (the kernels take one layout)."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), (n,)))[None]
 
 
 class VectorPid:
+    """One loop over N aircraft: a one-row PidBank whose gains are plain attributes."""
+
     def __init__(
         self,
         n: int,
@@ -97,19 +220,26 @@ class VectorPid:
         self.out_min = np.broadcast_to(np.asarray(out_min, dtype=np.float64), (n,)).copy()
         self.out_max = np.broadcast_to(np.asarray(out_max, dtype=np.float64), (n,)).copy()
         self.wrap_error = wrap_error
-        self.integral = np.zeros(n)  # Ki-weighted: the integral term's contribution to u
-        self.derivative = np.zeros(n)  # the filtered derivative term's contribution to u
-        self._prev_meas = np.zeros(n)
-        self._has_prev = np.zeros(n, dtype=np.bool_)
-        self.last_error = np.zeros(n)
+        self._bank = PidBank(n, 1, wrap_rows=(0,) if wrap_error else ())
+
+    @property
+    def integral(self) -> FloatArray:
+        out: FloatArray = self._bank.integral[0]
+        return out
+
+    @property
+    def derivative(self) -> FloatArray:
+        out: FloatArray = self._bank.derivative[0]
+        return out
+
+    @property
+    def last_error(self) -> FloatArray:
+        out: FloatArray = self._bank.last_error[0]
+        return out
 
     def reset(self, mask: ArrayLike | None = None) -> None:
         """Clear integrator and derivative history for the aircraft in mask (all if None)."""
-        m = np.ones(self.n, dtype=np.bool_) if mask is None else np.asarray(mask, dtype=np.bool_)
-        self.integral[m] = 0.0
-        self.derivative[m] = 0.0
-        self._has_prev[m] = False
-        self.last_error[m] = 0.0
+        self._bank.reset(0, mask)
 
     def update(
         self,
@@ -122,130 +252,14 @@ class VectorPid:
     ) -> FloatArray:
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
-        sp = np.asarray(setpoint, dtype=np.float64)
-        y = as_fleet(measurement, self.n)
+        n = self.n
         lo = self.out_min if out_min is None else np.asarray(out_min, dtype=np.float64)
         hi = self.out_max if out_max is None else np.asarray(out_max, dtype=np.float64)
-        ff = np.asarray(feedforward, dtype=np.float64)
-
-        err = sp - y
-        dy = y - self._prev_meas
-        if self.wrap_error:
-            err = wrap_pi(err)
-            dy = wrap_pi(dy)
-        err = as_fleet(err, self.n)
-        dy = np.where(self._has_prev, dy, 0.0)
-
-        tau = max(self.deriv_tau_s, 0.0)
-        u, self.integral, self.derivative = _law(
-            err, dy, self.integral, self.derivative, self.kp, self.ki, self.kd, tau,
-            tau + dt_s, dt_s, ff, lo, hi, 0.0, lo, hi,
-        )
-        self._prev_meas = y.copy()
-        self._has_prev[:] = True
-        self.last_error = err.copy()
-        return u
-
-
-class PidLimits(NamedTuple):
-    """A PidBank's (R, N) output limits; clip_lo / clip_hi the same values as stride-0 rows."""
-
-    lo: FloatArray
-    hi: FloatArray
-    clip_lo: FloatArray
-    clip_hi: FloatArray
-
-
-class PidBank:
-    """R loops over N aircraft, (R, N) arrays; ``wrap_rows`` wrap their errors (headings).
-
-    At a few aircraft each array operation costs its call, so one (R, N) operation in place
-    of R (N,) ones divides the loops' cost by about R. Gains and limits are (R, N) arrays of
-    the row's float (``rows_of``); the final clip gets them as stride-0 rows, so numpy runs
-    the scalar-bound loop a VectorPid given floats runs (it differs from the array loop on
-    signed zeros).
-    """
-
-    def __init__(self, n: int, rows: int, wrap_rows: Sequence[int] = ()) -> None:
-        if n < 1 or rows < 1:
-            raise ValueError(f"PidBank needs n >= 1 and rows >= 1, got {n}, {rows}")
-        self.n, self.rows = n, rows
-        self.wrap_rows = tuple(wrap_rows)
-        self.integral = np.zeros((rows, n))
-        self.derivative = np.zeros((rows, n))
-        self.prev_meas = np.zeros((rows, n))
-        self.has_prev = np.zeros((rows, n), dtype=np.bool_)
-        self._all_prev = False  # has_prev is all True: its np.where changes nothing
-        self.last_error = np.zeros((rows, n))
-        self._gains: tuple[tuple[float, ...], ...] = ()
-        self._dt_s = math.nan
-        self._zero = self.rows_of([0.0] * rows)
-        self._pi, self._two_pi = np.full(n, np.pi), np.full(n, 2.0 * np.pi)
-
-    def rows_of(self, values: Sequence[float]) -> FloatArray:
-        """(len(values), n) read-only array, row r all values[r]: a copy at a few aircraft,
-        where a stride-0 operand costs more per call, a stride-0 view from 256 on."""
-        col = np.array(values, dtype=np.float64)[:, None]
-        if self.n >= 256:
-            return np.broadcast_to(col, (len(values), self.n))
-        a = np.repeat(col, self.n, axis=1)
-        a.flags.writeable = False
-        return a
-
-    def limits(self, out_min: Sequence[float], out_max: Sequence[float]) -> PidLimits:
-        """The output limits of update() from one (min, max) per row."""
-        def stride0(values: Sequence[float]) -> FloatArray:
-            return np.broadcast_to(np.array(values, dtype=np.float64)[:, None],
-                                   (len(values), self.n))
-
-        return PidLimits(self.rows_of(out_min), self.rows_of(out_max), stride0(out_min),
-                         stride0(out_max))
-
-    def set_gains(self, kp: Sequence[float], ki: Sequence[float], kd: Sequence[float],
-                  deriv_tau_s: float) -> None:
-        gains = (tuple(kp), tuple(ki), tuple(kd), (deriv_tau_s,))
-        if gains != self._gains:
-            self._gains = gains
-            self._dt_s = math.nan  # tau + dt is rebuilt at the next update
-            self._kp, self._ki, self._kd = self.rows_of(kp), self.rows_of(ki), self.rows_of(kd)
-            self._tau_f = max(deriv_tau_s, 0.0)
-            self._tau = self.rows_of([self._tau_f] * self.rows)
-
-    def reset(self, rows: slice | int, mask: ArrayLike | None = None) -> None:
-        """Clear the history of rows for the aircraft in mask (all if None)."""
-        m = slice(None) if mask is None else np.asarray(mask, dtype=np.bool_)
-        for a in (self.integral, self.derivative, self.last_error):
-            a[rows, m] = 0.0
-        self.has_prev[rows, m] = False
-        self._all_prev = False
-
-    def update(self, setpoint: FloatArray, measurement: FloatArray, dt_s: float,
-               feedforward: FloatArray, limits: PidLimits) -> FloatArray:
-        """u, (R, N), for setpoint and measurement (R, N); measurement is kept, not copied."""
-        if not dt_s > 0.0:
-            raise ValueError(f"dt_s must be > 0, got {dt_s}")
-        if not self._gains:
-            raise RuntimeError("PidBank.set_gains must be called before update")
-        if dt_s != self._dt_s:
-            self._dt_s = dt_s
-            self._dt = self.rows_of([dt_s] * self.rows)
-            self._tau_dt = self.rows_of([self._tau_f + dt_s] * self.rows)
-        y = measurement
-        err = setpoint - y
-        dy = y - self.prev_meas
-        for r in self.wrap_rows:
-            wrap_pi_array(err[r], self._pi, self._two_pi, out=err[r])
-            wrap_pi_array(dy[r], self._pi, self._two_pi, out=dy[r])
-        if not self._all_prev:
-            dy = np.where(self.has_prev, dy, 0.0)
-        u, self.integral, self.derivative = _law(
-            err, dy, self.integral, self.derivative, self._kp, self._ki, self._kd, self._tau,
-            self._tau_dt, self._dt, feedforward, limits.lo, limits.hi, self._zero,
-            limits.clip_lo, limits.clip_hi,
-        )
-        self.prev_meas = y
-        if not self._all_prev:
-            self.has_prev[:] = True
-            self._all_prev = True
-        self.last_error = err
-        return u
+        # numpy's clip ran its scalar-bound loop (ties keep u) for two 0-d limits
+        ties_to_bound = not (lo.ndim == 0 and hi.ndim == 0)
+        self._bank.set_gains((self.kp,), (self.ki,), (self.kd,), self.deriv_tau_s)
+        u = self._bank.update(_row(setpoint, n), _row(measurement, n), dt_s,
+                              _row(feedforward, n), PidLimits(_row(lo, n), _row(hi, n)),
+                              ties_to_bound)
+        out: FloatArray = u[0]
+        return out

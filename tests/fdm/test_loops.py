@@ -273,3 +273,37 @@ def test_pid_bank_rows_give_the_bits_of_vector_pids(n: int) -> None:
             bank.reset(slice(1, 3), mask)
             pids[1].reset(mask)
             pids[2].reset(mask)
+
+
+@pytest.mark.parametrize("n", [3, 300])
+def test_fly_is_the_loop_of_update_and_step(n: int) -> None:
+    # FleetCore's period (InnerLoops.fly, one compiled call) against the substeps it stands
+    # for, through attitude-mode aircraft, disarmed ones, wind, saturation and a stall
+    rng = np.random.default_rng(9)
+    s0 = initial_state(rng.uniform(-100, 100, (n, 3)), rng.uniform(-3, 3, n),
+                       rng.uniform(8, 30, n), AF)
+    a, b = InnerLoops(n, TABLE2_GAINS.copy(), AF), InnerLoops(n, TABLE2_GAINS.copy(), AF)
+    sa, sb = s0, s0.copy()
+    wind = np.array([2.0, -1.0, 0.3])
+    for period in range(40):
+        cmd = Commands(attitude_mode=rng.random(n) < 0.3,
+                       airspeed_mps=rng.uniform(5, 40, n), pitch_rad=rng.uniform(-0.6, 0.6, n),
+                       heading_rad=rng.uniform(-4, 4, n), roll_rad=rng.uniform(-1, 1, n),
+                       throttle=rng.uniform(-0.2, 1.2, n))
+        disarmed = rng.random(n) < 0.2
+        sa, act_a = a.fly(sa, cmd, DT, 5, disarmed, wind)
+        targets = b.targets(cmd)
+        for _ in range(5):
+            act_b = b.update(sb, cmd, DT, targets)
+            act_b.throttle = np.where(disarmed, 0.0, act_b.throttle)
+            sb = step(sb, act_b, AF, DT, wind)
+        for name in ("pos_ned_m", "airspeed_mps", "flight_path_rad", "heading_rad", "roll_rad",
+                     "roll_rate_rps", "pitch_rad", "pitch_rate_rps", "throttle", "energy_j"):
+            assert getattr(sa, name).tobytes() == getattr(sb, name).tobytes(), (period, name)
+        for name in ("aileron", "elevator", "throttle"):
+            assert getattr(act_a, name).tobytes() == getattr(act_b, name).tobytes(), name
+        for name in ("last_roll_cmd_rad", "last_pitch_cmd_rad", "last_heading_cmd_rad",
+                     "last_airspeed_cmd_mps"):
+            assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+        assert a._bank.mem.tobytes() == b._bank.mem.tobytes()
+        assert (a._bank.has_prev == b._bank.has_prev).all()
