@@ -48,7 +48,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
 from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
-from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops
+from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, compile_kernels
 from fdm.model import Actuators, FleetState, initial_state
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
@@ -223,6 +223,7 @@ class FleetCore:
         seed: int | None = None,
         rules: ModeRules = GENERIC_RULES,
     ) -> None:
+        compile_kernels()  # a first compile takes seconds: before any vehicle is on a link
         sc = self.scenario = scenario
         self.rules = rules
         self.sysids: list[int] = list(sc.drone_ids)

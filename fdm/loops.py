@@ -39,8 +39,10 @@ from fdm.model import (
     FleetState,
     model_constants,
     pack_state,
+    step,
     step_aircraft,
     trim_throttle,
+    unpack_actuators,
     unpack_state,
     wind_rows,
 )
@@ -359,8 +361,7 @@ class InnerLoops:
         loops_fleet(pack_state(state), tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
                     float(dt_s), act, last)
         self._set_last(last)
-        return Actuators(aileron=act[A_AILERON], elevator=act[A_ELEVATOR],
-                         throttle=act[A_THROTTLE])
+        return unpack_actuators(act)
 
     def fly(
         self, state: FleetState, cmd: Commands, dt_s: float, substeps: int,
@@ -375,7 +376,7 @@ class InnerLoops:
         tg = self._prepare(cmd, targets).tg
         b = self._bank
         n = self.n
-        x = pack_state(state)
+        x = pack_state(state).copy()  # flown in place
         pos = np.array(state.pos_ned_m, dtype=np.float64, order="C")
         act, last = np.zeros((3, n)), np.empty((4, n))
         fly_fleet(x, pos, tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
@@ -383,6 +384,22 @@ class InnerLoops:
                   np.asarray(disarmed, dtype=np.bool_), int(substeps), act, last)
         if substeps > 0:
             self._set_last(last)
-        return unpack_state(pos, x), Actuators(aileron=act[A_AILERON],
-                                               elevator=act[A_ELEVATOR],
-                                               throttle=act[A_THROTTLE])
+        return unpack_state(pos, x), unpack_actuators(act)
+
+
+_compiled = False
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels of fly, update and fdm.model.step, by
+    flying one aircraft once: FleetCore calls it before its vehicles send a heartbeat, so a
+    first compile (seconds, once per install or source change) never stalls a flight."""
+    global _compiled
+    if _compiled:
+        return
+    s = FleetState(np.zeros((1, 3)), np.full(1, 15.0), *np.zeros((8, 1)))
+    loops = InnerLoops(1)
+    cmd = Commands.hold(s, 15.0)
+    loops.fly(s, cmd, 0.01, 1, np.zeros(1, dtype=np.bool_))
+    step(s, loops.update(s, cmd, 0.01), loops.airframe, 0.01)
+    _compiled = True

@@ -25,7 +25,7 @@ which is unconditionally stable for the lags and accurate for the slow states.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,6 +55,9 @@ class FleetState:
     pitch_rate_rps: FloatArray
     throttle: FloatArray
     energy_j: FloatArray
+    # the kernels' (9, N) buffer whose rows these fields are, while they still are (pack_state)
+    _x: tuple[FloatArray, tuple[FloatArray, ...]] | None = field(
+        default=None, init=False, repr=False, compare=False)
 
     @property
     def n(self) -> int:
@@ -101,6 +104,9 @@ class Actuators:
     aileron: FloatArray
     elevator: FloatArray
     throttle: FloatArray
+    # the kernels' (3, N) buffer whose rows these fields are, while they still are (pack_actuators)
+    _a: tuple[FloatArray, tuple[FloatArray, ...]] | None = field(
+        default=None, init=False, repr=False, compare=False)
 
     @staticmethod
     def neutral(n: int, throttle: ArrayLike = 0.0) -> Actuators:
@@ -273,16 +279,46 @@ def model_constants(af: Airframe, dt_s: float) -> FloatArray:
 
 
 def pack_state(state: FleetState) -> FloatArray:
-    """The (9, N) scalar rows of state (X_* order), a new array."""
+    """The (9, N) scalar rows of state (X_* order): the kernels' buffer if the fields are
+    still its rows (a state unpack_state made), else a new array. Not to be written to."""
     s = state
+    if s._x is not None:
+        r = s._x[1]
+        if (s.airspeed_mps is r[0] and s.flight_path_rad is r[1] and s.heading_rad is r[2]
+                and s.roll_rad is r[3] and s.roll_rate_rps is r[4] and s.pitch_rad is r[5]
+                and s.pitch_rate_rps is r[6] and s.throttle is r[7] and s.energy_j is r[8]):
+            return s._x[0]
     return np.array((s.airspeed_mps, s.flight_path_rad, s.heading_rad, s.roll_rad,
-                     s.roll_rate_rps, s.pitch_rad, s.pitch_rate_rps, s.throttle, s.energy_j))
+                     s.roll_rate_rps, s.pitch_rad, s.pitch_rate_rps, s.throttle, s.energy_j),
+                    dtype=np.float64)
 
 
 def unpack_state(pos_ned_m: FloatArray, x: FloatArray) -> FleetState:
     """The FleetState whose arrays are pos_ned_m and the rows of x (views, no copies)."""
-    return FleetState(pos_ned_m, x[X_AIRSPEED], x[X_FLIGHT_PATH], x[X_HEADING], x[X_ROLL],
-                      x[X_ROLL_RATE], x[X_PITCH], x[X_PITCH_RATE], x[X_THROTTLE], x[X_ENERGY])
+    rows = (x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8])  # X_* order
+    s = FleetState(pos_ned_m, *rows)
+    s._x = (x, rows)
+    return s
+
+
+def pack_actuators(act: Actuators, n: int) -> FloatArray:
+    """act as a (3, N) array (A_* rows): the kernels' buffer if its fields are still its
+    rows (Actuators unpack_actuators made), else a new array. Not to be written to."""
+    if act._a is not None:
+        r = act._a[1]
+        if act.aileron is r[0] and act.elevator is r[1] and act.throttle is r[2]:
+            return act._a[0]
+    a = np.empty((3, n))  # the actuators may be floats or (N,) arrays
+    a[A_AILERON], a[A_ELEVATOR], a[A_THROTTLE] = act.aileron, act.elevator, act.throttle
+    return a
+
+
+def unpack_actuators(a: FloatArray) -> Actuators:
+    """The Actuators whose arrays are the rows of a (3, N) (views)."""
+    rows = (a[0], a[1], a[2])  # A_* order
+    act = Actuators(*rows)
+    act._a = (a, rows)
+    return act
 
 
 def wind_rows(wind_ned_mps: ArrayLike) -> FloatArray:
@@ -409,9 +445,7 @@ def step(
     n = state.airspeed_mps.shape[0]
     x_out = np.empty((X_ROWS, n))
     pos_out = np.empty((n, 3))
-    a = np.empty((3, n))  # the actuators may be floats or (N,) arrays
-    a[A_AILERON], a[A_ELEVATOR], a[A_THROTTLE] = act.aileron, act.elevator, act.throttle
     step_fleet(model_constants(airframe, float(dt_s)),
-               np.ascontiguousarray(state.pos_ned_m, dtype=np.float64), pack_state(state), a,
-               wind_rows(wind_ned_mps), pos_out, x_out)
+               np.ascontiguousarray(state.pos_ned_m, dtype=np.float64), pack_state(state),
+               pack_actuators(act, n), wind_rows(wind_ned_mps), pos_out, x_out)
     return unpack_state(pos_out, x_out)
