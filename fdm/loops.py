@@ -1,8 +1,12 @@
 """Inner loops of every aircraft: speed / pitch / yaw PIDs and a roll PD loop -> actuators.
 
 Interface: ``PidGains``, ``LoopGains``, ``TABLE2_GAINS``, ``TUNED_GAINS``, ``Commands``,
-``InnerLoops(n, gains, airframe)`` with ``update(state, cmd, dt_s) -> Actuators``,
-``reset(mask)``, and the last commands actually flown (``last_roll_cmd_rad``,
+``InnerLoops(n, gains, airframe)`` with ``targets(cmd) -> Targets`` (once per control
+period), ``update(state, cmd, dt_s, targets=None) -> Actuators`` (one substep),
+``fly(state, cmd, dt_s, substeps, disarmed, wind, targets=None) -> (state, actuators)``
+(FleetCore's control period: substeps x (update, disarmed throttle 0, fdm.model.step) in one
+compiled call, bit for bit those calls), ``reset(mask)``, ``compile_kernels()`` (compile or
+load the kernels before a flight), and the last commands actually flown (``last_roll_cmd_rad``,
 ``last_pitch_cmd_rad``, ``last_heading_cmd_rad``, ``last_airspeed_cmd_mps``) for
 NAV_CONTROLLER_OUTPUT; ``prime(state, cmd)`` sets them before the first update (else they
 read 0 / cruise until the loops have run once). ``gains`` and ``airframe`` are live:

@@ -1,9 +1,13 @@
-"""Point-mass fixed-wing flight dynamics for N aircraft at once (numpy arrays, no Python loop).
+"""Point-mass fixed-wing flight dynamics for N aircraft at once (one compiled loop over them).
 
 Interface: ``FleetState``, ``Actuators``, ``initial_state``, ``trim_throttle``, ``step``; and
 the model's building blocks, which ``fdm.analysis`` linearizes (``drag_n``,
 ``airspeed_rate_mps2``, ``roll_coefficients``, ``pitch_coefficients``, ``flight_path_gain``),
-so the analysed plant is the simulated one.
+so the analysed plant is the simulated one. ``step`` runs ``step_aircraft``, the building
+blocks inlined as a numba kernel for one aircraft (scenarios.kernels), which fdm.loops' period
+kernel calls too; its operands: ``model_constants(airframe, dt)``, the state packed as
+(9, N) rows (``pack_state`` / ``unpack_state``, X_* rows; ``pos_ned_m`` apart), actuators as
+(3, N) (``pack_actuators`` / ``unpack_actuators``), wind as ``wind_rows``.
 
 Equations (NED, wind constant):
     V'     = (T(thr, V) - D(V, n)) / m - g sin(gamma)
