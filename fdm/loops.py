@@ -52,8 +52,8 @@ from fdm.model import (
 )
 from scenarios.fastnp import clip, clip_ufunc
 from scenarios.frames import wrap_pi
-from scenarios.kernels import clip_keep, jit
-from scenarios.pid import PidBank, PidLimits, pid_element, pid_reset_element
+from scenarios.kernels import clip_keep, jit, pid_element, pid_reset_element
+from scenarios.pid import PidBank, PidLimits
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -13,6 +13,11 @@ kernels replaced, including the cases where numpy's loops differ from the naive 
 - ``wrap_pi(a)``: ``scenarios.frames.wrap_pi``, to (-pi, pi]: pi - (pi - a) mod 2 pi, with
   np.mod's sign rule (fmod, then + 2 pi where negative, +0.0 for a zero remainder).
 
+and the PID law of scenarios.pid (whose memory layout M_* / G_* it uses):
+``pid_element(mem, has_prev, gains, r, i, setpoint, y, wrap, dt, ff, lo, hi, ties_to_bound)``
+(one sample of loop r for aircraft i), ``pid_reset_element(mem, has_prev, r, i)``,
+``bank_update(...)`` (pid_element over every row and aircraft, PidBank.update's kernel).
+
 ``jit`` is the one decorator the kernels use: ``njit(cache=True)`` (no fastmath: no FMA
 contraction or reassociation, so a*b + c is two roundings as numpy does it). Compiled code is
 cached beside the sources, or where numba falls back to when that is not writable
@@ -27,6 +32,19 @@ from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numba
+
+from scenarios.pid import (
+    G_KD,
+    G_KI,
+    G_KP,
+    G_TAU,
+    M_DERIVATIVE,
+    M_ERROR,
+    M_INTEGRAL,
+    M_PREV,
+    BoolArray,
+    FloatArray,
+)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -65,3 +83,58 @@ def maximum(a: float, b: float) -> float:
 def wrap_pi(a: float) -> float:
     # numba's float % is CPython's float_rem: fmod, then the sign fix np.mod applies too
     return _PI - (_PI - a) % _TWO_PI
+
+
+@jit
+def pid_element(mem: FloatArray, has_prev: BoolArray, gains: FloatArray, r: int, i: int,
+                setpoint: float, y: float, wrap: bool, dt: float, ff: float, lo: float,
+                hi: float, ties_to_bound: bool) -> float:
+    """One sample of loop r for aircraft i: updates mem[:, r, i] and has_prev[r, i], returns u.
+
+    The operations, in order, of the numpy law this replaced (tests/scenarios/test_kernels.py
+    holds it as the reference)."""
+    err = setpoint - y
+    dy = y - mem[M_PREV, r, i]
+    if wrap:
+        err = wrap_pi(err)
+        dy = wrap_pi(dy)
+    if not has_prev[r, i]:
+        dy = 0.0
+    kp, ki, kd, tau = gains[r, G_KP], gains[r, G_KI], gains[r, G_KD], gains[r, G_TAU]
+    integral = mem[M_INTEGRAL, r, i]
+    derivative = (tau * mem[M_DERIVATIVE, r, i] - kd * dy) / (tau + dt)
+    push = ki * err  # direction the integrator would move
+    i_candidate = integral + push * dt
+    proportional = ff + kp * err
+    u = proportional + i_candidate + derivative
+    # blocked: saturated and pushing further
+    if (u > hi and push > 0.0) or (u < lo and push < 0.0):
+        u = proportional + integral + derivative
+    else:
+        integral = i_candidate
+    mem[M_INTEGRAL, r, i] = integral
+    mem[M_DERIVATIVE, r, i] = derivative
+    mem[M_PREV, r, i] = y
+    mem[M_ERROR, r, i] = err
+    has_prev[r, i] = True
+    return clip_to_bound(u, lo, hi) if ties_to_bound else clip_keep(u, lo, hi)
+
+
+@jit
+def pid_reset_element(mem: FloatArray, has_prev: BoolArray, r: int, i: int) -> None:
+    """PidBank.reset of loop r for aircraft i."""
+    mem[M_INTEGRAL, r, i] = mem[M_DERIVATIVE, r, i] = mem[M_ERROR, r, i] = 0.0
+    has_prev[r, i] = False
+
+
+@jit
+def bank_update(mem: FloatArray, has_prev: BoolArray, gains: FloatArray, wrap: BoolArray,
+                setpoint: FloatArray, measurement: FloatArray, dt: float,
+                feedforward: FloatArray, lo: FloatArray, hi: FloatArray, ties_to_bound: bool,
+                u: FloatArray) -> None:
+    """pid_element over every row r and aircraft i, u[r, i] its output."""
+    for r in range(setpoint.shape[0]):
+        for i in range(setpoint.shape[1]):
+            u[r, i] = pid_element(mem, has_prev, gains, r, i, setpoint[r, i], measurement[r, i],
+                                  wrap[r], dt, feedforward[r, i], lo[r, i], hi[r, i],
+                                  ties_to_bound)

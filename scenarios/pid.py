@@ -14,9 +14,10 @@ and ``has_prev``. ``VectorPid(n, kp, ki, kd, deriv_tau_s, out_min, out_max, wrap
 is its one-row case: ``update(setpoint, measurement, dt_s, feedforward=0, out_min=None,
 out_max=None) -> u`` and ``reset(mask=None)``; ``kp``, ``ki``, ``kd``, ``deriv_tau_s`` are
 plain attributes: a GCS parameter change takes effect at the next update.
-The law itself is ``pid_element``, a compiled one-element function (numba, see
-scenarios.kernels) that ``bank_update`` loops over rows and aircraft and that fdm.loops'
-kernel calls for its three rows: one implementation for every caller.
+The law itself is ``scenarios.kernels.pid_element``, a compiled one-element function
+(numba) that ``kernels.bank_update`` loops over rows and aircraft for update() and that
+fdm.loops' kernel calls for its three rows: one implementation for every caller. numba is
+imported at the first update(), so an agent flying velocity setpoints never loads it.
 
 Continuous law: C(s) = Kp + Ki/s + Kd s / (tau s + 1).
 Discretization (sample dt):
@@ -43,70 +44,13 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from scenarios.kernels import clip_keep, clip_to_bound, jit, wrap_pi
-
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 # rows of a bank's memory, mem[k] (R, N): what the law keeps between samples, and the error
-_INTEGRAL, _DERIVATIVE, _PREV, _ERROR = 0, 1, 2, 3
+M_INTEGRAL, M_DERIVATIVE, M_PREV, M_ERROR = 0, 1, 2, 3
 # columns of a bank's gains, (R, 4)
-_KP, _KI, _KD, _TAU = 0, 1, 2, 3
-
-
-@jit
-def pid_element(mem: FloatArray, has_prev: BoolArray, gains: FloatArray, r: int, i: int,
-                setpoint: float, y: float, wrap: bool, dt: float, ff: float, lo: float,
-                hi: float, ties_to_bound: bool) -> float:
-    """One sample of loop r for aircraft i: updates mem[:, r, i] and has_prev[r, i], returns u.
-
-    The operations, in order, of the numpy law this replaced (tests/scenarios/test_kernels.py
-    holds it as the reference)."""
-    err = setpoint - y
-    dy = y - mem[_PREV, r, i]
-    if wrap:
-        err = wrap_pi(err)
-        dy = wrap_pi(dy)
-    if not has_prev[r, i]:
-        dy = 0.0
-    kp, ki, kd, tau = gains[r, _KP], gains[r, _KI], gains[r, _KD], gains[r, _TAU]
-    integral = mem[_INTEGRAL, r, i]
-    derivative = (tau * mem[_DERIVATIVE, r, i] - kd * dy) / (tau + dt)
-    push = ki * err  # direction the integrator would move
-    i_candidate = integral + push * dt
-    proportional = ff + kp * err
-    u = proportional + i_candidate + derivative
-    # blocked: saturated and pushing further
-    if (u > hi and push > 0.0) or (u < lo and push < 0.0):
-        u = proportional + integral + derivative
-    else:
-        integral = i_candidate
-    mem[_INTEGRAL, r, i] = integral
-    mem[_DERIVATIVE, r, i] = derivative
-    mem[_PREV, r, i] = y
-    mem[_ERROR, r, i] = err
-    has_prev[r, i] = True
-    return clip_to_bound(u, lo, hi) if ties_to_bound else clip_keep(u, lo, hi)
-
-
-@jit
-def pid_reset_element(mem: FloatArray, has_prev: BoolArray, r: int, i: int) -> None:
-    """PidBank.reset of loop r for aircraft i."""
-    mem[_INTEGRAL, r, i] = mem[_DERIVATIVE, r, i] = mem[_ERROR, r, i] = 0.0
-    has_prev[r, i] = False
-
-
-@jit
-def bank_update(mem: FloatArray, has_prev: BoolArray, gains: FloatArray, wrap: BoolArray,
-                setpoint: FloatArray, measurement: FloatArray, dt: float,
-                feedforward: FloatArray, lo: FloatArray, hi: FloatArray, ties_to_bound: bool,
-                u: FloatArray) -> None:
-    """pid_element over every row r and aircraft i, u[r, i] its output."""
-    for r in range(setpoint.shape[0]):
-        for i in range(setpoint.shape[1]):
-            u[r, i] = pid_element(mem, has_prev, gains, r, i, setpoint[r, i], measurement[r, i],
-                                  wrap[r], dt, feedforward[r, i], lo[r, i], hi[r, i],
-                                  ties_to_bound)
+G_KP, G_KI, G_KD, G_TAU = 0, 1, 2, 3
 
 
 class PidLimits(NamedTuple):
@@ -134,23 +78,23 @@ class PidBank:
     @property
     def integral(self) -> FloatArray:
         """Ki-weighted: the integral term's contribution to u."""
-        out: FloatArray = self.mem[_INTEGRAL]
+        out: FloatArray = self.mem[M_INTEGRAL]
         return out
 
     @property
     def derivative(self) -> FloatArray:
         """The filtered derivative term's contribution to u."""
-        out: FloatArray = self.mem[_DERIVATIVE]
+        out: FloatArray = self.mem[M_DERIVATIVE]
         return out
 
     @property
     def prev_meas(self) -> FloatArray:
-        out: FloatArray = self.mem[_PREV]
+        out: FloatArray = self.mem[M_PREV]
         return out
 
     @property
     def last_error(self) -> FloatArray:
-        out: FloatArray = self.mem[_ERROR]
+        out: FloatArray = self.mem[M_ERROR]
         return out
 
     def rows_of(self, values: Sequence[float]) -> FloatArray:
@@ -166,13 +110,13 @@ class PidBank:
         gains = (tuple(kp), tuple(ki), tuple(kd), (deriv_tau_s,))
         if gains != self._gains:
             self._gains = gains
-            self.gains[:, _KP], self.gains[:, _KI], self.gains[:, _KD] = kp, ki, kd
-            self.gains[:, _TAU] = max(deriv_tau_s, 0.0)
+            self.gains[:, G_KP], self.gains[:, G_KI], self.gains[:, G_KD] = kp, ki, kd
+            self.gains[:, G_TAU] = max(deriv_tau_s, 0.0)
 
     def reset(self, rows: slice | int, mask: ArrayLike | None = None) -> None:
         """Clear the history of rows for the aircraft in mask (all if None)."""
         m = slice(None) if mask is None else np.asarray(mask, dtype=np.bool_)
-        for k in (_INTEGRAL, _DERIVATIVE, _ERROR):
+        for k in (M_INTEGRAL, M_DERIVATIVE, M_ERROR):
             self.mem[k, rows, m] = 0.0
         self.has_prev[rows, m] = False
 
@@ -185,6 +129,8 @@ class PidBank:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         if not self._gains:
             raise RuntimeError("PidBank.set_gains must be called before update")
+        from scenarios.kernels import bank_update  # numba on first use: see the docstring
+
         u = np.empty((self.rows, self.n))
         bank_update(self.mem, self.has_prev, self.gains, self.wrap, setpoint, measurement,
                     float(dt_s), feedforward, limits.lo, limits.hi, ties_to_bound, u)

@@ -14,6 +14,16 @@ if TYPE_CHECKING:
     from tests.flights import SharedFlights
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernels() -> None:
+    """numba's cache filled before any test starts an fdm process: a cold compile of the
+    physics kernels takes seconds (more on a loaded machine), longer than the tests wait for
+    a first heartbeat; once cached, each process only loads them."""
+    from fdm.loops import compile_kernels
+
+    compile_kernels()
+
+
 @pytest.fixture
 def mosquitto(tmp_path: Path) -> Iterator[Mosquitto]:
     """A real mosquitto on a free port with a temporary config (tests/mosquitto.py)."""
