@@ -6,7 +6,7 @@ period), ``update(state, cmd, dt_s, targets=None) -> Actuators`` (one substep),
 ``fly(state, cmd, dt_s, substeps, disarmed, wind, targets=None) -> (state, actuators)``
 (FleetCore's control period: substeps x (update, disarmed throttle 0, fdm.model.step) in one
 compiled call, bit for bit those calls), ``reset(mask)``, ``compile_kernels()`` (compile or
-load the kernels before a flight), and the last commands actually flown (``last_roll_cmd_rad``,
+load fly's kernel before a flight), and the last commands actually flown (``last_roll_cmd_rad``,
 ``last_pitch_cmd_rad``, ``last_heading_cmd_rad``, ``last_airspeed_cmd_mps``) for
 NAV_CONTROLLER_OUTPUT; ``prime(state, cmd)`` sets them before the first update (else they
 read 0 / cruise until the loops have run once). ``gains`` and ``airframe`` are live:
@@ -43,7 +43,6 @@ from fdm.model import (
     FleetState,
     model_constants,
     pack_state,
-    step,
     step_aircraft,
     trim_throttle,
     unpack_actuators,
@@ -395,15 +394,13 @@ _compiled = False
 
 
 def compile_kernels() -> None:
-    """Compile (or load from numba's cache) the kernels of fly, update and fdm.model.step, by
-    flying one aircraft once: FleetCore calls it before its vehicles send a heartbeat, so a
-    first compile (seconds, once per install or source change) never stalls a flight."""
+    """Compile (or load from numba's cache) fly's kernel, FleetCore's one, by flying one
+    aircraft once: FleetCore calls it before its vehicles send a heartbeat, so a first compile
+    (seconds, once per install or source change) never stalls a flight. update's and step's
+    kernels compile at their first call."""
     global _compiled
     if _compiled:
         return
     s = FleetState(np.zeros((1, 3)), np.full(1, 15.0), *np.zeros((8, 1)))
-    loops = InnerLoops(1)
-    cmd = Commands.hold(s, 15.0)
-    loops.fly(s, cmd, 0.01, 1, np.zeros(1, dtype=np.bool_))
-    step(s, loops.update(s, cmd, 0.01), loops.airframe, 0.01)
+    InnerLoops(1).fly(s, Commands.hold(s, 15.0), 0.01, 1, np.zeros(1, dtype=np.bool_))
     _compiled = True
