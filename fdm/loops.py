@@ -43,7 +43,7 @@ from fdm.model import (
     FleetState,
     model_constants,
     pack_state,
-    step_aircraft,
+    step_fleet,
     trim_throttle,
     unpack_actuators,
     unpack_state,
@@ -184,50 +184,44 @@ _L_ROLL, _L_PITCH, _L_HEADING, _L_AIRSPEED = 0, 1, 2, 3
 
 
 @jit
-def loops_aircraft(i: int, x: FloatArray, tg: FloatArray, mem: FloatArray,
-                   has_prev: BoolArray, gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray,
-                   dt: float, act: FloatArray, last: FloatArray) -> None:
-    """Aircraft i's actuators act[:, i] and last commands last[:, i] for one substep from its
-    state x[:, i] (fdm.model X_* rows); the bank's memory (scenarios.pid) is updated."""
-    vel = tg[_T_VEL, i] != 0.0
-    # Speed: feed-forward the level trim of the target speed, PID the remainder. Pitch
-    # -> elevator within -1..1, yaw -> bank within the roll limit.
-    elevator = pid_element(mem, has_prev, gains, _PITCH, i, tg[_T_SP + _PITCH, i],
-                           x[X_PITCH, i], wrap[_PITCH], dt, tg[_T_FF + _PITCH, i],
-                           tg[_T_LO + _PITCH, i], tg[_T_HI + _PITCH, i], True)
-    thr_pid = pid_element(mem, has_prev, gains, _SPEED, i, tg[_T_SP + _SPEED, i],
-                          x[X_AIRSPEED, i], wrap[_SPEED], dt, tg[_T_FF + _SPEED, i],
-                          tg[_T_LO + _SPEED, i], tg[_T_HI + _SPEED, i], True)
-    bank_pid = pid_element(mem, has_prev, gains, _YAW, i, tg[_T_SP + _YAW, i],
-                           x[X_HEADING, i], wrap[_YAW], dt, tg[_T_FF + _YAW, i],
-                           tg[_T_LO + _YAW, i], tg[_T_HI + _YAW, i], True)
-    if vel:
-        roll_cmd, throttle = bank_pid, thr_pid
-        last[_L_HEADING, i] = tg[_T_SP + _YAW, i]
-        last[_L_AIRSPEED, i] = tg[_T_SP + _SPEED, i]
-    else:
-        # Loops not flown in attitude mode keep no memory (no windup while unused); no
-        # heading / speed target: report the flown values (zero error).
-        for r in range(_SPEED, _YAW + 1):
-            pid_reset_element(mem, has_prev, r, i)
-        roll_cmd, throttle = tg[_T_ROLL, i], tg[_T_THROTTLE, i]
-        last[_L_HEADING, i] = x[X_HEADING, i]
-        last[_L_AIRSPEED, i] = x[X_AIRSPEED, i]
-    last[_L_ROLL, i] = roll_cmd
-    last[_L_PITCH, i] = tg[_T_SP + _PITCH, i]
-    aileron = roll_pd[0] * (roll_cmd - x[X_ROLL, i]) - roll_pd[1] * x[X_ROLL_RATE, i]
-    act[A_AILERON, i] = clip_keep(aileron, -1.0, 1.0)
-    act[A_ELEVATOR, i] = elevator
-    act[A_THROTTLE, i] = throttle
-
-
-@jit
 def loops_fleet(x: FloatArray, tg: FloatArray, mem: FloatArray, has_prev: BoolArray,
                 gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray, dt: float,
                 act: FloatArray, last: FloatArray) -> None:
-    """loops_aircraft for every aircraft."""
+    """Every aircraft's actuators act[:, i] and last commands last[:, i] for one substep from
+    its state x[:, i] (fdm.model X_* rows); the bank's memory (scenarios.pid) is updated.
+    (The aircraft's body is this loop's, not a function per aircraft: a call per aircraft
+    cost numba several times the arithmetic.)"""
     for i in range(x.shape[1]):
-        loops_aircraft(i, x, tg, mem, has_prev, gains, wrap, roll_pd, dt, act, last)
+        vel = tg[_T_VEL, i] != 0.0
+        # Speed: feed-forward the level trim of the target speed, PID the remainder. Pitch
+        # -> elevator within -1..1, yaw -> bank within the roll limit.
+        elevator = pid_element(mem, has_prev, gains, _PITCH, i, tg[_T_SP + _PITCH, i],
+                               x[X_PITCH, i], wrap[_PITCH], dt, tg[_T_FF + _PITCH, i],
+                               tg[_T_LO + _PITCH, i], tg[_T_HI + _PITCH, i], True)
+        thr_pid = pid_element(mem, has_prev, gains, _SPEED, i, tg[_T_SP + _SPEED, i],
+                              x[X_AIRSPEED, i], wrap[_SPEED], dt, tg[_T_FF + _SPEED, i],
+                              tg[_T_LO + _SPEED, i], tg[_T_HI + _SPEED, i], True)
+        bank_pid = pid_element(mem, has_prev, gains, _YAW, i, tg[_T_SP + _YAW, i],
+                               x[X_HEADING, i], wrap[_YAW], dt, tg[_T_FF + _YAW, i],
+                               tg[_T_LO + _YAW, i], tg[_T_HI + _YAW, i], True)
+        if vel:
+            roll_cmd, throttle = bank_pid, thr_pid
+            last[_L_HEADING, i] = tg[_T_SP + _YAW, i]
+            last[_L_AIRSPEED, i] = tg[_T_SP + _SPEED, i]
+        else:
+            # Loops not flown in attitude mode keep no memory (no windup while unused); no
+            # heading / speed target: report the flown values (zero error).
+            for r in range(_SPEED, _YAW + 1):
+                pid_reset_element(mem, has_prev, r, i)
+            roll_cmd, throttle = tg[_T_ROLL, i], tg[_T_THROTTLE, i]
+            last[_L_HEADING, i] = x[X_HEADING, i]
+            last[_L_AIRSPEED, i] = x[X_AIRSPEED, i]
+        last[_L_ROLL, i] = roll_cmd
+        last[_L_PITCH, i] = tg[_T_SP + _PITCH, i]
+        aileron = roll_pd[0] * (roll_cmd - x[X_ROLL, i]) - roll_pd[1] * x[X_ROLL_RATE, i]
+        act[A_AILERON, i] = clip_keep(aileron, -1.0, 1.0)
+        act[A_ELEVATOR, i] = elevator
+        act[A_THROTTLE, i] = throttle
 
 
 @jit
@@ -235,17 +229,14 @@ def fly_fleet(x: FloatArray, pos: FloatArray, tg: FloatArray, mem: FloatArray,
               has_prev: BoolArray, gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray,
               c: FloatArray, wind: FloatArray, disarmed: BoolArray, substeps: int,
               act: FloatArray, last: FloatArray) -> None:
-    """substeps x (loops_aircraft, disarmed throttle 0, fdm.model.step_aircraft) for every
-    aircraft, x and pos in place: each aircraft's substeps are those of the fleet's (the
-    aircraft do not interact within a control period)."""
-    dt = c[_C_DT]
-    for i in range(x.shape[1]):
-        for _ in range(substeps):
-            loops_aircraft(i, x, tg, mem, has_prev, gains, wrap, roll_pd, dt, act, last)
+    """substeps x (loops_fleet, disarmed throttle 0, fdm.model.step_fleet), x and pos in
+    place."""
+    for _ in range(substeps):
+        loops_fleet(x, tg, mem, has_prev, gains, wrap, roll_pd, c[_C_DT], act, last)
+        for i in range(x.shape[1]):
             if disarmed[i]:
                 act[A_THROTTLE, i] = 0.0
-            step_aircraft(c, i, pos, x, act[A_AILERON, i], act[A_ELEVATOR, i],
-                          act[A_THROTTLE, i], wind, pos, x)
+        step_fleet(c, pos, x, act, wind, pos, x)
 
 
 @dataclass

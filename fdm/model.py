@@ -3,8 +3,8 @@
 Interface: ``FleetState``, ``Actuators``, ``initial_state``, ``trim_throttle``, ``step``; and
 the model's building blocks, which ``fdm.analysis`` linearizes (``drag_n``,
 ``airspeed_rate_mps2``, ``roll_coefficients``, ``pitch_coefficients``, ``flight_path_gain``),
-so the analysed plant is the simulated one. ``step`` runs ``step_aircraft``, the building
-blocks inlined as a numba kernel for one aircraft (scenarios.kernels), which fdm.loops' period
+so the analysed plant is the simulated one. ``step`` runs ``step_fleet``, the building
+blocks inlined as a numba kernel looping over aircraft (scenarios.kernels), which fdm.loops' period
 kernel calls too; its operands: ``model_constants(airframe, dt)``, the state packed as
 (9, N) rows (``pack_state`` / ``unpack_state``, X_* rows; ``pos_ned_m`` apart), actuators as
 (3, N) (``pack_actuators`` / ``unpack_actuators``), wind as ``wind_rows``.
@@ -331,109 +331,102 @@ def wind_rows(wind_ned_mps: ArrayLike) -> FloatArray:
 
 
 @jit
-def step_aircraft(c: FloatArray, i: int, pos: FloatArray, x: FloatArray, aileron: float,
-                  elevator: float, throttle: float, wind: FloatArray, pos_out: FloatArray,
-                  x_out: FloatArray) -> None:
-    """Advance aircraft i by c[_C_DT]: reads pos[i], x[:, i], writes pos_out[i], x_out[:, i]
-    (they may be pos and x: every read comes first).
+def step_fleet(c: FloatArray, pos: FloatArray, x: FloatArray, act: FloatArray,
+               wind: FloatArray, pos_out: FloatArray, x_out: FloatArray) -> None:
+    """Advance every aircraft by c[_C_DT], actuators act (3, N) (A_* rows): reads pos[i],
+    x[:, i], writes pos_out[i], x_out[:, i] (they may be pos and x: each aircraft's reads
+    come first).
 
     The building blocks above, inlined: every operation is theirs, in their order
     (tests/fdm/test_model.py holds them composed as the reference); clips and maxima with
-    numpy's tie rules (scenarios.kernels)."""
-    dt = c[_C_DT]
-    v0 = maximum(x[X_AIRSPEED, i], _MIN_AIRSPEED_MPS)
-    ail = clip_keep(aileron, -1.0, 1.0)
-    elev = clip_keep(elevator, -1.0, 1.0)
-    thr_cmd = clip_keep(throttle, c[_C_THR_MIN], c[_C_THR_MAX])
-
-    # Lags first (exact), so the angles below integrate the end-of-step rates. _cruise_ratio's
-    # floor is v0's own: max(max(v, 1), 1) == max(v, 1).
-    ratio = v0 / c[_C_CRUISE]
-    a_p = c[_C_A0P] * ratio
-    a_q = c[_C_A0Q] * ratio
-    bu_p = c[_C_B0P] * (ratio * ratio) * ail
-    bu_q = c[_C_B0Q] * (ratio * ratio) * elev
-    e_p = math.exp(a_p * -dt)  # (-a) dt: negation is exact
-    e_q = math.exp(a_q * -dt)
-    p = x[X_ROLL_RATE, i] * e_p + bu_p / a_p * (1.0 - e_p)
-    q = x[X_PITCH_RATE, i] * e_q + bu_q / a_q * (1.0 - e_q)
-    thr = x[X_THROTTLE, i] * c[_C_MOTOR_E] \
-        + thr_cmd / c[_C_MOTOR_TAU] / c[_C_MOTOR_INV_TAU] * c[_C_MOTOR_1ME]
-
-    # _limit_angle: at a limit the rate is zeroed if it points outward, the angle clipped
-    phi = x[X_ROLL, i] + p * dt
-    lim = c[_C_ROLL_LIM]
-    if abs(phi) >= lim:
-        if (phi >= lim and p > 0.0) or (phi <= -lim and p < 0.0):
-            p = 0.0
-        phi = clip_to_bound(phi, -lim, lim)
-    theta = x[X_PITCH, i] + q * dt
-    lim = c[_C_PITCH_LIM]
-    if abs(theta) >= lim:
-        if (theta >= lim and q > 0.0) or (theta <= -lim and q < 0.0):
-            q = 0.0
-        theta = clip_to_bound(theta, -lim, lim)
-
-    # Flight path relaxes toward pitch (exact ZOH with the new theta); below the stall speed
-    # for the current load factor the wing cannot carry the weight and the path sags.
-    k_gamma = ratio / c[_C_FP_TAU]
-    gamma = theta + (x[X_FLIGHT_PATH, i] - theta) * math.exp(k_gamma * -dt)
-    cos_gamma = math.cos(gamma)
-    cos_phi = math.cos(phi)
-    load = cos_gamma / cos_phi
-    v_stall = c[_C_STALL_1G] * math.sqrt(maximum(load, _LOAD_FLOOR))
-    v_ratio = v0 / v_stall
-    lift_deficit = clip_keep(1.0 - v_ratio * v_ratio, 0.0, 1.0)
-    # a zero deficit leaves gamma as it is (the sag term is +-0 with cos(gamma) finite, -0
-    # only where |gamma| > pi/2, never at a gamma of -0), and the clip to +-pi/2 changes
-    # nothing inside it: then gamma, its cosine and the load factor are the ones above
-    sags = lift_deficit != 0.0
-    if sags:
-        gamma = gamma - c[_C_G] * cos_gamma * lift_deficit / v0 * dt
-    if sags or abs(gamma) > _HALF_PI:
-        gamma = clip_keep(gamma, -_HALF_PI, _HALF_PI)
-        cos_gamma = math.cos(gamma)
-        n_load = cos_gamma / cos_phi
-    else:
-        n_load = load
-
-    # airspeed_rate_mps2(thr, v0, gamma, phi): thrust_n and drag_n inlined
-    sin_gamma = math.sin(gamma)
-    thrust_per_fall = c[_C_THRUST_MAX] * clip_keep(thr, 0.0, 1.0)
-    thrust = thrust_per_fall * clip_keep(1.0 - v0 / c[_C_PROP_ZERO], 0.0, 1.0)
-    qs = c[_C_HALF_RHO] * (v0 * v0) * c[_C_WING_AREA]
-    cl = n_load * c[_C_WEIGHT] / qs
-    drag = qs * (c[_C_CD0] + c[_C_K_INDUCED] * (cl * cl))
-    v_dot = (thrust - drag) / c[_C_MASS] - c[_C_G] * sin_gamma
-    v1 = maximum(v0 + v_dot * dt, _MIN_AIRSPEED_MPS)
-
-    psi = wrap_pi_scalar(x[X_HEADING, i] + c[_C_G] * math.tan(phi) / v1 * dt)
-
-    # velocity_ned_mps of the new state, plus wind, times dt
-    w = wind[i if wind.shape[0] > 1 else 0]
-    v_cos_gamma = v1 * cos_gamma
-    pos_out[i, 0] = pos[i, 0] + (v_cos_gamma * math.cos(psi) + w[0]) * dt
-    pos_out[i, 1] = pos[i, 1] + (v_cos_gamma * math.sin(psi) + w[1]) * dt
-    pos_out[i, 2] = pos[i, 2] + (-v1 * sin_gamma + w[2]) * dt
-    fall1 = clip_keep(1.0 - v1 / c[_C_PROP_ZERO], 0.0, 1.0)
-    x_out[X_ENERGY, i] = x[X_ENERGY, i] + thrust_per_fall * fall1 * v1 * dt
-    x_out[X_AIRSPEED, i] = v1
-    x_out[X_FLIGHT_PATH, i] = gamma
-    x_out[X_HEADING, i] = psi
-    x_out[X_ROLL, i] = phi
-    x_out[X_ROLL_RATE, i] = p
-    x_out[X_PITCH, i] = theta
-    x_out[X_PITCH_RATE, i] = q
-    x_out[X_THROTTLE, i] = thr
-
-
-@jit
-def step_fleet(c: FloatArray, pos: FloatArray, x: FloatArray, act: FloatArray,
-               wind: FloatArray, pos_out: FloatArray, x_out: FloatArray) -> None:
-    """step_aircraft for every aircraft, actuators act (3, N) (A_* rows)."""
+    numpy's tie rules (scenarios.kernels). (The aircraft's body is this loop's, not a
+    function per aircraft: a call per aircraft cost numba several times the arithmetic.)"""
     for i in range(x.shape[1]):
-        step_aircraft(c, i, pos, x, act[A_AILERON, i], act[A_ELEVATOR, i], act[A_THROTTLE, i],
-                      wind, pos_out, x_out)
+        dt = c[_C_DT]
+        v0 = maximum(x[X_AIRSPEED, i], _MIN_AIRSPEED_MPS)
+        ail = clip_keep(act[A_AILERON, i], -1.0, 1.0)
+        elev = clip_keep(act[A_ELEVATOR, i], -1.0, 1.0)
+        thr_cmd = clip_keep(act[A_THROTTLE, i], c[_C_THR_MIN], c[_C_THR_MAX])
+
+        # Lags first (exact), so the angles below integrate the end-of-step rates. _cruise_ratio's
+        # floor is v0's own: max(max(v, 1), 1) == max(v, 1).
+        ratio = v0 / c[_C_CRUISE]
+        a_p = c[_C_A0P] * ratio
+        a_q = c[_C_A0Q] * ratio
+        bu_p = c[_C_B0P] * (ratio * ratio) * ail
+        bu_q = c[_C_B0Q] * (ratio * ratio) * elev
+        e_p = math.exp(a_p * -dt)  # (-a) dt: negation is exact
+        e_q = math.exp(a_q * -dt)
+        p = x[X_ROLL_RATE, i] * e_p + bu_p / a_p * (1.0 - e_p)
+        q = x[X_PITCH_RATE, i] * e_q + bu_q / a_q * (1.0 - e_q)
+        thr = x[X_THROTTLE, i] * c[_C_MOTOR_E] \
+            + thr_cmd / c[_C_MOTOR_TAU] / c[_C_MOTOR_INV_TAU] * c[_C_MOTOR_1ME]
+
+        # _limit_angle: at a limit the rate is zeroed if it points outward, the angle clipped
+        phi = x[X_ROLL, i] + p * dt
+        lim = c[_C_ROLL_LIM]
+        if abs(phi) >= lim:
+            if (phi >= lim and p > 0.0) or (phi <= -lim and p < 0.0):
+                p = 0.0
+            phi = clip_to_bound(phi, -lim, lim)
+        theta = x[X_PITCH, i] + q * dt
+        lim = c[_C_PITCH_LIM]
+        if abs(theta) >= lim:
+            if (theta >= lim and q > 0.0) or (theta <= -lim and q < 0.0):
+                q = 0.0
+            theta = clip_to_bound(theta, -lim, lim)
+
+        # Flight path relaxes toward pitch (exact ZOH with the new theta); below the stall speed
+        # for the current load factor the wing cannot carry the weight and the path sags.
+        k_gamma = ratio / c[_C_FP_TAU]
+        gamma = theta + (x[X_FLIGHT_PATH, i] - theta) * math.exp(k_gamma * -dt)
+        cos_gamma = math.cos(gamma)
+        cos_phi = math.cos(phi)
+        load = cos_gamma / cos_phi
+        v_stall = c[_C_STALL_1G] * math.sqrt(maximum(load, _LOAD_FLOOR))
+        v_ratio = v0 / v_stall
+        lift_deficit = clip_keep(1.0 - v_ratio * v_ratio, 0.0, 1.0)
+        # a zero deficit leaves gamma as it is (the sag term is +-0 with cos(gamma) finite, -0
+        # only where |gamma| > pi/2, never at a gamma of -0), and the clip to +-pi/2 changes
+        # nothing inside it: then gamma, its cosine and the load factor are the ones above
+        sags = lift_deficit != 0.0
+        if sags:
+            gamma = gamma - c[_C_G] * cos_gamma * lift_deficit / v0 * dt
+        if sags or abs(gamma) > _HALF_PI:
+            gamma = clip_keep(gamma, -_HALF_PI, _HALF_PI)
+            cos_gamma = math.cos(gamma)
+            n_load = cos_gamma / cos_phi
+        else:
+            n_load = load
+
+        # airspeed_rate_mps2(thr, v0, gamma, phi): thrust_n and drag_n inlined
+        sin_gamma = math.sin(gamma)
+        thrust_per_fall = c[_C_THRUST_MAX] * clip_keep(thr, 0.0, 1.0)
+        thrust = thrust_per_fall * clip_keep(1.0 - v0 / c[_C_PROP_ZERO], 0.0, 1.0)
+        qs = c[_C_HALF_RHO] * (v0 * v0) * c[_C_WING_AREA]
+        cl = n_load * c[_C_WEIGHT] / qs
+        drag = qs * (c[_C_CD0] + c[_C_K_INDUCED] * (cl * cl))
+        v_dot = (thrust - drag) / c[_C_MASS] - c[_C_G] * sin_gamma
+        v1 = maximum(v0 + v_dot * dt, _MIN_AIRSPEED_MPS)
+
+        psi = wrap_pi_scalar(x[X_HEADING, i] + c[_C_G] * math.tan(phi) / v1 * dt)
+
+        # velocity_ned_mps of the new state, plus wind, times dt
+        w = wind[i if wind.shape[0] > 1 else 0]
+        v_cos_gamma = v1 * cos_gamma
+        pos_out[i, 0] = pos[i, 0] + (v_cos_gamma * math.cos(psi) + w[0]) * dt
+        pos_out[i, 1] = pos[i, 1] + (v_cos_gamma * math.sin(psi) + w[1]) * dt
+        pos_out[i, 2] = pos[i, 2] + (-v1 * sin_gamma + w[2]) * dt
+        fall1 = clip_keep(1.0 - v1 / c[_C_PROP_ZERO], 0.0, 1.0)
+        x_out[X_ENERGY, i] = x[X_ENERGY, i] + thrust_per_fall * fall1 * v1 * dt
+        x_out[X_AIRSPEED, i] = v1
+        x_out[X_FLIGHT_PATH, i] = gamma
+        x_out[X_HEADING, i] = psi
+        x_out[X_ROLL, i] = phi
+        x_out[X_ROLL_RATE, i] = p
+        x_out[X_PITCH, i] = theta
+        x_out[X_PITCH_RATE, i] = q
+        x_out[X_THROTTLE, i] = thr
 
 
 def step(
