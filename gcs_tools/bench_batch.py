@@ -5,7 +5,7 @@ generated grids with a range topology (N = 1,000 and 10,000, a few control ticks
 real-time factor is per tick, so a short flight measures it), the same grids with consensus
 guidance as one-run stacks (batch/stack.py, agents vectorized over the fleet), and the
 sweep throughput of ``fsitl compare --engine batch`` in run-seconds per wall second (the
-improved APF, stacked; ORCA, which flies one run at a time). Each figure is wall time
+improved APF; ORCA and CBF, a tenth as many runs: all stacked). Each figure is wall time
 on this machine, with the process's CPU time beside it (a loaded machine shares its cores).
 
 Interface: ``run_batch_benchmarks(sizes, sweep_runs, as_json) -> int``
