@@ -69,7 +69,6 @@ from agent.methods import (
     Others,
     cbf_filtered,
     get_method,
-    new_method,
 )
 from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
 from agent.slots import heading_time_constant_s, slot_offsets_frd
@@ -90,8 +89,9 @@ BoolArray = NDArray[np.bool_]
 # The per-agent field methods this module reproduces on arrays.
 VECTOR_METHODS = ("improved", "traditional", "no-weights", "no-velocity-term")
 # Methods whose answer is a solver's, one agent at a time (RVO2-3D, a QP): everything before
-# it (neighbour table, guidance) is vectorized, the method's own ``velocity`` is called per
-# agent on that agent's slice, with one method instance (its warm start, counters) per agent.
+# it (neighbour table, guidance, CBF's field) is vectorized, and the solver runs per agent on
+# that agent's rows (OrcaMethod.velocities, cbf_filtered), CBF with one instance per agent
+# (its warm start and counters).
 PER_AGENT_METHODS = ("orca", "cbf")
 
 
@@ -225,8 +225,9 @@ class VectorAgents:
             self._init_slots(rows, ids)
         self._rows = rows
         self._ids = ids_arr
-        # one instance per agent, as each AgentController has its own (CBF's state)
-        self._solvers = [new_method(method) for _ in range(self.m)] if self.per_agent else []
+        # one instance per agent, as each AgentController has its own (CBF's state; ORCA
+        # keeps none)
+        self._cbf = [CbfMethod() for _ in range(self.m)] if method == "cbf" else []
 
     def _init_slots(self, rows: list[TopologyRow], ids: list[int]) -> None:
         """The slots guidance's state: one tracker per leader, one slot per follower."""
@@ -317,10 +318,12 @@ class VectorAgents:
             v_nav[lead] = route_velocities(pos[lead], self.route_ned,
                                            self.scenario.cruise_speed_mps, self.cfg)
         field_started = time.thread_time()
+        centers = (local_to_ned(self.scenario.obstacle_center_at(t_s)).reshape(-1, 3)
+                   if self._obstacle_radii.size else np.zeros((0, 3)))
         if self.method.name == "orca":  # ORCA replaces the field
             assert tab is self.table, "per-agent methods step only the stack's own agents"
-            v_cmd = self._per_agent_velocities(t_s, pos, vel, v_nav, hearer,
-                                               tab.source_id[keep], n_pos, n_vel)
+            v_cmd = self._per_agent_velocities(pos, vel, v_nav, hearer, tab.source_id[keep],
+                                               n_pos, n_vel, centers)
             self.avoidance_cpu_s += time.thread_time() - field_started
             return self._velocity_setpoint(v_cmd, yaw)
         # the field: pair part bounded per agent, then the obstacles' own bounded part
@@ -328,32 +331,31 @@ class VectorAgents:
                             tab.hearer_id[keep], tab.source_id[keep])
         v_corr = _bound_rows(_bincount3(hearer, pair, m), self.max_correction_mps)
         if self._obstacle_radii.size:
-            centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
             v_corr = v_corr + batch_obstacle_corrections(
                 pos, vel, centers, self._obstacle_radii, self._obstacle_vel,
                 self.obstacle_params, self.method.uses_velocity_term)
         v_cmd = v_nav + v_corr
         if self.per_agent:  # CBF: the field's velocity through each agent's filter
             assert tab is self.table, "per-agent methods step only the stack's own agents"
-            v_cmd = self._per_agent_velocities(t_s, pos, vel, v_cmd, hearer,
-                                               tab.source_id[keep], n_pos, n_vel)
+            v_cmd = self._per_agent_velocities(pos, vel, v_cmd, hearer, tab.source_id[keep],
+                                               n_pos, n_vel, centers)
         self.avoidance_cpu_s += time.thread_time() - field_started
         return self._velocity_setpoint(v_cmd, yaw)
 
-    def _per_agent_velocities(self, t_s: float, pos: FloatArray, vel: FloatArray,
-                              v_in: FloatArray, hearer: IntArray, source_id: IntArray,
-                              n_pos: FloatArray, n_vel: FloatArray) -> FloatArray:
+    def _per_agent_velocities(self, pos: FloatArray, vel: FloatArray, v_in: FloatArray,
+                              hearer: IntArray, source_id: IntArray, n_pos: FloatArray,
+                              n_vel: FloatArray, centers: FloatArray) -> FloatArray:
         """Each agent's solver on its own neighbour states, in the order NeighbourTable.fresh
         gives them (ids ascending), as AgentController._compute calls the method: ORCA's
         ``velocity`` on the navigation velocity ``v_in``, CBF's ``filtered`` on the field's
-        (``v_in``: CbfMethod.velocity's nominal velocity, bit for bit up to 8 neighbours)."""
+        (``v_in``: CbfMethod.velocity's nominal velocity, bit for bit up to 8 neighbours);
+        ``centers`` the obstacles' at this tick."""
         m = len(pos)
         k = self._obstacle_radii.size
         owner, o_pos, o_vel = hearer, n_pos, n_vel
         key = source_id
         radius = np.full(len(hearer), np.nan)
         if k:  # every agent's obstacles after its neighbours
-            centers = local_to_ned(self.scenario.obstacle_center_at(t_s)).reshape(-1, 3)
             owner = np.concatenate([hearer, np.repeat(np.arange(m, dtype=np.int64), k)])
             o_pos = np.concatenate([n_pos, np.tile(centers, (m, 1))])
             o_vel = np.concatenate([n_vel, np.tile(self._obstacle_vel, (m, 1))])
@@ -364,17 +366,16 @@ class VectorAgents:
                         np.searchsorted(owner[order], np.arange(m + 1)).astype(np.int64))
         envelope = Envelope(self.limits, self.heading_tau_s)
         row = self._rows[0]  # the field parameters, the same in every row
-        if self.method.name == "cbf":
-            solvers = [s for s in self._solvers if isinstance(s, CbfMethod)]
-            return cbf_filtered(solvers, v_in, pos, vel, others, row, envelope)
+        if self._cbf:
+            return cbf_filtered(self._cbf, v_in, pos, vel, others, row, envelope)
         orca = self.method
         assert isinstance(orca, OrcaMethod)
         return orca.velocities(v_in, pos, vel, others, row, envelope)
 
     def method_stats(self) -> list[dict[str, float]]:
         """Each agent's method counters (AgentController's ``method.stats()``), (M,)."""
-        if self._solvers:
-            return [s.stats() for s in self._solvers]
+        if self._cbf:
+            return [s.stats() for s in self._cbf]
         return [{} for _ in range(self.m)]
 
     def _guidance(self, pos: FloatArray, vel: FloatArray, hearer: IntArray, w: FloatArray,
