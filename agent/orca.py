@@ -10,8 +10,9 @@ Interface
 - ``bound_to_fixed_wing(v, own_vel, limits, horizon_s)`` ((3,) or (M, 3)): speed into
   [ASPD_MIN, ASPD_MAX] and heading within omega_max(V) x horizon of the current course.
 
-How it is used (``agent.methods.OrcaMethod``): each control period the agent builds a small
-RVO2-3D simulator with itself at the origin, the neighbours it hears and the obstacles, its
+How it is used (``agent.methods.OrcaMethod``): each control period the agent sets up a small
+RVO2-3D simulator (one per neighbour count, kept and reused: ``_simulator``) with itself at
+the origin, the neighbours it hears and the obstacles, its
 preferred velocity the navigation velocity (guidance incl. slot keeping), the others' their
 current velocity, and takes its own new velocity after one ``doStep``. Positions are relative
 to the agent: RVO2-3D computes in float32, which would round absolute NED metres.
