@@ -40,7 +40,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 FloatArray = NDArray[np.float64]
 
@@ -261,6 +260,8 @@ def batch_pair_corrections(
     if use_kdtree is None:
         use_kdtree = n >= KDTREE_MIN_AGENTS
     if use_kdtree:
+        from scipy.spatial import cKDTree  # here: scipy.spatial costs every start ~0.4 s
+
         pairs = cKDTree(p).query_pairs(params.r_max_m, output_type="ndarray")
         hearer = np.concatenate([pairs[:, 0], pairs[:, 1]])
         source = np.concatenate([pairs[:, 1], pairs[:, 0]])

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
@@ -27,6 +26,8 @@ def pairs_within(points: npt.ArrayLike, r: float) -> tuple[IntArray, IntArray]:
     if len(pts) < 2:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty.copy()
+    from scipy.spatial import cKDTree  # here: scipy.spatial costs every process ~0.4 s
+
     pairs = cKDTree(pts).query_pairs(r * _WIDEN, output_type="ndarray").astype(np.int64)
     if len(pairs) == 0:
         empty = np.zeros(0, dtype=np.int64)
