@@ -443,20 +443,25 @@ class Agent:
         return summary_line(self.cfg.sysid, self.cfg.method, self.ctl.times,
                             self.ctl.method.stats())
 
-    def heartbeat_lost(self) -> bool:
+    def heartbeat_lost(self, listened_wall: float) -> bool:
+        """No message of our vehicle for the timeout, up to ``listened_wall``: the last time
+        the host looked at the sockets (what arrived since waits unread in the socket: a host
+        busy for seconds, say a first tick loading numba's kernels, has not lost anything)."""
         hb = self.own.last_heartbeat_wall
-        return hb is not None and time.monotonic() - hb > self.cfg.heartbeat_timeout_s
+        return hb is not None and listened_wall - hb > self.cfg.heartbeat_timeout_s
 
-    def check_stop(self, started_wall: float, wait_first_s: float) -> int | None:
-        """The agent's exit code once it must stop (message on stderr), else None."""
-        if self.heartbeat_lost():
+    def check_stop(self, started_wall: float, wait_first_s: float,
+                   listened_wall: float) -> int | None:
+        """The agent's exit code once it must stop (message on stderr), else None;
+        ``listened_wall``: when this pass's select() returned."""
+        if self.heartbeat_lost(listened_wall):
             self.stop_reason = (f"agent {self.cfg.sysid}: vehicle heartbeat lost for "
                                 f"{self.cfg.heartbeat_timeout_s:g} s, exiting")
             print(self.stop_reason, file=sys.stderr, flush=True)
             # non-zero: a lost vehicle is a failure to whoever started us (`fsitl run` stops
             # its agents by SIGTERM at the end of a flight, before their watchdog fires)
             return 1
-        if self.own.last_heartbeat_wall is None and time.monotonic() - started_wall > wait_first_s:
+        if self.own.last_heartbeat_wall is None and listened_wall - started_wall > wait_first_s:
             self.stop_reason = (f"agent {self.cfg.sysid}: no heartbeat from vehicle "
                                 f"{self.cfg.sysid} on port {self.cfg.port} within "
                                 f"{wait_first_s:g} s")
@@ -661,6 +666,7 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                 ready = [key.data for key, _ in selector.select(wait_s) if key.data is not None]
             except InterruptedError:
                 ready = []
+            listened = time.monotonic()  # every socket not ready was empty until now
             if radio is not None:
                 radio.deliver(active)
             got = receive([(agent.link, agent.link.read()) for agent in ready])
@@ -710,7 +716,7 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             still: list[Agent] = []
             for agent in active:
                 agent.link.flush()  # this pass's frames, one datagram
-                code = agent.check_stop(started, wait_first_s)
+                code = agent.check_stop(started, wait_first_s, listened)
                 if code is None:
                     still.append(agent)
                 else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -41,8 +42,14 @@ def mosquitto(tmp_path: Path) -> Iterator[Mosquitto]:
 
 @pytest.fixture(scope="session")
 def shared_flights(tmp_path_factory: pytest.TempPathFactory) -> SharedFlights:
-    """MAVLink lockstep flights flown once per session (tests/flights.py)."""
+    """MAVLink lockstep flights flown once per session (tests/flights.py), by whichever
+    pytest-xdist worker needs one first."""
     # imported here: gcs_tools.run costs ~1 s to import, and most sessions never fly
     from tests.flights import SharedFlights
 
-    return SharedFlights(tmp_path_factory.mktemp("shared-flights"))
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return SharedFlights(tmp_path_factory.mktemp("shared-flights"))
+    # the workers' base directories share their parent, the session's
+    root = tmp_path_factory.getbasetemp().parent / "shared-flights"
+    root.mkdir(exist_ok=True)
+    return SharedFlights(root)

@@ -15,11 +15,17 @@ Interface (fixture ``shared_flights`` in tests/conftest.py):
     SharedFlights(root).get(name, duration_s, method="improved", output="velocity")
         -> RunResult (asserted ok)
     SHIPPED_FLIGHT_S[name]  # the duration tests/closedloop/test_shipped_scenarios.py flies
+
+Under pytest-xdist every worker has a SharedFlights on the same root: the first worker to
+need a flight flies it while holding a lock on it, the others wait on that lock and read its
+result, so no flight is flown twice in a session.
 """
 
 from __future__ import annotations
 
+import fcntl
 import math
+import pickle
 from pathlib import Path
 
 from gcs_tools.run import RunConfig, RunResult, fly
@@ -53,15 +59,24 @@ class SharedFlights:
             output: str = "velocity") -> RunResult:
         key = (name, duration_s, method, output)
         if key not in self._flown:
+            self._flown[key] = self._fly_once(*key)
+        return self._flown[key]
+
+    def _fly_once(self, name: str, duration_s: float, method: str, output: str) -> RunResult:
+        out_dir = self.root / f"{name}-{duration_s:g}s-{method}-{output}"
+        done = out_dir.with_suffix(".result")
+        with (self.root / f"{out_dir.name}.lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # another worker flying it: wait for its result
+            if done.exists():
+                result: RunResult = pickle.loads(done.read_bytes())
+                return result
             scenario = effective_scenario(load_scenario(name), duration_s=duration_s)
             per_process = hosted_agents_per_process(len(scenario.drone_ids))
-            result = fly(RunConfig(scenario=scenario,
-                                   out_dir=self.root / f"{name}-{duration_s:g}s-{method}-{output}",
-                                   method=method, output=output,
-                                   agents_per_process=per_process))
+            result = fly(RunConfig(scenario=scenario, out_dir=out_dir, method=method,
+                                   output=output, agents_per_process=per_process))
             assert result.ok, f"{name}: processes failed: {result.failed} {result.reasons}"
-            self._flown[key] = result
-        return self._flown[key]
+            done.write_bytes(pickle.dumps(result))
+            return result
 
 
 def tlog_prefix_of(longer: Path, shorter: Path, out: Path) -> Path:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from agent.process import Agent, AgentConfig
 from gcs_tools.ports import free_udp_block
 from gcs_tools.run import RunConfig, RunResult, fly
 from gcs_tools.tlog import FlightLog
@@ -109,3 +110,21 @@ def test_agents_exit_1_when_the_vehicle_heartbeat_is_lost(tmp_path: Path,
     assert "Traceback" not in stderr
     # the watchdog waited the 3 s it was given, not much more
     assert 2.5 <= left_after_s < 15.0
+
+
+def test_a_host_busy_past_the_timeout_has_not_lost_its_vehicle() -> None:
+    # The watchdog counts silence up to the pass's select(), not to the end of a long pass
+    # (a first tick loading numba's kernels took seconds on a loaded machine, and the host's
+    # other agents, whose frames waited unread in their sockets, gave up their vehicles).
+    agent = Agent(AgentConfig(load_scenario("paper_three_drones"), 2, port=0,
+                              heartbeat_timeout_s=2.5))
+    try:
+        agent.own.last_heartbeat_wall = 100.0
+        # listened 1 s after the vehicle's last message, then busy: whatever time it is now
+        assert agent.check_stop(0.0, 60.0, listened_wall=101.0) is None
+        assert agent.check_stop(0.0, 60.0, listened_wall=102.4) is None
+        # listened, and nothing from the vehicle for longer than the timeout: lost
+        assert agent.check_stop(0.0, 60.0, listened_wall=102.6) == 1
+        assert agent.stop_reason == "agent 2: vehicle heartbeat lost for 2.5 s, exiting"
+    finally:
+        agent.link.close()
