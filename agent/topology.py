@@ -120,7 +120,7 @@ def topology_for(scenario: Scenario, method: TopologyRule | str) -> Topology:
     rows = []
     for i in scenario.drone_ids:
         nbrs = sorted(method.neighbours(scenario, i))
-        d = np.array([scenario.desired_distance(i, j) for j in nbrs], dtype=np.float64)
+        d = scenario.desired_distances_m([i] * len(nbrs), nbrs)
         if method.uses_weights:
             w = np.array([scenario.weight(i, j) for j in nbrs], dtype=np.float64)
         else:

@@ -7,6 +7,8 @@ Interface:
     pairs_within(points (n, k), r) -> (ii, jj)      # index pairs i < j with |p_i - p_j| <= r,
                                                     # sorted by (i, j)
     neighbour_lists(points, r) -> list[IntArray]    # per point, the others within r, sorted
+    row_distances(a (P, k), b (P, k)) -> (P,)       # |a_p - b_p|, np.linalg.norm's arithmetic
+                                                    # for one vector, row by row
 """
 
 from __future__ import annotations
@@ -47,3 +49,13 @@ def neighbour_lists(points: npt.ArrayLike, r: float) -> list[IntArray]:
     src, dst = src[order], dst[order]
     bounds = np.searchsorted(src, np.arange(len(pts) + 1))
     return [dst[bounds[k]:bounds[k + 1]] for k in range(len(pts))]
+
+
+def row_distances(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """|a_p - b_p| per row as sqrt(d . d), the dot product of each row with itself: what
+    ``np.linalg.norm(a_p - b_p)`` computes for one vector (``x.dot(x)``, then sqrt), bit for
+    bit, whatever dot the BLAS does (a (1, k) @ (k, 1) matmul per row is that same dot)."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    sq: FloatArray = np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0]
+    out: FloatArray = np.sqrt(sq)
+    return out

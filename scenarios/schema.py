@@ -2,7 +2,8 @@
 
 Interface: ``Scenario`` (the root model) with helpers ``drone_ids``, ``leader_id``,
 ``drone(i)``, ``neighbours(i)``, ``weight(i, j)``, ``desired_distance(i, j)``,
-``formation_pairs()``, ``start_positions_m()``, ``start_heading_rad(i)``,
+``desired_distances_m(ii, jj)`` (the same for arrays of pairs), ``formation_pairs()``,
+``start_positions_m()``, ``start_heading_rad(i)``,
 ``obstacle_center_at(t_s)``; the parts ``Home``, ``Position``, ``Velocity``, ``Drone``, ``APF``,
 ``ObstacleField``, ``Topology``, ``Formation``, ``Obstacle``, ``Radio``, ``Waypoint``,
 ``Mission`` (route end), ``Vehicle`` (gain set).
@@ -17,6 +18,7 @@ int is accepted where a float is expected. A cross-field rule that fails raises 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from itertools import combinations
 from typing import Annotated, Literal
 
@@ -34,7 +36,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from scenarios.neighbourhood import neighbour_lists, pairs_within
+from scenarios.neighbourhood import neighbour_lists, pairs_within, row_distances
 
 RULE_ERROR_TYPE = "scenario_rule"
 DEFAULT_LEADER_WEIGHT = 2.0  # Table 1: a_ij a drone applies to the leader
@@ -250,6 +252,7 @@ class Scenario(_Model):
     # model_copy(update=...) carries private attributes over to the copy
     _by_id: tuple[object, dict[int, Drone]] | None = PrivateAttr(default=None)
     _range_hears: tuple[tuple[object, ...], dict[int, list[int]]] | None = PrivateAttr(default=None)
+    _slot_rows: tuple[object, dict[int, int], FloatArray] | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
     def _cross_field(self) -> Scenario:
@@ -398,10 +401,25 @@ class Scenario(_Model):
         return self.carried_weight(j)
 
     def desired_distance(self, i: int, j: int) -> float:
+        return float(self.desired_distances_m([i], [j])[0])
+
+    def desired_distances_m(self, ii: Sequence[int], jj: Sequence[int]) -> FloatArray:
+        """(P,) desired distances of the pairs (ii[p], jj[p]): apf.desired_distance_m without
+        slots, else the distance of their slots (``neighbourhood.row_distances``: for one pair
+        exactly ``np.linalg.norm`` of the slots' difference)."""
         slots = self.formation.slots
         if slots is None:
-            return self.apf.desired_distance_m
-        return float(np.linalg.norm(slots[i].as_array() - slots[j].as_array()))
+            return np.full(len(ii), self.apf.desired_distance_m, dtype=np.float64)
+        if self._slot_rows is None or self._slot_rows[0] is not slots:
+            self._slot_rows = (slots, {k: n for n, k in enumerate(slots)},
+                               np.array([s.as_array() for s in slots.values()]).reshape(-1, 3))
+        _, row, pts = self._slot_rows
+        try:
+            a = pts[[row[i] for i in ii]]
+            b = pts[[row[j] for j in jj]]
+        except KeyError as err:
+            raise KeyError(f"no slot for drone {err.args[0]}") from None
+        return row_distances(a, b)
 
     def formation_pairs(self) -> list[tuple[int, int, float]]:
         """Unordered pairs (i < j) held in formation, with their desired distance.
@@ -411,13 +429,15 @@ class Scenario(_Model):
         """
         ids = sorted(self.drone_ids)
         if self.formation.slots is None:
-            return [(i, j, self.desired_distance(i, j)) for i, j in combinations(ids, 2)]
+            return [(i, j, self.apf.desired_distance_m) for i, j in combinations(ids, 2)]
         slots = self.formation.slots
         pts = np.array([slots[i].as_array() for i in ids]).reshape(-1, 3)
-        near = pairs_within(pts, self.apf.r_max_m * 1.000001)  # then the exact test below
-        pairs = [(ids[int(a)], ids[int(b)]) for a, b in zip(*near, strict=True)]
-        out = [(i, j, self.desired_distance(i, j)) for i, j in pairs]
-        return [p for p in out if p[2] <= self.apf.r_max_m]
+        near_i, near_j = pairs_within(pts, self.apf.r_max_m * 1.000001)  # exact test below
+        d = row_distances(pts[near_i], pts[near_j])  # = desired_distance of each pair
+        keep = d <= self.apf.r_max_m
+        sorted_ids = np.array(ids, dtype=np.int64)
+        return list(zip(sorted_ids[near_i[keep]].tolist(), sorted_ids[near_j[keep]].tolist(),
+                        d[keep].tolist(), strict=True))
 
     def start_positions_m(self) -> FloatArray:
         """(n, 3) local start positions in ``drone_ids`` order."""

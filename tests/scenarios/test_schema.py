@@ -95,6 +95,37 @@ def test_formation_pairs_with_slots_limited_to_r_max() -> None:
     assert all((i, j) != (2, 5) for i, j, _ in pairs)
 
 
+def test_formation_pairs_equal_the_per_pair_distances() -> None:
+    """formation_pairs and desired_distances_m (arrays of pairs) give, bit for bit, what
+    desired_distance computed pair by pair before: float(np.linalg.norm(s_i - s_j)), on
+    slots with arbitrary decimals, where a different summation would show."""
+    from scenarios.neighbourhood import pairs_within
+
+    base = load_scenario("dense_ten")
+    rng = np.random.default_rng(7)
+    slots = {d.id: {"x_m": float(x), "y_m": float(y), "alt_m": float(a)}
+             for d, (x, y, a) in zip(base.drones, rng.uniform(-9.0, 9.0, (10, 3)), strict=True)}
+    data = base.model_dump(mode="json", exclude_none=True)
+    data["formation"]["slots"] = slots
+    data["apf"]["r_max_m"] = 12.0
+    s = Scenario.model_validate(data)
+    pts = {i: s.formation.slots[i].as_array() for i in s.drone_ids}  # type: ignore[index]
+
+    def old(i: int, j: int) -> float:
+        return float(np.linalg.norm(pts[i] - pts[j]))
+
+    ids = sorted(s.drone_ids)
+    near = pairs_within(np.array([pts[i] for i in ids]), s.apf.r_max_m * 1.000001)
+    expected = [(ids[a], ids[b], old(ids[a], ids[b])) for a, b in zip(*near, strict=True)]
+    expected = [p for p in expected if p[2] <= s.apf.r_max_m]
+    assert 10 < len(expected) < 45  # some pairs cut by r_max, so the filter is exercised
+    assert s.formation_pairs() == expected
+    every = list(combinations(ids, 2))
+    got = s.desired_distances_m([i for i, _ in every], [j for _, j in every])
+    assert got.tolist() == [old(i, j) for i, j in every]
+    assert all(s.desired_distance(i, j) == old(i, j) for i, j in every)
+
+
 def test_dense_ten_starts_below_r_min() -> None:
     s = load_scenario("dense_ten")
     p = s.start_positions_m()
