@@ -8,6 +8,10 @@ a tlog: its GLOBAL_POSITION_INT stream goes to DIR/flight.npz instead (gcs_tools
 which the report, plots and compare read like a tlog. Such a fleet, when agent/vector.py
 covers its guidance and method, flies as a one-run stack (batch/stack.py): its agents
 vectorized over the fleet, the same GLOBAL_POSITION_INT stream recorded.
+
+Interface: ``fly_batch(cfg, scenario_path) -> RunResult``; ``fly_one_run_stack(stack,
+out_dir) -> Path``: a built one-run RunStack flown, flight.npz (returned) and the agents'
+summaries written (what `fsitl bench --batch` times with the report).
 """
 
 from __future__ import annotations
@@ -74,14 +78,7 @@ def _fly_stack(cfg: RunConfig, scenario: Scenario) -> RunResult:
     started = time.monotonic()
     try:
         stack = RunStack([scenario], cfg.method, cfg.duration_s or scenario.duration_s)
-        flown = stack.run()
-        record = PositionRecord()
-        record.time_ms = [round(t * 1000) for t in flown.t_s]
-        record.rows = list(flown.gpi[:, 0])
-        record.save(result.tlog, scenario.drone_ids)
-        times = stack.agent_times()
-        agent_summary.record(cfg.out_dir, [summary_record(s, cfg.method, times, {})
-                                           for s in scenario.drone_ids])
+        fly_one_run_stack(stack, cfg.out_dir)
     except KeyboardInterrupt:
         result.interrupted = True
     except FloatingPointError as err:
@@ -89,3 +86,19 @@ def _fly_stack(cfg: RunConfig, scenario: Scenario) -> RunResult:
         result.reasons["batch"] = f"simulation failed: {err}"
     result.wall_s = time.monotonic() - started
     return result
+
+
+def fly_one_run_stack(stack: RunStack, out_dir: Path) -> Path:
+    """Fly a one-run stack and write what its run directory holds of the flight:
+    flight.npz (returned) and the agents' summaries (gcs_tools.agent_summary)."""
+    scenario = stack.scenarios[0]
+    flown = stack.run()
+    record = PositionRecord()
+    record.time_ms = [round(t * 1000) for t in flown.t_s]
+    record.rows = list(flown.gpi[:, 0])
+    path = out_dir / "flight.npz"
+    record.save(path, scenario.drone_ids)
+    times = stack.agent_times()
+    agent_summary.record(out_dir, [summary_record(s, stack.method, times, {})
+                                   for s in scenario.drone_ids])
+    return path

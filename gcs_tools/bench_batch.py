@@ -3,10 +3,13 @@
 One concern: measuring batch/engine.py (no sockets) on the paper scenario (N = 3) and on
 generated grids with a range topology (N = 1,000 and 10,000, a few control ticks each: the
 real-time factor is per tick, so a short flight measures it), the same grids with consensus
-guidance as one-run stacks (batch/stack.py, agents vectorized over the fleet), and the
-sweep throughput of ``fsitl compare --engine batch`` in run-seconds per wall second (the
-improved APF; ORCA and CBF, a tenth as many runs: all stacked). Each figure is wall time
-on this machine, with the process's CPU time beside it (a loaded machine shares its cores).
+guidance as one-run stacks (batch/stack.py, agents vectorized over the fleet), the same
+grids (slots guidance) as `fsitl run GRID --engine batch` flies them for 10 s with the report
+it writes, flight and report timed together (the issue's 10,000-drone target is "report
+included"), and the sweep throughput of ``fsitl compare --engine batch`` in run-seconds
+per wall second (the improved APF; ORCA and CBF, a tenth as many runs: all stacked). Each
+figure is wall time on this machine, with the process's CPU time beside it (a loaded machine
+shares its cores).
 
 Interface: ``run_batch_benchmarks(sizes, sweep_runs, as_json) -> int``
 """
@@ -115,9 +118,42 @@ def bench_stack_grid(n: int, sim_s: float) -> BatchBench:
                       time.process_time() - c0, setup, TARGETS.get(n))
 
 
+def bench_run_with_report(n: int, sim_s: float) -> BatchBench:
+    """What the issue's 10,000-drone target measures: `fsitl run GRID --engine batch` of the
+    generated grid (range topology, slots guidance as generated), the flight and the report
+    it writes (flight.npz read back, report.json / report.md, the plots) timed together;
+    set-up (scenario, the stack's topology) apart, as for the other lines."""
+    import contextlib
+    import io
+
+    from batch.stack import RunStack
+    from gcs_tools.batch_run import fly_one_run_stack
+    from gcs_tools.run import RunConfig, RunResult, finish
+    from scenarios.loader import parse_scenario
+
+    with tempfile.TemporaryDirectory(prefix="fsitl-bench-run-") as tmp:
+        out = Path(tmp)
+        t0 = time.perf_counter()
+        scenario = parse_scenario(yaml.safe_load(grid_yaml(n)), source=f"grid {n}")
+        scenario = scenario.model_copy(update={"duration_s": sim_s})
+        stack = RunStack([scenario], "improved", sim_s)
+        setup = time.perf_counter() - t0
+        w0, c0 = time.perf_counter(), time.process_time()
+        tlog = fly_one_run_stack(stack, out)
+        cfg = RunConfig(scenario=scenario, out_dir=out, engine="batch")
+        with contextlib.redirect_stdout(io.StringIO()):  # the run's summary lines
+            rc = finish(cfg, RunResult(out_dir=out, tlog=tlog), make_outputs=True)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        if rc != 0 or not (out / "report.json").exists():
+            raise RuntimeError(f"the {n}-drone run wrote no report")
+    return BatchBench(f"run N={n} with report (grid, range {GRID_RANGE_M:g} m, slots)",
+                      sim_s, wall, cpu, setup, TARGETS.get(n))
+
+
 def run_batch_benchmarks(sizes: list[int], sweep_runs: int, as_json: bool) -> int:
     results = [bench_flight(n, 10.0 if n <= 10 else 0.1) for n in sizes]
     results += [bench_stack_grid(n, 2.0) for n in sizes if n > 10]
+    results += [bench_run_with_report(n, 10.0) for n in sizes if n > 10]
     if sweep_runs > 0:
         results.append(bench_sweep(sweep_runs, 20.0))
         for method in ("orca", "cbf"):

@@ -9,16 +9,20 @@ Interface:
 - Array-level metric functions (``pair_distances``, ``in_formation``, ``convergence_time_s``,
   ``time_below_s``, ``count_events``, ``integrate``, ``control_effort``,
   ``propulsive_energy_j``, ``distance_to_track_m``, ``obstacle_clearance_m``,
-  ``after_start_window``, ``formation_error_m``).
+  ``after_start_window``, ``formation_error_m``, ``followers_deviation_m``).
 - Manoeuvres of the leader from its recorded track: ``leader_motion``, ``manoeuvre_intervals``,
   ``detect_manoeuvres(track, leader_id)``, ``Manoeuvre``, ``manoeuvres_of``.
-- ``Report`` (exactly the report keys, in order) and ``compute_report(flight, ctx, method, seed)``.
+- ``FlightArrays`` / ``flight_arrays(flight, ctx)`` / ``flight_arrays_of_track(track, ctx)``:
+  the track, the formation pairs' distances and the separation, computed once for the
+  report and the plots.
+- ``Report`` (exactly the report keys, in order) and ``compute_report(flight, ctx, method, seed,
+  arrays=None)`` (``arrays``: a ``flight_arrays`` already computed).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -165,11 +169,16 @@ def fleet_track(flight: FlightLog, ref_sysid: int | None = None) -> FleetTrack:
     t_hi = min(float(flight.vehicles[s].position.time_s[-1]) for s in sysids)
     t = t_ref[(t_ref >= t_lo) & (t_ref <= t_hi)]
     pos = np.empty((len(t), len(sysids), 3))
-    # np.interp is 1-D; N x 3 calls over whole time series, not a per-sample loop.
+    on_grid = np.flatnonzero((t_ref >= t_lo) & (t_ref <= t_hi))
+    # np.interp is 1-D; N x 3 calls over whole time series, not a per-sample loop. A vehicle
+    # sampled at the grid's own times (a flight.npz: one clock for the fleet) is copied:
+    # np.interp returns a sample itself at its own time.
     for n, s in enumerate(sysids):
         p = flight.vehicles[s].position
+        same = p.time_s is t_ref or (len(p.time_s) == len(t_ref)
+                                     and np.array_equal(p.time_s, t_ref))
         for k, col in enumerate((p.x_m, p.y_m, p.alt_m)):
-            pos[:, n, k] = np.interp(t, p.time_s, col)
+            pos[:, n, k] = col[on_grid] if same else np.interp(t, p.time_s, col)
     return FleetTrack(time_s=t, sysids=sysids, positions_m=pos)
 
 
@@ -187,11 +196,27 @@ def formation_pair_indices(track: FleetTrack, ctx: MetricContext) -> tuple[
     return fi, fj, np.array([p[2] for p in known], dtype=np.float64)
 
 
-def pair_distances(positions_m: FloatArray, ii: npt.ArrayLike, jj: npt.ArrayLike) -> FloatArray:
-    """(T, P) distances between columns ii[p] and jj[p] of positions (T, N, 3)."""
+def pair_distances(positions_m: FloatArray, ii: npt.ArrayLike, jj: npt.ArrayLike,
+                   chunk_elements: int = 1 << 21) -> FloatArray:
+    """(T, P) distances between columns ii[p] and jj[p] of positions (T, N, 3), C order.
+
+    Each is sqrt((dx * dx + dy * dy) + dz * dz), which is what np.linalg.norm(axis=-1)
+    adds for three components, bit for bit. Computed per drone-major block of pairs
+    (positions as (N, 3, T): each pair's series one contiguous gather), so memory stays
+    ~``chunk_elements`` floats per temporary however long the flight."""
     i = np.asarray(ii, dtype=np.intp)
     j = np.asarray(jj, dtype=np.intp)
-    d: FloatArray = np.linalg.norm(positions_m[:, i, :] - positions_m[:, j, :], axis=-1)
+    t_n = positions_m.shape[0]
+    out = np.empty((len(i), t_n))
+    by_drone = np.ascontiguousarray(positions_m.transpose(1, 2, 0))  # (N, 3, T)
+    per = max(1, chunk_elements // max(3 * t_n, 1))
+    for a in range(0, len(i), per):
+        diff = by_drone[i[a:a + per]] - by_drone[j[a:a + per]]  # (P', 3, T)
+        sq = diff[:, 0] * diff[:, 0]
+        sq += diff[:, 1] * diff[:, 1]
+        sq += diff[:, 2] * diff[:, 2]
+        np.sqrt(sq, out=out[a:a + per])
+    d: FloatArray = np.ascontiguousarray(out.T)
     return d
 
 
@@ -215,11 +240,18 @@ class Separation:
 
 
 def separation(positions_m: FloatArray, r_min_m: float, collision_m: float,
-               brute_force_max_n: int = BRUTE_FORCE_MAX_N) -> Separation:
+               brute_force_max_n: int = BRUTE_FORCE_MAX_N,
+               closest_bound_m: FloatArray | None = None) -> Separation:
     """Every pair's separation in O(N) memory per sample above ``brute_force_max_n``: pairs
     ever within max(r_min, collision) come from a KD-tree per sample and get their full
     series; the per-sample minimum is over each drone's nearest neighbour. Distances are
-    computed by ``pair_distances`` either way, so both paths give the same numbers."""
+    computed by ``pair_distances`` either way, so both paths give the same numbers.
+
+    ``closest_bound_m`` (T,), optional: some pair's distance at each sample (e.g. the
+    closest formation pair's, from ``pair_distances``), so the closest pair is within it.
+    One query of the pairs within max(bound, cutoff) then gives both the close pairs and
+    the minimum (the bound's own pair included), instead of a nearest-neighbour query of
+    every drone: the same numbers, a third of the tree work."""
     t_n, n = positions_m.shape[0], positions_m.shape[1]
     if n < 2:
         return Separation(np.full(t_n, np.inf), np.zeros(t_n, dtype=bool), 0)
@@ -230,21 +262,60 @@ def separation(positions_m: FloatArray, r_min_m: float, collision_m: float,
     from scipy.spatial import cKDTree
 
     cutoff = max(r_min_m, collision_m)
-    close: set[tuple[int, int]] = set()
+    widen = 1.0 + 1e-9  # the tree's distance may round a pair at the radius either way
+    close: list[npt.NDArray[np.intp]] = []
     min_m = np.empty(t_n)
+    ii = np.arange(n)
     for k in range(t_n):  # a loop over samples, each a tree over the fleet
-        tree = cKDTree(positions_m[k])
-        close.update(tree.query_pairs(cutoff * (1.0 + 1e-9)))
+        # (the tree's balance changes its speed, never a query's answer)
+        tree = cKDTree(positions_m[k], balanced_tree=False, compact_nodes=False)
+        bound = np.inf if closest_bound_m is None else float(closest_bound_m[k])
+        if np.isfinite(bound):
+            near = tree.query_pairs(max(bound, cutoff) * widen, output_type="ndarray")
+            near = near.astype(np.intp).reshape(-1, 2)
+            d = pair_distances(positions_m[k:k + 1], near[:, 0], near[:, 1])[0]
+            min_m[k] = min(bound, float(d.min())) if len(d) else bound
+            close.append(near[d <= cutoff * widen])
+            continue
+        close.append(tree.query_pairs(cutoff * widen, output_type="ndarray").astype(np.intp)
+                     .reshape(-1, 2))
         _, nearest = tree.query(positions_m[k], k=2)
-        ii = np.arange(n)
         jj = np.where(nearest[:, 0] == ii, nearest[:, 1], nearest[:, 0])
         min_m[k] = pair_distances(positions_m[k:k + 1], ii, jj).min()
-    if not close:
+    pairs = np.concatenate(close) if close else np.zeros((0, 2), dtype=np.intp)
+    if len(pairs) == 0:
         return Separation(min_m, np.zeros(t_n, dtype=bool), 0)
-    pairs = np.array(sorted(close), dtype=np.intp)
+    pairs = np.unique(np.sort(pairs, axis=1), axis=0)  # each pair once, i < j
     d_close = pair_distances(positions_m, pairs[:, 0], pairs[:, 1])
     return Separation(min_m, np.any(d_close < r_min_m, axis=1),
                       count_events(d_close < collision_m))
+
+
+@dataclass(frozen=True)
+class FlightArrays:
+    """What the report and the plots both derive from a flight, computed once
+    (``flight_arrays``) and handed to ``compute_report`` and ``plot.write_plots``."""
+
+    track: FleetTrack
+    pair_i: npt.NDArray[np.intp]  # the formation pairs' columns in the track
+    pair_j: npt.NDArray[np.intp]
+    desired_m: FloatArray  # (P,)
+    formation_m: FloatArray  # (T, P) the formation pairs' distances
+    separation: Separation
+
+
+def flight_arrays(flight: FlightLog, ctx: MetricContext) -> FlightArrays:
+    return flight_arrays_of_track(fleet_track(flight, ctx.leader_id), ctx)
+
+
+def flight_arrays_of_track(track: FleetTrack, ctx: MetricContext) -> FlightArrays:
+    fi, fj, desired = formation_pair_indices(track, ctx)
+    d_form = pair_distances(track.positions_m, fi, fj)
+    # the closest formation pair bounds the closest pair of all (separation's fast query)
+    bound = d_form.min(axis=1) if d_form.shape[1] else None
+    sep = separation(track.positions_m, ctx.r_min_m, 2.0 * ctx.collision_radius_m,
+                     closest_bound_m=bound)
+    return FlightArrays(track, fi, fj, desired, d_form, sep)
 
 
 def in_formation(
@@ -332,6 +403,24 @@ def distance_to_track_m(points_m: FloatArray, track_m: FloatArray) -> FloatArray
     closest = a[None] + s[..., None] * ab[None]
     d: FloatArray = np.min(np.linalg.norm(points_m[:, None, :] - closest, axis=-1), axis=1)
     return d
+
+
+def followers_deviation_m(positions_m: FloatArray, columns: Sequence[int], offsets_m: FloatArray,
+                          track_m: FloatArray, chunk_points: int = 200_000) -> FloatArray:
+    """(F,) each follower's mean distance_to_track_m of its position minus its offset: the
+    followers' points in chunks of whole followers (memory bounded by ``chunk_points``),
+    each mean over that follower's own contiguous (T,) row, as one call per follower
+    would add it (the same elements, the same pairwise sum)."""
+    t_n = positions_m.shape[0]
+    out = np.empty(len(columns))
+    per = max(1, chunk_points // max(t_n, 1))
+    cols = np.asarray(columns, dtype=np.intp)
+    for a in range(0, len(cols), per):
+        pts = positions_m[:, cols[a:a + per]] - offsets_m[None, a:a + per]  # (T, F', 3)
+        pts = np.ascontiguousarray(pts.transpose(1, 0, 2)).reshape(-1, 3)  # follower-major
+        dev = distance_to_track_m(pts, track_m).reshape(-1, t_n)
+        out[a:a + per] = np.mean(dev, axis=1)
+    return out
 
 
 def obstacle_clearance_series_m(
@@ -561,7 +650,13 @@ class Report:
     manoeuvres: list[Manoeuvre]
 
     def to_json_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # asdict's result without its deep copy of every float (10,000 drones: ~1 s)
+        out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
+        for key, value in out.items():
+            if isinstance(value, dict):
+                out[key] = dict(value)
+        out["manoeuvres"] = [asdict(m) for m in self.manoeuvres]
+        return out
 
 
 def _default_thrust() -> ThrustFn:
@@ -585,21 +680,22 @@ def compute_report(
     method: str = "unknown",
     seed: int = 0,
     thrust: ThrustFn | None = None,
+    arrays: FlightArrays | None = None,
 ) -> Report:
     thrust_fn = thrust if thrust is not None else _default_thrust()
-    track = fleet_track(flight, ctx.leader_id)
+    arrays = arrays if arrays is not None else flight_arrays(flight, ctx)
+    track = arrays.track
     t, pos = track.time_s, track.positions_m
     n = len(track.sysids)
     duration = float(t[-1] - t[0]) if len(t) else 0.0
 
-    sep = separation(pos, ctx.r_min_m, 2.0 * ctx.collision_radius_m)
+    sep = arrays.separation
     min_sep = float(sep.min_m.min()) if n >= 2 and len(t) else None
     below_rmin = sep.below_rmin
     collisions = sep.collisions
     d_all = sep.min_m[:, None] if n >= 2 else np.zeros((len(t), 0))  # manoeuvres' minimum
 
-    fi, fj, desired = formation_pair_indices(track, ctx)
-    d_form = pair_distances(pos, fi, fj)
+    desired, d_form = arrays.desired_m, arrays.formation_m
     conv = convergence_time_s(t, d_form, desired)
 
     # Formation keeping after the start transient, over formation pairs only.
@@ -625,10 +721,12 @@ def compute_report(
     if ctx.route_m is not None and len(t) and ctx.leader_id in track.sysids:
         leader_dev = float(np.mean(distance_to_track_m(pos[:, track.index(ctx.leader_id)],
                                                        ctx.route_m)))
-        for s, off in sorted(ctx.offsets_m.items()):
-            if s in track.sysids:
-                dev = distance_to_track_m(pos[:, track.index(s)] - off[None], ctx.route_m)
-                follower_dev[str(s)] = float(np.mean(dev))
+        present = set(track.sysids)
+        followers = [(s, off) for s, off in sorted(ctx.offsets_m.items()) if s in present]
+        means = followers_deviation_m(pos, [track.index(s) for s, _ in followers],
+                                      np.array([off for _, off in followers]).reshape(-1, 3),
+                                      ctx.route_m)
+        follower_dev = {str(s): float(m) for (s, _), m in zip(followers, means, strict=True)}
 
     effort = {str(s): control_effort(v.servo) for s, v in flight.vehicles.items()}
     energy = {

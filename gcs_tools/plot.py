@@ -1,11 +1,14 @@
 """`fsitl plot`: PNG figures of one flight from its tlog (matplotlib, Agg backend).
 
 Interface:
-- ``write_plots(flight, ctx, out_dir, method, seed) -> list[Path]``: trajectories.png (top
-  view + altitude, with route and obstacles), pair_distances.png (every pair, or a
-  min / median / max envelope beyond 12 pairs, with r_min and desired-distance lines),
-  tracking.png (commanded vs flown speed, pitch, yaw per drone, first 8 drones) and, with
-  obstacles, obstacle_distance.png. The leader's manoeuvres (``metrics.detect_manoeuvres``)
+- ``write_plots(flight, ctx, out_dir, method, seed, arrays=None) -> list[Path]``:
+  trajectories.png (top view + altitude, with route and obstacles), pair_distances.png
+  (every pair, or a min / median / max envelope beyond 12 pairs, with r_min and
+  desired-distance lines), tracking.png (commanded vs flown speed, pitch, yaw per drone,
+  first 8 drones; only when the log has attitude, airspeed or navigation messages, so not
+  for a flight.npz: ``skipped_plots(flight)`` says so) and, with obstacles,
+  obstacle_distance.png. ``arrays``: the report's ``metrics.flight_arrays``, not computed
+  again. The leader's manoeuvres (``metrics.detect_manoeuvres``)
   are shaded light grey on the time series and drawn thick grey on the top view. Each file
   is written to a temp name then renamed.
 - ``configure(parser)`` / ``run(args)``: ``fsitl plot TLOG [--scenario S] --out DIR``.
@@ -29,16 +32,16 @@ from matplotlib.patches import Circle
 from gcs_tools.metrics import (
     BRUTE_FORCE_MAX_N,
     FleetTrack,
+    FlightArrays,
     FloatArray,
     MetricContext,
     all_pairs,
     context_for,
     detect_manoeuvres,
     fleet_track,
-    formation_pair_indices,
+    flight_arrays_of_track,
     obstacle_clearance_series_m,
     pair_distances,
-    separation,
 )
 from gcs_tools.rundir import load_inputs, method_beside
 from gcs_tools.tlog import FlightLog
@@ -170,6 +173,7 @@ def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: P
 def plot_pair_distances(
     track: FleetTrack, ctx: MetricContext, title: str, path: Path,
     manoeuvres_s: list[tuple[float, float]] | None = None,
+    arrays: FlightArrays | None = None,
 ) -> Path:
     fig, ax = plt.subplots(figsize=(11, 5))
     shade_manoeuvres(ax, manoeuvres_s or [])
@@ -178,12 +182,14 @@ def plot_pair_distances(
     closest: FloatArray | None = None
     if n <= BRUTE_FORCE_MAX_N:
         ii, jj = all_pairs(n)
+        d = pair_distances(track.positions_m, ii, jj)
     else:  # all N(N-1)/2 series would not fit (10,000 drones: 50 M pairs): the formation's
-        # pairs for the band, the closest pair of all from a KD-tree per sample
-        ii, jj, _ = formation_pair_indices(track, ctx)
-        closest = separation(track.positions_m, ctx.r_min_m,
-                             2 * ctx.collision_radius_m).min_m
-    d = pair_distances(track.positions_m, ii, jj)
+        # pairs for the band, the closest pair of all from a KD-tree per sample, as the
+        # report computed them (``arrays``) when it did
+        if arrays is None:
+            arrays = flight_arrays_of_track(track, ctx)
+        ii, jj, d = arrays.pair_i, arrays.pair_j, arrays.formation_m
+        closest = arrays.separation.min_m
     if d.shape[1] <= MAX_PAIR_LINES and closest is None:
         for p in range(d.shape[1]):
             ax.plot(t, d[:, p], lw=1.2,
@@ -291,21 +297,37 @@ def plot_obstacle_distance(track: FleetTrack, ctx: MetricContext, title: str,
     return _save(fig, path)
 
 
+def has_tracking(flight: FlightLog) -> bool:
+    """Whether the log holds what tracking.png draws (ATTITUDE, VFR_HUD or NAV_CONTROLLER_OUTPUT
+    of some vehicle): a flight.npz holds positions only, and its figure would be empty."""
+    return any(len(v.attitude.time_s) or len(v.hud.time_s) or len(v.nav.time_s)
+               for v in flight.vehicles.values())
+
+
+def skipped_plots(flight: FlightLog) -> list[str]:
+    """One line per figure ``write_plots`` leaves out of this flight, and why."""
+    if flight.vehicles and not has_tracking(flight):
+        return ["tracking.png not drawn: the log has no attitude, airspeed or navigation "
+                "messages (positions only)"]
+    return []
+
+
 def write_plots(flight: FlightLog, ctx: MetricContext, out_dir: Path, method: str,
-                seed: int) -> list[Path]:
+                seed: int, arrays: FlightArrays | None = None) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     if not flight.vehicles:
         return []
-    track = fleet_track(flight, ctx.leader_id)
+    track = arrays.track if arrays is not None else fleet_track(flight, ctx.leader_id)
     spans = manoeuvre_spans_s(track, ctx)
     paths = [
         plot_trajectories(flight, ctx, _title(ctx, method, seed, "trajectories"),
                           out_dir / "trajectories.png", spans),
         plot_pair_distances(track, ctx, _title(ctx, method, seed, "pair distances"),
-                            out_dir / "pair_distances.png", spans),
-        plot_tracking(flight, ctx, _title(ctx, method, seed, "commanded vs flown"),
-                      out_dir / "tracking.png", spans),
+                            out_dir / "pair_distances.png", spans, arrays),
     ]
+    if has_tracking(flight):
+        paths.append(plot_tracking(flight, ctx, _title(ctx, method, seed, "commanded vs flown"),
+                                   out_dir / "tracking.png", spans))
     if ctx.obstacles:
         paths.append(plot_obstacle_distance(
             track, ctx, _title(ctx, method, seed, "obstacle clearance"),
@@ -337,4 +359,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for p in paths:
         print(p)
+    for line in skipped_plots(flight):
+        print(line)
     return 0

@@ -6,8 +6,9 @@ Interface:
 - ``render_markdown(report) -> str``.
 - ``write_flight_outputs(tlog_path, scenario, out_dir, method, seed) -> Report``: report.json,
   report.md and the plots, each written to a temp file then renamed (``rundir.atomic_write``:
-  readers never see a half-written file); ``write_outputs(flight, ctx, report, out_dir)``
-  does the same for a flight already loaded (``fsitl run`` parses its tlog once).
+  readers never see a half-written file); ``write_outputs(flight, ctx, report, out_dir,
+  arrays=None)`` does the same for a flight already loaded (``fsitl run`` parses its tlog
+  once, and computes the report's ``metrics.flight_arrays`` once for report and plots).
 - The run directory's layout (file names, the scenario and method beside a tlog) is
   ``gcs_tools.rundir``'s, shared with plot and compare.
 - ``configure(parser)`` / ``run(args)``:
@@ -22,7 +23,14 @@ import os
 from pathlib import Path
 from typing import Any
 
-from gcs_tools.metrics import MetricContext, Report, compute_report, context_for
+from gcs_tools.metrics import (
+    FlightArrays,
+    MetricContext,
+    Report,
+    compute_report,
+    context_for,
+    flight_arrays,
+)
 from gcs_tools.rundir import REPORT_JSON, REPORT_MD, atomic_write, load_inputs, method_beside
 from gcs_tools.tlog import FlightLog
 from scenarios import Scenario
@@ -116,14 +124,16 @@ def _worst_recovery(r: Report) -> str:
     return _num(r.worst_recovery_s, "s", ".1f")
 
 
-def write_outputs(flight: FlightLog, ctx: MetricContext, report: Report, out_dir: Path) -> None:
-    """report.json, report.md and the plots of a flight already loaded and reported on."""
+def write_outputs(flight: FlightLog, ctx: MetricContext, report: Report, out_dir: Path,
+                  arrays: FlightArrays | None = None) -> None:
+    """report.json, report.md and the plots of a flight already loaded and reported on
+    (``arrays``: the report's ``flight_arrays``, which the plots then reuse)."""
     from gcs_tools.plot import write_plots  # matplotlib only when figures are wanted
 
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / REPORT_JSON, to_json(report))
     atomic_write(out_dir / REPORT_MD, render_markdown(report))
-    write_plots(flight, ctx, out_dir, report.method, report.seed)
+    write_plots(flight, ctx, out_dir, report.method, report.seed, arrays)
 
 
 def write_flight_outputs(tlog_path: str | os.PathLike[str], scenario: Scenario | None,
@@ -131,8 +141,9 @@ def write_flight_outputs(tlog_path: str | os.PathLike[str], scenario: Scenario |
                          seed: int = 0) -> Report:
     flight = FlightLog.load(tlog_path, scenario.home if scenario is not None else None)
     ctx = context_for(scenario, flight)
-    report = compute_report(flight, ctx, method, seed)
-    write_outputs(flight, ctx, report, Path(out_dir))
+    arrays = flight_arrays(flight, ctx)
+    report = compute_report(flight, ctx, method, seed, arrays=arrays)
+    write_outputs(flight, ctx, report, Path(out_dir), arrays)
     return report
 
 

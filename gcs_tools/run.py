@@ -5,7 +5,9 @@ go in parallel), records the GCS link to ``DIR/flight.tlog``, stops everything a
 scenario's end or on Ctrl-C with no process left behind, then writes the report and plots
 and prints a short summary (the tlog is parsed once for both). Agents run one per process up
 to 10 drones, else K per host process (``--agents-per-process``; default about two host
-processes per core). Interface for other tools: ``RunConfig`` and ``fly(cfg)``.
+processes per core). Interface for other tools: ``RunConfig`` and ``fly(cfg)``, and
+``finish(cfg, result, make_outputs)``: the summary, report and plots of a flown run (0, or 1
+on a log that cannot be summarised).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
 from scenarios.variants import effective_scenario, scenario_for_rule, write_scenario
 
 if TYPE_CHECKING:
-    from gcs_tools.metrics import MetricContext, Report
+    from gcs_tools.metrics import FleetTrack, MetricContext, Report
     from gcs_tools.tlog import FlightLog
 
 METHOD_CHOICES = tuple(METHODS)  # the agent's method table is the one list of names
@@ -415,13 +417,15 @@ def default_out_dir(scenario: Scenario) -> Path:
 
 
 def summary_from_report(flight: FlightLog, ctx: MetricContext, report: Report,
-                        scenario: Scenario) -> list[str]:
-    """Minimum separation, final pair distances, collisions: what a run prints at its end."""
+                        scenario: Scenario, track: FleetTrack | None = None) -> list[str]:
+    """Minimum separation, final pair distances, collisions: what a run prints at its end
+    (``track``: the report's ``fleet_track``, when it has one)."""
     from gcs_tools.metrics import fleet_track, pair_distances
 
     if not flight.vehicles:
         return ["no vehicle positions (GLOBAL_POSITION_INT) in the log"]
-    track = fleet_track(flight, scenario.leader_id)
+    if track is None:
+        track = fleet_track(flight, scenario.leader_id)
     min_sep = "n/a" if report.min_separation_m is None else f"{report.min_separation_m:.3f} m"
     lines = [
         f"simulated {report.duration_s:.1f} s, {len(track.sysids)} vehicles",
@@ -444,18 +448,19 @@ def summary_from_report(flight: FlightLog, ctx: MetricContext, report: Report,
     return lines
 
 
-def _finish(cfg: RunConfig, result: RunResult, make_outputs: bool) -> int:
+def finish(cfg: RunConfig, result: RunResult, make_outputs: bool) -> int:
     """Parse the tlog once, print the summary and write report and plots: 0, or 1 on a log
     that cannot be summarised (still a clear message, never a traceback)."""
-    from gcs_tools.metrics import compute_report, context_for
+    from gcs_tools.metrics import compute_report, context_for, flight_arrays
     from gcs_tools.tlog import FlightLog
 
     scenario = cfg.scenario
     try:
         flight = FlightLog.load(result.tlog, scenario.home)
         ctx = context_for(scenario, flight)
-        report = compute_report(flight, ctx, cfg.method, scenario.seed)
-        lines = summary_from_report(flight, ctx, report, scenario)
+        arrays = flight_arrays(flight, ctx)  # once, for the report, the summary and the plots
+        report = compute_report(flight, ctx, cfg.method, scenario.seed, arrays=arrays)
+        lines = summary_from_report(flight, ctx, report, scenario, arrays.track)
     except Exception as err:  # a broken log must still end with a clear message
         print(f"could not summarise {result.tlog}: {err}", file=sys.stderr)
         return 1
@@ -464,10 +469,13 @@ def _finish(cfg: RunConfig, result: RunResult, make_outputs: bool) -> int:
     if not flight.vehicles:
         return 1
     if make_outputs:
+        from gcs_tools.plot import skipped_plots
         from gcs_tools.report import write_outputs
 
-        write_outputs(flight, ctx, report, cfg.out_dir)
+        write_outputs(flight, ctx, report, cfg.out_dir, arrays)
         print(f"report: {cfg.out_dir / 'report.md'}, plots in {cfg.out_dir}")
+        for line in skipped_plots(flight):
+            print(line)
     return 0
 
 
@@ -546,7 +554,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{who} failed ({why}); last lines of {log}:", file=sys.stderr)
         for line in tail:
             print(f"  {line}", file=sys.stderr)
-    rc = _finish(cfg, result, make_outputs=not args.no_report and result.tlog.exists())
+    rc = finish(cfg, result, make_outputs=not args.no_report and result.tlog.exists())
     if result.interrupted:
         return 130
     return 1 if result.failed else rc

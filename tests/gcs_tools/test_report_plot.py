@@ -115,7 +115,7 @@ def test_plots_of_a_fleet_beyond_the_brute_force_limit(tmp_path: Path) -> None:
 
     from gcs_tools.flight_arrays import flight_from_arrays
     from gcs_tools.metrics import BRUTE_FORCE_MAX_N, context_for
-    from gcs_tools.plot import MAX_TRAJECTORY_DRONES, write_plots
+    from gcs_tools.plot import MAX_TRAJECTORY_DRONES, skipped_plots, write_plots
     from scenarios.loader import parse_scenario
 
     n = 300
@@ -138,6 +138,11 @@ def test_plots_of_a_fleet_beyond_the_brute_force_limit(tmp_path: Path) -> None:
     gpi[..., 2] = 300_000
     gpi[..., 4] = 1800
     flight = flight_from_arrays(tmp_path / "f.npz", sc.drone_ids, t, gpi, sc.home)
-    write_plots(flight, context_for(sc, flight), tmp_path, "improved", 0)
-    for name in ("trajectories.png", "pair_distances.png", "tracking.png"):
+    paths = write_plots(flight, context_for(sc, flight), tmp_path, "improved", 0)
+    for name in ("trajectories.png", "pair_distances.png"):
         assert (tmp_path / name).stat().st_size > 10_000, name
+    # positions only (a flight.npz): no attitude to draw, so no empty tracking figure,
+    # and the reason is given
+    assert not (tmp_path / "tracking.png").exists()
+    assert [p.name for p in paths] == ["trajectories.png", "pair_distances.png"]
+    assert len(skipped_plots(flight)) == 1 and "tracking.png" in skipped_plots(flight)[0]
