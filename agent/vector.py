@@ -263,21 +263,19 @@ class VectorAgents:
         mask = np.asarray(delivered, dtype=bool)[:, self._used].ravel()
         if not mask.any():
             return
-        e = np.flatnonzero(mask)
         e0 = len(self._used)
-        t_new = np.asarray(t_s, dtype=np.float64)[e // e0] if e0 else np.zeros(0)
+        # every edge at once, masked writes in place (no gather and scatter of the
+        # delivered ones: with few losses that is nearly every edge)
+        t_new = np.repeat(np.asarray(t_s, dtype=np.float64), e0)
         tab = self.table
-        held = tab.t_s[e]
-        newer = t_new > held
-        take = t_new >= held  # an equal time refreshes the sample, keeps the previous one
-        en = e[newer]
-        tab.prev_t_s[en] = held[newer]
-        tab.prev_vel[en] = tab.vel[en]
-        et = e[take]
-        src = self.source[et]
-        tab.t_s[et] = t_new[take]
-        tab.pos[et] = pos[src]
-        tab.vel[et] = vel[src]
+        held = tab.t_s
+        newer = mask & (t_new > held)
+        take = mask & (t_new >= held)  # an equal time refreshes the sample, keeps the previous
+        np.copyto(tab.prev_t_s, held, where=newer)
+        np.copyto(tab.prev_vel, tab.vel, where=newer[:, None])
+        np.copyto(tab.t_s, t_new, where=take)
+        np.copyto(tab.pos, pos[self.source], where=take[:, None])
+        np.copyto(tab.vel, vel[self.source], where=take[:, None])
 
     # -- the control step -----------------------------------------------------------------------
     def setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,
@@ -298,16 +296,18 @@ class VectorAgents:
         m = len(pos)
         age = t_s - tab.t_s
         keep = np.flatnonzero(age <= radio.neighbour_timeout_s)
-        dt = np.clip(age[keep], -radio.max_extrapolation_s, radio.max_extrapolation_s)
+        # every edge fresh (the usual tick): the columns themselves, not copies of them
+        sel: slice | IntArray = slice(None) if keep.size == age.size else keep
+        dt = np.clip(age[sel], -radio.max_extrapolation_s, radio.max_extrapolation_s)
         rules = self._rules
-        omega = turn_rates_radps(tab.t_s[keep], tab.prev_t_s[keep], tab.vel[keep],
-                                 tab.prev_vel[keep], max_bank_rad=rules.max_bank_rad,
+        omega = turn_rates_radps(tab.t_s[sel], tab.prev_t_s[sel], tab.vel[sel],
+                                 tab.prev_vel[sel], max_bank_rad=rules.max_bank_rad,
                                  window_s=rules.turn_rate_window_s,
                                  min_speed_mps=rules.min_turn_speed_mps)
-        n_pos, n_vel = propagate_arc(tab.pos[keep], tab.vel[keep], omega, dt)
-        hearer = tab.hearer[keep]
-        w = tab.w[keep]
-        v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, tab.desired_m[keep])
+        n_pos, n_vel = propagate_arc(tab.pos[sel], tab.vel[sel], omega, dt)
+        hearer = tab.hearer[sel]
+        w = tab.w[sel]
+        v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, tab.desired_m[sel])
         lead = np.flatnonzero(leader)
         if self.slots:
             # the trackers' and followers' state belongs to this object's own agents
@@ -322,13 +322,13 @@ class VectorAgents:
                    if self._obstacle_radii.size else np.zeros((0, 3)))
         if self.method.name == "orca":  # ORCA replaces the field
             assert tab is self.table, "per-agent methods step only the stack's own agents"
-            v_cmd = self._per_agent_velocities(pos, vel, v_nav, hearer, tab.source_id[keep],
+            v_cmd = self._per_agent_velocities(pos, vel, v_nav, hearer, tab.source_id[sel],
                                                n_pos, n_vel, centers)
             self.avoidance_cpu_s += time.thread_time() - field_started
             return self._velocity_setpoint(v_cmd, yaw)
         # the field: pair part bounded per agent, then the obstacles' own bounded part
-        pair = pair_vectors(pos[hearer] - n_pos, w, tab.k[keep], self.pair_params,
-                            tab.hearer_id[keep], tab.source_id[keep])
+        pair = pair_vectors(pos[hearer] - n_pos, w, tab.k[sel], self.pair_params,
+                            tab.hearer_id[sel], tab.source_id[sel])
         v_corr = _bound_rows(_bincount3(hearer, pair, m), self.max_correction_mps)
         if self._obstacle_radii.size:
             v_corr = v_corr + batch_obstacle_corrections(
@@ -337,7 +337,7 @@ class VectorAgents:
         v_cmd = v_nav + v_corr
         if self.per_agent:  # CBF: the field's velocity through each agent's filter
             assert tab is self.table, "per-agent methods step only the stack's own agents"
-            v_cmd = self._per_agent_velocities(pos, vel, v_cmd, hearer, tab.source_id[keep],
+            v_cmd = self._per_agent_velocities(pos, vel, v_cmd, hearer, tab.source_id[sel],
                                                n_pos, n_vel, centers)
         self.avoidance_cpu_s += time.thread_time() - field_started
         return self._velocity_setpoint(v_cmd, yaw)
