@@ -10,7 +10,8 @@ Interface
 - ``perturbed(scenario, seed, sigma_m, min_separation_m)``: seeded Gaussian start offsets,
   redrawn while a pair would start closer than ``min_separation_m``; ``all_apart(points,
   floor_m, pairs)`` is its check (all pairs below 200 points, a KD-tree above).
-- ``write_scenario(scenario, path)``: the YAML a child process loads, written atomically.
+- ``write_scenario(scenario, path)``: the YAML a child process loads (``scenario_yaml``),
+  written atomically.
 
 Every variant goes back through ``parse_scenario``, so a rewrite is checked like a file.
 """
@@ -122,8 +123,20 @@ def perturbed(scenario: Scenario, seed: int, sigma_m: float, min_separation_m: f
     return parse_scenario(data, source=f"perturbation seed {seed}")
 
 
+# libyaml's emitter where PyYAML has it (the loader's parser, the other way): a 10,000-drone
+# scenario is written in ~2 s instead of ~30 s, the same bytes as safe_dump's pure-Python
+# emitter (the same representer; tests/scenarios/test_loader.py checks every shipped file)
+SAFE_DUMPER: type[yaml.SafeDumper] = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
+def scenario_yaml(scenario: Scenario) -> str:
+    """The scenario as write_scenario writes it."""
+    text: str = yaml.dump(scenario.model_dump(mode="json", exclude_none=True),
+                          Dumper=SAFE_DUMPER, sort_keys=False)
+    return text
+
+
 def write_scenario(scenario: Scenario, path: Path) -> None:
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(yaml.safe_dump(scenario.model_dump(mode="json", exclude_none=True),
-                                  sort_keys=False))
+    tmp.write_text(scenario_yaml(scenario))
     tmp.replace(path)

@@ -220,3 +220,22 @@ def test_slot_key_must_be_an_id(tmp_path: Path) -> None:
     data["formation"] = {"slots": {1: slot, 2: slot, "three": slot}}
     errors = errors_of(write(tmp_path, data))
     assert any(e.startswith("formation.slots.three.[key]: ") for e in errors), errors
+
+
+@pytest.mark.parametrize("name", [*shipped_scenarios(), "generated grid"])
+def test_written_scenario_is_safe_dump_byte_for_byte(name: str) -> None:
+    """write_scenario's libyaml emitter writes what yaml.safe_dump (pure Python) wrote."""
+    from scenarios.variants import scenario_yaml
+
+    if name == "generated grid":
+        data = base_data()
+        data.pop("drones", None)
+        data["formation"] = {"generate": {"shape": "grid", "count": 30, "spacing_m": 4.0,
+                                          "start_jitter_m": 0.2}}
+        data["topology"] = {"range_m": 4.5}
+        scenario = parse_scenario(data, source=name)
+    else:
+        scenario = load_scenario(name)
+    expected = yaml.safe_dump(scenario.model_dump(mode="json", exclude_none=True),
+                              sort_keys=False)
+    assert scenario_yaml(scenario) == expected
