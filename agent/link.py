@@ -8,7 +8,8 @@ Interface: ``AgentLink(sysid, listen_host, port, signing_key=None)``; ``drain() 
 (no wait; ``fileno()`` lets a host wait on many links), or ``read()`` its datagrams and
 ``receive([(link, datagrams)...]) -> Received`` for many links at once, the same messages
 with the GLOBAL_POSITION_INTs decoded column-wise (rows, ``GlobalPosition``); ``send_*``
-helpers and ``send_message(msg)``
+helpers and ``send_message(msg)`` (``Setpoints``: many links' velocity setpoints framed at
+once into their queues, then ``frame()``)
 queue frames that ``flush()`` sends as one datagram (MAVLink frames may share a UDP datagram:
 the vehicle parses them in order, and one send per control tick instead of one per message
 is most of the link's cost); ``vehicle_addr`` is learnt from the first packet of the vehicle.
@@ -31,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink
 
-from scenarios import mavwire
+from scenarios import mavwire, wire
 from scenarios.datagrams import DatagramParser
 from scenarios.links import AGENT_COMPID, VEHICLE_COMPID
 from scenarios.signing import refresh_timestamp, sign_outgoing
@@ -181,6 +182,7 @@ class AgentLink:
                                                        name.encode(), -1))
 
     def send_velocity(self, time_boot_ms: int, v_ned_mps: tuple[float, float, float]) -> None:
+        """One velocity setpoint, packed by pymavlink (``Setpoints``: many links at once)."""
         self._send(
             self._tx.set_position_target_local_ned_encode(
                 time_boot_ms, self.sysid, VEHICLE_COMPID, mavlink.MAV_FRAME_LOCAL_NED,
@@ -197,6 +199,67 @@ class AgentLink:
                 0.0, 0.0, 0.0, thrust,
             )
         )
+
+
+_SETPOINT = wire.FrameKind(mavlink.MAVLink_set_position_target_local_ned_message)
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+class Setpoints:
+    """Velocity setpoints of many links (an agent host's tick) framed at once.
+
+    ``send_velocity(link, ...)`` does what ``link.send_velocity`` does, except that an
+    unsigned link's frame is left as a slot in its queue, in its place among the link's
+    other frames; ``frame()`` fills every slot with one column-wise framing
+    (scenarios/wire.py), before any flush. The bytes are pymavlink's (tests/agent/
+    test_link_setpoints.py): the link's sequence number (``pack`` never advances it, as
+    ``send_velocity`` does not), sysid, AGENT_COMPID, float32 fields rounded as struct
+    does. A signed link (the signature needs pymavlink's per-message path), a link with no
+    vehicle address yet, or a value beyond float32 (pymavlink raises) takes
+    ``link.send_velocity``.
+    """
+
+    def __init__(self) -> None:
+        self._clear()
+
+    def _clear(self) -> None:
+        self._links: list[AgentLink] = []
+        self._slots: list[int] = []
+        self._time_boot_ms: list[int] = []
+        self._v_ned_mps: list[tuple[float, float, float]] = []
+
+    def send_velocity(self, link: AgentLink, time_boot_ms: int,
+                      v_ned_mps: tuple[float, float, float]) -> None:
+        if link._signing or link.vehicle_addr is None or not all(
+                abs(v) <= _FLOAT32_MAX for v in v_ned_mps):
+            link.send_velocity(time_boot_ms, v_ned_mps)
+            return
+        self._links.append(link)
+        self._slots.append(len(link._queued))
+        link._queued.append(b"")  # this frame's place; filled by frame()
+        self._time_boot_ms.append(time_boot_ms)
+        self._v_ned_mps.append(v_ned_mps)
+
+    def frame(self) -> None:
+        """Frame every setpoint queued since the last call into its link's slot."""
+        links = self._links
+        if not links:
+            return
+        n = len(links)
+        payload = _SETPOINT.payloads(n)
+        payload["time_boot_ms"] = self._time_boot_ms
+        v = np.array(self._v_ned_mps, dtype=np.float64).reshape(n, 3)
+        payload["vx"], payload["vy"], payload["vz"] = v[:, 0], v[:, 1], v[:, 2]
+        payload["type_mask"] = VELOCITY_TYPE_MASK
+        payload["target_system"] = sysids = [link.sysid for link in links]
+        payload["target_component"] = VEHICLE_COMPID
+        payload["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
+        rows, lengths = _SETPOINT.frames(payload, [link._tx.seq for link in links], sysids,
+                                         AGENT_COMPID)
+        for link, slot, row, length in zip(links, self._slots, rows, lengths.tolist(),
+                                           strict=True):
+            link._queued[slot] = row[:length].tobytes()
+        self._clear()
 
 
 class GlobalPosition(NamedTuple):

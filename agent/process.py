@@ -40,7 +40,9 @@ of every GLOBAL_POSITION_INT of the pass go through one vectorized frame convers
 does with a GLOBAL_POSITION_INT message. What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
 The followers' setpoints of a pass are computed together (``TickBatch``, agent/vector.py)
-where the method and guidance allow; each link's bytes are those of one agent at a time.
+where the method and guidance allow, and framed together (``agent.link.Setpoints``: one
+column-wise framing, each frame in its place in its link's queue); each link's bytes are
+those of one agent at a time.
 
 With the MQTT radio (``agent.mqtt_radio``, ``run_agents(..., radio=...)``) neighbour states
 come from beside the links instead of from them, and in lockstep a ``TickGate`` holds each
@@ -76,7 +78,7 @@ from agent.controller import (  # noqa: F401 - re-exported: the names' home befo
     same_mission,
 )
 from agent.limits import Limits
-from agent.link import AgentLink, Received, receive
+from agent.link import AgentLink, Received, Setpoints, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
 from agent.neighbours import NeighbourTable
@@ -419,15 +421,20 @@ class Agent:
             return
         self.finish_tick(time_boot_ms, self.ctl.compute(time_boot_ms * 1e-3), after)
 
-    def finish_tick(self, time_boot_ms: int, values: tuple[float, ...], after: bool) -> None:
-        """The tick's setpoint computed: progress report, setpoint, GUIDED (PX4: after)."""
+    def finish_tick(self, time_boot_ms: int, values: tuple[float, ...], after: bool,
+                    setpoints: Setpoints | None = None) -> None:
+        """The tick's setpoint computed: progress report, setpoint, GUIDED (PX4: after).
+        ``setpoints``: a host's batch that frames the velocity setpoint with others'."""
         self.deferred = None
         progress = self.ctl.progress_message()  # before the setpoint: applied this tick
         if progress is not None:
             self.link.send_message(progress)
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
-        self._send(time_boot_ms, values)
+        if setpoints is not None and self.cfg.output == "velocity":
+            setpoints.send_velocity(self.link, time_boot_ms, (values[0], values[1], values[2]))
+        else:
+            self._send(time_boot_ms, values)
         if after and self.ctl.engage_needed()[1]:
             self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *self.ctl.guided_request())
 
@@ -486,6 +493,7 @@ class TickBatch:
     def __init__(self) -> None:
         self.pending: list[Agent] = []
         self._vectors: dict[tuple[int, str, Limits], VectorAgents] = {}
+        self._setpoints = Setpoints()  # the resolved ticks' setpoints, framed together
 
     def takes(self, agent: Agent) -> bool:
         ctl = agent.ctl
@@ -532,7 +540,8 @@ class TickBatch:
             for agent, value in zip(agents, values, strict=True):
                 deferred = agent.deferred
                 assert deferred is not None
-                agent.finish_tick(deferred[0], value, deferred[1])
+                agent.finish_tick(deferred[0], value, deferred[1], self._setpoints)
+        self._setpoints.frame()  # every slot filled before anything flushes
 
 
 def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:

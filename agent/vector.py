@@ -455,19 +455,21 @@ def controllers_setpoints(agents: VectorAgents, ctls: Sequence[AgentController],
     started = time.thread_time()
     m = len(ctls)
     parts: list[tuple[int, AgentController, IntArray]] = []
+    idx: list[IntArray] = []  # each part's rows' places in its topology row
     for a, ctl in enumerate(ctls):
         nb = ctl.neighbours
         if len(nb.ids):
-            allowed = np.fromiter((int(i) in ctl.hears for i in nb.ids), dtype=bool,
-                                  count=len(nb.ids))
-            parts.append((a, ctl, np.flatnonzero(allowed)))
+            # the table's rows the agent hears (ctl.hears is the set of its row's ids)
+            at = ctl.row.index_of(nb.ids)
+            heard = np.flatnonzero(at >= 0)
+            parts.append((a, ctl, heard))
+            idx.append(at[heard])
     if parts:
         def cat(f: str) -> FloatArray:
             result: FloatArray = np.concatenate([getattr(c.neighbours, f)[r]
                                                  for _, c, r in parts])
             return result
         ids = np.concatenate([c.neighbours.ids[r] for _, c, r in parts])
-        idx = [c.row.index_of(c.neighbours.ids[r]) for _, c, r in parts]
         tab = EdgeTable(
             hearer=np.concatenate([np.full(len(r), a, dtype=np.int64) for a, _, r in parts]),
             hearer_id=np.concatenate([np.full(len(r), c.sysid, dtype=np.int64)

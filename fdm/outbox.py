@@ -3,7 +3,7 @@
 One concern: what fdm/vehicle.py's Vehicle.send_due streams on each of its links (the due
 streams in stream order, each frame with the link's next sequence number), computed for all
 links together: one schedule matrix over links, one payload array per message type for the
-aircraft it is due on, one framing call (fdm/wire.py) per type. The bytes are those the
+aircraft it is due on, one framing call (scenarios/wire.py) per type. The bytes are those the
 per-vehicle path packs through pymavlink, frame for frame.
 
 Links are rows 2 k (GCS) and 2 k + 1 (agent) of aircraft k. Their StreamSchedule arrays are
@@ -31,9 +31,9 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
-from fdm import wire
 from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS
-from fdm.wire import FrameKind
+from scenarios import wire
+from scenarios.wire import FrameKind
 
 IntArray = npt.NDArray[np.int64]
 U8Array = npt.NDArray[np.uint8]

@@ -41,7 +41,7 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
-from fdm import wire
+from scenarios import wire
 from scenarios.links import VEHICLE_COMPID
 from scenarios.schema import Scenario
 
@@ -153,7 +153,7 @@ class RelayFrames:
 
 def relay_frames(sysids: IntArray, tel: tm.FleetTelemetry) -> RelayFrames:
     """packets_from_telemetry's packets as one array: the same bytes (and the same per-source
-    sequence numbers), framed for the whole fleet at once (fdm/wire.py)."""
+    sequence numbers), framed for the whole fleet at once (scenarios/wire.py)."""
     kind = _GPI
     n = len(sysids)
     payloads = kind.payloads(n)

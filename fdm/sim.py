@@ -9,7 +9,7 @@ serving sockets meanwhile) or, in lockstep, for one setpoint per agent stamped t
 the core to t_k+1.
 
 The frames of (1) are built for the whole fleet at once (fdm/outbox.py: every link's due
-streams, fdm/wire.py's vectorised framing; fdm/radio.py relay_frames and index-array
+streams, scenarios/wire.py's vectorised framing; fdm/radio.py relay_frames and index-array
 deliveries; the markers), the same bytes each Vehicle packs through pymavlink on its own
 (tests/fdm/test_wire.py holds the two paths equal); a tick with PARAM_VALUEs to announce, or
 a radio that duplicates or reorders, takes the per-vehicle path. What arrives in (2) is read

@@ -33,7 +33,7 @@ from scenarios.modes import ENCODINGS, Encoding
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
-StructArray = npt.NDArray[np.void]  # a payload array of fdm/wire.py's FrameKind layout
+StructArray = npt.NDArray[np.void]  # a payload array of scenarios/wire.py's FrameKind layout
 Message: TypeAlias = Any  # pymavlink is untyped: a mavlink2.MAVLink_message
 
 M = mavlink2

@@ -2,7 +2,7 @@
 split of many datagrams into frames and decode of one message type's frames.
 
 One concern: the wire format without a per-frame Python call, shared by every port that reads
-MAVLink in bulk (the fdm's vehicle links, an agent host's links) and by fdm/wire.py's framing.
+MAVLink in bulk (the fdm's vehicle links, an agent host's links) and by scenarios/wire.py's framing.
 
 The CRC is linear over GF(2) in its input bytes, so a frame's CRC register before CRC_EXTRA is
 the XOR of one table entry per byte (indexed by the byte's distance from the frame's end and

@@ -1,4 +1,4 @@
-"""fdm/wire.py, fdm/outbox.py and the fleet path of fdm/sim.py: exactly pymavlink's bytes.
+"""scenarios/wire.py, fdm/outbox.py and the fleet path of fdm/sim.py: exactly pymavlink's bytes.
 
 The fleet encoder frames many vehicles' messages at once; every frame must be what
 pymavlink's pack() gives the same message with the same seq / sysid / compid, including
@@ -21,8 +21,8 @@ from fdm import telemetry as tm
 from fdm.outbox import kind
 from fdm.sim import Sim, SimConfig
 from fdm.streams import STREAM_IDS
-from fdm.wire import FrameKind, x25
 from scenarios import load_scenario
+from scenarios.wire import FrameKind, x25
 
 M = mavlink2
 _INT_RANGE = {"B": (0, 255), "b": (-128, 127), "H": (0, 65535), "h": (-32768, 32767),

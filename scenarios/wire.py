@@ -5,7 +5,8 @@ pymavlink message class (its wire-order fields, struct format and CRC_EXTRA); it
 numpy structured array of payloads (one row per frame) and per-row sequence / system ids into
 the frames' bytes: MAVLink 2 header, the payload with its trailing zero bytes truncated (at
 least one byte kept, as pymavlink does), and the CRC-16/MCRF4XX (X.25) over header, payload
-and CRC_EXTRA. Frames are never signed here (the fdm's outgoing frames are not).
+and CRC_EXTRA. Frames are never signed here (the fdm's outgoing frames are not; an agent
+host frames only its unsigned links' setpoints so, agent.link.Setpoints).
 
 The CRC is scenarios/mavwire.py's, column-wise over all rows (its receive side, the split
 and decode of many frames, is this framing's inverse).
