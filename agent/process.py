@@ -494,11 +494,12 @@ class TickBatch:
         self.pending: list[Agent] = []
         self._vectors: dict[tuple[int, str, Limits], VectorAgents] = {}
         self._setpoints = Setpoints()  # the resolved ticks' setpoints, framed together
+        self._unsupported_of: dict[tuple[int, str, str], bool] = {}
 
     def takes(self, agent: Agent) -> bool:
         ctl = agent.ctl
-        if ctl.limits is None or agent.scenario.guidance != "consensus" or vector.unsupported(
-                agent.scenario, ctl.method.name, ctl.output) is not None \
+        if ctl.limits is None or agent.scenario.guidance != "consensus" or self._unsupported(
+                agent.scenario, ctl.method.name, ctl.output) \
                 or ctl.method.name in vector.PER_AGENT_METHODS:
             # (a slot follower's state lives in its own controller, a solver's answer is
             # per agent anyway)
@@ -507,6 +508,15 @@ class TickBatch:
             return False
         self.pending.append(agent)
         return True
+
+    def _unsupported(self, scenario: Scenario, method: str, output: str) -> bool:
+        """vector.unsupported, once per (scenario, method, output): it is asked each tick."""
+        key = (id(scenario), method, output)
+        found = self._unsupported_of.get(key)
+        if found is None:
+            found = self._unsupported_of[key] = vector.unsupported(
+                scenario, method, output) is not None
+        return found
 
     def _vector(self, agent: Agent, limits: Limits) -> VectorAgents:
         key = (id(agent.scenario), agent.ctl.method.name, limits)

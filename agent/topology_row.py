@@ -36,6 +36,7 @@ class TopologyRow:
         nbr = np.asarray(nbr_ids, dtype=np.int64)
         if self.ids.size == 0:
             return np.full(nbr.shape, -1, dtype=np.int64)
-        pos = np.clip(np.searchsorted(self.ids, nbr), 0, self.ids.size - 1)
+        # (searchsorted is never negative; np.minimum, not np.clip: its wrapper costs ~5 us)
+        pos = np.minimum(np.searchsorted(self.ids, nbr), self.ids.size - 1)
         result: IntArray = np.where(self.ids[pos] == nbr, pos, -1).astype(np.int64)
         return result

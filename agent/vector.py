@@ -454,16 +454,21 @@ def controllers_setpoints(agents: VectorAgents, ctls: Sequence[AgentController],
     limits (``host_eligible``); a leader's route tracker keeps state, so it computes alone."""
     started = time.thread_time()
     m = len(ctls)
-    parts: list[tuple[int, AgentController, IntArray]] = []
+    parts: list[tuple[int, AgentController, IntArray | slice]] = []
     idx: list[IntArray] = []  # each part's rows' places in its topology row
     for a, ctl in enumerate(ctls):
         nb = ctl.neighbours
         if len(nb.ids):
-            # the table's rows the agent hears (ctl.hears is the set of its row's ids)
+            # the table's rows the agent hears (ctl.hears is the set of its row's ids);
+            # all of them, as usually: the arrays as they are, no gather
             at = ctl.row.index_of(nb.ids)
             heard = np.flatnonzero(at >= 0)
-            parts.append((a, ctl, heard))
-            idx.append(at[heard])
+            if heard.size == at.size:
+                parts.append((a, ctl, slice(None)))
+                idx.append(at)
+            else:
+                parts.append((a, ctl, heard))
+                idx.append(at[heard])
     if parts:
         def cat(f: str) -> FloatArray:
             result: FloatArray = np.concatenate([getattr(c.neighbours, f)[r]
@@ -471,9 +476,10 @@ def controllers_setpoints(agents: VectorAgents, ctls: Sequence[AgentController],
             return result
         ids = np.concatenate([c.neighbours.ids[r] for _, c, r in parts])
         tab = EdgeTable(
-            hearer=np.concatenate([np.full(len(r), a, dtype=np.int64) for a, _, r in parts]),
-            hearer_id=np.concatenate([np.full(len(r), c.sysid, dtype=np.int64)
-                                      for _, c, r in parts]),
+            hearer=np.concatenate([np.full(len(i), a, dtype=np.int64)
+                                   for (a, _, _), i in zip(parts, idx, strict=True)]),
+            hearer_id=np.concatenate([np.full(len(i), c.sysid, dtype=np.int64)
+                                      for (_, c, _), i in zip(parts, idx, strict=True)]),
             source_id=ids,
             w=np.concatenate([c.row.weights[i] for (_, c, _), i in zip(parts, idx, strict=True)]),
             k=np.concatenate([c.row.k[i] for (_, c, _), i in zip(parts, idx, strict=True)]),
