@@ -539,19 +539,21 @@ class TickBatch:
             assert limits is not None
             groups.setdefault((id(agent.scenario), agent.ctl.method.name, limits,
                                agent.deferred[0]), []).append(agent)
-        for (_, _, limits, time_boot_ms), agents in groups.items():
-            if len(agents) == 1:  # alone: the per-agent path is cheaper
-                values: list[tuple[float, ...]] = [agents[0].ctl.compute(time_boot_ms * 1e-3)]
-            else:
-                out = vector.controllers_setpoints(self._vector(agents[0], limits),
-                                                   [a.ctl for a in agents],
-                                                   time_boot_ms * 1e-3)
-                values = [(float(v[0]), float(v[1]), float(v[2])) for v in out]
-            for agent, value in zip(agents, values, strict=True):
-                deferred = agent.deferred
-                assert deferred is not None
-                agent.finish_tick(deferred[0], value, deferred[1], self._setpoints)
-        self._setpoints.frame()  # every slot filled before anything flushes
+        try:
+            for (_, _, limits, time_boot_ms), agents in groups.items():
+                if len(agents) == 1:  # alone: the per-agent path is cheaper
+                    values: list[tuple[float, ...]] = [agents[0].ctl.compute(time_boot_ms * 1e-3)]
+                else:
+                    out = vector.controllers_setpoints(self._vector(agents[0], limits),
+                                                       [a.ctl for a in agents],
+                                                       time_boot_ms * 1e-3)
+                    values = [(float(v[0]), float(v[1]), float(v[2])) for v in out]
+                for agent, value in zip(agents, values, strict=True):
+                    deferred = agent.deferred
+                    assert deferred is not None
+                    agent.finish_tick(deferred[0], value, deferred[1], self._setpoints)
+        finally:
+            self._setpoints.frame()  # every slot filled before anything flushes
 
 
 def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
