@@ -147,6 +147,9 @@ class AgentLink:
         if self._signing:
             refresh_timestamp(self._tx)
         self._queued.append(msg.pack(self._tx))
+        # pack() does not advance the sequence (send() would): a vehicle counts lost frames
+        # from its gaps, so every frame gets the next one, as an autopilot link's would
+        self._tx.seq = (self._tx.seq + 1) % 256
 
     def flush(self) -> None:
         """Send the queued frames, in order, as one datagram to the vehicle."""
@@ -212,11 +215,11 @@ class Setpoints:
     unsigned link's frame is left as a slot in its queue, in its place among the link's
     other frames; ``frame()`` fills every slot with one column-wise framing
     (scenarios/wire.py), before any flush. The bytes are pymavlink's (tests/agent/
-    test_link_setpoints.py): the link's sequence number (``pack`` never advances it, as
-    ``send_velocity`` does not), sysid, AGENT_COMPID, float32 fields rounded as struct
-    does. A signed link (the signature needs pymavlink's per-message path), a link with no
-    vehicle address yet, or a value beyond float32 (pymavlink raises) takes
-    ``link.send_velocity``.
+    test_link_setpoints.py): the link's next sequence number (taken, and advanced, when
+    the slot is queued, as ``send_velocity`` does), sysid, AGENT_COMPID, float32 fields
+    rounded as struct does. A signed link (the signature needs pymavlink's per-message
+    path), a link with no vehicle address yet, or a value beyond float32 (pymavlink
+    raises) takes ``link.send_velocity``.
     """
 
     def __init__(self) -> None:
@@ -225,6 +228,7 @@ class Setpoints:
     def _clear(self) -> None:
         self._links: list[AgentLink] = []
         self._slots: list[int] = []
+        self._seqs: list[int] = []
         self._time_boot_ms: list[int] = []
         self._v_ned_mps: list[tuple[float, float, float]] = []
 
@@ -235,6 +239,8 @@ class Setpoints:
             link.send_velocity(time_boot_ms, v_ned_mps)
             return
         self._links.append(link)
+        self._seqs.append(link._tx.seq)
+        link._tx.seq = (link._tx.seq + 1) % 256
         self._slots.append(len(link._queued))
         link._queued.append(b"")  # this frame's place; filled by frame()
         self._time_boot_ms.append(time_boot_ms)
@@ -254,7 +260,7 @@ class Setpoints:
         payload["target_system"] = sysids = [link.sysid for link in links]
         payload["target_component"] = VEHICLE_COMPID
         payload["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
-        rows, lengths = _SETPOINT.frames(payload, [link._tx.seq for link in links], sysids,
+        rows, lengths = _SETPOINT.frames(payload, self._seqs, sysids,
                                          AGENT_COMPID)
         for link, slot, row, length in zip(links, self._slots, rows, lengths.tolist(),
                                            strict=True):

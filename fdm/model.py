@@ -331,6 +331,16 @@ def wind_rows(wind_ned_mps: ArrayLike) -> FloatArray:
 
 
 @jit
+def limit_angle(angle: float, rate: float, lim: float) -> tuple[float, float]:
+    """At a limit the rate is zeroed if it points outward and the angle clipped to it."""
+    if abs(angle) >= lim:
+        if (angle >= lim and rate > 0.0) or (angle <= -lim and rate < 0.0):
+            rate = 0.0
+        angle = clip_to_bound(angle, -lim, lim)
+    return angle, rate
+
+
+@jit
 def step_fleet(c: FloatArray, pos: FloatArray, x: FloatArray, act: FloatArray,
                wind: FloatArray, pos_out: FloatArray, x_out: FloatArray) -> None:
     """Advance every aircraft by c[_C_DT], actuators act (3, N) (A_* rows): reads pos[i],
@@ -362,19 +372,8 @@ def step_fleet(c: FloatArray, pos: FloatArray, x: FloatArray, act: FloatArray,
         thr = x[X_THROTTLE, i] * c[_C_MOTOR_E] \
             + thr_cmd / c[_C_MOTOR_TAU] / c[_C_MOTOR_INV_TAU] * c[_C_MOTOR_1ME]
 
-        # _limit_angle: at a limit the rate is zeroed if it points outward, the angle clipped
-        phi = x[X_ROLL, i] + p * dt
-        lim = c[_C_ROLL_LIM]
-        if abs(phi) >= lim:
-            if (phi >= lim and p > 0.0) or (phi <= -lim and p < 0.0):
-                p = 0.0
-            phi = clip_to_bound(phi, -lim, lim)
-        theta = x[X_PITCH, i] + q * dt
-        lim = c[_C_PITCH_LIM]
-        if abs(theta) >= lim:
-            if (theta >= lim and q > 0.0) or (theta <= -lim and q < 0.0):
-                q = 0.0
-            theta = clip_to_bound(theta, -lim, lim)
+        phi, p = limit_angle(x[X_ROLL, i] + p * dt, p, c[_C_ROLL_LIM])
+        theta, q = limit_angle(x[X_PITCH, i] + q * dt, q, c[_C_PITCH_LIM])
 
         # Flight path relaxes toward pitch (exact ZOH with the new theta); below the stall speed
         # for the current load factor the wing cannot carry the weight and the path sags.

@@ -157,3 +157,28 @@ def test_a_link_without_its_vehicle_sends_nothing() -> None:
         assert link._queued == []
     finally:
         link.close()
+
+
+def test_every_frame_a_link_sends_takes_the_next_sequence_number() -> None:
+    # a vehicle counts lost frames from the gaps (MAVLink's seq): pack() alone never
+    # advanced it, so every agent frame once carried the same number
+    vehicle = _vehicle()
+    link = _linked(7, vehicle)
+    try:
+        link._tx.seq = 254  # and it wraps after 255
+        batch = Setpoints()
+        link.send_heartbeat()
+        batch.send_velocity(link, 100, (1.0, 2.0, 3.0))
+        link.send_velocity(150, (1.0, 0.0, 0.0))
+        batch.send_velocity(link, 200, (0.0, 1.0, 0.0))
+        batch.frame()
+        link.flush()
+        data, _addr = vehicle.recvfrom(65535)
+        msgs, bad = DatagramParser().parse(data)
+        assert bad == 0
+        assert [m.get_type() for m in msgs] == ["HEARTBEAT"] + [
+            "SET_POSITION_TARGET_LOCAL_NED"] * 3
+        assert [m.get_seq() for m in msgs] == [254, 255, 0, 1]
+    finally:
+        link.close()
+        vehicle.close()
