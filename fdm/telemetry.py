@@ -12,6 +12,8 @@ Interface:
     build(msgid, tel, i, status) -> MAVLink_message | None
     VECTOR_STREAMED, fleet_payloads(msgid, tel, idx, out)   # build()'s fields over aircraft
     position_payloads(time_boot_ms, fields, idx, out)       # GLOBAL_POSITION_INT's
+        (the streamed messages' fields are one table, _FIELDS: build() reads it for one
+        aircraft, fleet_payloads() and position_payloads() for many)
     position_fields(lat_deg, lon_deg, alt_msl_m, rel_alt_m, vel_ned_mps, heading_rad)
         -> PositionFields                # the one unit conversion of GLOBAL_POSITION_INT
     global_position_int(time_boot_ms, fields, i)   # the one GLOBAL_POSITION_INT builder
@@ -20,7 +22,9 @@ Interface:
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeAlias
 
@@ -140,11 +144,7 @@ def position_fields(
 
 def global_position_int(time_boot_ms: int, f: HasPositionFields, i: int) -> Message:
     """GLOBAL_POSITION_INT of aircraft i: streamed on the links and relayed by the radio."""
-    v = f.vel_cms[i]
-    return M.MAVLink_global_position_int_message(
-        time_boot_ms, int(f.lat_e7[i]), int(f.lon_e7[i]), int(f.alt_msl_mm[i]),
-        int(f.rel_alt_mm[i]), int(v[0]), int(v[1]), int(v[2]), int(f.hdg_cdeg[i]),
-    )  # fmt: skip
+    return _message(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, f, i, time_boot_ms)
 
 
 @dataclass
@@ -232,10 +232,6 @@ def system_status(mode: int, armed: bool) -> int:
     return int(M.MAV_STATE_ACTIVE)
 
 
-def _u16(x: int) -> int:
-    return max(0, min(65535, x))
-
-
 def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message | None:
     """The message `msgid` for aircraft index i, or None when it is not a telemetry message."""
     t_ms = tel.time_boot_ms & 0xFFFFFFFF
@@ -262,51 +258,8 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
             min(st.rejected_missions, 65535),
             0, 0, 0,
         )  # fmt: skip
-    if msgid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
-        return M.MAVLink_system_time_message(tel.time_usec, t_ms)
-    if msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-        return global_position_int(t_ms, tel, i)
-    if msgid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        p = tel.pos_ned_m[i]
-        u = tel.vel_ned_mps[i]
-        return M.MAVLink_local_position_ned_message(
-            t_ms, float(p[0]), float(p[1]), float(p[2]), float(u[0]), float(u[1]), float(u[2])
-        )
-    if msgid == M.MAVLINK_MSG_ID_ATTITUDE:
-        return M.MAVLink_attitude_message(
-            t_ms, float(tel.roll_rad[i]), float(tel.pitch_rad[i]), float(tel.yaw_rad[i]),
-            float(tel.rollspeed_rps[i]), float(tel.pitchspeed_rps[i]),
-            float(tel.yawspeed_rps[i]),
-        )  # fmt: skip
-    if msgid == M.MAVLINK_MSG_ID_VFR_HUD:
-        return M.MAVLink_vfr_hud_message(
-            float(tel.airspeed_mps[i]), float(tel.groundspeed_mps[i]), int(tel.heading_deg[i]),
-            int(tel.throttle_pct[i]), float(tel.alt_msl_m[i]), float(tel.climb_mps[i]),
-        )  # fmt: skip
-    if msgid == M.MAVLINK_MSG_ID_GPS_RAW_INT:
-        return M.MAVLink_gps_raw_int_message(
-            tel.time_usec, M.GPS_FIX_TYPE_3D_FIX, int(tel.lat_e7[i]), int(tel.lon_e7[i]),
-            int(tel.alt_msl_mm[i]), 80, 120, _u16(round(tel.groundspeed_mps[i] * 100.0)),
-            int(tel.cog_cdeg[i]), 12,
-        )  # fmt: skip
-    if msgid == M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT:
-        return M.MAVLink_nav_controller_output_message(
-            float(tel.nav_roll_deg[i]), float(tel.nav_pitch_deg[i]),
-            int(tel.nav_bearing_deg[i]), int(tel.nav_bearing_deg[i]), 0, 0.0,
-            float(tel.aspd_error_mps[i]), 0.0,
-        )  # fmt: skip
-    if msgid == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
-        s = tel.servo_us[i]
-        time_usec = (tel.time_boot_ms * 1000) & 0xFFFFFFFF  # uint32 field: wraps after 71 min
-        return M.MAVLink_servo_output_raw_message(
-            time_usec, 0, int(s[0]), int(s[1]), int(s[2]), 0, 0, 0, 0, 0
-        )
-    if msgid == M.MAVLINK_MSG_ID_BATTERY_STATUS:
-        return M.MAVLink_battery_status_message(
-            0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767,
-            [12600] + [65535] * 9, -1, -1, int(min(tel.energy_hj[i], 2**31 - 1)), -1,
-            0, 0, [0, 0, 0, 0], 0, 0,
-        )  # fmt: skip
+    if msgid in _FIELDS:
+        return _message(msgid, tel, i, t_ms)
     if msgid == M.MAVLINK_MSG_ID_HOME_POSITION:
         return M.MAVLink_home_position_message(
             tel.home_lat_e7, tel.home_lon_e7, tel.home_alt_mm, 0.0, 0.0, 0.0,
@@ -322,98 +275,140 @@ def build(msgid: int, tel: FleetTelemetry, i: int, st: VehicleStatus) -> Message
     return None
 
 
+# Each streamed message's fields, once, for build() (one aircraft, i an int) and for
+# fleet_payloads() (i an index array): name -> value of (telemetry, i, time_boot_ms as
+# uint32). Fields not listed are 0. An expression gives numpy's value for an int i and the
+# same values, elementwise, for an array: build() makes Python numbers of them (int fields
+# truncate as numpy's cast into the payload array does; numpy rounds half to even, as
+# round() does), so the per-vehicle and the column-wise frames are the same bytes
+# (tests/fdm/test_wire.py).
+_Field = tuple[str, Callable[[Any, Any, int], Any]]
+_POSITION: tuple[_Field, ...] = (
+    ("time_boot_ms", lambda f, i, t: t),
+    ("lat", lambda f, i, t: f.lat_e7[i]),
+    ("lon", lambda f, i, t: f.lon_e7[i]),
+    ("alt", lambda f, i, t: f.alt_msl_mm[i]),
+    ("relative_alt", lambda f, i, t: f.rel_alt_mm[i]),
+    ("vx", lambda f, i, t: f.vel_cms[i, 0]),
+    ("vy", lambda f, i, t: f.vel_cms[i, 1]),
+    ("vz", lambda f, i, t: f.vel_cms[i, 2]),
+    ("hdg", lambda f, i, t: f.hdg_cdeg[i]),
+)
+_FIELDS: dict[int, tuple[_Field, ...]] = {
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: (
+        ("time_unix_usec", lambda f, i, t: f.time_usec),
+        ("time_boot_ms", lambda f, i, t: t),
+    ),
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _POSITION,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (
+        ("time_boot_ms", lambda f, i, t: t),
+        ("x", lambda f, i, t: f.pos_ned_m[i, 0]),
+        ("y", lambda f, i, t: f.pos_ned_m[i, 1]),
+        ("z", lambda f, i, t: f.pos_ned_m[i, 2]),
+        ("vx", lambda f, i, t: f.vel_ned_mps[i, 0]),
+        ("vy", lambda f, i, t: f.vel_ned_mps[i, 1]),
+        ("vz", lambda f, i, t: f.vel_ned_mps[i, 2]),
+    ),
+    M.MAVLINK_MSG_ID_ATTITUDE: (
+        ("time_boot_ms", lambda f, i, t: t),
+        ("roll", lambda f, i, t: f.roll_rad[i]),
+        ("pitch", lambda f, i, t: f.pitch_rad[i]),
+        ("yaw", lambda f, i, t: f.yaw_rad[i]),
+        ("rollspeed", lambda f, i, t: f.rollspeed_rps[i]),
+        ("pitchspeed", lambda f, i, t: f.pitchspeed_rps[i]),
+        ("yawspeed", lambda f, i, t: f.yawspeed_rps[i]),
+    ),
+    M.MAVLINK_MSG_ID_VFR_HUD: (
+        ("airspeed", lambda f, i, t: f.airspeed_mps[i]),
+        ("groundspeed", lambda f, i, t: f.groundspeed_mps[i]),
+        ("heading", lambda f, i, t: f.heading_deg[i]),
+        ("throttle", lambda f, i, t: f.throttle_pct[i]),
+        ("alt", lambda f, i, t: f.alt_msl_m[i]),
+        ("climb", lambda f, i, t: f.climb_mps[i]),
+    ),
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: (
+        ("time_usec", lambda f, i, t: f.time_usec),
+        ("fix_type", lambda f, i, t: M.GPS_FIX_TYPE_3D_FIX),
+        ("lat", lambda f, i, t: f.lat_e7[i]),
+        ("lon", lambda f, i, t: f.lon_e7[i]),
+        ("alt", lambda f, i, t: f.alt_msl_mm[i]),
+        ("eph", lambda f, i, t: 80),
+        ("epv", lambda f, i, t: 120),
+        ("vel", lambda f, i, t: np.clip(np.round(f.groundspeed_mps[i] * 100.0), 0, 65535)),
+        ("cog", lambda f, i, t: f.cog_cdeg[i]),
+        ("satellites_visible", lambda f, i, t: 12),
+    ),
+    M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: (
+        ("nav_roll", lambda f, i, t: f.nav_roll_deg[i]),
+        ("nav_pitch", lambda f, i, t: f.nav_pitch_deg[i]),
+        ("nav_bearing", lambda f, i, t: f.nav_bearing_deg[i]),
+        ("target_bearing", lambda f, i, t: f.nav_bearing_deg[i]),
+        ("aspd_error", lambda f, i, t: f.aspd_error_mps[i]),
+    ),
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: (
+        # uint32 field: wraps after 71 min
+        ("time_usec", lambda f, i, t: (f.time_boot_ms * 1000) & 0xFFFFFFFF),
+        ("servo1_raw", lambda f, i, t: f.servo_us[i, 0]),
+        ("servo2_raw", lambda f, i, t: f.servo_us[i, 1]),
+        ("servo3_raw", lambda f, i, t: f.servo_us[i, 2]),
+    ),
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: (
+        ("battery_function", lambda f, i, t: M.MAV_BATTERY_FUNCTION_ALL),
+        ("type", lambda f, i, t: M.MAV_BATTERY_TYPE_LIPO),
+        ("temperature", lambda f, i, t: 32767),
+        ("voltages", lambda f, i, t: [12600] + [65535] * 9),
+        ("current_battery", lambda f, i, t: -1),
+        ("current_consumed", lambda f, i, t: -1),
+        ("energy_consumed", lambda f, i, t: np.minimum(f.energy_hj[i], 2**31 - 1)),
+        ("battery_remaining", lambda f, i, t: -1),
+    ),
+}
 # The streamed messages whose payloads fleet_payloads() builds from the arrays; the others
 # (HEARTBEAT, SYS_STATUS, MISSION_CURRENT, ...) need per-vehicle state and go through build().
-VECTOR_STREAMED = (
-    M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_VFR_HUD,
-    M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
-    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, M.MAVLINK_MSG_ID_BATTERY_STATUS,
-)  # fmt: skip
+VECTOR_STREAMED = tuple(_FIELDS)
+
+
+def _python(value: Any, fieldtype: str, length: int) -> Any:
+    """A table value as the pymavlink constructor takes it."""
+    if length:
+        return [int(v) for v in value]
+    return float(value) if fieldtype in ("float", "double") else int(value)
+
+
+@functools.cache
+def _layout(msgid: int) -> tuple[Any, tuple[tuple[str, str, int], ...]]:
+    """msgid's pymavlink class and its constructor's fields: (name, type, array length)."""
+    cls = M.mavlink_map[msgid]
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    return cls, tuple((name, ftype, lengths[name])
+                      for name, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True))
+
+
+def _message(msgid: int, f: Any, i: int, t_ms: int) -> Message:
+    """msgid's message of aircraft i from the table (build()'s, and the radio's relay)."""
+    cls, layout = _layout(msgid)
+    values = {name: fn(f, i, t_ms) for name, fn in _FIELDS[msgid]}
+    return cls(*[_python(values[name], ftype, n) if name in values else ([0] * n if n else 0)
+                 for name, ftype, n in layout])
 
 
 def fleet_payloads(msgid: int, tel: FleetTelemetry, idx: IntArray, out: StructArray) -> None:
     """Fill ``out`` (a zeroed payload array of msgid's wire layout, one row per aircraft of
     ``idx``) with what build() gives those aircraft: the same fields, as one array operation
     per field. Only for VECTOR_STREAMED; fields build() leaves at 0 stay 0."""
-    t_ms = tel.time_boot_ms & 0xFFFFFFFF
-    if msgid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
-        out["time_unix_usec"] = tel.time_usec
-        out["time_boot_ms"] = t_ms
-    elif msgid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-        position_payloads(t_ms, tel, idx, out)
-    elif msgid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        p = tel.pos_ned_m[idx]
-        u = tel.vel_ned_mps[idx]
-        out["time_boot_ms"] = t_ms
-        for k, (a, b) in enumerate((("x", "vx"), ("y", "vy"), ("z", "vz"))):
-            out[a] = p[:, k]
-            out[b] = u[:, k]
-    elif msgid == M.MAVLINK_MSG_ID_ATTITUDE:
-        out["time_boot_ms"] = t_ms
-        out["roll"] = tel.roll_rad[idx]
-        out["pitch"] = tel.pitch_rad[idx]
-        out["yaw"] = tel.yaw_rad[idx]
-        out["rollspeed"] = tel.rollspeed_rps[idx]
-        out["pitchspeed"] = tel.pitchspeed_rps[idx]
-        out["yawspeed"] = tel.yawspeed_rps[idx]
-    elif msgid == M.MAVLINK_MSG_ID_VFR_HUD:
-        out["airspeed"] = tel.airspeed_mps[idx]
-        out["groundspeed"] = tel.groundspeed_mps[idx]
-        out["heading"] = tel.heading_deg[idx]
-        out["throttle"] = tel.throttle_pct[idx]
-        out["alt"] = tel.alt_msl_m[idx]
-        out["climb"] = tel.climb_mps[idx]
-    elif msgid == M.MAVLINK_MSG_ID_GPS_RAW_INT:
-        out["time_usec"] = tel.time_usec
-        out["fix_type"] = M.GPS_FIX_TYPE_3D_FIX
-        out["lat"] = tel.lat_e7[idx]
-        out["lon"] = tel.lon_e7[idx]
-        out["alt"] = tel.alt_msl_mm[idx]
-        out["eph"] = 80
-        out["epv"] = 120
-        # build()'s _u16(round(x)): numpy rounds half to even, as round() does
-        out["vel"] = np.clip(np.round(tel.groundspeed_mps[idx] * 100.0), 0, 65535)
-        out["cog"] = tel.cog_cdeg[idx]
-        out["satellites_visible"] = 12
-    elif msgid == M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT:
-        out["nav_roll"] = tel.nav_roll_deg[idx]
-        out["nav_pitch"] = tel.nav_pitch_deg[idx]
-        out["nav_bearing"] = tel.nav_bearing_deg[idx]
-        out["target_bearing"] = tel.nav_bearing_deg[idx]
-        out["aspd_error"] = tel.aspd_error_mps[idx]
-    elif msgid == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
-        s = tel.servo_us[idx]
-        out["time_usec"] = (tel.time_boot_ms * 1000) & 0xFFFFFFFF
-        out["servo1_raw"] = s[:, 0]
-        out["servo2_raw"] = s[:, 1]
-        out["servo3_raw"] = s[:, 2]
-    elif msgid == M.MAVLINK_MSG_ID_BATTERY_STATUS:
-        out["battery_function"] = M.MAV_BATTERY_FUNCTION_ALL
-        out["type"] = M.MAV_BATTERY_TYPE_LIPO
-        out["temperature"] = 32767
-        out["voltages"] = [12600] + [65535] * 9
-        out["current_battery"] = -1
-        out["current_consumed"] = -1
-        out["energy_consumed"] = np.minimum(tel.energy_hj[idx], 2**31 - 1)
-        out["battery_remaining"] = -1
-    else:
+    fields = _FIELDS.get(msgid)
+    if fields is None:
         raise ValueError(f"no fleet payload for message {msgid}")
+    t_ms = tel.time_boot_ms & 0xFFFFFFFF
+    for name, fn in fields:
+        out[name] = fn(tel, idx, t_ms)
 
 
 def position_payloads(time_boot_ms: int, f: HasPositionFields, idx: IntArray,
                       out: StructArray) -> None:
     """GLOBAL_POSITION_INT payloads of aircraft idx: global_position_int()'s fields."""
-    v = f.vel_cms[idx]
-    out["time_boot_ms"] = time_boot_ms
-    out["lat"] = f.lat_e7[idx]
-    out["lon"] = f.lon_e7[idx]
-    out["alt"] = f.alt_msl_mm[idx]
-    out["relative_alt"] = f.rel_alt_mm[idx]
-    out["vx"] = v[:, 0]
-    out["vy"] = v[:, 1]
-    out["vz"] = v[:, 2]
-    out["hdg"] = f.hdg_cdeg[idx]
+    for name, fn in _POSITION:
+        out[name] = fn(f, idx, time_boot_ms)
 
 
 def build_adsb(intr: IntruderTelemetry, k: int) -> Message:
