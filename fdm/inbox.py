@@ -88,7 +88,7 @@ class Inbox:
                 if isinstance(item, _Plain):
                     if v.index in self._waiting:
                         self.flush()  # its earlier setpoint of this read flies first
-                    if v.velocity_arrived(item.t_ms, item.sender):
+                    if v.velocity_arrived(link, item.t_ms, item.sender):
                         self._index.append(v.index)
                         self._velocity.append(item.v_ned_mps)
                         self._waiting.add(v.index)

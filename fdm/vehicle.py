@@ -21,7 +21,7 @@ Interface:
         .datagram(link, data, addr)       # handle each: parse, admit (fdm/auth.py), act
         .read(link) -> iterator of (data, addr)    # poll's reading, bounds included
         .arrived(link, addr, bad, decoded) -> bool # datagram's bookkeeping; .receive(msg, ...)
-        .plain_setpoints, .velocity_arrived(t_ms, sender) -> bool   # for fdm/inbox.py
+        .plain_setpoints, .velocity_arrived(link, t_ms, sender) -> bool   # for fdm/inbox.py
     velocity_as_sent(frame, type_mask)    # a setpoint's velocity flown as it is (ints, arrays)
         .release_uplink()                 # end of period: the faulted agent link delivers
         .send_due(t_us, tel)              # streamed telemetry due now, then queued STATUSTEXTs
@@ -133,6 +133,8 @@ class Link(StreamSchedule):
         if lockstep and name == "agent":
             # the tick marker already carries SYSTEM_TIME every tick on the agent link
             self.interval_us[STREAM_INDEX[M.MAVLINK_MSG_ID_SYSTEM_TIME]] = -1
+        # setpoints on it answer tick markers (Vehicle.late_answer)
+        self.answers_ticks = lockstep and name == "agent"
         self._queued: list[bytes] = []  # frames for self.dests, sent as one datagram by flush()
         self._queued_len = 0
 
@@ -387,13 +389,24 @@ class Vehicle:
         no signing to check, no link faults to delay them."""
         return not self.auth.signing and self.uplink is None
 
-    def velocity_arrived(self, t_ms: int, sender: tuple[int, int]) -> bool:
+    def velocity_arrived(self, link: Link, t_ms: int, sender: tuple[int, int]) -> bool:
         """What _receive and _handle do with an admitted SET_POSITION_TARGET_LOCAL_NED
-        addressed to this vehicle, short of flying it, for fdm/inbox.py: the lockstep answer,
-        then the sender's time order. True: its velocity is to be flown as sent (the caller
-        has checked velocity_as_sent)."""
+        addressed to this vehicle, short of flying it, for fdm/inbox.py: a late answer
+        dropped, the lockstep answer, then the sender's time order. True: its velocity is to
+        be flown as sent (the caller has checked velocity_as_sent)."""
+        if self.late_answer(link, t_ms):
+            return False
         self.control.answer_ms[self.index] = t_ms
         return self._in_order(sender, t_ms)
+
+    def late_answer(self, link: Link, t_ms: int) -> bool:
+        """Lockstep: a setpoint on the agent link stamped before the tick now waited for
+        repeats an answer already taken (an agent answers a resent marker again, and a loaded
+        host may send that repeat late). It is dropped whole: not the answer, not flown, not
+        counted. Whether it lands before or after the next answer depends on wall time, so
+        taking it (answer_ms set back, a rejection counted in SYS_STATUS) would make a
+        lockstep flight's GCS stream depend on the machine's load."""
+        return link.answers_ticks and t_ms < self.core.time_boot_ms
 
     def _in_order(self, sender: tuple[int, int], t_ms: int) -> bool:
         if t_ms < self._setpoint_ms.get(sender, -1):
@@ -411,6 +424,8 @@ class Vehicle:
             return
         setpoint = msg.get_type() in _SETPOINTS
         if setpoint and getattr(msg, "target_system", None) == self.sysid:
+            if self.late_answer(link, int(msg.time_boot_ms)):
+                return
             # the lockstep answer: taken on arrival, before any simulated link fault
             self.control.answer_ms[self.index] = int(msg.time_boot_ms)
         if setpoint and self.uplink is not None and link is self.agent:

@@ -110,6 +110,15 @@ class MavClient:
         self.sock.sendto(bytes(msg.pack(self.encoder)), addr)
         self.encoder.seq = (self.encoder.seq + 1) % 256
 
+    def send_together(self, msgs: Sequence[Message], sysid: int) -> None:
+        """Several frames in one datagram, as an agent sends a tick's requests with its
+        answer."""
+        frames = []
+        for msg in msgs:
+            frames.append(bytes(msg.pack(self.encoder)))
+            self.encoder.seq = (self.encoder.seq + 1) % 256
+        self.sock.sendto(b"".join(frames), self.peers[sysid])
+
     def send_raw(self, data: bytes, sysid: int) -> None:
         self.sock.sendto(data, self.peers[sysid])
 

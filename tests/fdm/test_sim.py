@@ -216,8 +216,16 @@ def test_failsafe_and_recovery(fdm: Start, autopilot: str) -> None:
     assert mode_of(hb) == MODE_GUIDED and hb.system_status == M.MAV_STATE_ACTIVE
 
 
-def _lockstep_run(tmp_path: object, seconds: float) -> bytes:
-    """One lockstep fdm run answered by a scripted client; returns the GCS byte stream."""
+def _scripted_answer(sysid: int, t_ms: int) -> M.MAVLink_message:
+    turn = 0.3 * sysid * math.sin(t_ms / 1000.0)
+    return velocity_setpoint(sysid, t_ms, 18 * math.cos(0.8 + turn),
+                             18 * math.sin(0.8 + turn), 0.2)
+
+
+def _lockstep_run(tmp_path: object, seconds: float, late_repeats: bool = False) -> bytes:
+    """One lockstep fdm run answered by a scripted client; returns the GCS byte stream.
+    ``late_repeats``: after every 10th answer the client also sends its previous answer
+    again, as a loaded agent host answering a resent marker would, late."""
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     gcs.setblocking(False)
@@ -257,15 +265,18 @@ def _lockstep_run(tmp_path: object, seconds: float) -> bytes:
                         if msg.get_type() != "SYSTEM_TIME" or msg.get_srcSystem() != sysid:
                             continue
                         t = msg.time_boot_ms
-                        turn = 0.3 * sysid * math.sin(t / 1000.0)
-                        c.send(velocity_setpoint(sysid, t, 18 * math.cos(0.8 + turn),
-                                                 18 * math.sin(0.8 + turn), 0.2), sysid)
+                        answer = [_scripted_answer(sysid, t)]
                         if sysid not in guided:
                             # the generic request (GUIDED_ENABLED) after the setpoint:
-                            # OFFBOARD on the default PX4 vehicle
+                            # OFFBOARD on the default PX4 vehicle. In the answer's datagram,
+                            # as the agents send it: a later datagram may be read before or
+                            # after the tick ends, depending on wall time
                             guided.add(sysid)
-                            c.send(M.MAVLink_set_mode_message(
-                                sysid, M.MAV_MODE_FLAG_GUIDED_ENABLED, 0), sysid)
+                            answer.append(M.MAVLink_set_mode_message(
+                                sysid, M.MAV_MODE_FLAG_GUIDED_ENABLED, 0))
+                        c.send_together(answer, sysid)
+                        if late_repeats and t >= 100 and t % 500 == 0:
+                            c.send(_scripted_answer(sysid, t - 50), sysid)
         time.sleep(0.05)
         with_data = True
         while with_data:
@@ -298,6 +309,17 @@ def test_lockstep_is_deterministic(tmp_path: object) -> None:
     assert MODE_GUIDED in modes  # the scripted agents really flew it
     last = max(m.time_boot_ms for m in msgs if m.get_type() == "GLOBAL_POSITION_INT")
     assert last >= 3900
+
+
+def test_a_late_repeated_answer_leaves_a_lockstep_flight_unchanged(tmp_path: object) -> None:
+    """A setpoint stamped with a tick already answered (a resent marker answered again, sent
+    late by a loaded host) is not the answer to the current tick and is not counted: the GCS
+    stream is byte for byte the flight without it. Before, it set the answer back (a 0.5 s
+    wait for a resent marker) and counted a rejected setpoint in SYS_STATUS."""
+    plain = _lockstep_run(tmp_path, 3.0)
+    repeated = _lockstep_run(tmp_path, 3.0, late_repeats=True)
+    assert len(plain) > 5_000
+    assert repeated == plain
 
 
 def test_lockstep_timeout_names_silent_sysids() -> None:
