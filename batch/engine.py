@@ -83,6 +83,7 @@ class BatchConfig:
     output: str = "velocity"  # velocity | attitude
     duration_s: float | None = None  # None: the scenario's
     autopilot: str = DEFAULT_AUTOPILOT  # the vehicles' convention, as fdm --autopilot
+    threads: int = 1  # the physics' (fdm.loops InnerLoops.threads): >1 owning the cores
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,7 @@ class BatchFlight:
         self.cfg = cfg
         self.encoding = ENCODINGS[cfg.autopilot]
         self.core = core = FleetCore(sc, rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
+        core.loops.threads = cfg.threads
         self.sysids = core.sysids
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
         topology = topology_for(sc, get_method(cfg.method))

@@ -100,7 +100,9 @@ class RunStack:
     """R runs of one scenario and method, flown together (module doc)."""
 
     def __init__(self, scenarios: Sequence[Scenario], method: str, duration_s: float,
-                 autopilot: str = DEFAULT_AUTOPILOT) -> None:
+                 autopilot: str = DEFAULT_AUTOPILOT, threads: int = 1) -> None:
+        """``threads``: the physics' (fdm.loops InnerLoops.threads): more than 1 only where
+        this stack has the process's cores to itself."""
         if not scenarios:
             raise ValueError("a run stack needs at least one run")
         base = scenarios[0]
@@ -118,6 +120,7 @@ class RunStack:
         self.encoding = ENCODINGS[autopilot]
         self.core = core = FleetCore(self._merged(), loss=0.0, latency_ms=0.0,
                                      rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
+        core.loops.threads = threads
         params = {p: float(np.float32(core.params.get(0, found)))
                   for p in _LIMIT_PARAMS if (found := core.params.index_of(p)) is not None}
         self.agents = VectorAgents(base, method, r, Limits.from_params(params), params)

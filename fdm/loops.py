@@ -5,7 +5,9 @@ Interface: ``PidGains``, ``LoopGains``, ``TABLE2_GAINS``, ``TUNED_GAINS``, ``Com
 period), ``update(state, cmd, dt_s, targets=None) -> Actuators`` (one substep),
 ``fly(state, cmd, dt_s, substeps, disarmed, wind, targets=None) -> (state, actuators)``
 (FleetCore's control period: substeps x (update, disarmed throttle 0, fdm.model.step) in one
-compiled call, bit for bit those calls), ``reset(mask)``, ``compile_kernels()`` (compile or
+compiled call, bit for bit those calls; with ``loops.threads`` > 1 and at least
+PARALLEL_FROM_AIRCRAFT aircraft, the fleet split into that many slices flown on numba's
+threads, bit for bit the same), ``reset(mask)``, ``compile_kernels()`` (compile or
 load fly's kernel before a flight), and the last commands actually flown (``last_roll_cmd_rad``,
 ``last_pitch_cmd_rad``, ``last_heading_cmd_rad``, ``last_airspeed_cmd_mps``) for
 NAV_CONTROLLER_OUTPUT; ``prime(state, cmd)`` sets them before the first update (else they
@@ -25,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -51,7 +54,7 @@ from fdm.model import (
 )
 from scenarios.fastnp import clip, clip_ufunc
 from scenarios.frames import wrap_pi
-from scenarios.kernels import clip_keep, jit, pid_element, pid_reset_element
+from scenarios.kernels import clip_keep, jit, jit_parallel, pid_element, pid_reset_element
 from scenarios.pid import PidBank, PidLimits
 
 FloatArray = NDArray[np.float64]
@@ -239,11 +242,36 @@ def fly_fleet(x: FloatArray, pos: FloatArray, tg: FloatArray, mem: FloatArray,
         step_fleet(c, pos, x, act, wind, pos, x)
 
 
+# Each aircraft's loops and physics read only its own columns, so slices of the fleet can be
+# flown on several threads with the same bits. Below this many aircraft a thread's wake-up
+# costs more than its half of the work.
+PARALLEL_FROM_AIRCRAFT = 2048
+
+
+@jit_parallel
+def fly_fleet_sliced(x: FloatArray, pos: FloatArray, tg: FloatArray, mem: FloatArray,
+                     has_prev: BoolArray, gains: FloatArray, wrap: BoolArray,
+                     roll_pd: FloatArray, c: FloatArray, wind: FloatArray,
+                     disarmed: BoolArray, substeps: int, act: FloatArray, last: FloatArray,
+                     slices: int) -> None:
+    """fly_fleet on ``slices`` contiguous slices of the fleet, in parallel (prange)."""
+    n = x.shape[1]
+    for k in numba.prange(slices):
+        a, b = k * n // slices, (k + 1) * n // slices
+        w = wind if wind.shape[0] == 1 else wind[a:b]
+        fly_fleet(x[:, a:b], pos[a:b], tg[:, a:b], mem[:, :, a:b], has_prev[:, a:b], gains,
+                  wrap, roll_pd, c, w, disarmed[a:b], substeps, act[:, a:b], last[:, a:b])
+
+
 @dataclass
 class InnerLoops:
     n: int
     gains: LoopGains = field(default_factory=TABLE2_GAINS.copy)
     airframe: Airframe = DEFAULT_AIRFRAME
+    # fly's threads: 1 unless the caller owns the process's cores (one batch flight; not a
+    # sweep's workers, which already fill them, nor Dask's threads: numba's default thread
+    # pool must not be entered by two threads at once)
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if self.n < 1:
@@ -373,9 +401,13 @@ class InnerLoops:
         x = pack_state(state).copy()  # flown in place
         pos = np.array(state.pos_ned_m, dtype=np.float64, order="C")
         act, last = np.zeros((3, n)), np.empty((4, n))
-        fly_fleet(x, pos, tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
-                  model_constants(self.airframe, float(dt_s)), wind_rows(wind_ned_mps),
-                  np.asarray(disarmed, dtype=np.bool_), int(substeps), act, last)
+        args = (x, pos, tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
+                model_constants(self.airframe, float(dt_s)), wind_rows(wind_ned_mps),
+                np.asarray(disarmed, dtype=np.bool_), int(substeps), act, last)
+        if self.threads > 1 and n >= PARALLEL_FROM_AIRCRAFT:
+            fly_fleet_sliced(*args, self.threads)
+        else:
+            fly_fleet(*args)
         if substeps > 0:
             self._set_last(last)
         return unpack_state(pos, x), unpack_actuators(act)

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 
 
 def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
-    from gcs_tools.run import RunResult
+    from gcs_tools.run import RunResult, usable_cores
 
     scenario = load_scenario(str(scenario_path))
     as_tlog = mavlink_limit_error(scenario.drone_ids) is None
@@ -49,7 +49,7 @@ def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
     positions = None if as_tlog else PositionRecord()
     try:
         flight = BatchFlight(BatchConfig(scenario, cfg.method, cfg.output, cfg.duration_s,
-                                         cfg.autopilot),
+                                         cfg.autopilot, threads=usable_cores()),
                              recorder.datagram if recorder is not None else None, positions)
         flight.run()
         agent_summary.record(cfg.out_dir, [
@@ -72,12 +72,13 @@ def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
 def _fly_stack(cfg: RunConfig, scenario: Scenario) -> RunResult:
     """A fleet beyond 255 sysids that agent/vector.py covers: one run stack (batch/stack.py),
     vectorized over the fleet; it records what flight.npz holds (GLOBAL_POSITION_INT)."""
-    from gcs_tools.run import RunResult
+    from gcs_tools.run import RunResult, usable_cores
 
     result = RunResult(out_dir=cfg.out_dir, tlog=cfg.out_dir / "flight.npz")
     started = time.monotonic()
     try:
-        stack = RunStack([scenario], cfg.method, cfg.duration_s or scenario.duration_s)
+        stack = RunStack([scenario], cfg.method, cfg.duration_s or scenario.duration_s,
+                         threads=usable_cores())
         fly_one_run_stack(stack, cfg.out_dir)
     except KeyboardInterrupt:
         result.interrupted = True

@@ -17,7 +17,6 @@ Interface: ``run_batch_benchmarks(sizes, sweep_runs, as_json) -> int``
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -85,9 +84,10 @@ def bench_sweep(runs: int, sim_s: float, method: str = "improved") -> BatchBench
     """``fsitl compare --engine batch`` of ``runs`` paper runs, reports included: every
     method flies as run stacks (batch/stack.py; ORCA's and CBF's solvers per agent)."""
     from gcs_tools.compare import compare
+    from gcs_tools.run import usable_cores
     from scenarios import load_scenario
 
-    jobs = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2
+    jobs = usable_cores()
     with tempfile.TemporaryDirectory(prefix="fsitl-bench-sweep-") as tmp:
         w0, c0 = time.perf_counter(), time.process_time()
         compare(load_scenario("paper_three_drones"), [method], runs, 0, Path(tmp),
@@ -103,13 +103,14 @@ def bench_stack_grid(n: int, sim_s: float) -> BatchBench:
     """One n-drone grid (range topology, consensus guidance) as a one-run stack: the agents
     vectorized over the fleet (agent/vector.py), as `fsitl run --engine batch` flies it."""
     from batch.stack import RunStack
+    from gcs_tools.run import usable_cores
     from scenarios.loader import parse_scenario
 
     t0 = time.perf_counter()
     data = yaml.safe_load(grid_yaml(n))
     data["guidance"] = "consensus"
     scenario = parse_scenario(data, source=f"grid {n}")
-    stack = RunStack([scenario], "improved", sim_s)
+    stack = RunStack([scenario], "improved", sim_s, threads=usable_cores())
     setup = time.perf_counter() - t0
     w0, c0 = time.perf_counter(), time.process_time()
     result = stack.run()
@@ -128,7 +129,7 @@ def bench_run_with_report(n: int, sim_s: float) -> BatchBench:
 
     from batch.stack import RunStack
     from gcs_tools.batch_run import fly_one_run_stack
-    from gcs_tools.run import RunConfig, RunResult, finish
+    from gcs_tools.run import RunConfig, RunResult, finish, usable_cores
     from scenarios.loader import parse_scenario
 
     with tempfile.TemporaryDirectory(prefix="fsitl-bench-run-") as tmp:
@@ -136,7 +137,7 @@ def bench_run_with_report(n: int, sim_s: float) -> BatchBench:
         t0 = time.perf_counter()
         scenario = parse_scenario(yaml.safe_load(grid_yaml(n)), source=f"grid {n}")
         scenario = scenario.model_copy(update={"duration_s": sim_s})
-        stack = RunStack([scenario], "improved", sim_s)
+        stack = RunStack([scenario], "improved", sim_s, threads=usable_cores())
         setup = time.perf_counter() - t0
         w0, c0 = time.perf_counter(), time.process_time()
         tlog = fly_one_run_stack(stack, out)

@@ -172,9 +172,15 @@ def default_agents_per_process(n_drones: int, cores: int | None = None) -> int:
     if n_drones <= ONE_PER_PROCESS_MAX:
         return 1
     if cores is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
+        cores = usable_cores()
     return max(1, math.ceil(n_drones / (HOSTS_PER_CORE * cores)))
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the OS says)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def agent_hosts(ids: list[int], per_process: int) -> dict[str, list[int]]:

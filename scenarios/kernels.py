@@ -18,8 +18,9 @@ and the PID law of scenarios.pid (whose memory layout M_* / G_* it uses):
 (one sample of loop r for aircraft i), ``pid_reset_element(mem, has_prev, r, i)``,
 ``bank_update(...)`` (pid_element over every row and aircraft, PidBank.update's kernel).
 
-``jit`` is the one decorator the kernels use: ``njit(cache=True)`` (no fastmath: no FMA
-contraction or reassociation, so a*b + c is two roundings as numpy does it). Compiled code is
+``jit`` is the one decorator the kernels use (``jit_parallel`` its prange form):
+``njit(cache=True)`` (no fastmath: no FMA contraction or reassociation, so a*b + c is two
+roundings as numpy does it). Compiled code is
 cached beside the sources, or where numba falls back to when that is not writable
 (NUMBA_CACHE_DIR, else the user's cache directory); ``tests/scenarios/test_kernels.py``
 checks these against numpy.
@@ -52,6 +53,11 @@ F = TypeVar("F", bound=Callable[..., Any])
 def jit(fn: F) -> F:
     """numba.njit(cache=True), typed for mypy: the compiled function keeps fn's signature."""
     return cast(F, numba.njit(cache=True)(fn))
+
+
+def jit_parallel(fn: F) -> F:
+    """jit with parallel=True: ``numba.prange`` loops run on numba's thread pool."""
+    return cast(F, numba.njit(cache=True, parallel=True)(fn))
 
 
 _PI = math.pi

@@ -12,7 +12,14 @@ from numpy.typing import NDArray
 
 from fdm import analysis
 from fdm.airframe import DEFAULT_AIRFRAME
-from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, LoopGains
+from fdm.loops import (
+    PARALLEL_FROM_AIRCRAFT,
+    TABLE2_GAINS,
+    TUNED_GAINS,
+    Commands,
+    InnerLoops,
+    LoopGains,
+)
 from fdm.model import FleetState, initial_state, step
 from scenarios.frames import wrap_pi
 from scenarios.pid import PidBank, VectorPid
@@ -275,16 +282,19 @@ def test_pid_bank_rows_give_the_bits_of_vector_pids(n: int) -> None:
             pids[2].reset(mask)
 
 
-@pytest.mark.parametrize("n", [3, 300])
-def test_fly_is_the_loop_of_update_and_step(n: int) -> None:
+@pytest.mark.parametrize(("n", "threads"),
+                         [(3, 1), (300, 1), (PARALLEL_FROM_AIRCRAFT + 5, 2)])
+def test_fly_is_the_loop_of_update_and_step(n: int, threads: int) -> None:
     # FleetCore's period (InnerLoops.fly, one compiled call) against the substeps it stands
-    # for, through attitude-mode aircraft, disarmed ones, wind, saturation and a stall
+    # for, through attitude-mode aircraft, disarmed ones, wind, saturation and a stall; on
+    # two threads, slices of a fleet with a wind of its own per aircraft
     rng = np.random.default_rng(9)
     s0 = initial_state(rng.uniform(-100, 100, (n, 3)), rng.uniform(-3, 3, n),
                        rng.uniform(8, 30, n), AF)
     a, b = InnerLoops(n, TABLE2_GAINS.copy(), AF), InnerLoops(n, TABLE2_GAINS.copy(), AF)
+    a.threads = threads
     sa, sb = s0, s0.copy()
-    wind = np.array([2.0, -1.0, 0.3])
+    wind = np.array([2.0, -1.0, 0.3]) if threads == 1 else rng.uniform(-3, 3, (n, 3))
     for period in range(40):
         cmd = Commands(attitude_mode=rng.random(n) < 0.3,
                        airspeed_mps=rng.uniform(5, 40, n), pitch_rad=rng.uniform(-0.6, 0.6, n),
