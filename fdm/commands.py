@@ -1,11 +1,11 @@
 """The vehicle's mode and go-to commands: MAVLink requests -> FleetCore calls -> MAV_RESULT.
 
-One concern: reading MAV_CMD_DO_SET_MODE, SET_MODE and MAV_CMD_DO_REPOSITION (from
-COMMAND_LONG or COMMAND_INT alike) in the vehicle's autopilot encoding, and answering the
-result that tells what happened: ACCEPTED only with the effect, DENIED for what cannot be
-requested, UNSUPPORTED for a mode or frame the vehicle does not have, TEMPORARILY_REJECTED
-for OFFBOARD without a recent setpoint (fdm.core ModeRules). Free of sockets: fdm/vehicle.py
-calls these with the message's fields and sends the ACK.
+One concern: reading MAV_CMD_DO_SET_MODE, SET_MODE, MAV_CMD_NAV_RETURN_TO_LAUNCH and
+MAV_CMD_DO_REPOSITION (from COMMAND_LONG or COMMAND_INT alike) in the vehicle's autopilot
+encoding, and answering the result that tells what happened: ACCEPTED only with the
+effect, DENIED for what cannot be requested, UNSUPPORTED for a mode or frame the vehicle does
+not have, TEMPORARILY_REJECTED for OFFBOARD without a recent setpoint (fdm.core ModeRules).
+Free of sockets: fdm/vehicle.py calls these with the message's fields and sends the ACK.
 
 Interface:
     set_mode(core, index, encoding, base_mode, custom, sub=0, mission=None) -> MAV_RESULT
@@ -13,6 +13,7 @@ Interface:
     CommandArgs(param1..param4, x, y, z, frame, is_int)   # a COMMAND_LONG / COMMAND_INT's
     CommandArgs.of(msg)
     reposition(core, index, args) -> MAV_RESULT
+    return_to_launch(core, index) -> MAV_RESULT  # RTL, as its mode request selects it
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm.core import FleetCore, MissionPlan
 from fdm.goto import DEFAULT_LOITER_RADIUS_M
 from scenarios import frames
-from scenarios.links import MODE_MISSION
+from scenarios.links import MODE_MISSION, MODE_RTL
 from scenarios.modes import Encoding
 from scenarios.route import Route
 
@@ -46,6 +47,12 @@ def set_mode(core: FleetCore, index: int, encoding: Encoding, base_mode: int, cu
     if mode == MODE_MISSION:
         core.plans[index] = None if mission is None else mission_plan(mission)
     return core.request_mode(index, mode)  # FAILSAFE: DENIED (it cannot be requested)
+
+
+def return_to_launch(core: FleetCore, index: int) -> int:
+    """MAV_CMD_NAV_RETURN_TO_LAUNCH (no parameters): RTL (fdm.core: home at the altitude
+    flown, then circle it)."""
+    return core.request_mode(index, MODE_RTL)
 
 
 def mission_plan(route: Route) -> MissionPlan:

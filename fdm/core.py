@@ -63,6 +63,7 @@ from scenarios.links import (
     MODE_HOLD,
     MODE_MISSION,
     MODE_NAMES,
+    MODE_RTL,
     PHYSICS_DT_S,
     SIM_EPOCH_US,
 )
@@ -451,10 +452,10 @@ class FleetCore:
             return
         tel = self.telemetry
         c.goto_active[i] = False  # a go-to ends with any mode change (reposition sets it after)
-        if mode in (MODE_HOLD, MODE_FAILSAFE):
+        if mode in (MODE_HOLD, MODE_FAILSAFE, MODE_RTL):
             c.hold_heading_rad[i] = tel.yaw_rad[i]
             c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
-        if mode == MODE_GUIDED and old == MODE_HOLD:
+        if mode == MODE_GUIDED and old in (MODE_HOLD, MODE_RTL):
             # until the first setpoint arrives, guided keeps the current course and speed
             c.sp_attitude[i] = False
             c.sp_heading_rad[i] = tel.yaw_rad[i]
@@ -479,6 +480,9 @@ class FleetCore:
         window = self.rules.offboard_window_s
         if mode == MODE_MISSION:
             return self._start_mission(i)
+        if mode == MODE_RTL:
+            self._start_return(i)
+            return int(M.MAV_RESULT_ACCEPTED)
         if mode not in (MODE_HOLD, MODE_GUIDED):
             return int(M.MAV_RESULT_DENIED)
         if mode == MODE_GUIDED and old == MODE_FAILSAFE and not self.rules.failsafe_holds:
@@ -504,6 +508,19 @@ class FleetCore:
         plan.index = 0
         self._aim(i, plan)
         return int(M.MAV_RESULT_ACCEPTED)
+
+    def _start_return(self, i: int) -> None:
+        """RTL: home (the NED origin) at the altitude flown, then circle it at the default
+        loiter radius, cruise speed. (PX4 would first climb to RTL_RETURN_ALT; fsitl flies
+        formations at their altitude, and a climb is the pilot's to ask for.)"""
+        if int(self.control.mode[i]) == MODE_RTL:
+            return
+        self.set_mode(i, MODE_RTL, "request")
+        c = self.control
+        c.goto_active[i] = True
+        c.goto_ne_m[i] = 0.0
+        c.goto_radius_m[i] = DEFAULT_LOITER_RADIUS_M
+        c.goto_speed_mps[i] = math.nan
 
     def _aim(self, i: int, plan: MissionPlan) -> None:
         """MISSION steers with the go-to's law, to the plan's current point."""

@@ -82,6 +82,8 @@ MAX_DATAGRAM_BYTES = 8192
 MAX_READS_PER_POLL = 512  # a flooded socket yields to the others and to the clock:
 MAX_POLL_S = 0.005  # after this many datagrams or this long, whichever comes first
 _SETPOINTS = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
+# commands that change the mode or the point flown to (fdm/commands.py), LONG or INT alike
+_MODE_COMMANDS = (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)
 MAX_PROTOCOL_EVENTS = 16  # queued STATUSTEXTs a vehicle's protocol may add before a send
 MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed senders cannot
 # turn every telemetry packet into hundreds of sends
@@ -503,7 +505,7 @@ class Vehicle:
         t_us = self.core.t_us
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             self.set_armed(msg.param1 >= 0.5)
-        elif cmd in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION):
+        elif cmd in _MODE_COMMANDS:
             result = self._mode_command(cmd, commands.CommandArgs.of(msg))
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not math.isfinite(msg.param2) or not link.set_interval(
@@ -549,7 +551,7 @@ class Vehicle:
         only (UNSUPPORTED here, as MAVLink has it)."""
         cmd = int(msg.command)
         result = M.MAV_RESULT_UNSUPPORTED
-        if cmd in (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_REPOSITION):
+        if cmd in _MODE_COMMANDS:
             result = self._mode_command(cmd, commands.CommandArgs.of(msg))
         link.reply(self._ack(cmd, result, msg), addr)
 
@@ -557,6 +559,8 @@ class Vehicle:
     def _mode_command(self, cmd: int, args: commands.CommandArgs) -> int:
         if cmd == M.MAV_CMD_DO_REPOSITION:
             return commands.reposition(self.core, self.index, args)
+        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return commands.return_to_launch(self.core, self.index)
         if not all(math.isfinite(p) for p in (args.param1, args.param2, args.param3)):
             return int(M.MAV_RESULT_DENIED)
         return commands.set_mode(self.core, self.index, self.ctx.encoding, int(args.param1),

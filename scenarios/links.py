@@ -28,8 +28,9 @@ MODE_HOLD: Final = 1
 MODE_GUIDED: Final = 2
 MODE_FAILSAFE: Final = 3
 MODE_MISSION: Final = 4  # the vehicle flies its stored mission itself (PX4's AUTO / MISSION)
+MODE_RTL: Final = 5  # return to launch: home at the altitude flown, then circle it (AUTO / RTL)
 MODE_NAMES: Final = {MODE_HOLD: "HOLD", MODE_GUIDED: "GUIDED", MODE_FAILSAFE: "FAILSAFE",
-                     MODE_MISSION: "MISSION"}
+                     MODE_MISSION: "MISSION", MODE_RTL: "RTL"}
 
 # Parameters the vehicle serves (<= 16 characters, MAVLink's limit).
 PARAM_NAMES: Final = (

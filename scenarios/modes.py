@@ -1,17 +1,19 @@
 """Flight modes on the wire: how each autopilot convention encodes fsitl's modes.
 
-fsitl's vehicle has four modes (scenarios.links MODE_HOLD / GUIDED / FAILSAFE / MISSION).
+fsitl's vehicle has five modes (scenarios.links MODE_HOLD / GUIDED / FAILSAFE / MISSION /
+RTL).
 A HEARTBEAT carries them in the encoding of the autopilot it names, and a mode request
 (MAV_CMD_DO_SET_MODE, SET_MODE) is read in the vehicle's encoding. Both ends (the fdm's
 vehicle, the agent, the ground tools that decode heartbeats) use this one module.
 
 - ``px4`` (MAV_AUTOPILOT_PX4, the default): PX4's px4_custom_mode.h layout, main mode in
   bits 16-23 and sub mode in bits 24-31 of custom_mode. HOLD is AUTO / LOITER, GUIDED is
-  OFFBOARD, MISSION is AUTO / MISSION. A failsafe is PX4's: the vehicle leaves OFFBOARD for
-  AUTO / LOITER, and system_status CRITICAL tells the failsafe hold from a requested one.
+  OFFBOARD, MISSION is AUTO / MISSION, RTL is AUTO / RTL. A failsafe is PX4's: the vehicle
+  leaves OFFBOARD for AUTO / LOITER, and system_status CRITICAL tells the failsafe hold from
+  a requested one.
   DO_SET_MODE carries main and sub mode in param2 / param3 (as MAVSDK, MAVProxy and
   QGroundControl send it); SET_MODE carries the whole custom_mode.
-- ``generic`` (MAV_AUTOPILOT_GENERIC): fsitl's own numbers, custom_mode 1 / 2 / 3 / 4.
+- ``generic`` (MAV_AUTOPILOT_GENERIC): fsitl's own numbers, custom_mode 1 / 2 / 3 / 4 / 5.
 
 Either way, a request without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED selects GUIDED when
 MAV_MODE_FLAG_GUIDED_ENABLED is set and HOLD otherwise (the generic MAVLink request).
@@ -33,7 +35,14 @@ import argparse
 from dataclasses import dataclass
 from typing import Final
 
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION, MODE_NAMES
+from scenarios.links import (
+    MODE_FAILSAFE,
+    MODE_GUIDED,
+    MODE_HOLD,
+    MODE_MISSION,
+    MODE_NAMES,
+    MODE_RTL,
+)
 
 # MAVLink common.xml values, repeated so that decoding a heartbeat needs no pymavlink import
 MAV_AUTOPILOT_GENERIC: Final = 0
@@ -49,6 +58,7 @@ PX4_MAIN_AUTO: Final = 4
 PX4_MAIN_OFFBOARD: Final = 6
 PX4_SUB_AUTO_LOITER: Final = 3
 PX4_SUB_AUTO_MISSION: Final = 4
+PX4_SUB_AUTO_RTL: Final = 5
 
 AUTOPILOTS: Final = ("px4", "generic")
 DEFAULT_AUTOPILOT: Final = "px4"
@@ -64,8 +74,9 @@ _PX4_MODES: Final = {
     MODE_GUIDED: (PX4_MAIN_OFFBOARD, 0),
     MODE_MISSION: (PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION),
     MODE_FAILSAFE: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+    MODE_RTL: (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
 }
-_FROM_PX4: Final = {_PX4_MODES[m]: m for m in (MODE_HOLD, MODE_GUIDED, MODE_MISSION)}
+_FROM_PX4: Final = {_PX4_MODES[m]: m for m in (MODE_HOLD, MODE_GUIDED, MODE_MISSION, MODE_RTL)}
 
 
 @dataclass(frozen=True)
@@ -90,7 +101,7 @@ class Encoding:
             return flags | FLAG_AUTO_ENABLED | FLAG_GUIDED_ENABLED
         if mode in (MODE_GUIDED, MODE_FAILSAFE):
             flags |= FLAG_GUIDED_ENABLED
-        if mode == MODE_MISSION:
+        if mode in (MODE_MISSION, MODE_RTL):
             flags |= FLAG_AUTO_ENABLED
         return flags
 
@@ -130,8 +141,8 @@ def encoding_of(mav_autopilot: int) -> Encoding | None:
 
 def decode_heartbeat(autopilot: int, base_mode: int, custom_mode: int,
                      system_status: int) -> int | None:
-    """fsitl's mode of a vehicle's HEARTBEAT, None when it is none of HOLD / GUIDED /
-    FAILSAFE (another autopilot, or a PX4 mode fsitl does not have)."""
+    """fsitl's mode of a vehicle's HEARTBEAT, None when it is none of fsitl's modes (another
+    autopilot, or a PX4 mode fsitl does not have)."""
     enc = encoding_of(autopilot)
     if enc is None:
         return None
@@ -155,4 +166,4 @@ def add_autopilot_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autopilot", choices=AUTOPILOTS, default=DEFAULT_AUTOPILOT,
                         help="the vehicles' MAVLink identity and mode conventions: px4 "
                              "(MAV_AUTOPILOT_PX4, PX4 custom modes, OFFBOARD rules; default) "
-                             "or generic (fsitl's own modes 1 / 2 / 3)")
+                             "or generic (fsitl's own modes 1 to 5)")

@@ -17,7 +17,14 @@ from fdm import commands
 from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore, VelocityInput
 from fdm.goto import goto_course
 from scenarios import frames, load_scenario
-from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION
+from scenarios.links import (
+    CONTROL_PERIOD_S,
+    MODE_FAILSAFE,
+    MODE_GUIDED,
+    MODE_HOLD,
+    MODE_MISSION,
+    MODE_RTL,
+)
 from scenarios.modes import (
     ENCODINGS,
     MAV_AUTOPILOT_GENERIC,
@@ -49,7 +56,7 @@ def test_px4_encoding_is_px4_custom_mode_layout() -> None:
     assert GENERIC.custom_mode(MODE_FAILSAFE) == 3
 
 
-@pytest.mark.parametrize("mode", [MODE_HOLD, MODE_GUIDED, MODE_MISSION])
+@pytest.mark.parametrize("mode", [MODE_HOLD, MODE_GUIDED, MODE_MISSION, MODE_RTL])
 @pytest.mark.parametrize("enc", [PX4, GENERIC])
 def test_request_parse_and_heartbeat_decode_round_trip(enc: object, mode: int) -> None:
     assert enc is PX4 or enc is GENERIC
@@ -68,7 +75,8 @@ def test_generic_request_selects_guided_on_both_and_unknown_modes_are_none() -> 
     flag = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert PX4.parse(flag, 3, 0) is None  # POSCTL
     assert PX4.parse(flag, 4, 4) == MODE_MISSION  # AUTO / MISSION
-    assert PX4.parse(flag, 4, 5) is None  # AUTO / RTL
+    assert PX4.parse(flag, 4, 5) == MODE_RTL  # AUTO / RTL
+    assert PX4.parse(flag, 4, 6) is None  # AUTO / LAND
     assert PX4.parse(flag, 4, 0) is None
     assert PX4.parse(flag, 2) is None  # fsitl's old GUIDED number is PX4's ALTCTL
     assert GENERIC.parse(flag, 15) is None  # ArduPlane's GUIDED (MAVProxy's `mode GUIDED`)
@@ -203,6 +211,42 @@ def test_reposition_frames_and_set_mode_results() -> None:
     assert commands.set_mode(core, 0, GENERIC, flag, 15) == UNSUPPORTED
     core.apply([VelocityInput(0, (18.0, 0.0, 0.0))])
     assert commands.set_mode(core, 0, PX4, flag, 6, 0) == ACCEPTED
+
+
+@pytest.mark.parametrize("how", ["command", "px4 mode", "generic mode"])
+def test_rtl_flies_home_at_its_altitude_then_circles_it(how: str) -> None:
+    """MAV_CMD_NAV_RETURN_TO_LAUNCH, or the mode AUTO / RTL (PX4, 0x05040000) / 5
+    (generic): out of OFFBOARD, home reached at the altitude flown, circled at 80 m; setpoints
+    no longer fly it; OFFBOARD may be asked for again."""
+    core = _core(px4=how != "generic mode")
+    core.set_velocity(0, (0.0, 18.0, 0.0))  # east, away from home
+    assert core.request_mode(0, MODE_GUIDED) == ACCEPTED
+    for _ in range(40 * PERIODS_PER_S):
+        core.set_velocity(0, (0.0, 18.0, 0.0))
+        core.step()
+    flag = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if how == "command":
+        result = commands.return_to_launch(core, 0)
+    elif how == "px4 mode":
+        result = commands.set_mode(core, 0, PX4, flag, 4, 5)
+    else:
+        result = commands.set_mode(core, 0, GENERIC, flag, 5)
+    assert result == ACCEPTED and int(core.control.mode[0]) == MODE_RTL
+    assert core.events[0][-1] == (M.MAV_SEVERITY_INFO, "Mode RTL (request)")
+    alt0 = float(core.snapshot().rel_alt_m[0])
+    d0 = float(np.hypot(*core.state.pos_ned_m[0, :2]))
+    assert d0 > 700.0
+    dist = []
+    for _ in range(round(d0 / 18.0 + 120.0) * PERIODS_PER_S):
+        core.set_velocity(0, (0.0, 18.0, 0.0))  # an agent still streaming: not flown
+        core.step()
+        dist.append(float(np.hypot(*core.state.pos_ned_m[0, :2])))
+    assert int(core.control.mode[0]) == MODE_RTL  # no failsafe, no setpoint took it back
+    assert dist[40 * PERIODS_PER_S] < d0 - 500.0  # on its way home at about cruise
+    last = np.array(dist[-40 * PERIODS_PER_S:])
+    assert last.min() > 50.0 and last.max() < 120.0, (last.min(), last.max())  # circles ~80 m
+    assert abs(float(core.snapshot().rel_alt_m[0]) - alt0) < 3.0
+    assert core.request_mode(0, MODE_GUIDED) == ACCEPTED  # the pilot hands it back
 
 
 def test_mission_flies_the_stored_mission_point_by_point_then_circles_the_last() -> None:

@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from gcs_tools.ports import free_udp_port
 from scenarios import frames, load_scenario
-from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION
+from scenarios.links import MODE_FAILSAFE, MODE_GUIDED, MODE_HOLD, MODE_MISSION, MODE_RTL
 from scenarios.modes import decode_heartbeat
 
 from .conftest import FdmProcess, GcsRelay, wait_until
@@ -203,3 +203,63 @@ def test_mavproxy_shows_px4_mode_names_and_long_do_set_mode_works(
     console.wait_for(r"DO_SET_MODE: ACCEPTED", 10, fdm, start=mark)
     wait_until(lambda: _mode(relay, 1) == MODE_HOLD, 10, "HOLD, failsafe over", fdm)
     proc.stdin.close()  # type: ignore[union-attr]  # EOF: MAVProxy quits
+
+
+def test_mavsdk_return_to_launch_flies_the_vehicle_home(
+    sdk: Any, start_fdm: StartFdm, make_relay: MakeRelay
+) -> None:
+    """Action.return_to_launch (for PX4, MAVSDK asks DO_SET_MODE AUTO / RTL): ACCEPTED,
+    RETURN_TO_LAUNCH in MAVSDK and RTL in the heartbeat, and the vehicle closes on home."""
+    fdm, relay, system = _system(sdk, start_fdm, make_relay, 2)
+    tel = telemetry_mod.Telemetry(system)
+    wait_until(lambda: tel.flight_mode() == FlightMode.HOLD, 10, "MAVSDK flight_mode HOLD", fdm)
+    home = load_scenario("paper_three_drones").home
+
+    def home_distance_m() -> float:
+        s = relay.latest(2, "GLOBAL_POSITION_INT")
+        assert s is not None
+        p = frames.geodetic_to_ned(np.array([s.msg.lat / 1e7, s.msg.lon / 1e7,
+                                             s.msg.alt / 1e3]), home).reshape(3)
+        return float(np.hypot(*p[:2]))
+
+    d0 = home_distance_m()
+    assert d0 > 300.0, d0  # far enough for the return to show
+    action_mod.Action(system).return_to_launch()  # raises unless ACCEPTED
+    acks = [s.msg for s in relay.recent(2, "COMMAND_ACK") if s.msg.command in (
+        M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
+    assert acks and acks[-1].result == M.MAV_RESULT_ACCEPTED
+    wait_until(lambda: tel.flight_mode() == FlightMode.RETURN_TO_LAUNCH, 5,
+               "MAVSDK RETURN_TO_LAUNCH", fdm)
+    assert _mode(relay, 2) == MODE_RTL
+    # the vehicle turns for home (at most 180 deg at the bank limit) and closes on it
+    wait_until(lambda: home_distance_m() < d0 - 100.0, 40, "100 m closer to home", fdm)
+
+
+@pytest.mark.skipif(MAVPROXY is None, reason="mavproxy.py not on PATH")
+def test_mavproxy_rtl_command_enters_px4_rtl(
+    tmp_path: Path, start_fdm: StartFdm, make_relay: MakeRelay,
+    stop_process: Callable[[subprocess.Popen[bytes]], None],
+) -> None:
+    """MAVProxy's `long DO_SET_MODE 1 4 5` (AUTO / RTL; its `mode RTL` fails on PX4's tuple
+    mode map in this MAVProxy, as `mode OFFBOARD` does) and `long NAV_RETURN_TO_LAUNCH` are
+    ACCEPTED, and its prompt names the mode RTL."""
+    mp = start_mavproxy(tmp_path, stop_process, "--target-system=3")
+    console, client_port = mp.console, mp.client_port
+    gcs_port = free_udp_port()
+    relay = make_relay(gcs_port, client_port)
+    fdm = start_fdm(gcs_port=gcs_port)
+    console.wait_for(r"Detected vehicle 3:1 on link", 30, fdm)
+    console.wait_for(r"LOITER>", 15, fdm)
+    mark = len(console.text)
+    console.send("long DO_SET_MODE 1 4 5")
+    console.wait_for(r"DO_SET_MODE: ACCEPTED", 10, fdm, start=mark)
+    console.wait_for(r"RTL>", 10, fdm, start=mark)
+    wait_until(lambda: _mode(relay, 3) == MODE_RTL, 10, "RTL in the heartbeat", fdm)
+    mark = len(console.text)
+    console.send("long DO_SET_MODE 1 4 3")
+    console.wait_for(r"LOITER>", 10, fdm, start=mark)
+    mark = len(console.text)
+    console.send("long NAV_RETURN_TO_LAUNCH")
+    console.wait_for(r"NAV_RETURN_TO_LAUNCH: ACCEPTED", 10, fdm, start=mark)
+    console.wait_for(r"RTL>", 10, fdm, start=mark)
+    mp.proc.stdin.close()  # type: ignore[union-attr]  # EOF: MAVProxy quits
