@@ -57,8 +57,14 @@ class PositionRecord:
         tmp.replace(path)
 
 
+# One read-only empty series shared by every vehicle's absent messages: 10,000 drones would
+# otherwise allocate 180,000 empty arrays
+_NONE = np.zeros(0)
+_NONE.flags.writeable = False
+
+
 def _empty(k: int) -> list[npt.NDArray[np.float64]]:
-    return [np.zeros(0) for _ in range(k)]
+    return [_NONE] * k
 
 
 def load_npz(path: str | os.PathLike[str], home: frames.HomeLike | None = None) -> FlightLog:
