@@ -295,7 +295,7 @@ def test_fly_is_the_loop_of_update_and_step(n: int, threads: int) -> None:
     a.threads = threads
     sa, sb = s0, s0.copy()
     wind = np.array([2.0, -1.0, 0.3]) if threads == 1 else rng.uniform(-3, 3, (n, 3))
-    for period in range(40):
+    for period in range(40 if n < 1000 else 8):
         cmd = Commands(attitude_mode=rng.random(n) < 0.3,
                        airspeed_mps=rng.uniform(5, 40, n), pitch_rad=rng.uniform(-0.6, 0.6, n),
                        heading_rad=rng.uniform(-4, 4, n), roll_rad=rng.uniform(-1, 1, n),

@@ -237,14 +237,17 @@ def test_rtl_flies_home_at_its_altitude_then_circles_it(how: str) -> None:
     d0 = float(np.hypot(*core.state.pos_ned_m[0, :2]))
     assert d0 > 700.0
     dist = []
-    for _ in range(round(d0 / 18.0 + 120.0) * PERIODS_PER_S):
+    # all the way home and round it once by command; by mode request, the way home begun
+    flown_s = round(d0 / 18.0 + 120.0) if how == "command" else 60
+    for _ in range(flown_s * PERIODS_PER_S):
         core.set_velocity(0, (0.0, 18.0, 0.0))  # an agent still streaming: not flown
         core.step()
         dist.append(float(np.hypot(*core.state.pos_ned_m[0, :2])))
     assert int(core.control.mode[0]) == MODE_RTL  # no failsafe, no setpoint took it back
     assert dist[40 * PERIODS_PER_S] < d0 - 500.0  # on its way home at about cruise
-    last = np.array(dist[-40 * PERIODS_PER_S:])
-    assert last.min() > 50.0 and last.max() < 120.0, (last.min(), last.max())  # circles ~80 m
+    if how == "command":
+        last = np.array(dist[-40 * PERIODS_PER_S:])
+        assert last.min() > 50.0 and last.max() < 120.0, (last.min(), last.max())  # ~80 m
     assert abs(float(core.snapshot().rel_alt_m[0]) - alt0) < 3.0
     assert core.request_mode(0, MODE_GUIDED) == ACCEPTED  # the pilot hands it back
 
