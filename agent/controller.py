@@ -110,7 +110,7 @@ class AgentController:
         self.own = OwnView()
         self.neighbours = NeighbourTable()
         self.row = self.topology.row(sysid)
-        self.hears = set(int(i) for i in self.row.ids)
+        self.hears = frozenset(int(i) for i in self.row.ids)
         self.guidance = FormationGuidance(scenario, self.row, sysid)
         self.params: dict[str, float] = {}
         self.limits: Limits | None = None

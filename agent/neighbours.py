@@ -24,10 +24,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.methods import NeighbourStates
+from scenarios.kernels import clip_to_bound, jit
 
 FloatArray = NDArray[np.float64]
 
 GRAVITY_MPS2 = 9.80665
+_EPS = float(np.finfo(np.float64).eps)  # np.sinc's stand-in for 0
 
 
 @dataclass
@@ -53,6 +55,8 @@ class NeighbourTable:
     prev_t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
     prev_vel_ned_mps: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     _row: dict[int, int] = field(default_factory=dict, repr=False)
+    _allowed_cache: tuple[NDArray[np.int64], frozenset[int], NDArray[np.bool_]] | None = field(
+        default=None, repr=False)
 
     def update(self, sysid: int, t_s: float, pos: FloatArray, vel: FloatArray) -> None:
         """Hold the sample of ``sysid`` taken at ``t_s`` unless a newer one is held."""
@@ -142,35 +146,57 @@ class NeighbourTable:
         if not len(self.ids):
             return NeighbourStates.empty()
         age_s = now_s - self.t_s
-        keep = (age_s <= timeout_s) & np.fromiter(
-            (int(i) in allowed for i in self.ids), dtype=bool, count=len(self.ids))
+        keep = (age_s <= timeout_s) & self._allowed(allowed)
         if not keep.any():
             return NeighbourStates.empty()
         dt = np.clip(age_s[keep], -max_extrapolation_s, max_extrapolation_s)
         omega = self.turn_rate_radps()[keep]
         pos, vel = propagate_arc(self.pos_ned_m[keep], self.vel_ned_mps[keep], omega, dt)
-        return NeighbourStates(self.ids[keep].copy(), pos, vel)
+        return NeighbourStates(self.ids[keep], pos, vel)
+
+    def _allowed(self, allowed: Set[int]) -> NDArray[np.bool_]:
+        """Which rows ``allowed`` holds; a frozenset's answer is kept until the rows change
+        (an agent asks with the same one every tick)."""
+        cached = self._allowed_cache
+        if cached is not None and cached[0] is self.ids and cached[1] is allowed:
+            return cached[2]
+        mask = np.fromiter((int(i) in allowed for i in self.ids), dtype=bool,
+                           count=len(self.ids))
+        if isinstance(allowed, frozenset):
+            self._allowed_cache = (self.ids, allowed, mask)
+        return mask
 
 
 def turn_rates_radps(t_s: FloatArray, prev_t_s: FloatArray, vel_ned_mps: FloatArray,
                      prev_vel_ned_mps: FloatArray, *, max_bank_rad: float, window_s: float,
                      min_speed_mps: float) -> FloatArray:
     """Horizontal turn rates (M,) from each row's last two samples (see NeighbourTable)."""
-    v1, v0 = vel_ned_mps[:, :2], prev_vel_ned_mps[:, :2]
-    with np.errstate(invalid="ignore"):  # a row never heard: -inf - -inf, "not known" below
-        dt = t_s - prev_t_s  # inf for a row with one sample: rate 0 below
-    # signed angle v0 -> v1 by atan2(cross, dot): wrap-free and exact for any turn < pi
-    cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-    dot = np.einsum("ij,ij->i", v0, v1)
-    speed = np.hypot(v1[:, 0], v1[:, 1])
-    known = (dt > 0.0) & (dt <= window_s) & (speed >= min_speed_mps) \
-        & (np.hypot(v0[:, 0], v0[:, 1]) >= min_speed_mps)
-    rate = np.zeros(len(t_s))
-    rate[known] = np.arctan2(cross[known], dot[known]) / dt[known]
-    bound = np.zeros(len(t_s))
-    bound[known] = GRAVITY_MPS2 * math.tan(max_bank_rad) / speed[known]
-    result: FloatArray = np.clip(rate, -bound, bound)
-    return result
+    out = np.empty(len(t_s))
+    _turn_rates_kernel(t_s, prev_t_s, vel_ned_mps, prev_vel_ned_mps,
+                       GRAVITY_MPS2 * math.tan(max_bank_rad), window_s, min_speed_mps, out)
+    return out
+
+
+@jit
+def _turn_rates_kernel(t_s: FloatArray, prev_t_s: FloatArray, vel: FloatArray,
+                       prev_vel: FloatArray, g_tan_bank: float, window_s: float,
+                       min_speed_mps: float, out: FloatArray) -> None:
+    """Row by row, the bits of the numpy formula it replaced (tests/agent/test_neighbours.py):
+    the signed angle v0 -> v1 by atan2(cross, dot), wrap-free and exact for any turn < pi,
+    over the samples' dt, bounded by the coordinated turn g tan(bank) / V; 0 where unknown
+    (one sample: dt inf or NaN; too far apart; too slow for a heading)."""
+    for i in range(t_s.shape[0]):
+        dt = t_s[i] - prev_t_s[i]
+        v0n, v0e, v1n, v1e = prev_vel[i, 0], prev_vel[i, 1], vel[i, 0], vel[i, 1]
+        speed = math.hypot(v1n, v1e)
+        if (dt > 0.0 and dt <= window_s and speed >= min_speed_mps
+                and math.hypot(v0n, v0e) >= min_speed_mps):
+            cross = v0n * v1e - v0e * v1n
+            dot = 0.0 + (v0n * v1n + v0e * v1e)  # einsum's sum starts at +0.0
+            out[i] = clip_to_bound(math.atan2(cross, dot) / dt, -(g_tan_bank / speed),
+                                   g_tan_bank / speed)
+        else:
+            out[i] = 0.0  # np.clip(0, -0.0, 0.0) of the unknown rows
 
 
 def propagate_arc(pos_ned_m: FloatArray, vel_ned_mps: FloatArray, turn_rate_radps: FloatArray,
@@ -180,13 +206,38 @@ def propagate_arc(pos_ned_m: FloatArray, vel_ned_mps: FloatArray, turn_rate_radp
     Horizontally a circular arc (a straight line at rate 0), vertically constant climb rate.
     Heading is atan2(east, north), so a positive rate turns north towards east (right turn).
     """
-    theta = turn_rate_radps * dt_s
-    cos_t, sin_t = np.cos(theta), np.sin(theta)
-    # sin(theta)/omega and (1 - cos(theta))/omega, written with np.sinc (sin(pi x)/(pi x)) so
-    # they stay exact as omega -> 0 instead of dividing 0 by 0
-    s = dt_s * np.sinc(theta / math.pi)
-    c = dt_s * (theta / 2.0) * np.sinc(theta / (2.0 * math.pi)) ** 2
-    vn, ve, vd = vel_ned_mps[:, 0], vel_ned_mps[:, 1], vel_ned_mps[:, 2]
-    pos = pos_ned_m + np.column_stack((vn * s - ve * c, vn * c + ve * s, vd * dt_s))
-    vel = np.column_stack((vn * cos_t - ve * sin_t, vn * sin_t + ve * cos_t, vd))
+    m = len(dt_s)
+    pos, vel = np.empty((m, 3)), np.empty((m, 3))
+    _propagate_kernel(pos_ned_m, vel_ned_mps, turn_rate_radps, dt_s, pos, vel)
     return pos, vel
+
+
+@jit
+def _sinc(x: float) -> float:
+    """np.sinc: sin(pi x) / (pi x), with eps for pi x == 0."""
+    y = math.pi * x
+    if y == 0.0:
+        y = _EPS
+    return math.sin(y) / y
+
+
+@jit
+def _propagate_kernel(pos: FloatArray, vel: FloatArray, omega: FloatArray, dt: FloatArray,
+                      out_pos: FloatArray, out_vel: FloatArray) -> None:
+    """Row by row, the numpy formula's bits: sin(theta)/omega and (1 - cos(theta))/omega
+    written with sinc (sin(pi x)/(pi x)) so they stay exact as omega -> 0 instead of
+    dividing 0 by 0."""
+    for i in range(dt.shape[0]):
+        d = dt[i]
+        theta = omega[i] * d
+        cos_t, sin_t = math.cos(theta), math.sin(theta)
+        s = d * _sinc(theta / math.pi)
+        sc = _sinc(theta / (2.0 * math.pi))
+        c = d * (theta / 2.0) * (sc * sc)
+        vn, ve, vd = vel[i, 0], vel[i, 1], vel[i, 2]
+        out_pos[i, 0] = pos[i, 0] + (vn * s - ve * c)
+        out_pos[i, 1] = pos[i, 1] + (vn * c + ve * s)
+        out_pos[i, 2] = pos[i, 2] + vd * d
+        out_vel[i, 0] = vn * cos_t - ve * sin_t
+        out_vel[i, 1] = vn * sin_t + ve * cos_t
+        out_vel[i, 2] = vd

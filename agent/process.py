@@ -249,7 +249,7 @@ class Agent:
         return self.ctl.neighbours
 
     @property
-    def hears(self) -> set[int]:
+    def hears(self) -> frozenset[int]:
         return self.ctl.hears
 
     def ready(self) -> bool:

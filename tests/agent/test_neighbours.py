@@ -212,3 +212,69 @@ def test_update_many_is_update_one_by_one() -> None:
         for name in ("ids", "t_s", "pos_ned_m", "vel_ned_mps", "prev_t_s", "prev_vel_ned_mps"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
         assert a._row == b._row
+
+
+# The numpy formulas the compiled kernels replaced, kept as the oracle they must equal bit for bit.
+def _numpy_turn_rates(t_s: FloatArray, prev_t_s: FloatArray, vel: FloatArray,
+                      prev_vel: FloatArray, max_bank_rad: float, window_s: float,
+                      min_speed_mps: float) -> FloatArray:
+    v1, v0 = vel[:, :2], prev_vel[:, :2]
+    with np.errstate(invalid="ignore"):
+        dt = t_s - prev_t_s
+    cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    dot = np.einsum("ij,ij->i", v0, v1)
+    speed = np.hypot(v1[:, 0], v1[:, 1])
+    known = (dt > 0.0) & (dt <= window_s) & (speed >= min_speed_mps) \
+        & (np.hypot(v0[:, 0], v0[:, 1]) >= min_speed_mps)
+    rate = np.zeros(len(t_s))
+    rate[known] = np.arctan2(cross[known], dot[known]) / dt[known]
+    bound = np.zeros(len(t_s))
+    bound[known] = GRAVITY_MPS2 * math.tan(max_bank_rad) / speed[known]
+    result: FloatArray = np.clip(rate, -bound, bound)
+    return result
+
+
+def _numpy_propagate_arc(pos: FloatArray, vel: FloatArray, omega: FloatArray,
+                         dt_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    theta = omega * dt_s
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    s = dt_s * np.sinc(theta / math.pi)
+    c = dt_s * (theta / 2.0) * np.sinc(theta / (2.0 * math.pi)) ** 2
+    vn, ve, vd = vel[:, 0], vel[:, 1], vel[:, 2]
+    out_pos = pos + np.column_stack((vn * s - ve * c, vn * c + ve * s, vd * dt_s))
+    out_vel = np.column_stack((vn * cos_t - ve * sin_t, vn * sin_t + ve * cos_t, vd))
+    return out_pos, out_vel
+
+
+def test_compiled_turn_rates_and_arcs_are_the_numpy_formulas_bit_for_bit() -> None:
+    from agent.neighbours import turn_rates_radps
+
+    rng = np.random.default_rng(7)
+    m = 4000
+    t = rng.uniform(0.0, 10.0, m)
+    prev_t = t - rng.choice([0.05, 0.0, 1.0, 1.5, 0.2, -0.1], m)
+    prev_t[rng.random(m) < 0.1] = -math.inf  # one sample only
+    t[rng.random(m) < 0.02] = -math.inf  # never heard: -inf - -inf
+    vel = rng.normal(0.0, 12.0, (m, 3))
+    prev_vel = vel + rng.normal(0.0, 1.0, (m, 3))
+    vel[rng.random(m) < 0.05, :2] = 0.0
+    prev_vel[rng.random(m) < 0.05, :2] = -0.0
+    vel[rng.random(m) < 0.05, :2] *= 1e-3  # below the turn speed
+    kw: dict[str, float] = dict(max_bank_rad=math.radians(40.0), window_s=1.0,
+                                min_speed_mps=1.0)
+    got = turn_rates_radps(t, prev_t, vel, prev_vel, **kw)
+    want = _numpy_turn_rates(t, prev_t, vel, prev_vel, **kw)
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+    # strided views (the vectorized agents' columns) as well as contiguous rows
+    got_view = turn_rates_radps(t[::2], prev_t[::2], vel[::2], prev_vel[::2],
+                                **kw)
+    np.testing.assert_array_equal(got_view.view(np.int64), want[::2].view(np.int64))
+
+    omega = np.concatenate([want, rng.normal(0.0, 0.5, m), np.zeros(m), np.full(m, 1e-12)])
+    dt = rng.uniform(-1.0, 1.0, omega.size)
+    dt[:50] = 0.0
+    pos = rng.normal(0.0, 500.0, (omega.size, 3))
+    vel4 = np.concatenate([vel, vel, vel, vel])
+    for got_a, want_a in zip(propagate_arc(pos, vel4, omega, dt),
+                             _numpy_propagate_arc(pos, vel4, omega, dt), strict=True):
+        np.testing.assert_array_equal(got_a.view(np.int64), want_a.view(np.int64))
