@@ -41,6 +41,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from scenarios.kernels import jit
+
 FloatArray = NDArray[np.float64]
 
 _LOG_CAP = 700.0  # exp(700) ~ 1e304: finite, and far above any saturation value
@@ -97,24 +99,49 @@ def _check_common(r_min: float, r_max: float, b: float, c: float, what: str) -> 
         raise ValueError(f"{what}: c must be > 0, got {c}")
 
 
-def _log_repulsion(r: FloatArray, r_min: float, b: float, c: float) -> FloatArray:
+@jit
+def _log_repulsion_element(r: float, r_min: float, b: float, c: float) -> float:
     """log of (b/c) e^(r/c) / (e^(r/c) - e^(r_min/c))^2 for r > r_min (exponent-shifted)."""
     u = (r - r_min) / c
-    result: FloatArray = math.log(b / c) - r / c - 2.0 * np.log(-np.expm1(-u))
-    return result
+    return math.log(b / c) - r / c - 2.0 * math.log(-math.expm1(-u))
+
+
+@jit
+def _repulsion_element(r: float, r_min: float, b: float, c: float) -> float:
+    """The repulsive term at r > r_min, capped below overflow; the caller masks r <= r_min."""
+    safe_r = r if r > r_min else r_min + 1.0  # keeps the log finite where masked out
+    return math.exp(_minimum(_log_repulsion_element(safe_r, r_min, b, c), _LOG_CAP))
+
+
+@jit
+def _minimum(a: float, b: float) -> float:
+    """np.minimum: NaN in either propagates."""
+    if a != a:
+        return a
+    if b != b:
+        return b
+    return a if a < b else b
+
+
+@jit
+def _repulsion_kernel(r: FloatArray, r_min: float, b: float, c: float, out: FloatArray) -> None:
+    for i in range(r.shape[0]):
+        out[i] = _repulsion_element(r[i], r_min, b, c)
 
 
 def _repulsion(r: FloatArray, r_min: float, b: float, c: float) -> FloatArray:
-    """The repulsive term on r > r_min, capped below overflow; the caller masks r <= r_min."""
-    safe_r = np.where(r > r_min, r, r_min + 1.0)  # keeps the log finite where masked out
-    return np.exp(np.minimum(_log_repulsion(safe_r, r_min, b, c), _LOG_CAP))
+    """``_repulsion_element`` of every element of r (any shape)."""
+    flat = np.ascontiguousarray(r, dtype=np.float64).reshape(-1)
+    out = np.empty(flat.size)
+    _repulsion_kernel(flat, r_min, b, c, out)
+    return out.reshape(np.shape(r))
 
 
 def k_balance(d_m: float, params: PairFieldParams) -> float:
     """Attraction constant k that makes f(d) = 0 (the article's balance condition)."""
     if not params.r_min_m < d_m:
         raise ValueError(f"desired distance {d_m} m must exceed r_min_m = {params.r_min_m} m")
-    log_g = _log_repulsion(np.array([d_m]), params.r_min_m, params.b, params.c)[0]
+    log_g = _log_repulsion_element(d_m, params.r_min_m, params.b, params.c)
     return float(math.exp(min(float(log_g), _LOG_CAP)) / d_m)
 
 
@@ -144,16 +171,34 @@ def restoring_stiffness(r_m: float, k: float, params: PairFieldParams) -> float:
     return -k - (b / c**2) * shape
 
 
+@jit
+def _pair_speed_element(r: float, k: float, r_min: float, r_max: float, b: float, c: float,
+                        sat: float) -> float:
+    """f(r) of ``pair_speed``, one pair."""
+    if r > r_max:
+        return 0.0
+    if r <= r_min:
+        return sat
+    return _minimum(-k * r + _repulsion_element(r, r_min, b, c), sat)
+
+
+@jit
+def _pair_speed_kernel(r: FloatArray, k: FloatArray, r_min: float, r_max: float, b: float,
+                       c: float, sat: float, out: FloatArray) -> None:
+    for i in range(r.shape[0]):
+        out[i] = _pair_speed_element(r[i], k[i], r_min, r_max, b, c, sat)
+
+
 def pair_speed(r: ArrayLike, k: ArrayLike, params: PairFieldParams) -> FloatArray:
     """Signed field magnitude f(r) (m/s, > 0 separates), mended below r_min; see module doc."""
-    r_arr = np.asarray(r, dtype=np.float64)
-    k_arr = np.asarray(k, dtype=np.float64)
-    sat = params.max_separation_speed_mps
-    f = -k_arr * r_arr + _repulsion(r_arr, params.r_min_m, params.b, params.c)
-    f = np.minimum(f, sat)
-    f = np.where(r_arr <= params.r_min_m, sat, f)
-    result: FloatArray = np.where(r_arr > params.r_max_m, 0.0, f)
-    return result
+    r_arr, k_arr = np.broadcast_arrays(np.asarray(r, dtype=np.float64),
+                                       np.asarray(k, dtype=np.float64))
+    out = np.empty(r_arr.size)
+    _pair_speed_kernel(np.ascontiguousarray(r_arr).reshape(-1),
+                       np.ascontiguousarray(k_arr).reshape(-1), params.r_min_m,
+                       params.r_max_m, params.b, params.c, params.max_separation_speed_mps,
+                       out)
+    return out.reshape(r_arr.shape)
 
 
 def pair_potential(r: ArrayLike, k: ArrayLike, params: PairFieldParams) -> FloatArray:
@@ -172,21 +217,68 @@ def pair_potential(r: ArrayLike, k: ArrayLike, params: PairFieldParams) -> Float
     return result
 
 
-def coincident_direction(own_ids: ArrayLike, nbr_ids: ArrayLike) -> FloatArray:
-    """Unit horizontal NED directions for coincident pairs (P,) -> (P, 3).
+@jit
+def _coincident_element(own_id: int, nbr_id: int) -> tuple[float, float, float]:
+    """Unit horizontal NED direction for a coincident pair: the angle depends on the
+    unordered pair only, the sign on which id is smaller, so the two drones of a pair are
+    pushed exactly opposite ways."""
+    lo, hi = min(own_id, nbr_id), max(own_id, nbr_id)
+    angle = ((lo * 40503 + hi * 9973) % 65536) / 65536.0 * 2.0 * math.pi
+    sign = 1.0 if own_id < nbr_id else -1.0
+    return sign * math.cos(angle), sign * math.sin(angle), 0.0
 
-    The angle depends on the unordered pair only; the sign on which id is smaller, so the
-    two drones of a pair are pushed exactly opposite ways.
-    """
-    a = np.asarray(own_ids, dtype=np.int64)
-    b = np.asarray(nbr_ids, dtype=np.int64)
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    angle = ((lo * 40503 + hi * 9973) % 65536) / 65536.0 * 2.0 * np.pi
-    sign = np.where(a < b, 1.0, -1.0)
-    out: FloatArray = np.stack(
-        [sign * np.cos(angle), sign * np.sin(angle), np.zeros_like(angle)], axis=-1
-    )
-    return out
+
+@jit
+def _pair_vector_element(dx: float, dy: float, dz: float, w: float, k: float, own_id: int,
+                         nbr_id: int, r_min: float, r_max: float, b: float, c: float,
+                         sat: float) -> tuple[float, float, float]:
+    """a_ij f(r_ij) rho_ij / r_ij of one pair, rho_ij = (dx, dy, dz)."""
+    # numpy's einsum("pi,pi->p") summed the squares in this order (its two-lane loop here:
+    # x + z, then y); tests/agent/test_field.py checks the bits against it
+    r = math.sqrt((dx * dx + dz * dz) + dy * dy)
+    if r < _COINCIDENT_M:
+        ux, uy, uz = _coincident_element(own_id, nbr_id)
+    else:
+        ux, uy, uz = dx / r, dy / r, dz / r
+    m = w * _pair_speed_element(r, k, r_min, r_max, b, c, sat)
+    return m * ux, m * uy, m * uz
+
+
+@jit
+def _pair_vectors_kernel(diff: FloatArray, w: FloatArray, k: FloatArray,
+                         own_ids: NDArray[np.int64], nbr_ids: NDArray[np.int64], r_min: float,
+                         r_max: float, b: float, c: float, sat: float, out: FloatArray) -> None:
+    for p in range(diff.shape[0]):
+        out[p, 0], out[p, 1], out[p, 2] = _pair_vector_element(
+            diff[p, 0], diff[p, 1], diff[p, 2], w[p], k[p], own_ids[p], nbr_ids[p], r_min,
+            r_max, b, c, sat)
+
+
+@jit
+def _pair_sum_kernel(own: FloatArray, nbr: FloatArray, w: FloatArray, k: FloatArray,
+                     own_id: int, nbr_ids: NDArray[np.int64], r_min: float, r_max: float,
+                     b: float, c: float, sat: float, out: FloatArray) -> None:
+    """out = the sum over M >= 1 neighbours of the pair vectors, added in row order from the
+    first row itself (numpy's sum over axis 0)."""
+    for p in range(nbr.shape[0]):
+        vx, vy, vz = _pair_vector_element(own[0] - nbr[p, 0], own[1] - nbr[p, 1],
+                                          own[2] - nbr[p, 2], w[p], k[p], own_id, nbr_ids[p],
+                                          r_min, r_max, b, c, sat)
+        if p == 0:
+            out[0], out[1], out[2] = vx, vy, vz
+        else:
+            out[0] += vx
+            out[1] += vy
+            out[2] += vz
+
+
+def coincident_direction(own_ids: ArrayLike, nbr_ids: ArrayLike) -> FloatArray:
+    """Unit horizontal NED directions for coincident pairs (P,) -> (P, 3); see
+    ``_coincident_element``."""
+    a = np.asarray(own_ids, dtype=np.int64).reshape(-1)
+    b = np.asarray(nbr_ids, dtype=np.int64).reshape(-1)
+    return np.array([_coincident_element(int(i), int(j)) for i, j in zip(a, b, strict=True)],
+                    dtype=np.float64).reshape(-1, 3)
 
 
 def pair_vectors(
@@ -198,12 +290,16 @@ def pair_vectors(
     nbr_ids: NDArray[np.int64],
 ) -> FloatArray:
     """a_ij f(r_ij) rho_ij / r_ij for P pairs given rho_ij (P, 3) -> (P, 3)."""
-    r = np.sqrt(np.einsum("pi,pi->p", diff, diff))
-    coincident = r < _COINCIDENT_M
-    unit = diff / np.where(coincident, 1.0, r)[:, None]
-    if np.any(coincident):
-        unit[coincident] = coincident_direction(own_ids[coincident], nbr_ids[coincident])
-    out: FloatArray = (weights * pair_speed(r, k, params))[:, None] * unit
+    p = len(diff)
+    out = np.empty((p, 3))
+    f64, i64 = np.float64, np.int64
+    _pair_vectors_kernel(np.asarray(diff, dtype=f64).reshape(p, 3),
+                         np.broadcast_to(np.asarray(weights, dtype=f64), (p,)),
+                         np.broadcast_to(np.asarray(k, dtype=f64), (p,)),
+                         np.broadcast_to(np.asarray(own_ids, dtype=i64), (p,)),
+                         np.broadcast_to(np.asarray(nbr_ids, dtype=i64), (p,)),
+                         params.r_min_m, params.r_max_m, params.b, params.c,
+                         params.max_separation_speed_mps, out)
     return out
 
 
@@ -221,15 +317,14 @@ def pair_corrections(
     own = np.asarray(own_pos, dtype=np.float64).reshape(3)
     nbr = np.asarray(nbr_pos, dtype=np.float64).reshape(-1, 3)
     m = nbr.shape[0]
-    w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (m,))
-    kk = np.broadcast_to(np.asarray(k, dtype=np.float64), (m,))
-    ids = np.asarray(nbr_ids, dtype=np.int64).reshape(m)
+    out = np.zeros(3)
     if m == 0:
-        return np.zeros(3)
-    own_ids = np.full(m, own_id, dtype=np.int64)
-    vec = pair_vectors(own[None, :] - nbr, w, kk, params, own_ids, ids)
-    result: FloatArray = vec.sum(axis=0)
-    return result
+        return out
+    _pair_sum_kernel(own, nbr, np.broadcast_to(np.asarray(weights, dtype=np.float64), (m,)),
+                     np.broadcast_to(np.asarray(k, dtype=np.float64), (m,)), own_id,
+                     np.asarray(nbr_ids, dtype=np.int64).reshape(m), params.r_min_m,
+                     params.r_max_m, params.b, params.c, params.max_separation_speed_mps, out)
+    return out
 
 
 def batch_pair_corrections(

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numpy.typing import NDArray
 
 from agent.field import (
     ObstacleFieldParams,
@@ -24,8 +25,12 @@ from agent.field import (
     pair_corrections,
     pair_potential,
     pair_speed,
+    pair_vectors,
     restoring_stiffness,
 )
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 TABLE1 = PairFieldParams(r_min_m=2.0, r_max_m=10.0, b=1.0, c=1.0, max_separation_speed_mps=5.0)
 OBST = ObstacleFieldParams(r_min_m=1.0, r_max_m=30.0, b=5.0, c=3.0, k_factor_max=5.0)
@@ -242,3 +247,56 @@ def test_velocity_term_amplifies_before_the_saturation() -> None:
     two = obstacle_corrections(near, approach, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5]]),
                                np.array([6.0, 6.0]), np.zeros((2, 3)), params, True)
     assert float(np.linalg.norm(two)) == pytest.approx(params.max_repulsion_mps)
+
+
+# The numpy formulas the compiled field replaced, kept as the oracle it must equal bit for bit.
+def _numpy_pair_vectors(diff: FloatArray, weights: FloatArray, k: FloatArray,
+                        p: PairFieldParams, own_ids: IntArray, nbr_ids: IntArray) -> FloatArray:
+    r = np.sqrt(np.einsum("pi,pi->p", diff, diff))
+    coincident = r < 1e-9
+    unit = diff / np.where(coincident, 1.0, r)[:, None]
+    if np.any(coincident):
+        a, b = own_ids[coincident], nbr_ids[coincident]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        angle = ((lo * 40503 + hi * 9973) % 65536) / 65536.0 * 2.0 * np.pi
+        sign = np.where(a < b, 1.0, -1.0)
+        unit[coincident] = np.stack([sign * np.cos(angle), sign * np.sin(angle),
+                                     np.zeros_like(angle)], axis=-1)
+    safe_r = np.where(r > p.r_min_m, r, p.r_min_m + 1.0)
+    u = (safe_r - p.r_min_m) / p.c
+    log_rep = math.log(p.b / p.c) - safe_r / p.c - 2.0 * np.log(-np.expm1(-u))
+    f = -k * r + np.exp(np.minimum(log_rep, 700.0))
+    f = np.minimum(f, p.max_separation_speed_mps)
+    f = np.where(r <= p.r_min_m, p.max_separation_speed_mps, f)
+    f = np.where(r > p.r_max_m, 0.0, f)
+    out: FloatArray = (weights * f)[:, None] * unit
+    return out
+
+
+def test_compiled_pair_field_is_the_numpy_formula_bit_for_bit() -> None:
+    rng = np.random.default_rng(3)
+    n = 20000
+    params = [TABLE1, PairFieldParams(1.5, 12.0, 2.0, 0.7, 6.0)]
+    diff = rng.normal(0.0, 4.0, (n, 3))
+    diff[:20] = 0.0  # coincident
+    diff[20:40] *= 1e-10
+    diff[40:400] *= 0.3  # inside r_min
+    w = rng.choice([1.0, 2.0, 0.5], n)
+    k = rng.uniform(0.001, 0.02, n)
+    own = rng.integers(1, 400, n)
+    nbr = rng.integers(1, 400, n)
+    for p in params:
+        got = pair_vectors(diff, w, k, p, own, nbr)
+        want = _numpy_pair_vectors(diff, w, k, p, own, nbr)
+        np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+        r = np.linalg.norm(diff, axis=1)  # pair_speed broadcasts as numpy does
+        np.testing.assert_array_equal(pair_speed(r, k, p),
+                                      pair_speed(r[:, None], k[:, None], p)[:, 0])
+        for m in (1, 2, 3, 7, 30):
+            own_pos = rng.normal(0.0, 3.0, 3)
+            nbr_pos = own_pos - diff[:m] if m < 5 else rng.normal(0.0, 6.0, (m, 3))
+            ids = np.arange(2, 2 + m)
+            got_sum = pair_corrections(own_pos, nbr_pos, w[:m], k[:m], p, own_id=1, nbr_ids=ids)
+            want_sum = _numpy_pair_vectors(own_pos[None, :] - nbr_pos, w[:m], k[:m], p,
+                                           np.full(m, 1), ids).sum(axis=0)
+            np.testing.assert_array_equal(got_sum.view(np.int64), want_sum.view(np.int64))
