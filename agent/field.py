@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -272,6 +273,13 @@ def _pair_sum_kernel(own: FloatArray, nbr: FloatArray, w: FloatArray, k: FloatAr
             out[2] += vz
 
 
+def _rows(x: ArrayLike, m: int, dtype: type[np.generic]) -> NDArray[Any]:
+    """x as m rows of dtype, broadcast only when it is not already (np.broadcast_to costs
+    ~5 us, more than a small kernel's work)."""
+    a = np.asarray(x, dtype=dtype)
+    return a if a.shape == (m,) else np.broadcast_to(a, (m,))
+
+
 def coincident_direction(own_ids: ArrayLike, nbr_ids: ArrayLike) -> FloatArray:
     """Unit horizontal NED directions for coincident pairs (P,) -> (P, 3); see
     ``_coincident_element``."""
@@ -293,11 +301,8 @@ def pair_vectors(
     p = len(diff)
     out = np.empty((p, 3))
     f64, i64 = np.float64, np.int64
-    _pair_vectors_kernel(np.asarray(diff, dtype=f64).reshape(p, 3),
-                         np.broadcast_to(np.asarray(weights, dtype=f64), (p,)),
-                         np.broadcast_to(np.asarray(k, dtype=f64), (p,)),
-                         np.broadcast_to(np.asarray(own_ids, dtype=i64), (p,)),
-                         np.broadcast_to(np.asarray(nbr_ids, dtype=i64), (p,)),
+    _pair_vectors_kernel(np.asarray(diff, dtype=f64).reshape(p, 3), _rows(weights, p, f64),
+                         _rows(k, p, f64), _rows(own_ids, p, i64), _rows(nbr_ids, p, i64),
                          params.r_min_m, params.r_max_m, params.b, params.c,
                          params.max_separation_speed_mps, out)
     return out
@@ -320,8 +325,7 @@ def pair_corrections(
     out = np.zeros(3)
     if m == 0:
         return out
-    _pair_sum_kernel(own, nbr, np.broadcast_to(np.asarray(weights, dtype=np.float64), (m,)),
-                     np.broadcast_to(np.asarray(k, dtype=np.float64), (m,)), own_id,
+    _pair_sum_kernel(own, nbr, _rows(weights, m, np.float64), _rows(k, m, np.float64), own_id,
                      np.asarray(nbr_ids, dtype=np.int64).reshape(m), params.r_min_m,
                      params.r_max_m, params.b, params.c, params.max_separation_speed_mps, out)
     return out

@@ -53,6 +53,7 @@ from agent.slots import (
 from agent.topology_row import TopologyRow
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
+from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
 from scenarios.route import Route
 
 FloatArray = NDArray[np.float64]
@@ -113,40 +114,94 @@ def route_velocities(
     pos_ned_m: FloatArray, route_ned_m: FloatArray, cruise_speed_mps: float, cfg: GuidanceConfig
 ) -> FloatArray:
     """``route_velocity`` for M positions (M, 3) -> (M, 3), the same arithmetic row by row
-    (tests/agent/test_vector.py checks it bit for bit); for many leaders at once."""
-    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(-1, 3)
-    route = np.asarray(route_ned_m, dtype=np.float64).reshape(-1, 3)
-    m = p.shape[0]
-    a, b = route[:-1, :2], route[1:, :2]
-    seg = b - a
-    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
-    cum = np.concatenate([[0.0], np.cumsum(length)])
-    rel = p[:, None, :2] - a[None]  # (M, L, 2)
-    t = (rel[..., 0] * seg[:, 0] + rel[..., 1] * seg[:, 1]) / length**2
-    lo = np.zeros(t.shape[1])
-    hi = np.ones(t.shape[1])
-    lo[0], hi[-1] = -np.inf, np.inf
-    t = np.clip(t, lo, hi)
-    foot = a[None] + t[..., None] * seg[None] - p[:, None, :2]
-    dist = np.linalg.norm(foot, axis=2)
-    n_legs = t.shape[1]
-    leg = n_legs - 1 - np.argmin(dist[:, ::-1], axis=1)  # ties -> the later leg
-    rows = np.arange(m)
-    s_closest = cum[leg] + t[rows, leg] * length[leg]
-    s_carrot = s_closest + cfg.lookahead_m
-    k = np.clip(np.searchsorted(cum, s_carrot, side="right") - 1, 0, len(length) - 1)
-    carrot = a[k] + ((s_carrot - cum[k]) / length[k])[:, None] * seg[k]
-    to_carrot = carrot - p[:, :2]
-    norm = np.linalg.norm(to_carrot, axis=1)
-    flat = norm < 1e-9
-    direction = to_carrot / np.where(flat, 1.0, norm)[:, None]
-    direction[flat] = (seg[leg] / length[leg][:, None])[flat]
-    alt_route = np.interp(s_closest, cum, -route[:, 2])
-    climb_max = min(cfg.max_climb_mps, 0.5 * cruise_speed_mps)
-    v_up = np.clip(cfg.altitude_gain_per_s * (alt_route + p[:, 2]), -climb_max, climb_max)
-    v_h = np.sqrt(cruise_speed_mps**2 - v_up**2)
-    result: FloatArray = np.column_stack((v_h * direction[:, 0], v_h * direction[:, 1], -v_up))
-    return result
+    (a compiled kernel; tests/agent/test_guidance.py checks it against the numpy formula it
+    replaced, bit for bit); for many leaders at once."""
+    p = np.ascontiguousarray(pos_ned_m, dtype=np.float64).reshape(-1, 3)
+    route = np.ascontiguousarray(route_ned_m, dtype=np.float64).reshape(-1, 3)
+    out = np.empty((p.shape[0], 3))
+    _route_velocities_kernel(p, route, cfg.lookahead_m,
+                             cfg.altitude_gain_per_s,
+                             min(cfg.max_climb_mps, 0.5 * cruise_speed_mps),
+                             cruise_speed_mps**2, out)
+    return out
+
+
+@jit
+def _interp(x: float, xp: FloatArray, fp: FloatArray) -> float:
+    """np.interp(x, xp, fp) for one x (numpy's compiled loop: its branches, its formula)."""
+    n = xp.shape[0]
+    if x != x:
+        return x
+    if x < xp[0]:
+        return float(fp[0])
+    if x > xp[n - 1]:
+        return float(fp[n - 1])
+    j = np.searchsorted(xp, x, side="right") - 1  # xp[j] <= x < xp[j + 1]
+    if j == n - 1 or xp[j] == x:
+        return float(fp[j])
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = float(slope * (x - xp[j]) + fp[j])
+    if y != y:
+        y = float(slope * (x - xp[j + 1]) + fp[j + 1])
+        if y != y and fp[j] == fp[j + 1]:
+            y = float(fp[j])
+    return y
+
+
+@jit
+def _route_velocities_kernel(p: FloatArray, route: FloatArray,
+                             lookahead_m: float, altitude_gain_per_s: float, climb_max: float,
+                             cruise2: float, out: FloatArray) -> None:
+    """route_velocity of each row of p (see its doc): the closest leg's foot (ties: the
+    later leg), the carrot lookahead_m further along the polyline (its ends extended), the
+    route's altitude at the foot."""
+    n_legs = route.shape[0] - 1
+    seg = np.empty((n_legs, 2))
+    length = np.empty(n_legs)
+    cum = np.empty(n_legs + 1)
+    cum[0] = 0.0
+    for j in range(n_legs):
+        seg[j, 0] = route[j + 1, 0] - route[j, 0]
+        seg[j, 1] = route[j + 1, 1] - route[j, 1]
+        length[j] = maximum(math.sqrt(seg[j, 0] * seg[j, 0] + seg[j, 1] * seg[j, 1]), 1e-9)
+        cum[j + 1] = cum[j] + length[j]
+    alt = np.empty(n_legs + 1)
+    for j in range(n_legs + 1):
+        alt[j] = -route[j, 2]
+    t = np.empty(n_legs)
+    for i in range(p.shape[0]):
+        px, py, pz = p[i, 0], p[i, 1], p[i, 2]
+        best, leg = math.inf, 0
+        for j in range(n_legs):
+            tj = ((px - route[j, 0]) * seg[j, 0] + (py - route[j, 1]) * seg[j, 1]) / (
+                length[j] * length[j])
+            lo = -math.inf if j == 0 else 0.0
+            hi = math.inf if j == n_legs - 1 else 1.0
+            tj = clip_to_bound(tj, lo, hi)
+            t[j] = tj
+            fx = (route[j, 0] + tj * seg[j, 0]) - px
+            fy = (route[j, 1] + tj * seg[j, 1]) - py
+            dist = math.sqrt(fx * fx + fy * fy)
+            if dist <= best:  # argmin over the reversed legs: the last of equal minima
+                best, leg = dist, j
+        s_closest = cum[leg] + t[leg] * length[leg]
+        s_carrot = s_closest + lookahead_m
+        k = np.searchsorted(cum, s_carrot, side="right") - 1
+        k = min(max(k, 0), n_legs - 1)
+        frac = (s_carrot - cum[k]) / length[k]
+        tx = (route[k, 0] + frac * seg[k, 0]) - px
+        ty = (route[k, 1] + frac * seg[k, 1]) - py
+        norm = math.sqrt(tx * tx + ty * ty)
+        if norm < 1e-9:
+            dx, dy = seg[leg, 0] / length[leg], seg[leg, 1] / length[leg]
+        else:
+            dx, dy = tx / norm, ty / norm
+        alt_route = _interp(s_closest, cum, alt)
+        v_up = clip_keep(altitude_gain_per_s * (alt_route + pz), -climb_max, climb_max)
+        v_h = math.sqrt(cruise2 - v_up * v_up)
+        out[i, 0] = v_h * dx
+        out[i, 1] = v_h * dy
+        out[i, 2] = -v_up
 
 
 def consensus_velocity(

@@ -6,7 +6,7 @@ the methods to build rows; holding the row here lets both import it without a cy
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,10 +30,26 @@ class TopologyRow:
     pair_params: PairFieldParams
     obstacle_params: ObstacleFieldParams
     max_correction_mps: float
+    # index_of's answers by the ids asked (an agent asks with the same few each tick)
+    _index_cache: dict[bytes, IntArray] = field(default_factory=dict, compare=False,
+                                                repr=False)
 
     def index_of(self, nbr_ids: NDArray[np.int64]) -> IntArray:
-        """Positions of ``nbr_ids`` in ``ids``; -1 for an id this row does not hear."""
+        """Positions of ``nbr_ids`` in ``ids``; -1 for an id this row does not hear (a
+        read-only array: answers are shared between calls)."""
         nbr = np.asarray(nbr_ids, dtype=np.int64)
+        key = nbr.tobytes()
+        cached = self._index_cache.get(key)
+        if cached is not None and cached.shape == nbr.shape:
+            return cached
+        result = self._index_of(nbr)
+        result.flags.writeable = False
+        if len(self._index_cache) >= 64:
+            self._index_cache.clear()
+        self._index_cache[key] = result
+        return result
+
+    def _index_of(self, nbr: NDArray[np.int64]) -> IntArray:
         if self.ids.size == 0:
             return np.full(nbr.shape, -1, dtype=np.int64)
         # (searchsorted is never negative; np.minimum, not np.clip: its wrapper costs ~5 us)

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from unit_scenario import EDGES, unit_scenario
 
 from agent.guidance import (
@@ -26,6 +27,7 @@ from scenarios import Scenario
 def scenario(**overrides: Any) -> Scenario:
     return unit_scenario(**({"topology": {"edges": EDGES}} | overrides))
 
+FloatArray = NDArray[np.float64]
 LIMITS = Limits(airspeed_min_mps=12.0, airspeed_max_mps=30.0,
                 pitch_limit_rad=math.radians(20.0), roll_limit_rad=math.radians(45.0))
 CFG = GuidanceConfig()
@@ -168,3 +170,62 @@ def test_route_velocities_is_route_velocity_row_by_row_bit_for_bit() -> None:
         together = route_velocities(points, route, 18.0, cfg)
         for k, p in enumerate(points):
             assert np.array_equal(route_velocity(p, route, 18.0, cfg), together[k])
+
+
+def _numpy_route_velocities(
+    pos_ned_m: FloatArray, route_ned_m: FloatArray, cruise_speed_mps: float, cfg: GuidanceConfig
+) -> FloatArray:
+    # the numpy formula the compiled kernel replaced, kept as its oracle
+    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(-1, 3)
+    route = np.asarray(route_ned_m, dtype=np.float64).reshape(-1, 3)
+    m = p.shape[0]
+    a, b = route[:-1, :2], route[1:, :2]
+    seg = b - a
+    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    rel = p[:, None, :2] - a[None]  # (M, L, 2)
+    t = (rel[..., 0] * seg[:, 0] + rel[..., 1] * seg[:, 1]) / length**2
+    lo = np.zeros(t.shape[1])
+    hi = np.ones(t.shape[1])
+    lo[0], hi[-1] = -np.inf, np.inf
+    t = np.clip(t, lo, hi)
+    foot = a[None] + t[..., None] * seg[None] - p[:, None, :2]
+    dist = np.linalg.norm(foot, axis=2)
+    n_legs = t.shape[1]
+    leg = n_legs - 1 - np.argmin(dist[:, ::-1], axis=1)  # ties -> the later leg
+    rows = np.arange(m)
+    s_closest = cum[leg] + t[rows, leg] * length[leg]
+    s_carrot = s_closest + cfg.lookahead_m
+    k = np.clip(np.searchsorted(cum, s_carrot, side="right") - 1, 0, len(length) - 1)
+    carrot = a[k] + ((s_carrot - cum[k]) / length[k])[:, None] * seg[k]
+    to_carrot = carrot - p[:, :2]
+    norm = np.linalg.norm(to_carrot, axis=1)
+    flat = norm < 1e-9
+    direction = to_carrot / np.where(flat, 1.0, norm)[:, None]
+    direction[flat] = (seg[leg] / length[leg][:, None])[flat]
+    alt_route = np.interp(s_closest, cum, -route[:, 2])
+    climb_max = min(cfg.max_climb_mps, 0.5 * cruise_speed_mps)
+    v_up = np.clip(cfg.altitude_gain_per_s * (alt_route + p[:, 2]), -climb_max, climb_max)
+    v_h = np.sqrt(cruise_speed_mps**2 - v_up**2)
+    result: FloatArray = np.column_stack((v_h * direction[:, 0], v_h * direction[:, 1], -v_up))
+    return result
+
+
+def test_route_velocities_kernel_is_the_numpy_formula_bit_for_bit() -> None:
+    from agent.guidance import GuidanceConfig, route_velocities
+
+    rng = np.random.default_rng(11)
+    for cfg in (GuidanceConfig(), GuidanceConfig(lookahead_m=0.0, max_climb_mps=50.0)):
+        for n in range(200):
+            route = rng.normal(0.0, 500.0, (int(rng.integers(2, 7)), 3))
+            if n % 5 == 0:
+                route[1] = route[0]  # a zero-length leg
+            if n % 7 == 0:
+                route[:, 2] = -300.0  # level
+            points = np.concatenate([rng.normal(0.0, 600.0, (10, 3)), route,
+                                     (route[:-1] + route[1:]) / 2.0,
+                                     rng.normal(0.0, 1e5, (3, 3))])
+            for speed in (18.0, 3.0):
+                got = route_velocities(points, route, speed, cfg)
+                want = _numpy_route_velocities(points, route, speed, cfg)
+                np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
