@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.methods import NeighbourStates
-from scenarios.kernels import clip_to_bound, jit
+from scenarios.kernels import clip_keep, clip_to_bound, jit
 
 FloatArray = NDArray[np.float64]
 
@@ -143,16 +143,20 @@ class NeighbourTable:
         the sample is newer than the hearer's clock) along its arc, and its velocity turned
         by the same angle.
         """
-        if not len(self.ids):
+        m = len(self.ids)
+        if not m:
             return NeighbourStates.empty()
-        age_s = now_s - self.t_s
-        keep = (age_s <= timeout_s) & self._allowed(allowed)
-        if not keep.any():
+        pos, vel, rows = np.empty((m, 3)), np.empty((m, 3)), np.empty(m, dtype=np.int64)
+        kept = _fresh_kernel(now_s, timeout_s, max_extrapolation_s, self._allowed(allowed),
+                             self.t_s, self.prev_t_s, self.pos_ned_m, self.vel_ned_mps,
+                             self.prev_vel_ned_mps,
+                             GRAVITY_MPS2 * math.tan(self.max_bank_rad),
+                             self.turn_rate_window_s, self.min_turn_speed_mps, pos, vel, rows)
+        if not kept:
             return NeighbourStates.empty()
-        dt = np.clip(age_s[keep], -max_extrapolation_s, max_extrapolation_s)
-        omega = self.turn_rate_radps()[keep]
-        pos, vel = propagate_arc(self.pos_ned_m[keep], self.vel_ned_mps[keep], omega, dt)
-        return NeighbourStates(self.ids[keep], pos, vel)
+        if kept == m:
+            return NeighbourStates(self.ids.copy(), pos, vel)
+        return NeighbourStates(self.ids[rows[:kept]], pos[:kept], vel[:kept])
 
     def _allowed(self, allowed: Set[int]) -> NDArray[np.bool_]:
         """Which rows ``allowed`` holds; a frozenset's answer is kept until the rows change
@@ -178,25 +182,52 @@ def turn_rates_radps(t_s: FloatArray, prev_t_s: FloatArray, vel_ned_mps: FloatAr
 
 
 @jit
-def _turn_rates_kernel(t_s: FloatArray, prev_t_s: FloatArray, vel: FloatArray,
-                       prev_vel: FloatArray, g_tan_bank: float, window_s: float,
-                       min_speed_mps: float, out: FloatArray) -> None:
-    """Row by row, the bits of the numpy formula it replaced (tests/agent/test_neighbours.py):
+def _turn_rate_element(dt: float, v0n: float, v0e: float, v1n: float, v1e: float,
+                       g_tan_bank: float, window_s: float, min_speed_mps: float) -> float:
+    """One row, the bits of the numpy formula it replaced (tests/agent/test_neighbours.py):
     the signed angle v0 -> v1 by atan2(cross, dot), wrap-free and exact for any turn < pi,
     over the samples' dt, bounded by the coordinated turn g tan(bank) / V; 0 where unknown
     (one sample: dt inf or NaN; too far apart; too slow for a heading)."""
+    speed = math.hypot(v1n, v1e)
+    if (dt > 0.0 and dt <= window_s and speed >= min_speed_mps
+            and math.hypot(v0n, v0e) >= min_speed_mps):
+        cross = v0n * v1e - v0e * v1n
+        dot = 0.0 + (v0n * v1n + v0e * v1e)  # einsum's sum starts at +0.0
+        return clip_to_bound(math.atan2(cross, dot) / dt, -(g_tan_bank / speed),
+                             g_tan_bank / speed)
+    return 0.0  # np.clip(0, -0.0, 0.0) of the unknown rows
+
+
+@jit
+def _turn_rates_kernel(t_s: FloatArray, prev_t_s: FloatArray, vel: FloatArray,
+                       prev_vel: FloatArray, g_tan_bank: float, window_s: float,
+                       min_speed_mps: float, out: FloatArray) -> None:
     for i in range(t_s.shape[0]):
-        dt = t_s[i] - prev_t_s[i]
-        v0n, v0e, v1n, v1e = prev_vel[i, 0], prev_vel[i, 1], vel[i, 0], vel[i, 1]
-        speed = math.hypot(v1n, v1e)
-        if (dt > 0.0 and dt <= window_s and speed >= min_speed_mps
-                and math.hypot(v0n, v0e) >= min_speed_mps):
-            cross = v0n * v1e - v0e * v1n
-            dot = 0.0 + (v0n * v1n + v0e * v1e)  # einsum's sum starts at +0.0
-            out[i] = clip_to_bound(math.atan2(cross, dot) / dt, -(g_tan_bank / speed),
-                                   g_tan_bank / speed)
-        else:
-            out[i] = 0.0  # np.clip(0, -0.0, 0.0) of the unknown rows
+        out[i] = _turn_rate_element(t_s[i] - prev_t_s[i], prev_vel[i, 0], prev_vel[i, 1],
+                                    vel[i, 0], vel[i, 1], g_tan_bank, window_s, min_speed_mps)
+
+
+@jit
+def _fresh_kernel(now_s: float, timeout_s: float, max_extrapolation_s: float,
+                  allowed: NDArray[np.bool_], t_s: FloatArray, prev_t_s: FloatArray,
+                  pos: FloatArray, vel: FloatArray, prev_vel: FloatArray, g_tan_bank: float,
+                  window_s: float, min_speed_mps: float, out_pos: FloatArray,
+                  out_vel: FloatArray, out_rows: NDArray[np.int64]) -> int:
+    """NeighbourTable.fresh's rows in one pass: the kept rows' states at now_s in the first
+    ``kept`` rows of out_pos / out_vel, their table rows in out_rows; returns ``kept``."""
+    kept = 0
+    for i in range(t_s.shape[0]):
+        age = now_s - t_s[i]
+        if not (age <= timeout_s and allowed[i]):
+            continue
+        omega = _turn_rate_element(t_s[i] - prev_t_s[i], prev_vel[i, 0], prev_vel[i, 1],
+                                   vel[i, 0], vel[i, 1], g_tan_bank, window_s, min_speed_mps)
+        _propagate_element(pos, vel, i, omega,
+                           clip_keep(age, -max_extrapolation_s, max_extrapolation_s),
+                           out_pos, out_vel, kept)
+        out_rows[kept] = i
+        kept += 1
+    return kept
 
 
 def propagate_arc(pos_ned_m: FloatArray, vel_ned_mps: FloatArray, turn_rate_radps: FloatArray,
@@ -222,22 +253,27 @@ def _sinc(x: float) -> float:
 
 
 @jit
+def _propagate_element(pos: FloatArray, vel: FloatArray, i: int, omega: float, d: float,
+                       out_pos: FloatArray, out_vel: FloatArray, o: int) -> None:
+    """Row i flown d seconds at rate omega into row o, the numpy formula's bits:
+    sin(theta)/omega and (1 - cos(theta))/omega written with sinc (sin(pi x)/(pi x)) so they
+    stay exact as omega -> 0 instead of dividing 0 by 0."""
+    theta = omega * d
+    cos_t, sin_t = math.cos(theta), math.sin(theta)
+    s = d * _sinc(theta / math.pi)
+    sc = _sinc(theta / (2.0 * math.pi))
+    c = d * (theta / 2.0) * (sc * sc)
+    vn, ve, vd = vel[i, 0], vel[i, 1], vel[i, 2]
+    out_pos[o, 0] = pos[i, 0] + (vn * s - ve * c)
+    out_pos[o, 1] = pos[i, 1] + (vn * c + ve * s)
+    out_pos[o, 2] = pos[i, 2] + vd * d
+    out_vel[o, 0] = vn * cos_t - ve * sin_t
+    out_vel[o, 1] = vn * sin_t + ve * cos_t
+    out_vel[o, 2] = vd
+
+
+@jit
 def _propagate_kernel(pos: FloatArray, vel: FloatArray, omega: FloatArray, dt: FloatArray,
                       out_pos: FloatArray, out_vel: FloatArray) -> None:
-    """Row by row, the numpy formula's bits: sin(theta)/omega and (1 - cos(theta))/omega
-    written with sinc (sin(pi x)/(pi x)) so they stay exact as omega -> 0 instead of
-    dividing 0 by 0."""
     for i in range(dt.shape[0]):
-        d = dt[i]
-        theta = omega[i] * d
-        cos_t, sin_t = math.cos(theta), math.sin(theta)
-        s = d * _sinc(theta / math.pi)
-        sc = _sinc(theta / (2.0 * math.pi))
-        c = d * (theta / 2.0) * (sc * sc)
-        vn, ve, vd = vel[i, 0], vel[i, 1], vel[i, 2]
-        out_pos[i, 0] = pos[i, 0] + (vn * s - ve * c)
-        out_pos[i, 1] = pos[i, 1] + (vn * c + ve * s)
-        out_pos[i, 2] = pos[i, 2] + vd * d
-        out_vel[i, 0] = vn * cos_t - ve * sin_t
-        out_vel[i, 1] = vn * sin_t + ve * cos_t
-        out_vel[i, 2] = vd
+        _propagate_element(pos, vel, i, omega[i], dt[i], out_pos, out_vel, i)

@@ -278,3 +278,29 @@ def test_compiled_turn_rates_and_arcs_are_the_numpy_formulas_bit_for_bit() -> No
     for got_a, want_a in zip(propagate_arc(pos, vel4, omega, dt),
                              _numpy_propagate_arc(pos, vel4, omega, dt), strict=True):
         np.testing.assert_array_equal(got_a.view(np.int64), want_a.view(np.int64))
+
+
+def test_fresh_is_the_numpy_selection_and_propagation_bit_for_bit() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        m = int(rng.integers(1, 12))
+        table = NeighbourTable()
+        ids = rng.choice(np.arange(1, 40), m, replace=False)
+        for _ in range(3):  # three samples each, some late, some missing
+            for s in ids:
+                if rng.random() < 0.8:
+                    table.update(int(s), float(rng.uniform(0.0, 3.0)),
+                                 rng.normal(0.0, 50.0, 3), rng.normal(0.0, 15.0, 3))
+        allowed = frozenset(int(s) for s in ids if rng.random() < 0.8)
+        now = float(rng.uniform(0.0, 4.0))
+        got = table.fresh(now, TIMEOUT_S, allowed, max_extrapolation_s=0.5)
+        age = now - table.t_s
+        keep = (age <= TIMEOUT_S) & np.array([int(i) in allowed for i in table.ids], dtype=bool)
+        omega = _numpy_turn_rates(table.t_s, table.prev_t_s, table.vel_ned_mps,
+                                  table.prev_vel_ned_mps, table.max_bank_rad,
+                                  table.turn_rate_window_s, table.min_turn_speed_mps)[keep]
+        pos, vel = _numpy_propagate_arc(table.pos_ned_m[keep], table.vel_ned_mps[keep], omega,
+                                        np.clip(age[keep], -0.5, 0.5))
+        np.testing.assert_array_equal(got.ids, table.ids[keep])
+        np.testing.assert_array_equal(got.pos_ned_m.view(np.int64), pos.view(np.int64))
+        np.testing.assert_array_equal(got.vel_ned_mps.view(np.int64), vel.view(np.int64))
