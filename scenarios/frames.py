@@ -23,8 +23,6 @@ import numpy as np
 import numpy.typing as npt
 import pymap3d
 
-from scenarios.fastnp import count_nonzero
-
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -135,6 +133,11 @@ class _GeodeticFrame:
         self.a_over_b = a / b
         self.lim_pi2 = math.pi / 2 - np.finfo(np.float64).eps
         self.a2, self.b2 = a**2, b**2
+        # the terms in the order scenarios.frame_kernels reads them (C_* there)
+        self.consts = np.array([
+            a, b, self.e2, self.two_e, e, self.x0, self.y0, self.z0, self.cos_lat0,
+            self.sin_lat0, self.cos_lon0, self.sin_lon0, self.a_over_b, self.lim_pi2, self.a2,
+            self.b2, (b / a) ** 2], dtype=np.float64)
 
 
 _GEODETIC_FRAMES: dict[tuple[float, float, float], _GeodeticFrame] = {}
@@ -153,43 +156,16 @@ def _frame(home: HomeLike) -> _GeodeticFrame:
 def _ned2geodetic(n: FloatArray, e: FloatArray, d: FloatArray, home: HomeLike
                   ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
     """pymap3d.ned2geodetic (3.2, WGS84, degrees) for float64 points: its operations in its
-    order, home's terms cached, its boolean-index writes as whole-array operations. None
-    where it would take a special branch (a point at the centre or on the polar axis)."""
+    order, home's terms cached, one compiled pass (scenarios.frame_kernels). None where it
+    would take a special branch (a point at the centre or on the polar axis)."""
+    from scenarios.frame_kernels import ned2geodetic_kernel  # numba: loaded when first used
+
     f = _frame(home)
-    a, b, e2 = f.a, f.b, f.e2
-    # enu2ecef(e, n, -d): enu2uvw, then home's ECEF added
-    up = -d
-    t = f.cos_lat0 * up - f.sin_lat0 * n
-    w = f.sin_lat0 * up + f.cos_lat0 * n
-    u = f.cos_lon0 * t - f.sin_lon0 * e
-    v = f.sin_lon0 * t + f.cos_lon0 * e
-    x, y, z = f.x0 + u, f.y0 + v, f.z0 + w
-    # ecef2geodetic (You 2000)
-    r = np.sqrt(x**2 + y**2 + z**2)
-    r2_e2 = r**2 - e2
-    u = np.sqrt(0.5 * r2_e2 + 0.5 * np.hypot(r2_e2, f.two_e * z))
-    hxy = np.hypot(x, y)
-    hue = np.hypot(u, f.e)
-    # isclose(u, 0) | isclose(hxy, 0): |.| <= atol 1e-8 (NaN and inf are not close)
-    if count_nonzero((np.abs(u) <= 1e-8) | (np.abs(hxy) <= 1e-8)):
+    m = n.shape[0]
+    lat, lon, alt = np.empty(m), np.empty(m), np.empty(m)
+    if not ned2geodetic_kernel(n, e, d, f.consts, lat, lon, alt):
         return None
-    beta = np.arctan(hue / u * z / hxy)
-    # a * huE * 1 / cos(Beta): x * 1 is x, exactly
-    beta = beta + ((b * u - a * hue + e2) * np.sin(beta)) / (
-        a * hue / np.cos(beta) - e2 * np.cos(beta))
-    lat = np.arctan(f.a_over_b * np.tan(beta))
-    lon = np.arctan2(y, x)
-    cos_beta = np.cos(beta)
-    if count_nonzero(np.abs(beta) >= f.lim_pi2):  # the float32 patches: never at our sizes
-        lat = np.where(beta >= f.lim_pi2, math.pi / 2, lat)
-        lat = np.where(beta <= -f.lim_pi2, -math.pi / 2, lat)
-        cos_beta = np.where(beta >= f.lim_pi2, 0, cos_beta)
-        cos_beta = np.where(beta <= -f.lim_pi2, 0, cos_beta)
-    alt = np.hypot(z - b * np.sin(beta), hxy - a * cos_beta)
-    inside = x**2 / f.a2 + y**2 / f.a2 + z**2 / f.b2 < 1
-    if inside.any():
-        alt[inside] = -alt[inside]
-    return np.degrees(lat), np.degrees(lon), alt
+    return lat, lon, alt
 
 
 def ned_to_geodetic(ned: npt.ArrayLike, home: HomeLike) -> FloatArray:
@@ -204,21 +180,14 @@ def ned_to_geodetic(ned: npt.ArrayLike, home: HomeLike) -> FloatArray:
 def _geodetic2ned(lat: FloatArray, lon: FloatArray, h: FloatArray, home: HomeLike
                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """pymap3d.geodetic2ned (3.2, WGS84, degrees): geodetic2ecef of the points, minus home's,
-    uvw2enu; its operations in its order, home's terms cached."""
+    uvw2enu; its operations in its order, home's terms cached, one compiled pass."""
+    from scenarios.frame_kernels import geodetic2ned_kernel
+
     f = _frame(home)
-    a, b = f.a, f.b
-    lat, lon = np.radians(lat), np.radians(lon)
-    cos_lat = np.cos(lat)
-    n_curv = a**2 / np.hypot(a * cos_lat, b * np.sin(lat))
-    n_alt = n_curv + h
-    u = n_alt * cos_lat * np.cos(lon) - f.x0
-    v = n_alt * cos_lat * np.sin(lon) - f.y0
-    w = (n_curv * (b / a) ** 2 + h) * np.sin(lat) - f.z0
-    t = f.cos_lon0 * u + f.sin_lon0 * v
-    east = -f.sin_lon0 * u + f.cos_lon0 * v
-    up = f.cos_lat0 * t + f.sin_lat0 * w
-    north = -f.sin_lat0 * t + f.cos_lat0 * w
-    return north, east, -up
+    m = lat.shape[0]
+    north, east, down = np.empty(m), np.empty(m), np.empty(m)
+    geodetic2ned_kernel(lat, lon, h, f.consts, north, east, down)
+    return north, east, down
 
 
 def geodetic_to_ned(lla: npt.ArrayLike, home: HomeLike) -> FloatArray:
