@@ -249,11 +249,15 @@ def rejoin_velocity(
     """
     idx = row.index_of(nbrs.ids)
     heard = idx >= 0
-    if cfg.rejoin_gain_per_s <= 0.0 or not np.any(heard):
+    if cfg.rejoin_gain_per_s <= 0.0 or not heard.any():
         return np.zeros(3)
     r_max = row.pair_params.r_max_m
     to_j = nbrs.pos_ned_m[heard] - np.asarray(own.pos_ned_m, dtype=np.float64)[None, :]
     r = np.sqrt(np.einsum("mi,mi->m", to_j, to_j))
+    if (r <= r_max).all():
+        # nobody beyond r_max (the usual tick): every pull is +0.0, and so is the formula's
+        # answer below, bit for bit (tests/agent/test_guidance.py)
+        return np.zeros(3)
     wants = row.desired_distances_m[idx[heard]] <= r_max
     w = row.weights[idx[heard]] * wants
     if float(w.sum()) <= 0.0:

@@ -19,8 +19,9 @@ from agent.guidance import (
     route_velocity,
 )
 from agent.limits import Limits
-from agent.methods import NeighbourStates, OwnState
+from agent.methods import NeighbourStates, OwnState, get_method
 from agent.topology import topology_for
+from agent.topology_row import TopologyRow
 from scenarios import Scenario
 
 
@@ -229,3 +230,43 @@ def test_route_velocities_kernel_is_the_numpy_formula_bit_for_bit() -> None:
                 got = route_velocities(points, route, speed, cfg)
                 want = _numpy_route_velocities(points, route, speed, cfg)
                 np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def _numpy_rejoin_velocity(
+    own: OwnState, nbrs: NeighbourStates, row: TopologyRow, cfg: GuidanceConfig
+) -> FloatArray:
+    # the whole formula, without the early answer for "nobody beyond r_max"
+    idx = row.index_of(nbrs.ids)
+    heard = idx >= 0
+    if cfg.rejoin_gain_per_s <= 0.0 or not np.any(heard):
+        return np.zeros(3)
+    r_max = row.pair_params.r_max_m
+    to_j = nbrs.pos_ned_m[heard] - np.asarray(own.pos_ned_m, dtype=np.float64)[None, :]
+    r = np.sqrt(np.einsum("mi,mi->m", to_j, to_j))
+    wants = row.desired_distances_m[idx[heard]] <= r_max
+    w = row.weights[idx[heard]] * wants
+    if float(w.sum()) <= 0.0:
+        return np.zeros(3)
+    pull = np.where(r > r_max, r - r_max, 0.0) / np.maximum(r, 1e-9)
+    v = cfg.rejoin_gain_per_s * (w * pull) @ to_j / float(w.sum())
+    n = float(np.linalg.norm(v))
+    result: FloatArray = v if n <= cfg.max_rejoin_speed_mps else v * (cfg.max_rejoin_speed_mps / n)
+    return result
+
+
+def test_rejoin_early_answer_is_the_formula_bit_for_bit() -> None:
+    rng = np.random.default_rng(13)
+    for m in range(1, 12):
+        ids = list(range(1, m + 2))
+        s = unit_scenario({i: (3.0 * i, 0.0, 100.0) for i in ids},
+                          topology={"edges": [[i, j] for i in ids for j in ids if i != j]})
+        row = topology_for(s, get_method("improved")).row(1)
+        r_max = row.pair_params.r_max_m
+        for _ in range(200):
+            own = OwnState(1, rng.normal(0.0, 100.0, 3), rng.normal(0.0, 10.0, 3))
+            scale = rng.choice([0.3, 0.6, 1.2]) * r_max  # all in range, or some beyond
+            nbr_pos = own.pos_ned_m + rng.uniform(-scale, scale, (m, 3)) / math.sqrt(3.0)
+            nbrs = NeighbourStates(np.arange(2, m + 2), nbr_pos, rng.normal(0.0, 10.0, (m, 3)))
+            got = rejoin_velocity(own, nbrs, row, CFG)
+            want = _numpy_rejoin_velocity(own, nbrs, row, CFG)
+            np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
