@@ -7,6 +7,7 @@ never touches a socket: agent/process.py's ``Agent`` is the thin MAVLink link ar
 an engine without sockets (batch/) feeds it the same values the link would decode.
 
 Interface:
+    compile_kernels()                    # the agent's numba kernels, loaded or compiled once
     OwnView                              # the latest state of the agent's own vehicle
     AgentController(scenario, sysid, method="improved", output="velocity", topology=None)
         inputs:  .own_position(time_boot_ms, pos, vel), .own_attitude(time_boot_ms, r, p, y),
@@ -96,12 +97,45 @@ def same_mission(a: Route, b: Route, tol_m: float = ROUTE_MATCH_M) -> bool:
     return a.end != "loiter" or abs(a.loiter_radius_m - b.loiter_radius_m) <= tol_m
 
 
+_compiled = False
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) the agent's kernels (agent.neighbours,
+    agent.field, agent.guidance, scenarios.frame_kernels) by calling each once: a controller
+    does it when built, before its link starts, so a first compile (seconds, once per install
+    or source change) never stalls a tick."""
+    global _compiled
+    if _compiled:
+        return
+    from agent.field import PairFieldParams, pair_corrections, pair_vectors
+    from agent.guidance import GuidanceConfig, route_velocities
+    from agent.neighbours import propagate_arc, turn_rates_radps
+    from scenarios.frames import geodetic_to_ned, ned_to_geodetic
+    from scenarios.schema import Home
+
+    one, row = np.ones(1), np.ones((1, 3))
+    params = PairFieldParams(1.0, 2.0, 1.0, 1.0, 1.0)
+    pair_corrections(np.zeros(3), row, one, one, params, own_id=1, nbr_ids=[2])
+    pair_vectors(row, one, one, params, np.ones(1, dtype=np.int64), np.ones(1, dtype=np.int64))
+    turn_rates_radps(one, one, row, row, max_bank_rad=0.5, window_s=1.0, min_speed_mps=1.0)
+    propagate_arc(row, row, one, one)
+    table = NeighbourTable()
+    table.update(2, 0.0, np.zeros(3), np.zeros(3))
+    table.fresh(0.0, 1.0, frozenset({2}), max_extrapolation_s=1.0)
+    route_velocities(row, np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), 1.0, GuidanceConfig())
+    home = Home(lat_deg=0.0, lon_deg=0.0, alt_m=0.0)
+    geodetic_to_ned(ned_to_geodetic(row, home), home)
+    _compiled = True
+
+
 class AgentController:
     """One drone's own view, neighbours, guidance, method, limits and mission tracking."""
 
     def __init__(self, scenario: Scenario, sysid: int, method: str = "improved",
                  output: str = "velocity", topology: Topology | None = None) -> None:
         """``topology``: the method's rows for this scenario, when a host shares one."""
+        compile_kernels()
         self.scenario = scenario
         self.sysid = sysid
         self.output = output

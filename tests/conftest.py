@@ -20,10 +20,12 @@ def _compiled_kernels() -> None:
     """numba's cache filled before any test starts an fdm or agent process: a cold compile of
     the kernels takes seconds (more on a loaded machine), longer than the tests wait for a
     first heartbeat or a lockstep answer; once cached, each process only loads them."""
+    from agent.controller import compile_kernels as compile_agent_kernels
     from fdm.loops import compile_kernels
     from scenarios.pid import VectorPid
 
     compile_kernels()
+    compile_agent_kernels()
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
 
 
