@@ -272,28 +272,43 @@ class BatchFlight:
                 raise ValueError(f"agent {self.sysids[k]}: the vehicle's limits are unusable")
 
     def _answer(self, time_boot_ms: int) -> None:
-        """Every agent's tick: mission step, engage, setpoint, progress (agent/process.py)."""
+        """Every agent's tick: mission step, engage, setpoint, progress (agent/process.py).
+        The velocity setpoints are flown together by one FleetCore.set_velocities, as the
+        MAVLink fdm flies a read's (fdm/inbox.py): each aircraft's rows are its own, so only
+        a mode or arming request waits for them (the ones before it flown first)."""
         core = self.core
         t_s = time_boot_ms * 1e-3
         velocity = self.cfg.output == "velocity"
+        rows: list[int] = []
+        setpoints: list[FloatArray] = []
+
+        def fly_setpoints() -> None:
+            if rows:
+                core.set_velocities(np.array(setpoints), np.array(rows, dtype=np.int64))
+                rows.clear()
+                setpoints.clear()
+
         for k, ctl in enumerate(self.controllers):
             if k == self.leader:
                 self._to_leader_vehicle(ctl.mission_step(t_s))
             before, after = ctl.request_order()  # as agent/process.py orders them
             if any(ctl.engage_needed()):
+                fly_setpoints()
                 self._engage(k, guided=before)
             values = ctl.compute(t_s)
             progress = ctl.progress_message()
             if progress is not None:
                 self._to_leader_vehicle([progress])
             if velocity:
-                v = _f32(values[:3])
-                core.set_velocity(k, (float(v[0]), float(v[1]), float(v[2])))
+                rows.append(k)
+                setpoints.append(_f32(values[:3]))
             else:
                 q = _f32(euler_to_quaternion(values[0], values[1], values[2]))
                 core.set_attitude(k, tuple(float(x) for x in q), float(np.float32(values[3])))
             if after and ctl.engage_needed()[1]:
+                fly_setpoints()
                 core.request_mode(k, MODE_GUIDED)
+        fly_setpoints()
 
     def run(self, stop: Callable[[], bool] = lambda: False) -> BatchResult:
         wall0 = time.monotonic()
