@@ -1,4 +1,4 @@
-"""The improved-APF field math: pair field, its potential, obstacle field (pure numpy).
+"""The improved-APF field math: pair field, its potential, obstacle field.
 
 Interface
 ---------
@@ -31,6 +31,11 @@ Table 1 figures (b = c = 1, r_min = 2, d = 4): k_balance = 0.0061238 (rounded 0.
 article); with the ROUNDED k = 0.0061 the equilibrium is 4.0026 m; restoring stiffness
 f'(4 m) = -0.0383 1/s (per neighbour, times a_ij), i.e. a time constant of ~26 s, not the
 article's 0.5 s.
+
+The per-pair arithmetic (``pair_vectors``, ``pair_corrections``, ``pair_speed``, the
+repulsion the obstacle field shares) runs as numba kernels built on one element function,
+bit for bit the numpy formula they replaced (tests/agent/test_field.py): at an agent's few
+neighbours each numpy call cost its ~1 us call, not its arithmetic.
 """
 
 from __future__ import annotations

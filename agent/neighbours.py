@@ -11,7 +11,8 @@ held is ignored), ``update_many(sysids, t_s, pos, vel)`` (those updates at once)
 ``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) -> NeighbourStates`` (states
 older than ``timeout_s`` are dropped; ids ascending); ``turn_rates_radps`` and
 ``propagate_arc``, the table's arithmetic on plain arrays (the vectorized agents of
-agent/vector.py share it).
+agent/vector.py share it), compiled (numba) row by row, bit for bit the numpy formulas they
+replaced (tests/agent/test_neighbours.py).
 """
 
 from __future__ import annotations
