@@ -1,8 +1,9 @@
 """Compiled scalar building blocks of the kernels (numba, one element each).
 
 The agents' kernels (agent.neighbours, agent.field, agent.guidance) use the clips and
-``maximum`` too, and ``jit`` is theirs and scenarios.frame_kernels'. The fleet's physics and inner loops run as numba kernels that loop over aircraft (fdm.model,
-fdm.loops, scenarios.pid): at a few aircraft a numpy call costs its ~0.5 us call, not its
+``maximum`` too, and ``jit`` is theirs and scenarios.frame_kernels'. The fleet's physics
+and inner loops run as numba kernels that loop over aircraft (fdm.model, fdm.loops,
+scenarios.pid): at a few aircraft a numpy call costs its ~0.5 us call, not its
 arithmetic. These helpers give, element by element, the bits of the numpy operations the
 kernels replaced, including the cases where numpy's loops differ from the naive formula:
 
