@@ -32,11 +32,14 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from scenarios.kernels import clip_keep, jit
 from scenarios.links import MODE_FAILSAFE
 from scenarios.modes import ENCODINGS, Encoding
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
+_TWO_PI = 2.0 * math.pi
+_RAD2DEG = 180.0 / math.pi  # np.degrees' factor
 StructArray = npt.NDArray[np.void]  # a payload array of scenarios/wire.py's FrameKind layout
 Message: TypeAlias = Any  # pymavlink is untyped: a mavlink2.MAVLink_message
 
@@ -131,15 +134,33 @@ def position_fields(
     vel_ned_mps: FloatArray,
     heading_rad: FloatArray,
 ) -> PositionFields:
-    """GLOBAL_POSITION_INT's unit conversion, vectorized over aircraft."""
-    return PositionFields(
-        lat_e7=np.round(lat_deg * 1e7).astype(np.int64),
-        lon_e7=np.round(lon_deg * 1e7).astype(np.int64),
-        alt_msl_mm=np.round(alt_msl_m * 1e3).astype(np.int64),
-        rel_alt_mm=np.round(rel_alt_m * 1e3).astype(np.int64),
-        vel_cms=np.clip(np.round(vel_ned_mps * 100.0), -32768, 32767).astype(np.int64),
-        hdg_cdeg=wrap_deg_int(heading_rad, 100.0),
-    )
+    """GLOBAL_POSITION_INT's unit conversion over aircraft, one compiled pass: round(lat and
+    lon x 1e7, altitudes x 1e3, velocity x 100 clamped to int16), the heading as
+    ``wrap_deg_int(heading, 100)``; numpy's rounding (half to even) and bits
+    (tests/fdm/test_wire.py)."""
+    n = len(lat_deg)
+    ints = np.empty((4, n), dtype=np.int64)
+    vel_cms = np.empty((n, 3), dtype=np.int64)
+    hdg = np.empty(n, dtype=np.int64)
+    _position_fields_kernel(lat_deg, lon_deg, alt_msl_m, rel_alt_m,
+                            np.asarray(vel_ned_mps, dtype=np.float64).reshape(n, 3),
+                            heading_rad, ints, vel_cms, hdg)
+    return PositionFields(lat_e7=ints[0], lon_e7=ints[1], alt_msl_mm=ints[2],
+                          rel_alt_mm=ints[3], vel_cms=vel_cms, hdg_cdeg=hdg)
+
+
+@jit
+def _position_fields_kernel(lat: FloatArray, lon: FloatArray, alt: FloatArray,
+                            rel_alt: FloatArray, vel: FloatArray, heading: FloatArray,
+                            ints: IntArray, vel_cms: IntArray, hdg: IntArray) -> None:
+    for i in range(lat.shape[0]):
+        ints[0, i] = int(np.rint(lat[i] * 1e7))
+        ints[1, i] = int(np.rint(lon[i] * 1e7))
+        ints[2, i] = int(np.rint(alt[i] * 1e3))
+        ints[3, i] = int(np.rint(rel_alt[i] * 1e3))
+        for a in range(3):
+            vel_cms[i, a] = int(clip_keep(np.rint(vel[i, a] * 100.0), -32768.0, 32767.0))
+        hdg[i] = int(_wrap_deg_element(heading[i], 100.0, 36000.0))
 
 
 def global_position_int(time_boot_ms: int, f: HasPositionFields, i: int) -> Message:
@@ -429,7 +450,22 @@ def build_adsb(intr: IntruderTelemetry, k: int) -> Message:
 
 
 def wrap_deg_int(rad: FloatArray, scale: float = 1.0) -> IntArray:
-    """Angles to non-negative integer degrees (times scale), in [0, 360 * scale)."""
-    full = round(360.0 * scale)
-    out: IntArray = np.mod(np.round(np.degrees(np.mod(rad, 2.0 * math.pi)) * scale), full)
-    return out.astype(np.int64)
+    """Angles to non-negative integer degrees (times scale), in [0, 360 * scale): one
+    compiled pass of np.mod(np.round(np.degrees(np.mod(rad, 2 pi)) * scale), 360 scale)."""
+    a = np.asarray(rad, dtype=np.float64)
+    flat = a.reshape(-1)
+    out = np.empty(flat.size, dtype=np.int64)
+    _wrap_deg_kernel(flat, float(scale), float(round(360.0 * scale)), out)
+    return out.reshape(a.shape)
+
+
+@jit
+def _wrap_deg_element(rad: float, scale: float, full: float) -> float:
+    # numba's float % is CPython's float_rem: fmod, then np.mod's sign fix (scenarios.kernels)
+    return float(np.rint(rad % _TWO_PI * _RAD2DEG * scale) % full)
+
+
+@jit
+def _wrap_deg_kernel(rad: FloatArray, scale: float, full: float, out: IntArray) -> None:
+    for i in range(rad.shape[0]):
+        out[i] = int(_wrap_deg_element(rad[i], scale, full))

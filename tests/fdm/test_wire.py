@@ -8,6 +8,7 @@ same datagrams on every link as each vehicle packing its own frames.
 
 from __future__ import annotations
 
+import math
 import socket
 from dataclasses import fields
 from typing import Any
@@ -234,3 +235,33 @@ def test_fleet_path_sends_the_per_vehicle_bytes(case: str) -> None:
     assert case != "intruder" or "ADSB_VEHICLE" in types
     assert len(reference) > 60 * len(sim.vehicles)
     assert fleet_path == reference
+
+
+def test_compiled_unit_conversions_are_the_numpy_formulas_bit_for_bit() -> None:
+    # the numpy formulas the kernels replaced, as their oracle: rounding half to even,
+    # np.mod's signs, the int16 clamp
+    from fdm.telemetry import position_fields, wrap_deg_int
+
+    rng = np.random.default_rng(17)
+    n = 50000
+    angle = np.concatenate([rng.normal(0.0, 10.0, n), np.arange(-800, 800) * (math.pi / 360.0),
+                            [0.0, -0.0, 2.0 * math.pi, -2.0 * math.pi, math.pi, -1e-300]])
+    for scale in (1.0, 100.0):
+        full = round(360.0 * scale)
+        want = np.mod(np.round(np.degrees(np.mod(angle, 2.0 * math.pi)) * scale), full)
+        np.testing.assert_array_equal(wrap_deg_int(angle, scale), want.astype(np.int64))
+    m = angle.size
+    lat = rng.uniform(-90.0, 90.0, m)
+    lat[:200] = np.round(lat[:200] * 1e7) / 1e7 + 0.5e-7  # at the rounding's ties
+    lon = rng.uniform(-180.0, 180.0, m)
+    alt = np.concatenate([rng.normal(100.0, 500.0, m - 4), [0.0005, -0.0005, 0.0015, -0.0]])
+    vel = np.concatenate([rng.normal(0.0, 50.0, (m - 3, 3)),
+                          np.full((3, 3), 400.0) * [[1.0], [-1.0], [0.00125]]])
+    pf = position_fields(lat, lon, alt, -alt, vel, angle)
+    np.testing.assert_array_equal(pf.lat_e7, np.round(lat * 1e7).astype(np.int64))
+    np.testing.assert_array_equal(pf.lon_e7, np.round(lon * 1e7).astype(np.int64))
+    np.testing.assert_array_equal(pf.alt_msl_mm, np.round(alt * 1e3).astype(np.int64))
+    np.testing.assert_array_equal(pf.rel_alt_mm, np.round(-alt * 1e3).astype(np.int64))
+    np.testing.assert_array_equal(
+        pf.vel_cms, np.clip(np.round(vel * 100.0), -32768, 32767).astype(np.int64))
+    np.testing.assert_array_equal(pf.hdg_cdeg, wrap_deg_int(angle, 100.0))
