@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from unit_scenario import EDGES, unit_scenario
 
 from agent.guidance import (
@@ -18,14 +19,16 @@ from agent.guidance import (
     route_velocity,
 )
 from agent.limits import Limits
-from agent.methods import NeighbourStates, OwnState
+from agent.methods import NeighbourStates, OwnState, get_method
 from agent.topology import topology_for
+from agent.topology_row import TopologyRow
 from scenarios import Scenario
 
 
 def scenario(**overrides: Any) -> Scenario:
     return unit_scenario(**({"topology": {"edges": EDGES}} | overrides))
 
+FloatArray = NDArray[np.float64]
 LIMITS = Limits(airspeed_min_mps=12.0, airspeed_max_mps=30.0,
                 pitch_limit_rad=math.radians(20.0), roll_limit_rad=math.radians(45.0))
 CFG = GuidanceConfig()
@@ -168,3 +171,102 @@ def test_route_velocities_is_route_velocity_row_by_row_bit_for_bit() -> None:
         together = route_velocities(points, route, 18.0, cfg)
         for k, p in enumerate(points):
             assert np.array_equal(route_velocity(p, route, 18.0, cfg), together[k])
+
+
+def _numpy_route_velocities(
+    pos_ned_m: FloatArray, route_ned_m: FloatArray, cruise_speed_mps: float, cfg: GuidanceConfig
+) -> FloatArray:
+    # the numpy formula the compiled kernel replaced, kept as its oracle
+    p = np.asarray(pos_ned_m, dtype=np.float64).reshape(-1, 3)
+    route = np.asarray(route_ned_m, dtype=np.float64).reshape(-1, 3)
+    m = p.shape[0]
+    a, b = route[:-1, :2], route[1:, :2]
+    seg = b - a
+    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    rel = p[:, None, :2] - a[None]  # (M, L, 2)
+    t = (rel[..., 0] * seg[:, 0] + rel[..., 1] * seg[:, 1]) / length**2
+    lo = np.zeros(t.shape[1])
+    hi = np.ones(t.shape[1])
+    lo[0], hi[-1] = -np.inf, np.inf
+    t = np.clip(t, lo, hi)
+    foot = a[None] + t[..., None] * seg[None] - p[:, None, :2]
+    dist = np.linalg.norm(foot, axis=2)
+    n_legs = t.shape[1]
+    leg = n_legs - 1 - np.argmin(dist[:, ::-1], axis=1)  # ties -> the later leg
+    rows = np.arange(m)
+    s_closest = cum[leg] + t[rows, leg] * length[leg]
+    s_carrot = s_closest + cfg.lookahead_m
+    k = np.clip(np.searchsorted(cum, s_carrot, side="right") - 1, 0, len(length) - 1)
+    carrot = a[k] + ((s_carrot - cum[k]) / length[k])[:, None] * seg[k]
+    to_carrot = carrot - p[:, :2]
+    norm = np.linalg.norm(to_carrot, axis=1)
+    flat = norm < 1e-9
+    direction = to_carrot / np.where(flat, 1.0, norm)[:, None]
+    direction[flat] = (seg[leg] / length[leg][:, None])[flat]
+    alt_route = np.interp(s_closest, cum, -route[:, 2])
+    climb_max = min(cfg.max_climb_mps, 0.5 * cruise_speed_mps)
+    v_up = np.clip(cfg.altitude_gain_per_s * (alt_route + p[:, 2]), -climb_max, climb_max)
+    v_h = np.sqrt(cruise_speed_mps**2 - v_up**2)
+    result: FloatArray = np.column_stack((v_h * direction[:, 0], v_h * direction[:, 1], -v_up))
+    return result
+
+
+def test_route_velocities_kernel_is_the_numpy_formula_bit_for_bit() -> None:
+    from agent.guidance import GuidanceConfig, route_velocities
+
+    rng = np.random.default_rng(11)
+    for cfg in (GuidanceConfig(), GuidanceConfig(lookahead_m=0.0, max_climb_mps=50.0)):
+        for n in range(200):
+            route = rng.normal(0.0, 500.0, (int(rng.integers(2, 7)), 3))
+            if n % 5 == 0:
+                route[1] = route[0]  # a zero-length leg
+            if n % 7 == 0:
+                route[:, 2] = -300.0  # level
+            points = np.concatenate([rng.normal(0.0, 600.0, (10, 3)), route,
+                                     (route[:-1] + route[1:]) / 2.0,
+                                     rng.normal(0.0, 1e5, (3, 3))])
+            for speed in (18.0, 3.0):
+                got = route_velocities(points, route, speed, cfg)
+                want = _numpy_route_velocities(points, route, speed, cfg)
+                np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def _numpy_rejoin_velocity(
+    own: OwnState, nbrs: NeighbourStates, row: TopologyRow, cfg: GuidanceConfig
+) -> FloatArray:
+    # the whole formula, without the early answer for "nobody beyond r_max"
+    idx = row.index_of(nbrs.ids)
+    heard = idx >= 0
+    if cfg.rejoin_gain_per_s <= 0.0 or not np.any(heard):
+        return np.zeros(3)
+    r_max = row.pair_params.r_max_m
+    to_j = nbrs.pos_ned_m[heard] - np.asarray(own.pos_ned_m, dtype=np.float64)[None, :]
+    r = np.sqrt(np.einsum("mi,mi->m", to_j, to_j))
+    wants = row.desired_distances_m[idx[heard]] <= r_max
+    w = row.weights[idx[heard]] * wants
+    if float(w.sum()) <= 0.0:
+        return np.zeros(3)
+    pull = np.where(r > r_max, r - r_max, 0.0) / np.maximum(r, 1e-9)
+    v = cfg.rejoin_gain_per_s * (w * pull) @ to_j / float(w.sum())
+    n = float(np.linalg.norm(v))
+    result: FloatArray = v if n <= cfg.max_rejoin_speed_mps else v * (cfg.max_rejoin_speed_mps / n)
+    return result
+
+
+def test_rejoin_early_answer_is_the_formula_bit_for_bit() -> None:
+    rng = np.random.default_rng(13)
+    for m in range(1, 12):
+        ids = list(range(1, m + 2))
+        s = unit_scenario({i: (3.0 * i, 0.0, 100.0) for i in ids},
+                          topology={"edges": [[i, j] for i in ids for j in ids if i != j]})
+        row = topology_for(s, get_method("improved")).row(1)
+        r_max = row.pair_params.r_max_m
+        for _ in range(200):
+            own = OwnState(1, rng.normal(0.0, 100.0, 3), rng.normal(0.0, 10.0, 3))
+            scale = rng.choice([0.3, 0.6, 1.2]) * r_max  # all in range, or some beyond
+            nbr_pos = own.pos_ned_m + rng.uniform(-scale, scale, (m, 3)) / math.sqrt(3.0)
+            nbrs = NeighbourStates(np.arange(2, m + 2), nbr_pos, rng.normal(0.0, 10.0, (m, 3)))
+            got = rejoin_velocity(own, nbrs, row, CFG)
+            want = _numpy_rejoin_velocity(own, nbrs, row, CFG)
+            np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
