@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence, Set
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,9 +54,14 @@ class NeighbourTable:
     prev_t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
     prev_vel_ned_mps: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
     _row: dict[int, int] = field(default_factory=dict, repr=False)
+    # the host whose arrays these are views of (HostNeighbours), and this table's place there
+    _host: HostNeighbours | None = field(default=None, repr=False, compare=False)
+    _host_index: int = field(default=-1, repr=False, compare=False)
 
     def update(self, sysid: int, t_s: float, pos: FloatArray, vel: FloatArray) -> None:
         """Hold the sample of ``sysid`` taken at ``t_s`` unless a newer one is held."""
+        if self._host is not None:
+            self._host.flush()  # the rows queued before this one come first
         k = self._row.get(sysid)
         if k is None:
             k = self._insert(sysid)
@@ -79,20 +85,14 @@ class NeighbourTable:
             for r, sysid in enumerate(sysids):
                 self.update(sysid, float(t_s[r]), pos[r], vel[r])
             return
+        self._hold(sysids)
+        _write(self, np.array([self._row[s] for s in sysids], dtype=np.int64), t_s, pos, vel)
+
+    def _hold(self, sysids: Sequence[int]) -> None:
+        """Rows for those of ``sysids`` not held yet."""
         new = [s for s in sysids if s not in self._row]
         if new:
             self._insert_many(new)
-        k = np.array([self._row[s] for s in sysids], dtype=np.int64)
-        held = self.t_s[k]
-        newer = t_s > held  # as update: an equal time is no "previous" sample
-        kn = k[newer]
-        self.prev_t_s[kn] = held[newer]
-        self.prev_vel_ned_mps[kn] = self.vel_ned_mps[kn]
-        keep = t_s >= held  # an older one is ignored
-        kk = k[keep]
-        self.t_s[kk] = t_s[keep]
-        self.pos_ned_m[kk] = pos[keep]
-        self.vel_ned_mps[kk] = vel[keep]
 
     def _insert_many(self, sysids: Sequence[int]) -> None:
         """New rows for ``sysids`` (not held), as many ``_insert`` calls leave them."""
@@ -111,6 +111,8 @@ class NeighbourTable:
         self.prev_vel_ned_mps = grown(self.prev_vel_ned_mps, 0.0)
         self.ids = ids
         self._row = {int(i): r for r, i in enumerate(self.ids)}
+        if self._host is not None:
+            self._host.regrown()
 
     def _insert(self, sysid: int) -> int:
         """A new row for ``sysid``, keeping rows sorted by id (rare: once per neighbour)."""
@@ -122,6 +124,8 @@ class NeighbourTable:
         self.prev_t_s = np.insert(self.prev_t_s, k, -math.inf)
         self.prev_vel_ned_mps = np.insert(self.prev_vel_ned_mps, k, 0.0, axis=0)
         self._row = {int(i): r for r, i in enumerate(self.ids)}
+        if self._host is not None:
+            self._host.regrown()
         return k
 
     def turn_rate_radps(self) -> FloatArray:
@@ -139,6 +143,8 @@ class NeighbourTable:
         the sample is newer than the hearer's clock) along its arc, and its velocity turned
         by the same angle.
         """
+        if self._host is not None:
+            self._host.flush()
         if not len(self.ids):
             return NeighbourStates.empty()
         age_s = now_s - self.t_s
@@ -150,6 +156,132 @@ class NeighbourTable:
         omega = self.turn_rate_radps()[keep]
         pos, vel = propagate_arc(self.pos_ned_m[keep], self.vel_ned_mps[keep], omega, dt)
         return NeighbourStates(self.ids[keep].copy(), pos, vel)
+
+
+class _Samples(Protocol):
+    """The sample columns NeighbourTable and HostNeighbours both have."""
+
+    t_s: FloatArray
+    pos_ned_m: FloatArray
+    vel_ned_mps: FloatArray
+    prev_t_s: FloatArray
+    prev_vel_ned_mps: FloatArray
+
+
+def _write(tab: _Samples, k: NDArray[np.int64], t_s: FloatArray, pos: FloatArray,
+           vel: FloatArray) -> None:
+    """``update`` of rows k (no row twice) of ``tab`` with samples (t_s, pos, vel), at once."""
+    held = tab.t_s[k]
+    newer = t_s > held  # as update: an equal time is no "previous" sample
+    kn = k[newer]
+    tab.prev_t_s[kn] = held[newer]
+    tab.prev_vel_ned_mps[kn] = tab.vel_ned_mps[kn]
+    keep = t_s >= held  # an older one is ignored
+    kk = k[keep]
+    tab.t_s[kk] = t_s[keep]
+    tab.pos_ned_m[kk] = pos[keep]
+    tab.vel_ned_mps[kk] = vel[keep]
+
+
+_COLUMNS = ("ids", "t_s", "pos_ned_m", "vel_ned_mps", "prev_t_s", "prev_vel_ned_mps")
+_KEY = 1 << 32  # (table, sysid) -> table * _KEY + sysid: sorted as the tables' rows are
+
+
+class HostNeighbours:
+    """An agent host's neighbour tables as one set of columns: each table's arrays are views
+    of its block (tables in order, each table's rows as it holds them), so that a host pass
+    writes every agent's heard rows at once (``queue`` then ``flush``) and the host's batch
+    gathers its edges from one array (agent/vector.py controllers_setpoints).
+
+    Rows queued for a table wait until ``flush``, which its own ``update`` and ``fresh``
+    call first, as must anything else that reads a table (the host flushes before a tick);
+    a table queued twice before a flush flushes first, so each table's rows keep their
+    order. ``layout`` counts the re-layouts (a table grew: new ids), which move blocks.
+    """
+
+    def __init__(self, tables: Sequence[NeighbourTable]) -> None:
+        self.tables = list(tables)
+        self.layout = 0
+        self.start = np.zeros(len(self.tables) + 1, dtype=np.int64)  # block bounds
+        self.ids = np.zeros(0, dtype=np.int64)
+        self.t_s = np.zeros(0)
+        self.pos_ned_m = np.zeros((0, 3))
+        self.vel_ned_mps = np.zeros((0, 3))
+        self.prev_t_s = np.zeros(0)
+        self.prev_vel_ned_mps = np.zeros((0, 3))
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._pending: list[tuple[int, Sequence[int], NDArray[np.int64], FloatArray,
+                                  FloatArray]] = []
+        self._queued: set[int] = set()
+        self._growing = False
+        # agent/vector.py's edge index of a set of tables (by index), valid for one layout
+        self.edge_index: dict[tuple[int, ...], Any] = {}
+        for a, table in enumerate(self.tables):
+            if table._host is not None:
+                raise ValueError("a neighbour table belongs to one host")
+            table._host, table._host_index = self, a
+        self.regrown()
+
+    def regrown(self) -> None:
+        """Lay the tables out again after one replaced its arrays (new ids)."""
+        if self._growing:
+            return
+        self.layout += 1
+        self.edge_index.clear()
+        sizes = np.array([len(t.ids) for t in self.tables], dtype=np.int64)
+        self.start = np.concatenate([np.zeros(1, dtype=np.int64), np.cumsum(sizes)])
+        for name in _COLUMNS:
+            setattr(self, name, np.concatenate([getattr(t, name) for t in self.tables]))
+        bounds = self.start.tolist()
+        for a, table in enumerate(self.tables):
+            for name in _COLUMNS:
+                setattr(table, name, getattr(self, name)[bounds[a]:bounds[a + 1]])
+        self._keys = np.repeat(np.arange(len(self.tables), dtype=np.int64), sizes) * _KEY \
+            + self.ids
+
+    def queue(self, table: NeighbourTable, sysids: Sequence[int],
+              time_boot_ms: NDArray[np.int64], pos: FloatArray, vel: FloatArray) -> None:
+        """``table.update_many(sysids, time_boot_ms * 1e-3, pos, vel)``, at the next flush."""
+        a = table._host_index
+        if a in self._queued:
+            self.flush()
+        self._queued.add(a)
+        self._pending.append((a, sysids, time_boot_ms, pos, vel))
+
+    def flush(self) -> None:
+        """Write the queued rows: what each table's update_many would, for all at once."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        self._queued.clear()
+        tables = self.tables
+        if len(pending) == 1:
+            a, sysids, ms, pos, vel = pending[0]
+            tables[a].update_many(sysids, ms.astype(np.float64) * 1e-3, pos, vel)
+            return
+        sysid = np.concatenate([np.asarray(p[1], dtype=np.int64) for p in pending])
+        keys = np.repeat(np.array([p[0] for p in pending], dtype=np.int64),
+                         [len(p[1]) for p in pending]) * _KEY + sysid
+        at = np.minimum(np.searchsorted(self._keys, keys), max(self._keys.size - 1, 0))
+        if not self._keys.size or not bool((self._keys[at] == keys).all()):
+            self._growing = True  # new ids: every table grows, then one layout
+            try:
+                for a, sysids, _, _, _ in pending:
+                    tables[a]._hold(sysids)
+            finally:
+                self._growing = False
+            self.regrown()
+            at = np.searchsorted(self._keys, keys)
+        t_s = np.concatenate([p[2] for p in pending]).astype(np.float64) * 1e-3
+        if np.unique(at).size < at.size:  # an id twice in a table's rows: in order, one by one
+            r = 0
+            for a, sysids, _, pos, vel in pending:
+                n = len(sysids)
+                tables[a].update_many(sysids, t_s[r:r + n], pos, vel)
+                r += n
+            return
+        _write(self, at, t_s, np.concatenate([p[3] for p in pending]),
+               np.concatenate([p[4] for p in pending]))
 
 
 def turn_rates_radps(t_s: FloatArray, prev_t_s: FloatArray, vel_ned_mps: FloatArray,

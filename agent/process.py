@@ -81,7 +81,7 @@ from agent.limits import Limits
 from agent.link import AgentLink, Received, Setpoints, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
-from agent.neighbours import NeighbourTable
+from agent.neighbours import HostNeighbours, NeighbourTable
 from agent.summary import summary_line
 from agent.topology import Topology, topology_for
 from agent.vector import VectorAgents
@@ -325,9 +325,14 @@ class Agent:
         """Consecutive GLOBAL_POSITION_INTs of neighbours (component VEHICLE_COMPID, not our
         sysid) heard over the link: what ``position`` does with each, at once."""
         self._heard(sysids[0])  # (never our sysid)
-        if not self.external_radio:
-            t_s: NDArray[np.float64] = time_boot_ms.astype(np.float64) * 1e-3  # as int * 1e-3
-            self.ctl.neighbours_heard(sysids, t_s, pos, vel)
+        if self.external_radio:
+            return
+        host = self.ctl.neighbours._host
+        if host is not None:  # the host's pass writes every agent's rows at once
+            host.queue(self.ctl.neighbours, sysids, time_boot_ms, pos, vel)
+            return
+        t_s: NDArray[np.float64] = time_boot_ms.astype(np.float64) * 1e-3  # as int * 1e-3
+        self.ctl.neighbours_heard(sysids, t_s, pos, vel)
 
     def _heard(self, src: int) -> None:
         """What every message does first: a tick deferred to the host's batch is finished
@@ -392,6 +397,8 @@ class Agent:
         if (self.gate is not None and time_boot_ms != self.last_answered_ms
                 and self.own.pos_ned_m is not None and self.ready()):
             nb = self.neighbours
+            if nb._host is not None:
+                nb._host.flush()  # the rows queued before this tick
             held = {int(j): round(float(t) * 1000)
                     for j, t in zip(nb.ids, nb.t_s, strict=True) if math.isfinite(t)}
             if not self.gate.ready(time_boot_ms, held, time.monotonic()):
@@ -671,6 +678,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             previous[signum] = signal.signal(signum, _stop)
     active = list(agents)
     batch = TickBatch() if len(agents) > 1 else None
+    # one set of neighbour columns for the host: a pass writes all agents' rows at once
+    shared = HostNeighbours([a.ctl.neighbours for a in agents]) if len(agents) > 1 else None
     for agent in agents:
         agent.batch = batch
     rc = 0
@@ -725,6 +734,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                             print(f"agent {agent.cfg.sysid}: dropped a {kind} it "
                                   f"could not use ({err!r}); further ones only counted",
                                   file=sys.stderr, flush=True)
+            if shared is not None:
+                shared.flush()  # the pass's rows not yet read by a tick
             if radio is not None:
                 radio.after_pass(active)
             if batch is not None:

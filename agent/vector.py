@@ -53,7 +53,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,7 +70,7 @@ from agent.methods import (
     cbf_filtered,
     get_method,
 )
-from agent.neighbours import NeighbourTable, propagate_arc, turn_rates_radps
+from agent.neighbours import HostNeighbours, NeighbourTable, propagate_arc, turn_rates_radps
 from agent.slots import heading_time_constant_s, slot_offsets_frd
 from agent.topology import Topology, topology_for
 from agent.topology_row import TopologyRow
@@ -454,44 +454,7 @@ def controllers_setpoints(agents: VectorAgents, ctls: Sequence[AgentController],
     limits (``host_eligible``); a leader's route tracker keeps state, so it computes alone."""
     started = time.thread_time()
     m = len(ctls)
-    parts: list[tuple[int, AgentController, IntArray | slice]] = []
-    idx: list[IntArray] = []  # each part's rows' places in its topology row
-    for a, ctl in enumerate(ctls):
-        nb = ctl.neighbours
-        if len(nb.ids):
-            # the table's rows the agent hears (ctl.hears is the set of its row's ids);
-            # all of them, as usually: the arrays as they are, no gather
-            at = ctl.row.index_of(nb.ids)
-            heard = np.flatnonzero(at >= 0)
-            if heard.size == at.size:
-                parts.append((a, ctl, slice(None)))
-                idx.append(at)
-            else:
-                parts.append((a, ctl, heard))
-                idx.append(at[heard])
-    if parts:
-        def cat(f: str) -> FloatArray:
-            result: FloatArray = np.concatenate([getattr(c.neighbours, f)[r]
-                                                 for _, c, r in parts])
-            return result
-        ids = np.concatenate([c.neighbours.ids[r] for _, c, r in parts])
-        tab = EdgeTable(
-            hearer=np.concatenate([np.full(len(i), a, dtype=np.int64)
-                                   for (a, _, _), i in zip(parts, idx, strict=True)]),
-            hearer_id=np.concatenate([np.full(len(i), c.sysid, dtype=np.int64)
-                                      for (_, c, _), i in zip(parts, idx, strict=True)]),
-            source_id=ids,
-            w=np.concatenate([c.row.weights[i] for (_, c, _), i in zip(parts, idx, strict=True)]),
-            k=np.concatenate([c.row.k[i] for (_, c, _), i in zip(parts, idx, strict=True)]),
-            desired_m=np.concatenate([c.row.desired_distances_m[i]
-                                      for (_, c, _), i in zip(parts, idx, strict=True)]),
-            t_s=cat("t_s"), pos=cat("pos_ned_m"), vel=cat("vel_ned_mps"),
-            prev_t_s=cat("prev_t_s"), prev_vel=cat("prev_vel_ned_mps"))
-    else:
-        none, no_rows = np.zeros(0), np.zeros((0, 3))
-        no_ids = np.zeros(0, dtype=np.int64)
-        tab = EdgeTable(no_ids, no_ids, no_ids, none, none, none, none, no_rows, no_rows,
-                        none, no_rows)
+    tab = _host_edges(ctls)
     pos = np.array([c.own.pos_ned_m for c in ctls], dtype=np.float64).reshape(m, 3)
     vel = np.array([c.own.vel_ned_mps for c in ctls], dtype=np.float64).reshape(m, 3)
     yaw = np.array([c.own.yaw_rad for c in ctls], dtype=np.float64)
@@ -504,6 +467,73 @@ def controllers_setpoints(agents: VectorAgents, ctls: Sequence[AgentController],
         ctl.times.compute_cpu_s += spent * share
         ctl.times.avoidance_cpu_s += (agents.avoidance_cpu_s - avoidance0) * share
     return out
+
+
+_EdgeIndex = tuple[IntArray, IntArray, IntArray, IntArray, FloatArray, FloatArray, FloatArray]
+
+
+def _edge_index(ctls: Sequence[AgentController], start: IntArray) -> _EdgeIndex:
+    """Which rows of the tables' columns laid end to end (table a's from start[a]) are the
+    edges of ``ctls``, in order, and what does not change between ticks: (edge rows,
+    hearer, hearer_id, source_id, w, k, desired_m)."""
+    rows: list[IntArray] = []
+    idx: list[IntArray] = []  # each part's rows' places in its topology row
+    hearer: list[IntArray] = []
+    hearer_id: list[IntArray] = []
+    source_id: list[IntArray] = []
+    for a, ctl in enumerate(ctls):
+        nb = ctl.neighbours
+        if not len(nb.ids):
+            continue
+        # the table's rows the agent hears (ctl.hears is the set of its row's ids)
+        at = ctl.row.index_of(nb.ids)
+        heard = np.flatnonzero(at >= 0)
+        rows.append(start[a] + heard)
+        idx.append(at[heard])
+        hearer.append(np.full(heard.size, a, dtype=np.int64))
+        hearer_id.append(np.full(heard.size, ctl.sysid, dtype=np.int64))
+        source_id.append(nb.ids[heard])
+    if not rows:
+        none, no_ids = np.zeros(0), np.zeros(0, dtype=np.int64)
+        return no_ids, no_ids, no_ids, no_ids, none, none, none
+    edge = np.concatenate(rows)
+    with_row = [(c, i) for c, i in zip((c for c in ctls if len(c.neighbours.ids)), idx,
+                                       strict=True)]
+    return (edge, np.concatenate(hearer), np.concatenate(hearer_id),
+            np.concatenate(source_id),
+            np.concatenate([c.row.weights[i] for c, i in with_row]),
+            np.concatenate([c.row.k[i] for c, i in with_row]),
+            np.concatenate([c.row.desired_distances_m[i] for c, i in with_row]))
+
+
+def _host_edges(ctls: Sequence[AgentController]) -> EdgeTable:
+    """The edges of ``ctls`` (not empty; hearer = index in ctls) from their neighbour
+    tables: gathered from their host's columns (HostNeighbours, which a host's agents
+    share) with the edge index kept between ticks, else from the tables laid end to end."""
+    host = ctls[0].neighbours._host if ctls else None
+    if host is not None and all(c.neighbours._host is host for c in ctls):
+        host.flush()
+        cols: HostNeighbours | NeighbourTable = host
+        start = host.start[[c.neighbours._host_index for c in ctls]]
+        key = tuple(c.neighbours._host_index for c in ctls)
+        index = host.edge_index.get(key)
+        if index is None:  # (emptied by each re-layout)
+            index = host.edge_index[key] = _edge_index(ctls, start)
+    else:
+        sizes = np.array([len(c.neighbours.ids) for c in ctls], dtype=np.int64)
+        start = np.concatenate([np.zeros(1, dtype=np.int64), np.cumsum(sizes)])
+        def cat(name: str) -> NDArray[Any]:
+            return np.concatenate([getattr(c.neighbours, name) for c in ctls])
+
+        cols = NeighbourTable(ids=cat("ids"), t_s=cat("t_s"), pos_ned_m=cat("pos_ned_m"),
+                              vel_ned_mps=cat("vel_ned_mps"), prev_t_s=cat("prev_t_s"),
+                              prev_vel_ned_mps=cat("prev_vel_ned_mps"))
+        index = _edge_index(ctls, start)
+    edge, hearer, hearer_id, source_id, w, k, desired_m = index
+    return EdgeTable(hearer=hearer, hearer_id=hearer_id, source_id=source_id, w=w, k=k,
+                     desired_m=desired_m, t_s=cols.t_s[edge], pos=cols.pos_ned_m[edge],
+                     vel=cols.vel_ned_mps[edge], prev_t_s=cols.prev_t_s[edge],
+                     prev_vel=cols.prev_vel_ned_mps[edge])
 
 
 def host_eligible(agents: VectorAgents, ctl: AgentController) -> bool:
