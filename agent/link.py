@@ -26,7 +26,7 @@ import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -289,22 +289,40 @@ COLUMN_WISE_FROM_BYTES = 1024
 _NO_POSITIONS = np.zeros(0, dtype=_GPI.dtype)
 assert _GPI.dtype.names == GlobalPosition._fields  # wire order is the message's order
 # the vehicle's own streams on an agent link (fdm/telemetry.py STREAMED, plain layouts):
-# built column-wise as pymavlink would
+# decoded column-wise into StreamRows (their fields, what an agent reads of them)
 _OWN_STREAMS = tuple(mavwire.Decoder(cls) for cls in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_vfr_hud_message,
     mavlink.MAVLink_system_time_message, mavlink.MAVLink_heartbeat_message,
     mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_nav_controller_output_message,
     mavlink.MAVLink_servo_output_raw_message, mavlink.MAVLink_gps_raw_int_message,
-    mavlink.MAVLink_sys_status_message, mavlink.MAVLink_mission_current_message))
+    mavlink.MAVLink_sys_status_message))
+# ... but as pymavlink's objects (mavwire.Decoder.messages): agent.mission_client's input
+_OWN_MESSAGES = (mavwire.Decoder(mavlink.MAVLink_mission_current_message),)
+# each stream's fields by name, as a pymavlink message has them (its type name: .kind)
+_STREAM_FIELDS = tuple(NamedTuple(
+    f"{d.cls.msgname.title().replace('_', '')}Fields",
+    [(name, Any) for name in d.dtype.names or ()]) for d in _OWN_STREAMS)
+
+
+class StreamRow(NamedTuple):
+    """An own-stream message (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT, ...) decoded
+    column-wise: its type name, source, and its fields (attributes named and valued as
+    pymavlink's message's, tests/agent/test_link_receive.py)."""
+
+    kind: str
+    src: int
+    compid: int
+    fields: Any
 
 
 @dataclass
 class Received:
     """What a host's links received in one pass (``receive``): per link, its messages in
     arrival order, where a GLOBAL_POSITION_INT decoded column-wise stands as its row (an
-    int) of ``positions`` (the payloads), ``sysid`` and ``compid``."""
+    int) of ``positions`` (the payloads), ``sysid`` and ``compid``, and an own stream's
+    message decoded column-wise as its StreamRow."""
 
-    items: list[list[mavlink.MAVLink_message | int]]
+    items: list[list[mavlink.MAVLink_message | int | StreamRow]]
     positions: npt.NDArray[np.void]
     sysid: list[int]
     compid: list[int]
@@ -320,11 +338,12 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     that need no pymavlink (unsigned MAVLink 2, good CRC) decoded at once (scenarios/
     mavwire.py): an agent host hears ~20 neighbours' positions per agent per tick. The own
     streams of that kind (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT and the others the fdm
-    streams) are built column-wise too, the very objects pymavlink's decode gives
-    (mavwire.Decoder.messages)."""
+    streams) are decoded column-wise too, as StreamRows (~5 an agent a tick: a pymavlink
+    object costs ~8 us to build, a row well under 1); MISSION_CURRENT as the very object
+    pymavlink's decode gives (mavwire.Decoder.messages)."""
     datagrams = [data for _, got in reads for data, _ in got]
     if sum(map(len, datagrams)) < COLUMN_WISE_FROM_BYTES:  # drain's path is cheaper
-        items: list[list[mavlink.MAVLink_message | int]] = []
+        items: list[list[mavlink.MAVLink_message | int | StreamRow]] = []
         for link, got in reads:
             msgs: list[mavlink.MAVLink_message] = []
             for data, addr in got:
@@ -334,8 +353,16 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)
     row_of = dict(zip(take.tolist(), range(take.size), strict=True))
-    built: dict[int, mavlink.MAVLink_message] = {}
-    for decoder in _OWN_STREAMS:
+    built: dict[int, mavlink.MAVLink_message | StreamRow] = {}
+    for decoder, fields in zip(_OWN_STREAMS, _STREAM_FIELDS, strict=True):
+        at, values, src, comp = decoder.decode(split)
+        if at.size:
+            kind, make = decoder.cls.msgname, fields._make
+            built.update(zip(at.tolist(), [
+                StreamRow(kind, s, c, make(v))
+                for s, c, v in zip(src.tolist(), comp.tolist(), values.tolist(), strict=True)],
+                strict=True))
+    for decoder in _OWN_MESSAGES:
         at, msgs = decoder.messages(split)
         built.update(zip(at.tolist(), msgs, strict=True))
     sysid, compid = sysid_a.tolist(), compid_a.tolist()
@@ -344,7 +371,7 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     items = []
     d = 0
     for link, got in reads:
-        out: list[mavlink.MAVLink_message | int] = []
+        out: list[mavlink.MAVLink_message | int | StreamRow] = []
         for _, addr in got:
             bad = bad_pieces[d]
             for k in range(first[d], first[d + 1]):
@@ -354,6 +381,10 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
                     out.append(row)
                     continue
                 msg = built.get(k)
+                if isinstance(msg, StreamRow):
+                    link._heard(msg.src, msg.compid, addr)
+                    out.append(msg)
+                    continue
                 if msg is None:
                     msg = link._rx.decode(split.frame_bytes(k))
                 if msg is None:

@@ -78,7 +78,7 @@ from agent.controller import (  # noqa: F401 - re-exported: the names' home befo
     same_mission,
 )
 from agent.limits import Limits
-from agent.link import AgentLink, Received, Setpoints, receive
+from agent.link import AgentLink, Received, Setpoints, StreamRow, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
 from agent.neighbours import HostNeighbours, NeighbourTable
@@ -272,34 +272,42 @@ class Agent:
         if kind == "GLOBAL_POSITION_INT":
             self.position(src, msg.get_srcComponent(), msg.time_boot_ms, state_ned, lambda: msg)
             return
-        self._heard(src)
-        ctl = self.ctl
         if kind.startswith("MISSION_"):
-            ctl.mission.handle(msg)  # it keeps only its own vehicle's
+            self._heard(src)
+            self.ctl.mission.handle(msg)  # it keeps only its own vehicle's
             return
-        if src != self.cfg.sysid or msg.get_srcComponent() != VEHICLE_COMPID:
+        self.stream(kind, src, msg.get_srcComponent(), msg)
+
+    def stream(self, kind: str, src: int, compid: int, fields: Any) -> None:
+        """A message other than GLOBAL_POSITION_INT and MISSION_*, by its type name, source
+        and fields: pymavlink's message (``handle``) or agent.link's StreamRow.fields."""
+        self._heard(src)
+        if src != self.cfg.sysid or compid != VEHICLE_COMPID:
             return
+        ctl = self.ctl
         if kind == "HEARTBEAT":
             self.own.last_heartbeat_wall = time.monotonic()
-            ctl.own_status(bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-                           decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
-                                            msg.system_status), msg.autopilot)
+            ctl.own_status(bool(fields.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                           decode_heartbeat(fields.autopilot, fields.base_mode,
+                                            fields.custom_mode, fields.system_status),
+                           fields.autopilot)
         elif kind == "ATTITUDE":
-            ctl.own_attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw)
+            ctl.own_attitude(fields.time_boot_ms, fields.roll, fields.pitch, fields.yaw)
         elif kind == "VFR_HUD":
-            ctl.own_hud(msg.airspeed, msg.throttle / 100.0)
+            ctl.own_hud(fields.airspeed, fields.throttle / 100.0)
         elif kind == "PARAM_VALUE":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            ctl.set_param(name.rstrip("\x00"), float(msg.param_value))
+            name = (fields.param_id if isinstance(fields.param_id, str)
+                    else fields.param_id.decode())
+            ctl.set_param(name.rstrip("\x00"), float(fields.param_value))
             if self.pending_marker_ms is not None and ctl.ready():
                 self._tick(self.pending_marker_ms)  # answer now rather than at the resend
         elif kind == "SYSTEM_TIME":
-            ctl.clock(msg.time_boot_ms)
+            ctl.clock(fields.time_boot_ms)
             if self.cfg.lockstep:
                 # A slow lockstep run may space heartbeats out in wall time; the tick
                 # markers prove the vehicle is alive just as well.
                 self.own.last_heartbeat_wall = time.monotonic()
-                self._tick(msg.time_boot_ms)
+                self._tick(fields.time_boot_ms)
 
     def position(self, src: int, compid: int, time_boot_ms: int, state_ned: StateNed | None,
                  gpi: Callable[[], PositionFields]) -> None:
@@ -588,8 +596,8 @@ def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
     return agents
 
 
-def _neighbour_run(agent: Agent, items: Sequence[mavlink.MAVLink_message | int], j: int,
-                   got: Received) -> int:
+def _neighbour_run(agent: Agent, items: Sequence[mavlink.MAVLink_message | int | StreamRow],
+                   j: int, got: Received) -> int:
     """The end of the run of rows from items[j] that are neighbours' positions for this
     agent (Agent.neighbour_positions), j itself if items[j] is not one."""
     own = agent.cfg.sysid
@@ -625,7 +633,7 @@ class PassStates:
                 pos[rows], vel[rows] = position_ints_to_ned(raw[rows], home)
             self.rows = (pos, vel)
         self.of_message = _convert_positions([
-            (agent, [m for m in items if not isinstance(m, int)])
+            (agent, [m for m in items if isinstance(m, mavlink.MAVLink_message)])
             for agent, items in zip(agents, got.items, strict=True)])
 
 
@@ -723,6 +731,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                                            got.time_boot_ms[item],
                                            (pos_rows[item], vel_rows[item]),
                                            partial(got.position, item))
+                        elif isinstance(item, StreamRow):
+                            agent.stream(item.kind, item.src, item.compid, item.fields)
                         else:
                             m += 1
                             agent.handle(item, states.of_message.get((a, m - 1)))
@@ -730,6 +740,7 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                         agent.bad_input += 1   # stops the agent: counted, said once
                         if agent.bad_input == 1:
                             kind = ("GLOBAL_POSITION_INT" if isinstance(item, int)
+                                    else item.kind if isinstance(item, StreamRow)
                                     else item.get_type())
                             print(f"agent {agent.cfg.sysid}: dropped a {kind} it "
                                   f"could not use ({err!r}); further ones only counted",

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from agent import link as link_module
-from agent.link import AgentLink, GlobalPosition, receive
+from agent.link import AgentLink, GlobalPosition, StreamRow, receive
 from scenarios.signing import sign_outgoing
 from tests.scenarios.test_mavwire import _datagram, _position
 
@@ -49,7 +49,13 @@ def _fdm_datagram(rng: np.random.Generator, own: int) -> bytes:
 
 def _same(a: Any, b: Any, got: Any) -> None:
     """b: a drained pymavlink message; a: receive's item (a row or a message)."""
-    if isinstance(a, int):
+    if isinstance(a, StreamRow):  # the message's type, source and every field, as pymavlink's
+        assert not b._signed
+        assert (a.kind, a.src, a.compid) == (b.get_type(), b.get_srcSystem(),
+                                             b.get_srcComponent())
+        assert a.fields._asdict() == {f: getattr(b, f) for f in b.get_fieldnames()}
+        assert all(type(v) is type(getattr(b, f)) for f, v in a.fields._asdict().items())
+    elif isinstance(a, int):
         assert b.get_type() == "GLOBAL_POSITION_INT" and not b._signed
         assert (got.sysid[a], got.compid[a]) == (b.get_srcSystem(), b.get_srcComponent())
         assert got.time_boot_ms[a] == b.time_boot_ms
@@ -69,7 +75,7 @@ def test_receive_is_drain(column_wise_from: int, monkeypatch: pytest.MonkeyPatch
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         tx.bind(("127.0.0.1", 0))
-        rows = 0
+        rows = streamed = 0
         for _ in range(15):
             for k, (a, b) in enumerate(pairs):
                 for _ in range(int(rng.integers(0, 4))):
@@ -80,12 +86,14 @@ def test_receive_is_drain(column_wise_from: int, monkeypatch: pytest.MonkeyPatch
             rows += got.positions.size
             for (a, b), items in zip(pairs, got.items, strict=True):
                 ref = b.drain()
+                streamed += sum(isinstance(x, StreamRow) for x in items)
                 assert len(items) == len(ref)
                 for x, y in zip(items, ref, strict=True):
                     _same(x, y, got)
                 assert a.vehicle_addr == b.vehicle_addr
                 assert a.dropped == b.dropped
         assert rows > 500
+        assert streamed > 100  # own streams decoded column-wise (ATTITUDE, VFR_HUD, ...)
         assert all(a.vehicle_addr is not None for a, _ in pairs)
         assert sum(a.dropped for a, _ in pairs) > 5
     finally:
