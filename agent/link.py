@@ -352,20 +352,32 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
         return Received(items, _NO_POSITIONS, [], [], [])
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)
-    row_of = dict(zip(take.tolist(), range(take.size), strict=True))
-    built: dict[int, mavlink.MAVLink_message | StreamRow] = {}
+    n = split.start.size
+    # per frame: its item (a row's index, a StreamRow, a built message; None: pymavlink's
+    # to decode, or garbage) and its source (-1: not known yet)
+    known = np.full(n, None, dtype=object)
+    known[take] = np.arange(take.size)  # (as Python ints)
+    item_of: list[mavlink.MAVLink_message | int | StreamRow | None] = known.tolist()
+    src_of, comp_of = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
+    src_of[take], comp_of[take] = sysid_a, compid_a
     for decoder, fields in zip(_OWN_STREAMS, _STREAM_FIELDS, strict=True):
         at, values, src, comp = decoder.decode(split)
         if at.size:
+            src_of[at], comp_of[at] = src, comp
             kind, make = decoder.cls.msgname, fields._make
-            built.update(zip(at.tolist(), [
-                StreamRow(kind, s, c, make(v))
-                for s, c, v in zip(src.tolist(), comp.tolist(), values.tolist(), strict=True)],
-                strict=True))
+            for k, s, c, v in zip(at.tolist(), src.tolist(), comp.tolist(), values.tolist(),
+                                  strict=True):
+                item_of[k] = StreamRow(kind, s, c, make(v))
     for decoder in _OWN_MESSAGES:
         at, msgs = decoder.messages(split)
-        built.update(zip(at.tolist(), msgs, strict=True))
-    sysid, compid = sysid_a.tolist(), compid_a.tolist()
+        for k, msg in zip(at.tolist(), msgs, strict=True):
+            item_of[k] = msg
+            src_of[k], comp_of[k] = msg.get_srcSystem(), msg.get_srcComponent()
+    # whether each datagram has a frame of its link's own vehicle (AgentLink._heard)
+    link_sysid = np.array([link.sysid for link, got in reads for _ in got], dtype=np.int64)
+    own = (src_of == link_sysid[split.datagram]) & (comp_of == VEHICLE_COMPID)
+    own_in = (np.bincount(split.datagram[own], minlength=len(datagrams)) > 0).tolist()
+    complete = (np.bincount(split.datagram[src_of < 0], minlength=len(datagrams)) == 0).tolist()
     first = np.searchsorted(split.datagram, np.arange(len(datagrams) + 1)).tolist()
     bad_pieces = split.bad.tolist()
     items = []
@@ -374,25 +386,25 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
         out: list[mavlink.MAVLink_message | int | StreamRow] = []
         for _, addr in got:
             bad = bad_pieces[d]
-            for k in range(first[d], first[d + 1]):
-                row = row_of.get(k)
-                if row is not None:
-                    link._heard(sysid[row], compid[row], addr)
-                    out.append(row)
-                    continue
-                msg = built.get(k)
-                if isinstance(msg, StreamRow):
-                    link._heard(msg.src, msg.compid, addr)
-                    out.append(msg)
-                    continue
-                if msg is None:
-                    msg = link._rx.decode(split.frame_bytes(k))
-                if msg is None:
-                    bad += 1
-                    continue
-                link._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
-                out.append(msg)
+            seg = item_of[first[d]:first[d + 1]]
+            if complete[d]:  # every frame known (the usual datagram): at once
+                out.extend(seg)
+                if own_in[d]:
+                    link.vehicle_addr = addr
+            else:
+                for k, item in zip(range(first[d], first[d + 1]), seg, strict=True):
+                    if item is None:
+                        msg = link._rx.decode(split.frame_bytes(k))
+                        if msg is None:
+                            bad += 1
+                            continue
+                        link._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
+                        out.append(msg)
+                    else:
+                        link._heard(int(src_of[k]), int(comp_of[k]), addr)
+                        out.append(item)
             link._rx.dropped += bad
             d += 1
         items.append(out)
+    sysid, compid = sysid_a.tolist(), compid_a.tolist()
     return Received(items, payload, sysid, compid, payload["time_boot_ms"].tolist())

@@ -198,7 +198,7 @@ class Agent:
         # not from the link; in lockstep the gate holds a tick until they are in.
         self.external_radio = False
         self.gate: TickGate | None = None
-        self.own_gpi: PositionFields | None = None
+        self._own_gpi: Callable[[], PositionFields] | None = None  # built when read
         self.own_gpi_fresh = False  # a new own GLOBAL_POSITION_INT since the radio last looked
         self.next_due_s = 0.0
         self.last_answered_ms = -1
@@ -214,6 +214,11 @@ class Agent:
         # a tick begun but waiting for it is deferred (time_boot_ms, GUIDED-after flag)
         self.batch: TickBatch | None = None
         self.deferred: tuple[int, bool] | None = None
+
+    @property
+    def own_gpi(self) -> PositionFields | None:
+        """The latest own GLOBAL_POSITION_INT's fields (the MQTT radio publishes them)."""
+        return None if self._own_gpi is None else self._own_gpi()
 
     # -- the controller's state, under the names it had before the split ----------------
     @property
@@ -322,7 +327,7 @@ class Agent:
         ctl = self.ctl
         if src == self.cfg.sysid:
             ctl.own_position(time_boot_ms, pos, vel)
-            self.own_gpi, self.own_gpi_fresh = gpi(), True
+            self._own_gpi, self.own_gpi_fresh = gpi, True
             if self.pending_marker_ms is not None and ctl.ready():
                 self._tick(self.pending_marker_ms)
         elif not self.external_radio:
