@@ -81,6 +81,8 @@ class NeighbourTable:
                     vel: FloatArray) -> None:
         """``update`` of each row (sysid, t_s, pos, vel) in order, at once: the new ids
         inserted together, the rows written in one pass (an id twice: one by one)."""
+        if self._host is not None:
+            self._host.flush()  # the rows queued before these come first
         if len(set(sysids)) < len(sysids):
             for r, sysid in enumerate(sysids):
                 self.update(sysid, float(t_s[r]), pos[r], vel[r])
@@ -89,8 +91,8 @@ class NeighbourTable:
         _write(self, np.array([self._row[s] for s in sysids], dtype=np.int64), t_s, pos, vel)
 
     def _hold(self, sysids: Sequence[int]) -> None:
-        """Rows for those of ``sysids`` not held yet."""
-        new = [s for s in sysids if s not in self._row]
+        """Rows for those of ``sysids`` not held yet (an id twice: one row)."""
+        new = list(dict.fromkeys(s for s in sysids if s not in self._row))
         if new:
             self._insert_many(new)
 
@@ -193,7 +195,8 @@ class HostNeighbours:
     writes every agent's heard rows at once (``queue`` then ``flush``) and the host's batch
     gathers its edges from one array (agent/vector.py controllers_setpoints).
 
-    Rows queued for a table wait until ``flush``, which its own ``update`` and ``fresh``
+    Rows queued for a table (``queue``: rows of the samples ``rows_from`` gave) wait until
+    ``flush``, which its own ``update`` and ``fresh``
     call first, as must anything else that reads a table (the host flushes before a tick);
     a table queued twice before a flush flushes first, so each table's rows keep their
     order. ``layout`` counts the re-layouts (a table grew: new ids), which move blocks.
@@ -210,8 +213,10 @@ class HostNeighbours:
         self.prev_t_s = np.zeros(0)
         self.prev_vel_ned_mps = np.zeros((0, 3))
         self._keys = np.zeros(0, dtype=np.int64)
-        self._pending: list[tuple[int, Sequence[int], NDArray[np.int64], FloatArray,
-                                  FloatArray]] = []
+        self._pending: list[tuple[int, Sequence[int]]] = []
+        no_rows = np.zeros(0, dtype=np.int64)
+        self._source: tuple[NDArray[np.int64], NDArray[Any], FloatArray, FloatArray] = (
+            no_rows, no_rows, np.zeros((0, 3)), np.zeros((0, 3)))
         self._queued: set[int] = set()
         self._growing = False
         # agent/vector.py's edge index of a set of tables (by index), valid for one layout
@@ -239,14 +244,22 @@ class HostNeighbours:
         self._keys = np.repeat(np.arange(len(self.tables), dtype=np.int64), sizes) * _KEY \
             + self.ids
 
-    def queue(self, table: NeighbourTable, sysids: Sequence[int],
-              time_boot_ms: NDArray[np.int64], pos: FloatArray, vel: FloatArray) -> None:
-        """``table.update_many(sysids, time_boot_ms * 1e-3, pos, vel)``, at the next flush."""
+    def rows_from(self, sysid: NDArray[np.int64], time_boot_ms: NDArray[Any], pos: FloatArray,
+                  vel: FloatArray) -> None:
+        """The samples (by row: sender, time_boot_ms, NED position and velocity) that
+        ``queue`` names from now on: a host pass's GLOBAL_POSITION_INTs (what was queued
+        from the previous ones is written first)."""
+        self.flush()
+        self._source = (sysid, time_boot_ms, pos, vel)
+
+    def queue(self, table: NeighbourTable, rows: Sequence[int]) -> None:
+        """``table.update_many`` of the source's ``rows`` (t_s = time_boot_ms * 1e-3), at the
+        next flush."""
         a = table._host_index
         if a in self._queued:
             self.flush()
         self._queued.add(a)
-        self._pending.append((a, sysids, time_boot_ms, pos, vel))
+        self._pending.append((a, rows))
 
     def flush(self) -> None:
         """Write the queued rows: what each table's update_many would, for all at once."""
@@ -255,33 +268,36 @@ class HostNeighbours:
         pending, self._pending = self._pending, []
         self._queued.clear()
         tables = self.tables
+        sysid_all, ms_all, pos_all, vel_all = self._source
+        rows = np.fromiter((r for _, rs in pending for r in rs), dtype=np.int64)
+        t_s = ms_all[rows].astype(np.float64) * 1e-3
+        pos, vel = pos_all[rows], vel_all[rows]
+        sysid = sysid_all[rows]
         if len(pending) == 1:
-            a, sysids, ms, pos, vel = pending[0]
-            tables[a].update_many(sysids, ms.astype(np.float64) * 1e-3, pos, vel)
+            tables[pending[0][0]].update_many(sysid.tolist(), t_s, pos, vel)
             return
-        sysid = np.concatenate([np.asarray(p[1], dtype=np.int64) for p in pending])
-        keys = np.repeat(np.array([p[0] for p in pending], dtype=np.int64),
-                         [len(p[1]) for p in pending]) * _KEY + sysid
+        sizes = [len(rs) for _, rs in pending]
+        keys = np.repeat(np.array([a for a, _ in pending], dtype=np.int64), sizes) * _KEY + sysid
         at = np.minimum(np.searchsorted(self._keys, keys), max(self._keys.size - 1, 0))
         if not self._keys.size or not bool((self._keys[at] == keys).all()):
             self._growing = True  # new ids: every table grows, then one layout
             try:
-                for a, sysids, _, _, _ in pending:
-                    tables[a]._hold(sysids)
+                r = 0
+                for (a, _), n in zip(pending, sizes, strict=True):
+                    tables[a]._hold(sysid[r:r + n].tolist())
+                    r += n
             finally:
                 self._growing = False
             self.regrown()
             at = np.searchsorted(self._keys, keys)
-        t_s = np.concatenate([p[2] for p in pending]).astype(np.float64) * 1e-3
         if np.unique(at).size < at.size:  # an id twice in a table's rows: in order, one by one
             r = 0
-            for a, sysids, _, pos, vel in pending:
-                n = len(sysids)
-                tables[a].update_many(sysids, t_s[r:r + n], pos, vel)
+            for (a, _), n in zip(pending, sizes, strict=True):
+                tables[a].update_many(sysid[r:r + n].tolist(), t_s[r:r + n], pos[r:r + n],
+                                      vel[r:r + n])
                 r += n
             return
-        _write(self, at, t_s, np.concatenate([p[3] for p in pending]),
-               np.concatenate([p[4] for p in pending]))
+        _write(self, at, t_s, pos, vel)
 
 
 def turn_rates_radps(t_s: FloatArray, prev_t_s: FloatArray, vel_ned_mps: FloatArray,

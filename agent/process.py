@@ -338,14 +338,18 @@ class Agent:
         """Consecutive GLOBAL_POSITION_INTs of neighbours (component VEHICLE_COMPID, not our
         sysid) heard over the link: what ``position`` does with each, at once."""
         self._heard(sysids[0])  # (never our sysid)
-        if self.external_radio:
-            return
-        host = self.ctl.neighbours._host
-        if host is not None:  # the host's pass writes every agent's rows at once
-            host.queue(self.ctl.neighbours, sysids, time_boot_ms, pos, vel)
-            return
-        t_s: NDArray[np.float64] = time_boot_ms.astype(np.float64) * 1e-3  # as int * 1e-3
-        self.ctl.neighbours_heard(sysids, t_s, pos, vel)
+        if not self.external_radio:
+            t_s: NDArray[np.float64] = time_boot_ms.astype(np.float64) * 1e-3  # as int * 1e-3
+            self.ctl.neighbours_heard(sysids, t_s, pos, vel)
+
+    def neighbour_rows(self, first_sysid: int, rows: Sequence[int]) -> None:
+        """``neighbour_positions`` of a host pass's rows (its HostNeighbours' source, which
+        writes every agent's at once); ``first_sysid``: the first row's sender."""
+        self._heard(first_sysid)  # (never our sysid)
+        if not self.external_radio:
+            host = self.ctl.neighbours._host
+            assert host is not None, "rows of a host pass, for its agents"
+            host.queue(self.ctl.neighbours, rows)
 
     def _heard(self, src: int) -> None:
         """What every message does first: a tick deferred to the host's batch is finished
@@ -715,6 +719,9 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             got = receive([(agent.link, agent.link.read()) for agent in ready])
             states = PassStates(ready, got)
             pos_rows, vel_rows = states.rows
+            if shared is not None:
+                shared.rows_from(np.array(got.sysid, dtype=np.int64),
+                                 got.positions["time_boot_ms"], pos_rows, vel_rows)
             for a, agent in enumerate(ready):
                 items = got.items[a]
                 m = 0  # the message's index among the pymavlink-decoded ones
@@ -725,6 +732,10 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                     try:
                         if isinstance(item, int):
                             end = _neighbour_run(agent, items, j - 1, got)
+                            if end > j and shared is not None:  # neighbours' rows: queued
+                                agent.neighbour_rows(got.sysid[item], items[j - 1:end])
+                                j = end
+                                continue
                             if end > j:  # neighbours' positions in a row: all at once
                                 rows = np.array(items[j - 1:end], dtype=np.int64)
                                 j = end

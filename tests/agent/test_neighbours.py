@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from agent.methods import NeighbourStates
-from agent.neighbours import GRAVITY_MPS2, NeighbourTable, propagate_arc
+from agent.neighbours import GRAVITY_MPS2, HostNeighbours, NeighbourTable, propagate_arc
 from scenarios import load_scenario
 from scenarios.frames import geodetic_to_ned, ned_to_geodetic
 
@@ -212,3 +212,57 @@ def test_update_many_is_update_one_by_one() -> None:
         for name in ("ids", "t_s", "pos_ned_m", "vel_ned_mps", "prev_t_s", "prev_vel_ned_mps"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
         assert a._row == b._row
+
+
+_COLUMNS = ("ids", "t_s", "pos_ned_m", "vel_ned_mps", "prev_t_s", "prev_vel_ned_mps")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_host_columns_queue_as_each_table_updates(seed: int) -> None:
+    """HostNeighbours (an agent host's tables as one set of columns, a pass's rows written
+    at once) leaves every table as its own update_many / update would, in the same order:
+    new ids, repeats (equal times), late samples, an id twice in a pass, single updates
+    and reads between passes."""
+    rng = np.random.default_rng(seed)
+    n_tables = 5
+    ref = [NeighbourTable() for _ in range(n_tables)]
+    tables = [NeighbourTable() for _ in range(n_tables)]
+    host = HostNeighbours(tables)
+    written = 0
+    for step in range(40):
+        n = int(rng.integers(1, 60))
+        sysid = rng.integers(1, 30, size=n).astype(np.int64)
+        ms = (step * 50 + rng.integers(-120, 60, size=n)).astype(np.uint32)
+        pos, vel = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        host.rows_from(sysid, ms, pos, vel)
+        free = list(range(n))
+        rng.shuffle(free)
+        while free:
+            a = int(rng.integers(0, n_tables))
+            k = int(rng.integers(1, 8))
+            rows, free = sorted(free[:k]), free[k:]
+            if rng.random() < 0.5:  # distinct ids only (as a run of neighbours usually is)
+                rows = sorted({int(sysid[r]): r for r in rows}.values())
+            host.queue(tables[a], rows)
+            r = np.array(rows, dtype=np.int64)
+            ref[a].update_many(sysid[r].tolist(), ms[r].astype(np.float64) * 1e-3, pos[r], vel[r])
+            written += len(rows)
+            if rng.random() < 0.1:  # a single update (a lone row): after what was queued
+                one = int(rng.integers(1, 30))
+                p, v = rng.normal(size=3), rng.normal(size=3)
+                tables[a].update(one, step * 0.05, p, v)
+                ref[a].update(one, step * 0.05, p, v)
+        if rng.random() < 0.3:  # a read flushes first
+            got = tables[0].fresh(step * 0.05, 1.0, set(range(30)), max_extrapolation_s=0.5)
+            want = ref[0].fresh(step * 0.05, 1.0, set(range(30)), max_extrapolation_s=0.5)
+            assert np.array_equal(got.ids, want.ids)
+            assert np.array_equal(got.pos_ned_m, want.pos_ned_m)
+        host.flush()
+        for table, want_table in zip(tables, ref, strict=True):
+            for name in _COLUMNS:
+                assert np.array_equal(getattr(table, name), getattr(want_table, name)), name
+    assert written > 500
+    start = host.start.tolist()
+    for a, table in enumerate(tables):  # each table's arrays: its block of the host's columns
+        assert np.shares_memory(table.t_s, host.t_s) or not table.t_s.size
+        assert np.array_equal(host.ids[start[a]:start[a + 1]], table.ids)

@@ -14,6 +14,7 @@ import pytest
 
 from agent import vector
 from agent.controller import AgentController
+from agent.neighbours import HostNeighbours
 from agent.process import TickBatch
 from batch.engine import BatchConfig, BatchFlight
 from scenarios import load_scenario
@@ -53,6 +54,19 @@ def test_controllers_setpoints_equal_each_controllers_compute(name: str, method:
             np.testing.assert_allclose(together[k], alone, rtol=1e-12, atol=1e-12)
             assert np.array_equal(alone.astype(np.float32), together[k].astype(np.float32))
     assert [c.times.ticks for c in followers] == [t + 1 for t in ticks]  # both counted
+    # the same from the tables as an agent host holds them (one HostNeighbours: the edges
+    # gathered from its columns, the edge index kept between ticks), every agent and a part
+    before = [(c.neighbours.ids.copy(), c.neighbours.pos_ned_m.copy()) for c in followers]
+    HostNeighbours([c.neighbours for c in reversed(followers)])
+    for ids, pos in before:  # laid out, not changed
+        assert any(np.array_equal(ids, c.neighbours.ids)
+                   and np.array_equal(pos, c.neighbours.pos_ned_m) for c in followers)
+    for _ in range(2):  # the edge index built, then reused
+        assert np.array_equal(vector.controllers_setpoints(agents, followers, t_s), together)
+    part = followers[1::2]
+    alone_part = np.array([c.compute(t_s) for c in part])
+    np.testing.assert_allclose(vector.controllers_setpoints(agents, part, t_s), alone_part,
+                               rtol=0.0 if exact else 1e-12, atol=0.0 if exact else 1e-12)
 
 
 def test_a_host_batches_only_what_the_vector_step_computes() -> None:
