@@ -7,7 +7,8 @@ sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 Interface: ``AgentLink(sysid, listen_host, port, signing_key=None)``; ``drain() -> list[message]``
 (no wait; ``fileno()`` lets a host wait on many links), or ``read()`` its datagrams and
 ``receive([(link, datagrams)...]) -> Received`` for many links at once, the same messages
-with the GLOBAL_POSITION_INTs decoded column-wise (rows, ``GlobalPosition``); ``send_*``
+with the GLOBAL_POSITION_INTs decoded column-wise (rows, ``GlobalPosition``) and the own
+streams as ``StreamRow`` (type, source, fields by name); ``send_*``
 helpers and ``send_message(msg)`` (``Setpoints``: many links' velocity setpoints framed at
 once into their queues, then ``frame()``)
 queue frames that ``flush()`` sends as one datagram (MAVLink frames may share a UDP datagram:

@@ -11,7 +11,11 @@ held is ignored), ``update_many(sysids, t_s, pos, vel)`` (those updates at once)
 ``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) -> NeighbourStates`` (states
 older than ``timeout_s`` are dropped; ids ascending); ``turn_rates_radps`` and
 ``propagate_arc``, the table's arithmetic on plain arrays (the vectorized agents of
-agent/vector.py share it).
+agent/vector.py share it). ``HostNeighbours(tables)``: an agent host's tables as one set of
+columns (each table's arrays a view of its block), ``rows_from(sysid, time_boot_ms, pos,
+vel)`` then ``queue(table, rows)`` ... ``flush()``: what each table's ``update_many`` of
+those rows would do, written for all tables at once (a table's own ``update``,
+``update_many`` and ``fresh`` flush first).
 """
 
 from __future__ import annotations

@@ -33,11 +33,15 @@ uses the wall clock (a vanished vehicle stops sending simulation time).
 One process may carry many agents (``run_agents``): one selector (epoll) over all their links,
 each agent independent (own link, state and setpoints), so the bytes each vehicle receives
 are the same as with one process per agent. What one loop pass reads on all its links is
-decoded together (agent.link.receive: the GLOBAL_POSITION_INTs column-wise, the rest by
-pymavlink, each link's messages in arrival order, as drain gives them), and the positions
-of every GLOBAL_POSITION_INT of the pass go through one vectorized frame conversion
-(``PassStates``); a decoded row reaches the agent as ``Agent.position``, what ``handle``
-does with a GLOBAL_POSITION_INT message. What an agent
+decoded together (agent.link.receive: the GLOBAL_POSITION_INTs and the own streams
+column-wise, the rest by pymavlink, each link's messages in arrival order, as drain gives
+them), and the positions of every GLOBAL_POSITION_INT of the pass go through one vectorized
+frame conversion (``PassStates``); a decoded row reaches the agent as ``Agent.position``,
+what ``handle`` does with a GLOBAL_POSITION_INT message, an own stream's row as
+``Agent.stream``, what ``handle`` does with the message. The host's agents' neighbour
+tables are one set of columns (agent.neighbours.HostNeighbours): a run of neighbours'
+rows is queued (``Agent.neighbour_rows``) and the pass's rows are written for all agents
+at once before anything reads a table (a tick's compute, the gate, the pass's end). What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
 The followers' setpoints of a pass are computed together (``TickBatch``, agent/vector.py)
 where the method and guidance allow, and framed together (``agent.link.Setpoints``: one

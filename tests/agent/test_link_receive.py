@@ -82,10 +82,11 @@ def test_receive_is_drain(column_wise_from: int, monkeypatch: pytest.MonkeyPatch
                     data = _fdm_datagram(rng, k + 1) if rng.random() < 0.7 else _datagram(rng)
                     for link in (a, b):
                         tx.sendto(data, link.sock.getsockname())
-            got = receive([(a, a.read()) for a, _ in pairs])
+            # (read's time bound, 5 ms, would cut a pass short on a loaded machine: not tested here)
+            got = receive([(a, a.read(max_s=60.0)) for a, _ in pairs])
             rows += got.positions.size
             for (a, b), items in zip(pairs, got.items, strict=True):
-                ref = b.drain()
+                ref = b.drain(max_s=60.0)
                 streamed += sum(isinstance(x, StreamRow) for x in items)
                 assert len(items) == len(ref)
                 for x, y in zip(items, ref, strict=True):
