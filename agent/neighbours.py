@@ -248,6 +248,12 @@ class HostNeighbours:
         self._keys = np.repeat(np.arange(len(self.tables), dtype=np.int64), sizes) * _KEY \
             + self.ids
 
+    def detach(self) -> None:
+        """Write what is queued and give the tables back (their arrays stay as they are)."""
+        self.flush()
+        for table in self.tables:
+            table._host, table._host_index = None, -1
+
     def rows_from(self, sysid: NDArray[np.int64], time_boot_ms: NDArray[Any], pos: FloatArray,
                   vel: FloatArray) -> None:
         """The samples (by row: sender, time_boot_ms, NED position and velocity) that

@@ -789,6 +789,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             active = still
     finally:
         selector.close()
+        if shared is not None:
+            shared.detach()  # the tables are the agents' own again (a later host may take them)
         for agent in agents:
             agent.link.close()
             print(agent.summary(), file=sys.stderr, flush=True)

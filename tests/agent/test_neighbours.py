@@ -266,3 +266,5 @@ def test_host_columns_queue_as_each_table_updates(seed: int) -> None:
     for a, table in enumerate(tables):  # each table's arrays: its block of the host's columns
         assert np.shares_memory(table.t_s, host.t_s) or not table.t_s.size
         assert np.array_equal(host.ids[start[a]:start[a + 1]], table.ids)
+    host.detach()
+    HostNeighbours(tables)  # given back: another host may take them
