@@ -7,7 +7,8 @@ sysid = the vehicle's sysid, compid MAV_COMP_ID_ONBOARD_COMPUTER.
 Interface: ``AgentLink(sysid, listen_host, port, signing_key=None)``; ``drain() -> list[message]``
 (no wait; ``fileno()`` lets a host wait on many links), or ``read()`` its datagrams and
 ``receive([(link, datagrams)...]) -> Received`` for many links at once, the same messages
-with the GLOBAL_POSITION_INTs decoded column-wise (rows, ``GlobalPosition``); ``send_*``
+with the GLOBAL_POSITION_INTs decoded column-wise (rows, ``GlobalPosition``) and the own
+streams as ``StreamRow`` (type, source, fields by name); ``send_*``
 helpers and ``send_message(msg)`` (``Setpoints``: many links' velocity setpoints framed at
 once into their queues, then ``frame()``)
 queue frames that ``flush()`` sends as one datagram (MAVLink frames may share a UDP datagram:
@@ -26,7 +27,7 @@ import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -289,22 +290,40 @@ COLUMN_WISE_FROM_BYTES = 1024
 _NO_POSITIONS = np.zeros(0, dtype=_GPI.dtype)
 assert _GPI.dtype.names == GlobalPosition._fields  # wire order is the message's order
 # the vehicle's own streams on an agent link (fdm/telemetry.py STREAMED, plain layouts):
-# built column-wise as pymavlink would
+# decoded column-wise into StreamRows (their fields, what an agent reads of them)
 _OWN_STREAMS = tuple(mavwire.Decoder(cls) for cls in (
     mavlink.MAVLink_attitude_message, mavlink.MAVLink_vfr_hud_message,
     mavlink.MAVLink_system_time_message, mavlink.MAVLink_heartbeat_message,
     mavlink.MAVLink_local_position_ned_message, mavlink.MAVLink_nav_controller_output_message,
     mavlink.MAVLink_servo_output_raw_message, mavlink.MAVLink_gps_raw_int_message,
-    mavlink.MAVLink_sys_status_message, mavlink.MAVLink_mission_current_message))
+    mavlink.MAVLink_sys_status_message))
+# ... but as pymavlink's objects (mavwire.Decoder.messages): agent.mission_client's input
+_OWN_MESSAGES = (mavwire.Decoder(mavlink.MAVLink_mission_current_message),)
+# each stream's fields by name, as a pymavlink message has them (its type name: .kind)
+_STREAM_FIELDS = tuple(NamedTuple(
+    f"{d.cls.msgname.title().replace('_', '')}Fields",
+    [(name, Any) for name in d.dtype.names or ()]) for d in _OWN_STREAMS)
+
+
+class StreamRow(NamedTuple):
+    """An own-stream message (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT, ...) decoded
+    column-wise: its type name, source, and its fields (attributes named and valued as
+    pymavlink's message's, tests/agent/test_link_receive.py)."""
+
+    kind: str
+    src: int
+    compid: int
+    fields: Any
 
 
 @dataclass
 class Received:
     """What a host's links received in one pass (``receive``): per link, its messages in
     arrival order, where a GLOBAL_POSITION_INT decoded column-wise stands as its row (an
-    int) of ``positions`` (the payloads), ``sysid`` and ``compid``."""
+    int) of ``positions`` (the payloads), ``sysid`` and ``compid``, and an own stream's
+    message decoded column-wise as its StreamRow."""
 
-    items: list[list[mavlink.MAVLink_message | int]]
+    items: list[list[mavlink.MAVLink_message | int | StreamRow]]
     positions: npt.NDArray[np.void]
     sysid: list[int]
     compid: list[int]
@@ -320,11 +339,12 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
     that need no pymavlink (unsigned MAVLink 2, good CRC) decoded at once (scenarios/
     mavwire.py): an agent host hears ~20 neighbours' positions per agent per tick. The own
     streams of that kind (ATTITUDE, VFR_HUD, SYSTEM_TIME, HEARTBEAT and the others the fdm
-    streams) are built column-wise too, the very objects pymavlink's decode gives
-    (mavwire.Decoder.messages)."""
+    streams) are decoded column-wise too, as StreamRows (~5 an agent a tick: a pymavlink
+    object costs ~8 us to build, a row well under 1); MISSION_CURRENT as the very object
+    pymavlink's decode gives (mavwire.Decoder.messages)."""
     datagrams = [data for _, got in reads for data, _ in got]
     if sum(map(len, datagrams)) < COLUMN_WISE_FROM_BYTES:  # drain's path is cheaper
-        items: list[list[mavlink.MAVLink_message | int]] = []
+        items: list[list[mavlink.MAVLink_message | int | StreamRow]] = []
         for link, got in reads:
             msgs: list[mavlink.MAVLink_message] = []
             for data, addr in got:
@@ -333,35 +353,59 @@ def receive(reads: Sequence[tuple[AgentLink, list[tuple[bytes, tuple[str, int]]]
         return Received(items, _NO_POSITIONS, [], [], [])
     split = mavwire.split(datagrams)
     take, payload, sysid_a, compid_a = _GPI.decode(split)
-    row_of = dict(zip(take.tolist(), range(take.size), strict=True))
-    built: dict[int, mavlink.MAVLink_message] = {}
-    for decoder in _OWN_STREAMS:
+    n = split.start.size
+    # per frame: its item (a row's index, a StreamRow, a built message; None: pymavlink's
+    # to decode, or garbage) and its source (-1: not known yet)
+    known = np.full(n, None, dtype=object)
+    known[take] = np.arange(take.size)  # (as Python ints)
+    item_of: list[mavlink.MAVLink_message | int | StreamRow | None] = known.tolist()
+    src_of, comp_of = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
+    src_of[take], comp_of[take] = sysid_a, compid_a
+    for decoder, fields in zip(_OWN_STREAMS, _STREAM_FIELDS, strict=True):
+        at, values, src, comp = decoder.decode(split)
+        if at.size:
+            src_of[at], comp_of[at] = src, comp
+            kind, make = decoder.cls.msgname, fields._make
+            for k, s, c, v in zip(at.tolist(), src.tolist(), comp.tolist(), values.tolist(),
+                                  strict=True):
+                item_of[k] = StreamRow(kind, s, c, make(v))
+    for decoder in _OWN_MESSAGES:
         at, msgs = decoder.messages(split)
-        built.update(zip(at.tolist(), msgs, strict=True))
-    sysid, compid = sysid_a.tolist(), compid_a.tolist()
+        for k, msg in zip(at.tolist(), msgs, strict=True):
+            item_of[k] = msg
+            src_of[k], comp_of[k] = msg.get_srcSystem(), msg.get_srcComponent()
+    # whether each datagram has a frame of its link's own vehicle (AgentLink._heard)
+    link_sysid = np.array([link.sysid for link, got in reads for _ in got], dtype=np.int64)
+    own = (src_of == link_sysid[split.datagram]) & (comp_of == VEHICLE_COMPID)
+    own_in = (np.bincount(split.datagram[own], minlength=len(datagrams)) > 0).tolist()
+    complete = (np.bincount(split.datagram[src_of < 0], minlength=len(datagrams)) == 0).tolist()
     first = np.searchsorted(split.datagram, np.arange(len(datagrams) + 1)).tolist()
     bad_pieces = split.bad.tolist()
     items = []
     d = 0
     for link, got in reads:
-        out: list[mavlink.MAVLink_message | int] = []
+        out: list[mavlink.MAVLink_message | int | StreamRow] = []
         for _, addr in got:
             bad = bad_pieces[d]
-            for k in range(first[d], first[d + 1]):
-                row = row_of.get(k)
-                if row is not None:
-                    link._heard(sysid[row], compid[row], addr)
-                    out.append(row)
-                    continue
-                msg = built.get(k)
-                if msg is None:
-                    msg = link._rx.decode(split.frame_bytes(k))
-                if msg is None:
-                    bad += 1
-                    continue
-                link._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
-                out.append(msg)
+            seg = item_of[first[d]:first[d + 1]]
+            if complete[d]:  # every frame known (the usual datagram): at once
+                out.extend(seg)
+                if own_in[d]:
+                    link.vehicle_addr = addr
+            else:
+                for k, item in zip(range(first[d], first[d + 1]), seg, strict=True):
+                    if item is None:
+                        msg = link._rx.decode(split.frame_bytes(k))
+                        if msg is None:
+                            bad += 1
+                            continue
+                        link._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr)
+                        out.append(msg)
+                    else:
+                        link._heard(int(src_of[k]), int(comp_of[k]), addr)
+                        out.append(item)
             link._rx.dropped += bad
             d += 1
         items.append(out)
+    sysid, compid = sysid_a.tolist(), compid_a.tolist()
     return Received(items, payload, sysid, compid, payload["time_boot_ms"].tolist())

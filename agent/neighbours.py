@@ -12,7 +12,11 @@ held is ignored), ``update_many(sysids, t_s, pos, vel)`` (those updates at once)
 older than ``timeout_s`` are dropped; ids ascending); ``turn_rates_radps`` and
 ``propagate_arc``, the table's arithmetic on plain arrays (the vectorized agents of
 agent/vector.py share it), compiled (numba) row by row, bit for bit the numpy formulas they
-replaced (tests/agent/test_neighbours.py).
+replaced (tests/agent/test_neighbours.py). ``HostNeighbours(tables)``: an agent host's
+tables as one set of columns (each table's arrays a view of its block), ``rows_from(sysid,
+time_boot_ms, pos, vel)`` then ``queue(table, rows)`` ... ``flush()``: what each table's
+``update_many`` of those rows would do, written for all tables at once (a table's own ``update``,
+``update_many`` and ``fresh`` flush first).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence, Set
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,9 +63,14 @@ class NeighbourTable:
     _row: dict[int, int] = field(default_factory=dict, repr=False)
     _allowed_cache: tuple[NDArray[np.int64], frozenset[int], NDArray[np.bool_]] | None = field(
         default=None, repr=False)
+    # the host whose arrays these are views of (HostNeighbours), and this table's place there
+    _host: HostNeighbours | None = field(default=None, repr=False, compare=False)
+    _host_index: int = field(default=-1, repr=False, compare=False)
 
     def update(self, sysid: int, t_s: float, pos: FloatArray, vel: FloatArray) -> None:
         """Hold the sample of ``sysid`` taken at ``t_s`` unless a newer one is held."""
+        if self._host is not None:
+            self._host.flush()  # the rows queued before this one come first
         k = self._row.get(sysid)
         if k is None:
             k = self._insert(sysid)
@@ -80,24 +90,20 @@ class NeighbourTable:
                     vel: FloatArray) -> None:
         """``update`` of each row (sysid, t_s, pos, vel) in order, at once: the new ids
         inserted together, the rows written in one pass (an id twice: one by one)."""
+        if self._host is not None:
+            self._host.flush()  # the rows queued before these come first
         if len(set(sysids)) < len(sysids):
             for r, sysid in enumerate(sysids):
                 self.update(sysid, float(t_s[r]), pos[r], vel[r])
             return
-        new = [s for s in sysids if s not in self._row]
+        self._hold(sysids)
+        _write(self, np.array([self._row[s] for s in sysids], dtype=np.int64), t_s, pos, vel)
+
+    def _hold(self, sysids: Sequence[int]) -> None:
+        """Rows for those of ``sysids`` not held yet (an id twice: one row)."""
+        new = list(dict.fromkeys(s for s in sysids if s not in self._row))
         if new:
             self._insert_many(new)
-        k = np.array([self._row[s] for s in sysids], dtype=np.int64)
-        held = self.t_s[k]
-        newer = t_s > held  # as update: an equal time is no "previous" sample
-        kn = k[newer]
-        self.prev_t_s[kn] = held[newer]
-        self.prev_vel_ned_mps[kn] = self.vel_ned_mps[kn]
-        keep = t_s >= held  # an older one is ignored
-        kk = k[keep]
-        self.t_s[kk] = t_s[keep]
-        self.pos_ned_m[kk] = pos[keep]
-        self.vel_ned_mps[kk] = vel[keep]
 
     def _insert_many(self, sysids: Sequence[int]) -> None:
         """New rows for ``sysids`` (not held), as many ``_insert`` calls leave them."""
@@ -116,6 +122,8 @@ class NeighbourTable:
         self.prev_vel_ned_mps = grown(self.prev_vel_ned_mps, 0.0)
         self.ids = ids
         self._row = {int(i): r for r, i in enumerate(self.ids)}
+        if self._host is not None:
+            self._host.regrown()
 
     def _insert(self, sysid: int) -> int:
         """A new row for ``sysid``, keeping rows sorted by id (rare: once per neighbour)."""
@@ -127,6 +135,8 @@ class NeighbourTable:
         self.prev_t_s = np.insert(self.prev_t_s, k, -math.inf)
         self.prev_vel_ned_mps = np.insert(self.prev_vel_ned_mps, k, 0.0, axis=0)
         self._row = {int(i): r for r, i in enumerate(self.ids)}
+        if self._host is not None:
+            self._host.regrown()
         return k
 
     def turn_rate_radps(self) -> FloatArray:
@@ -144,6 +154,8 @@ class NeighbourTable:
         the sample is newer than the hearer's clock) along its arc, and its velocity turned
         by the same angle.
         """
+        if self._host is not None:
+            self._host.flush()
         m = len(self.ids)
         if not m:
             return NeighbourStates.empty()
@@ -170,6 +182,152 @@ class NeighbourTable:
         if isinstance(allowed, frozenset):
             self._allowed_cache = (self.ids, allowed, mask)
         return mask
+
+
+class _Samples(Protocol):
+    """The sample columns NeighbourTable and HostNeighbours both have."""
+
+    t_s: FloatArray
+    pos_ned_m: FloatArray
+    vel_ned_mps: FloatArray
+    prev_t_s: FloatArray
+    prev_vel_ned_mps: FloatArray
+
+
+def _write(tab: _Samples, k: NDArray[np.int64], t_s: FloatArray, pos: FloatArray,
+           vel: FloatArray) -> None:
+    """``update`` of rows k (no row twice) of ``tab`` with samples (t_s, pos, vel), at once."""
+    held = tab.t_s[k]
+    newer = t_s > held  # as update: an equal time is no "previous" sample
+    kn = k[newer]
+    tab.prev_t_s[kn] = held[newer]
+    tab.prev_vel_ned_mps[kn] = tab.vel_ned_mps[kn]
+    keep = t_s >= held  # an older one is ignored
+    kk = k[keep]
+    tab.t_s[kk] = t_s[keep]
+    tab.pos_ned_m[kk] = pos[keep]
+    tab.vel_ned_mps[kk] = vel[keep]
+
+
+_COLUMNS = ("ids", "t_s", "pos_ned_m", "vel_ned_mps", "prev_t_s", "prev_vel_ned_mps")
+_KEY = 1 << 32  # (table, sysid) -> table * _KEY + sysid: sorted as the tables' rows are
+
+
+class HostNeighbours:
+    """An agent host's neighbour tables as one set of columns: each table's arrays are views
+    of its block (tables in order, each table's rows as it holds them), so that a host pass
+    writes every agent's heard rows at once (``queue`` then ``flush``) and the host's batch
+    gathers its edges from one array (agent/vector.py controllers_setpoints).
+
+    Rows queued for a table (``queue``: rows of the samples ``rows_from`` gave) wait until
+    ``flush``, which its own ``update`` and ``fresh``
+    call first, as must anything else that reads a table (the host flushes before a tick);
+    a table queued twice before a flush flushes first, so each table's rows keep their
+    order. ``layout`` counts the re-layouts (a table grew: new ids), which move blocks.
+    """
+
+    def __init__(self, tables: Sequence[NeighbourTable]) -> None:
+        self.tables = list(tables)
+        self.layout = 0
+        self.start = np.zeros(len(self.tables) + 1, dtype=np.int64)  # block bounds
+        self.ids = np.zeros(0, dtype=np.int64)
+        self.t_s = np.zeros(0)
+        self.pos_ned_m = np.zeros((0, 3))
+        self.vel_ned_mps = np.zeros((0, 3))
+        self.prev_t_s = np.zeros(0)
+        self.prev_vel_ned_mps = np.zeros((0, 3))
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._pending: list[tuple[int, Sequence[int]]] = []
+        no_rows = np.zeros(0, dtype=np.int64)
+        self._source: tuple[NDArray[np.int64], NDArray[Any], FloatArray, FloatArray] = (
+            no_rows, no_rows, np.zeros((0, 3)), np.zeros((0, 3)))
+        self._queued: set[int] = set()
+        self._growing = False
+        # agent/vector.py's edge index of a set of tables (by index), valid for one layout
+        self.edge_index: dict[tuple[int, ...], Any] = {}
+        for a, table in enumerate(self.tables):
+            if table._host is not None:
+                raise ValueError("a neighbour table belongs to one host")
+            table._host, table._host_index = self, a
+        self.regrown()
+
+    def regrown(self) -> None:
+        """Lay the tables out again after one replaced its arrays (new ids)."""
+        if self._growing:
+            return
+        self.layout += 1
+        self.edge_index.clear()
+        sizes = np.array([len(t.ids) for t in self.tables], dtype=np.int64)
+        self.start = np.concatenate([np.zeros(1, dtype=np.int64), np.cumsum(sizes)])
+        for name in _COLUMNS:
+            setattr(self, name, np.concatenate([getattr(t, name) for t in self.tables]))
+        bounds = self.start.tolist()
+        for a, table in enumerate(self.tables):
+            for name in _COLUMNS:
+                setattr(table, name, getattr(self, name)[bounds[a]:bounds[a + 1]])
+        self._keys = np.repeat(np.arange(len(self.tables), dtype=np.int64), sizes) * _KEY \
+            + self.ids
+
+    def detach(self) -> None:
+        """Write what is queued and give the tables back (their arrays stay as they are)."""
+        self.flush()
+        for table in self.tables:
+            table._host, table._host_index = None, -1
+
+    def rows_from(self, sysid: NDArray[np.int64], time_boot_ms: NDArray[Any], pos: FloatArray,
+                  vel: FloatArray) -> None:
+        """The samples (by row: sender, time_boot_ms, NED position and velocity) that
+        ``queue`` names from now on: a host pass's GLOBAL_POSITION_INTs (what was queued
+        from the previous ones is written first)."""
+        self.flush()
+        self._source = (sysid, time_boot_ms, pos, vel)
+
+    def queue(self, table: NeighbourTable, rows: Sequence[int]) -> None:
+        """``table.update_many`` of the source's ``rows`` (t_s = time_boot_ms * 1e-3), at the
+        next flush."""
+        a = table._host_index
+        if a in self._queued:
+            self.flush()
+        self._queued.add(a)
+        self._pending.append((a, rows))
+
+    def flush(self) -> None:
+        """Write the queued rows: what each table's update_many would, for all at once."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        self._queued.clear()
+        tables = self.tables
+        sysid_all, ms_all, pos_all, vel_all = self._source
+        rows = np.fromiter((r for _, rs in pending for r in rs), dtype=np.int64)
+        t_s = ms_all[rows].astype(np.float64) * 1e-3
+        pos, vel = pos_all[rows], vel_all[rows]
+        sysid = sysid_all[rows]
+        if len(pending) == 1:
+            tables[pending[0][0]].update_many(sysid.tolist(), t_s, pos, vel)
+            return
+        sizes = [len(rs) for _, rs in pending]
+        keys = np.repeat(np.array([a for a, _ in pending], dtype=np.int64), sizes) * _KEY + sysid
+        at = np.minimum(np.searchsorted(self._keys, keys), max(self._keys.size - 1, 0))
+        if not self._keys.size or not bool((self._keys[at] == keys).all()):
+            self._growing = True  # new ids: every table grows, then one layout
+            try:
+                r = 0
+                for (a, _), n in zip(pending, sizes, strict=True):
+                    tables[a]._hold(sysid[r:r + n].tolist())
+                    r += n
+            finally:
+                self._growing = False
+            self.regrown()
+            at = np.searchsorted(self._keys, keys)
+        if np.unique(at).size < at.size:  # an id twice in a table's rows: in order, one by one
+            r = 0
+            for (a, _), n in zip(pending, sizes, strict=True):
+                tables[a].update_many(sysid[r:r + n].tolist(), t_s[r:r + n], pos[r:r + n],
+                                      vel[r:r + n])
+                r += n
+            return
+        _write(self, at, t_s, pos, vel)
 
 
 def turn_rates_radps(t_s: FloatArray, prev_t_s: FloatArray, vel_ned_mps: FloatArray,

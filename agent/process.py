@@ -33,11 +33,15 @@ uses the wall clock (a vanished vehicle stops sending simulation time).
 One process may carry many agents (``run_agents``): one selector (epoll) over all their links,
 each agent independent (own link, state and setpoints), so the bytes each vehicle receives
 are the same as with one process per agent. What one loop pass reads on all its links is
-decoded together (agent.link.receive: the GLOBAL_POSITION_INTs column-wise, the rest by
-pymavlink, each link's messages in arrival order, as drain gives them), and the positions
-of every GLOBAL_POSITION_INT of the pass go through one vectorized frame conversion
-(``PassStates``); a decoded row reaches the agent as ``Agent.position``, what ``handle``
-does with a GLOBAL_POSITION_INT message. What an agent
+decoded together (agent.link.receive: the GLOBAL_POSITION_INTs and the own streams
+column-wise, the rest by pymavlink, each link's messages in arrival order, as drain gives
+them), and the positions of every GLOBAL_POSITION_INT of the pass go through one vectorized
+frame conversion (``PassStates``); a decoded row reaches the agent as ``Agent.position``,
+what ``handle`` does with a GLOBAL_POSITION_INT message, an own stream's row as
+``Agent.stream``, what ``handle`` does with the message. The host's agents' neighbour
+tables are one set of columns (agent.neighbours.HostNeighbours): a run of neighbours'
+rows is queued (``Agent.neighbour_rows``) and the pass's rows are written for all agents
+at once before anything reads a table (a tick's compute, the gate, the pass's end). What an agent
 sends in one pass leaves as one datagram at the end of the pass (``AgentLink.flush``).
 The followers' setpoints of a pass are computed together (``TickBatch``, agent/vector.py)
 where the method and guidance allow, and framed together (``agent.link.Setpoints``: one
@@ -78,10 +82,10 @@ from agent.controller import (  # noqa: F401 - re-exported: the names' home befo
     same_mission,
 )
 from agent.limits import Limits
-from agent.link import AgentLink, Received, Setpoints, receive
+from agent.link import AgentLink, Received, Setpoints, StreamRow, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
-from agent.neighbours import NeighbourTable
+from agent.neighbours import HostNeighbours, NeighbourTable
 from agent.summary import summary_line
 from agent.topology import Topology, topology_for
 from agent.vector import VectorAgents
@@ -198,7 +202,7 @@ class Agent:
         # not from the link; in lockstep the gate holds a tick until they are in.
         self.external_radio = False
         self.gate: TickGate | None = None
-        self.own_gpi: PositionFields | None = None
+        self._own_gpi: Callable[[], PositionFields] | None = None  # built when read
         self.own_gpi_fresh = False  # a new own GLOBAL_POSITION_INT since the radio last looked
         self.next_due_s = 0.0
         self.last_answered_ms = -1
@@ -214,6 +218,11 @@ class Agent:
         # a tick begun but waiting for it is deferred (time_boot_ms, GUIDED-after flag)
         self.batch: TickBatch | None = None
         self.deferred: tuple[int, bool] | None = None
+
+    @property
+    def own_gpi(self) -> PositionFields | None:
+        """The latest own GLOBAL_POSITION_INT's fields (the MQTT radio publishes them)."""
+        return None if self._own_gpi is None else self._own_gpi()
 
     # -- the controller's state, under the names it had before the split ----------------
     @property
@@ -272,34 +281,42 @@ class Agent:
         if kind == "GLOBAL_POSITION_INT":
             self.position(src, msg.get_srcComponent(), msg.time_boot_ms, state_ned, lambda: msg)
             return
-        self._heard(src)
-        ctl = self.ctl
         if kind.startswith("MISSION_"):
-            ctl.mission.handle(msg)  # it keeps only its own vehicle's
+            self._heard(src)
+            self.ctl.mission.handle(msg)  # it keeps only its own vehicle's
             return
-        if src != self.cfg.sysid or msg.get_srcComponent() != VEHICLE_COMPID:
+        self.stream(kind, src, msg.get_srcComponent(), msg)
+
+    def stream(self, kind: str, src: int, compid: int, fields: Any) -> None:
+        """A message other than GLOBAL_POSITION_INT and MISSION_*, by its type name, source
+        and fields: pymavlink's message (``handle``) or agent.link's StreamRow.fields."""
+        self._heard(src)
+        if src != self.cfg.sysid or compid != VEHICLE_COMPID:
             return
+        ctl = self.ctl
         if kind == "HEARTBEAT":
             self.own.last_heartbeat_wall = time.monotonic()
-            ctl.own_status(bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-                           decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
-                                            msg.system_status), msg.autopilot)
+            ctl.own_status(bool(fields.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                           decode_heartbeat(fields.autopilot, fields.base_mode,
+                                            fields.custom_mode, fields.system_status),
+                           fields.autopilot)
         elif kind == "ATTITUDE":
-            ctl.own_attitude(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw)
+            ctl.own_attitude(fields.time_boot_ms, fields.roll, fields.pitch, fields.yaw)
         elif kind == "VFR_HUD":
-            ctl.own_hud(msg.airspeed, msg.throttle / 100.0)
+            ctl.own_hud(fields.airspeed, fields.throttle / 100.0)
         elif kind == "PARAM_VALUE":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            ctl.set_param(name.rstrip("\x00"), float(msg.param_value))
+            name = (fields.param_id if isinstance(fields.param_id, str)
+                    else fields.param_id.decode())
+            ctl.set_param(name.rstrip("\x00"), float(fields.param_value))
             if self.pending_marker_ms is not None and ctl.ready():
                 self._tick(self.pending_marker_ms)  # answer now rather than at the resend
         elif kind == "SYSTEM_TIME":
-            ctl.clock(msg.time_boot_ms)
+            ctl.clock(fields.time_boot_ms)
             if self.cfg.lockstep:
                 # A slow lockstep run may space heartbeats out in wall time; the tick
                 # markers prove the vehicle is alive just as well.
                 self.own.last_heartbeat_wall = time.monotonic()
-                self._tick(msg.time_boot_ms)
+                self._tick(fields.time_boot_ms)
 
     def position(self, src: int, compid: int, time_boot_ms: int, state_ned: StateNed | None,
                  gpi: Callable[[], PositionFields]) -> None:
@@ -314,7 +331,7 @@ class Agent:
         ctl = self.ctl
         if src == self.cfg.sysid:
             ctl.own_position(time_boot_ms, pos, vel)
-            self.own_gpi, self.own_gpi_fresh = gpi(), True
+            self._own_gpi, self.own_gpi_fresh = gpi, True
             if self.pending_marker_ms is not None and ctl.ready():
                 self._tick(self.pending_marker_ms)
         elif not self.external_radio:
@@ -328,6 +345,15 @@ class Agent:
         if not self.external_radio:
             t_s: NDArray[np.float64] = time_boot_ms.astype(np.float64) * 1e-3  # as int * 1e-3
             self.ctl.neighbours_heard(sysids, t_s, pos, vel)
+
+    def neighbour_rows(self, first_sysid: int, rows: Sequence[int]) -> None:
+        """``neighbour_positions`` of a host pass's rows (its HostNeighbours' source, which
+        writes every agent's at once); ``first_sysid``: the first row's sender."""
+        self._heard(first_sysid)  # (never our sysid)
+        if not self.external_radio:
+            host = self.ctl.neighbours._host
+            assert host is not None, "rows of a host pass, for its agents"
+            host.queue(self.ctl.neighbours, rows)
 
     def _heard(self, src: int) -> None:
         """What every message does first: a tick deferred to the host's batch is finished
@@ -392,6 +418,8 @@ class Agent:
         if (self.gate is not None and time_boot_ms != self.last_answered_ms
                 and self.own.pos_ned_m is not None and self.ready()):
             nb = self.neighbours
+            if nb._host is not None:
+                nb._host.flush()  # the rows queued before this tick
             held = {int(j): round(float(t) * 1000)
                     for j, t in zip(nb.ids, nb.t_s, strict=True) if math.isfinite(t)}
             if not self.gate.ready(time_boot_ms, held, time.monotonic()):
@@ -581,8 +609,8 @@ def build_agents(cfgs: Sequence[AgentConfig]) -> list[Agent]:
     return agents
 
 
-def _neighbour_run(agent: Agent, items: Sequence[mavlink.MAVLink_message | int], j: int,
-                   got: Received) -> int:
+def _neighbour_run(agent: Agent, items: Sequence[mavlink.MAVLink_message | int | StreamRow],
+                   j: int, got: Received) -> int:
     """The end of the run of rows from items[j] that are neighbours' positions for this
     agent (Agent.neighbour_positions), j itself if items[j] is not one."""
     own = agent.cfg.sysid
@@ -618,7 +646,7 @@ class PassStates:
                 pos[rows], vel[rows] = position_ints_to_ned(raw[rows], home)
             self.rows = (pos, vel)
         self.of_message = _convert_positions([
-            (agent, [m for m in items if not isinstance(m, int)])
+            (agent, [m for m in items if isinstance(m, mavlink.MAVLink_message)])
             for agent, items in zip(agents, got.items, strict=True)])
 
 
@@ -671,6 +699,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             previous[signum] = signal.signal(signum, _stop)
     active = list(agents)
     batch = TickBatch() if len(agents) > 1 else None
+    # one set of neighbour columns for the host: a pass writes all agents' rows at once
+    shared = HostNeighbours([a.ctl.neighbours for a in agents]) if len(agents) > 1 else None
     for agent in agents:
         agent.batch = batch
     rc = 0
@@ -693,6 +723,9 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             got = receive([(agent.link, agent.link.read()) for agent in ready])
             states = PassStates(ready, got)
             pos_rows, vel_rows = states.rows
+            if shared is not None:
+                shared.rows_from(np.array(got.sysid, dtype=np.int64),
+                                 got.positions["time_boot_ms"], pos_rows, vel_rows)
             for a, agent in enumerate(ready):
                 items = got.items[a]
                 m = 0  # the message's index among the pymavlink-decoded ones
@@ -703,6 +736,10 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                     try:
                         if isinstance(item, int):
                             end = _neighbour_run(agent, items, j - 1, got)
+                            if end > j and shared is not None:  # neighbours' rows: queued
+                                agent.neighbour_rows(got.sysid[item], items[j - 1:end])
+                                j = end
+                                continue
                             if end > j:  # neighbours' positions in a row: all at once
                                 rows = np.array(items[j - 1:end], dtype=np.int64)
                                 j = end
@@ -714,6 +751,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                                            got.time_boot_ms[item],
                                            (pos_rows[item], vel_rows[item]),
                                            partial(got.position, item))
+                        elif isinstance(item, StreamRow):
+                            agent.stream(item.kind, item.src, item.compid, item.fields)
                         else:
                             m += 1
                             agent.handle(item, states.of_message.get((a, m - 1)))
@@ -721,10 +760,13 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
                         agent.bad_input += 1   # stops the agent: counted, said once
                         if agent.bad_input == 1:
                             kind = ("GLOBAL_POSITION_INT" if isinstance(item, int)
+                                    else item.kind if isinstance(item, StreamRow)
                                     else item.get_type())
                             print(f"agent {agent.cfg.sysid}: dropped a {kind} it "
                                   f"could not use ({err!r}); further ones only counted",
                                   file=sys.stderr, flush=True)
+            if shared is not None:
+                shared.flush()  # the pass's rows not yet read by a tick
             if radio is not None:
                 radio.after_pass(active)
             if batch is not None:
@@ -747,6 +789,8 @@ def run_agents(agents: Sequence[Agent], wait_first_s: float = 60.0,
             active = still
     finally:
         selector.close()
+        if shared is not None:
+            shared.detach()  # the tables are the agents' own again (a later host may take them)
         for agent in agents:
             agent.link.close()
             print(agent.summary(), file=sys.stderr, flush=True)
