@@ -141,7 +141,7 @@ class BatchFlight:
         self.cfg = cfg
         self.encoding = ENCODINGS[cfg.autopilot]
         self.core = core = FleetCore(sc, rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
-        core.loops.threads = cfg.threads
+        core.loops.use_threads(cfg.threads)
         self.sysids = core.sysids
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
         topology = topology_for(sc, get_method(cfg.method))

@@ -120,7 +120,7 @@ class RunStack:
         self.encoding = ENCODINGS[autopilot]
         self.core = core = FleetCore(self._merged(), loss=0.0, latency_ms=0.0,
                                      rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
-        core.loops.threads = threads
+        core.loops.use_threads(threads)
         params = {p: float(np.float32(core.params.get(0, found)))
                   for p in _LIMIT_PARAMS if (found := core.params.index_of(p)) is not None}
         self.agents = VectorAgents(base, method, r, Limits.from_params(params), params)

@@ -2,18 +2,19 @@
 
 Interface: ``PidGains``, ``LoopGains``, ``TABLE2_GAINS``, ``TUNED_GAINS``, ``Commands``,
 ``InnerLoops(n, gains, airframe)`` with ``targets(cmd) -> Targets`` (once per control
-period), ``update(state, cmd, dt_s, targets=None) -> Actuators`` (one substep),
-``fly(state, cmd, dt_s, substeps, disarmed, wind, targets=None) -> (state, actuators)``
-(FleetCore's control period: substeps x (update, disarmed throttle 0, fdm.model.step) in one
-compiled call, bit for bit those calls; with ``loops.threads`` > 1 and at least
+period), ``update(state, cmd, dt_s, targets=None) -> Actuators`` (one substep), ``fly(state,
+cmd, dt_s, substeps, disarmed, wind, targets=None) -> (state, actuators)`` (FleetCore's
+control period: substeps x (update, disarmed throttle 0, fdm.model.step) in one compiled
+call, bit for bit those calls; with ``loops.threads`` > 1 and at least
 PARALLEL_FROM_AIRCRAFT aircraft, the fleet split into that many slices flown on numba's
-threads, bit for bit the same), ``reset(mask)``, ``compile_kernels()`` (compile or
-load fly's kernel before a flight), and the last commands actually flown (``last_roll_cmd_rad``,
-``last_pitch_cmd_rad``, ``last_heading_cmd_rad``, ``last_airspeed_cmd_mps``) for
-NAV_CONTROLLER_OUTPUT; ``prime(state, cmd)`` sets them before the first update (else they
-read 0 / cruise until the loops have run once). ``gains`` and ``airframe`` are live:
-fdm.params may mutate ``loops.gains.speed.kp`` or assign a new ``loops.airframe``; the next
-update uses them.
+threads, bit for bit the same; ``use_threads(k)`` sets it and compiles that kernel when it
+will be used), ``reset(mask)``, ``compile_kernels()`` (compile or load fly's kernel before a
+flight; ``compile_sliced_kernel()`` the threaded one), and the last commands actually flown
+(``last_roll_cmd_rad``, ``last_pitch_cmd_rad``, ``last_heading_cmd_rad``,
+``last_airspeed_cmd_mps``) for NAV_CONTROLLER_OUTPUT; ``prime(state, cmd)`` sets them before
+the first update (else they read 0 / cruise until the loops have run once). ``gains`` and
+``airframe`` are live: fdm.params may mutate ``loops.gains.speed.kp`` or assign a new
+``loops.airframe``; the next update uses them.
 
 Velocity mode (attitude_mode False): airspeed PID -> throttle around trim(V_cmd)
 (feed-forward), pitch PID -> elevator, yaw PID -> bank command (within the roll limit) -> roll
@@ -295,6 +296,13 @@ class InnerLoops:
         self._bank.set_gains((p.kp, s.kp, y.kp), (p.ki, s.ki, y.ki), (p.kd, s.kd, y.kd),
                              g.deriv_tau_s)
 
+    def use_threads(self, threads: int) -> None:
+        """fly on ``threads`` threads from now on (see ``threads``); the threaded kernel is
+        compiled now if this fleet is large enough to use it."""
+        self.threads = threads
+        if threads > 1 and self.n >= PARALLEL_FROM_AIRCRAFT:
+            compile_sliced_kernel()
+
     def reset(self, mask: NDArray[np.bool_] | None = None) -> None:
         """Clear the PID memories of the aircraft in mask (all if None)."""
         self._bank.reset(slice(None), mask)
@@ -427,3 +435,14 @@ def compile_kernels() -> None:
     s = FleetState(np.zeros((1, 3)), np.full(1, 15.0), *np.zeros((8, 1)))
     InnerLoops(1).fly(s, Commands.hold(s, 15.0), 0.01, 1, np.zeros(1, dtype=np.bool_))
     _compiled = True
+
+
+def compile_sliced_kernel() -> None:
+    """Compile (or load) fly's threaded kernel, fly_fleet_sliced: a first compile costs ~10 s
+    of CPU, so the callers that will use it (a batch flight or stack with threads > 1 and at
+    least PARALLEL_FROM_AIRCRAFT aircraft) do it while they set up, not in their first tick."""
+    n = PARALLEL_FROM_AIRCRAFT
+    s = FleetState(np.zeros((n, 3)), np.full(n, 15.0), *np.zeros((8, n)))
+    loops = InnerLoops(n)
+    loops.threads = 2
+    loops.fly(s, Commands.hold(s, 15.0), 0.01, 1, np.zeros(n, dtype=np.bool_))
