@@ -285,15 +285,6 @@ def _rows(x: ArrayLike, m: int, dtype: type[np.generic]) -> NDArray[Any]:
     return a if a.shape == (m,) else np.broadcast_to(a, (m,))
 
 
-def coincident_direction(own_ids: ArrayLike, nbr_ids: ArrayLike) -> FloatArray:
-    """Unit horizontal NED directions for coincident pairs (P,) -> (P, 3); see
-    ``_coincident_element``."""
-    a = np.asarray(own_ids, dtype=np.int64).reshape(-1)
-    b = np.asarray(nbr_ids, dtype=np.int64).reshape(-1)
-    return np.array([_coincident_element(int(i), int(j)) for i, j in zip(a, b, strict=True)],
-                    dtype=np.float64).reshape(-1, 3)
-
-
 def pair_vectors(
     diff: FloatArray,
     weights: FloatArray,
