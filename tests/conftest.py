@@ -17,21 +17,10 @@ if TYPE_CHECKING:
 
 @pytest.fixture(scope="session", autouse=True)
 def _compiled_kernels() -> None:
-    """numba's cache filled before any test starts an fdm or agent process: a cold compile of
-    the kernels takes seconds (more on a loaded machine), longer than the tests wait for a
-    first heartbeat or a lockstep answer; once cached, each process only loads them."""
-    import numpy as np
+    """numba's cache filled before any test starts an fdm or agent process (batch.kernels)."""
+    from batch.kernels import compile_all
 
-    from agent.controller import compile_kernels as compile_agent_kernels
-    from fdm import telemetry as tm
-    from fdm.loops import compile_kernels
-    from scenarios.pid import VectorPid
-
-    compile_kernels()
-    compile_agent_kernels()
-    one = np.zeros(1)
-    tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # FleetCore.snapshot's
-    VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
+    compile_all()
 
 
 @pytest.fixture
