@@ -20,7 +20,11 @@ Lockstep (``LockstepGate``): an agent answers tick k once it holds every neighbo
 sampled at t_k, or once ``radio.neighbour_timeout_s`` wall seconds have passed since the
 marker (simulation time stands still while the fleet waits); a neighbour that timed out is
 not waited for again until it is heard, so a dead broker costs at most one such wait per
-neighbour, not one per tick. With no loss the flight is the fdm radio's, state for state.
+neighbour, not one per tick. A neighbour never heard at all is waited for longer
+(``START_WAIT_S``): its host may still be starting (loading its kernels, connecting to the
+broker, a second behind on a loaded machine), and giving up on it at the first tick would
+fly the start, the tightest moment of the article's scenario, without it. With no loss the
+flight is the fdm radio's, state for state.
 
 Interface: ``MqttRadio(broker, prefix, hears, name)`` ``.start(timeout_s)`` (connected and
 subscribed, or ``RadioError``), ``.close()``, ``.stats``; it implements
@@ -59,6 +63,8 @@ from scenarios.mqtt_session import keep_connected
 # A state not superseded for this long is published again: in lockstep the fleet may stand
 # at one tick, and a host that subscribed after the first copy would otherwise wait for it.
 REPUBLISH_S = 0.5
+# how long a neighbour never yet heard is waited for (module doc): a host's start, not a loss
+START_WAIT_S = 30.0
 MAX_QUEUED = 10_000
 
 
@@ -83,8 +89,11 @@ class LockstepGate:
     sysid: int
     hears: frozenset[int]
     wait_s: float
+    start_wait_s: float = START_WAIT_S
     absent: set[int] = field(default_factory=set)
+    ever_heard: set[int] = field(default_factory=set)
     _tick_ms: int | None = None
+    _tick_wall: float = 0.0
     _deadline_wall: float = math.inf
 
     def heard(self, sysid: int) -> None:
@@ -93,16 +102,20 @@ class LockstepGate:
     def ready(self, tick_ms: int, held_ms: dict[int, int], now_wall: float) -> bool:
         """``held_ms``: sample time of the newest state held of each neighbour."""
         if tick_ms != self._tick_ms:
-            self._tick_ms = tick_ms
-            self._deadline_wall = now_wall + self.wait_s
+            self._tick_ms, self._tick_wall = tick_ms, now_wall
         missing = sorted(j for j in self.hears - self.absent if held_ms.get(j, -1) < tick_ms)
         if not missing:
             return True
+        self.ever_heard.update(held_ms)
+        never_heard = any(j not in self.ever_heard for j in missing)
+        self._deadline_wall = self._tick_wall + (
+            max(self.wait_s, self.start_wait_s) if never_heard else self.wait_s)
         if now_wall < self._deadline_wall:
             return False
         self.absent.update(missing)
+        waited_s = self._deadline_wall - self._tick_wall
         print(f"agent {self.sysid}: radio: no state of sysid {', '.join(map(str, missing))} "
-              f"for t={tick_ms / 1000:.2f} s within {self.wait_s:g} s; flying on without "
+              f"for t={tick_ms / 1000:.2f} s within {waited_s:g} s; flying on without "
               "waiting for it until heard again", file=sys.stderr, flush=True)
         return True
 

@@ -36,6 +36,25 @@ def test_gate_waits_for_each_neighbours_tick_state_then_for_its_timeout() -> Non
     assert gate.ready(300, {2: 300, 3: 300}, now_wall=22.1)
 
 
+def test_gate_waits_longer_for_a_neighbour_never_heard_its_host_may_be_starting() -> None:
+    gate = LockstepGate(1, frozenset({2, 3}), wait_s=1.0, start_wait_s=30.0)
+    # tick 0: 3 never heard (its host still loading): the start wait, not the loss wait
+    assert not gate.ready(0, {2: 0}, now_wall=100.0)
+    assert not gate.ready(0, {2: 0}, now_wall=101.5)
+    assert gate.deadline_wall() == 130.0
+    assert gate.ready(0, {2: 0, 3: 0}, now_wall=104.0)
+    # once heard, its silence is a loss: the one-second wait
+    assert not gate.ready(50, {2: 50, 3: 0}, now_wall=105.0)
+    assert gate.deadline_wall() == 106.0
+    assert gate.ready(50, {2: 50, 3: 0}, now_wall=106.0) and gate.absent == {3}
+    # a neighbour never heard at all is given up after the start wait, then not waited for
+    late = LockstepGate(1, frozenset({2}), wait_s=1.0, start_wait_s=30.0)
+    assert not late.ready(0, {}, now_wall=0.0)
+    assert not late.ready(0, {}, now_wall=29.9)
+    assert late.ready(0, {}, now_wall=30.0) and late.absent == {2}
+    assert late.ready(50, {}, now_wall=30.1)
+
+
 def _gpi(sysid: int) -> mavlink.MAVLink_message:
     mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
     msg = mavlink.MAVLink_global_position_int_message(
