@@ -307,14 +307,24 @@ class VectorAgents:
         n_pos, n_vel = propagate_arc(tab.pos[sel], tab.vel[sel], omega, dt)
         hearer = tab.hearer[sel]
         w = tab.w[sel]
-        v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, tab.desired_m[sel])
         lead = np.flatnonzero(leader)
         if self.slots:
             # the trackers' and followers' state belongs to this object's own agents
             assert tab is self.table, "slots guidance steps only the stack's own agents"
-            v_nav[lead] = self.tracker.update(pos[lead], t_s, self.heading_tau_s, vel[lead])
-            self._slot_followers(v_nav, t_s, pos, hearer, n_pos, n_vel, keep)
+            v_lead = self.tracker.update(pos[lead], t_s, self.heading_tau_s, vel[lead])
+            slot_rows, v_slot = self._slot_followers(t_s, pos, hearer, n_pos, n_vel, keep)
+            # consensus only for the agents flying it: a grid's frozen slot followers that
+            # hear their leader are nearly all of them (each row's sums are its own edges',
+            # in their order, so a subset's rows are the whole computation's bits)
+            consensus = np.ones(m, dtype=bool)
+            consensus[lead] = False
+            consensus[slot_rows] = False
+            v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, tab.desired_m[sel],
+                                   consensus)
+            v_nav[lead] = v_lead
+            v_nav[slot_rows] = v_slot
         else:
+            v_nav = self._guidance(pos, vel, hearer, w, n_pos, n_vel, tab.desired_m[sel])
             v_nav[lead] = route_velocities(pos[lead], self.route_ned,
                                            self.scenario.cruise_speed_mps, self.cfg)
         field_started = time.thread_time()
@@ -379,9 +389,18 @@ class VectorAgents:
         return [{} for _ in range(self.m)]
 
     def _guidance(self, pos: FloatArray, vel: FloatArray, hearer: IntArray, w: FloatArray,
-                  n_pos: FloatArray, n_vel: FloatArray, desired_m: FloatArray) -> FloatArray:
-        """Consensus guidance: leaders on the route carrot, followers consensus + rejoin."""
+                  n_pos: FloatArray, n_vel: FloatArray, desired_m: FloatArray,
+                  rows: BoolArray | None = None) -> FloatArray:
+        """Consensus guidance: followers consensus + rejoin (the leaders' rows are set by
+        the caller). ``rows`` (M,): only these agents' rows are wanted (the others' are
+        meaningless), so only their edges are summed."""
         m, cfg = len(pos), self.cfg
+        if rows is not None and not rows.all():
+            if not rows.any():
+                return np.zeros((m, 3))
+            e = np.flatnonzero(rows[hearer])
+            hearer, w, n_pos, n_vel, desired_m = (hearer[e], w[e], n_pos[e], n_vel[e],
+                                                  desired_m[e])
         w_sum = np.bincount(hearer, weights=w, minlength=m)
         mean = _bincount3(hearer, w[:, None] * n_vel, m) / np.where(w_sum > 0.0, w_sum,
                                                                      1.0)[:, None]
@@ -401,16 +420,18 @@ class VectorAgents:
             v = v + _bound_rows(rejoin, cfg.max_rejoin_speed_mps)
         return v  # the leaders' rows: set by the caller
 
-    def _slot_followers(self, v: FloatArray, t_s: float, pos: FloatArray, hearer: IntArray,
-                        n_pos: FloatArray, n_vel: FloatArray, keep: IntArray) -> None:
-        """Slots guidance of the followers that hear their leader, into v (the others keep
-        consensus): FormationGuidance.velocity's follower branch."""
+    def _slot_followers(self, t_s: float, pos: FloatArray, hearer: IntArray,
+                        n_pos: FloatArray, n_vel: FloatArray,
+                        keep: IntArray) -> tuple[IntArray, FloatArray]:
+        """Slots guidance of the followers that hear their leader and hold a slot: their
+        rows and velocities (the others fly consensus): FormationGuidance.velocity's
+        follower branch."""
         cand = self._hear_leader
         edge = self._leader_edge[cand]
         heard = t_s - self.table.t_s[edge] <= self.scenario.radio.neighbour_timeout_s  # in keep
         rows = cand[heard]
         if not rows.size:
-            return
+            return rows, np.zeros((0, 3))
         at = np.searchsorted(keep, edge[heard])
         lpos, lvel = n_pos[at], n_vel[at]
         f = self.followers
@@ -428,7 +449,7 @@ class VectorAgents:
             f.freeze(u, pos[u], lpos[open_], lvel[open_], worst[u], t_s)
         fly = f.frozen[rows]
         r = rows[fly]
-        v[r] = f.velocity(r, pos[r], lpos[fly], lvel[fly], t_s)
+        return r, f.velocity(r, pos[r], lpos[fly], lvel[fly], t_s)
 
     def _velocity_setpoint(self, v: FloatArray, yaw: FloatArray) -> FloatArray:
         """commands_from_velocity's saturation, then the velocity the agent sends."""
