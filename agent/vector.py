@@ -77,6 +77,7 @@ from agent.topology_row import TopologyRow
 from agent.vector_slots import VectorSlotFollowers, VectorTracker
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
+from scenarios.kernels import jit
 from scenarios.route import Route
 
 if TYPE_CHECKING:
@@ -107,6 +108,30 @@ def unsupported(scenario: Scenario, method: str, output: str = "velocity") -> st
     if GuidanceConfig().slot_gain_per_s > 0.0:
         return "a slot gain in the consensus guidance"
     return None
+
+
+@jit
+def hear_edges(mask: BoolArray, t_run_s: FloatArray, e0: int, source: IntArray,
+               pos: FloatArray, vel: FloatArray, t_s: FloatArray, prev_t_s: FloatArray,
+               tab_pos: FloatArray, tab_vel: FloatArray, prev_vel: FloatArray) -> None:
+    """NeighbourTable.update's rule on every delivered edge e (``mask``), in place: a newer
+    sample moves the held one to prev; an equal time refreshes the sample and keeps prev.
+    Edge e is of run e // e0, sampled at t_run_s[run], its source's row ``source[e]``."""
+    for e in range(mask.size):
+        if not mask[e]:
+            continue
+        t_new = t_run_s[e // e0]
+        held = t_s[e]
+        if t_new > held:
+            prev_t_s[e] = held
+            for a in range(3):
+                prev_vel[e, a] = tab_vel[e, a]
+        if t_new >= held:
+            t_s[e] = t_new
+            j = source[e]
+            for a in range(3):
+                tab_pos[e, a] = pos[j, a]
+                tab_vel[e, a] = vel[j, a]
 
 
 @dataclass
@@ -263,19 +288,13 @@ class VectorAgents:
         mask = np.asarray(delivered, dtype=bool)[:, self._used].ravel()
         if not mask.any():
             return
-        e0 = len(self._used)
-        # every edge at once, masked writes in place (no gather and scatter of the
-        # delivered ones: with few losses that is nearly every edge)
-        t_new = np.repeat(np.asarray(t_s, dtype=np.float64), e0)
         tab = self.table
-        held = tab.t_s
-        newer = mask & (t_new > held)
-        take = mask & (t_new >= held)  # an equal time refreshes the sample, keeps the previous
-        np.copyto(tab.prev_t_s, held, where=newer)
-        np.copyto(tab.prev_vel, tab.vel, where=newer[:, None])
-        np.copyto(tab.t_s, t_new, where=take)
-        np.copyto(tab.pos, pos[self.source], where=take[:, None])
-        np.copyto(tab.vel, vel[self.source], where=take[:, None])
+        # one pass over the edges (the rule's five masked writes cost ~5 ms a tick at
+        # 80,000 edges as numpy calls)
+        hear_edges(mask, np.asarray(t_s, dtype=np.float64), len(self._used), self.source,
+                   np.ascontiguousarray(pos, dtype=np.float64),
+                   np.ascontiguousarray(vel, dtype=np.float64),
+                   tab.t_s, tab.prev_t_s, tab.pos, tab.vel, tab.prev_vel)
 
     # -- the control step -----------------------------------------------------------------------
     def setpoints(self, t_s: float, pos: FloatArray, vel: FloatArray,

@@ -13,6 +13,7 @@ def compile_all() -> None:
     import numpy as np
 
     from agent.controller import compile_kernels as compile_agent_kernels
+    from agent.vector import hear_edges
     from fdm import telemetry as tm
     from fdm.loops import compile_kernels, compile_sliced_kernel
     from scenarios.pid import VectorPid
@@ -23,3 +24,6 @@ def compile_all() -> None:
     one = np.zeros(1)
     tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # FleetCore.snapshot's
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
+    row, ids = np.zeros((1, 3)), np.zeros(1, dtype=np.int64)  # a run stack's radio deliveries
+    hear_edges(np.ones(1, dtype=np.bool_), one, 1, ids, row, row, np.zeros(1), np.zeros(1),
+               np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)))
