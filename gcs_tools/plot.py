@@ -27,6 +27,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.collections import LineCollection
 from matplotlib.patches import Circle
 
 from gcs_tools.metrics import (
@@ -44,7 +45,7 @@ from gcs_tools.metrics import (
     pair_distances,
 )
 from gcs_tools.rundir import load_inputs, method_beside
-from gcs_tools.tlog import FlightLog
+from gcs_tools.tlog import FlightLog, VehicleLog
 
 MAX_PAIR_LINES = 12
 MAX_TRAJECTORY_DRONES = 100  # above, an evenly spaced sample (and the leader) is drawn
@@ -92,6 +93,37 @@ def _span_limits(ax: Any, lo: float, hi: float, min_span: float, axis: str) -> N
     (ax.set_xlim if axis == "x" else ax.set_ylim)(mid - half, mid + half)
 
 
+def _draw_unlabelled(top: Any, rel: Any, alt: Any, flight: FlightLog, shown: list[int],
+                     leader: VehicleLog | None) -> tuple[list[float], list[float]]:
+    """plot_trajectories' lines and markers of many drones, in the colour cycle's order as
+    per-drone plot() calls would give them; returns the x and y extents drawn."""
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colors = [cycle[k % len(cycle)] for k in range(len(shown))]
+    series = [flight.vehicles[s].position for s in shown]
+    top.add_collection(LineCollection([np.column_stack((p.y_m, p.x_m)) for p in series],
+                                      colors=colors, linewidths=1.2))
+    alt.add_collection(LineCollection([np.column_stack((p.time_s, p.alt_m)) for p in series],
+                                      colors=colors, linewidths=1.2))
+    flown = [k for k, p in enumerate(series) if len(p.time_s)]
+    top.scatter([series[k].y_m[0] for k in flown], [series[k].x_m[0] for k in flown],
+                s=16, c=[colors[k] for k in flown], zorder=3)
+    alt.autoscale_view()
+    xs = [f(p.x_m) for p in series if len(p.time_s) for f in (np.min, np.max)]
+    ys = [f(p.y_m) for p in series if len(p.time_s) for f in (np.min, np.max)]
+    if leader is not None and len(leader.position.time_s):
+        lp = leader.position
+        rels = [(p.y_m - np.interp(p.time_s, lp.time_s, lp.y_m),
+                 p.x_m - np.interp(p.time_s, lp.time_s, lp.x_m)) for p in series]
+        rel.add_collection(LineCollection(
+            [np.column_stack(r) for k, r in enumerate(rels) if k in flown],
+            colors=[colors[k] for k in flown], linewidths=0.8, alpha=0.7))
+        for at, marker, size in ((0, "o", 16), (-1, "s", 36)):
+            rel.scatter([rels[k][0][at] for k in flown], [rels[k][1][at] for k in flown],
+                        s=size, marker=marker, c=[colors[k] for k in flown], zorder=3)
+        rel.autoscale_view()
+    return [float(x) for x in xs], [float(y) for y in ys]
+
+
 def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: Path,
                       manoeuvres_s: list[tuple[float, float]] | None = None) -> Path:
     fig, (top, rel, alt) = plt.subplots(1, 3, figsize=(16, 5.5), width_ratios=[1.1, 1, 1])
@@ -105,22 +137,27 @@ def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: P
         keep = set(np.linspace(0, n - 1, MAX_TRAJECTORY_DRONES).round().astype(int).tolist())
         shown = [s for k, s in enumerate(shown) if k in keep or s == ctx.leader_id]
         title = f"{title} ({len(shown)} of {n} drones, evenly spaced in id order)"
-    for s in shown:
-        v = flight.vehicles[s]
-        p = v.position
-        (line,) = top.plot(p.y_m, p.x_m, lw=1.2, label=_label(ctx, s))
-        color = line.get_color()
-        top.plot(p.y_m[:1], p.x_m[:1], "o", color=color, ms=4)
-        alt.plot(p.time_s, p.alt_m, lw=1.2, color=color, label=_label(ctx, s))
-        xs += [float(p.x_m.min()), float(p.x_m.max())]
-        ys += [float(p.y_m.min()), float(p.y_m.max())]
-        if leader is not None and len(p.time_s):
-            lp = leader.position
-            dx = p.x_m - np.interp(p.time_s, lp.time_s, lp.x_m)
-            dy = p.y_m - np.interp(p.time_s, lp.time_s, lp.y_m)
-            rel.plot(dy, dx, lw=0.8, color=color, alpha=0.7)
-            rel.plot(dy[:1], dx[:1], "o", color=color, ms=4)
-            rel.plot(dy[-1:], dx[-1:], "s", color=color, ms=6, label=_label(ctx, s))
+    if len(shown) > MAX_LEGEND:
+        # no legend to label them: each panel's lines as one collection and its markers as
+        # one scatter (500 line artists of a 10,000-drone sample took ~0.5 s to draw)
+        xs, ys = _draw_unlabelled(top, rel, alt, flight, shown, leader)
+    else:
+        for s in shown:
+            v = flight.vehicles[s]
+            p = v.position
+            (line,) = top.plot(p.y_m, p.x_m, lw=1.2, label=_label(ctx, s))
+            color = line.get_color()
+            top.plot(p.y_m[:1], p.x_m[:1], "o", color=color, ms=4)
+            alt.plot(p.time_s, p.alt_m, lw=1.2, color=color, label=_label(ctx, s))
+            xs += [float(p.x_m.min()), float(p.x_m.max())]
+            ys += [float(p.y_m.min()), float(p.y_m.max())]
+            if leader is not None and len(p.time_s):
+                lp = leader.position
+                dx = p.x_m - np.interp(p.time_s, lp.time_s, lp.x_m)
+                dy = p.y_m - np.interp(p.time_s, lp.time_s, lp.y_m)
+                rel.plot(dy, dx, lw=0.8, color=color, alpha=0.7)
+                rel.plot(dy[:1], dx[:1], "o", color=color, ms=4)
+                rel.plot(dy[-1:], dx[-1:], "s", color=color, ms=6, label=_label(ctx, s))
     if leader is not None:
         lp = leader.position
         for k, (lo, hi) in enumerate(spans):

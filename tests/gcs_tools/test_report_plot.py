@@ -146,3 +146,31 @@ def test_plots_of_a_fleet_beyond_the_brute_force_limit(tmp_path: Path) -> None:
     assert not (tmp_path / "tracking.png").exists()
     assert [p.name for p in paths] == ["trajectories.png", "pair_distances.png"]
     assert len(skipped_plots(flight)) == 1 and "tracking.png" in skipped_plots(flight)[0]
+
+
+def test_many_drones_are_drawn_as_collections_with_each_one_line(known_tlog: Path) -> None:
+    # above MAX_LEGEND each panel's lines are one LineCollection: every shown drone's track
+    # is one of its segments, in flight order, and the extents are the tracks' own
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.collections import LineCollection
+
+    from gcs_tools.plot import _draw_unlabelled
+    from gcs_tools.tlog import FlightLog
+
+    flight = FlightLog.load(known_tlog, HOME)
+    shown = list(flight.vehicles)
+    fig, (top, rel, alt) = plt.subplots(1, 3)
+    leader = flight.vehicles[shown[0]]
+    xs, ys = _draw_unlabelled(top, rel, alt, flight, shown, leader)
+    lines = [c for c in top.collections if isinstance(c, LineCollection)]
+    assert len(lines) == 1 and len(lines[0].get_segments()) == len(shown)
+    for seg, s in zip(lines[0].get_segments(), shown, strict=True):
+        p = flight.vehicles[s].position
+        assert np.array_equal(seg, np.column_stack((p.y_m, p.x_m)))
+    assert min(xs) == min(float(flight.vehicles[s].position.x_m.min()) for s in shown)
+    assert max(ys) == max(float(flight.vehicles[s].position.y_m.max()) for s in shown)
+    rel_lines = [c for c in rel.collections if isinstance(c, LineCollection)]
+    assert len(rel_lines[0].get_segments()) == len(shown)
+    assert np.allclose(rel_lines[0].get_segments()[0], 0.0)  # the leader about itself
+    plt.close(fig)
