@@ -189,11 +189,17 @@ def formation_pair_indices(track: FleetTrack, ctx: MetricContext) -> tuple[
         npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray]:
     """The formation pairs both of whose drones are in the track: their column indices
     (i, j) and desired distances."""
-    present = set(track.sysids)
-    known = [p for p in ctx.pairs if p[0] in present and p[1] in present]
-    fi = np.array([track.index(p[0]) for p in known], dtype=np.intp)
-    fj = np.array([track.index(p[1]) for p in known], dtype=np.intp)
-    return fi, fj, np.array([p[2] for p in known], dtype=np.float64)
+    if not ctx.pairs or not track.sysids:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0)
+    # as columns: a 10,000-drone formation has ~100,000 pairs
+    ids = np.array([(p[0], p[1]) for p in ctx.pairs], dtype=np.int64)
+    desired = np.array([p[2] for p in ctx.pairs], dtype=np.float64)
+    sysids = np.array(track.sysids, dtype=np.int64)
+    order = np.argsort(sysids, kind="stable")
+    at = np.minimum(np.searchsorted(sysids[order], ids), len(sysids) - 1)
+    present = (sysids[order][at] == ids).all(axis=1)
+    col = order[at].astype(np.intp)
+    return col[present, 0], col[present, 1], desired[present]
 
 
 def pair_distances(positions_m: FloatArray, ii: npt.ArrayLike, jj: npt.ArrayLike,

@@ -116,3 +116,26 @@ def test_distance_to_track_extends_last_leg() -> None:
     track = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 10.0, 0.0]])
     pts = np.array([[5.0, 2.0, 0.0], [-3.0, 4.0, 0.0], [12.0, 30.0, 0.0]])
     np.testing.assert_allclose(distance_to_track_m(pts, track), [2.0, 5.0, 2.0])
+
+
+def test_formation_pair_columns_are_the_pairs_found_by_sysid() -> None:
+    # the column lookup (sorted search) against the plain dict lookup, with pairs naming
+    # drones absent from the track left out, in the pairs' order
+    from gcs_tools.metrics import FleetTrack, MetricContext, formation_pair_indices
+
+    rng = np.random.default_rng(4)
+    sysids = tuple(int(s) for s in rng.permutation(np.arange(1, 400))[:300])
+    pairs = tuple((int(i), int(j), float(d)) for i, j, d in zip(
+        rng.integers(1, 420, 500), rng.integers(1, 420, 500), rng.uniform(1, 9, 500),
+        strict=True))
+    ctx = MetricContext("t", None, pairs, 1.0, 0.5, None)
+    track = FleetTrack(np.zeros(1), sysids, np.zeros((1, len(sysids), 3)))
+    fi, fj, desired = formation_pair_indices(track, ctx)
+    col = {s: k for k, s in enumerate(sysids)}
+    known = [p for p in pairs if p[0] in col and p[1] in col]
+    assert 0 < len(known) < len(pairs)
+    assert fi.tolist() == [col[p[0]] for p in known]
+    assert fj.tolist() == [col[p[1]] for p in known]
+    assert desired.tolist() == [p[2] for p in known]
+    empty = FleetTrack(np.zeros(1), (), np.zeros((1, 0, 3)))
+    assert [len(a) for a in formation_pair_indices(empty, ctx)] == [0, 0, 0]
