@@ -236,7 +236,7 @@ class ClosedLoopResult:
 
 def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopResult:
     """One lockstep flight over MAVLink: the paper scenario for n = 3, else a grid."""
-    from gcs_tools.run import RunConfig, fly
+    from gcs_tools.run import RunConfig, fly, usable_cores
     from scenarios import load_scenario
     from scenarios.variants import write_scenario
 
@@ -260,7 +260,7 @@ def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopRes
     watcher.start()
     # N = 3: one process per agent, as `fsitl run`; above, one agent host per core (a lockstep
     # tick waits for the slowest host, and more hosts than cores only add switching)
-    per_host = None if n <= 3 else math.ceil(n / (os.cpu_count() or 2))
+    per_host = None if n <= 3 else math.ceil(n / usable_cores())
     try:
         result = fly(RunConfig(scenario=scenario, out_dir=out, clock="lockstep",
                                agents_per_process=per_host))
