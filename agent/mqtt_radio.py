@@ -173,6 +173,9 @@ class MqttRadio:
         self._first_error: str | None = None
         self._thread = threading.Thread(target=self._run, name=f"mqtt-radio-{name}", daemon=True)
         self._latest: dict[int, tuple[VehicleState, float]] = {}  # own sysid -> (state, wall)
+        self._touched: set[int] = set()  # id() of the agents a delivery reached this pass
+        self._hearers_key: tuple[int, ...] = ()
+        self._hearers: dict[int, list[Agent]] = {}
 
     # -- host side (the agent loop's thread) ---------------------------------------------
     def start(self, timeout_s: float) -> None:
@@ -187,11 +190,15 @@ class MqttRadio:
         return self._wake_r.fileno()
 
     def publish(self, state: VehicleState) -> None:
+        self.publish_many([state])
+
+    def publish_many(self, states: Sequence[VehicleState]) -> None:
+        """Hand states to the radio thread in one wake-up (a pass's own states at once)."""
         loop, queue = self._loop, self._queue
-        if loop is None or queue is None:
+        if loop is None or queue is None or not states:
             return
         with contextlib.suppress(RuntimeError):  # loop closed: we are stopping
-            loop.call_soon_threadsafe(self._enqueue, state)
+            loop.call_soon_threadsafe(self._enqueue_many, list(states))
 
     def take(self) -> list[VehicleState]:
         with contextlib.suppress(BlockingIOError, InterruptedError):
@@ -210,27 +217,56 @@ class MqttRadio:
         # GLOBAL_POSITION_INT's integers again, through the link path's one conversion
         units = np.array([s.gpi_units() for s in states], dtype=np.int64)
         by_home: dict[int, StateNed] = {}
-        for agent in agents:
-            home = agent.scenario.home
-            ned = by_home.get(id(home))
-            if ned is None:
-                ned = by_home[id(home)] = position_ints_to_ned(
-                    units[:, 1:].astype(np.float64), home)
-            pos, vel = ned
-            for k, s in enumerate(states):
-                if s.sysid in agent.hears and s.sysid != agent.cfg.sysid:
-                    agent.neighbours.update(s.sysid, int(units[k, 0]) * 1e-3, pos[k], vel[k])
-                    if agent.gate is not None:
-                        agent.gate.heard(s.sysid)
+        hearers = self._hearers_of(agents)
+        # state by state, each to the agents that hear it: every table gets its states in
+        # arrival order, as agent by agent would, without visiting every agent per state
+        for k, s in enumerate(states):
+            for agent in hearers.get(s.sysid, ()):
+                home = agent.scenario.home
+                ned = by_home.get(id(home))
+                if ned is None:
+                    ned = by_home[id(home)] = position_ints_to_ned(
+                        units[:, 1:].astype(np.float64), home)
+                pos, vel = ned
+                agent.neighbours.update(s.sysid, int(units[k, 0]) * 1e-3, pos[k], vel[k])
+                if agent.gate is not None:
+                    agent.gate.heard(s.sysid)
+                self._touched.add(id(agent))
+
+    def _hearers_of(self, agents: Sequence[Agent]) -> dict[int, list[Agent]]:
+        """sysid -> the agents of ``agents`` that hear it (cached while the set stands)."""
+        key = tuple(map(id, agents))
+        if key != self._hearers_key:
+            self._hearers_key = key
+            self._hearers = {}
+            for agent in agents:
+                for j in agent.hears:
+                    if j != agent.cfg.sysid:
+                        self._hearers.setdefault(j, []).append(agent)
+        return self._hearers
 
     def after_pass(self, agents: Sequence[Agent]) -> None:
-        """Publish each agent's new own state; answer the ticks the gates now allow."""
+        """Publish each agent's new own state; answer the ticks the gates now allow: those
+        of agents that heard a state or their own vehicle this pass, or whose wait ran out
+        (a pass per heard state would otherwise ask every agent's gate each time)."""
+        touched, self._touched = self._touched, set()
+        now = time.monotonic()
+        fresh: list[VehicleState] = []
+        retry: list[Agent] = []
         for agent in agents:
-            if agent.own_gpi_fresh:
+            own = agent.own_gpi_fresh
+            if own:
                 agent.own_gpi_fresh = False
                 state = own_state(agent)
                 if state is not None:
-                    self.publish(state)
+                    fresh.append(state)
+            gate = agent.gate
+            if agent.pending_marker_ms is not None and (
+                    own or id(agent) in touched or gate is None
+                    or now >= gate.deadline_wall()):
+                retry.append(agent)
+        self.publish_many(fresh)
+        for agent in retry:
             agent.retry_pending()
 
     def timeout_s(self, agents: Sequence[Agent]) -> float:
@@ -257,16 +293,18 @@ class MqttRadio:
         finally:
             self._ended.set()
 
-    def _enqueue(self, state: VehicleState) -> None:
+    def _enqueue_many(self, states: list[VehicleState]) -> None:
         assert self._queue is not None
-        self._latest[state.sysid] = (state, time.monotonic())
-        if not self._connected.is_set():
-            self.stats.dropped += 1  # stale by the time a broker is back: drop, count
-            return
-        try:
-            self._queue.put_nowait(state)
-        except asyncio.QueueFull:
-            self.stats.dropped += 1
+        now = time.monotonic()
+        for state in states:
+            self._latest[state.sysid] = (state, now)
+            if not self._connected.is_set():
+                self.stats.dropped += 1  # stale by the time a broker is back: drop, count
+                continue
+            try:
+                self._queue.put_nowait(state)
+            except asyncio.QueueFull:
+                self.stats.dropped += 1
 
     def _hear(self, topic: str, payload: bytes) -> None:
         try:
@@ -335,16 +373,22 @@ class MqttRadio:
                     self._hear(str(message.topic), bytes(payload))
 
         async def send() -> None:
-            assert self._queue is not None
+            queue = self._queue
+            assert queue is not None
+            # a burst's publishes awaited together: one loop pass hands them all to paho
+            # (awaited one by one, each costs its own event-loop round trip, ~0.15 ms)
+            client.pending_calls_threshold = MAX_QUEUED  # a burst is not a backlog
             while True:
                 try:
-                    state = await asyncio.wait_for(self._queue.get(), timeout=REPUBLISH_S)
+                    burst = [await asyncio.wait_for(queue.get(), timeout=REPUBLISH_S)]
                 except TimeoutError:
                     await self._republish(client)
                     continue
-                await client.publish(state_topic(self.prefix, state.sysid), state.to_json(),
-                                     qos=QOS)
-                self.stats.published += 1
+                while not queue.empty():
+                    burst.append(queue.get_nowait())
+                await asyncio.gather(*(client.publish(state_topic(self.prefix, s.sysid),
+                                                      s.to_json(), qos=QOS) for s in burst))
+                self.stats.published += len(burst)
 
         tasks = [asyncio.create_task(receive()), asyncio.create_task(send()),
                  asyncio.create_task(stop.wait())]
