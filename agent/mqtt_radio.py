@@ -58,7 +58,7 @@ from scenarios.mqtt import (
     state_topic,
     sysid_of_topic,
 )
-from scenarios.mqtt_session import keep_connected
+from scenarios.mqtt_session import SOCKET_OPTIONS, keep_connected
 
 # A state not superseded for this long is published again: in lockstep the fleet may stand
 # at one tick, and a host that subscribed after the first copy would otherwise wait for it.
@@ -359,7 +359,8 @@ class MqttRadio:
                       f"retrying in {retry_s:g} s", file=sys.stderr, flush=True)
 
         await keep_connected(lambda: aiomqtt.Client(host, port, identifier=self.name,
-                                                    keepalive=5), serve, lost, stop)
+                                                    keepalive=5, socket_options=SOCKET_OPTIONS),
+                             serve, lost, stop)
 
     async def _serve(self, client: object, stop: asyncio.Event) -> None:
         import aiomqtt

@@ -29,7 +29,7 @@ from gcs_tools.mqtt_feed import FeedCore, Outgoing
 from scenarios.datagrams import DatagramParser
 from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg, positive_arg
 from scenarios.mqtt import DEFAULT_PREFIX, QOS, Online, online_topic
-from scenarios.mqtt_session import keep_connected
+from scenarios.mqtt_session import SOCKET_OPTIONS, keep_connected
 
 QUEUE_MAX = 10_000
 
@@ -104,7 +104,9 @@ class Publisher:
                   f"{retry_s:g} s", flush=True)
 
         await keep_connected(lambda: aiomqtt.Client(host, port, identifier=self.client_id,
-                                                    will=will, keepalive=5), serve, lost, stop)
+                                                    will=will, keepalive=5,
+                                                    socket_options=SOCKET_OPTIONS),
+                             serve, lost, stop)
 
     async def _drain(self, client: object, stop: asyncio.Event) -> None:
         import aiomqtt

@@ -9,19 +9,26 @@ presence published), which resets the wait: a broker that accepts the connection
 what follows keeps backing off.
 
 The agents' MQTT radio (agent/mqtt_radio.py) and ``fsitl mqtt-bridge``'s publishers
-(gcs_tools/mqtt_bridge.py) use it; aiomqtt is imported only when it runs.
+(gcs_tools/mqtt_bridge.py) use it; aiomqtt is imported only when it runs. Both open their
+clients with ``SOCKET_OPTIONS`` (aiomqtt's ``socket_options``): TCP_NODELAY, since a state is
+one small packet a period and Nagle's algorithm would hold each behind the broker's delayed
+ACK (~40 ms): a lockstep paper flight over the MQTT radio waited ~45 ms a tick for it. The
+broker's own sends need ``set_tcp_nodelay true`` in mosquitto.conf (README, "The MQTT radio").
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 from collections.abc import Awaitable, Callable
 from contextlib import AbstractAsyncContextManager
 from typing import Any
 
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 5.0
+# (level, option, value) for aiomqtt.Client(socket_options=...): no Nagle (module doc)
+SOCKET_OPTIONS = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 
 
 async def keep_connected(connect: Callable[[], AbstractAsyncContextManager[Any]],

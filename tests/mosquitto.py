@@ -38,8 +38,10 @@ class Mosquitto:
         self.address = f"{host}:{self.port}"
         self.conf = directory / "mosquitto.conf"
         self.log = directory / "mosquitto.log"
+        # set_tcp_nodelay: as the README asks of a broker for the MQTT radio (Nagle holds
+        # each small state behind a delayed ACK, ~40 ms a lockstep tick)
         self.conf.write_text(f"listener {self.port} {host}\nallow_anonymous true\n"
-                             "persistence false\n")
+                             "persistence false\nset_tcp_nodelay true\n")
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self, timeout_s: float = 10.0) -> None:

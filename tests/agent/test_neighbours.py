@@ -7,7 +7,7 @@ import random
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
@@ -35,12 +35,13 @@ def turning(t_s: float, speed_mps: float, heading0_rad: float, rate_radps: float
             climb_mps: float = 0.0) -> tuple[FloatArray, FloatArray]:
     """Exact state at t_s of a drone starting at the origin in a steady coordinated turn."""
     psi = heading0_rad + rate_radps * t_s
-    if abs(rate_radps) < 1e-9:  # the circle formula loses all precision; the arc is a line
-        pos = speed_mps * t_s * np.array([math.cos(psi), math.sin(psi), 0.0])
-    else:
-        r = speed_mps / rate_radps
-        pos = r * np.array([math.sin(psi) - math.sin(heading0_rad),
-                            math.cos(heading0_rad) - math.cos(psi), 0.0])
+    # the chord of the arc, v t sinc(theta / 2) along the mean heading: exact at any rate
+    # (r (sin psi - sin psi0) cancels catastrophically as r = v / rate grows: at a bank of
+    # 2e-7 deg, r ~ 4e10 m, its error was 4 um)
+    half = rate_radps * t_s / 2.0
+    mid = heading0_rad + half
+    chord = speed_mps * t_s * (math.sin(half) / half if half != 0.0 else 1.0)
+    pos = chord * np.array([math.cos(mid), math.sin(mid), 0.0])
     pos[2] = -climb_mps * t_s
     vel = np.array([speed_mps * math.cos(psi), speed_mps * math.sin(psi), -climb_mps])
     return pos, vel
@@ -95,6 +96,9 @@ def test_turning_neighbour_is_propagated_along_its_arc() -> None:
     spacing_s=st.floats(0.01, 0.9),
     age_s=st.floats(0.0, MAX_EXTRAP_S),
 )
+# found by hypothesis: a rate of 1e-9 rad/s, where the oracle's old circle formula was 4 um off
+@example(speed=37.0, heading0=-1.4436771592633904, bank_deg=2.246357825362506e-07, climb=0.0,
+         spacing_s=0.5, age_s=1.0)
 def test_exact_samples_of_a_steady_turn_propagate_exactly(
         speed: float, heading0: float, bank_deg: float, climb: float, spacing_s: float,
         age_s: float) -> None:
