@@ -35,9 +35,12 @@ from numpy.typing import ArrayLike, NDArray
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe
 from fdm.model import (
     _C_DT,
+    _C_THR_MAX,
+    _C_THR_MIN,
     A_AILERON,
     A_ELEVATOR,
     A_THROTTLE,
+    TRIM_DT_S,
     X_AIRSPEED,
     X_HEADING,
     X_PITCH,
@@ -48,12 +51,12 @@ from fdm.model import (
     model_constants,
     pack_state,
     step_fleet,
-    trim_throttle,
+    trim_throttle_element,
     unpack_actuators,
     unpack_state,
     wind_rows,
 )
-from scenarios.fastnp import clip, clip_ufunc
+from scenarios.fastnp import as_fleet, clip
 from scenarios.frames import wrap_pi
 from scenarios.kernels import clip_keep, jit, jit_parallel, pid_element, pid_reset_element
 from scenarios.pid import PidBank, PidLimits
@@ -181,6 +184,30 @@ class Targets:
     pid_feedforward: FloatArray
     pid_limits: PidLimits
     tg: FloatArray
+
+
+@jit
+def _targets_kernel(att: BoolArray, airspeed: FloatArray, pitch: FloatArray,
+                    heading: FloatArray, throttle: FloatArray, roll: FloatArray, c: FloatArray,
+                    v_min: float, v_max: float, pitch_lim: float, roll_lim: float,
+                    tg: FloatArray) -> bool:
+    """InnerLoops.targets' rows of tg but the limits, aircraft by aircraft: _targets' clips
+    (np.clip's with scalar bounds), the speed's trim feed-forward, the attitude-mode roll
+    and throttle clipped, the velocity-mode flag; whether any aircraft is in attitude mode."""
+    any_att = False
+    for i in range(att.shape[0]):
+        v_cmd = clip_keep(airspeed[i], v_min, v_max)
+        tg[_T_SP + _PITCH, i] = clip_keep(pitch[i], -pitch_lim, pitch_lim)
+        tg[_T_SP + _SPEED, i] = v_cmd
+        tg[_T_SP + _YAW, i] = heading[i]
+        tg[_T_FF + _PITCH, i] = 0.0  # the pitch and yaw loops have none (0 + kp e as 0.0 + )
+        tg[_T_FF + _SPEED, i] = trim_throttle_element(c, v_cmd)
+        tg[_T_FF + _YAW, i] = 0.0
+        tg[_T_THROTTLE, i] = clip_keep(throttle[i], c[_C_THR_MIN], c[_C_THR_MAX])
+        tg[_T_ROLL, i] = clip_keep(roll[i], -roll_lim, roll_lim)
+        tg[_T_VEL, i] = 0.0 if att[i] else 1.0
+        any_att = any_att or att[i]
+    return any_att
 
 
 # Rows of the loops' last commands (4, N), InnerLoops.last_*
@@ -341,25 +368,26 @@ class InnerLoops:
 
     def targets(self, cmd: Commands) -> Targets:
         af = self.airframe
-        vel, v_cmd, theta_cmd = self._targets(cmd)
-        att = ~vel
-        lim = af.roll_limit_rad
         n = self.n
+        att = np.asarray(cmd.attitude_mode, dtype=np.bool_)
+        if att.shape != (n,):
+            att = np.broadcast_to(att, (n,))
+        vel = ~att
+        lim = af.roll_limit_rad
         tg = np.empty((_T_ROWS, n))
-        sp, ff = tg[_T_SP:_T_SP + 3], tg[_T_FF:_T_FF + 3]
-        sp[_PITCH], sp[_SPEED], sp[_YAW] = theta_cmd, v_cmd, cmd.heading_rad
-        ff[_PITCH] = ff[_YAW] = 0.0  # the pitch and yaw loops have none (0 + kp e as 0.0 + )
-        ff[_SPEED] = trim_throttle(v_cmd, af)
         if self._limits[0] is not af:  # they depend on the airframe alone
             self._limits = (af, self._bank.limits((-1.0, af.throttle_min, -lim),
                                                   (1.0, af.throttle_max, lim)))
         limits = self._limits[1]
         tg[_T_LO:_T_LO + 3], tg[_T_HI:_T_HI + 3] = limits
-        clip_ufunc(cmd.throttle, af.throttle_min, af.throttle_max, out=tg[_T_THROTTLE])
-        clip_ufunc(cmd.roll_rad, -lim, lim, out=tg[_T_ROLL])
-        tg[_T_VEL] = vel
+        any_att = _targets_kernel(
+            att, as_fleet(cmd.airspeed_mps, n), as_fleet(cmd.pitch_rad, n),
+            as_fleet(cmd.heading_rad, n), as_fleet(cmd.throttle, n), as_fleet(cmd.roll_rad, n),
+            model_constants(af, TRIM_DT_S), af.airspeed_min_mps, af.airspeed_max_mps,
+            af.pitch_limit_rad, lim, tg)
+        sp, ff = tg[_T_SP:_T_SP + 3], tg[_T_FF:_T_FF + 3]
         return Targets(
-            airframe=af, vel=vel, att=att, any_att=bool(att.any()), airspeed_mps=sp[_SPEED],
+            airframe=af, vel=vel, att=att, any_att=bool(any_att), airspeed_mps=sp[_SPEED],
             pitch_rad=sp[_PITCH], trim_throttle=ff[_SPEED], throttle=tg[_T_THROTTLE],
             roll_rad=tg[_T_ROLL], pid_setpoint=sp, pid_feedforward=ff,
             pid_limits=PidLimits(tg[_T_LO:_T_LO + 3], tg[_T_HI:_T_HI + 3]), tg=tg,

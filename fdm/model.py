@@ -35,7 +35,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fdm.airframe import DEFAULT_AIRFRAME, Airframe, stall_speed_mps, thrust_n
-from scenarios.fastnp import clip
 from scenarios.frames import wrap_pi
 from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
 from scenarios.kernels import wrap_pi as wrap_pi_scalar
@@ -193,13 +192,14 @@ def flight_path_gain(airspeed_mps: ArrayLike, airframe: Airframe = DEFAULT_AIRFR
 
 
 def trim_throttle(airspeed_mps: ArrayLike, airframe: Airframe = DEFAULT_AIRFRAME) -> FloatArray:
-    """Throttle that holds level, wings-level flight at airspeed (clipped to the throttle range)."""
+    """Throttle that holds level, wings-level flight at airspeed (clipped to the throttle
+    range): drag_n at load 1 over thrust_n at full throttle, one compiled pass
+    (``trim_throttle_element``; the numpy formula is tests/fdm/test_model.py's oracle)."""
     v = _f64(airspeed_mps)
-    d = drag_n(v, 1.0, airframe)
-    full = thrust_n(1.0, v, airframe)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        thr = np.where(full > 0.0, d / np.where(full > 0.0, full, 1.0), airframe.throttle_max)
-    return np.asarray(clip(thr, airframe.throttle_min, airframe.throttle_max), dtype=np.float64)
+    flat = np.ascontiguousarray(v).reshape(-1)
+    out = np.empty(flat.size)
+    _trim_throttle_kernel(model_constants(airframe, TRIM_DT_S), flat, out)
+    return out.reshape(v.shape)
 
 
 def initial_state(
@@ -328,6 +328,29 @@ def unpack_actuators(a: FloatArray) -> Actuators:
 def wind_rows(wind_ned_mps: ArrayLike) -> FloatArray:
     """Wind as the kernels take it: C-contiguous (1, 3) for one wind, (N, 3) per aircraft."""
     return np.ascontiguousarray(np.asarray(wind_ned_mps, dtype=np.float64).reshape(-1, 3))
+
+
+# trim_throttle reads only the airframe's constants: any dt gives them (one cached set)
+TRIM_DT_S = 1.0
+
+
+@jit
+def trim_throttle_element(c: FloatArray, v: float) -> float:
+    """trim_throttle of one airspeed, c = model_constants(airframe, any dt): drag_n(v, 1)
+    and thrust_n(1, v) inlined, in their order (full thrust 0: the throttle's maximum)."""
+    v_floor = maximum(v, _MIN_AIRSPEED_MPS)
+    qs = c[_C_HALF_RHO] * (v_floor * v_floor) * c[_C_WING_AREA]
+    cl = c[_C_WEIGHT] / qs
+    drag = qs * (c[_C_CD0] + c[_C_K_INDUCED] * (cl * cl))
+    full = c[_C_THRUST_MAX] * clip_keep(1.0 - v / c[_C_PROP_ZERO], 0.0, 1.0)
+    thr = drag / full if full > 0.0 else c[_C_THR_MAX]
+    return clip_keep(thr, c[_C_THR_MIN], c[_C_THR_MAX])
+
+
+@jit
+def _trim_throttle_kernel(c: FloatArray, v: FloatArray, out: FloatArray) -> None:
+    for i in range(v.shape[0]):
+        out[i] = trim_throttle_element(c, v[i])
 
 
 @jit

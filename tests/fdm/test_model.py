@@ -15,6 +15,7 @@ from fdm.model import (
     FleetState,
     FloatArray,
     airspeed_rate_mps2,
+    drag_n,
     flight_path_gain,
     initial_state,
     pitch_coefficients,
@@ -250,3 +251,19 @@ def test_bad_inputs_raise_clear_errors() -> None:
     s = initial_state(np.zeros((1, 3)), 0.0, 18.0, AF)
     with pytest.raises(ValueError, match="dt_s"):
         step(s, Actuators.neutral(1), AF, 0.0)
+
+
+def test_trim_throttle_kernel_is_the_numpy_formula_bit_for_bit() -> None:
+    from scenarios.fastnp import clip
+
+    rng = np.random.default_rng(3)
+    v = np.concatenate([rng.uniform(-5.0, 80.0, 50_000),
+                        [0.0, -0.0, 1.0, math.nan, math.inf, -math.inf, 18.0,
+                         AF.prop_zero_thrust_speed_mps]])
+    d = drag_n(v, 1.0, AF)
+    full = thrust_n(1.0, v, AF)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        thr = np.where(full > 0.0, d / np.where(full > 0.0, full, 1.0), AF.throttle_max)
+    expected = clip(thr, AF.throttle_min, AF.throttle_max)
+    assert np.array_equal(trim_throttle(v, AF).view(np.int64), expected.view(np.int64))
+    assert trim_throttle(18.0, AF).shape == ()
