@@ -51,11 +51,27 @@ from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
 from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, compile_kernels
-from fdm.model import Actuators, FleetState, initial_state
+from fdm.model import (
+    A_AILERON,
+    A_ELEVATOR,
+    X_AIRSPEED,
+    X_ENERGY,
+    X_FLIGHT_PATH,
+    X_HEADING,
+    X_ROLL,
+    X_THROTTLE,
+    Actuators,
+    FleetState,
+    initial_state,
+    pack_actuators,
+    pack_state,
+    wind_rows,
+)
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
 from scenarios.fastnp import clip, hypot
+from scenarios.kernels import clip_to_bound, jit, maximum
 from scenarios.links import (
     CONTROL_PERIOD_S,
     MODE_FAILSAFE,
@@ -88,6 +104,54 @@ _SERVO_HALF_US = np.array([500.0, 500.0, 1000.0])
 _LLA_TO_E7_E7_MM = np.array([1e7, 1e7, 1e3])  # degrees, degrees, metres -> MAVLink ints
 PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
+# Rows of the snapshot kernel's float and integer outputs (FleetTelemetry fields)
+_F_REL_ALT, _F_YAWSPEED, _F_GROUND, _F_CLIMB, _F_NAV_ROLL, _F_NAV_PITCH, _F_ASPD_ERROR, \
+    _F_ROWS = range(8)
+_I_HEADING, _I_COG, _I_THROTTLE, _I_NAV_BEARING, _I_ENERGY, _I_ROWS = range(6)
+
+
+@jit
+def _snapshot_kernel(pos: FloatArray, lla: FloatArray, x: FloatArray, act: FloatArray,
+                     wind: FloatArray, last_roll: FloatArray, last_pitch: FloatArray,
+                     last_heading: FloatArray, last_airspeed: FloatArray, vel: FloatArray,
+                     fl: FloatArray, ints: IntArray, pos_ints: IntArray, vel_cms: IntArray,
+                     hdg: IntArray, servo: IntArray) -> None:
+    """FleetCore.snapshot's derived fields, aircraft by aircraft, each the numpy formula it
+    replaced in that formula's order (tests/fdm/test_core.py): the ground velocity
+    (FleetState.velocity_ned_mps), yaw rate g tan(roll) / max(V, 1), np.hypot's ground
+    speed, np.degrees, wrap_deg_int's headings, np.clip's servo travel (array bounds: ties
+    to the bound) and np.round's integers; then GLOBAL_POSITION_INT's conversion
+    (fdm.telemetry.position_fields)."""
+    n = x.shape[1]
+    for i in range(n):
+        v = x[X_AIRSPEED, i]
+        heading = x[X_HEADING, i]
+        cg = math.cos(x[X_FLIGHT_PATH, i])
+        w = wind[i if wind.shape[0] > 1 else 0]
+        vel[i, 0] = v * cg * math.cos(heading) + w[0]
+        vel[i, 1] = v * cg * math.sin(heading) + w[1]
+        vel[i, 2] = -v * math.sin(x[X_FLIGHT_PATH, i]) + w[2]
+        fl[_F_REL_ALT, i] = -pos[i, 2]
+        fl[_F_YAWSPEED, i] = GRAVITY_MPS2 * math.tan(x[X_ROLL, i]) / maximum(v, 1.0)
+        fl[_F_GROUND, i] = math.hypot(vel[i, 0], vel[i, 1])
+        fl[_F_CLIMB, i] = -vel[i, 2]
+        fl[_F_NAV_ROLL, i] = last_roll[i] * tm.RAD2DEG
+        fl[_F_NAV_PITCH, i] = last_pitch[i] * tm.RAD2DEG
+        fl[_F_ASPD_ERROR, i] = last_airspeed[i] - v
+        ints[_I_HEADING, i] = int(tm.wrap_deg_element(heading, 1.0, 360.0))
+        ints[_I_COG, i] = int(tm.wrap_deg_element(math.atan2(vel[i, 1], vel[i, 0]), 100.0,
+                                                  36000.0))
+        ints[_I_NAV_BEARING, i] = int(tm.wrap_deg_element(last_heading[i], 1.0, 360.0))
+        ints[_I_ENERGY, i] = int(np.rint(x[X_ENERGY, i] / 100.0))
+        for a in range(3):
+            value = act[A_AILERON, i] if a == 0 else (act[A_ELEVATOR, i] if a == 1
+                                                      else x[X_THROTTLE, i])
+            surface = clip_to_bound(value, _SERVO_MIN[a], 1.0)
+            servo[i, a] = int(np.rint(_SERVO_CENTRE_US[a] + _SERVO_HALF_US[a] * surface))
+            if a == 2:
+                ints[_I_THROTTLE, i] = int(np.rint(surface * 100.0))
+    tm.position_fields_kernel(lla[:, 0], lla[:, 1], lla[:, 2], fl[_F_REL_ALT], vel,
+                              x[X_HEADING], pos_ints, vel_cms, hdg)
 
 
 @dataclass(frozen=True)
@@ -354,54 +418,55 @@ class FleetCore:
         """Every aircraft's state now, in MAVLink units; kept as ``telemetry`` too."""
         s = self.state
         t_us = self.t_us
+        n = self.n
         lla = frames.ned_to_geodetic(s.pos_ned_m, self.home)
-        vel = s.velocity_ned_mps(self.wind_ned_mps)
-        rel_alt = -s.pos_ned_m[:, 2]
-        v_safe = np.maximum(s.airspeed_mps, 1.0)
-        ground = np.hypot(vel[:, 0], vel[:, 1])
         loops = self.loops
+        vel = np.empty((n, 3))
+        fl = np.empty((_F_ROWS, n))
+        ints = np.empty((_I_ROWS, n), dtype=np.int64)
+        pos_ints = np.empty((4, n), dtype=np.int64)
+        vel_cms = np.empty((n, 3), dtype=np.int64)
+        hdg = np.empty(n, dtype=np.int64)
+        servo = np.empty((n, 3), dtype=np.int64)
+        _snapshot_kernel(
+            np.ascontiguousarray(s.pos_ned_m, dtype=np.float64), lla,
+            pack_state(s), pack_actuators(self.act, n), wind_rows(self.wind_ned_mps),
+            loops.last_roll_cmd_rad, loops.last_pitch_cmd_rad, loops.last_heading_cmd_rad,
+            loops.last_airspeed_cmd_mps, vel, fl, ints, pos_ints, vel_cms, hdg, servo)
         home_lla = (self.home.lat_deg, self.home.lon_deg, self.home.alt_m)
-        # aileron, elevator, throttle as (N, 3), clipped to their travel in one operation
-        surfaces = np.empty((self.n, 3))
-        surfaces[:, 0], surfaces[:, 1], surfaces[:, 2] = (self.act.aileron, self.act.elevator,
-                                                          s.throttle)
-        surfaces = clip(surfaces, _SERVO_MIN, 1.0)
-        throttle = surfaces[:, 2]
-        servo = _SERVO_CENTRE_US + _SERVO_HALF_US * surfaces
-        pf = tm.position_fields(lla[:, 0], lla[:, 1], lla[:, 2], rel_alt, vel, s.heading_rad)
         self.telemetry = tm.FleetTelemetry(
             time_boot_ms=t_us // 1000,
             time_usec=SIM_EPOCH_US + t_us,
             lat_deg=lla[:, 0],
             lon_deg=lla[:, 1],
             alt_msl_m=lla[:, 2],
-            rel_alt_m=rel_alt,
-            lat_e7=pf.lat_e7,
-            lon_e7=pf.lon_e7,
-            alt_msl_mm=pf.alt_msl_mm,
-            rel_alt_mm=pf.rel_alt_mm,
+            rel_alt_m=fl[_F_REL_ALT],
+            lat_e7=pos_ints[0],
+            lon_e7=pos_ints[1],
+            alt_msl_mm=pos_ints[2],
+            rel_alt_mm=pos_ints[3],
             pos_ned_m=s.pos_ned_m,
             vel_ned_mps=vel,
-            vel_cms=pf.vel_cms,
+            vel_cms=vel_cms,
             roll_rad=s.roll_rad,
             pitch_rad=s.pitch_rad,
             yaw_rad=s.heading_rad,
             rollspeed_rps=s.roll_rate_rps,
             pitchspeed_rps=s.pitch_rate_rps,
-            yawspeed_rps=GRAVITY_MPS2 * np.tan(s.roll_rad) / v_safe,
+            yawspeed_rps=fl[_F_YAWSPEED],
             airspeed_mps=s.airspeed_mps,
-            groundspeed_mps=ground,
-            climb_mps=-vel[:, 2],
-            heading_deg=tm.wrap_deg_int(s.heading_rad),
-            hdg_cdeg=pf.hdg_cdeg,
-            cog_cdeg=tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
-            throttle_pct=np.round(throttle * 100.0).astype(np.int64),
-            nav_roll_deg=np.degrees(loops.last_roll_cmd_rad),
-            nav_pitch_deg=np.degrees(loops.last_pitch_cmd_rad),
-            nav_bearing_deg=tm.wrap_deg_int(loops.last_heading_cmd_rad),
-            aspd_error_mps=loops.last_airspeed_cmd_mps - s.airspeed_mps,
-            servo_us=np.round(servo).astype(np.int64),
-            energy_hj=np.round(s.energy_j / 100.0).astype(np.int64),
+            groundspeed_mps=fl[_F_GROUND],
+            climb_mps=fl[_F_CLIMB],
+            heading_deg=ints[_I_HEADING],
+            hdg_cdeg=hdg,
+            cog_cdeg=ints[_I_COG],
+            throttle_pct=ints[_I_THROTTLE],
+            nav_roll_deg=fl[_F_NAV_ROLL],
+            nav_pitch_deg=fl[_F_NAV_PITCH],
+            nav_bearing_deg=ints[_I_NAV_BEARING],
+            aspd_error_mps=fl[_F_ASPD_ERROR],
+            servo_us=servo,
+            energy_hj=ints[_I_ENERGY],
             home_lat_e7=round(home_lla[0] * 1e7),
             home_lon_e7=round(home_lla[1] * 1e7),
             home_alt_mm=round(home_lla[2] * 1e3),

@@ -39,7 +39,7 @@ from scenarios.modes import ENCODINGS, Encoding
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
 _TWO_PI = 2.0 * math.pi
-_RAD2DEG = 180.0 / math.pi  # np.degrees' factor
+RAD2DEG = 180.0 / math.pi  # np.degrees' factor
 StructArray = npt.NDArray[np.void]  # a payload array of scenarios/wire.py's FrameKind layout
 Message: TypeAlias = Any  # pymavlink is untyped: a mavlink2.MAVLink_message
 
@@ -142,7 +142,7 @@ def position_fields(
     ints = np.empty((4, n), dtype=np.int64)
     vel_cms = np.empty((n, 3), dtype=np.int64)
     hdg = np.empty(n, dtype=np.int64)
-    _position_fields_kernel(lat_deg, lon_deg, alt_msl_m, rel_alt_m,
+    position_fields_kernel(lat_deg, lon_deg, alt_msl_m, rel_alt_m,
                             np.asarray(vel_ned_mps, dtype=np.float64).reshape(n, 3),
                             heading_rad, ints, vel_cms, hdg)
     return PositionFields(lat_e7=ints[0], lon_e7=ints[1], alt_msl_mm=ints[2],
@@ -150,7 +150,7 @@ def position_fields(
 
 
 @jit
-def _position_fields_kernel(lat: FloatArray, lon: FloatArray, alt: FloatArray,
+def position_fields_kernel(lat: FloatArray, lon: FloatArray, alt: FloatArray,
                             rel_alt: FloatArray, vel: FloatArray, heading: FloatArray,
                             ints: IntArray, vel_cms: IntArray, hdg: IntArray) -> None:
     for i in range(lat.shape[0]):
@@ -160,7 +160,7 @@ def _position_fields_kernel(lat: FloatArray, lon: FloatArray, alt: FloatArray,
         ints[3, i] = int(np.rint(rel_alt[i] * 1e3))
         for a in range(3):
             vel_cms[i, a] = int(clip_keep(np.rint(vel[i, a] * 100.0), -32768.0, 32767.0))
-        hdg[i] = int(_wrap_deg_element(heading[i], 100.0, 36000.0))
+        hdg[i] = int(wrap_deg_element(heading[i], 100.0, 36000.0))
 
 
 def global_position_int(time_boot_ms: int, f: HasPositionFields, i: int) -> Message:
@@ -460,12 +460,12 @@ def wrap_deg_int(rad: FloatArray, scale: float = 1.0) -> IntArray:
 
 
 @jit
-def _wrap_deg_element(rad: float, scale: float, full: float) -> float:
+def wrap_deg_element(rad: float, scale: float, full: float) -> float:
     # numba's float % is CPython's float_rem: fmod, then np.mod's sign fix (scenarios.kernels)
-    return float(np.rint(rad % _TWO_PI * _RAD2DEG * scale) % full)
+    return float(np.rint(rad % _TWO_PI * RAD2DEG * scale) % full)
 
 
 @jit
 def _wrap_deg_kernel(rad: FloatArray, scale: float, full: float, out: IntArray) -> None:
     for i in range(rad.shape[0]):
-        out[i] = int(_wrap_deg_element(rad[i], scale, full))
+        out[i] = int(wrap_deg_element(rad[i], scale, full))

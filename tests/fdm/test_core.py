@@ -260,3 +260,69 @@ def test_set_velocities_is_set_velocity_for_every_aircraft() -> None:
         expect_rejected = 0 if rules.offboard_window_s is not None else 1
         assert a.control.rejected_setpoints[1] - b.control.rejected_setpoints[1] == \
             expect_rejected
+
+
+def _snapshot_numpy(core: FleetCore) -> dict[str, np.ndarray]:
+    """The snapshot's derived fields as numpy computed them before its kernel (the oracle)."""
+    from fdm import telemetry as tm
+    from fdm.airframe import GRAVITY_MPS2
+    from scenarios import frames
+
+    s, loops = core.state, core.loops
+    lla = frames.ned_to_geodetic(s.pos_ned_m, core.home)
+    vel = s.velocity_ned_mps(core.wind_ned_mps)
+    rel_alt = -s.pos_ned_m[:, 2]
+    surfaces = np.empty((core.n, 3))
+    surfaces[:, 0], surfaces[:, 1], surfaces[:, 2] = (core.act.aileron, core.act.elevator,
+                                                      s.throttle)
+    surfaces = fastnp.clip(surfaces, np.array([-1.0, -1.0, 0.0]), 1.0)
+    servo = np.array([1500.0, 1500.0, 1000.0]) + np.array([500.0, 500.0, 1000.0]) * surfaces
+    pf = tm.position_fields(lla[:, 0], lla[:, 1], lla[:, 2], rel_alt, vel, s.heading_rad)
+    return {
+        "rel_alt_m": rel_alt, "lat_e7": pf.lat_e7, "lon_e7": pf.lon_e7,
+        "alt_msl_mm": pf.alt_msl_mm, "rel_alt_mm": pf.rel_alt_mm, "vel_ned_mps": vel,
+        "vel_cms": pf.vel_cms, "hdg_cdeg": pf.hdg_cdeg,
+        "yawspeed_rps": GRAVITY_MPS2 * np.tan(s.roll_rad) / np.maximum(s.airspeed_mps, 1.0),
+        "groundspeed_mps": np.hypot(vel[:, 0], vel[:, 1]), "climb_mps": -vel[:, 2],
+        "heading_deg": tm.wrap_deg_int(s.heading_rad),
+        "cog_cdeg": tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
+        "throttle_pct": np.round(surfaces[:, 2] * 100.0).astype(np.int64),
+        "nav_roll_deg": np.degrees(loops.last_roll_cmd_rad),
+        "nav_pitch_deg": np.degrees(loops.last_pitch_cmd_rad),
+        "nav_bearing_deg": tm.wrap_deg_int(loops.last_heading_cmd_rad),
+        "aspd_error_mps": loops.last_airspeed_cmd_mps - s.airspeed_mps,
+        "servo_us": np.round(servo).astype(np.int64),
+        "energy_hj": np.round(s.energy_j / 100.0).astype(np.int64),
+    }
+
+
+@pytest.mark.parametrize("wind", [False, True])
+def test_snapshot_kernel_is_the_numpy_formula_bit_for_bit(wind: bool) -> None:
+    from fdm.model import Actuators, FleetState
+
+    core = FleetCore(grid_scenario(400, 10.0))
+    rng = np.random.default_rng(7)
+    n = core.n
+    for trial in range(6):
+        def draw(lo: float, hi: float) -> np.ndarray:
+            v = rng.uniform(lo, hi, n)
+            v[rng.random(n) < 0.05] = -0.0  # signed zeros and the clips' ties
+            v[rng.random(n) < 0.05] = 0.0
+            v[rng.random(n) < 0.05] = hi
+            return v
+
+        core.state = FleetState(rng.normal(0.0, 3000.0, (n, 3)), draw(0.0, 40.0),
+                                draw(-0.5, 0.5), draw(-4.0, 4.0), draw(-1.0, 1.0),
+                                draw(-2.0, 2.0), draw(-0.5, 0.5), draw(-1.0, 1.0),
+                                draw(-0.2, 1.2), draw(0.0, 1e6))
+        core.act = Actuators(draw(-1.5, 1.5), draw(-1.5, 1.5), draw(-0.2, 1.2))
+        loops = core.loops
+        loops.last_roll_cmd_rad, loops.last_pitch_cmd_rad = draw(-1.0, 1.0), draw(-1.0, 1.0)
+        loops.last_heading_cmd_rad, loops.last_airspeed_cmd_mps = draw(-7, 7), draw(0, 40)
+        if wind:
+            core.wind_ned_mps = rng.normal(0.0, 5.0, 3)
+        tel = core.snapshot()
+        for name, expected in _snapshot_numpy(core).items():
+            got = np.asarray(getattr(tel, name))
+            assert got.dtype == expected.dtype and got.shape == expected.shape, name
+            assert np.array_equal(got.view(np.int64), expected.view(np.int64)), (trial, name)
