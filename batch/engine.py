@@ -143,6 +143,7 @@ class BatchFlight:
         self.core = core = FleetCore(sc, rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
         core.loops.use_threads(cfg.threads)
         self.sysids = core.sysids
+        self._sysid_array = np.asarray(self.sysids, dtype=np.int64)
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)
         topology = topology_for(sc, get_method(cfg.method))
         self.controllers = [AgentController(sc, s, cfg.method, cfg.output, topology)
@@ -225,6 +226,19 @@ class BatchFlight:
             self.gcs.sink(b"".join(self.gcs.pack(0, tm.build_adsb(intruders, j))
                                    for j in range(len(intruders.icao))))
         t_s = t_ms * 1e-3
+        radio = core.radio
+        if radio.plain:
+            # core.relay's draws and deliveries, the tick's states submitted as one payload
+            radio.submit_batch(core.t_s, self._sysid_array, (t_s, pos, vel))
+            index_of = core.index_of
+            for b in radio.due_batches(core.t_s):
+                sent_s, pos_b, vel_b = b.payload
+                for to_sysid, src in zip(b.to_sysid.tolist(), b.from_sysid.tolist(),
+                                         strict=True):
+                    dest, k = index_of.get(to_sysid), index_of[src]
+                    if dest is not None:
+                        self.controllers[dest].neighbour(src, sent_s, pos_b[k], vel_b[k])
+            return
         payloads = {s: (s, t_s, pos[k], vel[k]) for k, s in enumerate(self.sysids)}
         for to_sysid, (src, sent_s, p, v) in core.relay(payloads):
             dest = core.index_of.get(to_sysid)

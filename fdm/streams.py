@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fdm import telemetry as tm
+from scenarios.kernels import jit
 
 STREAM_IDS: tuple[int, ...] = tuple(m for m, _ in tm.STREAMED)
 DEFAULT_INTERVAL_US = np.array(
@@ -27,6 +28,20 @@ STREAM_INDEX = {m: k for k, m in enumerate(STREAM_IDS)}
 
 
 IntArray = npt.NDArray[np.int64]
+
+
+@jit
+def _due_kernel(interval_us: IntArray, next_due_us: IntArray, t_us: int, out: IntArray) -> int:
+    """StreamSchedule.due: the due streams' indices into out (ascending), how many."""
+    k = 0
+    for i in range(interval_us.shape[0]):
+        if interval_us[i] > 0 and next_due_us[i] <= t_us:
+            nxt = next_due_us[i] + interval_us[i]
+            # after a long gap (or a new, faster rate) restart from now rather than bursting
+            next_due_us[i] = t_us + interval_us[i] if nxt <= t_us else nxt
+            out[k] = i
+            k += 1
+    return k
 
 
 class StreamSchedule:
@@ -40,16 +55,14 @@ class StreamSchedule:
             self.interval_us, self.next_due_us = rows
             self.interval_us[:] = DEFAULT_INTERVAL_US
             self.next_due_us[:] = 0
+        self._due_out = np.empty(len(STREAM_IDS), dtype=np.int64)
 
     def due(self, t_us: int) -> list[int]:
-        """Stream indices due at t_us; advances their schedule."""
-        mask = (self.interval_us > 0) & (self.next_due_us <= t_us)
-        if not mask.any():
-            return []
-        nxt = self.next_due_us[mask] + self.interval_us[mask]
-        # after a long gap (or a new, faster rate) restart from now rather than bursting
-        self.next_due_us[mask] = np.where(nxt <= t_us, t_us + self.interval_us[mask], nxt)
-        return [int(k) for k in np.flatnonzero(mask)]
+        """Stream indices due at t_us; advances their schedule (one compiled pass: a link
+        asks every tick, and numpy's calls cost ~20 us on 14 streams)."""
+        out = self._due_out
+        k = _due_kernel(self.interval_us, self.next_due_us, t_us, out)
+        return out[:k].tolist() if k else []
 
     def set_interval(self, msgid: int, interval_us: float, t_us: int) -> bool:
         k = STREAM_INDEX.get(msgid)
