@@ -109,7 +109,7 @@ def compile_kernels() -> None:
     if _compiled:
         return
     from agent.field import PairFieldParams, pair_corrections, pair_vectors
-    from agent.guidance import GuidanceConfig, route_velocities
+    from agent.guidance import GuidanceConfig, _consensus_usual, route_velocities
     from agent.neighbours import propagate_arc, turn_rates_radps
     from scenarios.frames import geodetic_to_ned, ned_to_geodetic
     from scenarios.schema import Home
@@ -124,6 +124,8 @@ def compile_kernels() -> None:
     table.update(2, 0.0, np.zeros(3), np.zeros(3))
     table.fresh(0.0, 1.0, frozenset({2}), max_extrapolation_s=1.0)
     route_velocities(row, np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), 1.0, GuidanceConfig())
+    ids = np.ones(1, dtype=np.int64)
+    _consensus_usual(ids, ids, one, row, row, np.zeros(3), 1.0, 1.0, np.empty(3))
     home = Home(lat_deg=0.0, lon_deg=0.0, alt_m=0.0)
     geodetic_to_ned(ned_to_geodetic(row, home), home)
     _compiled = True

@@ -53,7 +53,7 @@ from agent.slots import (
 from agent.topology_row import TopologyRow
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
-from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
+from scenarios.kernels import PAIRWISE_BLOCK, clip_keep, clip_to_bound, jit, maximum, numpy_sum
 from scenarios.route import Route
 
 FloatArray = NDArray[np.float64]
@@ -218,6 +218,49 @@ def consensus_velocity(
     return own_vel if _unit(own_vel) is not None else fallback_ned_mps
 
 
+@jit
+def _consensus_usual(nbr_ids: NDArray[np.int64], row_ids: NDArray[np.int64],
+                     weights: FloatArray, nbr_pos: FloatArray, nbr_vel: FloatArray,
+                     own_pos: FloatArray, r_max: float, rejoin_gain: float,
+                     out: FloatArray) -> bool:
+    """consensus_velocity + rejoin_velocity in the usual tick, compiled: a positive weight
+    heard and nobody heard beyond r_max (or no rejoin gain), so the pull is +0.0. Then out
+    is their sum with numpy's bits (np.sum's pairwise weight sum, the rows' sum in order,
+    einsum's (x^2 + z^2) + y^2; tests/agent/test_guidance.py) and True; else False (and the
+    numpy formulas answer)."""
+    m = nbr_ids.shape[0]
+    if m > PAIRWISE_BLOCK:
+        return False
+    w = np.empty(m)
+    heard = np.empty(m, dtype=np.int64)
+    k = 0
+    for a in range(m):
+        j = np.searchsorted(row_ids, nbr_ids[a])
+        if j < row_ids.shape[0] and row_ids[j] == nbr_ids[a]:
+            w[k] = weights[j]
+            heard[k] = a
+            k += 1
+    if k == 0:
+        return False
+    w_sum = numpy_sum(w[:k])
+    if not w_sum > 0.0:
+        return False
+    if not rejoin_gain <= 0.0:  # rejoin_velocity's test: a NaN gain pulls
+        for b in range(k):
+            a = heard[b]
+            x = nbr_pos[a, 0] - own_pos[0]
+            y = nbr_pos[a, 1] - own_pos[1]
+            z = nbr_pos[a, 2] - own_pos[2]
+            if not math.sqrt((x * x + z * z) + y * y) <= r_max:
+                return False
+    for i in range(3):
+        total = 0.0
+        for b in range(k):
+            total += w[b] * nbr_vel[heard[b], i]
+        out[i] = total / w_sum + 0.0
+    return True
+
+
 def _slot_term(
     scenario: Scenario, own: OwnState, nbrs: NeighbourStates, cfg: GuidanceConfig
 ) -> FloatArray:
@@ -290,10 +333,14 @@ def navigation_velocity(
 def _consensus_follower(scenario: Scenario, own: OwnState, nbrs: NeighbourStates,
                         row: TopologyRow, cfg: GuidanceConfig, route_ned: FloatArray
                         ) -> FloatArray:
-    first_leg = _unit(route_ned[1] - route_ned[0])
-    assert first_leg is not None  # the schema requires a horizontal first leg
-    fallback = scenario.cruise_speed_mps * first_leg
-    v = consensus_velocity(own, nbrs, row, fallback) + rejoin_velocity(own, nbrs, row, cfg)
+    v = np.empty(3)
+    if not _consensus_usual(nbrs.ids, row.ids, row.weights, nbrs.pos_ned_m,
+                            nbrs.vel_ned_mps, np.asarray(own.pos_ned_m, dtype=np.float64),
+                            row.pair_params.r_max_m, cfg.rejoin_gain_per_s, v):
+        first_leg = _unit(route_ned[1] - route_ned[0])
+        assert first_leg is not None  # the schema requires a horizontal first leg
+        fallback = scenario.cruise_speed_mps * first_leg
+        v = consensus_velocity(own, nbrs, row, fallback) + rejoin_velocity(own, nbrs, row, cfg)
     if cfg.slot_gain_per_s > 0.0:
         v = v + _slot_term(scenario, own, nbrs, cfg)
     return v

@@ -15,6 +15,7 @@ def compile_all() -> None:
     from agent.controller import compile_kernels as compile_agent_kernels
     from fdm import telemetry as tm
     from fdm.loops import compile_kernels, compile_sliced_kernel
+    from fdm.streams import StreamSchedule
     from scenarios.pid import VectorPid
 
     compile_kernels()  # the fdm's physics, and its threaded form for large batch fleets
@@ -23,3 +24,4 @@ def compile_all() -> None:
     one = np.zeros(1)
     tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # FleetCore.snapshot's
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
+    StreamSchedule().due(0)  # every link's schedule

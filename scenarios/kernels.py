@@ -13,7 +13,9 @@ kernels replaced, including the cases where numpy's loops differ from the naive 
   tie, the bound;
 - ``maximum(a, b)``: ``np.maximum`` (NaN in a propagates; at a tie, b);
 - ``wrap_pi(a)``: ``scenarios.frames.wrap_pi``, to (-pi, pi]: pi - (pi - a) mod 2 pi, with
-  np.mod's sign rule (fmod, then + 2 pi where negative, +0.0 for a zero remainder).
+  np.mod's sign rule (fmod, then + 2 pi where negative, +0.0 for a zero remainder);
+- ``numpy_sum(a)``: ``np.sum`` of a 1-D array (+0.0 plus numpy's pairwise sum), up to
+  ``PAIRWISE_BLOCK`` terms.
 
 and the PID law of scenarios.pid (whose memory layout M_* / G_* it uses):
 ``pid_element(mem, has_prev, gains, r, i, setpoint, y, wrap, dt, ff, lo, hi, ties_to_bound)``
@@ -91,6 +93,40 @@ def maximum(a: float, b: float) -> float:
 def wrap_pi(a: float) -> float:
     # numba's float % is CPython's float_rem: fmod, then the sign fix np.mod applies too
     return _PI - (_PI - a) % _TWO_PI
+
+
+# numpy's pairwise summation: below this many terms a plain loop, up to PAIRWISE_BLOCK eight
+# running partial sums, above it halves (numpy/_core/src/umath/loops_utils.h.src)
+PAIRWISE_BLOCK = 128
+
+
+@jit
+def numpy_sum(a: FloatArray) -> float:
+    """np.sum of a contiguous 1-D float64 array of at most PAIRWISE_BLOCK terms, its bits:
+    the identity +0.0 plus numpy's pairwise sum (8 partial sums from 8 terms on)."""
+    n = a.shape[0]
+    if n < 8:
+        res = -0.0
+        for i in range(n):
+            res += a[i]
+        return 0.0 + res
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return float(0.0 + res)
 
 
 @jit

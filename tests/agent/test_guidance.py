@@ -270,3 +270,38 @@ def test_rejoin_early_answer_is_the_formula_bit_for_bit() -> None:
             got = rejoin_velocity(own, nbrs, row, CFG)
             want = _numpy_rejoin_velocity(own, nbrs, row, CFG)
             np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_consensus_kernel_is_the_numpy_formulas_bit_for_bit() -> None:
+    """_consensus_follower's compiled usual tick against consensus_velocity +
+    rejoin_velocity: sizes across numpy's pairwise blocks (8, 16, 128), ids the row does not
+    hear, zero and negative-zero weights and velocities, some neighbours beyond r_max."""
+    from agent.guidance import _consensus_follower, consensus_velocity
+
+    rng = np.random.default_rng(17)
+    for m in (1, 2, 3, 7, 8, 9, 15, 16, 17, 40, 127, 128, 129, 140):
+        ids = list(range(1, m + 2))
+        s = unit_scenario({i: (3.0 * i, 0.0, 100.0) for i in ids},
+                          topology={"edges": [[i, j] for i in ids for j in ids if i != j]})
+        row = topology_for(s, get_method("improved")).row(1)
+        route = np.array([[0.0, 0.0, -100.0], [1000.0, 0.0, -100.0]])
+        r_max = row.pair_params.r_max_m
+        for trial in range(60):
+            weights = rng.uniform(0.0, 3.0, row.ids.size)
+            weights[rng.random(row.ids.size) < 0.2] = rng.choice([0.0, -0.0])
+            row_t = TopologyRow(row.own_id, row.is_leader, row.ids, weights,
+                                row.desired_distances_m, row.k, row.pair_params,
+                                row.obstacle_params, row.max_correction_mps)
+            own = OwnState(1, rng.normal(0.0, 100.0, 3), rng.normal(0.0, 10.0, 3))
+            scale = rng.choice([0.3, 0.6, 1.2]) * r_max
+            nbr_ids = np.arange(2, m + 2) if trial % 3 else np.arange(2, m + 2) + m // 2
+            vel = rng.normal(0.0, 10.0, (m, 3)) * 10.0 ** rng.integers(-3, 3, (m, 3))
+            vel[rng.random((m, 3)) < 0.1] = -0.0
+            nbrs = NeighbourStates(nbr_ids, own.pos_ned_m
+                                   + rng.uniform(-scale, scale, (m, 3)) / math.sqrt(3.0), vel)
+            for cfg in (CFG, GuidanceConfig(rejoin_gain_per_s=0.0)):
+                got = _consensus_follower(s, own, nbrs, row_t, cfg, route)
+                fallback = s.cruise_speed_mps * np.array([1.0, 0.0, 0.0])
+                want = (consensus_velocity(own, nbrs, row_t, fallback)
+                        + rejoin_velocity(own, nbrs, row_t, cfg))
+                np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
