@@ -152,3 +152,16 @@ def test_vector_pid_is_the_one_row_bank_with_numpys_clip_rules() -> None:
                                   0.05, np.full((1, n), -0.0), np.ones((1, n)),
                                   "0-d" if given else "array")[0]
             assert u.tobytes() == expected.tobytes()
+
+
+def test_numpy_sum_is_np_sum_bit_for_bit() -> None:
+    from scenarios.kernels import PAIRWISE_BLOCK, numpy_sum
+
+    rng = np.random.default_rng(11)
+    for n in range(PAIRWISE_BLOCK + 1):
+        for _ in range(50):
+            a = rng.normal(size=n) * 10.0 ** rng.integers(-8, 8, n)
+            a[rng.random(n) < 0.1] = -0.0
+            if rng.random() < 0.1:
+                a[:] = -0.0
+            assert np.float64(numpy_sum(a)).view(np.int64) == np.sum(a).view(np.int64), n
