@@ -71,7 +71,7 @@ from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
 from scenarios.fastnp import clip, hypot
-from scenarios.kernels import clip_to_bound, jit, maximum
+from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
 from scenarios.links import (
     CONTROL_PERIOD_S,
     MODE_FAILSAFE,
@@ -152,6 +152,55 @@ def _snapshot_kernel(pos: FloatArray, lla: FloatArray, x: FloatArray, act: Float
                 ints[_I_THROTTLE, i] = int(np.rint(surface * 100.0))
     tm.position_fields_kernel(lla[:, 0], lla[:, 1], lla[:, 2], fl[_F_REL_ALT], vel,
                               x[X_HEADING], pos_ints, vel_cms, hdg)
+
+
+@jit
+def _set_velocities_kernel(rows: IntArray, v: FloatArray, air: FloatArray,
+                           horizontal: FloatArray, t_s: float, keep: bool,
+                           sp_seen_s: FloatArray, kept_v: FloatArray, kept_in_array: BoolArray,
+                           sp_time_s: FloatArray, sp_attitude: BoolArray,
+                           sp_airspeed_mps: FloatArray, sp_heading_rad: FloatArray,
+                           sp_pitch_rad: FloatArray) -> None:
+    """FleetCore.set_velocities' writes for rows flown now (GUIDED, finite), row by row:
+    set_velocity's bookkeeping and air-relative airspeed, heading (kept below 1e-6 m/s
+    horizontal) and pitch."""
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        if keep:
+            sp_seen_s[i] = t_s
+            kept_v[i, 0], kept_v[i, 1], kept_v[i, 2] = v[r, 0], v[r, 1], v[r, 2]
+            kept_in_array[i] = True
+        sp_time_s[i] = t_s
+        north, east, down = air[r, 0], air[r, 1], air[r, 2]
+        sp_attitude[i] = False
+        sp_airspeed_mps[i] = math.sqrt(north * north + east * east + down * down)
+        if horizontal[r] > 1e-6:  # else no heading: keep the last one, as set_velocity
+            sp_heading_rad[i] = math.atan2(east, north)
+        sp_pitch_rad[i] = math.atan2(-down, horizontal[r])
+
+
+@jit
+def _commands_kernel(guided: BoolArray, sp_attitude: BoolArray, sp_airspeed: FloatArray,
+                     sp_pitch: FloatArray, sp_heading: FloatArray, sp_roll: FloatArray,
+                     sp_throttle: FloatArray, hold_alt: FloatArray, hold_heading: FloatArray,
+                     hold_airspeed: FloatArray, pos: FloatArray, x: FloatArray,
+                     out: FloatArray, attitude: BoolArray) -> None:
+    """FleetCore._commands, aircraft by aircraft: GUIDED flies its setpoint, the others
+    the hold law (pitch = Kp (h_hold - h) - Kd climb, clipped; the hold heading and speed);
+    a NaN setpoint throttle keeps the aircraft's. out rows: airspeed, pitch, heading, roll,
+    throttle."""
+    for i in range(guided.shape[0]):
+        climb = x[X_AIRSPEED, i] * math.sin(x[X_FLIGHT_PATH, i])
+        hold_pitch = clip_keep(ALT_HOLD_KP * (hold_alt[i] - -pos[i, 2]) - ALT_HOLD_KD * climb,
+                               -ALT_HOLD_PITCH_MAX_RAD, ALT_HOLD_PITCH_MAX_RAD)
+        g = guided[i]
+        attitude[i] = g and sp_attitude[i]
+        out[0, i] = sp_airspeed[i] if g else hold_airspeed[i if hold_airspeed.shape[0] > 1
+                                                          else 0]
+        out[1, i] = sp_pitch[i] if g else hold_pitch
+        out[2, i] = sp_heading[i] if g else hold_heading[i]
+        out[3, i] = sp_roll[i] if g else 0.0
+        out[4, i] = x[X_THROTTLE, i] if math.isnan(sp_throttle[i]) else sp_throttle[i]
 
 
 @dataclass(frozen=True)
@@ -709,21 +758,14 @@ class FleetCore:
                 self.set_velocity(int(rows[k]), (float(v[k, 0]), float(v[k, 1]),
                                                  float(v[k, 2])))
             rows, v = rows[common], v[common]
-        if self.rules.offboard_window_s is not None:
-            c.sp_seen_s[rows] = self.t_s
-            self._kept_v[rows] = v
-            self._kept_in_array[rows] = True
-        c.sp_time_s[rows] = self.t_s
         air = v - self.wind_ned_mps
-        north, east, down = air[:, 0], air[:, 1], air[:, 2]
-        # set_velocity's functions, element by element: math.hypot's own algorithm, the
-        # norm's dot as its sum in order, libm's atan2 (np.arctan2 calls it)
-        horizontal = hypot(north, east)
-        c.sp_attitude[rows] = False
-        c.sp_airspeed_mps[rows] = np.sqrt(north * north + east * east + down * down)
-        turning = horizontal > 1e-6  # else no heading: keep the last one, as set_velocity
-        c.sp_heading_rad[rows[turning]] = np.arctan2(east[turning], north[turning])
-        c.sp_pitch_rad[rows] = np.arctan2(-down, horizontal)
+        # set_velocity's functions, element by element: math.hypot's own algorithm (here:
+        # libm's differs), then in the kernel the norm's dot as its sum in order, libm's atan2
+        horizontal = hypot(air[:, 0], air[:, 1])
+        _set_velocities_kernel(rows, v, air, horizontal, self.t_s,
+                               self.rules.offboard_window_s is not None, c.sp_seen_s,
+                               self._kept_v, self._kept_in_array, c.sp_time_s, c.sp_attitude,
+                               c.sp_airspeed_mps, c.sp_heading_rad, c.sp_pitch_rad)
 
     def _kept_input(self, i: int) -> VelocityInput | AttitudeInput | None:
         if self._kept_in_array[i]:
@@ -781,31 +823,24 @@ class FleetCore:
         c = self.control
         s = self.state
         af = self.airframe
+        n = self.n
         guided = c.mode == MODE_GUIDED
-        alt_m = -s.pos_ned_m[:, 2]
-        climb_mps = s.airspeed_mps * np.sin(s.flight_path_rad)
-        hold_pitch = clip(
-            ALT_HOLD_KP * (c.hold_alt_m - alt_m) - ALT_HOLD_KD * climb_mps,
-            -ALT_HOLD_PITCH_MAX_RAD,
-            ALT_HOLD_PITCH_MAX_RAD,
-        )
-        throttle = np.where(np.isnan(c.sp_throttle), s.throttle, c.sp_throttle)
         hold_heading: FloatArray = c.hold_heading_rad
-        hold_airspeed: FloatArray | float = af.airspeed_cruise_mps
+        hold_airspeed = np.full(1, af.airspeed_cruise_mps)  # one for all, or one each
         going = c.goto_active & ~guided
         if going.any():  # only with a go-to set: other flights compute exactly as before
             course = goto_course(s.pos_ned_m[:, :2], c.goto_ne_m, c.goto_radius_m)
             hold_heading = np.where(going, course, hold_heading)
             speed = clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
             hold_airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
-        return Commands(
-            attitude_mode=guided & c.sp_attitude,
-            airspeed_mps=np.where(guided, c.sp_airspeed_mps, hold_airspeed),
-            pitch_rad=np.where(guided, c.sp_pitch_rad, hold_pitch),
-            heading_rad=np.where(guided, c.sp_heading_rad, hold_heading),
-            roll_rad=np.where(guided, c.sp_roll_rad, 0.0),
-            throttle=throttle,
-        )
+        out = np.empty((5, n))
+        attitude = np.empty(n, dtype=np.bool_)
+        _commands_kernel(guided, c.sp_attitude, c.sp_airspeed_mps, c.sp_pitch_rad,
+                         c.sp_heading_rad, c.sp_roll_rad, c.sp_throttle, c.hold_alt_m,
+                         hold_heading, hold_airspeed, np.ascontiguousarray(s.pos_ned_m),
+                         pack_state(s), out, attitude)
+        return Commands(attitude_mode=attitude, airspeed_mps=out[0], pitch_rad=out[1],
+                        heading_rad=out[2], roll_rad=out[3], throttle=out[4])
 
     def _physics(self) -> None:
         # the period's SUBSTEPS x (loops, disarmed throttle 0, model step) in one compiled call

@@ -326,3 +326,48 @@ def test_snapshot_kernel_is_the_numpy_formula_bit_for_bit(wind: bool) -> None:
             got = np.asarray(getattr(tel, name))
             assert got.dtype == expected.dtype and got.shape == expected.shape, name
             assert np.array_equal(got.view(np.int64), expected.view(np.int64)), (trial, name)
+
+
+def test_commands_kernel_is_the_numpy_formula_bit_for_bit() -> None:
+    """_commands against the numpy formula it replaced (hold law, setpoints, NaN throttle),
+    over random modes and a go-to on some aircraft."""
+    from fdm.core import ALT_HOLD_KD, ALT_HOLD_KP
+    from fdm.goto import goto_course
+
+    core = FleetCore(grid_scenario(300, 10.0))
+    rng = np.random.default_rng(5)
+    n = core.n
+    c, s, af = core.control, core.state, core.airframe
+    for trial in range(4):
+        c.mode[:] = rng.choice([MODE_GUIDED, MODE_HOLD, MODE_FAILSAFE], n)
+        c.sp_attitude[:] = rng.random(n) < 0.3
+        for a in (c.sp_airspeed_mps, c.sp_pitch_rad, c.sp_heading_rad, c.sp_roll_rad,
+                  c.hold_alt_m, c.hold_heading_rad):
+            a[:] = rng.normal(0.0, 50.0, n)
+        c.sp_throttle[:] = np.where(rng.random(n) < 0.5, np.nan, rng.random(n))
+        c.goto_active[:] = rng.random(n) < (0.0 if trial < 2 else 0.3)
+        c.goto_speed_mps[:] = np.where(rng.random(n) < 0.5, np.nan, rng.uniform(5, 40, n))
+        s.flight_path_rad[:] = rng.normal(0.0, 0.3, n)
+        s.pos_ned_m[:] = rng.normal(0.0, 300.0, (n, 3))
+        guided = c.mode == MODE_GUIDED
+        hold_pitch = fastnp.clip(ALT_HOLD_KP * (c.hold_alt_m - -s.pos_ned_m[:, 2])
+                                 - ALT_HOLD_KD * (s.airspeed_mps * np.sin(s.flight_path_rad)),
+                                 -ALT_HOLD_PITCH_MAX_RAD, ALT_HOLD_PITCH_MAX_RAD)
+        going = c.goto_active & ~guided
+        heading, airspeed = c.hold_heading_rad, np.full(n, af.airspeed_cruise_mps)
+        if going.any():
+            heading = np.where(going, goto_course(s.pos_ned_m[:, :2], c.goto_ne_m,
+                                                  c.goto_radius_m), heading)
+            speed = fastnp.clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
+            airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
+        cmd = core._commands()
+        want = {"attitude_mode": guided & c.sp_attitude,
+                "airspeed_mps": np.where(guided, c.sp_airspeed_mps, airspeed),
+                "pitch_rad": np.where(guided, c.sp_pitch_rad, hold_pitch),
+                "heading_rad": np.where(guided, c.sp_heading_rad, heading),
+                "roll_rad": np.where(guided, c.sp_roll_rad, 0.0),
+                "throttle": np.where(np.isnan(c.sp_throttle), s.throttle, c.sp_throttle)}
+        for name, expected in want.items():
+            got = getattr(cmd, name)
+            assert got.dtype == expected.dtype
+            assert np.array_equal(got.view(np.uint8), expected.view(np.uint8)), (trial, name)
