@@ -192,32 +192,36 @@ class BatchFlight:
         t_us = core.t_us
         tel = core.snapshot()
         t_ms = tel.time_boot_ms & 0xFFFFFFFF
-        raw = np.concatenate((np.stack((tel.lat_e7, tel.lon_e7, tel.alt_msl_mm), axis=1),
-                              tel.vel_cms), axis=1).astype(np.float64)
+        raw = np.empty((core.n, 6))  # GLOBAL_POSITION_INT's integers, as the agent has them
+        raw[:, 0], raw[:, 1], raw[:, 2], raw[:, 3:] = (tel.lat_e7, tel.lon_e7, tel.alt_msl_mm,
+                                                       tel.vel_cms)
         pos, vel = position_ints_to_ned(raw, self.scenario.home)
         agent_due = [STREAM_IDS[k] for k in self.agent_schedule.due(t_us)]
         gcs_due = [STREAM_IDS[k] for k in self.gcs_schedule.due(t_us)]
         if self.positions is not None and _GPI in gcs_due:
             self.positions.add(t_ms, tel.lat_e7, tel.lon_e7, tel.alt_msl_mm, tel.vel_cms)
         c = core.control
+        # the due fields as Python numbers once (what each message's decode gives)
+        if _HB in agent_due:
+            armed, mode = c.armed.tolist(), c.mode.tolist()
         if _ATT in agent_due:
-            roll, pitch, yaw = _f32(tel.roll_rad), _f32(tel.pitch_rad), _f32(tel.yaw_rad)
+            roll, pitch, yaw = (_f32(tel.roll_rad).tolist(), _f32(tel.pitch_rad).tolist(),
+                                _f32(tel.yaw_rad).tolist())
         if _HUD in agent_due:
-            airspeed = _f32(tel.airspeed_mps)
+            airspeed, throttle_pct = _f32(tel.airspeed_mps).tolist(), tel.throttle_pct.tolist()
         for k, ctl in enumerate(self.controllers):
             if self.gcs is not None:
                 self._send_gcs(k, gcs_due, tel)
             for msgid in agent_due:
                 if msgid == _HB:
                     # the heartbeat's mode, decoded: the core's own (FAILSAFE included)
-                    ctl.own_status(bool(c.armed[k]), int(c.mode[k]),
-                                   self.encoding.mav_autopilot)
+                    ctl.own_status(armed[k], mode[k], self.encoding.mav_autopilot)
                 elif msgid == _GPI:
                     ctl.own_position(t_ms, pos[k], vel[k])
                 elif msgid == _ATT:
-                    ctl.own_attitude(t_ms, float(roll[k]), float(pitch[k]), float(yaw[k]))
+                    ctl.own_attitude(t_ms, roll[k], pitch[k], yaw[k])
                 elif msgid == _HUD:
-                    ctl.own_hud(float(airspeed[k]), int(tel.throttle_pct[k]) / 100.0)
+                    ctl.own_hud(airspeed[k], throttle_pct[k] / 100.0)
                 elif msgid == _MC and k == self.leader and self._leader_mission:
                     ctl.mission.handle(self._to_agent.carry(self.leader_server.mission_current()))
             core.events[k].clear()  # sent on both links (GCS above); the agent ignores them
