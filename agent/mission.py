@@ -75,6 +75,7 @@ class RouteTracker:
         self.route = route
         ned = local_to_ned(np.asarray(route.points_m, dtype=np.float64)).reshape(-1, 3)
         self._xy = ned[:, :2].copy()
+        self._courses: dict[int, float] = {}  # _leg_course's, by the leg's first point
         self._alt = -ned[:, 2]
         k = len(self._xy)
         # Speed in force from each waypoint on.
@@ -102,8 +103,19 @@ class RouteTracker:
 
     def _leg_course(self, leg: int) -> float:
         a, b = self._ends(leg)
-        d = self._xy[b] - self._xy[a]
-        return math.atan2(float(d[1]), float(d[0]))
+        course = self._courses.get(a)
+        if course is None:  # the route is fixed: once per leg of it
+            d = self._xy[b] - self._xy[a]
+            course = self._courses[a] = math.atan2(float(d[1]), float(d[0]))
+        return course
+
+    def _leg_geometry(self, p: FloatArray) -> tuple[int, int, FloatArray, float, float, float]:
+        """The current leg's ends, vector and length, how far along it p is, its speed."""
+        a, b = self._ends(self.leg)
+        seg = self._xy[b] - self._xy[a]
+        length = max(float(np.hypot(seg[0], seg[1])), 1e-9)
+        along = float(np.dot(p[:2] - self._xy[a], seg)) / length
+        return a, b, seg, length, along, float(self._speed[a])
 
     def _has_next(self) -> bool:
         return self.loop or self.leg + 1 < self.n_legs
@@ -147,24 +159,14 @@ class RouteTracker:
         (not the desired one), so even the first turn respects the rate limit."""
         p = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
         cfg = self.cfg
-        while True:  # advance at most through legs whose switching point is already behind
-            a, b = self._ends(self.leg)
-            seg = self._xy[b] - self._xy[a]
-            length = max(float(np.hypot(seg[0], seg[1])), 1e-9)
-            along = float(np.dot(p[:2] - self._xy[a], seg)) / length
-            speed = float(self._speed[a])
-            if (self.loitering or not self._has_next()
-                    or along < length - self._switch_distance_m(speed)):
-                break
+        a, b, seg, length, along, speed = self._leg_geometry(p)
+        if not (self.loitering or not self._has_next()
+                or along < length - self._switch_distance_m(speed)):
+            # the switching point is behind: the next leg (one per period, never two)
             self.leg += 1
             if self.loop and self.leg % self.n_legs == 0:
                 self.laps += 1
-            break  # one leg per period: a leg is never jumped over within a tick
-        a, b = self._ends(self.leg)
-        seg = self._xy[b] - self._xy[a]
-        length = max(float(np.hypot(seg[0], seg[1])), 1e-9)
-        along = float(np.dot(p[:2] - self._xy[a], seg)) / length
-        speed = float(self._speed[a])
+            a, b, seg, length, along, speed = self._leg_geometry(p)
         if (not self.loitering and self.route.end == "loiter" and not self._has_next()
                 and along >= length):
             self.loitering = True
