@@ -161,6 +161,7 @@ class AgentController:
         self._reported_seq: int | None = None
         # Obstacle radii and velocities are the scenario's constants: built once, not per tick
         obs = scenario.obstacles or []
+        self._no_obstacles = Obstacles.empty()  # its arrays are only read
         self._obstacle_radii_m = np.array([o.radius_m for o in obs])
         self._obstacle_vel_ned_mps = local_to_ned(np.array([
             o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
@@ -344,6 +345,6 @@ class AgentController:
     def _obstacles(self, t_s: float) -> Obstacles:
         """Obstacles are known from the scenario, as if sensed perfectly (positions at t)."""
         if not self.scenario.obstacles:
-            return Obstacles.empty()
+            return self._no_obstacles
         centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
         return Obstacles(centers, self._obstacle_radii_m, self._obstacle_vel_ned_mps)

@@ -82,8 +82,8 @@ def commands_from_velocity(
     v_ned: ArrayLike, limits: Limits, fallback_heading_rad: float = 0.0
 ) -> Commands:
     """Desired NED velocity -> saturated (airspeed, heading in (-pi, pi], pitch)."""
-    v = np.asarray(v_ned, dtype=np.float64).reshape(3)
-    north, east, up = float(v[0]), float(v[1]), -float(v[2])
+    north, east, down = np.asarray(v_ned, dtype=np.float64).reshape(3).tolist()
+    up = -down
     horizontal = math.hypot(north, east)
     heading = math.atan2(east, north) if horizontal > 1e-9 else fallback_heading_rad
     pitch = math.atan2(up, horizontal) if math.hypot(horizontal, up) > 1e-9 else 0.0

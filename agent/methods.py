@@ -169,18 +169,16 @@ class FieldMethod:
         a sphere dead ahead could never do more than trim the speed of a fixed-wing that
         cannot brake, and the velocity term k(V_o) would be clipped away.
         """
-        idx = row.index_of(nbrs.ids)
-        heard = idx >= 0  # states from drones outside this row are ignored
-        idx = idx[heard]
+        idx, heard = row.heard(nbrs.ids)  # states from drones outside this row are ignored
         weights = row.weights[idx] if self.uses_weights else np.ones(idx.size)
         v = pair_corrections(
             own.pos_ned_m,
-            nbrs.pos_ned_m[heard],
+            nbrs.pos_ned_m if heard is None else nbrs.pos_ned_m[heard],
             weights,
             row.k[idx],
             row.pair_params,
             own_id=own.id,
-            nbr_ids=nbrs.ids[heard],
+            nbr_ids=nbrs.ids if heard is None else nbrs.ids[heard],
         )
         v = bound_norm(v, row.max_correction_mps)
         if obstacles.radii_m.size:
