@@ -180,6 +180,19 @@ def _set_velocities_kernel(rows: IntArray, v: FloatArray, air: FloatArray,
 
 
 @jit
+def _lost_kernel(mode: IntArray, sp_time_s: FloatArray, t_s: float, timeout_s: float,
+                 out: IntArray) -> int:
+    """The aircraft in GUIDED whose setpoint stream is older than timeout_s, into out
+    (ascending); how many."""
+    k = 0
+    for i in range(mode.shape[0]):
+        if mode[i] == MODE_GUIDED and t_s - sp_time_s[i] > timeout_s:
+            out[k] = i
+            k += 1
+    return k
+
+
+@jit
 def _commands_kernel(guided: BoolArray, sp_attitude: BoolArray, sp_airspeed: FloatArray,
                      sp_pitch: FloatArray, sp_heading: FloatArray, sp_roll: FloatArray,
                      sp_throttle: FloatArray, hold_alt: FloatArray, hold_heading: FloatArray,
@@ -815,9 +828,9 @@ class FleetCore:
     def _apply_failsafe(self) -> None:
         c = self.control
         t_s = self.t_s
-        lost = (c.mode == MODE_GUIDED) & (t_s - c.sp_time_s > self.fs_timeout_s)
-        for k in np.flatnonzero(lost):
-            self.set_mode(int(k), MODE_FAILSAFE, "stream lost")
+        lost = np.empty(self.n, dtype=np.int64)
+        for k in lost[:_lost_kernel(c.mode, c.sp_time_s, t_s, self.fs_timeout_s, lost)].tolist():
+            self.set_mode(k, MODE_FAILSAFE, "stream lost")
 
     def _commands(self) -> Commands:
         c = self.control
