@@ -367,12 +367,24 @@ class InnerLoops:
         self._record(state, cmd, vel, v_cmd, theta_cmd, self._roll_command(vel, bank, cmd))
 
     def targets(self, cmd: Commands) -> Targets:
+        tg, att, any_att = self._target_rows(cmd)
+        sp, ff = tg[_T_SP:_T_SP + 3], tg[_T_FF:_T_FF + 3]
+        return Targets(
+            airframe=self.airframe, vel=~att, att=att, any_att=any_att,
+            airspeed_mps=sp[_SPEED], pitch_rad=sp[_PITCH], trim_throttle=ff[_SPEED],
+            throttle=tg[_T_THROTTLE], roll_rad=tg[_T_ROLL], pid_setpoint=sp,
+            pid_feedforward=ff, pid_limits=PidLimits(tg[_T_LO:_T_LO + 3], tg[_T_HI:_T_HI + 3]),
+            tg=tg,
+        )  # fmt: skip
+
+    def _target_rows(self, cmd: Commands) -> tuple[FloatArray, BoolArray, bool]:
+        """targets(cmd)'s buffer tg (what the kernels read), the attitude-mode mask, whether
+        any aircraft is in attitude mode."""
         af = self.airframe
         n = self.n
         att = np.asarray(cmd.attitude_mode, dtype=np.bool_)
         if att.shape != (n,):
             att = np.broadcast_to(att, (n,))
-        vel = ~att
         lim = af.roll_limit_rad
         tg = np.empty((_T_ROWS, n))
         if self._limits[0] is not af:  # they depend on the airframe alone
@@ -385,22 +397,18 @@ class InnerLoops:
             as_fleet(cmd.heading_rad, n), as_fleet(cmd.throttle, n), as_fleet(cmd.roll_rad, n),
             model_constants(af, TRIM_DT_S), af.airspeed_min_mps, af.airspeed_max_mps,
             af.pitch_limit_rad, lim, tg)
-        sp, ff = tg[_T_SP:_T_SP + 3], tg[_T_FF:_T_FF + 3]
-        return Targets(
-            airframe=af, vel=vel, att=att, any_att=bool(any_att), airspeed_mps=sp[_SPEED],
-            pitch_rad=sp[_PITCH], trim_throttle=ff[_SPEED], throttle=tg[_T_THROTTLE],
-            roll_rad=tg[_T_ROLL], pid_setpoint=sp, pid_feedforward=ff,
-            pid_limits=PidLimits(tg[_T_LO:_T_LO + 3], tg[_T_HI:_T_HI + 3]), tg=tg,
-        )  # fmt: skip
+        return tg, att, bool(any_att)
 
-    def _prepare(self, cmd: Commands, targets: Targets | None) -> Targets:
+    def _prepare(self, cmd: Commands, targets: Targets | None) -> FloatArray:
+        """The kernels' tg: ``targets``' if they were computed for this airframe."""
         self._sync_gains()
         g = self.gains
         if (g.roll_kp, g.roll_kd) != self._roll_gains:
             self._roll_gains = (g.roll_kp, g.roll_kd)
             self._roll_pd = np.array(self._roll_gains)
-        af = self.airframe
-        return targets if targets is not None and targets.airframe is af else self.targets(cmd)
+        if targets is not None and targets.airframe is self.airframe:
+            return targets.tg
+        return self._target_rows(cmd)[0]
 
     def _set_last(self, last: FloatArray) -> None:
         self.last_roll_cmd_rad, self.last_pitch_cmd_rad = last[_L_ROLL], last[_L_PITCH]
@@ -413,7 +421,7 @@ class InnerLoops:
         (recomputed when the airframe has changed since)."""
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
-        tg = self._prepare(cmd, targets).tg
+        tg = self._prepare(cmd, targets)
         b = self._bank
         act, last = np.empty((3, self.n)), np.empty((4, self.n))
         loops_fleet(pack_state(state), tg, b.mem, b.has_prev, b.gains, b.wrap, self._roll_pd,
@@ -431,7 +439,7 @@ class InnerLoops:
         bit for bit the loop of those calls (tests/fdm/test_loops.py)."""
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
-        tg = self._prepare(cmd, targets).tg
+        tg = self._prepare(cmd, targets)
         b = self._bank
         n = self.n
         x = pack_state(state).copy()  # flown in place
