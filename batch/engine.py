@@ -300,11 +300,11 @@ class BatchFlight:
         t_s = time_boot_ms * 1e-3
         velocity = self.cfg.output == "velocity"
         rows: list[int] = []
-        setpoints: list[FloatArray] = []
+        setpoints: list[tuple[float, ...]] = []
 
         def fly_setpoints() -> None:
-            if rows:
-                core.set_velocities(np.array(setpoints), np.array(rows, dtype=np.int64))
+            if rows:  # float32 on the wire
+                core.set_velocities(_f32(setpoints), np.array(rows, dtype=np.int64))
                 rows.clear()
                 setpoints.clear()
 
@@ -321,7 +321,7 @@ class BatchFlight:
                 self._to_leader_vehicle([progress])
             if velocity:
                 rows.append(k)
-                setpoints.append(_f32(values[:3]))
+                setpoints.append(values[:3])
             else:
                 q = _f32(euler_to_quaternion(values[0], values[1], values[2]))
                 core.set_attitude(k, tuple(float(x) for x in q), float(np.float32(values[3])))
