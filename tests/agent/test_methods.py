@@ -158,3 +158,24 @@ def test_velocity_term_only_in_methods_that_use_it() -> None:
                                                         topology_for(s, "no-velocity-term").row(1))
     assert with_term[0] < without[0] < 0.0  # pushed back, harder when closing in
     assert abs(with_term[0] / without[0]) == pytest.approx(1.0 + min(18.0 / np.e, 5.0))
+
+
+def test_row_heard_is_index_of_without_the_unheard() -> None:
+    from unit_scenario import EDGES, unit_scenario
+
+    from agent.methods import get_method
+
+    s = unit_scenario(topology={"edges": EDGES})
+    row = topology_for(s, get_method("improved")).row(2)
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        ids = rng.choice(np.arange(0, 6), rng.integers(0, 6), replace=False).astype(np.int64)
+        for _repeat in range(2):  # the second answer is the cached one
+            idx, mask = row.heard(ids)
+            full = row.index_of(ids)
+            np.testing.assert_array_equal(idx, full[full >= 0])
+            if mask is None:
+                assert (full >= 0).all()
+            else:
+                np.testing.assert_array_equal(mask, full >= 0)
+                assert not mask.all()
