@@ -47,6 +47,7 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm import streams
 from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
 from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
@@ -407,6 +408,12 @@ class FleetCore:
         self._intruder_callsigns = tuple(sc.obstacles[k].id.encode()[:8] for k in self._intruders)
         self._next_adsb_us = 0
         self.telemetry = self.snapshot()
+        # the step's other kernels loaded from numba's cache now (ms each), not in a first
+        # tick: no setpoint, and no stream can be lost with an infinite timeout
+        self.set_velocities(np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
+        _lost_kernel(self.control.mode, self.control.sp_time_s, 0.0, math.inf,
+                     np.empty(n, dtype=np.int64))
+        streams.load_kernels()
 
     # ----- time ---------------------------------------------------------------------------
     @property

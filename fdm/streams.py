@@ -10,6 +10,7 @@ Interface:
         .due(t_us) -> [stream index]   # advances the schedule
         .set_interval(msgid, interval_us, t_us) -> bool
         .interval_of(msgid) -> int
+    load_kernels()                     # due()'s compiled kernel, loaded before a first tick
 """
 
 from __future__ import annotations
@@ -42,6 +43,12 @@ def _due_kernel(interval_us: IntArray, next_due_us: IntArray, t_us: int, out: In
             out[k] = i
             k += 1
     return k
+
+
+def load_kernels() -> None:
+    """Load due()'s kernel (from numba's cache: a few ms) before a first tick needs it."""
+    idle = np.zeros(1, dtype=np.int64)
+    _due_kernel(idle, idle.copy(), 0, np.empty(1, dtype=np.int64))
 
 
 class StreamSchedule:
