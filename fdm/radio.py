@@ -42,6 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
 from scenarios import wire
+from scenarios.fastnp import count_nonzero
 from scenarios.links import VEHICLE_COMPID
 from scenarios.schema import Scenario
 
@@ -257,8 +258,8 @@ class Radio(Generic[P]):
     def _draw(self, t_s: float, present: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
         """This submit's loss draws and counts; the edges that deliver."""
         kept = self._rng.random(len(self.edges)) >= self.loss
-        self.stats.submitted += int(present.sum())
-        self.stats.dropped += int((present & ~kept).sum())
+        self.stats.submitted += count_nonzero(present)
+        self.stats.dropped += count_nonzero(present & ~kept)
         return np.flatnonzero(present & kept)
 
     def _push(self, deliver_at_s: float, sent: npt.NDArray[np.intp], source: Any) -> None:
