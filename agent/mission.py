@@ -109,13 +109,16 @@ class RouteTracker:
             course = self._courses[a] = math.atan2(float(d[1]), float(d[0]))
         return course
 
-    def _leg_geometry(self, p: FloatArray) -> tuple[int, int, FloatArray, float, float, float]:
-        """The current leg's ends, vector and length, how far along it p is, its speed."""
+    def _leg_geometry(self, p: FloatArray
+                      ) -> tuple[int, int, FloatArray, float, FloatArray, float, float]:
+        """The current leg's ends, vector and length, p from its start, how far along it p
+        is, its speed."""
         a, b = self._ends(self.leg)
         seg = self._xy[b] - self._xy[a]
         length = max(float(np.hypot(seg[0], seg[1])), 1e-9)
-        along = float(np.dot(p[:2] - self._xy[a], seg)) / length
-        return a, b, seg, length, along, float(self._speed[a])
+        rel = p[:2] - self._xy[a]
+        along = float(np.dot(rel, seg)) / length
+        return a, b, seg, length, rel, along, float(self._speed[a])
 
     def _has_next(self) -> bool:
         return self.loop or self.leg + 1 < self.n_legs
@@ -159,14 +162,14 @@ class RouteTracker:
         (not the desired one), so even the first turn respects the rate limit."""
         p = np.asarray(pos_ned_m, dtype=np.float64).reshape(3)
         cfg = self.cfg
-        a, b, seg, length, along, speed = self._leg_geometry(p)
+        a, b, seg, length, rel, along, speed = self._leg_geometry(p)
         if not (self.loitering or not self._has_next()
                 or along < length - self._switch_distance_m(speed)):
             # the switching point is behind: the next leg (one per period, never two)
             self.leg += 1
             if self.loop and self.leg % self.n_legs == 0:
                 self.laps += 1
-            a, b, seg, length, along, speed = self._leg_geometry(p)
+            a, b, seg, length, rel, along, speed = self._leg_geometry(p)
         if (not self.loitering and self.route.end == "loiter" and not self._has_next()
                 and along >= length):
             self.loitering = True
@@ -181,7 +184,6 @@ class RouteTracker:
             alt_ref, climb_ff = float(self._alt[-1]), 0.0
         else:
             chi_q = math.atan2(float(seg[1]), float(seg[0]))
-            rel = p[:2] - self._xy[a]
             e_y = -math.sin(chi_q) * float(rel[0]) + math.cos(chi_q) * float(rel[1])
             desired = chi_q - cfg.course_inf_rad * (2.0 / math.pi) * math.atan(
                 cfg.path_gain_per_m * e_y)
