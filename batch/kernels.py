@@ -14,14 +14,16 @@ def compile_all() -> None:
 
     from agent.controller import compile_kernels as compile_agent_kernels
     from fdm import telemetry as tm
+    from fdm.core import FleetCore
     from fdm.loops import compile_kernels, compile_sliced_kernel
-    from fdm.streams import StreamSchedule
+    from scenarios import load_scenario
     from scenarios.pid import VectorPid
 
     compile_kernels()  # the fdm's physics, and its threaded form for large batch fleets
     compile_sliced_kernel()
     compile_agent_kernels()
     one = np.zeros(1)
-    tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # FleetCore.snapshot's
+    tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # the radio's relay's
+    # the engine core's own kernels (snapshot, commands, failsafe, setpoints, schedules)
+    FleetCore(load_scenario("paper_three_drones")).step()
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
-    StreamSchedule().due(0)  # every link's schedule
