@@ -8,6 +8,8 @@ blocks inlined as a numba kernel looping over aircraft (scenarios.kernels), whic
 kernel calls too; its operands: ``model_constants(airframe, dt)``, the state packed as
 (9, N) rows (``pack_state`` / ``unpack_state``, X_* rows; ``pos_ned_m`` apart), actuators as
 (3, N) (``pack_actuators`` / ``unpack_actuators``), wind as ``wind_rows``.
+``trim_throttle_element(c, v)`` is trim_throttle's compiled formula, for the loops' kernel
+(c = ``model_constants(airframe, TRIM_DT_S)``).
 
 Equations (NED, wind constant):
     V'     = (T(thr, V) - D(V, n)) / m - g sin(gamma)

@@ -16,6 +16,8 @@ Interface:
         aircraft, fleet_payloads() and position_payloads() for many)
     position_fields(lat_deg, lon_deg, alt_msl_m, rel_alt_m, vel_ned_mps, heading_rad)
         -> PositionFields                # the one unit conversion of GLOBAL_POSITION_INT
+    position_fields_kernel, wrap_deg_element, RAD2DEG   # its compiled parts, for other
+                                         # kernels (FleetCore.snapshot's)
     global_position_int(time_boot_ms, fields, i)   # the one GLOBAL_POSITION_INT builder
     VehicleStatus(mode, armed, errors...)   # the non-array part a HEARTBEAT / SYS_STATUS needs
 """
