@@ -109,7 +109,7 @@ def compile_kernels() -> None:
     if _compiled:
         return
     from agent.field import PairFieldParams, pair_corrections, pair_vectors
-    from agent.guidance import GuidanceConfig, route_velocities
+    from agent.guidance import GuidanceConfig, _consensus_usual, route_velocities
     from agent.neighbours import propagate_arc, turn_rates_radps
     from scenarios.frames import geodetic_to_ned, ned_to_geodetic
     from scenarios.schema import Home
@@ -124,6 +124,8 @@ def compile_kernels() -> None:
     table.update(2, 0.0, np.zeros(3), np.zeros(3))
     table.fresh(0.0, 1.0, frozenset({2}), max_extrapolation_s=1.0)
     route_velocities(row, np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), 1.0, GuidanceConfig())
+    ids = np.ones(1, dtype=np.int64)
+    _consensus_usual(ids, ids, one, row, row, np.zeros(3), 1.0, 1.0, np.empty(3))
     home = Home(lat_deg=0.0, lon_deg=0.0, alt_m=0.0)
     geodetic_to_ned(ned_to_geodetic(row, home), home)
     _compiled = True
@@ -159,6 +161,7 @@ class AgentController:
         self._reported_seq: int | None = None
         # Obstacle radii and velocities are the scenario's constants: built once, not per tick
         obs = scenario.obstacles or []
+        self._no_obstacles = Obstacles.empty()  # its arrays are only read
         self._obstacle_radii_m = np.array([o.radius_m for o in obs])
         self._obstacle_vel_ned_mps = local_to_ned(np.array([
             o.velocity.as_array() if o.velocity is not None else np.zeros(3) for o in obs
@@ -342,6 +345,6 @@ class AgentController:
     def _obstacles(self, t_s: float) -> Obstacles:
         """Obstacles are known from the scenario, as if sensed perfectly (positions at t)."""
         if not self.scenario.obstacles:
-            return Obstacles.empty()
+            return self._no_obstacles
         centers = local_to_ned(self.scenario.obstacle_center_at(t_s))
         return Obstacles(centers, self._obstacle_radii_m, self._obstacle_vel_ned_mps)

@@ -15,14 +15,18 @@ def compile_all() -> None:
     from agent.controller import compile_kernels as compile_agent_kernels
     from agent.vector import hear_edges
     from fdm import telemetry as tm
+    from fdm.core import FleetCore
     from fdm.loops import compile_kernels, compile_sliced_kernel
+    from scenarios import load_scenario
     from scenarios.pid import VectorPid
 
     compile_kernels()  # the fdm's physics, and its threaded form for large batch fleets
     compile_sliced_kernel()
     compile_agent_kernels()
     one = np.zeros(1)
-    tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # FleetCore.snapshot's
+    tm.position_fields(one, one, one, one, np.zeros((1, 3)), one)  # the radio's relay's
+    # the engine core's own kernels (snapshot, commands, failsafe, setpoints, schedules)
+    FleetCore(load_scenario("paper_three_drones")).step()
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
     row, ids = np.zeros((1, 3)), np.zeros(1, dtype=np.int64)  # a run stack's radio deliveries
     hear_edges(np.ones(1, dtype=np.bool_), one, 1, ids, row, row, np.zeros(1), np.zeros(1),

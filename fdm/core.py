@@ -47,15 +47,32 @@ import numpy as np
 import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm import streams
 from fdm import telemetry as tm
 from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
 from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, compile_kernels
-from fdm.model import Actuators, FleetState, initial_state
+from fdm.model import (
+    A_AILERON,
+    A_ELEVATOR,
+    X_AIRSPEED,
+    X_ENERGY,
+    X_FLIGHT_PATH,
+    X_HEADING,
+    X_ROLL,
+    X_THROTTLE,
+    Actuators,
+    FleetState,
+    initial_state,
+    pack_actuators,
+    pack_state,
+    wind_rows,
+)
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
 from scenarios.fastnp import clip, hypot
+from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
 from scenarios.links import (
     CONTROL_PERIOD_S,
     MODE_FAILSAFE,
@@ -88,6 +105,116 @@ _SERVO_HALF_US = np.array([500.0, 500.0, 1000.0])
 _LLA_TO_E7_E7_MM = np.array([1e7, 1e7, 1e3])  # degrees, degrees, metres -> MAVLink ints
 PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
+# Rows of the snapshot kernel's float and integer outputs (FleetTelemetry fields)
+_F_REL_ALT, _F_YAWSPEED, _F_GROUND, _F_CLIMB, _F_NAV_ROLL, _F_NAV_PITCH, _F_ASPD_ERROR, \
+    _F_ROWS = range(8)
+_I_HEADING, _I_COG, _I_THROTTLE, _I_NAV_BEARING, _I_ENERGY, _I_ROWS = range(6)
+
+
+@jit
+def _snapshot_kernel(pos: FloatArray, lla: FloatArray, x: FloatArray, act: FloatArray,
+                     wind: FloatArray, last_roll: FloatArray, last_pitch: FloatArray,
+                     last_heading: FloatArray, last_airspeed: FloatArray, vel: FloatArray,
+                     fl: FloatArray, ints: IntArray, pos_ints: IntArray, vel_cms: IntArray,
+                     hdg: IntArray, servo: IntArray) -> None:
+    """FleetCore.snapshot's derived fields, aircraft by aircraft, each the numpy formula it
+    replaced in that formula's order (tests/fdm/test_core.py): the ground velocity
+    (FleetState.velocity_ned_mps), yaw rate g tan(roll) / max(V, 1), np.hypot's ground
+    speed, np.degrees, wrap_deg_int's headings, np.clip's servo travel (array bounds: ties
+    to the bound) and np.round's integers; then GLOBAL_POSITION_INT's conversion
+    (fdm.telemetry.position_fields)."""
+    n = x.shape[1]
+    for i in range(n):
+        v = x[X_AIRSPEED, i]
+        heading = x[X_HEADING, i]
+        cg = math.cos(x[X_FLIGHT_PATH, i])
+        w = wind[i if wind.shape[0] > 1 else 0]
+        vel[i, 0] = v * cg * math.cos(heading) + w[0]
+        vel[i, 1] = v * cg * math.sin(heading) + w[1]
+        vel[i, 2] = -v * math.sin(x[X_FLIGHT_PATH, i]) + w[2]
+        fl[_F_REL_ALT, i] = -pos[i, 2]
+        fl[_F_YAWSPEED, i] = GRAVITY_MPS2 * math.tan(x[X_ROLL, i]) / maximum(v, 1.0)
+        fl[_F_GROUND, i] = math.hypot(vel[i, 0], vel[i, 1])
+        fl[_F_CLIMB, i] = -vel[i, 2]
+        fl[_F_NAV_ROLL, i] = last_roll[i] * tm.RAD2DEG
+        fl[_F_NAV_PITCH, i] = last_pitch[i] * tm.RAD2DEG
+        fl[_F_ASPD_ERROR, i] = last_airspeed[i] - v
+        ints[_I_HEADING, i] = int(tm.wrap_deg_element(heading, 1.0, 360.0))
+        ints[_I_COG, i] = int(tm.wrap_deg_element(math.atan2(vel[i, 1], vel[i, 0]), 100.0,
+                                                  36000.0))
+        ints[_I_NAV_BEARING, i] = int(tm.wrap_deg_element(last_heading[i], 1.0, 360.0))
+        ints[_I_ENERGY, i] = int(np.rint(x[X_ENERGY, i] / 100.0))
+        for a in range(3):
+            value = act[A_AILERON, i] if a == 0 else (act[A_ELEVATOR, i] if a == 1
+                                                      else x[X_THROTTLE, i])
+            surface = clip_to_bound(value, _SERVO_MIN[a], 1.0)
+            servo[i, a] = int(np.rint(_SERVO_CENTRE_US[a] + _SERVO_HALF_US[a] * surface))
+            if a == 2:
+                ints[_I_THROTTLE, i] = int(np.rint(surface * 100.0))
+    tm.position_fields_kernel(lla[:, 0], lla[:, 1], lla[:, 2], fl[_F_REL_ALT], vel,
+                              x[X_HEADING], pos_ints, vel_cms, hdg)
+
+
+@jit
+def _set_velocities_kernel(rows: IntArray, v: FloatArray, air: FloatArray,
+                           horizontal: FloatArray, t_s: float, keep: bool,
+                           sp_seen_s: FloatArray, kept_v: FloatArray, kept_in_array: BoolArray,
+                           sp_time_s: FloatArray, sp_attitude: BoolArray,
+                           sp_airspeed_mps: FloatArray, sp_heading_rad: FloatArray,
+                           sp_pitch_rad: FloatArray) -> None:
+    """FleetCore.set_velocities' writes for rows flown now (GUIDED, finite), row by row:
+    set_velocity's bookkeeping and air-relative airspeed, heading (kept below 1e-6 m/s
+    horizontal) and pitch."""
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        if keep:
+            sp_seen_s[i] = t_s
+            kept_v[i, 0], kept_v[i, 1], kept_v[i, 2] = v[r, 0], v[r, 1], v[r, 2]
+            kept_in_array[i] = True
+        sp_time_s[i] = t_s
+        north, east, down = air[r, 0], air[r, 1], air[r, 2]
+        sp_attitude[i] = False
+        sp_airspeed_mps[i] = math.sqrt(north * north + east * east + down * down)
+        if horizontal[r] > 1e-6:  # else no heading: keep the last one, as set_velocity
+            sp_heading_rad[i] = math.atan2(east, north)
+        sp_pitch_rad[i] = math.atan2(-down, horizontal[r])
+
+
+@jit
+def _lost_kernel(mode: IntArray, sp_time_s: FloatArray, t_s: float, timeout_s: float,
+                 out: IntArray) -> int:
+    """The aircraft in GUIDED whose setpoint stream is older than timeout_s, into out
+    (ascending); how many."""
+    k = 0
+    for i in range(mode.shape[0]):
+        if mode[i] == MODE_GUIDED and t_s - sp_time_s[i] > timeout_s:
+            out[k] = i
+            k += 1
+    return k
+
+
+@jit
+def _commands_kernel(guided: BoolArray, sp_attitude: BoolArray, sp_airspeed: FloatArray,
+                     sp_pitch: FloatArray, sp_heading: FloatArray, sp_roll: FloatArray,
+                     sp_throttle: FloatArray, hold_alt: FloatArray, hold_heading: FloatArray,
+                     hold_airspeed: FloatArray, pos: FloatArray, x: FloatArray,
+                     out: FloatArray, attitude: BoolArray) -> None:
+    """FleetCore._commands, aircraft by aircraft: GUIDED flies its setpoint, the others
+    the hold law (pitch = Kp (h_hold - h) - Kd climb, clipped; the hold heading and speed);
+    a NaN setpoint throttle keeps the aircraft's. out rows: airspeed, pitch, heading, roll,
+    throttle."""
+    for i in range(guided.shape[0]):
+        climb = x[X_AIRSPEED, i] * math.sin(x[X_FLIGHT_PATH, i])
+        hold_pitch = clip_keep(ALT_HOLD_KP * (hold_alt[i] - -pos[i, 2]) - ALT_HOLD_KD * climb,
+                               -ALT_HOLD_PITCH_MAX_RAD, ALT_HOLD_PITCH_MAX_RAD)
+        g = guided[i]
+        attitude[i] = g and sp_attitude[i]
+        out[0, i] = sp_airspeed[i] if g else hold_airspeed[i if hold_airspeed.shape[0] > 1
+                                                          else 0]
+        out[1, i] = sp_pitch[i] if g else hold_pitch
+        out[2, i] = sp_heading[i] if g else hold_heading[i]
+        out[3, i] = sp_roll[i] if g else 0.0
+        out[4, i] = x[X_THROTTLE, i] if math.isnan(sp_throttle[i]) else sp_throttle[i]
 
 
 @dataclass(frozen=True)
@@ -281,6 +408,12 @@ class FleetCore:
         self._intruder_callsigns = tuple(sc.obstacles[k].id.encode()[:8] for k in self._intruders)
         self._next_adsb_us = 0
         self.telemetry = self.snapshot()
+        # the step's other kernels loaded from numba's cache now (ms each), not in a first
+        # tick: no setpoint, and no stream can be lost with an infinite timeout
+        self.set_velocities(np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
+        _lost_kernel(self.control.mode, self.control.sp_time_s, 0.0, math.inf,
+                     np.empty(n, dtype=np.int64))
+        streams.load_kernels()
 
     # ----- time ---------------------------------------------------------------------------
     @property
@@ -354,54 +487,55 @@ class FleetCore:
         """Every aircraft's state now, in MAVLink units; kept as ``telemetry`` too."""
         s = self.state
         t_us = self.t_us
+        n = self.n
         lla = frames.ned_to_geodetic(s.pos_ned_m, self.home)
-        vel = s.velocity_ned_mps(self.wind_ned_mps)
-        rel_alt = -s.pos_ned_m[:, 2]
-        v_safe = np.maximum(s.airspeed_mps, 1.0)
-        ground = np.hypot(vel[:, 0], vel[:, 1])
         loops = self.loops
+        vel = np.empty((n, 3))
+        fl = np.empty((_F_ROWS, n))
+        ints = np.empty((_I_ROWS, n), dtype=np.int64)
+        pos_ints = np.empty((4, n), dtype=np.int64)
+        vel_cms = np.empty((n, 3), dtype=np.int64)
+        hdg = np.empty(n, dtype=np.int64)
+        servo = np.empty((n, 3), dtype=np.int64)
+        _snapshot_kernel(
+            np.ascontiguousarray(s.pos_ned_m, dtype=np.float64), lla,
+            pack_state(s), pack_actuators(self.act, n), wind_rows(self.wind_ned_mps),
+            loops.last_roll_cmd_rad, loops.last_pitch_cmd_rad, loops.last_heading_cmd_rad,
+            loops.last_airspeed_cmd_mps, vel, fl, ints, pos_ints, vel_cms, hdg, servo)
         home_lla = (self.home.lat_deg, self.home.lon_deg, self.home.alt_m)
-        # aileron, elevator, throttle as (N, 3), clipped to their travel in one operation
-        surfaces = np.empty((self.n, 3))
-        surfaces[:, 0], surfaces[:, 1], surfaces[:, 2] = (self.act.aileron, self.act.elevator,
-                                                          s.throttle)
-        surfaces = clip(surfaces, _SERVO_MIN, 1.0)
-        throttle = surfaces[:, 2]
-        servo = _SERVO_CENTRE_US + _SERVO_HALF_US * surfaces
-        pf = tm.position_fields(lla[:, 0], lla[:, 1], lla[:, 2], rel_alt, vel, s.heading_rad)
         self.telemetry = tm.FleetTelemetry(
             time_boot_ms=t_us // 1000,
             time_usec=SIM_EPOCH_US + t_us,
             lat_deg=lla[:, 0],
             lon_deg=lla[:, 1],
             alt_msl_m=lla[:, 2],
-            rel_alt_m=rel_alt,
-            lat_e7=pf.lat_e7,
-            lon_e7=pf.lon_e7,
-            alt_msl_mm=pf.alt_msl_mm,
-            rel_alt_mm=pf.rel_alt_mm,
+            rel_alt_m=fl[_F_REL_ALT],
+            lat_e7=pos_ints[0],
+            lon_e7=pos_ints[1],
+            alt_msl_mm=pos_ints[2],
+            rel_alt_mm=pos_ints[3],
             pos_ned_m=s.pos_ned_m,
             vel_ned_mps=vel,
-            vel_cms=pf.vel_cms,
+            vel_cms=vel_cms,
             roll_rad=s.roll_rad,
             pitch_rad=s.pitch_rad,
             yaw_rad=s.heading_rad,
             rollspeed_rps=s.roll_rate_rps,
             pitchspeed_rps=s.pitch_rate_rps,
-            yawspeed_rps=GRAVITY_MPS2 * np.tan(s.roll_rad) / v_safe,
+            yawspeed_rps=fl[_F_YAWSPEED],
             airspeed_mps=s.airspeed_mps,
-            groundspeed_mps=ground,
-            climb_mps=-vel[:, 2],
-            heading_deg=tm.wrap_deg_int(s.heading_rad),
-            hdg_cdeg=pf.hdg_cdeg,
-            cog_cdeg=tm.wrap_deg_int(np.arctan2(vel[:, 1], vel[:, 0]), 100.0),
-            throttle_pct=np.round(throttle * 100.0).astype(np.int64),
-            nav_roll_deg=np.degrees(loops.last_roll_cmd_rad),
-            nav_pitch_deg=np.degrees(loops.last_pitch_cmd_rad),
-            nav_bearing_deg=tm.wrap_deg_int(loops.last_heading_cmd_rad),
-            aspd_error_mps=loops.last_airspeed_cmd_mps - s.airspeed_mps,
-            servo_us=np.round(servo).astype(np.int64),
-            energy_hj=np.round(s.energy_j / 100.0).astype(np.int64),
+            groundspeed_mps=fl[_F_GROUND],
+            climb_mps=fl[_F_CLIMB],
+            heading_deg=ints[_I_HEADING],
+            hdg_cdeg=hdg,
+            cog_cdeg=ints[_I_COG],
+            throttle_pct=ints[_I_THROTTLE],
+            nav_roll_deg=fl[_F_NAV_ROLL],
+            nav_pitch_deg=fl[_F_NAV_PITCH],
+            nav_bearing_deg=ints[_I_NAV_BEARING],
+            aspd_error_mps=fl[_F_ASPD_ERROR],
+            servo_us=servo,
+            energy_hj=ints[_I_ENERGY],
             home_lat_e7=round(home_lla[0] * 1e7),
             home_lon_e7=round(home_lla[1] * 1e7),
             home_alt_mm=round(home_lla[2] * 1e3),
@@ -644,21 +778,14 @@ class FleetCore:
                 self.set_velocity(int(rows[k]), (float(v[k, 0]), float(v[k, 1]),
                                                  float(v[k, 2])))
             rows, v = rows[common], v[common]
-        if self.rules.offboard_window_s is not None:
-            c.sp_seen_s[rows] = self.t_s
-            self._kept_v[rows] = v
-            self._kept_in_array[rows] = True
-        c.sp_time_s[rows] = self.t_s
         air = v - self.wind_ned_mps
-        north, east, down = air[:, 0], air[:, 1], air[:, 2]
-        # set_velocity's functions, element by element: math.hypot's own algorithm, the
-        # norm's dot as its sum in order, libm's atan2 (np.arctan2 calls it)
-        horizontal = hypot(north, east)
-        c.sp_attitude[rows] = False
-        c.sp_airspeed_mps[rows] = np.sqrt(north * north + east * east + down * down)
-        turning = horizontal > 1e-6  # else no heading: keep the last one, as set_velocity
-        c.sp_heading_rad[rows[turning]] = np.arctan2(east[turning], north[turning])
-        c.sp_pitch_rad[rows] = np.arctan2(-down, horizontal)
+        # set_velocity's functions, element by element: math.hypot's own algorithm (here:
+        # libm's differs), then in the kernel the norm's dot as its sum in order, libm's atan2
+        horizontal = hypot(air[:, 0], air[:, 1])
+        _set_velocities_kernel(rows, v, air, horizontal, self.t_s,
+                               self.rules.offboard_window_s is not None, c.sp_seen_s,
+                               self._kept_v, self._kept_in_array, c.sp_time_s, c.sp_attitude,
+                               c.sp_airspeed_mps, c.sp_heading_rad, c.sp_pitch_rad)
 
     def _kept_input(self, i: int) -> VelocityInput | AttitudeInput | None:
         if self._kept_in_array[i]:
@@ -708,39 +835,32 @@ class FleetCore:
     def _apply_failsafe(self) -> None:
         c = self.control
         t_s = self.t_s
-        lost = (c.mode == MODE_GUIDED) & (t_s - c.sp_time_s > self.fs_timeout_s)
-        for k in np.flatnonzero(lost):
-            self.set_mode(int(k), MODE_FAILSAFE, "stream lost")
+        lost = np.empty(self.n, dtype=np.int64)
+        for k in lost[:_lost_kernel(c.mode, c.sp_time_s, t_s, self.fs_timeout_s, lost)].tolist():
+            self.set_mode(k, MODE_FAILSAFE, "stream lost")
 
     def _commands(self) -> Commands:
         c = self.control
         s = self.state
         af = self.airframe
+        n = self.n
         guided = c.mode == MODE_GUIDED
-        alt_m = -s.pos_ned_m[:, 2]
-        climb_mps = s.airspeed_mps * np.sin(s.flight_path_rad)
-        hold_pitch = clip(
-            ALT_HOLD_KP * (c.hold_alt_m - alt_m) - ALT_HOLD_KD * climb_mps,
-            -ALT_HOLD_PITCH_MAX_RAD,
-            ALT_HOLD_PITCH_MAX_RAD,
-        )
-        throttle = np.where(np.isnan(c.sp_throttle), s.throttle, c.sp_throttle)
         hold_heading: FloatArray = c.hold_heading_rad
-        hold_airspeed: FloatArray | float = af.airspeed_cruise_mps
+        hold_airspeed = np.full(1, af.airspeed_cruise_mps)  # one for all, or one each
         going = c.goto_active & ~guided
         if going.any():  # only with a go-to set: other flights compute exactly as before
             course = goto_course(s.pos_ned_m[:, :2], c.goto_ne_m, c.goto_radius_m)
             hold_heading = np.where(going, course, hold_heading)
             speed = clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
             hold_airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
-        return Commands(
-            attitude_mode=guided & c.sp_attitude,
-            airspeed_mps=np.where(guided, c.sp_airspeed_mps, hold_airspeed),
-            pitch_rad=np.where(guided, c.sp_pitch_rad, hold_pitch),
-            heading_rad=np.where(guided, c.sp_heading_rad, hold_heading),
-            roll_rad=np.where(guided, c.sp_roll_rad, 0.0),
-            throttle=throttle,
-        )
+        out = np.empty((5, n))
+        attitude = np.empty(n, dtype=np.bool_)
+        _commands_kernel(guided, c.sp_attitude, c.sp_airspeed_mps, c.sp_pitch_rad,
+                         c.sp_heading_rad, c.sp_roll_rad, c.sp_throttle, c.hold_alt_m,
+                         hold_heading, hold_airspeed, np.ascontiguousarray(s.pos_ned_m),
+                         pack_state(s), out, attitude)
+        return Commands(attitude_mode=attitude, airspeed_mps=out[0], pitch_rad=out[1],
+                        heading_rad=out[2], roll_rad=out[3], throttle=out[4])
 
     def _physics(self) -> None:
         # the period's SUBSTEPS x (loops, disarmed throttle 0, model step) in one compiled call
