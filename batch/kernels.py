@@ -18,6 +18,7 @@ def compile_all() -> None:
     from fdm.core import FleetCore
     from fdm.loops import compile_kernels, compile_sliced_kernel
     from scenarios import load_scenario
+    from scenarios import wire
     from scenarios.pid import VectorPid
 
     compile_kernels()  # the fdm's physics, and its threaded form for large batch fleets
@@ -28,6 +29,7 @@ def compile_all() -> None:
     # the engine core's own kernels (snapshot, commands, failsafe, setpoints, schedules)
     FleetCore(load_scenario("paper_three_drones")).step()
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
+    wire.frames(0, 0, np.zeros((1, 1), dtype=np.uint8), 0, 1, 1)  # every link's framing
     row, ids = np.zeros((1, 3)), np.zeros(1, dtype=np.int64)  # a run stack's radio deliveries
     hear_edges(np.ones(1, dtype=np.bool_), one, 1, ids, row, row, np.zeros(1), np.zeros(1),
                np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)))

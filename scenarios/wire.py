@@ -8,8 +8,10 @@ least one byte kept, as pymavlink does), and the CRC-16/MCRF4XX (X.25) over head
 and CRC_EXTRA. Frames are never signed here (the fdm's outgoing frames are not; an agent
 host frames only its unsigned links' setpoints so, agent.link.Setpoints).
 
-The CRC is scenarios/mavwire.py's, column-wise over all rows (its receive side, the split
-and decode of many frames, is this framing's inverse).
+The framing and its CRC run as one compiled pass over the rows (numba: at a few frames a
+tick, the numpy form's dozen array calls cost more than the bytes); the CRC table is
+scenarios/mavwire.py's, whose receive side, the split and decode of many frames, is this
+framing's inverse.
 
 Interface:
     frames(msgid, crc_extra, payload_bytes (n, size), seq, sysid, compid)
@@ -31,6 +33,7 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from scenarios import mavwire
+from scenarios.kernels import jit
 
 U8Array = npt.NDArray[np.uint8]
 IntArray = npt.NDArray[np.int64]
@@ -39,8 +42,6 @@ StructArray = npt.NDArray[np.void]
 MAGIC_V2 = mavwire.MAGIC_V2
 HEADER_LEN = mavwire.HEADER_LEN
 x25 = mavwire.x25
-_RANK = np.arange(1, 256, dtype=np.uint8)  # payload byte k's length if it is the last
-_ID_SHIFTS = np.array([0, 8, 16], dtype=np.int64)
 _SCRATCH = mavlink2.MAVLink(None)  # packs a payload whose header is not used
 
 
@@ -51,23 +52,57 @@ def frames(msgid: npt.ArrayLike, crc_extra: npt.ArrayLike, payload: U8Array,
     crc_extra: one for all rows or one per row (frames of several types at once)."""
     n, size = payload.shape
     body = np.zeros((n, HEADER_LEN + size + 2), dtype=np.uint8)
-    body[:, HEADER_LEN:HEADER_LEN + size] = payload
-    # MAVLink 2 zero truncation: up to the last non-zero byte, at least one byte
-    plen = np.maximum((payload != 0) * _RANK[:size], 1).max(axis=1).astype(np.int64)
-    ids = np.asarray(msgid, dtype=np.int64)
-    body[:, 0] = MAGIC_V2
-    body[:, 1] = plen
-    body[:, 4] = seq
-    body[:, 5] = sysid
-    body[:, 6] = compid
-    body[:, 7:10] = (ids[..., None] >> _ID_SHIFTS) & 0xFF
-    # bytes past each frame's end are its truncated zeros
-    crc = mavwire.crcs(body[:, 1:HEADER_LEN + size], 9 + plen, crc_extra)
-    rows = np.arange(n)
-    at = HEADER_LEN + plen
-    body[rows, at] = crc & 0xFF
-    body[rows, at + 1] = crc >> 8
-    return body, at + 2
+    ends = np.empty(n, dtype=np.int64)
+
+    def kernel_ready(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        # contiguous and writeable: the one signature compiled (a read-only or strided
+        # array would make numba compile another, ~1 s, inside a tick)
+        return a if a.flags.c_contiguous and a.flags.writeable else np.array(a)
+
+    def rows(x: npt.ArrayLike) -> IntArray:
+        a = np.asarray(x, dtype=np.int64)
+        return kernel_ready(a if a.shape == (n,) else np.broadcast_to(a, (n,)))
+
+    _frames_kernel(rows(msgid), rows(crc_extra), kernel_ready(np.asarray(payload, np.uint8)),
+                   rows(seq), rows(sysid), int(compid), _CRC_TABLE, body, ends)
+    return body, ends
+
+
+_CRC_TABLE = np.ascontiguousarray(mavwire.G, dtype=np.int64)
+
+
+@jit
+def _frames_kernel(ids: IntArray, extra: IntArray, payload: U8Array, seq: IntArray,
+                   sysid: IntArray, compid: int, table: IntArray, body: U8Array,
+                   ends: IntArray) -> None:
+    """frames' rows, one pass each: header, the whole payload (its bytes past the
+    truncation are zero), MAVLink 2 zero truncation (up to the last non-zero byte, at least
+    one), then the X.25 CRC of header (without magic) and kept payload, and CRC_EXTRA."""
+    size = payload.shape[1]
+    for r in range(payload.shape[0]):
+        plen = 1
+        for k in range(size - 1, 0, -1):
+            if payload[r, k] != 0:
+                plen = k + 1
+                break
+        body[r, 0] = MAGIC_V2
+        body[r, 1] = plen
+        body[r, 4] = seq[r] & 0xFF
+        body[r, 5] = sysid[r] & 0xFF
+        body[r, 6] = compid & 0xFF
+        body[r, 7] = ids[r] & 0xFF
+        body[r, 8] = (ids[r] >> 8) & 0xFF
+        body[r, 9] = (ids[r] >> 16) & 0xFF
+        for k in range(size):
+            body[r, HEADER_LEN + k] = payload[r, k]
+        crc = 0xFFFF
+        for k in range(1, HEADER_LEN + plen):
+            crc = (crc >> 8) ^ table[(body[r, k] ^ crc) & 0xFF]
+        crc = (crc >> 8) ^ table[(extra[r] ^ crc) & 0xFF]
+        at = HEADER_LEN + plen
+        body[r, at] = crc & 0xFF
+        body[r, at + 1] = crc >> 8
+        ends[r] = at + 2
 
 
 class FrameKind:
