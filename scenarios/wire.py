@@ -61,6 +61,8 @@ def frames(msgid: npt.ArrayLike, crc_extra: npt.ArrayLike, payload: U8Array,
 
     def rows(x: npt.ArrayLike) -> IntArray:
         a = np.asarray(x, dtype=np.int64)
+        if a.ndim == 0:  # one for all rows (np.full costs a third of np.broadcast_to)
+            return np.full(n, a, dtype=np.int64)
         return kernel_ready(a if a.shape == (n,) else np.broadcast_to(a, (n,)))
 
     _frames_kernel(rows(msgid), rows(crc_extra), kernel_ready(np.asarray(payload, np.uint8)),
