@@ -17,8 +17,7 @@ def compile_all() -> None:
     from fdm import telemetry as tm
     from fdm.core import FleetCore
     from fdm.loops import compile_kernels, compile_sliced_kernel
-    from scenarios import load_scenario
-    from scenarios import wire
+    from scenarios import load_scenario, wire
     from scenarios.pid import VectorPid
 
     compile_kernels()  # the fdm's physics, and its threaded form for large batch fleets
