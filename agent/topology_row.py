@@ -33,7 +33,7 @@ class TopologyRow:
     # index_of's answers by the ids asked (an agent asks with the same few each tick)
     _index_cache: dict[bytes, IntArray] = field(default_factory=dict, compare=False,
                                                 repr=False)
-    _heard_cache: dict[bytes, tuple[IntArray, IntArray, NDArray[np.bool_] | None]] = field(
+    _heard_cache: dict[bytes, tuple[IntArray, NDArray[np.bool_] | None]] = field(
         default_factory=dict, compare=False, repr=False)
 
     def index_of(self, nbr_ids: NDArray[np.int64]) -> IntArray:
@@ -52,25 +52,25 @@ class TopologyRow:
         return result
 
     def heard(self, nbr_ids: NDArray[np.int64]) -> tuple[IntArray, NDArray[np.bool_] | None]:
-        """(positions in ``ids`` of the heard ones of ``nbr_ids``, in their order; which of
-        ``nbr_ids`` are heard, None when all are): index_of's answer without its -1s, kept
-        with it (read-only arrays)."""
-        nbr = np.asarray(nbr_ids, dtype=np.int64)
-        key = nbr.tobytes()
+        """(positions in ``ids`` of the heard ones of the 1-D ``nbr_ids``, in their order;
+        which of ``nbr_ids`` are heard, None when all are): index_of's answer without its
+        -1s, cached as it is (read-only arrays)."""
+        nbr = np.asarray(nbr_ids, dtype=np.int64).reshape(-1)
+        key = nbr.tobytes()  # a 1-D int64 array's bytes are the array
         cached = self._heard_cache.get(key)
-        if cached is not None and cached[0].shape == nbr.shape:
-            return cached[1], cached[2]
-        idx = self.index_of(nbr)
-        mask = idx >= 0
-        heard: tuple[IntArray, IntArray, NDArray[np.bool_] | None] = (
-            idx, idx, None) if mask.all() else (idx, idx[mask], mask)
-        for a in heard[1:]:
-            if a is not None:
-                a.flags.writeable = False
-        if len(self._heard_cache) >= 64:
-            self._heard_cache.clear()
-        self._heard_cache[key] = heard
-        return heard[1], heard[2]
+        if cached is None:
+            idx = self.index_of(nbr)
+            mask = idx >= 0
+            if mask.all():
+                cached = (idx, None)
+            else:
+                mask.flags.writeable = False
+                cached = (idx[mask], mask)
+                cached[0].flags.writeable = False
+            if len(self._heard_cache) >= 64:
+                self._heard_cache.clear()
+            self._heard_cache[key] = cached
+        return cached
 
     def _index_of(self, nbr: NDArray[np.int64]) -> IntArray:
         if self.ids.size == 0:
