@@ -31,7 +31,7 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import telemetry as tm
-from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS
+from fdm.streams import DEFAULT_INTERVAL_US, STREAM_IDS, due_kernel
 from scenarios import wire
 from scenarios.wire import FrameKind
 
@@ -72,18 +72,22 @@ class Outbox:
         rows = 2 * self.n
         self.interval_us = np.tile(DEFAULT_INTERVAL_US, (rows, 1))
         self.next_due_us = np.zeros((rows, len(STREAM_IDS)), dtype=np.int64)
+        # flat views of the two (the schedule rule runs on them in place), and its output
+        self._flat = (self.interval_us.reshape(-1), self.next_due_us.reshape(-1))
+        assert all(np.shares_memory(f, a) for f, a in
+                   zip(self._flat, (self.interval_us, self.next_due_us), strict=True))
+        self._due_out = np.empty(self.interval_us.size, dtype=np.int64)
         self._row_sysid = np.repeat(self.sysids, 2)
 
     def schedule_rows(self, row: int) -> tuple[IntArray, IntArray]:
         return self.interval_us[row], self.next_due_us[row]
 
     def _due(self, t_us: int) -> npt.NDArray[np.bool_]:
-        """StreamSchedule.due over every link at once (same advance rule)."""
-        iv, nd = self.interval_us, self.next_due_us
-        mask = (iv > 0) & (nd <= t_us)
-        if mask.any():
-            nxt = nd + iv
-            nd[mask] = np.where(nxt <= t_us, t_us + iv, nxt)[mask]
+        """StreamSchedule.due over every link at once: its rule (fdm.streams.due_kernel) on
+        the links' streams flattened, as a (links, streams) mask."""
+        k = due_kernel(*self._flat, t_us, self._due_out)
+        mask = np.zeros(self.interval_us.shape, dtype=np.bool_)
+        mask.reshape(-1)[self._due_out[:k]] = True
         return mask
 
     def streams(self, t_us: int, tel: tm.FleetTelemetry, seqs: IntArray,

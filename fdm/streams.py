@@ -11,6 +11,7 @@ Interface:
         .set_interval(msgid, interval_us, t_us) -> bool
         .interval_of(msgid) -> int
     load_kernels()                     # due()'s compiled kernel, loaded before a first tick
+    due_kernel(interval_us, next_due_us, t_us, out) -> count   # the rule, on flat rows
 """
 
 from __future__ import annotations
@@ -32,8 +33,9 @@ IntArray = npt.NDArray[np.int64]
 
 
 @jit
-def _due_kernel(interval_us: IntArray, next_due_us: IntArray, t_us: int, out: IntArray) -> int:
-    """StreamSchedule.due: the due streams' indices into out (ascending), how many."""
+def due_kernel(interval_us: IntArray, next_due_us: IntArray, t_us: int, out: IntArray) -> int:
+    """StreamSchedule.due's rule (and fdm.outbox's, over every link's streams flattened):
+    the due streams' indices into out (ascending), how many; their schedule advanced."""
     k = 0
     for i in range(interval_us.shape[0]):
         if interval_us[i] > 0 and next_due_us[i] <= t_us:
@@ -48,7 +50,7 @@ def _due_kernel(interval_us: IntArray, next_due_us: IntArray, t_us: int, out: In
 def load_kernels() -> None:
     """Load due()'s kernel (from numba's cache: a few ms) before a first tick needs it."""
     idle = np.zeros(1, dtype=np.int64)
-    _due_kernel(idle, idle.copy(), 0, np.empty(1, dtype=np.int64))
+    due_kernel(idle, idle.copy(), 0, np.empty(1, dtype=np.int64))
 
 
 class StreamSchedule:
@@ -68,7 +70,7 @@ class StreamSchedule:
         """Stream indices due at t_us; advances their schedule (one compiled pass: a link
         asks every tick, and numpy's calls cost ~20 us on 14 streams)."""
         out = self._due_out
-        k = _due_kernel(self.interval_us, self.next_due_us, t_us, out)
+        k = due_kernel(self.interval_us, self.next_due_us, t_us, out)
         return out[:k].tolist() if k else []
 
     def set_interval(self, msgid: int, interval_us: float, t_us: int) -> bool:
