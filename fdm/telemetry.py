@@ -145,16 +145,16 @@ def position_fields(
     vel_cms = np.empty((n, 3), dtype=np.int64)
     hdg = np.empty(n, dtype=np.int64)
     position_fields_kernel(lat_deg, lon_deg, alt_msl_m, rel_alt_m,
-                            np.asarray(vel_ned_mps, dtype=np.float64).reshape(n, 3),
-                            heading_rad, ints, vel_cms, hdg)
+                           np.asarray(vel_ned_mps, dtype=np.float64).reshape(n, 3),
+                           heading_rad, ints, vel_cms, hdg)
     return PositionFields(lat_e7=ints[0], lon_e7=ints[1], alt_msl_mm=ints[2],
                           rel_alt_mm=ints[3], vel_cms=vel_cms, hdg_cdeg=hdg)
 
 
 @jit
 def position_fields_kernel(lat: FloatArray, lon: FloatArray, alt: FloatArray,
-                            rel_alt: FloatArray, vel: FloatArray, heading: FloatArray,
-                            ints: IntArray, vel_cms: IntArray, hdg: IntArray) -> None:
+                           rel_alt: FloatArray, vel: FloatArray, heading: FloatArray,
+                           ints: IntArray, vel_cms: IntArray, hdg: IntArray) -> None:
     for i in range(lat.shape[0]):
         ints[0, i] = int(np.rint(lat[i] * 1e7))
         ints[1, i] = int(np.rint(lon[i] * 1e7))
