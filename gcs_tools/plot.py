@@ -95,7 +95,8 @@ def _span_limits(ax: Any, lo: float, hi: float, min_span: float, axis: str) -> N
 
 def _draw_unlabelled(top: Any, rel: Any, alt: Any, flight: FlightLog, shown: list[int],
                      leader: VehicleLog | None) -> tuple[list[float], list[float]]:
-    """plot_trajectories' lines and markers of many drones, in the colour cycle's order as
+    """plot_trajectories' lines and markers of many drones (each has positions: a
+    FlightLog's vehicles are the sysids that sent some), in the colour cycle's order as
     per-drone plot() calls would give them; returns the x and y extents drawn."""
     cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     colors = [cycle[k % len(cycle)] for k in range(len(shown))]
@@ -104,24 +105,22 @@ def _draw_unlabelled(top: Any, rel: Any, alt: Any, flight: FlightLog, shown: lis
                                       colors=colors, linewidths=1.2))
     alt.add_collection(LineCollection([np.column_stack((p.time_s, p.alt_m)) for p in series],
                                       colors=colors, linewidths=1.2))
-    flown = [k for k, p in enumerate(series) if len(p.time_s)]
-    top.scatter([series[k].y_m[0] for k in flown], [series[k].x_m[0] for k in flown],
-                s=16, c=[colors[k] for k in flown], zorder=3)
+    top.scatter([p.y_m[0] for p in series], [p.x_m[0] for p in series], s=16, c=colors,
+                zorder=3)
     alt.autoscale_view()
-    xs = [f(p.x_m) for p in series if len(p.time_s) for f in (np.min, np.max)]
-    ys = [f(p.y_m) for p in series if len(p.time_s) for f in (np.min, np.max)]
-    if leader is not None and len(leader.position.time_s):
+    if leader is not None:
         lp = leader.position
         rels = [(p.y_m - np.interp(p.time_s, lp.time_s, lp.y_m),
                  p.x_m - np.interp(p.time_s, lp.time_s, lp.x_m)) for p in series]
-        rel.add_collection(LineCollection(
-            [np.column_stack(r) for k, r in enumerate(rels) if k in flown],
-            colors=[colors[k] for k in flown], linewidths=0.8, alpha=0.7))
+        rel.add_collection(LineCollection([np.column_stack(r) for r in rels], colors=colors,
+                                          linewidths=0.8, alpha=0.7))
         for at, marker, size in ((0, "o", 16), (-1, "s", 36)):
-            rel.scatter([rels[k][0][at] for k in flown], [rels[k][1][at] for k in flown],
-                        s=size, marker=marker, c=[colors[k] for k in flown], zorder=3)
+            rel.scatter([r[0][at] for r in rels], [r[1][at] for r in rels], s=size,
+                        marker=marker, c=colors, zorder=3)
         rel.autoscale_view()
-    return [float(x) for x in xs], [float(y) for y in ys]
+    xs = [float(f(p.x_m)) for p in series for f in (np.min, np.max)]
+    ys = [float(f(p.y_m)) for p in series for f in (np.min, np.max)]
+    return xs, ys
 
 
 def plot_trajectories(flight: FlightLog, ctx: MetricContext, title: str, path: Path,
