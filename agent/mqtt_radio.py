@@ -260,10 +260,9 @@ class MqttRadio:
                 state = own_state(agent)
                 if state is not None:
                     fresh.append(state)
-            gate = agent.gate
-            if agent.pending_marker_ms is not None and (
-                    own or id(agent) in touched or gate is None
-                    or now >= gate.deadline_wall()):
+            gate = agent.gate  # (retry_pending answers only a gated agent's held tick)
+            if gate is not None and agent.pending_marker_ms is not None and (
+                    own or id(agent) in touched or now >= gate.deadline_wall()):
                 retry.append(agent)
         self.publish_many(fresh)
         for agent in retry:
