@@ -4,7 +4,9 @@ One concern: the control-period loop around fdm/core.py's FleetCore (which owns 
 failsafe, setpoints -> commands, loops, physics, the radio schedule and the snapshot). Each
 tick k at simulation time t_k it (1) sends every vehicle's telemetry due at t_k on both links,
 then the radio deliveries due at t_k, then in lockstep the tick marker last on each agent
-link, one datagram per link; (2) waits — for the wall moment of t_k+1 (realtime / speedup,
+link, one datagram per link (in lockstep the GCS links' datagrams are held, fdm/vehicle.py
+HeldDatagrams, and leave once every agent has answered: the agents start first, and the
+GCS's reading takes the core they leave idle); (2) waits — for the wall moment of t_k+1 (realtime / speedup,
 serving sockets meanwhile) or, in lockstep, for one setpoint per agent stamped t_k; (3) steps
 the core to t_k+1.
 
@@ -54,7 +56,7 @@ from fdm.linkfaults import LinkFaults
 from fdm.outbox import Outbox
 from fdm.outbox import kind as outbox_kind
 from fdm.radio import RelayFrames, packets_from_telemetry, relay_frames
-from fdm.vehicle import Link, Vehicle, VehicleContext
+from fdm.vehicle import HeldDatagrams, Link, Vehicle, VehicleContext
 from scenarios import Scenario
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
@@ -139,12 +141,16 @@ class Sim:
             encoding=encoding,
         )
         self.vehicles: list[Vehicle] = []
+        # lockstep: a tick's GCS-link datagrams wait until the agents have answered it
+        # (fdm/vehicle.py HeldDatagrams): the agents' compute, not the GCS's, goes first
+        self.gcs_held = HeldDatagrams() if self.lockstep else None
         # every link's streams framed at once (rows 2k, 2k + 1: aircraft k's GCS, agent link)
         self.outbox = Outbox(self.sysids, VEHICLE_COMPID)
         try:
             for k, sysid in enumerate(self.sysids):
                 gcs = Link("gcs", self._socket(), cfg.gcs, sysid, self.lockstep,
                            self.outbox.schedule_rows(2 * k))
+                gcs.held = self.gcs_held
                 agent_dest = (cfg.agent_host, cfg.agent_base_port + sysid - 1)
                 agent = Link("agent", self._socket(), agent_dest, sysid, self.lockstep,
                              self.outbox.schedule_rows(2 * k + 1))
@@ -340,20 +346,25 @@ class Sim:
         self._stop = stop
         wall0 = time.monotonic()
         self.clock.restart()
-        while self.clock.sim_time_us < self.duration_us and not stop():
-            self._send_tick()
-            if self.lockstep:
-                self._wait_lockstep()
-            else:
-                self.clock.sleep_until_next(CONTROL_PERIOD_S)
-                self.serve(0.0)  # behind schedule the clock does not sleep: still read input
-            if stop():
-                break
-            for v in self.vehicles:
-                v.release_uplink()
-            self.core.step()
-            self.clock.advance(CONTROL_PERIOD_S)
-            self.ticks += 1
+        try:
+            while self.clock.sim_time_us < self.duration_us and not stop():
+                self._send_tick()
+                if self.gcs_held is not None:
+                    self._wait_lockstep()
+                    self.gcs_held.release()
+                else:
+                    self.clock.sleep_until_next(CONTROL_PERIOD_S)
+                    self.serve(0.0)  # behind schedule the clock does not sleep: read input
+                if stop():
+                    break
+                for v in self.vehicles:
+                    v.release_uplink()
+                self.core.step()
+                self.clock.advance(CONTROL_PERIOD_S)
+                self.ticks += 1
+        finally:
+            if self.gcs_held is not None:
+                self.gcs_held.release()  # a stopped run's last tick still reaches the GCS
         return SimResult(self.clock.sim_time_s, self.ticks, time.monotonic() - wall0, stop())
 
     def close(self) -> None:

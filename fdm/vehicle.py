@@ -117,6 +117,27 @@ class VehicleContext:
     encoding: Encoding = ENCODINGS["generic"]  # the autopilot convention (fdm --autopilot)
 
 
+class HeldDatagrams:
+    """Datagrams that links' flush() holds back, in order, until release() sends them.
+
+    A lockstep tick holds its GCS-link datagrams while the agents compute, and sends them
+    once every agent has answered (Sim._send_tick / run): the ground station's wake-up and
+    its reading then use the core the agents left idle, not one they need. Any other send
+    on a holding link first releases what is held, so the link's order never changes.
+    """
+
+    def __init__(self) -> None:
+        self._held: list[tuple[Link, bytes]] = []
+
+    def hold(self, link: Link, buf: bytes) -> None:
+        self._held.append((link, buf))
+
+    def release(self) -> None:
+        held, self._held = self._held, []
+        for link, buf in held:
+            link.send_datagram(buf)
+
+
 class Link(StreamSchedule):
     """One UDP socket of one vehicle: parser, encoder (own sequence), destinations, rates
     (its StreamSchedule: due, set_interval, interval_of)."""
@@ -139,6 +160,7 @@ class Link(StreamSchedule):
         self.answers_ticks = lockstep and name == "agent"
         self._queued: list[bytes] = []  # frames for self.dests, sent as one datagram by flush()
         self._queued_len = 0
+        self.held: HeldDatagrams | None = None  # set: flush() holds its datagrams there
 
     def pack(self, msg: tm.Message) -> bytes:
         buf = bytes(msg.pack(self.encoder))
@@ -146,6 +168,8 @@ class Link(StreamSchedule):
         return buf
 
     def _sendto(self, buf: bytes, addr: Address) -> None:
+        if self.held is not None:
+            self.held.release()  # what the link holds leaves first
         # nobody listening (ICMP refused) or buffer full: UDP semantics, drop it
         with contextlib.suppress(OSError):
             self.sock.sendto(buf, addr)
@@ -180,6 +204,13 @@ class Link(StreamSchedule):
         buf = b"".join(self._queued)
         self._queued.clear()
         self._queued_len = 0
+        if self.held is not None:
+            self.held.hold(self, buf)
+        else:
+            self.send_datagram(buf)
+
+    def send_datagram(self, buf: bytes) -> None:
+        """buf now, as one datagram to each destination."""
         for addr in self.dests:
             self._sendto(buf, addr)
 

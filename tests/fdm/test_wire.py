@@ -22,6 +22,7 @@ from fdm import telemetry as tm
 from fdm.outbox import kind
 from fdm.sim import Sim, SimConfig
 from fdm.streams import STREAM_IDS
+from fdm.vehicle import HeldDatagrams, Link
 from scenarios import load_scenario
 from scenarios.wire import FrameKind, x25
 
@@ -196,6 +197,8 @@ def _fly(sim: Sim, ticks: int) -> list[tuple[int, str, bytes]]:
             if tick == 13:
                 sim.core.params.set(0, "FS_TIMEOUT_S", 3.5)  # announced by every vehicle
             sim._send_tick()
+            if sim.gcs_held is not None:
+                sim.gcs_held.release()  # as Sim.run does once the agents have answered
             for s in rx.values():
                 got += [(*who[port], data) for port, data in _drain(s)]
             sim.core.step()
@@ -265,3 +268,57 @@ def test_compiled_unit_conversions_are_the_numpy_formulas_bit_for_bit() -> None:
     np.testing.assert_array_equal(
         pf.vel_cms, np.clip(np.round(vel * 100.0), -32768, 32767).astype(np.int64))
     np.testing.assert_array_equal(pf.hdg_cdeg, wrap_deg_int(angle, 100.0))
+
+
+def test_held_datagrams_leave_in_order_and_before_any_other_send() -> None:
+    """A lockstep tick's GCS datagrams wait in HeldDatagrams; a reply on any holding link
+    first sends what is held, so the GCS hears every link's bytes in the order queued."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    held = HeldDatagrams()
+    links = []
+    try:
+        for sysid in (1, 2):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            link = Link("gcs", s, rx.getsockname(), sysid, lockstep=True)
+            link.held = held
+            links.append(link)
+        a, b = links
+        a.send_raw(b"a1")
+        a.flush()
+        b.send_raw(b"b1")
+        b.flush()
+        a.send_raw(b"a2")
+        a.flush()
+        assert _drain(rx) == []  # held, none sent yet
+        reply = M.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 3)
+        b.reply(reply, rx.getsockname())
+        port = {link.sock.getsockname()[1]: n for n, link in zip("ab", links, strict=True)}
+        got = [(port[p], data) for p, data in _wait_drain(rx, 4)]
+        assert got[:3] == [("a", b"a1"), ("b", b"b1"), ("a", b"a2")]
+        assert got[3][0] == "b"
+        assert [m.get_type() for m in M.MAVLink(None).parse_buffer(got[3][1]) or []] == [
+            "HEARTBEAT"]
+        a.send_raw(b"a3")
+        a.flush()
+        held.release()
+        assert [d for _, d in _wait_drain(rx, 1)] == [b"a3"]
+    finally:
+        rx.close()
+        for link in links:
+            link.sock.close()
+
+
+def _wait_drain(sock: socket.socket, n: int, timeout_s: float = 5.0) -> list[tuple[int, bytes]]:
+    """At least n datagrams from sock (loopback delivers at once; the wait is a backstop)."""
+    got: list[tuple[int, bytes]] = []
+    sock.settimeout(timeout_s)
+    try:
+        while len(got) < n:
+            data, addr = sock.recvfrom(65535)
+            got.append((addr[1], data))
+    finally:
+        sock.setblocking(False)
+    return got + _drain(sock)
