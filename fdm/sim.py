@@ -5,10 +5,10 @@ failsafe, setpoints -> commands, loops, physics, the radio schedule and the snap
 tick k at simulation time t_k it (1) sends every vehicle's telemetry due at t_k on both links,
 then the radio deliveries due at t_k, then in lockstep the tick marker last on each agent
 link, one datagram per link (in lockstep the GCS links' datagrams are held, fdm/vehicle.py
-HeldDatagrams, and leave once every agent has answered: the agents start first, and the
-GCS's reading takes the core they leave idle); (2) waits — for the wall moment of t_k+1 (realtime / speedup,
-serving sockets meanwhile) or, in lockstep, for one setpoint per agent stamped t_k; (3) steps
-the core to t_k+1.
+HeldDatagrams, and leave once every agent has answered: the agents start first, and the GCS's
+reading takes the core they leave idle); (2) waits — for the wall moment of t_k+1 (realtime /
+speedup, serving sockets meanwhile) or, in lockstep, for one setpoint per agent stamped t_k;
+(3) steps the core to t_k+1.
 
 The frames of (1) are built for the whole fleet at once (fdm/outbox.py: every link's due
 streams, scenarios/wire.py's vectorised framing; fdm/radio.py relay_frames and index-array
