@@ -14,6 +14,7 @@ def compile_all() -> None:
 
     from agent.controller import compile_kernels as compile_agent_kernels
     from agent.vector import hear_edges
+    from fdm import radio as fdm_radio
     from fdm import telemetry as tm
     from fdm.core import FleetCore
     from fdm.loops import compile_kernels, compile_sliced_kernel
@@ -28,7 +29,8 @@ def compile_all() -> None:
     # the engine core's own kernels (snapshot, commands, failsafe, setpoints, schedules)
     FleetCore(load_scenario("paper_three_drones")).step()
     VectorPid(1, 1.0, 0.1, 0.1).update(1.0, 0.0, 0.01)  # an attitude-output agent's kernel
-    wire.frames(0, 0, np.zeros((1, 1), dtype=np.uint8), 0, 1, 1)  # every link's framing
+    wire.load_kernels()  # every link's framing
+    fdm_radio.load_kernels()  # the relay's deliveries, by destination
     row, ids = np.zeros((1, 3)), np.zeros(1, dtype=np.int64)  # a run stack's radio deliveries
     hear_edges(np.ones(1, dtype=np.bool_), one, 1, ids, row, row, np.zeros(1), np.zeros(1),
                np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)))

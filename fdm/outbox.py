@@ -78,82 +78,154 @@ class Outbox:
                    zip(self._flat, (self.interval_us, self.next_due_us), strict=True))
         self._due_out = np.empty(self.interval_us.size, dtype=np.int64)
         self._row_sysid = np.repeat(self.sysids, 2)
+        self._column_cache: dict[bytes, _Columns] = {}
+        self._order_cache: dict[Any, _Order] = {}
 
     def schedule_rows(self, row: int) -> tuple[IntArray, IntArray]:
         return self.interval_us[row], self.next_due_us[row]
 
-    def _due(self, t_us: int) -> npt.NDArray[np.bool_]:
+    def _due(self, t_us: int) -> IntArray:
         """StreamSchedule.due over every link at once: its rule (fdm.streams.due_kernel) on
-        the links' streams flattened, as a (links, streams) mask."""
+        the links' streams flattened; the due (link, stream) cells' flat indices."""
         k = due_kernel(*self._flat, t_us, self._due_out)
-        mask = np.zeros(self.interval_us.shape, dtype=np.bool_)
-        mask.reshape(-1)[self._due_out[:k]] = True
-        return mask
+        return self._due_out[:k]
+
+    def _columns(self, due: IntArray) -> _Columns:
+        """The streams due somewhere and the aircraft each is due on (cached per pattern:
+        the rates repeat, so a flight has a few dozen)."""
+        key = due.tobytes()
+        got = self._column_cache.get(key)
+        if got is None:
+            flat = np.zeros(self.interval_us.size, dtype=np.bool_)
+            flat[due] = True
+            mask = flat.reshape(self.interval_us.shape)
+            cols = np.flatnonzero(mask.any(axis=0))
+            aircraft = [np.flatnonzero(mask[0::2, k] | mask[1::2, k]) for k in cols.tolist()]
+            sizes = np.array([a.size for a in aircraft], dtype=np.int64)
+            base = np.zeros(cols.size, dtype=np.int64)
+            np.cumsum(sizes[:-1], out=base[1:])
+            got = _Columns(key, mask[:, cols], [STREAM_IDS[k] for k in cols.tolist()], aircraft,
+                           base.tolist(), int(sizes.sum()))
+            _remember(self._column_cache, key, got)
+        return got
+
+    def _order(self, cc: _Columns, have: list[IntArray], vary: tuple[bytes, ...]) -> _Order:
+        """The frames in send order (link by link, streams in order) for the aircraft each
+        stream has a message of (``have``); cached with the pattern and ``vary`` (what the
+        per-vehicle builders left out)."""
+        key = (cc.key, vary)
+        got = self._order_cache.get(key)
+        if got is None:
+            slots = np.full((self.n, len(have)), -1, dtype=np.int64)  # payload row
+            for c, h in enumerate(have):
+                slots[h, c] = cc.base[c] + np.arange(h.size)
+            sent = cc.due & (np.repeat(slots, 2, axis=0) >= 0)
+            row, col = np.nonzero(sent)
+            first = np.zeros(2 * self.n + 1, dtype=np.int64)
+            np.cumsum(sent.sum(axis=1), out=first[1:])
+            kinds = [kind(m) for m in cc.msgids]
+            got = _Order(
+                src=np.ascontiguousarray(slots[row // 2, col]),
+                link=np.ascontiguousarray(row),
+                ids=np.array([kinds[c].msgid for c in col.tolist()], dtype=np.int64),
+                extra=np.array([kinds[c].crc_extra for c in col.tolist()], dtype=np.int64),
+                first=first.tolist(),
+            )
+            _remember(self._order_cache, key, got)
+        return got
 
     def streams(self, t_us: int, tel: tm.FleetTelemetry, seqs: IntArray,
                 messages: Messages) -> Frames:
         """Every link's due streams at t_us, framed; ``seqs`` (per row, the links' next
-        sequence numbers) is advanced past them."""
-        due = self._due(t_us)
-        cols = np.flatnonzero(due.any(axis=0))  # stream indices due somewhere
-        payloads: list[U8Array] = []
-        slots = np.full((self.n, cols.size), -1, dtype=np.int64)  # payload row per aircraft
-        for c, k in enumerate(cols.tolist()):
-            msgid = STREAM_IDS[k]
+        sequence numbers, contiguous int64) is advanced past them."""
+        cc = self._columns(self._due(t_us))
+        width = max((kind(m).size for m in cc.msgids), default=1)
+        table = np.zeros((cc.rows, width), dtype=np.uint8)  # every payload, stream by stream
+        have: list[IntArray] = []
+        vary: list[bytes] = []
+        for msgid, aircraft, b in zip(cc.msgids, cc.aircraft, cc.base, strict=True):
             fk = kind(msgid)
-            aircraft = np.flatnonzero(due[0::2, k] | due[1::2, k])
             if msgid in tm.VECTOR_STREAMED:
                 struct = fk.payloads(aircraft.size)
                 tm.fleet_payloads(msgid, tel, aircraft, struct)
-                payloads.append(struct.view(np.uint8).reshape(aircraft.size, fk.size))
-                have = aircraft
-            else:
-                msgs = messages(msgid, aircraft)
-                keep = [j for j, m in enumerate(msgs) if m is not None]
-                payloads.append(fk.payload_bytes_of([msgs[j] for j in keep]))
-                have = aircraft[keep]
-            slots[have, c] = np.arange(have.size)
-        sent = due[:, cols] & (np.repeat(slots, 2, axis=0) >= 0)
-        # the frames in send order (link by link, streams in order), each with its link's
-        # next sequence numbers in turn
-        row, col = np.nonzero(sent)
-        rank = (np.cumsum(sent, axis=1) - 1)[row, col]
-        count = sent.sum(axis=1)
-        width = max((p.shape[1] for p in payloads), default=1)
-        data = np.zeros((row.size, width), dtype=np.uint8)
-        ids = np.empty(row.size, dtype=np.int64)
-        extra = np.empty(row.size, dtype=np.int64)
-        for c, k in enumerate(cols.tolist()):
-            f = np.flatnonzero(col == c)
-            p = payloads[c]
-            data[f, :p.shape[1]] = p[slots[row[f] // 2, c]]
-            fk = kind(STREAM_IDS[k])
-            ids[f] = fk.msgid
-            extra[f] = fk.crc_extra
-        frames, lengths = wire.frames(ids, extra, data, (seqs[row] + rank) % 256,
-                                      self._row_sysid[row], self.compid)
-        seqs += count
-        seqs %= 256
-        return _frames(frames, lengths, count)
+                table[b:b + aircraft.size, :fk.size] = struct.view(np.uint8).reshape(
+                    aircraft.size, fk.size)
+                have.append(aircraft)
+                continue
+            msgs = messages(msgid, aircraft)
+            keep = [j for j, m in enumerate(msgs) if m is not None]
+            p = fk.payload_bytes_of([msgs[j] for j in keep])
+            if p.shape[1] > width:  # a subclass's pack() with more fields
+                table = np.pad(table, ((0, 0), (0, p.shape[1] - width)))
+                width = p.shape[1]
+            table[b:b + len(keep), :p.shape[1]] = p
+            h = aircraft[keep] if len(keep) < aircraft.size else aircraft
+            have.append(h)
+            vary.append(h.tobytes())
+        order = self._order(cc, have, tuple(vary))
+        buf, byte_at = wire.frames_on_links(order.ids, order.extra, table, order.src,
+                                            order.link, seqs, self._row_sysid, self.compid)
+        return _frames(buf, byte_at, order.first)
 
     def frames_of(self, msgid: int, payloads: npt.NDArray[np.void], rows: IntArray,
                   seqs: IntArray) -> Frames:
         """One frame of msgid per row of ``rows`` (increasing; payload row j for rows[j]),
         each with its row's sequence number, which is advanced."""
-        fk = kind(msgid)
-        frames, lengths = fk.frames(payloads, seqs[rows], self._row_sysid[rows], self.compid)
-        seqs[rows] = (seqs[rows] + 1) % 256
-        count = np.zeros(2 * self.n, dtype=np.int64)
-        count[rows] = 1
-        return _frames(frames, lengths, count)
+        key = (msgid, rows.tobytes())
+        order = self._order_cache.get(key)
+        if order is None:
+            fk = kind(msgid)
+            count = np.zeros(2 * self.n, dtype=np.int64)
+            count[rows] = 1
+            first = np.zeros(2 * self.n + 1, dtype=np.int64)
+            np.cumsum(count, out=first[1:])
+            order = _Order(src=np.arange(rows.size, dtype=np.int64),
+                           link=np.ascontiguousarray(rows, dtype=np.int64),
+                           ids=np.full(rows.size, fk.msgid, dtype=np.int64),
+                           extra=np.full(rows.size, fk.crc_extra, dtype=np.int64),
+                           first=first.tolist())
+            _remember(self._order_cache, key, order)
+        raw = np.ascontiguousarray(payloads).view(np.uint8).reshape(rows.size, -1)
+        buf, byte_at = wire.frames_on_links(order.ids, order.extra, raw, order.src, order.link,
+                                            seqs, self._row_sysid, self.compid)
+        return _frames(buf, byte_at, order.first)
 
 
-def _frames(frames: U8Array, lengths: IntArray, count: IntArray) -> Frames:
-    """Frames in send order, ``count[r]`` of them for row r."""
-    first = np.zeros(count.size + 1, dtype=np.int64)
-    np.cumsum(count, out=first[1:])
-    byte_at = np.zeros(lengths.size + 1, dtype=np.int64)
-    np.cumsum(lengths, out=byte_at[1:])
+@dataclass(frozen=True)
+class _Columns:
+    """A due pattern's streams: the (links, due streams) mask, each stream's aircraft and
+    first row in the tick's payload table."""
+
+    key: bytes
+    due: npt.NDArray[np.bool_]
+    msgids: list[int]
+    aircraft: list[IntArray]
+    base: list[int]
+    rows: int
+
+
+@dataclass(frozen=True)
+class _Order:
+    """Frames in send order: payload row, link, type; link r's are first[r]:first[r + 1]."""
+
+    src: IntArray
+    link: IntArray
+    ids: IntArray
+    extra: IntArray
+    first: list[int]
+
+
+MAX_CACHED = 512  # patterns remembered (stream rates repeat; a change of rate makes new ones)
+
+
+def _remember(cache: dict[Any, Any], key: Any, value: Any) -> None:
+    if len(cache) >= MAX_CACHED:
+        cache.clear()
+    cache[key] = value
+
+
+def _frames(buf: U8Array, byte_at: IntArray, first: list[int]) -> Frames:
+    """Frames back to back (frame j: buf[byte_at[j]:byte_at[j + 1]]); link r's are
+    first[r]:first[r + 1]."""
     # one bytes object, sliced per row (plain bytes slices cost less than array ones)
-    return Frames(wire.join_rows(frames, lengths).tobytes(), byte_at[first].tolist(), lengths,
-                  first.tolist())
+    return Frames(buf.tobytes(), byte_at[first].tolist(), np.diff(byte_at), first)

@@ -17,6 +17,9 @@ Interface:
                             velocity_ned_mps, heading_rad) -> dict[int, bytes]
         # the same conversion and builder from raw arrays (tests, tools)
     relay_frames(sysids, tel) -> RelayFrames     # the same packets as one array (fleet path)
+    deliveries_by_destination(batches, index_of_sysid, n) -> Deliveries
+        # due_batches() of relay_frames as each destination vehicle's frames (one pass)
+    load_kernels()                               # its compiled pass, before a first tick
     Radio[P](edges, loss, latency_s, seed, duplicate=0.0, jitter_s=0.0)  # P: the packet type
         .submit(t_s, packets_by_sysid) -> None
         .due(t_s) -> list[tuple[int, bytes]]               # (to_sysid i, packet of j)
@@ -28,6 +31,7 @@ Interface:
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import math
@@ -43,6 +47,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm import telemetry as tm
 from scenarios import wire
 from scenarios.fastnp import count_nonzero
+from scenarios.kernels import jit
 from scenarios.links import VEHICLE_COMPID
 from scenarios.schema import Scenario
 
@@ -159,10 +164,111 @@ def relay_frames(sysids: IntArray, tel: tm.FleetTelemetry) -> RelayFrames:
     n = len(sysids)
     payloads = kind.payloads(n)
     tm.position_payloads(tel.time_boot_ms & 0xFFFFFFFF, tel, np.arange(n), payloads)
-    frames, lengths = kind.frames(payloads, _ENCODERS.take(sysids), sysids, VEHICLE_COMPID)
-    starts = np.zeros(n, dtype=np.int64)
-    np.cumsum(lengths[:-1], out=starts[1:])
-    return RelayFrames(wire.join_rows(frames, lengths), starts, lengths)
+    ids, extra, src = _relay_order(n)
+    # each frame's "link" is its source: the sequence counter of its sysid, advanced
+    buf, byte_at = wire.frames_on_links(
+        ids, extra, payloads.view(np.uint8).reshape(n, kind.size), src,
+        np.ascontiguousarray(sysids, dtype=np.int64), _ENCODERS.seq, _IDENTITY, VEHICLE_COMPID)
+    return RelayFrames(buf, byte_at[:-1], np.diff(byte_at))
+
+
+_IDENTITY = np.arange(_ENCODERS.seq.size, dtype=np.int64)  # sysid of sequence counter k
+
+
+@functools.cache
+def _relay_order(n: int) -> tuple[IntArray, IntArray, IntArray]:
+    """relay_frames' per-frame type, CRC_EXTRA and payload row for n sources."""
+    return (np.full(n, _GPI.msgid, dtype=np.int64), np.full(n, _GPI.crc_extra, dtype=np.int64),
+            np.arange(n, dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class Deliveries:
+    """A tick's relayed frames grouped by destination vehicle (fleet index k): its frames
+    are data[byte_at[k]:byte_at[k + 1]], their lengths lengths[first[k]:first[k + 1]], in
+    delivery order."""
+
+    data: bytes
+    byte_at: list[int]
+    lengths: IntArray
+    first: list[int]
+
+
+def deliveries_by_destination(batches: Sequence[Batch], index_of_sysid: IntArray,
+                              n: int) -> Deliveries:
+    """due_batches() of relay_frames payloads (n sources each), as each destination's
+    frames: one compiled pass (deliveries to or from no vehicle of the fleet are dropped)."""
+    if len(batches) == 1:
+        b = batches[0]
+        frames: RelayFrames = b.payload
+        to_sysid, from_sysid = b.to_sysid, b.from_sysid
+        buf, starts, lengths = frames.buf, frames.starts, frames.lengths
+        row_base = np.zeros(to_sysid.size, dtype=np.int64)
+    else:
+        to_sysid = np.concatenate([b.to_sysid for b in batches])
+        from_sysid = np.concatenate([b.from_sysid for b in batches])
+        row_base = np.repeat(n * np.arange(len(batches), dtype=np.int64),
+                             [b.to_sysid.size for b in batches])
+        bufs = [b.payload.buf for b in batches]
+        base = np.cumsum([0] + [x.size for x in bufs[:-1]])
+        buf = np.concatenate(bufs)
+        starts = np.concatenate([b.payload.starts + o for b, o in
+                                 zip(batches, base.tolist(), strict=True)])
+        lengths = np.concatenate([b.payload.lengths for b in batches])
+    m = to_sysid.size
+    out = np.empty(m * int(lengths.max(initial=0)), dtype=np.uint8)
+    byte_at = np.empty(n + 1, dtype=np.int64)
+    first = np.empty(n + 1, dtype=np.int64)
+    out_lengths = np.empty(m, dtype=np.int64)
+    _by_destination_kernel(index_of_sysid, np.ascontiguousarray(to_sysid, dtype=np.int64),
+                           np.ascontiguousarray(from_sysid, dtype=np.int64), row_base,
+                           np.ascontiguousarray(starts, dtype=np.int64),
+                           np.ascontiguousarray(lengths, dtype=np.int64),
+                           np.ascontiguousarray(buf), out, byte_at, out_lengths, first)
+    return Deliveries(out[:byte_at[n]].tobytes(), byte_at.tolist(),
+                      out_lengths[:first[n]], first.tolist())
+
+
+def load_kernels() -> None:
+    """deliveries_by_destination's kernel, from numba's cache, before a first tick."""
+    one = np.zeros(1, dtype=np.int64)
+    _by_destination_kernel(one, one, one, one, one, one, np.zeros(1, dtype=np.uint8),
+                           np.zeros(1, dtype=np.uint8), np.zeros(2, dtype=np.int64), one.copy(),
+                           np.zeros(2, dtype=np.int64))
+
+
+@jit
+def _by_destination_kernel(index_of: IntArray, to_sysid: IntArray, from_sysid: IntArray,
+                           row_base: IntArray, starts: IntArray, lengths: IntArray,
+                           buf: npt.NDArray[np.uint8], out: npt.NDArray[np.uint8],
+                           byte_at: IntArray, out_lengths: IntArray, first: IntArray) -> None:
+    """A stable counting sort of the deliveries by destination, copying each frame."""
+    n = byte_at.shape[0] - 1
+    size = index_of.shape[0]
+    count = np.zeros(n, dtype=np.int64)
+    nbytes = np.zeros(n, dtype=np.int64)
+    for j in range(to_sysid.shape[0]):
+        t, f = to_sysid[j], from_sysid[j]
+        if 0 <= t < size and 0 <= f < size and index_of[t] >= 0 and index_of[f] >= 0:
+            count[index_of[t]] += 1
+            nbytes[index_of[t]] += lengths[row_base[j] + index_of[f]]
+    first[0] = 0
+    byte_at[0] = 0
+    for k in range(n):
+        first[k + 1] = first[k] + count[k]
+        byte_at[k + 1] = byte_at[k] + nbytes[k]
+    at_frame = first[:n].copy()
+    at_byte = byte_at[:n].copy()
+    for j in range(to_sysid.shape[0]):
+        t, f = to_sysid[j], from_sysid[j]
+        if 0 <= t < size and 0 <= f < size and index_of[t] >= 0 and index_of[f] >= 0:
+            d = index_of[t]
+            r = row_base[j] + index_of[f]
+            a, length = starts[r], lengths[r]
+            out[at_byte[d]:at_byte[d] + length] = buf[a:a + length]
+            out_lengths[at_frame[d]] = length
+            at_frame[d] += 1
+            at_byte[d] += length
 
 
 @dataclass

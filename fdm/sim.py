@@ -55,9 +55,10 @@ from fdm.inbox import Inbox
 from fdm.linkfaults import LinkFaults
 from fdm.outbox import Outbox
 from fdm.outbox import kind as outbox_kind
-from fdm.radio import RelayFrames, packets_from_telemetry, relay_frames
+from fdm.radio import deliveries_by_destination, packets_from_telemetry, relay_frames
+from fdm.radio import load_kernels as radio_kernels
 from fdm.vehicle import HeldDatagrams, Link, Vehicle, VehicleContext
-from scenarios import Scenario
+from scenarios import Scenario, wire
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
@@ -176,6 +177,9 @@ class Sim:
         self._index_of_sysid = np.full(max(256, max(self.sysids, default=0) + 1), -1,
                                        dtype=np.int64)
         self._index_of_sysid[self._sysid_array] = np.arange(self.n)
+        # the framing and relay kernels from numba's cache now, not in a first tick
+        wire.load_kernels()
+        radio_kernels()
 
     def _socket(self) -> socket.socket:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -248,39 +252,17 @@ class Sim:
 
     def _relay(self, tel: tm.FleetTelemetry) -> None:
         """core.relay of packets_from_telemetry, the radio's deliveries as index arrays: each
-        agent link gets its sources' frames (already built, once per tick) in one join."""
+        agent link gets its sources' frames (already built, once per tick) in one datagram."""
         radio = self.core.radio
         radio.submit_batch(self.core.t_s, self._sysid_array, relay_frames(self._sysid_array, tel))
         batches = radio.due_batches(self.core.t_s)
         if not batches:
             return
-        bufs, to_k, start, length = [], [], [], []
-        base = 0
-        for b in batches:
-            frames: RelayFrames = b.payload
-            src = self._index_of_sysid[b.from_sysid]
-            dst = self._index_of_sysid[b.to_sysid]
-            ok = (dst >= 0) & (src >= 0)  # deliveries to or from no vehicle of the fleet
-            bufs.append(frames.buf)
-            to_k.append(dst[ok])
-            start.append(base + frames.starts[src[ok]])
-            length.append(frames.lengths[src[ok]])
-            base += frames.buf.size
-        dest = np.concatenate(to_k)
-        order = np.argsort(dest, kind="stable")  # per destination, in delivery order
-        dest = dest[order]
-        lengths = np.concatenate(length)[order]
-        starts = np.concatenate(start)[order]
-        buf = bufs[0] if len(bufs) == 1 else np.concatenate(bufs)
-        byte_at = np.zeros(lengths.size + 1, dtype=np.int64)  # each delivery's bytes out
-        np.cumsum(lengths, out=byte_at[1:])
-        # byte j of delivery d comes from buf[starts[d] + j]: one gather for every delivery
-        gathered = buf[np.repeat(starts - byte_at[:-1], lengths) + np.arange(byte_at[-1])]
-        per_dest = np.searchsorted(dest, np.arange(self.n + 1))  # each vehicle's deliveries
-        for k in np.flatnonzero(np.diff(per_dest)).tolist():
-            a, b = per_dest[k], per_dest[k + 1]
-            self.vehicles[k].agent.send_frames(
-                gathered[byte_at[a]:byte_at[b]].tobytes(), lengths[a:b])
+        got = deliveries_by_destination(batches, self._index_of_sysid, self.n)
+        first, byte_at = got.first, got.byte_at
+        for k in np.flatnonzero(np.diff(first)).tolist():
+            self.vehicles[k].agent.send_frames(got.data[byte_at[k]:byte_at[k + 1]],
+                                               got.lengths[first[k]:first[k + 1]])
 
     def _send_markers(self, tel: tm.FleetTelemetry) -> None:
         """Every vehicle's send_marker at once: SYSTEM_TIME on each agent link."""

@@ -20,6 +20,10 @@ Interface:
         .payloads(n) -> zeroed structured array to fill; .frames(payloads, seq, sysid, compid)
         .payload_bytes_of(messages) -> (n, size) bytes of pymavlink message objects' payloads
     join_rows(frames, lengths) -> the frames back to back
+    load_kernels()             # the compiled framings, loaded before a first tick needs them
+    frames_on_links(ids, extra, payloads, src, link, link_seq, link_sysid, compid)
+        -> (frames back to back, byte_at)   # many types and links in one pass, each frame
+                                            # with its link's next sequence number
     x25(data: bytes) -> int    # the plain CRC, for tests
 """
 
@@ -74,37 +78,89 @@ _CRC_TABLE = np.ascontiguousarray(mavwire.G, dtype=np.int64)
 
 
 @jit
+def _frame_row(msgid: int, extra: int, payload: U8Array, r: int, seq: int, sysid: int,
+               compid: int, table: IntArray, out: U8Array, at: int) -> int:
+    """Frame payload row r into out[at:]: header, the whole payload (its bytes past the
+    truncation are zero), MAVLink 2 zero truncation (up to the last non-zero byte, at least
+    one), then the X.25 CRC of header (without magic) and kept payload, and CRC_EXTRA.
+    Returns where the frame ends."""
+    size = payload.shape[1]
+    plen = 1
+    for k in range(size - 1, 0, -1):
+        if payload[r, k] != 0:
+            plen = k + 1
+            break
+    out[at] = MAGIC_V2
+    out[at + 1] = plen
+    out[at + 2] = 0
+    out[at + 3] = 0
+    out[at + 4] = seq & 0xFF
+    out[at + 5] = sysid & 0xFF
+    out[at + 6] = compid & 0xFF
+    out[at + 7] = msgid & 0xFF
+    out[at + 8] = (msgid >> 8) & 0xFF
+    out[at + 9] = (msgid >> 16) & 0xFF
+    for k in range(plen):
+        out[at + HEADER_LEN + k] = payload[r, k]
+    crc = 0xFFFF
+    for k in range(1, HEADER_LEN + plen):
+        crc = (crc >> 8) ^ table[(out[at + k] ^ crc) & 0xFF]
+    crc = (crc >> 8) ^ table[(extra ^ crc) & 0xFF]
+    end = at + HEADER_LEN + plen
+    out[end] = crc & 0xFF
+    out[end + 1] = crc >> 8
+    return end + 2
+
+
+@jit
 def _frames_kernel(ids: IntArray, extra: IntArray, payload: U8Array, seq: IntArray,
                    sysid: IntArray, compid: int, table: IntArray, body: U8Array,
                    ends: IntArray) -> None:
-    """frames' rows, one pass each: header, the whole payload (its bytes past the
-    truncation are zero), MAVLink 2 zero truncation (up to the last non-zero byte, at least
-    one), then the X.25 CRC of header (without magic) and kept payload, and CRC_EXTRA."""
-    size = payload.shape[1]
+    """frames' rows, each left-aligned in its row of body (zeroed: bytes past a frame
+    stay 0)."""
     for r in range(payload.shape[0]):
-        plen = 1
-        for k in range(size - 1, 0, -1):
-            if payload[r, k] != 0:
-                plen = k + 1
-                break
-        body[r, 0] = MAGIC_V2
-        body[r, 1] = plen
-        body[r, 4] = seq[r] & 0xFF
-        body[r, 5] = sysid[r] & 0xFF
-        body[r, 6] = compid & 0xFF
-        body[r, 7] = ids[r] & 0xFF
-        body[r, 8] = (ids[r] >> 8) & 0xFF
-        body[r, 9] = (ids[r] >> 16) & 0xFF
-        for k in range(size):
-            body[r, HEADER_LEN + k] = payload[r, k]
-        crc = 0xFFFF
-        for k in range(1, HEADER_LEN + plen):
-            crc = (crc >> 8) ^ table[(body[r, k] ^ crc) & 0xFF]
-        crc = (crc >> 8) ^ table[(extra[r] ^ crc) & 0xFF]
-        at = HEADER_LEN + plen
-        body[r, at] = crc & 0xFF
-        body[r, at + 1] = crc >> 8
-        ends[r] = at + 2
+        ends[r] = _frame_row(ids[r], extra[r], payload, r, seq[r], sysid[r], compid, table,
+                             body[r], 0)
+
+
+@jit
+def _on_links_kernel(ids: IntArray, extra: IntArray, table_rows: U8Array, src: IntArray,
+                     link: IntArray, link_seq: IntArray, link_sysid: IntArray, compid: int,
+                     table: IntArray, out: U8Array, byte_at: IntArray) -> None:
+    """frames_on_links' frames, back to back in out; link_seq advanced in place."""
+    byte_at[0] = 0
+    for j in range(src.shape[0]):
+        lk = link[j]
+        seq = link_seq[lk]
+        link_seq[lk] = (seq + 1) & 0xFF
+        byte_at[j + 1] = _frame_row(ids[j], extra[j], table_rows, src[j], seq,
+                                    link_sysid[lk], compid, table, out, byte_at[j])
+
+
+def frames_on_links(ids: IntArray, extra: IntArray, payloads: U8Array, src: IntArray,
+                    link: IntArray, link_seq: IntArray, link_sysid: IntArray,
+                    compid: int) -> tuple[U8Array, IntArray]:
+    """Frames back to back in one buffer, in order: frame j of message ids[j] (crc_extra
+    extra[j]) carries payload row src[j] of ``payloads`` ((rows, size) bytes, zero padded)
+    and is sent on link[j], with that link's next sequence number (``link_seq``, advanced in
+    place) and system id (``link_sysid``). Returns (buffer, byte_at): frame j is
+    buffer[byte_at[j]:byte_at[j + 1]]. The int64 arrays must be contiguous (one compiled
+    signature); ``payloads`` is copied if it is not."""
+    n = src.shape[0]
+    out = np.empty(n * (HEADER_LEN + payloads.shape[1] + 2), dtype=np.uint8)
+    byte_at = np.empty(n + 1, dtype=np.int64)
+    if not (payloads.flags.c_contiguous and payloads.flags.writeable):
+        payloads = np.array(payloads)
+    _on_links_kernel(ids, extra, payloads, src, link, link_seq, link_sysid, int(compid),
+                     _CRC_TABLE, out, byte_at)
+    return out[:byte_at[n]], byte_at
+
+
+def load_kernels() -> None:
+    """Both framings' kernels, from numba's cache (or compiled), before a first tick."""
+    one = np.zeros(1, dtype=np.int64)
+    frames(0, 0, np.zeros((1, 1), dtype=np.uint8), 0, 1, 1)
+    frames_on_links(one, one, np.zeros((1, 1), dtype=np.uint8), one, one, one.copy(), one, 1)
 
 
 class FrameKind:
