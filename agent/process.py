@@ -100,6 +100,16 @@ STREAMS = (
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_VFR_HUD,
 )
+# ... and the streams it never reads, switched off (interval -1), as an offboard program asks
+# for what it uses only: an autopilot's link then carries (and the agent decodes) a fifth less
+UNUSED_STREAMS = (
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+    mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+)
 RETRY_WALL_S = 0.5
 
 
@@ -384,6 +394,8 @@ class Agent:
             for msg_id in STREAMS:
                 self.link.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id,
                                        CONTROL_PERIOD_S * 1e6)
+            for msg_id in UNUSED_STREAMS:
+                self.link.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)
             self._streams_requested = True
         self._engage()
 
