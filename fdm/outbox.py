@@ -13,6 +13,7 @@ and the per-vehicle path act on the same schedule.
 Interface:
     Outbox(sysids, compid)
         .schedule_rows(row) -> (interval_us, next_due_us)   # views, for a Link's schedule
+        .seqs, .seq_slot(row)        # every link's next sequence number, for a Link's packing
         .streams(t_us, tel, seqs, messages) -> Frames        # advances the schedules
         .frames_of(msgid, payloads, rows, seqs) -> Frames    # one message per row (markers)
     Frames  .buf (all frames back to back, row by row), .row(r) -> (bytes, frame lengths)
@@ -78,11 +79,16 @@ class Outbox:
                    zip(self._flat, (self.interval_us, self.next_due_us), strict=True))
         self._due_out = np.empty(self.interval_us.size, dtype=np.int64)
         self._row_sysid = np.repeat(self.sysids, 2)
+        self.seqs = np.zeros(rows, dtype=np.int64)  # each link's next sequence number
         self._column_cache: dict[bytes, _Columns] = {}
         self._order_cache: dict[Any, _Order] = {}
 
     def schedule_rows(self, row: int) -> tuple[IntArray, IntArray]:
         return self.interval_us[row], self.next_due_us[row]
+
+    def seq_slot(self, row: int) -> tuple[IntArray, int]:
+        """Where link ``row`` keeps its next sequence number (a Link's seq_slot)."""
+        return self.seqs, row
 
     def _due(self, t_us: int) -> IntArray:
         """StreamSchedule.due over every link at once: its rule (fdm.streams.due_kernel) on

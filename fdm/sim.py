@@ -150,11 +150,12 @@ class Sim:
         try:
             for k, sysid in enumerate(self.sysids):
                 gcs = Link("gcs", self._socket(), cfg.gcs, sysid, self.lockstep,
-                           self.outbox.schedule_rows(2 * k))
+                           self.outbox.schedule_rows(2 * k), self.outbox.seq_slot(2 * k))
                 gcs.held = self.gcs_held
                 agent_dest = (cfg.agent_host, cfg.agent_base_port + sysid - 1)
                 agent = Link("agent", self._socket(), agent_dest, sysid, self.lockstep,
-                             self.outbox.schedule_rows(2 * k + 1))
+                             self.outbox.schedule_rows(2 * k + 1),
+                             self.outbox.seq_slot(2 * k + 1))
                 v = Vehicle(k, sysid, gcs, agent, ctx)
                 self.vehicles.append(v)
                 for link in (gcs, agent):
@@ -196,14 +197,6 @@ class Sim:
         return self.core.airframe
 
     # ----- telemetry ----------------------------------------------------------------------
-    def _seqs(self) -> IntArray:
-        return np.fromiter((link.encoder.seq for link in self.links), dtype=np.int64,
-                           count=len(self.links))
-
-    def _set_seqs(self, seqs: IntArray) -> None:
-        for link, s in zip(self.links, seqs.tolist(), strict=True):
-            link.encoder.seq = s
-
     def _messages(self, msgid: int, aircraft: IntArray) -> list[tm.Message | None]:
         tel = self.core.telemetry
         return [self.vehicles[k].stream_message(msgid, tel) for k in aircraft.tolist()]
@@ -216,9 +209,7 @@ class Sim:
                 v.send_due(t_us, tel)
                 v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
             return
-        seqs = self._seqs()
-        frames = self.outbox.streams(t_us, tel, seqs, self._messages)
-        self._set_seqs(seqs)
+        frames = self.outbox.streams(t_us, tel, self.outbox.seqs, self._messages)
         for k, v in enumerate(self.vehicles):
             v.gcs.send_frames(*frames.row(2 * k))
             v.agent.send_frames(*frames.row(2 * k + 1))
@@ -271,9 +262,8 @@ class Sim:
         payloads["time_unix_usec"] = tel.time_usec
         payloads["time_boot_ms"] = tel.time_boot_ms
         rows = self._agent_rows
-        seqs = self._seqs()
-        frames = self.outbox.frames_of(M.MAVLINK_MSG_ID_SYSTEM_TIME, payloads, rows, seqs)
-        self._set_seqs(seqs)
+        frames = self.outbox.frames_of(M.MAVLINK_MSG_ID_SYSTEM_TIME, payloads, rows,
+                                       self.outbox.seqs)
         for k, v in enumerate(self.vehicles):
             v.agent.send_frames(*frames.row(2 * k + 1))
 

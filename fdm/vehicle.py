@@ -145,12 +145,16 @@ class Link(StreamSchedule):
     def __init__(
         self, name: str, sock: socket.socket, default_dest: Address, sysid: int, lockstep: bool,
         schedule_rows: tuple[IntArray, IntArray] | None = None,
+        seq_slot: tuple[IntArray, int] | None = None,
     ) -> None:
         self.name = name
         self.sock = sock
         self.sock.setblocking(False)
         self.parser = DatagramParser()  # drops (and counts) what is not MAVLink
         self.encoder = M.MAVLink(None, srcSystem=sysid, srcComponent=VEHICLE_COMPID)
+        # the link's next sequence number lives in seq_slot's array (fdm/outbox.py's, one
+        # entry per link: the fleet path frames with them all at once), not in the encoder
+        self._seq, self._seq_row = seq_slot or (np.zeros(1, dtype=np.int64), 0)
         self.dests: list[Address] = [default_dest]
         super().__init__(schedule_rows)
         if lockstep and name == "agent":
@@ -162,9 +166,16 @@ class Link(StreamSchedule):
         self._queued_len = 0
         self.held: HeldDatagrams | None = None  # set: flush() holds its datagrams there
 
+    @property
+    def seq(self) -> int:
+        """The sequence number of the link's next frame."""
+        return int(self._seq[self._seq_row])
+
     def pack(self, msg: tm.Message) -> bytes:
-        buf = bytes(msg.pack(self.encoder))
-        self.encoder.seq = (self.encoder.seq + 1) % 256
+        enc = self.encoder
+        enc.seq = int(self._seq[self._seq_row])
+        buf = bytes(msg.pack(enc))
+        self._seq[self._seq_row] = (enc.seq + 1) % 256
         return buf
 
     def _sendto(self, buf: bytes, addr: Address) -> None:
