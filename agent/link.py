@@ -22,6 +22,7 @@ vehicle's telemetry may stay unsigned, as ArduPilot's does).
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import socket
 import time
@@ -72,13 +73,36 @@ def euler_to_quaternion(roll_rad: float, pitch_rad: float, yaw_rad: float) -> li
     ]
 
 
+BIND_RETRY_S = 0.5  # how long a busy port is retried before the agent gives up on it
+
+
+def _bind(sock: socket.socket, addr: tuple[str, int]) -> None:
+    """sock.bind(addr), retried while the port is busy for up to BIND_RETRY_S: a launcher
+    that checks whether a port is listening by binding it itself (`fsitl run`'s, or any
+    port scan of that kind) holds it for microseconds, and a bind at that moment must not
+    end the agent. A port that stays taken still fails, with the bind's error."""
+    deadline = time.monotonic() + BIND_RETRY_S
+    while True:
+        try:
+            sock.bind(addr)
+            return
+        except OSError as err:
+            if err.errno != errno.EADDRINUSE or time.monotonic() >= deadline:
+                raise
+        time.sleep(0.005)
+
+
 class AgentLink:
     def __init__(self, sysid: int, listen_host: str, port: int,
                  signing_key: bytes | None = None) -> None:
         self.sysid = sysid
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind((listen_host, port))
+        try:
+            _bind(self.sock, (listen_host, port))
+        except OSError:
+            self.sock.close()
+            raise
         self.sock.setblocking(False)
         self.vehicle_addr: tuple[str, int] | None = None
         self._rx = DatagramParser()  # .dropped: what was not MAVLink (hostile input)

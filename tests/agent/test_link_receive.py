@@ -102,3 +102,26 @@ def test_receive_is_drain(column_wise_from: int, monkeypatch: pytest.MonkeyPatch
         for a, b in pairs:
             a.close()
             b.close()
+
+
+def test_a_port_busy_for_a_moment_is_retried_and_one_that_stays_taken_fails() -> None:
+    """A launcher's listening check binds the port for an instant (fsitl run's); the agent's
+    bind at that moment retries instead of failing. A port held longer than BIND_RETRY_S
+    fails with the bind's error (test_process: exit 2, naming the agent)."""
+    import threading
+
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind(("127.0.0.1", 0))
+    port = int(holder.getsockname()[1])
+    release = threading.Timer(link_module.BIND_RETRY_S / 5, holder.close)
+    release.start()
+    try:
+        link = AgentLink(2, "127.0.0.1", port)  # the holder lets go while it retries
+        assert link.sock.getsockname()[1] == port
+        link.close()
+    finally:
+        release.join()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        with pytest.raises(OSError):
+            AgentLink(2, "127.0.0.1", int(taken.getsockname()[1]))
