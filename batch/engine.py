@@ -9,7 +9,8 @@ What a lockstep MAVLink flight gives an agent, reproduced here (fdm/sim.py, fdm/
 agent/process.py):
 - tick 0: the vehicle's default streams, then the agent's start-up (mission REQUEST_LIST,
   PARAM_REQUEST_READ, SET_MESSAGE_INTERVAL of GLOBAL_POSITION_INT, ATTITUDE and VFR_HUD to
-  the control rate, DO_SET_MODE GUIDED), then its first setpoint;
+  the control rate and of the streams it never reads to off, DO_SET_MODE GUIDED), then its
+  first setpoint;
 - every tick: the agent link's due streams in the vehicle's order (HEARTBEAT: armed and
   custom_mode; GLOBAL_POSITION_INT in integer units, decoded as the agent decodes it;
   ATTITUDE and VFR_HUD as float32, their wire type), then the radio's deliveries (fdm/radio.py
@@ -45,7 +46,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from agent.controller import AgentController
 from agent.link import euler_to_quaternion
 from agent.methods import get_method
-from agent.process import STREAMS, position_ints_to_ned
+from agent.process import STREAMS, UNUSED_STREAMS, position_ints_to_ned
 from agent.topology import topology_for
 from fdm import telemetry as tm
 from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
@@ -282,6 +283,8 @@ class BatchFlight:
         self._to_leader_vehicle(self.controllers[self.leader].mission_step(0.0))
         for msgid in STREAMS:
             self.agent_schedule.set_interval(msgid, CONTROL_PERIOD_S * 1e6, core.t_us)
+        for msgid in UNUSED_STREAMS:
+            self.agent_schedule.set_interval(msgid, -1, core.t_us)
         for k, ctl in enumerate(self.controllers):
             for name in ctl.needed_params():
                 found = core.params.index_of(name)
