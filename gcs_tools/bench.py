@@ -234,6 +234,13 @@ class ClosedLoopResult:
         return self.peak_rss_mib * 1024.0 / self.n
 
 
+# The paper scenario flies long enough that its start (agents engaging, the leader's mission
+# download: ~0.3 s of wall) is a few per cent of the figure, not a third of a 20 s flight's;
+# a grid's 20 s is already seconds to minutes of wall.
+PAPER_FLIGHT_S = 300.0
+GRID_FLIGHT_S = 20.0
+
+
 def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopResult:
     """One lockstep flight over MAVLink: the paper scenario for n = 3, else a grid."""
     from gcs_tools.run import RunConfig, fly, usable_cores
@@ -277,14 +284,16 @@ def bench_closed_loop(n: int, duration_s: float, workdir: Path) -> ClosedLoopRes
                             peak / 1024.0, result.ok and found is not None, failed)
 
 
-def run_closed_loop(sizes: list[int], duration_s: float, as_json: bool,
+def run_closed_loop(sizes: list[int], duration_s: float | None, as_json: bool,
                     out_dir: Path | None = None) -> int:
-    """The flights go to out_dir (kept: scenario files, logs, tlogs), else a temporary one."""
+    """The flights go to out_dir (kept: scenario files, logs, tlogs), else a temporary one.
+    duration_s None: PAPER_FLIGHT_S for the paper scenario, GRID_FLIGHT_S for a grid."""
     machine = machine_name()
     results: list[ClosedLoopResult] = []
     with tempfile.TemporaryDirectory(prefix="fsitl-bench-") as tmp:
         for n in sizes:
-            results.append(bench_closed_loop(n, duration_s, out_dir or Path(tmp)))
+            flight_s = duration_s or (PAPER_FLIGHT_S if n == 3 else GRID_FLIGHT_S)
+            results.append(bench_closed_loop(n, flight_s, out_dir or Path(tmp)))
     if as_json:
         print(json.dumps({"machine": machine, "results": [
             asdict(r) | {"realtime_factor": r.realtime_factor,
@@ -324,8 +333,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--closed-loop", action="store_true",
                         help="fly the sizes over MAVLink in lockstep and report the real-time "
                              "factor and memory per vehicle (paper scenario for 3, grids above)")
-    parser.add_argument("--duration", type=float, default=20.0, metavar="S",
-                        help="simulated seconds per closed-loop flight (default 20)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated seconds per closed-loop flight (default "
+                             f"{PAPER_FLIGHT_S:g} for the paper scenario, {GRID_FLIGHT_S:g} "
+                             "for the grids)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="keep the closed-loop flights (scenario files, logs, tlogs) here")
     parser.add_argument("--batch", action="store_true",
@@ -364,7 +375,7 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     if args.closed_loop:
-        if not args.duration > 0:
+        if args.duration is not None and not args.duration > 0:
             print("fsitl bench: --duration must be > 0", file=sys.stderr)
             return 2
         return run_closed_loop(sizes, args.duration, args.json, args.out)
