@@ -19,7 +19,6 @@ Interface:
     FrameKind(message_class)   .dtype (payload, wire order), .msgid, .crc_extra, .size
         .payloads(n) -> zeroed structured array to fill; .frames(payloads, seq, sysid, compid)
         .payload_bytes_of(messages) -> (n, size) bytes of pymavlink message objects' payloads
-    join_rows(frames, lengths) -> the frames back to back
     load_kernels()             # the compiled framings, loaded before a first tick needs them
     frames_on_links(ids, extra, payloads, src, link, link_seq, link_sysid, compid)
         -> (frames back to back, byte_at)   # many types and links in one pass, each frame
@@ -210,10 +209,3 @@ class FrameKind:
         for j, r in enumerate(rows):
             out[j, :len(r)] = np.frombuffer(r, dtype=np.uint8)
         return out
-
-
-def join_rows(frames: U8Array, lengths: IntArray) -> U8Array:
-    """The rows' frames back to back (each row's first `lengths` bytes), one flat array."""
-    keep = np.arange(frames.shape[1]) < lengths[:, None]
-    out: U8Array = frames[keep]
-    return out

@@ -23,7 +23,7 @@ from fdm.outbox import kind
 from fdm.sim import Sim, SimConfig
 from fdm.streams import STREAM_IDS
 from fdm.vehicle import HeldDatagrams, Link
-from scenarios import load_scenario
+from scenarios import load_scenario, wire
 from scenarios.wire import FrameKind, x25
 
 M = mavlink2
@@ -93,6 +93,42 @@ def test_frames_are_pymavlinks_over_random_values(msgid: int) -> None:
     assert got == want
     assert min(len(w) for w in want) == 13  # the all-zero payload kept one byte
     assert len({len(w) for w in want}) > 1  # truncation varied over the rows
+
+
+def test_frames_on_links_are_pymavlinks_in_order_with_each_links_sequence() -> None:
+    """Frames of several types, payloads shared and reused, interleaved over links: the bytes
+    pymavlink packs with each link's own encoder, back to back; each link's sequence
+    advanced by its frames (wrapping at 256)."""
+    rng = np.random.default_rng(3)
+    types = [M.mavlink_map[m] for m in _KINDS[:4]]
+    kinds = [FrameKind(cls) for cls in types]
+    msgs = [(c, _random_message(types[c], rng, int(rng.integers(0, 3)))) for c in range(4)
+            for _ in range(5)]
+    width = max(fk.size for fk in kinds)
+    table = np.zeros((len(msgs), width), dtype=np.uint8)
+    for r, (c, m) in enumerate(msgs):
+        p = kinds[c].payload_bytes_of([m])
+        table[r, :p.shape[1]] = p[0]
+    n_links, n_frames = 5, 60
+    src = rng.integers(0, len(msgs), n_frames)  # rows used more than once, in any order
+    link = np.sort(rng.integers(0, n_links, n_frames))
+    link_sysid = np.array([1, 2, 200, 255, 7], dtype=np.int64)
+    link_seq = np.array([0, 250, 255, 17, 128], dtype=np.int64)
+    encoders = [M.MAVLink(None, srcSystem=int(s), srcComponent=1) for s in link_sysid]
+    for enc, q in zip(encoders, link_seq.tolist(), strict=True):
+        enc.seq = q
+    want = b""
+    for r, lk in zip(src.tolist(), link.tolist(), strict=True):
+        enc = encoders[lk]
+        want += bytes(msgs[r][1].pack(enc))
+        enc.seq = (enc.seq + 1) % 256
+    ids = np.array([kinds[msgs[r][0]].msgid for r in src.tolist()], dtype=np.int64)
+    extra = np.array([kinds[msgs[r][0]].crc_extra for r in src.tolist()], dtype=np.int64)
+    buf, byte_at = wire.frames_on_links(ids, extra, table, src.astype(np.int64),
+                                        link.astype(np.int64), link_seq, link_sysid, 1)
+    assert buf.tobytes() == want
+    assert byte_at[0] == 0 and byte_at[-1] == len(want) and (np.diff(byte_at) >= 13).all()
+    assert link_seq.tolist() == [e.seq for e in encoders]
 
 
 def test_x25_is_pymavlinks_crc() -> None:
