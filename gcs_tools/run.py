@@ -20,7 +20,6 @@ import math
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from agent.methods import METHODS
-from gcs_tools.ports import free_udp_block, free_udp_port
+from gcs_tools.ports import bound_udp_ports, free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
 from scenarios.links import (
@@ -147,17 +146,13 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.0) -
 
 def _wait_listening(ports: dict[int, str], procs: dict[str, subprocess.Popen[bytes]],
                     timeout_s: float = LISTEN_TIMEOUT_S) -> set[str]:
-    """Names of the processes whose ports are not bound yet (a port we cannot bind is taken)
-    once all are bound (empty), one has exited, or ``timeout_s`` has passed."""
+    """Names of the processes whose ports are not bound yet once all are bound (empty), one
+    has exited, or ``timeout_s`` has passed."""
     pending = dict(ports)
     deadline = time.monotonic() + timeout_s
     while pending and time.monotonic() < deadline:
-        for port in list(pending):
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                try:
-                    s.bind(("127.0.0.1", port))
-                except OSError:
-                    del pending[port]
+        for port in bound_udp_ports(pending):
+            del pending[port]
         if any(p.poll() is not None for p in procs.values()):
             break
         if pending:
