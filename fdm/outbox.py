@@ -2,9 +2,11 @@
 
 One concern: what fdm/vehicle.py's Vehicle.send_due streams on each of its links (the due
 streams in stream order, each frame with the link's next sequence number), computed for all
-links together: one schedule matrix over links, one payload array per message type for the
-aircraft it is due on, one framing call (scenarios/wire.py) per type. The bytes are those the
-per-vehicle path packs through pymavlink, frame for frame.
+links together: one schedule matrix over links, one payload table (each due type's rows for
+the aircraft it is due on), one compiled framing pass (scenarios/wire.py frames_on_links)
+over every link's frames in send order. The send order of a due pattern is cached: stream
+rates repeat, so a flight has a few dozen. The bytes are those the per-vehicle path packs
+through pymavlink, frame for frame.
 
 Links are rows 2 k (GCS) and 2 k + 1 (agent) of aircraft k. Their StreamSchedule arrays are
 views of this object's matrices (`schedule_rows`), so MAV_CMD_SET_MESSAGE_INTERVAL on a link
