@@ -16,8 +16,8 @@ Interface:
     Outbox(sysids, compid)
         .schedule_rows(row) -> (interval_us, next_due_us)   # views, for a Link's schedule
         .seqs, .seq_slot(row)        # every link's next sequence number, for a Link's packing
-        .streams(t_us, tel, seqs, messages) -> Frames        # advances the schedules
-        .frames_of(msgid, payloads, rows, seqs) -> Frames    # one message per row (markers)
+        .streams(t_us, tel, messages) -> Frames        # advances the schedules and seqs
+        .frames_of(msgid, payloads, rows) -> Frames    # one message per row (markers)
     Frames  .buf (all frames back to back, row by row), .row(r) -> (bytes, frame lengths)
     messages(msgid, aircraft) -> [message or None]: the per-vehicle builder of the types
         outside tm.VECTOR_STREAMED (None: not sent, as build() / MISSION_CURRENT give)
@@ -83,7 +83,8 @@ class Outbox:
         self._row_sysid = np.repeat(self.sysids, 2)
         self.seqs = np.zeros(rows, dtype=np.int64)  # each link's next sequence number
         self._column_cache: dict[bytes, _Columns] = {}
-        self._order_cache: dict[Any, _Order] = {}
+        self._order_cache: dict[tuple[bytes, tuple[bytes, ...]], _Order] = {}
+        self._first_cache: dict[bytes, list[int]] = {}  # frames_of's rows: each link's first
 
     def schedule_rows(self, row: int) -> tuple[IntArray, IntArray]:
         return self.interval_us[row], self.next_due_us[row]
@@ -142,10 +143,9 @@ class Outbox:
             _remember(self._order_cache, key, got)
         return got
 
-    def streams(self, t_us: int, tel: tm.FleetTelemetry, seqs: IntArray,
-                messages: Messages) -> Frames:
-        """Every link's due streams at t_us, framed; ``seqs`` (per row, the links' next
-        sequence numbers, contiguous int64) is advanced past them."""
+    def streams(self, t_us: int, tel: tm.FleetTelemetry, messages: Messages) -> Frames:
+        """Every link's due streams at t_us, framed; the links' sequence numbers (``seqs``)
+        are advanced past them."""
         cc = self._columns(self._due(t_us))
         width = max((kind(m).size for m in cc.msgids), default=1)
         table = np.zeros((cc.rows, width), dtype=np.uint8)  # every payload, stream by stream
@@ -172,31 +172,24 @@ class Outbox:
             vary.append(h.tobytes())
         order = self._order(cc, have, tuple(vary))
         buf, byte_at = wire.frames_on_links(order.ids, order.extra, table, order.src,
-                                            order.link, seqs, self._row_sysid, self.compid)
+                                            order.link, self.seqs, self._row_sysid,
+                                            self.compid)
         return _frames(buf, byte_at, order.first)
 
-    def frames_of(self, msgid: int, payloads: npt.NDArray[np.void], rows: IntArray,
-                  seqs: IntArray) -> Frames:
+    def frames_of(self, msgid: int, payloads: npt.NDArray[np.void], rows: IntArray) -> Frames:
         """One frame of msgid per row of ``rows`` (increasing; payload row j for rows[j]),
         each with its row's sequence number, which is advanced."""
-        key = (msgid, rows.tobytes())
-        order = self._order_cache.get(key)
-        if order is None:
-            fk = kind(msgid)
-            count = np.zeros(2 * self.n, dtype=np.int64)
-            count[rows] = 1
-            first = np.zeros(2 * self.n + 1, dtype=np.int64)
-            np.cumsum(count, out=first[1:])
-            order = _Order(src=np.arange(rows.size, dtype=np.int64),
-                           link=np.ascontiguousarray(rows, dtype=np.int64),
-                           ids=np.full(rows.size, fk.msgid, dtype=np.int64),
-                           extra=np.full(rows.size, fk.crc_extra, dtype=np.int64),
-                           first=first.tolist())
-            _remember(self._order_cache, key, order)
-        raw = np.ascontiguousarray(payloads).view(np.uint8).reshape(rows.size, -1)
-        buf, byte_at = wire.frames_on_links(order.ids, order.extra, raw, order.src, order.link,
-                                            seqs, self._row_sysid, self.compid)
-        return _frames(buf, byte_at, order.first)
+        key = rows.tobytes()
+        first = self._first_cache.get(key)
+        if first is None:  # link r's frame, if it has one, is frame first[r]
+            at = np.zeros(2 * self.n + 1, dtype=np.int64)
+            at[rows + 1] = 1
+            first = np.cumsum(at).tolist()
+            _remember(self._first_cache, key, first)
+        buf, byte_at = kind(msgid).frames_on_links(
+            payloads, np.ascontiguousarray(rows, dtype=np.int64), self.seqs, self._row_sysid,
+            self.compid)
+        return _frames(buf, byte_at, first)
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,6 @@ Interface:
 
 from __future__ import annotations
 
-import functools
 import heapq
 import itertools
 import math
@@ -164,22 +163,13 @@ def relay_frames(sysids: IntArray, tel: tm.FleetTelemetry) -> RelayFrames:
     n = len(sysids)
     payloads = kind.payloads(n)
     tm.position_payloads(tel.time_boot_ms & 0xFFFFFFFF, tel, np.arange(n), payloads)
-    ids, extra, src = _relay_order(n)
     # each frame's "link" is its source: the sequence counter of its sysid, advanced
-    buf, byte_at = wire.frames_on_links(
-        ids, extra, payloads.view(np.uint8).reshape(n, kind.size), src,
-        np.ascontiguousarray(sysids, dtype=np.int64), _ENCODERS.seq, _IDENTITY, VEHICLE_COMPID)
+    buf, byte_at = kind.frames_on_links(payloads, np.ascontiguousarray(sysids, dtype=np.int64),
+                                        _ENCODERS.seq, _IDENTITY, VEHICLE_COMPID)
     return RelayFrames(buf, byte_at[:-1], np.diff(byte_at))
 
 
 _IDENTITY = np.arange(_ENCODERS.seq.size, dtype=np.int64)  # sysid of sequence counter k
-
-
-@functools.cache
-def _relay_order(n: int) -> tuple[IntArray, IntArray, IntArray]:
-    """relay_frames' per-frame type, CRC_EXTRA and payload row for n sources."""
-    return (np.full(n, _GPI.msgid, dtype=np.int64), np.full(n, _GPI.crc_extra, dtype=np.int64),
-            np.arange(n, dtype=np.int64))
 
 
 @dataclass(frozen=True)
@@ -245,13 +235,18 @@ def _by_destination_kernel(index_of: IntArray, to_sysid: IntArray, from_sysid: I
     """A stable counting sort of the deliveries by destination, copying each frame."""
     n = byte_at.shape[0] - 1
     size = index_of.shape[0]
+    m = to_sysid.shape[0]
+    dest = np.full(m, -1, dtype=np.int64)  # each delivery's destination (-1: none), its row
+    row = np.zeros(m, dtype=np.int64)
     count = np.zeros(n, dtype=np.int64)
     nbytes = np.zeros(n, dtype=np.int64)
-    for j in range(to_sysid.shape[0]):
+    for j in range(m):
         t, f = to_sysid[j], from_sysid[j]
         if 0 <= t < size and 0 <= f < size and index_of[t] >= 0 and index_of[f] >= 0:
-            count[index_of[t]] += 1
-            nbytes[index_of[t]] += lengths[row_base[j] + index_of[f]]
+            dest[j] = index_of[t]
+            row[j] = row_base[j] + index_of[f]
+            count[dest[j]] += 1
+            nbytes[dest[j]] += lengths[row[j]]
     first[0] = 0
     byte_at[0] = 0
     for k in range(n):
@@ -259,12 +254,10 @@ def _by_destination_kernel(index_of: IntArray, to_sysid: IntArray, from_sysid: I
         byte_at[k + 1] = byte_at[k] + nbytes[k]
     at_frame = first[:n].copy()
     at_byte = byte_at[:n].copy()
-    for j in range(to_sysid.shape[0]):
-        t, f = to_sysid[j], from_sysid[j]
-        if 0 <= t < size and 0 <= f < size and index_of[t] >= 0 and index_of[f] >= 0:
-            d = index_of[t]
-            r = row_base[j] + index_of[f]
-            a, length = starts[r], lengths[r]
+    for j in range(m):
+        d = dest[j]
+        if d >= 0:
+            a, length = starts[row[j]], lengths[row[j]]
             out[at_byte[d]:at_byte[d] + length] = buf[a:a + length]
             out_lengths[at_frame[d]] = length
             at_frame[d] += 1

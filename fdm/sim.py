@@ -209,7 +209,7 @@ class Sim:
                 v.send_due(t_us, tel)
                 v.gcs.flush()  # the GCS stream (the tlog) keeps vehicle order
             return
-        frames = self.outbox.streams(t_us, tel, self.outbox.seqs, self._messages)
+        frames = self.outbox.streams(t_us, tel, self._messages)
         for k, v in enumerate(self.vehicles):
             v.gcs.send_frames(*frames.row(2 * k))
             v.agent.send_frames(*frames.row(2 * k + 1))
@@ -262,8 +262,7 @@ class Sim:
         payloads["time_unix_usec"] = tel.time_usec
         payloads["time_boot_ms"] = tel.time_boot_ms
         rows = self._agent_rows
-        frames = self.outbox.frames_of(M.MAVLINK_MSG_ID_SYSTEM_TIME, payloads, rows,
-                                       self.outbox.seqs)
+        frames = self.outbox.frames_of(M.MAVLINK_MSG_ID_SYSTEM_TIME, payloads, rows)
         for k, v in enumerate(self.vehicles):
             v.agent.send_frames(*frames.row(2 * k + 1))
 

@@ -133,6 +133,8 @@ class HeldDatagrams:
         self._held.append((link, buf))
 
     def release(self) -> None:
+        if not self._held:  # the usual case on every send of a holding link
+            return
         held, self._held = self._held, []
         for link, buf in held:
             link.send_datagram(buf)

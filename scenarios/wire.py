@@ -18,6 +18,7 @@ Interface:
         -> (frames uint8 (n, size + 12), left-aligned; lengths (n,))
     FrameKind(message_class)   .dtype (payload, wire order), .msgid, .crc_extra, .size
         .payloads(n) -> zeroed structured array to fill; .frames(payloads, seq, sysid, compid)
+        .frames_on_links(payloads, link, link_seq, link_sysid, compid)   # this type only
         .payload_bytes_of(messages) -> (n, size) bytes of pymavlink message objects' payloads
     load_kernels()             # the compiled framings, loaded before a first tick needs them
     frames_on_links(ids, extra, payloads, src, link, link_seq, link_sysid, compid)
@@ -176,6 +177,7 @@ class FrameKind:
                         zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]
         # pymavlink's pack() encodes char fields (held as str) itself: use it for those
         self._struct_packs = "c" not in fmt
+        self._one_type: dict[int, tuple[IntArray, IntArray, IntArray]] = {}
 
     def payloads(self, n: int) -> StructArray:
         return np.zeros(n, dtype=self.dtype)
@@ -184,6 +186,18 @@ class FrameKind:
                compid: int) -> tuple[U8Array, IntArray]:
         raw = np.ascontiguousarray(payload).view(np.uint8).reshape(payload.shape[0], self.size)
         return frames(self.msgid, self.crc_extra, raw, seq, sysid, compid)
+
+    def frames_on_links(self, payload: StructArray, link: IntArray, link_seq: IntArray,
+                        link_sysid: IntArray, compid: int) -> tuple[U8Array, IntArray]:
+        """frames_on_links of this type only: payload row j framed on link[j], in order."""
+        n = payload.shape[0]
+        order = self._one_type.get(n)
+        if order is None:  # the per-frame type, CRC_EXTRA and row, once per count
+            order = self._one_type[n] = (np.full(n, self.msgid, dtype=np.int64),
+                                         np.full(n, self.crc_extra, dtype=np.int64),
+                                         np.arange(n, dtype=np.int64))
+        raw = np.ascontiguousarray(payload).view(np.uint8).reshape(n, self.size)
+        return frames_on_links(*order[:2], raw, order[2], link, link_seq, link_sysid, compid)
 
     def payload_bytes_of(self, messages: Sequence[Any]) -> U8Array:
         """The untruncated payloads of pymavlink message objects of this type as pack() has
