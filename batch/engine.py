@@ -53,8 +53,9 @@ from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.mission import MissionServer
 from fdm.streams import STREAM_IDS, StreamSchedule
 from scenarios import Scenario
+from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
+from scenarios.autopilots import PROFILES
 from scenarios.links import AGENT_COMPID, CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
-from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 from scenarios.schema import MAVLINK_MAX_SYSID
 
@@ -140,7 +141,7 @@ class BatchFlight:
         GCS link's GLOBAL_POSITION_INT fields of the whole fleet each time it is due."""
         sc = self.scenario = cfg.scenario
         self.cfg = cfg
-        self.encoding = ENCODINGS[cfg.autopilot]
+        self.encoding = PROFILES[cfg.autopilot].encoding
         self.core = core = FleetCore(sc, rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
         core.loops.use_threads(cfg.threads)
         self.sysids = core.sysids

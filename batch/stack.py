@@ -54,8 +54,9 @@ from agent.vector import VectorAgents
 from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
 from fdm.streams import STREAM_IDS, StreamSchedule
 from scenarios import Scenario
+from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
+from scenarios.autopilots import PROFILES
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED
-from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 
 M = mavlink2
 FloatArray = npt.NDArray[np.float64]
@@ -117,7 +118,7 @@ class RunStack:
         self.runs = r = len(scenarios)
         self.n = len(base.drone_ids)
         self.duration_us = round(duration_s * 1e6)
-        self.encoding = ENCODINGS[autopilot]
+        self.encoding = PROFILES[autopilot].encoding
         self.core = core = FleetCore(self._merged(), loss=0.0, latency_ms=0.0,
                                      rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
         core.loops.use_threads(threads)

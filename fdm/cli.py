@@ -15,6 +15,7 @@ import sys
 import time
 from types import FrameType
 
+from scenarios.autopilots import add_autopilot_argument
 from scenarios.links import (
     AGENT_BASE_PORT,
     DEFAULT_HOST,
@@ -25,7 +26,6 @@ from scenarios.links import (
     port_arg,
     positive_arg,
 )
-from scenarios.modes import add_autopilot_argument
 from scenarios.signing import add_signing_arguments, key_from_args
 
 

@@ -59,8 +59,9 @@ from fdm.radio import deliveries_by_destination, packets_from_telemetry, relay_f
 from fdm.radio import load_kernels as radio_kernels
 from fdm.vehicle import HeldDatagrams, Link, Vehicle, VehicleContext
 from scenarios import Scenario, wire
+from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
+from scenarios.autopilots import PROFILES
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
-from scenarios.modes import DEFAULT_AUTOPILOT, ENCODINGS
 from scenarios.route import Route
 
 Address = tuple[str, int]
@@ -117,7 +118,7 @@ class Sim:
         self.config = cfg = config
         sc = cfg.scenario
         self.scenario = sc
-        encoding = ENCODINGS[cfg.autopilot]
+        encoding = PROFILES[cfg.autopilot].encoding
         self.core = core = FleetCore(sc, gains=cfg.gains, loss=cfg.loss,
                                      latency_ms=cfg.latency_ms, seed=cfg.seed,
                                      rules=PX4_RULES if encoding.px4 else GENERIC_RULES)

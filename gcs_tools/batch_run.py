@@ -27,7 +27,7 @@ from gcs_tools import agent_summary
 from gcs_tools.flight_arrays import PositionRecord
 from gcs_tools.relay import TlogRecorder
 from scenarios import Scenario, load_scenario
-from scenarios.modes import DEFAULT_AUTOPILOT
+from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
 from scenarios.schema import mavlink_limit_error
 
 if TYPE_CHECKING:

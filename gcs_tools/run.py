@@ -31,6 +31,8 @@ from agent.methods import METHODS
 from gcs_tools.ports import bound_udp_ports, free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
+from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
+from scenarios.autopilots import add_autopilot_argument
 from scenarios.links import (
     add_link_fault_arguments,
     add_override_arguments,
@@ -39,7 +41,6 @@ from scenarios.links import (
     positive_int_arg,
 )
 from scenarios.loader import DEFAULT_SCENARIO
-from scenarios.modes import DEFAULT_AUTOPILOT, add_autopilot_argument
 from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
 from scenarios.variants import effective_scenario, scenario_for_rule, write_scenario
 
