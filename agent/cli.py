@@ -54,6 +54,7 @@ def _sysid(text: str) -> int:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     from agent.methods import METHODS
+    from scenarios.autopilots import add_output_argument
 
     parser.add_argument("scenario", nargs="?", default=None,
                         help="scenario file or shipped name (default: paper_three_drones)")
@@ -65,10 +66,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                             "(each listens on base + id - 1)")
     parser.add_argument("--method", default="improved", choices=sorted(METHODS),
                         help="avoidance method (default: improved)")
-    parser.add_argument("--output", default="velocity", choices=("velocity", "attitude"),
-                        help="setpoint type: SET_POSITION_TARGET_LOCAL_NED velocities for the "
-                             "vehicle's V/theta/psi loops, or SET_ATTITUDE_TARGET with the "
-                             "speed and heading loops closed in the agent")
+    add_output_argument(parser)
     parser.add_argument("--lockstep", action="store_true",
                         help="answer each tick marker of a lockstep fdm")
     parser.add_argument("--listen", default=DEFAULT_HOST, metavar="HOST",

@@ -15,10 +15,12 @@ Interface:
                  .neighbour(sysid, t_s, pos, vel), .neighbours_heard(sysids, t_s, pos, vel),
                  .set_param(name, value), .clock(ms)
         set-up:  .needed_params(), .ready()
-        control: .mission_step(now_s) -> [messages to the vehicle]  (adopts a download)
+        control: .restart_loops()   # a hand-over: the companion loops start again, bumpless
+                 .mission_step(now_s) -> [messages to the vehicle]  (adopts a download)
                  .engage_needed() -> (arm, guided)   # requests the vehicle still needs
                  .guided_request() -> DO_SET_MODE params; .request_order() -> (before, after)
-                 .compute(t_s) -> setpoint values     # velocity NED or roll/pitch/yaw/thrust
+                 .compute(t_s) -> setpoint values     # velocity NED, roll/pitch/yaw/thrust,
+                                                      # or airspeed/heading/pitch (guided-slew)
                  .progress_message() -> MISSION_SET_CURRENT | None  (leader, when it changes)
 """
 
@@ -231,6 +233,13 @@ class AgentController:
                 self.attitude.thrust_trim = previous.thrust_trim
                 self.attitude.initialised = True
 
+    def restart_loops(self) -> None:
+        """The vehicle was just handed over: the attitude loops start from what it flies now
+        (their integrators ran while the vehicle ignored them)."""
+        if self.limits is not None and self.output == "attitude":
+            self.attitude = AttitudeController.from_params(self.params,
+                                                           self.limits.roll_limit_rad)
+
     def engage_needed(self) -> tuple[bool, bool]:
         """(arm, guided): the requests its view of the vehicle says are still needed. GUIDED
         (OFFBOARD) at start and after a failsafe took the vehicle out of it; not when a
@@ -337,6 +346,8 @@ class AgentController:
             horizontal = airspeed * math.cos(pitch)
             return (horizontal * math.cos(heading), horizontal * math.sin(heading),
                     -airspeed * math.sin(pitch))
+        if self.output == "guided-slew":  # the autopilot closes every loop (agent.slew)
+            return (airspeed, heading, pitch)
         assert self.attitude is not None
         out = self.attitude.update(airspeed, heading, pitch, self.own.airspeed_mps,
                                    self.own.yaw_rad, self.own.throttle, CONTROL_PERIOD_S)

@@ -81,18 +81,26 @@ from agent.controller import (  # noqa: F401 - re-exported: the names' home befo
     OwnView,
     same_mission,
 )
-from agent.limits import Limits
+from agent.limits import GRAVITY_MPS2, Limits
 from agent.link import AgentLink, Received, Setpoints, StreamRow, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
 from agent.neighbours import HostNeighbours, NeighbourTable
+from agent.slew import SlewCommands
 from agent.summary import summary_line
 from agent.topology import Topology, topology_for
 from agent.vector import VectorAgents
 from scenarios import Scenario
+from scenarios.autopilots import (
+    AUTO_OUTPUT,
+    FSITL_PARAMS,
+    VEL_SP_PARAM,
+    Profile,
+    identify,
+)
 from scenarios.frames import HomeLike, geodetic_to_ned
-from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
-from scenarios.modes import decode_heartbeat
+from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
+from scenarios.modes import MAV_AUTOPILOT_PX4, decode_heartbeat, mode_name
 
 # Streams the agent needs at the control rate, requested like any offboard program does.
 STREAMS = (
@@ -111,6 +119,11 @@ UNUSED_STREAMS = (
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
 )
 RETRY_WALL_S = 0.5
+# A PX4 heartbeat is fsitl's permissive vehicle only if it answers FSITL_VEL_SP (a real PX4
+# has no such parameter and does not answer): given up on after this long (wall s)
+VEL_SP_WAIT_S = 3.0
+# what the agent waits for is said once it has waited this long (wall s): not at every start
+SAY_WAITING_AFTER_S = 2.0
 
 
 @dataclass
@@ -118,7 +131,7 @@ class AgentConfig:
     scenario: Scenario
     sysid: int
     method: str = "improved"
-    output: str = "velocity"
+    output: str = AUTO_OUTPUT  # auto: what the vehicle's profile accepts (scenarios.autopilots)
     lockstep: bool = False
     listen_host: str = "127.0.0.1"
     port: int = 14540
@@ -206,7 +219,19 @@ class Agent:
         """``topology``: the method's rows for this scenario, when a host shares one."""
         self.cfg = cfg
         self.scenario = cfg.scenario
-        self.ctl = AgentController(cfg.scenario, cfg.sysid, cfg.method, cfg.output, topology)
+        # the output is settled once the vehicle's profile is known (``_identify``)
+        provisional = "velocity" if cfg.output == AUTO_OUTPUT else cfg.output
+        self.ctl = AgentController(cfg.scenario, cfg.sysid, cfg.method, provisional, topology)
+        self.profile: Profile | None = None
+        self.raw_params: dict[str, float] = {}  # as the vehicle names them
+        self._vel_sp_asked_wall: float | None = None
+        self._vel_sp_given_up = False
+        self._waiting_since_wall: float | None = None
+        self._said_waiting: str | None = None
+        self.refused: str | None = None  # the output this vehicle does not fly: exit 2
+        self.slew: SlewCommands | None = None
+        self._guided_seen = False
+        self._mode_name = "?"  # the vehicle's mode by its autopilot's name (waiting_for)
         self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port, cfg.signing_key)
         # Radio beside the link (agent.mqtt_radio.attach): neighbours' states come from it,
         # not from the link; in lockstep the gate holds a tick until they are in.
@@ -272,7 +297,8 @@ class Agent:
         return self.ctl.hears
 
     def ready(self) -> bool:
-        return self.ctl.ready()
+        """The vehicle's profile and output are settled and its limits are known."""
+        return self.profile is not None and self.refused is None and self.ctl.ready()
 
     def adopt_mission(self, update: MissionUpdate) -> None:
         self.ctl.adopt_mission(update)
@@ -306,10 +332,16 @@ class Agent:
         ctl = self.ctl
         if kind == "HEARTBEAT":
             self.own.last_heartbeat_wall = time.monotonic()
+            mode = decode_heartbeat(fields.autopilot, fields.base_mode, fields.custom_mode,
+                                    fields.system_status)
             ctl.own_status(bool(fields.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-                           decode_heartbeat(fields.autopilot, fields.base_mode,
-                                            fields.custom_mode, fields.system_status),
-                           fields.autopilot)
+                           mode, fields.autopilot)
+            self._mode_name = mode_name(fields.autopilot, fields.base_mode,
+                                        fields.custom_mode, fields.system_status)
+            if mode == MODE_GUIDED and not self._guided_seen:
+                self._guided_seen = True
+                ctl.restart_loops()  # handed over: the loops start from what it flies now
+            self._identify()
         elif kind == "ATTITUDE":
             ctl.own_attitude(fields.time_boot_ms, fields.roll, fields.pitch, fields.yaw)
         elif kind == "VFR_HUD":
@@ -317,8 +349,9 @@ class Agent:
         elif kind == "PARAM_VALUE":
             name = (fields.param_id if isinstance(fields.param_id, str)
                     else fields.param_id.decode())
-            ctl.set_param(name.rstrip("\x00"), float(fields.param_value))
-            if self.pending_marker_ms is not None and ctl.ready():
+            self.raw_params[name.rstrip("\x00")] = float(fields.param_value)
+            self._identify()
+            if self.pending_marker_ms is not None and self.ready():
                 self._tick(self.pending_marker_ms)  # answer now rather than at the resend
         elif kind == "SYSTEM_TIME":
             ctl.clock(fields.time_boot_ms)
@@ -342,7 +375,7 @@ class Agent:
         if src == self.cfg.sysid:
             ctl.own_position(time_boot_ms, pos, vel)
             self._own_gpi, self.own_gpi_fresh = gpi, True
-            if self.pending_marker_ms is not None and ctl.ready():
+            if self.pending_marker_ms is not None and self.ready():
                 self._tick(self.pending_marker_ms)
         elif not self.external_radio:
             ctl.neighbour(src, time_boot_ms * 1e-3, pos, vel)
@@ -387,9 +420,11 @@ class Agent:
         if now - self._last_retry_wall < RETRY_WALL_S:
             return
         self._last_retry_wall = now
-        for name in self.ctl.needed_params():
-            if name not in self.params:
+        for name in self._wanted_params():
+            if name not in self.raw_params:
                 self.link.request_param(name)
+        self._identify()
+        self._say_waiting(now)
         if not self._streams_requested:
             for msg_id in STREAMS:
                 self.link.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id,
@@ -399,7 +434,86 @@ class Agent:
             self._streams_requested = True
         self._engage()
 
+    # -- the vehicle's profile --------------------------------------------------------
+    def _wanted_params(self) -> tuple[str, ...]:
+        """What to read of the vehicle: its profile's parameters; before the heartbeat says
+        which, fsitl's (and whether it flies velocity setpoints)."""
+        if self.profile is not None:
+            return self.profile.params
+        autopilot = self.own.autopilot
+        if autopilot is None or autopilot == MAV_AUTOPILOT_PX4:
+            if self._vel_sp_asked_wall is None:
+                self._vel_sp_asked_wall = time.monotonic()
+            return (*FSITL_PARAMS, VEL_SP_PARAM)
+        found = identify(autopilot, None)
+        return found.params if found is not None else ()
+
+    def _identify(self) -> None:
+        """Settle the vehicle's profile and the output flown, then hand the controller its
+        parameters in fsitl's names (a PARAM_VALUE later, e.g. a GCS's PARAM_SET, too)."""
+        if self.profile is None:
+            autopilot = self.own.autopilot
+            if autopilot is None:
+                return
+            vel_sp = self.raw_params.get(VEL_SP_PARAM)
+            if autopilot == MAV_AUTOPILOT_PX4 and vel_sp is None:
+                asked = self._vel_sp_asked_wall
+                if asked is None or time.monotonic() - asked < VEL_SP_WAIT_S:
+                    return
+                self._vel_sp_given_up = True
+            profile = identify(autopilot, vel_sp)
+            if profile is None:
+                return
+            self.profile = profile
+            output = self.cfg.output
+            if output == AUTO_OUTPUT:
+                output = profile.default_output
+            elif not profile.accepts(output):
+                self.refused = f"agent {self.cfg.sysid}: {profile.refusal(output)}"
+                print(self.refused, file=sys.stderr, flush=True)
+                return
+            self.ctl.output = output
+            if output == "guided-slew":
+                self.slew = SlewCommands(self.cfg.sysid)
+        fsitl = self.profile.translate(self.raw_params)
+        if fsitl is not None:
+            for name, value in fsitl.items():
+                self.ctl.set_param(name, value)
+
+    def waiting_for(self) -> str | None:
+        """What keeps the agent from flying, in a line; None when nothing does."""
+        if self.own.autopilot is None:
+            return None  # no heartbeat yet: check_stop says it if none comes
+        if self.profile is None:
+            if identify(self.own.autopilot, None) is None:
+                return (f"vehicle {self.cfg.sysid} reports autopilot {self.own.autopilot}, "
+                        "which fsitl does not speak (PX4, ArduPilot, generic)")
+            return "the vehicle's parameter FSITL_VEL_SP (PX4 or fsitl?)"
+        missing = [n for n in self.profile.params if n not in self.raw_params]
+        if missing and self.refused is None:
+            return f"the vehicle's parameters {', '.join(missing)}"
+        if self.profile.pilot_hands_over and self.own.mode != MODE_GUIDED:
+            state = "armed" if self.own.armed else "disarmed"
+            return (f"vehicle {self.cfg.sysid} is in {self._mode_name} "
+                    f"({state}): waiting for the pilot to hand it over in GUIDED")
+        return None
+
+    def _say_waiting(self, now_wall: float) -> None:
+        """A wait that lasts is said once, and again when what is awaited changes."""
+        what = self.waiting_for()
+        if what is None:
+            self._waiting_since_wall = None
+            return
+        if self._waiting_since_wall is None:
+            self._waiting_since_wall = now_wall
+        if what != self._said_waiting and now_wall - self._waiting_since_wall \
+                >= SAY_WAITING_AFTER_S:
+            self._said_waiting = what
+            print(f"agent {self.cfg.sysid}: waiting: {what}", file=sys.stderr, flush=True)
+
     def _engage(self, guided: bool = True) -> None:
+        if self.profile is not None and self.profile.pilot_hands_over:
+            return  # a pilot's vehicle: never armed or switched by the companion
         arm, wanted = self.ctl.engage_needed()
         if arm:
             self.link.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -439,7 +553,7 @@ class Agent:
                 return
         for out in self.ctl.mission_step(time_boot_ms * 1e-3):
             self.link.send_message(out)
-        if self.own.pos_ned_m is None or not self.ctl.ready():
+        if self.own.pos_ned_m is None or not self.ready():
             self.pending_marker_ms = time_boot_ms if self.cfg.lockstep else None
             if self.own.pos_ned_m is None and self.cfg.lockstep:
                 # Started after the vehicle's burst for this tick: ask for the state again
@@ -454,6 +568,8 @@ class Agent:
             return
         # the requests share the setpoint's datagram, in the order the vehicle needs
         before, after = self.ctl.request_order()
+        if self.profile is not None and self.profile.pilot_hands_over:
+            before = after = False  # the pilot hands it over (Profile.pilot_hands_over)
         if any(self.ctl.engage_needed()):
             self._engage(guided=before)
         if self.batch is not None and self.batch.takes(self):
@@ -471,7 +587,7 @@ class Agent:
             self.link.send_message(progress)
         self.last_answered_ms = time_boot_ms
         self.last_setpoint = (time_boot_ms, values)
-        if setpoints is not None and self.cfg.output == "velocity":
+        if setpoints is not None and self.ctl.output == "velocity":
             setpoints.send_velocity(self.link, time_boot_ms, (values[0], values[1], values[2]))
         else:
             self._send(time_boot_ms, values)
@@ -479,10 +595,29 @@ class Agent:
             self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *self.ctl.guided_request())
 
     def _send(self, time_boot_ms: int, values: tuple[float, ...]) -> None:
-        if self.cfg.output == "velocity":
+        output = self.ctl.output
+        if output == "velocity":
             self.link.send_velocity(time_boot_ms, (values[0], values[1], values[2]))
+        elif output == "attitude":
+            roll, pitch, yaw, thrust = values
+            if self.profile is not None and self.profile.yaw_is_rudder:
+                yaw = 0.0  # ArduPlane reads the quaternion's yaw as a rudder demand
+            self.link.send_attitude(time_boot_ms, roll, pitch, yaw, thrust)
         else:
-            self.link.send_attitude(time_boot_ms, *values)
+            self._send_slew(time_boot_ms, values)
+
+    def _send_slew(self, time_boot_ms: int, values: tuple[float, ...]) -> None:
+        """Guided-slew commands (agent.slew): only in GUIDED, where ArduPlane takes them."""
+        gpi = self.own_gpi
+        if self.slew is None or self.own.mode != MODE_GUIDED or gpi is None:
+            return
+        limits = self.ctl.limits
+        assert limits is not None
+        airspeed, heading, pitch = values
+        accel = GRAVITY_MPS2 * math.tan(limits.roll_limit_rad)  # its bank limit, as accel
+        for msg in self.slew.commands(time_boot_ms * 1e-3, airspeed, heading, pitch,
+                                      gpi.alt * 1e-3, accel):
+            self.link.send_message(msg)
 
     # -- loop ---------------------------------------------------------------------------
     def summary(self) -> str:
@@ -501,6 +636,9 @@ class Agent:
                    listened_wall: float) -> int | None:
         """The agent's exit code once it must stop (message on stderr), else None;
         ``listened_wall``: when this pass's select() returned."""
+        if self.refused is not None:
+            self.stop_reason = self.refused
+            return 2  # told to fly what this vehicle does not accept: a bad argument
         if self.heartbeat_lost(listened_wall):
             self.stop_reason = (f"agent {self.cfg.sysid}: vehicle heartbeat lost for "
                                 f"{self.cfg.heartbeat_timeout_s:g} s, exiting")

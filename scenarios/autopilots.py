@@ -32,7 +32,7 @@ parameters (not a second hand-tuned table):
 Interface:
     OUTPUTS; PROFILES[name]; DEFAULT_PROFILE; profile_names(); VEL_SP_PARAM
     Profile: .name, .encoding, .outputs, .accepts(output), .params, .translate(raw),
-             .pilot_hands_over, .default_output
+             .pilot_hands_over, .yaw_is_rudder, .default_output, .refusal(output)
     identify(mav_autopilot, vel_sp) -> Profile | None   # what the agent reads of a vehicle
     add_autopilot_argument(parser)   # --autopilot fsitl|px4|ardupilot|generic
     add_output_argument(parser)      # --output auto|velocity|attitude|guided-slew
@@ -104,6 +104,7 @@ class Profile:
     params: tuple[str, ...]  # what the agent reads of the vehicle
     _translate: Callable[[Mapping[str, float]], dict[str, float]]
     pilot_hands_over: bool = False  # the agent waits for GUIDED, never arms or switches
+    yaw_is_rudder: bool = False  # an attitude target's yaw steers the rudder: send 0
 
     def accepts(self, output: str) -> bool:
         return output in self.outputs
@@ -128,7 +129,8 @@ PROFILES: Final = {
     "fsitl": Profile("fsitl", ENCODINGS["px4"], ("velocity", "attitude"), FSITL_PARAMS, _same),
     "px4": Profile("px4", ENCODINGS["px4"], ("attitude",), FSITL_PARAMS, _same),
     "ardupilot": Profile("ardupilot", ENCODINGS["ardupilot"], ("attitude", "guided-slew"),
-                         ARDUPLANE_PARAMS, _from_arduplane, pilot_hands_over=True),
+                         ARDUPLANE_PARAMS, _from_arduplane, pilot_hands_over=True,
+                         yaw_is_rudder=True),
     "generic": Profile("generic", ENCODINGS["generic"], ("velocity", "attitude"), FSITL_PARAMS,
                        _same),
 }

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from agent.process import LIMIT_PARAMS, Agent, AgentConfig
+from agent.process import Agent, AgentConfig
 from scenarios import frames, load_scenario
 from scenarios.links import MODE_GUIDED, MODE_HOLD
 from scenarios.modes import ENCODINGS, FLAG_GUIDED_ENABLED
@@ -23,7 +23,9 @@ from scenarios.modes import ENCODINGS, FLAG_GUIDED_ENABLED
 M = mavlink2
 SC = load_scenario("paper_three_drones")
 PARAMS = {"ASPD_MIN": 13.0, "ASPD_MAX": 25.0, "ASPD_CRUISE": 18.0, "LIM_ROLL_DEG": 40.0,
-          "LIM_PTCH_DEG": 20.0, "YAW_KP": 1.2, "YAW_KD": 0.2}
+          "LIM_PTCH_DEG": 20.0, "YAW_KP": 1.2, "YAW_KI": 0.0, "YAW_KD": 0.2, "SPD_KP": 0.1,
+          "SPD_KI": 0.01, "SPD_KD": 0.0,
+          "FSITL_VEL_SP": 1.0}  # fsitl's vehicle: it flies velocity setpoints
 SETPOINT, COMMAND = "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"
 
 
@@ -75,8 +77,9 @@ class FakeVehicle:
 def vehicle() -> Iterator[FakeVehicle]:
     agent = Agent(AgentConfig(SC, 2, port=0))
     v = FakeVehicle(agent)
-    for name in LIMIT_PARAMS:
-        agent.params[name] = PARAMS[name]
+    for name, value in PARAMS.items():  # what the vehicle answers its parameter requests
+        v.give(M.MAVLink_param_value_message(name.encode(), value, M.MAV_PARAM_TYPE_REAL32,
+                                             len(PARAMS), 0))
     start = SC.drone(2).start
     lla = frames.local_to_geodetic([start.x_m, start.y_m, start.alt_m], SC.home).reshape(3)
     v.give(M.MAVLink_global_position_int_message(
@@ -98,10 +101,12 @@ def test_generic_vehicle_gets_the_request_first(vehicle: FakeVehicle) -> None:
                                (SETPOINT, ())]
 
 
-def test_before_any_heartbeat_both_orders_with_the_generic_request(
-        vehicle: FakeVehicle) -> None:
-    generic = (float(FLAG_GUIDED_ENABLED), 0.0, 0.0)
-    assert vehicle.tick(0) == [(COMMAND, generic), (SETPOINT, ()), (COMMAND, generic)]
+def test_before_any_heartbeat_nothing_is_flown(vehicle: FakeVehicle) -> None:
+    """Which autopilot it is decides what it may be sent: nothing before the heartbeat."""
+    assert vehicle.tick(0) == []  # (its mission request alone)
+    vehicle.heartbeat("generic", MODE_HOLD)
+    assert vehicle.tick(50) == [(COMMAND, (float(FLAG_GUIDED_ENABLED | 1 | 16), 2.0, 0.0)),
+                                (SETPOINT, ())]
 
 
 def test_a_pilots_hold_is_left_alone_a_failsafe_is_recovered(vehicle: FakeVehicle) -> None:
