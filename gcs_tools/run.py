@@ -31,8 +31,8 @@ from agent.methods import METHODS
 from gcs_tools.ports import bound_udp_ports, free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
+from scenarios.autopilots import AUTO_OUTPUT, PROFILES, add_autopilot_argument, add_output_argument
 from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
-from scenarios.autopilots import add_autopilot_argument
 from scenarios.links import (
     add_link_fault_arguments,
     add_override_arguments,
@@ -53,6 +53,7 @@ METHOD_CHOICES = tuple(METHODS)  # the agent's method table is the one list of n
 ONE_PER_PROCESS_MAX = 10
 HOSTS_PER_CORE = 2
 LISTEN_TIMEOUT_S = 60.0
+ARDUPILOT_SPEEDUP = 4.0  # --vehicles ardupilot without --speedup: what 2 cores keep in step
 
 
 @dataclass
@@ -60,7 +61,7 @@ class RunConfig:
     scenario: Scenario
     out_dir: Path
     method: str = "improved"
-    output: str = "velocity"
+    output: str = AUTO_OUTPUT  # auto: what the vehicles accept (scenarios.autopilots)
     clock: str = "lockstep"  # lockstep | realtime | speedup
     speedup: float = 1.0
     duration_s: float | None = None
@@ -120,13 +121,13 @@ def scenario_for_method(scenario: Scenario, method: str) -> Scenario:
     return scenario_for_rule(scenario, get_method(method))
 
 
-def _spawn(cmd: list[str], log_path: Path,
-           env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+def _spawn(cmd: list[str], log_path: Path, env: dict[str, str] | None = None,
+           cwd: Path | None = None) -> subprocess.Popen[bytes]:
     log = open(log_path, "wb")  # noqa: SIM115 - closed by the child's exit
     try:
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent,
-                                env=env)
+                                env=env, cwd=cwd)
     finally:
         log.close()
 
@@ -366,8 +367,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output directory (default runs/<scenario>-<UTC time>)")
     parser.add_argument("--method", default="improved", choices=METHOD_CHOICES)
-    parser.add_argument("--output", default="velocity", choices=("velocity", "attitude"),
-                        help="setpoint type the agents send")
+    add_output_argument(parser)
+    parser.add_argument("--vehicles", choices=("fsitl", "ardupilot"), default="fsitl",
+                        help="fsitl's fdm (default) or real ArduPlane SITL instances, one a "
+                             "drone, taken off and handed over to the agents (--speedup K, "
+                             f"default {ARDUPILOT_SPEEDUP:g}, or --realtime)")
+    parser.add_argument("--ardupilot", default=None, metavar="PATH",
+                        help="the arduplane SITL binary of --vehicles ardupilot (default: "
+                             "arduplane on PATH)")
+    parser.add_argument("--ardupilot-defaults", type=Path, default=None, metavar="PARM",
+                        help="ArduPlane parameter file the instances start from (e.g. "
+                             "ArduPilot's Tools/autotest/models/plane.parm)")
     clock = parser.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true",
                        help="deterministic, as fast as the agents answer (default)")
@@ -507,11 +517,37 @@ def run(args: argparse.Namespace) -> int:
         print("--engine batch flies lockstep only (no wall clock to follow): drop "
               "--realtime / --speedup", file=sys.stderr)
         return 2
+    output = args.output
+    if args.engine == "batch" and output == AUTO_OUTPUT:  # no vehicle to ask: its profile's
+        output = PROFILES[args.autopilot].default_output
+    binary = None
+    if args.vehicles == "ardupilot":
+        from gcs_tools.ardupilot import find_binary
+
+        if args.lockstep or args.engine == "batch":
+            print("--vehicles ardupilot: ArduPlane SITL keeps its own clock (no lockstep "
+                  "with outside programs): use --speedup K or --realtime", file=sys.stderr)
+            return 2
+        try:
+            binary = find_binary(args.ardupilot)
+        except ValueError as err:
+            print(err, file=sys.stderr)
+            return 2
+        if args.ardupilot_defaults is not None and not args.ardupilot_defaults.is_file():
+            print(f"--ardupilot-defaults {args.ardupilot_defaults}: no such file",
+                  file=sys.stderr)
+            return 2
+        if clock == "lockstep":
+            clock, args.speedup = "speedup", ARDUPILOT_SPEEDUP
+    elif args.ardupilot is not None or args.ardupilot_defaults is not None:
+        print("--ardupilot / --ardupilot-defaults apply to --vehicles ardupilot only",
+              file=sys.stderr)
+        return 2
     gcs = args.gcs
-    if gcs is None and clock != "lockstep":
+    if gcs is None and clock != "lockstep" and binary is None:
         gcs = ("127.0.0.1", 14550)
     cfg = RunConfig(scenario=scenario, out_dir=args.out or default_out_dir(scenario),
-                    method=args.method, output=args.output, clock=clock,
+                    method=args.method, output=output, clock=clock,
                     speedup=args.speedup or 1.0, gcs=gcs,
                     agents_per_process=args.agents_per_process, signing_key=signing_key,
                     fdm_args=_link_fault_args(args), radio=args.radio,
@@ -543,7 +579,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"fsitl run: {scenario.name}, method {cfg.method}, {clock}, "
           f"{scenario.duration_s:g} s simulated, {n} agents in {where} -> {cfg.out_dir}",
           flush=True)
-    result = fly(cfg)
+    if binary is not None:
+        from gcs_tools.ardupilot import fly_ardupilot
+
+        result = fly_ardupilot(cfg, binary, args.ardupilot_defaults)
+    else:
+        result = fly(cfg)
     print(f"flown in {result.wall_s:.1f} s wall; tlog {result.tlog} "
           f"({result.tlog.stat().st_size if result.tlog.exists() else 0} bytes)")
     for name_ in result.failed:

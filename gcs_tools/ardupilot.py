@@ -1,0 +1,320 @@
+"""`fsitl run --vehicles ardupilot`: a formation of real ArduPlane SITL instances.
+
+What fsitl's fdm does for its own vehicles, done around ArduPlane's (``../shared/ardupilot``
+or any `arduplane` binary, built with its internal physics, ``--model plane``):
+
+- **One instance per drone**, each in its own working directory (it writes eeprom.bin and
+  logs/), with its own sysid, instance number and ports: serial0 sends to the drone's agent
+  port (``udpclient``, as an agent listens on PX4's offboard ports), serial1 to this
+  module's ground-station socket, the RC-input port moved to a free one.
+- **Home.** Each instance's home is the scenario's start of its drone, as latitude /
+  longitude, with the ground ``TAKEOFF_ALT_M`` below the start altitude and the route's
+  first heading: after the take-off the drones are at their scenario altitudes, about the
+  scenario's offsets apart, and the scenario's coordinates (about the scenario's home) are
+  the ones the agents compute in. (Chosen over re-placing the scenario about each vehicle's
+  HOME_POSITION: one frame for every drone, which the formation needs, and the report reads
+  the flight in the scenario's frame unchanged.)
+- **Take-off and hand-over**, as a pilot does it: mode TAKEOFF and arm each (retried until
+  its pre-arm checks pass: GPS and EKF after ~20 s of simulated time; all in the same pass,
+  so they climb out together), then, once every one is within ``HANDOVER_BELOW_M`` of its
+  take-off altitude, GUIDED for all in one pass. The agents wait for that (they never arm
+  or switch an ArduPilot vehicle; ``scenarios.autopilots``), then fly.
+- **The radio.** Each vehicle's GLOBAL_POSITION_INT, heard on the ground-station link, goes
+  to the agents that hear it (the scenario's topology), as fsitl's fdm relays them. The
+  instances' clocks start apart (each boots on its own), so time_boot_ms is rewritten into
+  the receiver's vehicle clock: each vehicle's lead over ``speedup x wall time`` is tracked
+  (the least-delayed packet), and a neighbour's sample time moves by the difference.
+- **The tlog** is the ground-station link from the hand-over on: the report's times then
+  start where the formation begins to fly, and its metrics are fsitl's own.
+
+The instances run at ``--speedup K`` on their synthetic clock (ArduPlane SITL has no lockstep
+with outside programs): the agents keep up on vehicle time, which is what they steer by.
+
+Interface: ``ArduPlaneConfig``; ``fly_ardupilot(cfg, binary, defaults) -> RunResult`` (the
+run directory as `fsitl run` leaves it); ``find_binary(path) -> Path`` (``--ardupilot`` or
+``arduplane`` on PATH; ValueError naming what is missing).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import ardupilotmega as apm
+
+from agent.topology import topology_for
+from gcs_tools.ports import free_udp_block, free_udp_port
+from gcs_tools.relay import TlogRecorder
+from scenarios import frames
+from scenarios.links import CONTROL_PERIOD_S
+from scenarios.modes import PLANE_GUIDED, PLANE_TAKEOFF
+
+if TYPE_CHECKING:
+    from gcs_tools.run import RunConfig, RunResult
+
+TAKEOFF_ALT_M = 50.0  # ArduPlane's TKOFF_ALT default: the climb before the hand-over
+HANDOVER_BELOW_M = 3.0
+TAKEOFF_TIMEOUT_SIM_S = 180.0  # pre-arm checks and the climb, in simulated time
+GCS_STREAM_HZ = {apm.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0 / CONTROL_PERIOD_S,
+                 apm.MAVLINK_MSG_ID_ATTITUDE: 10.0, apm.MAVLINK_MSG_ID_VFR_HUD: 10.0,
+                 apm.MAVLINK_MSG_ID_SYS_STATUS: 1.0}
+GCS_SYSID = 255  # the ground station's sysid, as MAVProxy's
+LEAD_DECAY_MS = 1.0  # per sample: a clock lead estimate forgets a packet that came early
+
+
+def find_binary(path: str | None) -> Path:
+    """The arduplane binary: ``path``, else `arduplane` on PATH."""
+    found = path if path is not None else shutil.which("arduplane")
+    if found is None:
+        raise ValueError("--vehicles ardupilot: no arduplane binary: give --ardupilot PATH "
+                         "or put arduplane on PATH")
+    p = Path(found)
+    if not p.is_file() or not os.access(p, os.X_OK):
+        raise ValueError(f"--ardupilot {found}: not an executable file")
+    return p.resolve()
+
+
+@dataclass
+class _Vehicle:
+    sysid: int
+    proc: subprocess.Popen[bytes]
+    addr: tuple[str, int] | None = None  # its serial1, learnt from its first packet
+    armed: bool = False
+    mode: int | None = None
+    rel_alt_m: float = 0.0
+    t_ms: int = 0
+    lead_ms: float = -math.inf  # its clock's lead over speedup x wall time
+    streams_asked: bool = False
+
+
+@dataclass
+class _Fleet:
+    vehicles: dict[int, _Vehicle]
+    sock: socket.socket
+    speedup: float
+    agent_ports: dict[int, int]
+    hears: dict[int, frozenset[int]]  # receiver -> the senders it hears
+    recorder: TlogRecorder | None = None
+    mav: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None, GCS_SYSID, 190))
+    parse: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None))
+    relayed: int = 0
+    statustext: list[str] = field(default_factory=list)
+
+    def send(self, v: _Vehicle, msg: apm.MAVLink_message) -> None:
+        if v.addr is not None:
+            self.sock.sendto(msg.pack(self.mav), v.addr)
+            self.mav.seq = (self.mav.seq + 1) % 256
+
+    def command(self, v: _Vehicle, command: int, *params: float) -> None:
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self.send(v, self.mav.command_long_encode(v.sysid, 1, command, 0, *p))
+
+    def pump(self, timeout_s: float) -> None:
+        """Read what arrived (waiting up to ``timeout_s``): states, tlog, the radio."""
+        ready, _, _ = select.select([self.sock], [], [], timeout_s)
+        if not ready:
+            return
+        for _ in range(4096):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except BlockingIOError:
+                break
+            if self.recorder is not None:
+                self.recorder.datagram(data)
+            try:
+                msgs = self.parse.parse_buffer(data) or []
+            except Exception:
+                continue
+            for msg in msgs:
+                self._heard(msg, addr)
+
+    def _heard(self, msg: apm.MAVLink_message, addr: tuple[str, int]) -> None:
+        v = self.vehicles.get(msg.get_srcSystem())
+        if v is None or msg.get_srcComponent() != 1:
+            return
+        v.addr = addr
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            v.mode, v.armed = msg.custom_mode, bool(msg.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED)
+            if not v.streams_asked:
+                for msg_id, hz in GCS_STREAM_HZ.items():
+                    self.command(v, apm.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+                v.streams_asked = True
+        elif kind == "STATUSTEXT":
+            self.statustext.append(f"{v.sysid}: {msg.text}")
+        elif kind == "GLOBAL_POSITION_INT":
+            v.t_ms, v.rel_alt_m = msg.time_boot_ms, msg.relative_alt * 1e-3
+            lead = msg.time_boot_ms - self.speedup * time.monotonic() * 1e3
+            v.lead_ms = max(v.lead_ms - LEAD_DECAY_MS, lead)
+            self._relay(v, msg)
+
+    def _relay(self, sender: _Vehicle, msg: apm.MAVLink_message) -> None:
+        """A neighbour's state to each agent that hears it, in that agent's vehicle clock."""
+        for sysid, heard in self.hears.items():
+            if sender.sysid not in heard:
+                continue
+            receiver = self.vehicles[sysid]
+            if not math.isfinite(receiver.lead_ms):
+                continue
+            t_ms = round(msg.time_boot_ms - sender.lead_ms + receiver.lead_ms)
+            if t_ms < 0:
+                continue
+            copy = apm.MAVLink_global_position_int_message(
+                t_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz,
+                msg.hdg)
+            as_sender = apm.MAVLink(None, srcSystem=sender.sysid, srcComponent=1)
+            self.sock.sendto(copy.pack(as_sender), ("127.0.0.1", self.agent_ports[sysid]))
+            self.relayed += 1
+
+
+def _spawn_instance(binary: Path, defaults: list[Path], workdir: Path, sysid: int,
+                    home: tuple[float, float, float, float], speedup: float,
+                    agent_port: int, gcs_port: int, rc_port: int) -> subprocess.Popen[bytes]:
+    from gcs_tools.run import _spawn
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    lat, lon, alt, hdg = home
+    cmd = [str(binary), "-S", "--model", "plane", "--speedup", f"{speedup:g}", "-w",
+           "--defaults", ",".join(str(p) for p in defaults),
+           "--home", f"{lat:.8f},{lon:.8f},{alt:.2f},{hdg:.1f}",
+           "--sysid", str(sysid), "-I", str(sysid - 1),
+           "--serial0", f"udpclient:127.0.0.1:{agent_port}",
+           "--serial1", f"udpclient:127.0.0.1:{gcs_port}", "--serial2", "none",
+           "--rc-in-port", str(rc_port)]
+    return _spawn(cmd, workdir / "arduplane.log", cwd=workdir)  # eeprom.bin, logs/ go there
+
+
+def fly_ardupilot(cfg: RunConfig, binary: Path, defaults: Path | None) -> RunResult:
+    """Fly ``cfg`` with ArduPlane SITL instances (module doc); the run directory as `fsitl
+    run` leaves it (flight.tlog from the hand-over on, logs/, scenario.yaml)."""
+    from gcs_tools.run import RunResult, _spawn, _stop_all, prepare_run_dir
+
+    out = cfg.out_dir
+    scenario_path = prepare_run_dir(cfg)
+    sc = cfg.scenario
+    result = RunResult(out_dir=out, tlog=out / "flight.tlog")
+    ids = list(sc.drone_ids)
+    result.hosts = {f"agent{s}": [s] for s in ids}
+    speedup = cfg.speedup if cfg.clock == "speedup" else 1.0
+    base = free_udp_block(max(ids))
+    agent_ports = {s: base + s - 1 for s in ids}
+    rc_base = free_udp_block(max(ids))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", free_udp_port()))
+    sock.setblocking(False)
+    gcs_port = sock.getsockname()[1]
+    overlay = out / "ardupilot" / "fsitl.parm"
+    overlay.parent.mkdir(parents=True, exist_ok=True)
+    overlay.write_text(f"TKOFF_ALT {TAKEOFF_ALT_M:g}\n")
+    parms = ([defaults.resolve()] if defaults is not None else []) + [overlay.resolve()]
+    heading_deg = math.degrees(sc.route_heading_rad()) % 360.0  # the take-off's runway
+    rows = topology_for(sc, cfg.method)
+    hears = {s: frozenset(int(j) for j in rows.row(s).ids) for s in ids}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    py = sys.executable
+    started = time.monotonic()
+    fleet: _Fleet | None = None
+    try:
+        for s in ids:  # agents first: the instances' first packets must find them listening
+            procs[f"agent{s}"] = _spawn(
+                [py, "-m", "agent", str(scenario_path), "--id", str(s), "--method", cfg.method,
+                 "--output", cfg.output, "--port", str(agent_ports[s])],
+                out / "logs" / f"agent{s}.log")
+        vehicles: dict[int, _Vehicle] = {}
+        for s in ids:
+            start = sc.drone(s).start
+            lla = frames.local_to_geodetic([start.x_m, start.y_m, start.alt_m],
+                                           sc.home).reshape(3)
+            ground = float(lla[2]) - TAKEOFF_ALT_M
+            proc = _spawn_instance(binary, parms, out / "ardupilot" / str(s), s,
+                                   (float(lla[0]), float(lla[1]), ground, heading_deg),
+                                   speedup, agent_ports[s], gcs_port, rc_base + s - 1)
+            procs[f"arduplane{s}"] = proc
+            vehicles[s] = _Vehicle(s, proc)
+        fleet = _Fleet(vehicles, sock, speedup, agent_ports, hears)
+        _take_off(fleet, procs, result)
+        if not result.failed:
+            fleet.recorder = TlogRecorder(result.tlog)
+            handover_ms = {s: v.t_ms for s, v in vehicles.items()}
+            duration_s = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
+            end_ms = min(handover_ms.values()) + duration_s * 1e3
+            print(f"fsitl run: {len(ids)} ArduPlanes handed over at t = "
+                  f"{min(handover_ms.values()) / 1e3:.1f} s; flying {duration_s:g} s",
+                  file=sys.stderr, flush=True)
+            while min(v.t_ms for v in vehicles.values()) < end_ms:
+                fleet.pump(0.05)
+                for name, p in procs.items():
+                    if p.poll() is not None:
+                        result.failed.append(name)
+                if result.failed:
+                    break
+    except KeyboardInterrupt:
+        result.interrupted = True
+    finally:
+        _stop_all(procs)
+        if fleet is not None and fleet.recorder is not None:
+            fleet.recorder.close()
+        sock.close()
+    result.wall_s = time.monotonic() - started
+    if fleet is not None:
+        (out / "logs" / "ardupilot-statustext.log").write_text(
+            "\n".join(fleet.statustext) + "\n")
+    from gcs_tools import agent_summary
+
+    agent_summary.record(out)
+    for name, p in procs.items():
+        result.returncodes[name] = p.returncode
+    return result
+
+
+def _take_off(fleet: _Fleet, procs: dict[str, subprocess.Popen[bytes]],
+              result: RunResult) -> None:
+    """TAKEOFF and arm every instance, then GUIDED for all once all have climbed."""
+    vehicles = fleet.vehicles
+    last_try = -math.inf
+    while True:
+        fleet.pump(0.05)
+        dead = [name for name, p in procs.items() if p.poll() is not None]
+        if dead:
+            result.failed.extend(dead)
+            result.reasons.update({n: "exited during the take-off" for n in dead})
+            return
+        if vehicles and min(v.t_ms for v in vehicles.values()) > TAKEOFF_TIMEOUT_SIM_S * 1e3:
+            late = [f"arduplane{s}" for s, v in vehicles.items()
+                    if v.rel_alt_m < TAKEOFF_ALT_M - HANDOVER_BELOW_M]
+            result.failed.extend(late)
+            result.reasons.update({n: f"not at {TAKEOFF_ALT_M:g} m within "
+                                      f"{TAKEOFF_TIMEOUT_SIM_S:g} s" for n in late})
+            return
+        if all(v.armed and v.rel_alt_m >= TAKEOFF_ALT_M - HANDOVER_BELOW_M
+               for v in vehicles.values()):
+            break
+        now = time.monotonic()
+        if now - last_try < 1.0 / max(fleet.speedup, 1.0):  # about once a simulated second
+            continue
+        last_try = now
+        for v in vehicles.values():  # one pass for all: they climb out together
+            if v.mode != PLANE_TAKEOFF:
+                fleet.command(v, apm.MAV_CMD_DO_SET_MODE, apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                              PLANE_TAKEOFF)
+            elif not v.armed:
+                fleet.command(v, apm.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    deadline = time.monotonic() + 10.0
+    while any(v.mode != PLANE_GUIDED for v in vehicles.values()) and time.monotonic() < deadline:
+        for v in vehicles.values():
+            if v.mode != PLANE_GUIDED:
+                fleet.command(v, apm.MAV_CMD_DO_SET_MODE, apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                              PLANE_GUIDED)
+        fleet.pump(0.2)
+    late = [f"arduplane{s}" for s, v in vehicles.items() if v.mode != PLANE_GUIDED]
+    result.failed.extend(late)
+    result.reasons.update({n: "did not take GUIDED" for n in late})
