@@ -45,6 +45,7 @@ from agent.neighbours import NeighbourTable
 from agent.slots import heading_time_constant_s
 from agent.summary import TickTimes
 from agent.topology import Topology, topology_for
+from agent.wind import WindEstimate
 from scenarios import Scenario
 from scenarios.frames import local_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_FAILSAFE, MODE_GUIDED
@@ -153,6 +154,12 @@ class AgentController:
         self.params: dict[str, float] = {}
         self.limits: Limits | None = None
         self.attitude: AttitudeController | None = None
+        # a real airframe's pitch is its flight path + alpha: the companion adds what it
+        # flies (agent.attitude); fsitl's own vehicles track flight path (Profile.air_relative)
+        self.estimate_pitch_trim = False
+        # a companion closing the loops on a real autopilot flies air-relative (agent.wind)
+        self.air_relative = False
+        self.wind = WindEstimate()
         self.times = TickTimes()  # CPU per tick, for the exit summary (agent.summary)
         self.mission = MissionClient(sysid, scenario.home)
         self.mission_switches = 0  # downloads that changed the leader's route
@@ -226,8 +233,7 @@ class AgentController:
         self.limits = Limits.from_params(self.params)
         if self.output == "attitude":
             previous = self.attitude
-            self.attitude = AttitudeController.from_params(self.params,
-                                                           self.limits.roll_limit_rad)
+            self.attitude = self._attitude_controller(self.limits)
             if previous is not None and previous.initialised:
                 # new gains and bank limit, the same trim: no thrust step at the change
                 self.attitude.thrust_trim = previous.thrust_trim
@@ -237,8 +243,12 @@ class AgentController:
         """The vehicle was just handed over: the attitude loops start from what it flies now
         (their integrators ran while the vehicle ignored them)."""
         if self.limits is not None and self.output == "attitude":
-            self.attitude = AttitudeController.from_params(self.params,
-                                                           self.limits.roll_limit_rad)
+            self.attitude = self._attitude_controller(self.limits)
+
+    def _attitude_controller(self, limits: Limits) -> AttitudeController:
+        ctl = AttitudeController.from_params(self.params, limits.roll_limit_rad)
+        ctl.estimate_pitch_trim = self.estimate_pitch_trim
+        return ctl
 
     def engage_needed(self) -> tuple[bool, bool]:
         """(arm, guided): the requests its view of the vehicle says are still needed. GUIDED
@@ -340,6 +350,13 @@ class AgentController:
         started_cpu = time.thread_time()
         v_cmd = self.method.velocity(v_nav, own, nbrs, obstacles, self.row, Envelope(limits, tau))
         self.times.avoidance_cpu_s += time.thread_time() - started_cpu
+        course = None
+        if self.air_relative and self.output != "velocity":
+            # the loops fly air-relative: the guidance's ground velocity less the wind
+            self.wind.update(self.own.vel_ned_mps, self.own.airspeed_mps, self.own.yaw_rad,
+                             CONTROL_PERIOD_S)
+            course = math.atan2(float(v_cmd[1]), float(v_cmd[0]))
+            v_cmd = v_cmd - self.wind.ned_mps
         airspeed, heading, pitch = commands_from_velocity(v_cmd, limits,
                                                           fallback_heading_rad=self.own.yaw_rad)
         if self.output == "velocity":
@@ -347,10 +364,15 @@ class AgentController:
             return (horizontal * math.cos(heading), horizontal * math.sin(heading),
                     -airspeed * math.sin(pitch))
         if self.output == "guided-slew":  # the autopilot closes every loop (agent.slew)
-            return (airspeed, heading, pitch)
+            # ArduPlane's CHANGE_HEADING takes the course over the ground: it corrects for
+            # the wind itself; CHANGE_SPEED takes the airspeed
+            return (airspeed, heading if course is None else course, pitch)
         assert self.attitude is not None
+        vel = self.own.vel_ned_mps
+        flight_path = math.atan2(-float(vel[2]), math.hypot(float(vel[0]), float(vel[1])))
         out = self.attitude.update(airspeed, heading, pitch, self.own.airspeed_mps,
-                                   self.own.yaw_rad, self.own.throttle, CONTROL_PERIOD_S)
+                                   self.own.yaw_rad, self.own.throttle, CONTROL_PERIOD_S,
+                                   self.own.pitch_rad, flight_path)
         return (out.roll_rad, out.pitch_rad, out.yaw_rad, out.thrust)
 
     def _obstacles(self, t_s: float) -> Obstacles:

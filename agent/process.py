@@ -473,6 +473,7 @@ class Agent:
                 print(self.refused, file=sys.stderr, flush=True)
                 return
             self.ctl.output = output
+            self.ctl.estimate_pitch_trim = self.ctl.air_relative = profile.air_relative
             if output == "guided-slew":
                 self.slew = SlewCommands(self.cfg.sysid)
         fsitl = self.profile.translate(self.raw_params)

@@ -14,16 +14,22 @@ or any `arduplane` binary, built with its internal physics, ``--model plane``):
   the ones the agents compute in. (Chosen over re-placing the scenario about each vehicle's
   HOME_POSITION: one frame for every drone, which the formation needs, and the report reads
   the flight in the scenario's frame unchanged.)
-- **Take-off and hand-over**, as a pilot does it: mode TAKEOFF and arm each (retried until
-  its pre-arm checks pass: GPS and EKF after ~20 s of simulated time; all in the same pass,
-  so they climb out together), then, once every one is within ``HANDOVER_BELOW_M`` of its
-  take-off altitude, GUIDED for all in one pass. The agents wait for that (they never arm
-  or switch an ArduPilot vehicle; ``scenarios.autopilots``), then fly.
+- **Take-off and hand-over**, as a pilot does it: mode TAKEOFF for each, and once every one's
+  pre-arm checks pass (SYS_STATUS's PREARM_CHECK bit: GPS and EKF, after ~20 s of simulated
+  time) arm them all in one pass, so they climb out together; then, once every one is within
+  ``HANDOVER_BELOW_M`` of its
+  take-off altitude, GUIDED for all in one pass. Both in one pass because the instances share
+  the wall clock: what happens to all at one wall moment happens to each in the same state.
+  The agents wait for that (they never arm or switch an ArduPilot vehicle;
+  ``scenarios.autopilots``), then fly.
 - **The radio.** Each vehicle's GLOBAL_POSITION_INT, heard on the ground-station link, goes
   to the agents that hear it (the scenario's topology), as fsitl's fdm relays them. The
-  instances' clocks start apart (each boots on its own), so time_boot_ms is rewritten into
-  the receiver's vehicle clock: each vehicle's lead over ``speedup x wall time`` is tracked
-  (the least-delayed packet), and a neighbour's sample time moves by the difference.
+  instances' clocks start apart (each boots on its own; ArduPilot SITL's unix time moves
+  with its boot time, so it is no common clock either), so the sample is dated in the
+  receiver's clock: the receiver's latest time_boot_ms, moved on by the wall time since it
+  came at the speedup. (A global model, each clock's lead over speedup x wall time from its
+  least-delayed packet, was tried first: its errors between vehicles were ~150 ms, 3 m of
+  slot at 19 m/s; the receiver's own latest packet shares most of the sender's delay.)
 - **The tlog** is the ground-station link from the hand-over on: the report's times then
   start where the formation begins to fly, and its metrics are fsitl's own.
 
@@ -62,13 +68,13 @@ if TYPE_CHECKING:
     from gcs_tools.run import RunConfig, RunResult
 
 TAKEOFF_ALT_M = 50.0  # ArduPlane's TKOFF_ALT default: the climb before the hand-over
-HANDOVER_BELOW_M = 3.0
+HANDOVER_BELOW_M = 15.0  # on the straight climb-out: TAKEOFF loiters at its altitude
 TAKEOFF_TIMEOUT_SIM_S = 180.0  # pre-arm checks and the climb, in simulated time
 GCS_STREAM_HZ = {apm.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0 / CONTROL_PERIOD_S,
                  apm.MAVLINK_MSG_ID_ATTITUDE: 10.0, apm.MAVLINK_MSG_ID_VFR_HUD: 10.0,
                  apm.MAVLINK_MSG_ID_SYS_STATUS: 1.0}
 GCS_SYSID = 255  # the ground station's sysid, as MAVProxy's
-LEAD_DECAY_MS = 1.0  # per sample: a clock lead estimate forgets a packet that came early
+PREARM_CHECK_BIT = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: ArduPilot's pre-arm checks pass
 
 
 def find_binary(path: str | None) -> Path:
@@ -92,8 +98,9 @@ class _Vehicle:
     mode: int | None = None
     rel_alt_m: float = 0.0
     t_ms: int = 0
-    lead_ms: float = -math.inf  # its clock's lead over speedup x wall time
-    streams_asked: bool = False
+    heard_wall_s: float = -math.inf  # when its latest GLOBAL_POSITION_INT came
+    streaming: bool = False  # its GLOBAL_POSITION_INT comes at the rate asked
+    prearm_ok: bool = False  # SYS_STATUS says its pre-arm checks pass
 
 
 @dataclass
@@ -145,27 +152,33 @@ class _Fleet:
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             v.mode, v.armed = msg.custom_mode, bool(msg.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED)
-            if not v.streams_asked:
+            if not v.streaming:
+                # asked at every heartbeat until the stream comes: an instance still starting
+                # drops the request (seen: two of three kept 1 Hz, the radio with them)
                 for msg_id, hz in GCS_STREAM_HZ.items():
                     self.command(v, apm.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-                v.streams_asked = True
+        elif kind == "SYS_STATUS":
+            v.prearm_ok = bool(msg.onboard_control_sensors_health & PREARM_CHECK_BIT)
         elif kind == "STATUSTEXT":
             self.statustext.append(f"{v.sysid}: {msg.text}")
         elif kind == "GLOBAL_POSITION_INT":
+            v.streaming |= 0 < msg.time_boot_ms - v.t_ms <= 2e3 * CONTROL_PERIOD_S
             v.t_ms, v.rel_alt_m = msg.time_boot_ms, msg.relative_alt * 1e-3
-            lead = msg.time_boot_ms - self.speedup * time.monotonic() * 1e3
-            v.lead_ms = max(v.lead_ms - LEAD_DECAY_MS, lead)
+            v.heard_wall_s = time.monotonic()
             self._relay(v, msg)
 
     def _relay(self, sender: _Vehicle, msg: apm.MAVLink_message) -> None:
-        """A neighbour's state to each agent that hears it, in that agent's vehicle clock."""
+        """A neighbour's state, just heard, to each agent that hears it, dated in that agent's
+        vehicle clock: the receiver's latest time, moved on by the wall time since at the
+        speedup (module doc)."""
+        now = time.monotonic()
         for sysid, heard in self.hears.items():
             if sender.sysid not in heard:
                 continue
             receiver = self.vehicles[sysid]
-            if not math.isfinite(receiver.lead_ms):
+            if not math.isfinite(receiver.heard_wall_s):
                 continue
-            t_ms = round(msg.time_boot_ms - sender.lead_ms + receiver.lead_ms)
+            t_ms = round(receiver.t_ms + self.speedup * (now - receiver.heard_wall_s) * 1e3)
             if t_ms < 0:
                 continue
             copy = apm.MAVLink_global_position_int_message(
@@ -295,19 +308,25 @@ def _take_off(fleet: _Fleet, procs: dict[str, subprocess.Popen[bytes]],
             result.reasons.update({n: f"not at {TAKEOFF_ALT_M:g} m within "
                                       f"{TAKEOFF_TIMEOUT_SIM_S:g} s" for n in late})
             return
-        if all(v.armed and v.rel_alt_m >= TAKEOFF_ALT_M - HANDOVER_BELOW_M
+        if all(v.armed and v.streaming and v.rel_alt_m >= TAKEOFF_ALT_M - HANDOVER_BELOW_M
                for v in vehicles.values()):
             break
         now = time.monotonic()
         if now - last_try < 1.0 / max(fleet.speedup, 1.0):  # about once a simulated second
             continue
         last_try = now
-        for v in vehicles.values():  # one pass for all: they climb out together
+        for v in vehicles.values():
             if v.mode != PLANE_TAKEOFF:
                 fleet.command(v, apm.MAV_CMD_DO_SET_MODE, apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                               PLANE_TAKEOFF)
-            elif not v.armed:
-                fleet.command(v, apm.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        # armed in one pass once every one may be: the instances run on one wall clock, so
+        # they climb out together and reach the formation's start together (armed each as
+        # soon as it could, the first was 15 m ahead of the last: its boot came 0.2 s sooner)
+        if all(v.prearm_ok and v.mode == PLANE_TAKEOFF for v in vehicles.values()) or any(
+                v.armed for v in vehicles.values()):
+            for v in vehicles.values():
+                if not v.armed:
+                    fleet.command(v, apm.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     deadline = time.monotonic() + 10.0
     while any(v.mode != PLANE_GUIDED for v in vehicles.values()) and time.monotonic() < deadline:
         for v in vehicles.values():

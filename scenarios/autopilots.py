@@ -32,7 +32,7 @@ parameters (not a second hand-tuned table):
 Interface:
     OUTPUTS; PROFILES[name]; DEFAULT_PROFILE; profile_names(); VEL_SP_PARAM
     Profile: .name, .encoding, .outputs, .accepts(output), .params, .translate(raw),
-             .pilot_hands_over, .yaw_is_rudder, .default_output, .refusal(output)
+             .pilot_hands_over, .yaw_is_rudder, .air_relative, .default_output, .refusal(output)
     identify(mav_autopilot, vel_sp) -> Profile | None   # what the agent reads of a vehicle
     add_autopilot_argument(parser)   # --autopilot fsitl|px4|ardupilot|generic
     add_output_argument(parser)      # --output auto|velocity|attitude|guided-slew
@@ -105,6 +105,11 @@ class Profile:
     _translate: Callable[[Mapping[str, float]], dict[str, float]]
     pilot_hands_over: bool = False  # the agent waits for GUIDED, never arms or switches
     yaw_is_rudder: bool = False  # an attitude target's yaw steers the rudder: send 0
+    # A real airframe's sensors: the companion's loops fly air-relative, pitch = flight path
+    # + the angle of attack flown (agent.attitude) and airspeed / heading = the guidance's
+    # ground velocity less the wind it estimates (agent.wind). fsitl's own vehicles keep
+    # the published still-air law (issue 25 makes the guidance wind-aware for all).
+    air_relative: bool = False
 
     def accepts(self, output: str) -> bool:
         return output in self.outputs
@@ -130,7 +135,7 @@ PROFILES: Final = {
     "px4": Profile("px4", ENCODINGS["px4"], ("attitude",), FSITL_PARAMS, _same),
     "ardupilot": Profile("ardupilot", ENCODINGS["ardupilot"], ("attitude", "guided-slew"),
                          ARDUPLANE_PARAMS, _from_arduplane, pilot_hands_over=True,
-                         yaw_is_rudder=True),
+                         yaw_is_rudder=True, air_relative=True),
     "generic": Profile("generic", ENCODINGS["generic"], ("velocity", "attitude"), FSITL_PARAMS,
                        _same),
 }

@@ -7,6 +7,7 @@ datagram, so the agent learns its address) and reads what the agent sends in one
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 from collections.abc import Iterator
@@ -116,3 +117,41 @@ def test_a_pilots_hold_is_left_alone_a_failsafe_is_recovered(vehicle: FakeVehicl
     assert vehicle.tick(50) == [(SETPOINT, ())]  # keeps streaming, does not take it back
     vehicle.heartbeat("px4", MODE_HOLD, M.MAV_STATE_CRITICAL)  # the failsafe hold
     assert vehicle.tick(100) == [(SETPOINT, ()), (COMMAND, (1.0, 6.0, 0.0))]
+
+
+def test_an_arduplane_is_never_armed_or_switched_by_the_agent(vehicle: FakeVehicle) -> None:
+    """ArduPilot: the pilot takes off and hands over in GUIDED; until then the agent waits
+    and says what for, sending no arm or mode request (scenarios.autopilots)."""
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    from tests.scenarios.test_autopilots import ARDUPLANE
+
+    agent = vehicle.agent
+    for name, value in ARDUPLANE.items():
+        vehicle.give(M.MAVLink_param_value_message(name.encode(), value,
+                                                   M.MAV_PARAM_TYPE_REAL32, 0, 0))
+    for t_ms, number, armed in ((0, apm.PLANE_MODE_MANUAL, 0), (50, apm.PLANE_MODE_TAKEOFF, 0),
+                                (100, apm.PLANE_MODE_TAKEOFF, M.MAV_MODE_FLAG_SAFETY_ARMED)):
+        vehicle.give(M.MAVLink_heartbeat_message(
+            M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 1 | armed, number,
+            M.MAV_STATE_ACTIVE, 3))
+        agent._tick(t_ms)
+        agent.link.flush()
+        data, _ = vehicle.sock.recvfrom(65535)
+        msgs = vehicle.rx.parse_buffer(data) or []
+        assert not [m for m in msgs if m.get_type() == COMMAND
+                    and m.command in (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE)]
+        # attitude targets (ArduPlane ignores them outside GUIDED), yaw 0: a rudder demand
+        targets = [m for m in msgs if m.get_type() == "SET_ATTITUDE_TARGET"]
+        assert len(targets) == 1
+        w, x, y, z = targets[0].q
+        assert math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) == pytest.approx(
+            0.0, abs=1e-6)
+    assert agent.profile is not None and agent.profile.name == "ardupilot"
+    assert agent.ctl.output == "attitude"  # what it accepts, chosen for --output auto
+    assert agent.waiting_for() == ("vehicle 2 is in TAKEOFF (armed): waiting for the pilot "
+                                   "to hand it over in GUIDED")
+    vehicle.give(M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 1 | M.MAV_MODE_FLAG_SAFETY_ARMED,
+        apm.PLANE_MODE_GUIDED, M.MAV_STATE_ACTIVE, 3))
+    assert agent.waiting_for() is None

@@ -53,8 +53,6 @@ def test_agents_fly_three_arduplanes_through_the_hand_over(tmp_path: Path, outpu
     assert flight.sysids == [1, 2, 3]
     for s in (1, 2, 3):
         log = (out / "logs" / f"agent{s}.log").read_text()
-        # it waited for the pilot (never armed or switched the vehicle itself), then flew
-        assert "waiting for the pilot to hand it over in GUIDED" in log
         summary = [line for line in log.splitlines() if line.startswith("agent-summary")]
         assert summary and '"ticks": 0,' not in summary[-1], log
         # the tlog starts at the hand-over: ArduPlane in GUIDED and armed throughout
