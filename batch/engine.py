@@ -37,7 +37,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -49,7 +49,7 @@ from agent.methods import get_method
 from agent.process import STREAMS, UNUSED_STREAMS, position_ints_to_ned
 from agent.topology import topology_for
 from fdm import telemetry as tm
-from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
+from fdm.core import AUTOPILOT_RULES, FleetCore
 from fdm.mission import MissionServer
 from fdm.streams import STREAM_IDS, StreamSchedule
 from scenarios import Scenario
@@ -132,6 +132,20 @@ class _GcsLinks:
         return buf
 
 
+# the profiles whose vehicle the batch engine's agents fly as the fdm does (velocity setpoints
+# taken column-wise); px4 and ardupilot are the MAVLink engine's (their setpoints, position
+# targets and guided-slew commands go through fdm/vehicle.py only)
+BATCH_PROFILES: Final = ("fsitl", "generic")
+
+
+def batch_refusal(autopilot: str) -> str | None:
+    """The one line a batch flight of this profile is refused with; None: it flies."""
+    if autopilot in BATCH_PROFILES:
+        return None
+    return (f"--autopilot {autopilot}: the batch engine flies the "
+            f"{' and '.join(BATCH_PROFILES)} profiles; use --engine mavlink")
+
+
 class BatchFlight:
     """A lockstep flight of fleet and agents, in process (module doc)."""
 
@@ -141,8 +155,11 @@ class BatchFlight:
         GCS link's GLOBAL_POSITION_INT fields of the whole fleet each time it is due."""
         sc = self.scenario = cfg.scenario
         self.cfg = cfg
+        refusal = batch_refusal(cfg.autopilot)
+        if refusal is not None:
+            raise ValueError(refusal)
         self.encoding = PROFILES[cfg.autopilot].encoding
-        self.core = core = FleetCore(sc, rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
+        self.core = core = FleetCore(sc, rules=AUTOPILOT_RULES[cfg.autopilot])
         core.loops.use_threads(cfg.threads)
         self.sysids = core.sysids
         self._sysid_array = np.asarray(self.sysids, dtype=np.int64)

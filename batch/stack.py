@@ -51,7 +51,8 @@ from agent.limits import Limits
 from agent.process import position_ints_to_ned
 from agent.summary import TickTimes
 from agent.vector import VectorAgents
-from fdm.core import GENERIC_RULES, PX4_RULES, FleetCore
+from batch.engine import batch_refusal
+from fdm.core import AUTOPILOT_RULES, FleetCore
 from fdm.streams import STREAM_IDS, StreamSchedule
 from scenarios import Scenario
 from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
@@ -118,9 +119,12 @@ class RunStack:
         self.runs = r = len(scenarios)
         self.n = len(base.drone_ids)
         self.duration_us = round(duration_s * 1e6)
+        refusal = batch_refusal(autopilot)
+        if refusal is not None:
+            raise ValueError(refusal)
         self.encoding = PROFILES[autopilot].encoding
         self.core = core = FleetCore(self._merged(), loss=0.0, latency_ms=0.0,
-                                     rules=PX4_RULES if self.encoding.px4 else GENERIC_RULES)
+                                     rules=AUTOPILOT_RULES[autopilot])
         core.loops.use_threads(threads)
         params = {p: float(np.float32(core.params.get(0, found)))
                   for p in _LIMIT_PARAMS if (found := core.params.index_of(p)) is not None}

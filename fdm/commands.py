@@ -1,10 +1,12 @@
 """The vehicle's mode and go-to commands: MAVLink requests -> FleetCore calls -> MAV_RESULT.
 
-One concern: reading MAV_CMD_DO_SET_MODE, SET_MODE, MAV_CMD_NAV_RETURN_TO_LAUNCH and
-MAV_CMD_DO_REPOSITION (from COMMAND_LONG or COMMAND_INT alike) in the vehicle's autopilot
-encoding, and answering the result that tells what happened: ACCEPTED only with the
-effect, DENIED for what cannot be requested, UNSUPPORTED for a mode or frame the vehicle does
-not have, TEMPORARILY_REJECTED for OFFBOARD without a recent setpoint (fdm.core ModeRules).
+One concern: reading MAV_CMD_DO_SET_MODE, SET_MODE, MAV_CMD_NAV_RETURN_TO_LAUNCH,
+MAV_CMD_DO_REPOSITION and ArduPlane's guided-slew commands (from COMMAND_LONG or COMMAND_INT
+alike) in the vehicle's autopilot encoding, and answering the result that tells what
+happened: ACCEPTED only with the effect, DENIED for what cannot be requested, UNSUPPORTED for
+a mode or frame the vehicle does not have, FAILED for a guided-slew command outside GUIDED
+(as ArduPlane answers), TEMPORARILY_REJECTED for OFFBOARD without a recent setpoint
+(fdm.core ModeRules).
 Free of sockets: fdm/vehicle.py calls these with the message's fields and sends the ACK.
 
 Interface:
@@ -13,6 +15,8 @@ Interface:
     CommandArgs(param1..param4, x, y, z, frame, is_int)   # a COMMAND_LONG / COMMAND_INT's
     CommandArgs.of(msg)
     reposition(core, index, args) -> MAV_RESULT
+    guided_slew(core, index, cmd, args) -> MAV_RESULT   # ArduPlane's GUIDED_CHANGE_* (43000-2)
+    GUIDED_SLEW_COMMANDS, MAV_CMD_GUIDED_CHANGE_SPEED / _ALTITUDE / _HEADING
     return_to_launch(core, index) -> MAV_RESULT  # RTL, as its mode request selects it
 """
 
@@ -25,14 +29,24 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fdm.airframe import GRAVITY_MPS2
 from fdm.core import FleetCore, MissionPlan
 from fdm.goto import DEFAULT_LOITER_RADIUS_M
 from scenarios import frames
-from scenarios.links import MODE_MISSION, MODE_RTL
+from scenarios.links import MODE_GUIDED, MODE_MISSION, MODE_RTL
 from scenarios.modes import Encoding
 from scenarios.route import Route
 
 M = mavlink2
+# ArduPlane's guided-slew commands (ardupilotmega.xml; not in pymavlink's common dialect)
+MAV_CMD_GUIDED_CHANGE_SPEED = 43000
+MAV_CMD_GUIDED_CHANGE_ALTITUDE = 43001
+MAV_CMD_GUIDED_CHANGE_HEADING = 43002
+GUIDED_SLEW_COMMANDS = (MAV_CMD_GUIDED_CHANGE_SPEED, MAV_CMD_GUIDED_CHANGE_ALTITUDE,
+                        MAV_CMD_GUIDED_CHANGE_HEADING)
+SPEED_TYPE_AIRSPEED = 0
+HEADING_TYPE_COURSE_OVER_GROUND, HEADING_TYPE_HEADING = 0, 1
+MIN_HEADING_ACCEL_MPS2 = 0.05  # ArduPlane's floor on CHANGE_HEADING's param3
 _AMSL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 _RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 
@@ -47,6 +61,47 @@ def set_mode(core: FleetCore, index: int, encoding: Encoding, base_mode: int, cu
     if mode == MODE_MISSION:
         core.plans[index] = None if mission is None else mission_plan(mission)
     return core.request_mode(index, mode)  # FAILSAFE: DENIED (it cannot be requested)
+
+
+def guided_slew(core: FleetCore, index: int, cmd: int, args: CommandArgs) -> int:
+    """ArduPlane's guided-slew commands (ardupilotmega.xml), answered as ArduPlane 4.x's
+    handle_command_int_guided_slew_commands does: FAILED outside GUIDED, DENIED for a bad
+    value, else ACCEPTED with the target held until changed (FleetCore.slew_*; flown while
+    no attitude target is live).
+
+    CHANGE_HEADING: param1 0 course over ground / 1 heading, param2 degrees in [0, 360),
+    param3 the centripetal acceleration allowed, m/s^2: bank limit atan(max(param3, 0.05) /
+    g), at most the roll limit (ArduPlane's floor: param3 = 0 barely turns).
+    CHANGE_SPEED: param1 0 (airspeed; others DENIED), param2 m/s within [AIRSPEED_MIN, MAX].
+    CHANGE_ALTITUDE: z (param7) metres, relative to home (COMMAND_LONG, as ArduPilot
+    converts one, or a relative COMMAND_INT frame) or AMSL (a global frame); 0 and -1 DENIED
+    as ArduPlane has them; param3 > 0: the climb / descent rate, m/s, else at once."""
+    if int(core.control.mode[index]) != MODE_GUIDED:
+        return int(M.MAV_RESULT_FAILED)
+    if cmd == MAV_CMD_GUIDED_CHANGE_HEADING:
+        kind = round(args.param1) if math.isfinite(args.param1) else -1
+        if kind not in (HEADING_TYPE_COURSE_OVER_GROUND, HEADING_TYPE_HEADING) or not (
+                0.0 <= args.param2 < 360.0):
+            return int(M.MAV_RESULT_DENIED)
+        accel = max(args.param3 if math.isfinite(args.param3) else 0.0, MIN_HEADING_ACCEL_MPS2)
+        bank = min(math.atan(accel / GRAVITY_MPS2), core.airframe.roll_limit_rad)
+        return core.slew_heading(index, math.radians(args.param2),
+                                 kind == HEADING_TYPE_COURSE_OVER_GROUND, bank)
+    if cmd == MAV_CMD_GUIDED_CHANGE_SPEED:
+        af = core.airframe
+        if args.param1 != SPEED_TYPE_AIRSPEED or not (
+                af.airspeed_min_mps <= args.param2 <= af.airspeed_max_mps):
+            return int(M.MAV_RESULT_DENIED)
+        return core.slew_speed(index, args.param2)
+    alt = args.z
+    if not math.isfinite(alt) or alt in (0.0, -1.0):
+        return int(M.MAV_RESULT_DENIED)
+    if args.is_int and args.frame in _AMSL_FRAMES:
+        alt -= core.home.alt_m
+    elif args.is_int and args.frame not in _RELATIVE_FRAMES:
+        return int(M.MAV_RESULT_DENIED)
+    rate = abs(args.param3) if math.isfinite(args.param3) else 0.0
+    return core.slew_altitude(index, alt, rate)
 
 
 def return_to_launch(core: FleetCore, index: int) -> int:

@@ -39,9 +39,9 @@ Interface:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, TypeVar
+from typing import Any, Final, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -71,6 +71,7 @@ from fdm.model import (
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
+from scenarios.autopilots import ARDUPLANE_PARAMS, VEL_SP_PARAM
 from scenarios.fastnp import clip, hypot
 from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
 from scenarios.links import (
@@ -105,6 +106,8 @@ _SERVO_HALF_US = np.array([500.0, 500.0, 1000.0])
 _LLA_TO_E7_E7_MM = np.array([1e7, 1e7, 1e3])  # degrees, degrees, metres -> MAVLink ints
 PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
+_CDEG_PER_RAD = math.radians(0.01)  # GUIDED_P's unit, as scenarios.autopilots reads it
+TECS_TIME_CONST_MAX_S = 1000.0  # served when SPD_KI is 0 (no integral)
 # Rows of the snapshot kernel's float and integer outputs (FleetTelemetry fields)
 _F_REL_ALT, _F_YAWSPEED, _F_GROUND, _F_CLIMB, _F_NAV_ROLL, _F_NAV_PITCH, _F_ASPD_ERROR, \
     _F_ROWS = range(8)
@@ -217,6 +220,21 @@ def _commands_kernel(guided: BoolArray, sp_attitude: BoolArray, sp_airspeed: Flo
         out[4, i] = x[X_THROTTLE, i] if math.isnan(sp_throttle[i]) else sp_throttle[i]
 
 
+VELOCITY_FLOWN, VELOCITY_REFUSED, VELOCITY_IGNORED = "flown", "refused", "ignored"
+PARAMS_FSITL, PARAMS_ARDUPLANE = "fsitl", "arduplane"
+_VELOCITY_NOTE = {  # the STATUSTEXT said once per vehicle (at most 50 characters)
+    VELOCITY_REFUSED: "Velocity-only setpoint refused: send att or pos",
+    VELOCITY_IGNORED: "Velocity-only target ignored: send att or slew",
+}
+# PX4 position setpoints (FleetCore.set_position): velocity = tangent + gain x cross-track
+# error (the correction at most the tangent speed: an intercept at 45 deg or less); without
+# a tangent, fly to the point and circle it (the go-to's field) at cruise
+POS_CROSS_TRACK_GAIN = 0.1  # m/s per m of cross-track error
+POS_ALT_GAIN = 0.3  # m/s of climb per m of altitude error
+POS_CLIMB_MAX_MPS = 3.0
+POS_MIN_TANGENT_MPS = 0.5  # below this a setpoint's velocity is no tangent
+
+
 @dataclass(frozen=True)
 class ModeRules:
     """What an autopilot convention demands of a mode change (fdm --autopilot).
@@ -227,14 +245,36 @@ class ModeRules:
     offboard setpoint. None: no condition, setpoints outside GUIDED are rejected.
     failsafe_holds: a lost stream leaves GUIDED for a hold that only a new GUIDED request
     ends (PX4); False: the next setpoint resumes GUIDED by itself.
+    velocity: VELOCITY_FLOWN (fsitl, generic: the Table 2 loops track it), VELOCITY_REFUSED
+    (PX4 fixed wing: rejected, said once by STATUSTEXT, never kept for OFFBOARD entry) or
+    VELOCITY_IGNORED (ArduPlane: counted as rejected, said once, not flown).
+    attitude_lapse_s: ArduPlane's GUIDED. An attitude target older than this lapses; GUIDED
+    without a live one flies the guided hold (course and altitude as at entry or lapse, or
+    the guided-slew targets: GuidedSlew), and there is no setpoint-stream failsafe.
     """
 
     offboard_window_s: float | None = None
     failsafe_holds: bool = False
+    velocity: str = VELOCITY_FLOWN  # what a velocity-only setpoint does (VELOCITY_*)
+    positions: bool = False  # position setpoints flown (PositionInput); else velocity only
+    attitude_lapse_s: float | None = None  # set: no stream failsafe (ArduPlane GUIDED)
+    params: str = PARAMS_FSITL  # the parameter table's names (PARAMS_*)
+    vel_sp: float | None = 1.0  # FSITL_VEL_SP's read-only value; None: no such parameter
 
 
 GENERIC_RULES = ModeRules()
 PX4_RULES = ModeRules(offboard_window_s=0.5, failsafe_holds=True)
+# PX4 fixed-wing OFFBOARD as v1.14-1.16 has it: attitude, and position setpoints (the
+# velocity as the path's tangent); a velocity-only one is refused and is no offboard setpoint
+PX4_FW_RULES = replace(PX4_RULES, velocity=VELOCITY_REFUSED, positions=True, vel_sp=0.0)
+# ArduPlane GUIDED: entered without a setpoint, no stream failsafe (an attitude target lapses
+# after 3 s and the vehicle holds course and altitude, still GUIDED), velocity-only targets
+# ignored, ArduPlane's parameter names, no FSITL_VEL_SP
+ARDUPLANE_RULES = ModeRules(velocity=VELOCITY_IGNORED, attitude_lapse_s=3.0,
+                            params=PARAMS_ARDUPLANE, vel_sp=None)
+# fdm --autopilot NAME: the rules of each profile of scenarios.autopilots
+AUTOPILOT_RULES: Final = {"fsitl": PX4_RULES, "px4": PX4_FW_RULES,
+                          "ardupilot": ARDUPLANE_RULES, "generic": GENERIC_RULES}
 # MISSION: the next point is taken within this horizontal distance of the current one (PX4's
 # fixed-wing acceptance is about the turn radius; the go-to's circle, 80 m, turns onto it)
 MISSION_ACCEPT_M = 80.0
@@ -308,6 +348,34 @@ class FleetControl:
         )
 
 
+@dataclass
+class GuidedTargets:
+    """What some profiles fly in GUIDED and re-aim every period: PX4 position setpoints
+    (FleetCore.set_position) and ArduPlane's guided-slew targets (FleetCore.slew_*), which
+    hold until changed or until GUIDED is entered again. NaN: none."""
+
+    pos_active: BoolArray  # the latest setpoint is a position one
+    pos_ned_m: FloatArray  # (N, 3)
+    pos_tangent_ned_mps: FloatArray  # (N, 3); NaN: no tangent, fly to the point and circle it
+    heading_rad: FloatArray  # CHANGE_HEADING's target
+    heading_cog: BoolArray  # course over ground, not heading
+    bank_rad: FloatArray  # its bank limit: atan(accel / g), at most the roll limit
+    alt_m: FloatArray  # CHANGE_ALTITUDE's target, local up
+    alt_rate_mps: FloatArray  # its slew rate; 0: at once (the hold law's pitch limit)
+    airspeed_mps: FloatArray  # CHANGE_SPEED's target
+    velocity_said: BoolArray  # the velocity refusal's STATUSTEXT has been said
+
+    @classmethod
+    def create(cls, n: int) -> GuidedTargets:
+        return cls(np.zeros(n, dtype=bool), np.zeros((n, 3)), np.full((n, 3), np.nan),
+                   np.full(n, np.nan), np.zeros(n, dtype=bool), np.zeros(n),
+                   np.full(n, np.nan), np.zeros(n), np.full(n, np.nan),
+                   np.zeros(n, dtype=bool))
+
+    def clear_slew(self, i: int) -> None:
+        self.heading_rad[i] = self.alt_m[i] = self.airspeed_mps[i] = math.nan
+
+
 @dataclass(frozen=True)
 class VelocityInput:
     index: int
@@ -319,6 +387,13 @@ class AttitudeInput:
     index: int
     q_wxyz: tuple[float, float, float, float]
     thrust: float | None  # None: thrust ignored, the speed loop keeps the throttle
+
+
+@dataclass(frozen=True)
+class PositionInput:
+    index: int
+    pos_ned_m: tuple[float, float, float]
+    tangent_ned_mps: tuple[float, float, float] | None  # None: fly to the point, circle it
 
 
 @dataclass(frozen=True)
@@ -334,7 +409,21 @@ class ArmInput:
     armed: bool
 
 
-Input = VelocityInput | AttitudeInput | ModeInput | ArmInput
+Input = VelocityInput | AttitudeInput | PositionInput | ModeInput | ArmInput
+Setpoint = VelocityInput | AttitudeInput | PositionInput
+
+
+def _read_only(name: str, value: float) -> ParamSpec:
+    """A parameter that says what the vehicle is: a PARAM_SET on it is rejected (STATUSTEXT,
+    and the PARAM_VALUE of the value in force, as for a value out of bounds)."""
+
+    def get(_i: int) -> float:
+        return value
+
+    def put(_i: int, _value: float) -> None:
+        raise ValueError("read-only")
+
+    return ParamSpec(name, -math.inf, math.inf, get, put)
 
 
 class FleetCore:
@@ -378,8 +467,9 @@ class FleetCore:
         )
         self.act = Actuators(np.zeros(n), np.zeros(n), self.state.throttle.copy())
         self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
+        self.targets = GuidedTargets.create(n)
         # the latest setpoint of each aircraft, replayed on entering GUIDED (ModeRules)
-        self._kept: list[VelocityInput | AttitudeInput | None] = [None] * n
+        self._kept: list[Setpoint | None] = [None] * n
         # set_velocities keeps the fleet's setpoints as one array; a row marked here is the
         # kept setpoint of its aircraft instead of _kept[i] (materialised only on a replay)
         self._kept_v = np.zeros((n, 3))
@@ -387,7 +477,8 @@ class FleetCore:
         self.plans: list[MissionPlan | None] = [None] * n
         # NAV_CONTROLLER_OUTPUT at t = 0 shows the hold commands, not the loops' zero start.
         self.loops.prime(self.state, self._commands())
-        self.params = ParamTable(self._param_specs())
+        specs = self._param_specs()
+        self.params = ParamTable(specs, [p.name for p in specs])
         # the payload is the driver's: MAVLink bytes over UDP, anything in a batch engine
         self.radio: Radio[Any] = Radio(
             radio_edges(sc),
@@ -480,7 +571,63 @@ class FleetCore:
             ParamSpec("FS_TIMEOUT_S", 0.1, 60.0, fs_get, fs_put),
             frame("COLL_RADIUS_M", "collision_radius_m", 0.05, 50.0),
         ]
+        if self.rules.params == PARAMS_ARDUPLANE:
+            specs = self._arduplane_specs(specs, frame)
+        vel_sp = self.rules.vel_sp
+        if vel_sp is not None:
+            specs.append(_read_only(VEL_SP_PARAM, vel_sp))
         return specs
+
+    def _arduplane_specs(self, fsitl: list[ParamSpec],
+                         frame: Callable[..., ParamSpec]) -> list[ParamSpec]:
+        """ArduPlane's names (scenarios.autopilots ARDUPLANE_PARAMS) for the same airframe
+        values and gains, in ArduPlane's units, then fsitl's own loop gains that ArduPlane
+        has no name for. fsitl's pitch limit is symmetric: either PTCH_LIM sets it. GUIDED_P
+        / I / D are the heading -> bank loop's gains in centidegrees of bank per radian
+        (what _from_arduplane turns back into YAW_KP / KI / KD); TECS_TIME_CONST is the speed
+        loop's integral time SPD_KP / SPD_KI (seconds; setting it sets SPD_KI)."""
+        loops = self.loops
+        deg = math.pi / 180.0
+
+        def guided(term: str) -> ParamSpec:
+            def get(_i: int) -> float:
+                return float(getattr(loops.gains.yaw, term)) / _CDEG_PER_RAD
+
+            def put(_i: int, value: float) -> None:
+                setattr(loops.gains.yaw, term, value * _CDEG_PER_RAD)
+
+            return ParamSpec("GUIDED_" + term[1:].upper(), 0.0, 50.0 / _CDEG_PER_RAD, get,
+                             put)
+
+        def pitch_min_get(_i: int) -> float:
+            return -float(loops.airframe.pitch_limit_rad) / deg
+
+        def pitch_min_put(_i: int, value: float) -> None:
+            loops.airframe = replace(loops.airframe, pitch_limit_rad=-value * deg)
+
+        def tecs_get(_i: int) -> float:
+            speed = loops.gains.speed
+            return speed.kp / speed.ki if speed.ki > 0.0 else TECS_TIME_CONST_MAX_S
+
+        def tecs_put(_i: int, value: float) -> None:
+            loops.gains.speed.ki = loops.gains.speed.kp / value
+
+        specs = [
+            frame("AIRSPEED_MIN", "airspeed_min_mps", 5.0, 60.0),
+            frame("AIRSPEED_MAX", "airspeed_max_mps", 5.0, 60.0),
+            frame("AIRSPEED_CRUISE", "airspeed_cruise_mps", 5.0, 60.0),
+            frame("ROLL_LIMIT_DEG", "roll_limit_rad", 5.0, 80.0, deg),
+            frame("PTCH_LIM_MAX_DEG", "pitch_limit_rad", 2.0, 45.0, deg),
+            ParamSpec("PTCH_LIM_MIN_DEG", -45.0, -2.0, pitch_min_get, pitch_min_put),
+            guided("kp"), guided("ki"), guided("kd"),
+            frame("THR_MAX", "throttle_max", 5.0, 100.0, 0.01),
+            frame("THR_MIN", "throttle_min", 0.0, 100.0, 0.01),
+            ParamSpec("TECS_TIME_CONST", 0.1, TECS_TIME_CONST_MAX_S, tecs_get, tecs_put),
+        ]
+        assert tuple(p.name for p in specs) == ARDUPLANE_PARAMS
+        own = {"SPD_KP", "SPD_KI", "SPD_KD", "PTCH_KP", "PTCH_KI", "PTCH_KD", "ROLL_KP",
+               "ROLL_KD", "COLL_RADIUS_M"}
+        return specs + [p for p in fsitl if p.name in own]
 
     # ----- telemetry ----------------------------------------------------------------------
     def snapshot(self) -> tm.FleetTelemetry:
@@ -589,6 +736,12 @@ class FleetCore:
         if mode in (MODE_HOLD, MODE_FAILSAFE, MODE_RTL):
             c.hold_heading_rad[i] = tel.yaw_rad[i]
             c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
+        if mode == MODE_GUIDED and self.rules.attitude_lapse_s is not None:
+            # ArduPlane's GUIDED entry: no target yet, course and altitude held, slew cleared
+            c.hold_heading_rad[i] = tel.yaw_rad[i]
+            c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]
+            self.targets.clear_slew(i)
+            c.sp_attitude[i] = False
         if mode == MODE_GUIDED and old in (MODE_HOLD, MODE_RTL):
             # until the first setpoint arrives, guided keeps the current course and speed
             c.sp_attitude[i] = False
@@ -688,9 +841,11 @@ class FleetCore:
                 plan.index = (plan.index + 1) % n
                 self._aim(i, plan)
 
-    def _fly(self, inp: VelocityInput | AttitudeInput) -> None:
+    def _fly(self, inp: Setpoint) -> None:
         if isinstance(inp, VelocityInput):
             self.set_velocity(inp.index, inp.v_ned_mps)
+        elif isinstance(inp, PositionInput):
+            self.set_position(inp.index, inp.pos_ned_m, inp.tangent_ned_mps)
         else:
             self.set_attitude(inp.index, inp.q_wxyz, inp.thrust)
 
@@ -726,7 +881,7 @@ class FleetCore:
     def reject(self, i: int) -> None:
         self.control.rejected_setpoints[i] += 1
 
-    def _accept(self, i: int, inp: VelocityInput | AttitudeInput) -> bool:
+    def _accept(self, i: int, inp: Setpoint) -> bool:
         """Whether a well-formed setpoint is flown now (see ModeRules for the others)."""
         c = self.control
         mode = int(c.mode[i])
@@ -750,8 +905,24 @@ class FleetCore:
         if not np.isfinite(v).all():
             self.reject(i)
             return False
+        if self.rules.velocity != VELOCITY_FLOWN:
+            self._refuse_velocity(i)
+            return False
         if not self._accept(i, VelocityInput(i, (float(v[0]), float(v[1]), float(v[2])))):
             return False
+        self._steer(i, v)
+        return True
+
+    def _refuse_velocity(self, i: int) -> None:
+        """A velocity-only setpoint on a vehicle that does not fly them (ModeRules.velocity):
+        counted as rejected, said once; never the setpoint OFFBOARD entry needs."""
+        self.reject(i)
+        if not self.targets.velocity_said[i]:
+            self.targets.velocity_said[i] = True
+            self.event(i, M.MAV_SEVERITY_WARNING, _VELOCITY_NOTE[self.rules.velocity])
+
+    def _steer(self, i: int, v: FloatArray) -> None:
+        """Fly ground velocity v (NED) as airspeed, heading and pitch (air-relative)."""
         air = v - self.wind_ned_mps  # the loops track airspeed: make it air-relative
         c = self.control
         horizontal = math.hypot(air[0], air[1])
@@ -761,7 +932,76 @@ class FleetCore:
             c.sp_heading_rad[i] = math.atan2(air[1], air[0])
         # else: a vertical-only (or zero) vector has no heading: keep the last one
         c.sp_pitch_rad[i] = math.atan2(-air[2], horizontal)
+
+    def set_position(self, i: int, pos_ned_m: Sequence[float],
+                     tangent_ned_mps: Sequence[float] | None) -> bool:
+        """A position setpoint (PX4 fixed wing, ModeRules.positions): flown toward the
+        position, the velocity (if any) as the path's tangent, re-aimed every period
+        (_aim_positions: the law at POS_CROSS_TRACK_GAIN)."""
+        p = np.array(pos_ned_m, dtype=np.float64)
+        t = None if tangent_ned_mps is None else np.array(tangent_ned_mps, dtype=np.float64)
+        if not self.rules.positions or not np.isfinite(p).all() or (
+                t is not None and not np.isfinite(t).all()):
+            self.reject(i)
+            return False
+        tangent = None if t is None else (float(t[0]), float(t[1]), float(t[2]))
+        if not self._accept(i, PositionInput(i, (float(p[0]), float(p[1]), float(p[2])),
+                                             tangent)):
+            return False
+        g = self.targets
+        g.pos_active[i] = True
+        g.pos_ned_m[i] = p
+        g.pos_tangent_ned_mps[i] = math.nan if t is None else t
+        self._aim_positions(np.array([i]))
         return True
+
+    def _aim_positions(self, rows: IntArray) -> None:
+        """The velocity each position target asks for now (POS_* law), steered to."""
+        g = self.targets
+        pos = self.state.pos_ned_m[rows]
+        err = g.pos_ned_m[rows] - pos
+        tangent = g.pos_tangent_ned_mps[rows]
+        cruise = self.airframe.airspeed_cruise_mps
+        course = goto_course(pos[:, :2], g.pos_ned_m[rows, :2],
+                             np.full(len(rows), DEFAULT_LOITER_RADIUS_M))
+        for k, i in enumerate(rows.tolist()):
+            t = tangent[k]
+            has_tangent = bool(np.isfinite(t).all()) and math.hypot(t[0], t[1]) >= (
+                POS_MIN_TANGENT_MPS)
+            if has_tangent:
+                speed = math.hypot(t[0], t[1])
+                along = (err[k, 0] * t[0] + err[k, 1] * t[1]) / speed
+                cross = err[k, :2] - along * t[:2] / speed
+                fix = POS_CROSS_TRACK_GAIN * cross
+                n_fix = math.hypot(fix[0], fix[1])
+                if n_fix > speed:
+                    fix *= speed / n_fix
+                north, east, down = t[0] + fix[0], t[1] + fix[1], t[2]
+            else:
+                north, east = cruise * math.cos(course[k]), cruise * math.sin(course[k])
+                down = 0.0
+            down += min(POS_CLIMB_MAX_MPS, max(-POS_CLIMB_MAX_MPS, POS_ALT_GAIN * err[k, 2]))
+            self._steer(i, np.array([north, east, down]))
+
+    # ----- ArduPlane's guided-slew targets (fdm/commands.py guided_slew) ------------------
+    def slew_heading(self, i: int, heading_rad: float, cog: bool, bank_rad: float) -> int:
+        """MAV_CMD_GUIDED_CHANGE_HEADING: turn to heading_rad (course over ground with
+        ``cog``) banking at most bank_rad; held until changed. The turn starts from the
+        heading flown now (ArduPlane resets its heading integrator on each command)."""
+        g = self.targets
+        g.heading_rad[i], g.heading_cog[i], g.bank_rad[i] = heading_rad, cog, bank_rad
+        self.control.hold_heading_rad[i] = self.telemetry.yaw_rad[i]
+        return int(M.MAV_RESULT_ACCEPTED)
+
+    def slew_speed(self, i: int, airspeed_mps: float) -> int:
+        self.targets.airspeed_mps[i] = airspeed_mps
+        return int(M.MAV_RESULT_ACCEPTED)
+
+    def slew_altitude(self, i: int, alt_m: float, rate_mps: float) -> int:
+        """MAV_CMD_GUIDED_CHANGE_ALTITUDE: local altitude (up), reached at rate_mps (0: at
+        once, as fast as the hold law climbs)."""
+        self.targets.alt_m[i], self.targets.alt_rate_mps[i] = alt_m, rate_mps
+        return int(M.MAV_RESULT_ACCEPTED)
 
     def set_velocities(self, v_ned_mps: FloatArray, index: npt.ArrayLike | None = None) -> None:
         """Ground-velocity setpoints of the aircraft ``index`` (distinct; default every
@@ -773,6 +1013,8 @@ class FleetCore:
                 else np.asarray(index, dtype=np.int64).reshape(-1))
         v = np.asarray(v_ned_mps, dtype=np.float64).reshape(rows.size, 3)
         common = (c.mode[rows] == MODE_GUIDED) & np.isfinite(v).all(axis=1)
+        if self.rules.velocity != VELOCITY_FLOWN:
+            common[:] = False  # each refused by set_velocity
         if not common.all():
             for k in np.flatnonzero(~common).tolist():
                 self.set_velocity(int(rows[k]), (float(v[k, 0]), float(v[k, 1]),
@@ -787,7 +1029,7 @@ class FleetCore:
                                self._kept_v, self._kept_in_array, c.sp_time_s, c.sp_attitude,
                                c.sp_airspeed_mps, c.sp_heading_rad, c.sp_pitch_rad)
 
-    def _kept_input(self, i: int) -> VelocityInput | AttitudeInput | None:
+    def _kept_input(self, i: int) -> Setpoint | None:
         if self._kept_in_array[i]:
             v = self._kept_v[i]
             return VelocityInput(i, (float(v[0]), float(v[1]), float(v[2])))
@@ -806,6 +1048,8 @@ class FleetCore:
             return False
         w, x, y, z = q / norm
         c = self.control
+        if self.rules.positions:
+            self.targets.pos_active[i] = False
         c.sp_attitude[i] = True
         c.sp_roll_rad[i] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
         c.sp_pitch_rad[i] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
@@ -819,6 +1063,8 @@ class FleetCore:
                 self.set_velocity(inp.index, inp.v_ned_mps)
             elif isinstance(inp, AttitudeInput):
                 self.set_attitude(inp.index, inp.q_wxyz, inp.thrust)
+            elif isinstance(inp, PositionInput):
+                self.set_position(inp.index, inp.pos_ned_m, inp.tangent_ned_mps)
             elif isinstance(inp, ModeInput):
                 self.request_mode(inp.index, inp.mode)
             else:
@@ -827,7 +1073,15 @@ class FleetCore:
     # ----- stepping -----------------------------------------------------------------------
     def step(self) -> None:
         """One control period: failsafe, commands, loops and physics substeps, time."""
-        self._apply_failsafe()
+        if self.rules.attitude_lapse_s is None:
+            self._apply_failsafe()
+        else:
+            self._guided_hold()
+        if self.rules.positions:
+            g = self.targets
+            rows = np.flatnonzero(g.pos_active & (self.control.mode == MODE_GUIDED))
+            if rows.size:
+                self._aim_positions(rows)
         self._advance_missions()
         self._physics()
         self.t_us += PERIOD_US
@@ -838,6 +1092,42 @@ class FleetCore:
         lost = np.empty(self.n, dtype=np.int64)
         for k in lost[:_lost_kernel(c.mode, c.sp_time_s, t_s, self.fs_timeout_s, lost)].tolist():
             self.set_mode(k, MODE_FAILSAFE, "stream lost")
+
+    def _guided_hold(self) -> None:
+        """ArduPlane's GUIDED (ModeRules.attitude_lapse_s), each period: attitude targets
+        older than the lapse end (the hold starts from the course and altitude flown then);
+        the guided hold's heading and altitude references move toward the guided-slew
+        targets: the heading at the turn rate the bank limit allows, g tan(bank) / V, so the
+        hold law's turn banks about that much; the altitude at its rate, or at once."""
+        c = self.control
+        g = self.targets
+        tel = self.telemetry
+        lapse = self.rules.attitude_lapse_s
+        assert lapse is not None
+        guided = c.mode == MODE_GUIDED
+        for i in np.flatnonzero(guided & c.sp_attitude & (self.t_s - c.sp_time_s > lapse)
+                                ).tolist():
+            c.sp_attitude[i] = False
+            c.hold_heading_rad[i] = tel.yaw_rad[i]
+            c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]
+            self.event(i, M.MAV_SEVERITY_INFO, "Attitude target lapsed: holding course")
+        hold = guided & ~c.sp_attitude
+        dt = CONTROL_PERIOD_S
+        for i in np.flatnonzero(hold & np.isfinite(g.heading_rad)).tolist():
+            target = float(g.heading_rad[i])
+            if g.heading_cog[i]:  # the heading that makes this course: less the wind's crab
+                cog = math.atan2(tel.vel_ned_mps[i, 1], tel.vel_ned_mps[i, 0])
+                target -= float(frames.wrap_pi(cog - float(tel.yaw_rad[i])))
+            rate = GRAVITY_MPS2 * math.tan(float(g.bank_rad[i])) / max(
+                float(tel.airspeed_mps[i]), 1.0)
+            ref = float(c.hold_heading_rad[i])
+            turn = float(frames.wrap_pi(target - ref))
+            c.hold_heading_rad[i] = ref + max(-rate * dt, min(rate * dt, turn))
+        for i in np.flatnonzero(hold & np.isfinite(g.alt_m)).tolist():
+            target, rate = float(g.alt_m[i]), float(g.alt_rate_mps[i])
+            ref = float(c.hold_alt_m[i])
+            c.hold_alt_m[i] = target if rate <= 0.0 else ref + max(
+                -rate * dt, min(rate * dt, target - ref))
 
     def _commands(self) -> Commands:
         c = self.control
@@ -853,6 +1143,13 @@ class FleetCore:
             hold_heading = np.where(going, course, hold_heading)
             speed = clip(c.goto_speed_mps, af.airspeed_min_mps, af.airspeed_max_mps)
             hold_airspeed = np.where(going & ~np.isnan(speed), speed, af.airspeed_cruise_mps)
+        if self.rules.attitude_lapse_s is not None:
+            # ArduPlane's GUIDED without a live attitude target: the hold law (_guided_hold)
+            held = guided & ~c.sp_attitude
+            guided = guided & c.sp_attitude
+            slew = self.targets.airspeed_mps
+            hold_airspeed = np.where(held & ~np.isnan(slew), slew,
+                                     np.broadcast_to(hold_airspeed, (n,)))
         out = np.empty((5, n))
         attitude = np.empty(n, dtype=np.bool_)
         _commands_kernel(guided, c.sp_attitude, c.sp_airspeed_mps, c.sp_pitch_rad,

@@ -7,7 +7,7 @@ its next update). The MAVLink side (PARAM_VALUE packing) lives in fdm/vehicle.py
 Interface:
     ParamSpec(name, min_value, max_value, get, set)  # get(index); set(index, value) may raise
                                                      # ValueError to refuse a value
-    ParamTable(specs)
+    ParamTable(specs, names=PARAM_NAMES)             # the table in ``names``' order
         .count; .names; .index_of(name) -> int | None
         .get(vehicle_index, param_index) -> float
         .set(vehicle_index, name, value) -> SetResult(accepted, value, reason)
@@ -46,15 +46,17 @@ class SetResult:
 
 
 class ParamTable:
-    """Parameters in PARAM_NAMES order; PARAM_VALUE index = position in that order."""
+    """Parameters in ``names``' order (default fsitl's PARAM_NAMES); PARAM_VALUE index =
+    position in that order."""
 
-    def __init__(self, specs: Sequence[ParamSpec]) -> None:
+    def __init__(self, specs: Sequence[ParamSpec], names: Sequence[str] | None = None) -> None:
         by_name = {s.name: s for s in specs}
-        missing = [n for n in PARAM_NAMES if n not in by_name]
-        extra = [s.name for s in specs if s.name not in PARAM_NAMES]
+        order = PARAM_NAMES if names is None else tuple(names)
+        missing = [n for n in order if n not in by_name]
+        extra = [s.name for s in specs if s.name not in order]
         if missing or extra:
             raise ValueError(f"parameter table mismatch: missing {missing}, unknown {extra}")
-        self._specs = tuple(by_name[n] for n in PARAM_NAMES)
+        self._specs = tuple(by_name[n] for n in order)
         self._index = {s.name: k for k, s in enumerate(self._specs)}
         self.changes = 0
 

@@ -50,7 +50,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm import telemetry as tm
 from fdm.airframe import Airframe
 from fdm.clock import Clock
-from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, GENERIC_RULES, PX4_RULES, FleetCore
+from fdm.core import ALT_HOLD_KP, ALT_HOLD_PITCH_MAX_RAD, AUTOPILOT_RULES, FleetCore
 from fdm.inbox import Inbox
 from fdm.linkfaults import LinkFaults
 from fdm.outbox import Outbox
@@ -121,7 +121,7 @@ class Sim:
         encoding = PROFILES[cfg.autopilot].encoding
         self.core = core = FleetCore(sc, gains=cfg.gains, loss=cfg.loss,
                                      latency_ms=cfg.latency_ms, seed=cfg.seed,
-                                     rules=PX4_RULES if encoding.px4 else GENERIC_RULES)
+                                     rules=AUTOPILOT_RULES[cfg.autopilot])
         self.sysids = core.sysids
         self.n = core.n
         self.duration_us = round((cfg.duration_s or sc.duration_s) * 1e6)

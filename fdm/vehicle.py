@@ -60,7 +60,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm import commands
 from fdm import telemetry as tm
 from fdm.auth import Authoriser
-from fdm.core import FleetControl, FleetCore
+from fdm.core import VELOCITY_FLOWN, FleetControl, FleetCore
 from fdm.linkfaults import LinkFaults, UplinkFaults
 from fdm.mission import MissionServer, is_mission_message
 from fdm.streams import STREAM_IDS, STREAM_INDEX, StreamSchedule
@@ -89,6 +89,7 @@ MAX_PEERS = 8  # telemetry fan-out to senders is capped: a flood of spoofed send
 # turn every telemetry packet into hundreds of sends
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
+_IGNORE_POS = 1 | 2 | 4
 _IGNORE_VEL = 8 | 16 | 32
 # forward / right / down, rotated by the heading as PX4 reads them (MAVProxy's `velocity`)
 _BODY_FRAMES = (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD)
@@ -432,8 +433,11 @@ class Vehicle:
     @property
     def plain_setpoints(self) -> bool:
         """Whether fdm/inbox.py may take this vehicle's plain velocity setpoints column-wise:
-        no signing to check, no link faults to delay them."""
-        return not self.auth.signing and self.uplink is None
+        no signing to check, no link faults to delay them, a profile that flies velocity
+        setpoints (and no position ones)."""
+        rules = self.core.rules
+        return (not self.auth.signing and self.uplink is None
+                and rules.velocity == VELOCITY_FLOWN and not rules.positions)
 
     def velocity_arrived(self, link: Link, t_ms: int, sender: tuple[int, int]) -> bool:
         """What _receive and _handle do with an admitted SET_POSITION_TARGET_LOCAL_NED
@@ -502,7 +506,7 @@ class Vehicle:
                                   int(msg.time_boot_ms)):
                 return
             if mtype == "SET_POSITION_TARGET_LOCAL_NED":
-                self._velocity_setpoint(msg)
+                self._position_target(msg)
             else:
                 self._attitude_setpoint(msg)
             return
@@ -551,6 +555,8 @@ class Vehicle:
             self.set_armed(msg.param1 >= 0.5)
         elif cmd in _MODE_COMMANDS:
             result = self._mode_command(cmd, commands.CommandArgs.of(msg))
+        elif cmd in commands.GUIDED_SLEW_COMMANDS and self.ctx.encoding.ardupilot:
+            result = commands.guided_slew(self.core, self.index, cmd, commands.CommandArgs.of(msg))
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not math.isfinite(msg.param2) or not link.set_interval(
                 int(msg.param1), float(msg.param2), t_us
@@ -597,6 +603,8 @@ class Vehicle:
         result = M.MAV_RESULT_UNSUPPORTED
         if cmd in _MODE_COMMANDS:
             result = self._mode_command(cmd, commands.CommandArgs.of(msg))
+        elif cmd in commands.GUIDED_SLEW_COMMANDS and self.ctx.encoding.ardupilot:
+            result = commands.guided_slew(self.core, self.index, cmd, commands.CommandArgs.of(msg))
         link.reply(self._ack(cmd, result, msg), addr)
 
     # ----- mode / arming ------------------------------------------------------------------
@@ -620,8 +628,23 @@ class Vehicle:
         self.core.set_armed(self.index, armed)
 
     # ----- setpoints ----------------------------------------------------------------------
-    def _velocity_setpoint(self, msg: tm.Message) -> None:
+    def _position_target(self, msg: tm.Message) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: a position (with the velocity as its path's
+        tangent) where the profile flies positions (PX4 fixed wing: local NED frame, all of
+        x, y, z), else its velocity (fdm.core ModeRules.velocity says what that does)."""
         frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
+        if self.core.rules.positions and mask & _IGNORE_POS != _IGNORE_POS:
+            if mask & _IGNORE_POS or frame != M.MAV_FRAME_LOCAL_NED:
+                self.core.reject(self.index)
+                return
+            tangent = None if mask & _IGNORE_VEL else (float(msg.vx), float(msg.vy),
+                                                       float(msg.vz))
+            self.core.set_position(self.index, (float(msg.x), float(msg.y), float(msg.z)),
+                                   tangent)
+            return
+        self._velocity_setpoint(msg, frame, mask)
+
+    def _velocity_setpoint(self, msg: tm.Message, frame: int, mask: int) -> None:
         vx, vy = float(msg.vx), float(msg.vy)
         if not velocity_as_sent(frame, mask):
             if mask & _IGNORE_VEL or frame not in _BODY_FRAMES:

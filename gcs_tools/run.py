@@ -503,6 +503,13 @@ def run(args: argparse.Namespace) -> int:
     if args.engine == "mavlink" and too_many is not None:
         print(f"{name}: {too_many}", file=sys.stderr)
         return 2
+    if args.engine == "batch":
+        from batch.engine import batch_refusal
+
+        refusal = batch_refusal(args.autopilot)
+        if refusal is not None:
+            print(refusal, file=sys.stderr)
+            return 2
     if args.engine == "batch" and clock != "lockstep":
         print("--engine batch flies lockstep only (no wall clock to follow): drop "
               "--realtime / --speedup", file=sys.stderr)
