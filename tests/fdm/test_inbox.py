@@ -155,7 +155,7 @@ def _fly(autopilot: str, fleet_inbox: bool, ticks: int) -> tuple[list[Any], list
         sim.close()
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "generic"])
+@pytest.mark.parametrize("autopilot", ["fsitl", "px4", "ardupilot", "generic"])
 @pytest.mark.parametrize("column_wise_from", [0, inbox.COLUMN_WISE_FROM_BYTES])
 def test_fleet_inbox_is_each_vehicle_polling(autopilot: str, column_wise_from: int,
                                              monkeypatch: pytest.MonkeyPatch) -> None:

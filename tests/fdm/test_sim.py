@@ -175,9 +175,9 @@ def test_set_gain_changes_behaviour(fdm: Start) -> None:
     assert max_bank_deg(3.0) > 20.0  # gain restored: the same error banks it hard
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "generic"])
+@pytest.mark.parametrize("autopilot", ["fsitl", "generic"])
 def test_failsafe_and_recovery(fdm: Start, autopilot: str) -> None:
-    """The stream lost: a failsafe hold, CRITICAL. PX4 (default): reported as AUTO / LOITER,
+    """The stream lost: a failsafe hold, CRITICAL. fsitl (default, PX4's conventions): reported as AUTO / LOITER,
     it leaves OFFBOARD, and only a new OFFBOARD request with the stream back ends it;
     generic: still guided (custom_mode FAILSAFE), the next setpoint resumes it."""
     h = fdm("paper_three_drones", "--autopilot", autopilot)
@@ -194,7 +194,7 @@ def test_failsafe_and_recovery(fdm: Start, autopilot: str) -> None:
     assert 0.9 <= delay <= 1.2 + 1e-9, delay  # float sums of 0.05 s ticks
     hb = agent.wait(lambda m: m.get_type() == "HEARTBEAT", 10.0)
     assert mode_of(hb) == MODE_FAILSAFE and hb.system_status == M.MAV_STATE_CRITICAL
-    if autopilot == "px4":
+    if autopilot == "fsitl":
         assert hb.autopilot == M.MAV_AUTOPILOT_PX4 and hb.custom_mode == (3 << 24) | (4 << 16)
     else:
         assert hb.custom_mode == MODE_FAILSAFE
@@ -206,7 +206,7 @@ def test_failsafe_and_recovery(fdm: Start, autopilot: str) -> None:
         msg = agent.wait_type("GLOBAL_POSITION_INT", 3)
         assert abs(msg.relative_alt / 1e3 - alt0) < 3.0
     agent.send(velocity_setpoint(3, msg.time_boot_ms, 12.7, 12.7, 0.0), 3)
-    if autopilot == "px4":
+    if autopilot == "fsitl":
         # the stream alone does not end a PX4 failsafe: the next heartbeat still holds
         hb = agent.wait(lambda m: m.get_type() == "HEARTBEAT", 10.0)
         assert mode_of(hb) == MODE_FAILSAFE

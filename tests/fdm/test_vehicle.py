@@ -10,6 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from scenarios import frames, load_scenario
+from scenarios.autopilots import VEL_SP_PARAM
 from scenarios.links import MODE_GUIDED, MODE_HOLD, PARAM_NAMES
 
 from .conftest import FdmHandle, guided_agent, mode_of, set_guided, velocity_setpoint
@@ -18,16 +19,16 @@ M = mavlink2
 Start = Callable[..., FdmHandle]
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "generic"])
+@pytest.mark.parametrize("autopilot", ["fsitl", "generic"])
 def test_heartbeat_per_vehicle(fdm: Start, autopilot: str) -> None:
-    h = fdm("paper_three_drones", *(["--autopilot", autopilot] if autopilot != "px4" else []))
+    h = fdm("paper_three_drones", *(["--autopilot", autopilot] if autopilot != "fsitl" else []))
     seen: dict[int, object] = {}
     while len(seen) < 3:
         msg = h.gcs.wait_type("HEARTBEAT")
         seen[msg.get_srcSystem()] = msg
         assert msg.get_srcComponent() == 1
         assert msg.type == M.MAV_TYPE_FIXED_WING
-        if autopilot == "px4":  # the default: PX4's AUTO / LOITER (main 4, sub 3)
+        if autopilot == "fsitl":  # the default: PX4's AUTO / LOITER (main 4, sub 3)
             assert msg.autopilot == M.MAV_AUTOPILOT_PX4
             assert msg.custom_mode == (3 << 24) | (4 << 16)
             assert msg.base_mode & M.MAV_MODE_FLAG_AUTO_ENABLED
@@ -88,12 +89,13 @@ def test_param_list_read_set_round_trip(fdm: Start) -> None:
     gcs.wait_type("HEARTBEAT", 1)
     gcs.send(M.MAVLink_param_request_list_message(1, 1), 1)
     got: dict[str, float] = {}
-    while len(got) < len(PARAM_NAMES):
+    names = {*PARAM_NAMES, VEL_SP_PARAM}  # the profile's read-only FSITL_VEL_SP last
+    while len(got) < len(names):
         msg = gcs.wait_type("PARAM_VALUE", 1)
         assert msg.param_type == M.MAV_PARAM_TYPE_REAL32
-        assert msg.param_count == len(PARAM_NAMES)
+        assert msg.param_count == len(names)
         got[msg.param_id] = msg.param_value
-    assert set(got) == set(PARAM_NAMES)
+    assert set(got) == names
     assert math.isclose(got["SPD_KP"], 1.5, rel_tol=1e-6)  # Table 2
     assert math.isclose(got["ASPD_MAX"], 25.0, rel_tol=1e-6)
 
