@@ -24,8 +24,13 @@ The leader's mission download goes through fdm/mission.py's MissionServer as pac
 (its items carry float32 fields); followers' downloads are skipped: a follower never flies
 nor reports its mission, and the server keeps no download state, so they change nothing.
 
+Profiles: it flies the fsitl and generic vehicles (BATCH_PROFILES). px4 and ardupilot
+(position setpoints, refused or ignored velocities, guided-slew commands: fdm/vehicle.py's
+and fdm/core.py's) are refused with one line rather than flown as something they are not.
+
 Interface:
     BatchConfig(scenario, method="improved", output="velocity", duration_s=None)
+    BATCH_PROFILES; batch_refusal(autopilot) -> str | None   # BatchFlight raises ValueError
     BatchFlight(cfg, gcs_sink=None, positions=None)   .core, .controllers
         .run(stop=lambda: False) -> BatchResult
         # gcs_sink(datagram) per vehicle per tick (sysids <= 255: MAVLink); positions.add(...)

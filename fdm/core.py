@@ -27,6 +27,10 @@ Interface:
         .plans[i]: MissionPlan | None     # the mission MISSION flies (set by the MAVLink layer)
         .mission_index(i) -> int | None   # the point MISSION flies to now
     ModeRules, PX4_RULES, GENERIC_RULES   # which mode requests an autopilot convention honours
+    PX4_FW_RULES, ARDUPLANE_RULES; AUTOPILOT_RULES[profile]   # fdm --autopilot's rules
+    PositionInput(index, pos_ned_m, tangent | None); .set_position(i, pos, tangent)  # px4
+    .slew_heading / .slew_speed / .slew_altitude(i, ...)   # ArduPlane's guided-slew targets
+    .targets: GuidedTargets               # position and guided-slew targets (re-aimed)
         .events[i]                        # queued (severity, text) of aircraft i
         .eventful                         # indices queued to since the caller last cleared it
         .relay(payloads_by_sysid) -> [(to_sysid, payload)]   # the radio, once per tick

@@ -91,7 +91,7 @@ class SimConfig:
     signing_key: bytes | None = None  # commands must be MAVLink 2 signed (fdm/auth.py)
     link_faults: LinkFaults | None = None  # on every agent -> vehicle link
     radio: bool = True  # False: agents hear each other elsewhere (MQTT); relay nothing
-    autopilot: str = DEFAULT_AUTOPILOT  # px4 | generic: identity, mode encoding and rules
+    autopilot: str = DEFAULT_AUTOPILOT  # a scenarios.autopilots profile: identity, rules
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,10 @@ its upload re-requests to the uploader; MISSION_CURRENT is streamed like telemet
 Receive path: scenarios/datagrams.py drops and counts what is not MAVLink (a datagram not
 starting with a magic byte goes unparsed, cheap under a flood); with a signing key, only
 admitted messages act (refusals in SYS_STATUS errors_comm, the first one by STATUSTEXT); with
-link faults the agent link's setpoints go through fdm/linkfaults.py first. A setpoint older
+link faults the agent link's setpoints go through fdm/linkfaults.py first. What a setpoint
+does depends on the profile (fdm.core ModeRules): velocity flown, refused or ignored; a
+position flown (px4) or not; ArduPlane's guided-slew commands served (ardupilot) or
+UNSUPPORTED. A setpoint older
 (time_boot_ms) than the last one applied from the same sender is ignored and counted
 (SYS_STATUS errors_count3).
 """

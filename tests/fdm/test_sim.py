@@ -177,8 +177,9 @@ def test_set_gain_changes_behaviour(fdm: Start) -> None:
 
 @pytest.mark.parametrize("autopilot", ["fsitl", "generic"])
 def test_failsafe_and_recovery(fdm: Start, autopilot: str) -> None:
-    """The stream lost: a failsafe hold, CRITICAL. fsitl (default, PX4's conventions): reported as AUTO / LOITER,
-    it leaves OFFBOARD, and only a new OFFBOARD request with the stream back ends it;
+    """The stream lost: a failsafe hold, CRITICAL. fsitl (default, PX4's conventions):
+    reported as AUTO / LOITER, it leaves OFFBOARD, and only a new OFFBOARD request with the
+    stream back ends it;
     generic: still guided (custom_mode FAILSAFE), the next setpoint resumes it."""
     h = fdm("paper_three_drones", "--autopilot", autopilot)
     agent = guided_agent(h, 3)
