@@ -1,1 +1,4 @@
 """agent."""
+
+import scenarios  # noqa: F401 - first: it sets numpy up before numpy loads
+

@@ -7,3 +7,6 @@ compid 1, a GCS and an agent UDP link), params.py (ParamTable bound to live gain
 radio.py (neighbour relay), sim.py (Sim: the control-period loop, realtime / speedup /
 lockstep), cli.py (`fsitl fdm`, `python -m fdm`). Contracts: docs/architecture.md.
 """
+
+import scenarios  # noqa: F401 - first: it sets numpy up before numpy loads
+

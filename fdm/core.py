@@ -562,12 +562,6 @@ class FleetCore:
         def fs_put(_i: int, value: float) -> None:
             self.fs_timeout_s = value
 
-        def vel_sp_get(_i: int) -> float:
-            return 1.0
-
-        def vel_sp_put(_i: int, _value: float) -> None:
-            raise ValueError("read-only: what the vehicle flies, not a setting")
-
         deg = math.pi / 180.0
         specs = [gain(lp, t, 50.0) for lp in ("speed", "pitch", "yaw") for t in ("kp", "ki", "kd")]
         specs += [roll("roll_kp", 20.0), roll("roll_kd", 5.0)]
@@ -580,7 +574,6 @@ class FleetCore:
             frame("THR_MAX", "throttle_max", 0.05, 1.0),
             ParamSpec("FS_TIMEOUT_S", 0.1, 60.0, fs_get, fs_put),
             frame("COLL_RADIUS_M", "collision_radius_m", 0.05, 50.0),
-            ParamSpec("FSITL_VEL_SP", 0.0, 1.0, vel_sp_get, vel_sp_put),
         ]
         if self.rules.params == PARAMS_ARDUPLANE:
             specs = self._arduplane_specs(specs, frame)

@@ -13,6 +13,14 @@ Interface:
 - ``links``: ports, clock, modes and parameter names both ends of a MAVLink link agree on.
 """
 
+import os as _os
+
+# numpy's AVX-512 loops of exp, log, sin... differ from libm's, which numba's kernels call, in
+# the last bit: on an AVX-512 host the engines' bit-for-bit agreement (batch = MAVLink, each
+# compiled kernel = its numpy formula) needs numpy's other loops. It must be set before numpy
+# loads, so every fsitl package imports this one first; a value the user set is kept.
+_os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_SKX AVX512_ICL AVX512_SPR")
+
 from scenarios.loader import (
     DEFAULT_SCENARIO,
     ScenarioError,

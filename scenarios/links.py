@@ -41,7 +41,6 @@ PARAM_NAMES: Final = (
     "ASPD_MIN", "ASPD_MAX", "ASPD_CRUISE",
     "LIM_ROLL_DEG", "LIM_PTCH_DEG", "THR_MAX",
     "FS_TIMEOUT_S", "COLL_RADIUS_M",
-    "FSITL_VEL_SP",  # read-only: 1 where velocity setpoints are flown (scenarios.autopilots)
 )
 
 

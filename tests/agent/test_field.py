@@ -288,9 +288,7 @@ def test_compiled_pair_field_is_the_numpy_formula_bit_for_bit() -> None:
     for p in params:
         got = pair_vectors(diff, w, k, p, own, nbr)
         want = _numpy_pair_vectors(diff, w, k, p, own, nbr)
-        # numpy's exp / log are its own SIMD loops where the CPU has them (AVX-512 here),
-        # numba's are libm's: both within an ulp of the true value, not always the same one
-        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+        np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
         r = np.linalg.norm(diff, axis=1)  # pair_speed broadcasts as numpy does
         np.testing.assert_array_equal(pair_speed(r, k, p),
                                       pair_speed(r[:, None], k[:, None], p)[:, 0])
@@ -301,4 +299,4 @@ def test_compiled_pair_field_is_the_numpy_formula_bit_for_bit() -> None:
             got_sum = pair_corrections(own_pos, nbr_pos, w[:m], k[:m], p, own_id=1, nbr_ids=ids)
             want_sum = _numpy_pair_vectors(own_pos[None, :] - nbr_pos, w[:m], k[:m], p,
                                            np.full(m, 1), ids).sum(axis=0)
-            np.testing.assert_allclose(got_sum, want_sum, rtol=1e-13, atol=1e-15)
+            np.testing.assert_array_equal(got_sum.view(np.int64), want_sum.view(np.int64))
