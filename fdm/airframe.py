@@ -14,7 +14,7 @@ small-UAV autopilot values (ArduPlane / PX4 defaults where cited) chosen for thi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -123,3 +123,19 @@ def stall_speed_mps(airframe: Airframe = DEFAULT_AIRFRAME, load_factor: float = 
     """Speed at which C_L max just carries load_factor x weight."""
     q_needed = load_factor * airframe.weight_n / (airframe.wing_area_m2 * airframe.cl_max)
     return math.sqrt(2.0 * q_needed / airframe.air_density_kgpm3)
+
+
+# Fitted to ArduPlane SITL's built-in plane model (`--model plane`, plane.parm) by `fsitl
+# airframe-check` (docs/airframe-vs-arduplane.md); placeholder until fitted.
+ARDUPLANE_AIRFRAME = replace(DEFAULT_AIRFRAME, airspeed_cruise_mps=22.0)
+
+# The shipped airframes a scenario names (vehicle.airframe)
+AIRFRAMES: dict[str, Airframe] = {"default": DEFAULT_AIRFRAME, "arduplane": ARDUPLANE_AIRFRAME}
+
+
+def airframe_named(name: str) -> Airframe:
+    """A shipped airframe by its scenario name; ValueError naming the known ones."""
+    try:
+        return AIRFRAMES[name]
+    except KeyError:
+        raise ValueError(f"unknown airframe {name!r}: one of {', '.join(AIRFRAMES)}") from None

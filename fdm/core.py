@@ -49,7 +49,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm import streams
 from fdm import telemetry as tm
-from fdm.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from fdm.airframe import GRAVITY_MPS2, Airframe, airframe_named
 from fdm.goto import DEFAULT_LOITER_RADIUS_M, goto_course
 from fdm.loops import TABLE2_GAINS, TUNED_GAINS, Commands, InnerLoops, compile_kernels
 from fdm.model import (
@@ -364,7 +364,7 @@ class FleetCore:
         self.home = sc.home
         self.t_us = 0
         cruise = float(sc.cruise_speed_mps)
-        af = DEFAULT_AIRFRAME
+        af = airframe_named(sc.vehicle.airframe)
         if af.airspeed_min_mps <= cruise <= af.airspeed_max_mps:
             af = replace(af, airspeed_cruise_mps=cruise)
         gain_set = gains or sc.vehicle.gains

@@ -45,9 +45,10 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as apm
 
@@ -108,6 +109,9 @@ class _Fleet:
     parse: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None))
     relayed: int = 0
     statustext: list[str] = field(default_factory=list)
+    streams_hz: dict[int, float] = field(default_factory=lambda: dict(GCS_STREAM_HZ))
+    # called with every message of a vehicle (fsitl airframe-check records them)
+    listener: Callable[[_Vehicle, Any], None] | None = None
 
     def send(self, v: _Vehicle, msg: apm.MAVLink_message) -> None:
         if v.addr is not None:
@@ -142,11 +146,13 @@ class _Fleet:
         if v is None or msg.get_srcComponent() != 1:
             return
         v.addr = addr
+        if self.listener is not None:
+            self.listener(v, msg)
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             v.mode, v.armed = msg.custom_mode, bool(msg.base_mode & apm.MAV_MODE_FLAG_SAFETY_ARMED)
             if not v.streams_asked:
-                for msg_id, hz in GCS_STREAM_HZ.items():
+                for msg_id, hz in self.streams_hz.items():
                     self.command(v, apm.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
                 v.streams_asked = True
         elif kind == "STATUSTEXT":
@@ -277,8 +283,9 @@ def fly_ardupilot(cfg: RunConfig, binary: Path, defaults: Path | None) -> RunRes
 
 
 def _take_off(fleet: _Fleet, procs: dict[str, subprocess.Popen[bytes]],
-              result: RunResult) -> None:
-    """TAKEOFF and arm every instance, then GUIDED for all once all have climbed."""
+              result: RunResult, alt_m: float = TAKEOFF_ALT_M) -> None:
+    """TAKEOFF and arm every instance, then GUIDED for all once all have climbed to
+    ``alt_m`` (the instances' TKOFF_ALT)."""
     vehicles = fleet.vehicles
     last_try = -math.inf
     while True:
@@ -290,12 +297,12 @@ def _take_off(fleet: _Fleet, procs: dict[str, subprocess.Popen[bytes]],
             return
         if vehicles and min(v.t_ms for v in vehicles.values()) > TAKEOFF_TIMEOUT_SIM_S * 1e3:
             late = [f"arduplane{s}" for s, v in vehicles.items()
-                    if v.rel_alt_m < TAKEOFF_ALT_M - HANDOVER_BELOW_M]
+                    if v.rel_alt_m < alt_m - HANDOVER_BELOW_M]
             result.failed.extend(late)
-            result.reasons.update({n: f"not at {TAKEOFF_ALT_M:g} m within "
+            result.reasons.update({n: f"not at {alt_m:g} m within "
                                       f"{TAKEOFF_TIMEOUT_SIM_S:g} s" for n in late})
             return
-        if all(v.armed and v.rel_alt_m >= TAKEOFF_ALT_M - HANDOVER_BELOW_M
+        if all(v.armed and v.rel_alt_m >= alt_m - HANDOVER_BELOW_M
                for v in vehicles.values()):
             break
         now = time.monotonic()

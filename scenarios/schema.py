@@ -125,9 +125,11 @@ class Mission(_Model):
 
 
 class Vehicle(_Model):
-    """The simulated autopilot's inner-loop gain set: the article's Table 2 or the tuned set."""
+    """The simulated autopilot's inner-loop gain set (the article's Table 2 or the tuned set)
+    and airframe (fsitl's default, Zagi-based, or the one fitted to ArduPlane SITL's plane)."""
 
     gains: Literal["table2", "tuned"] = "table2"
+    airframe: Literal["default", "arduplane"] = "default"
 
 
 class Velocity(_Model):
