@@ -42,7 +42,8 @@ from fdm.airframe import GRAVITY_MPS2
 FloatArray = NDArray[np.float64]
 
 CHECK_ALT_M = 150.0  # ArduPlane's take-off climb: room for the descents at low throttle
-SAMPLE_DT_S = 0.02  # the common grid (ArduPlane's ATTITUDE is asked at 50 Hz)
+SAMPLE_DT_S = 0.02  # the common grid
+STREAM_HZ = 25.0  # ArduPlane's ATTITUDE, VFR_HUD, GLOBAL_POSITION_INT
 ARDUPLANE_TRIM_THROTTLE = 0.5  # plane.parm TRIM_THROTTLE 50 (at AIRSPEED_CRUISE 22)
 ARDUPLANE_SPEEDUP = 5.0
 STEADY_S = 2.0  # a phase's steady value: the mean over its last seconds
@@ -322,19 +323,23 @@ class _Recorder:
     hud: list[tuple[int, float, float, float]] = field(default_factory=list)
     gpi: list[tuple[int, float, float, float]] = field(default_factory=list)
     last_ms: int = 0
+    sent_ms: int = -1
 
     def __call__(self, _v: object, msg: Any) -> None:
         kind = msg.get_type()
-        if kind == "ATTITUDE":
+        if kind in ("ATTITUDE", "GLOBAL_POSITION_INT"):
             self.last_ms = msg.time_boot_ms
-            if self.t0_ms is None:
-                return
-            self.att.append((msg.time_boot_ms, msg.roll, msg.pitch))
-            t = (msg.time_boot_ms - self.t0_ms) / 1e3
-            self.send_target(msg.time_boot_ms, *setpoint_at(self.seq, t,
+            if self.t0_ms is not None and self.last_ms > self.sent_ms:
+                # a target for each new vehicle time heard (ATTITUDE and GLOBAL_POSITION_INT
+                # come at 25 Hz each, not in step)
+                t = (self.last_ms - self.t0_ms) / 1e3
+                self.send_target(self.last_ms, *setpoint_at(self.seq, t,
                                                             ARDUPLANE_TRIM_THROTTLE))
-        elif self.t0_ms is None:
+                self.sent_ms = self.last_ms
+        if self.t0_ms is None:
             return
+        if kind == "ATTITUDE":
+            self.att.append((msg.time_boot_ms, msg.roll, msg.pitch))
         elif kind == "VFR_HUD":  # no time of its own: the latest ATTITUDE's
             self.hud.append((self.last_ms, msg.airspeed, msg.climb, msg.throttle / 100.0))
         elif kind == "GLOBAL_POSITION_INT":
@@ -382,8 +387,10 @@ def fly_arduplane(seq: tuple[Phase, ...], binary: Path, defaults: Path | None,
     procs = {"arduplane1": proc}
     vehicle = ap._Vehicle(1, proc)
     fleet = ap._Fleet({1: vehicle}, sock, speedup, {1: 0}, {})
-    fleet.streams_hz = {apm.MAVLINK_MSG_ID_ATTITUDE: 50.0, apm.MAVLINK_MSG_ID_VFR_HUD: 25.0,
-                        apm.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 25.0}
+    # 25 Hz: ArduPlane's 50 Hz main loop did not send ATTITUDE at an asked 50 Hz (1 Hz came)
+    fleet.streams_hz = {apm.MAVLINK_MSG_ID_ATTITUDE: STREAM_HZ,
+                        apm.MAVLINK_MSG_ID_VFR_HUD: STREAM_HZ,
+                        apm.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: STREAM_HZ}
 
     def send_target(t_ms: int, roll: float, pitch: float, thr: float) -> None:
         from agent.link import euler_to_quaternion
