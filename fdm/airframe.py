@@ -64,6 +64,9 @@ class Airframe:
     flight_path_tau_s: float = 0.5
     # Small brushless motor + prop spin-up: ~0.1 s.
     motor_tau_s: float = 0.1
+    # Turn rate over g tan(phi) / V at a bank: 1 is the coordinated turn; an airframe flown
+    # uncoordinated (ArduPlane SITL's plane with no rudder demand) turns slower at a bank.
+    turn_rate_factor: float = 1.0
     # Beard & McLain app. E: rho = 1.2682 kg/m^3.
     air_density_kgpm3: float = 1.2682
     gravity_mps2: float = GRAVITY_MPS2
@@ -76,6 +79,7 @@ class Airframe:
             "roll_rate_tau_s": self.roll_rate_tau_s, "pitch_rate_tau_s": self.pitch_rate_tau_s,
             "flight_path_tau_s": self.flight_path_tau_s, "motor_tau_s": self.motor_tau_s,
             "air_density_kgpm3": self.air_density_kgpm3,
+            "turn_rate_factor": self.turn_rate_factor,
         }
         for name, value in positive.items():
             if not value > 0.0:
@@ -125,9 +129,26 @@ def stall_speed_mps(airframe: Airframe = DEFAULT_AIRFRAME, load_factor: float = 
     return math.sqrt(2.0 * q_needed / airframe.air_density_kgpm3)
 
 
-# Fitted to ArduPlane SITL's built-in plane model (`--model plane`, plane.parm) by `fsitl
-# airframe-check` (docs/airframe-vs-arduplane.md); placeholder until fitted.
-ARDUPLANE_AIRFRAME = replace(DEFAULT_AIRFRAME, airspeed_cruise_mps=22.0)
+# ArduPlane SITL's built-in plane (`--model plane`, plane.parm) as fsitl models it: its
+# geometry (SIM_Plane: 2 kg, S 0.45 m^2, b 1.88 m) and plane.parm's limits; drag, thrust,
+# rate lags and turn factor fitted by gcs_tools.airframe_check.fit_airframe to its measured
+# responses under attitude targets (docs/airframe-vs-arduplane.md), rounded.
+ARDUPLANE_AIRFRAME = replace(
+    DEFAULT_AIRFRAME,
+    mass_kg=2.0, wing_area_m2=0.45, span_m=1.88,
+    cl_max=1.2,  # stall 7.6 m/s at 1 g: AIRSPEED_MIN 10 keeps a 1.3 margin
+    # level 21.4 m/s at 50 % throttle (ArduPlane: 21.4), 17.0 at 30 % (16.4), 25.9 at 80 %
+    # (27.5): the three-point least-squares fit
+    cd0=0.0217, thrust_max_n=9.40, prop_zero_thrust_speed_mps=59.3,
+    airspeed_min_mps=10.0, airspeed_cruise_mps=22.0, airspeed_max_mps=30.0,
+    roll_limit_rad=math.radians(65.0),  # ROLL_LIMIT_DEG 65
+    pitch_limit_rad=math.radians(20.0),  # PTCH_LIM_MIN_DEG -20 (MAX 25: one limit here)
+    # the 0 -> 20 deg roll step under Table 2 gains: tau 0.39 s, 18 % overshoot, as ArduPlane
+    roll_rate_tau_s=0.339, roll_rate_max_rps=4.96,
+    # as fast as the fit's bounds allow: Table 2's pitch PID stays slower than ArduPlane
+    pitch_rate_tau_s=0.05, pitch_rate_max_rps=6.0,
+    turn_rate_factor=0.724,  # ArduPlane's turns at 20 / 30 / 40 deg: 0.71-0.73 of coordinated
+)
 
 # The shipped airframes a scenario names (vehicle.airframe)
 AIRFRAMES: dict[str, Airframe] = {"default": DEFAULT_AIRFRAME, "arduplane": ARDUPLANE_AIRFRAME}

@@ -255,6 +255,8 @@ def loops_fleet(x: FloatArray, tg: FloatArray, mem: FloatArray, has_prev: BoolAr
         act[A_THROTTLE, i] = throttle
 
 
+# fly_fleet compiles fdm.model.step_fleet into itself: numba's cache of it is keyed by this
+# file alone, so a change to step_fleet needs this file touched (or the cache cleared)
 @jit
 def fly_fleet(x: FloatArray, pos: FloatArray, tg: FloatArray, mem: FloatArray,
               has_prev: BoolArray, gains: FloatArray, wrap: BoolArray, roll_pd: FloatArray,

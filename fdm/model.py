@@ -17,7 +17,7 @@ Equations (NED, wind constant):
     gamma' = (theta - gamma) / tau_gamma * (V / V_c)  - stall sink when V < V_stall(n)
     q'     = -a_q q + b_q elevator      theta' = q       (a ~ V, b ~ V^2: damping / dyn. pressure)
     p'     = -a_p p + b_p aileron       phi'   = p
-    psi'   = g tan(phi) / V                              (coordinated turn)
+    psi'   = k_turn g tan(phi) / V                       (k_turn 1: coordinated turn)
     thr'   = (thr_cmd - thr) / tau_motor
     x'     = V [cos gamma cos psi, cos gamma sin psi, -sin gamma] + wind
 Bank and pitch are held inside the airframe limits (the rate is zeroed at a limit), actuator
@@ -238,7 +238,7 @@ def initial_state(
 (_C_CRUISE, _C_A0P, _C_A0Q, _C_B0P, _C_B0Q, _C_THR_MIN, _C_THR_MAX, _C_MOTOR_E,
  _C_MOTOR_1ME, _C_MOTOR_TAU, _C_MOTOR_INV_TAU, _C_ROLL_LIM, _C_PITCH_LIM, _C_FP_TAU,
  _C_STALL_1G, _C_G, _C_PROP_ZERO, _C_THRUST_MAX, _C_HALF_RHO, _C_WING_AREA, _C_WEIGHT, _C_CD0,
- _C_K_INDUCED, _C_MASS, _C_DT, _C_SIZE) = range(26)
+ _C_K_INDUCED, _C_MASS, _C_DT, _C_TURN, _C_SIZE) = range(27)
 # Rows of the packed scalar state x (9, N) the kernels read and write (pos_ned_m apart, (N, 3))
 (X_AIRSPEED, X_FLIGHT_PATH, X_HEADING, X_ROLL, X_ROLL_RATE, X_PITCH, X_PITCH_RATE,
  X_THROTTLE, X_ENERGY, X_ROWS) = range(10)
@@ -266,6 +266,7 @@ def _constants_of(af: Airframe, dt_s: float) -> FloatArray:
     c[_C_WING_AREA], c[_C_WEIGHT] = af.wing_area_m2, af.weight_n
     c[_C_CD0], c[_C_K_INDUCED], c[_C_MASS] = af.cd0, af.k_induced, af.mass_kg
     c[_C_DT] = dt_s
+    c[_C_TURN] = af.turn_rate_factor
     c.flags.writeable = False
     return c
 
@@ -433,7 +434,8 @@ def step_fleet(c: FloatArray, pos: FloatArray, x: FloatArray, act: FloatArray,
         v_dot = (thrust - drag) / c[_C_MASS] - c[_C_G] * sin_gamma
         v1 = maximum(v0 + v_dot * dt, _MIN_AIRSPEED_MPS)
 
-        psi = wrap_pi_scalar(x[X_HEADING, i] + c[_C_G] * math.tan(phi) / v1 * dt)
+        # turn_rate_factor 1 (a coordinated turn) leaves the product g exactly
+        psi = wrap_pi_scalar(x[X_HEADING, i] + (c[_C_TURN] * c[_C_G]) * math.tan(phi) / v1 * dt)
 
         # velocity_ned_mps of the new state, plus wind, times dt
         w = wind[i if wind.shape[0] > 1 else 0]

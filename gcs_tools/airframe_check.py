@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fdm.airframe import GRAVITY_MPS2
+from fdm.airframe import GRAVITY_MPS2, Airframe
 
 FloatArray = NDArray[np.float64]
 
@@ -215,10 +215,13 @@ def measure(resp: Response, seq: tuple[Phase, ...]) -> dict[str, float]:
     if "pitch+5" in by_name:
         t0, ph = by_name["pitch+5"]
         m = _window(resp, t0 + ph.duration_s - STEADY_S, t0 + ph.duration_s)
+        before = _window(resp, t0 - STEADY_S, t0)
         climb, v = _mean(resp.climb_mps, m), _mean(resp.airspeed_mps, m)
+        d_pitch = _mean(resp.pitch_rad, m) - _mean(resp.pitch_rad, before)
         out["pitch 5 deg: climb_mps"] = climb
-        out["pitch 5 deg: climb / (V sin(theta))"] = climb / (v * math.sin(
-            _mean(resp.pitch_rad, m)))
+        # the climb the pitch change bought, against the flight path following the pitch
+        out["pitch 5 deg: d(climb) / (V sin(d pitch))"] = (
+            (climb - _mean(resp.climb_mps, before)) / (v * math.sin(d_pitch)))
         out["pitch 5 deg: airspeed_mps"] = v
     for name in ("trim", "thr50", "thr80", "thr30"):
         if name not in by_name:
@@ -276,14 +279,22 @@ def _check_scenario(airframe_name: str) -> Any:
     }, "airframe-check")
 
 
-def fly_fsitl(seq: tuple[Phase, ...], airframe_name: str = "default") -> Response:
-    """The sequence through fsitl's FleetCore: one vehicle, GUIDED, attitude targets."""
+def fly_fsitl(seq: tuple[Phase, ...], airframe_name: str = "default",
+              airframe: Airframe | None = None) -> Response:
+    """The sequence through fsitl's FleetCore: one vehicle, GUIDED, attitude targets
+    (``airframe``: fly that one instead of the named one, started trimmed; the fit's)."""
     from agent.link import euler_to_quaternion
     from fdm.core import FleetCore
-    from fdm.model import trim_throttle
+    from fdm.model import Actuators, initial_state, trim_throttle
     from scenarios.links import MODE_GUIDED
 
     core = FleetCore(_check_scenario(airframe_name))
+    if airframe is not None:
+        core.loops.airframe = airframe
+        st = core.state
+        core.state = initial_state(st.pos_ned_m, st.heading_rad, airframe.airspeed_cruise_mps,
+                                   airframe)
+        core.act = Actuators(np.zeros(1), np.zeros(1), core.state.throttle.copy())
     trim = float(trim_throttle(core.airframe.airspeed_cruise_mps, core.airframe))
     core.request_mode(0, MODE_GUIDED)
     rows: list[tuple[float, ...]] = []
@@ -418,6 +429,80 @@ def fly_arduplane(seq: tuple[Phase, ...], binary: Path, defaults: Path | None,
         sock.close()
         (workdir / "statustext.log").write_text("\n".join(fleet.statustext) + "\n")
     return rec.response()
+
+
+# ----- the fit (how ARDUPLANE_AIRFRAME's numbers were found) -----------------------------
+
+# ArduPlane SITL's plane (libraries/SITL/SIM_Plane: mass 2 kg, the last_letter wing's
+# S 0.45 m^2, b 1.88 m) with plane.parm's airspeeds; the rest is fitted to its responses
+ARDUPLANE_GEOMETRY = {"mass_kg": 2.0, "wing_area_m2": 0.45, "span_m": 1.88,
+                      "airspeed_min_mps": 10.0, "airspeed_cruise_mps": 22.0,
+                      "airspeed_max_mps": 30.0}
+
+
+def level_speed_mps(throttle: float, af: Airframe) -> float:
+    """fsitl's steady level, wings-level airspeed at ``throttle`` (thrust = drag)."""
+    from scipy.optimize import brentq
+
+    from fdm.model import airspeed_rate_mps2
+
+    def rate(v: float) -> float:
+        return float(airspeed_rate_mps2(throttle, v, 0.0, 0.0, af))
+
+    hi = af.prop_zero_thrust_speed_mps * 0.999
+    return float(brentq(rate, 5.0, hi)) if rate(5.0) > 0 > rate(hi) else math.nan
+
+
+def fit_airframe(ap: dict[str, float], base: Airframe) -> Airframe:
+    """``base`` with its drag, thrust and rate-loop numbers fitted to ArduPlane's figures
+    ``ap`` (measure's keys): level speed at 30 / 50 / 80 % throttle (cd0, thrust_max_n,
+    prop_zero_thrust_speed_mps), then roll and pitch 0 -> step tau and overshoot (the rate
+    lags' tau and maximum rate, under the scenario's default Table 2 gains)."""
+    from dataclasses import replace
+
+    from scipy.optimize import least_squares, minimize
+
+    points = [(u / 100.0, ap[f"throttle {u} %: airspeed_mps"]) for u in (30, 50, 80)]
+
+    def speed_err(x: FloatArray) -> FloatArray:
+        af = replace(base, cd0=float(x[0]), thrust_max_n=float(x[1]),
+                     prop_zero_thrust_speed_mps=float(x[2]))
+        return np.array([level_speed_mps(u, af) / v - 1.0 for u, v in points])
+
+    x = least_squares(lambda x: np.nan_to_num(speed_err(x), nan=1.0),
+                      [base.cd0, base.thrust_max_n, base.prop_zero_thrust_speed_mps],
+                      bounds=([0.005, 1.0, 20.0], [0.2, 60.0, 120.0])).x
+    af = replace(base, cd0=float(x[0]), thrust_max_n=float(x[1]),
+                 prop_zero_thrust_speed_mps=float(x[2]))
+
+    def step_fit(axis: str, target_deg: float, af: Airframe) -> Airframe:
+        seq = (Phase("trim", 2.0), Phase(f"{axis}+{target_deg:g}", 4.0,
+                                          **{f"{axis}_deg": target_deg}))
+        key = f"{axis} 0->{target_deg:g} deg"
+        tau_a, os_a = ap[f"{key}: tau_s"], ap[f"{key}: overshoot_pct"]
+
+        def make(y: FloatArray) -> Airframe:
+            # held to physical ranges: a free fit of the pitch pair ran to a pure integrator
+            return replace(af, **{
+                f"{axis}_rate_tau_s": min(max(float(math.exp(y[0])), 0.05), 1.0),
+                f"{axis}_rate_max_rps": min(max(float(math.exp(y[1])), 0.3), 6.0)})
+
+        def cost(y: FloatArray) -> float:
+            m = measure(fly_fsitl(seq, airframe=make(y)), seq)
+            tau, os = m.get(f"{key}: tau_s", math.nan), m.get(f"{key}: overshoot_pct", math.nan)
+            if not (math.isfinite(tau) and math.isfinite(os)):
+                return 1e3
+            return ((tau - tau_a) / tau_a) ** 2 + ((os - os_a) / max(os_a, 5.0)) ** 2 * 0.25
+
+        y0 = np.log([getattr(af, f"{axis}_rate_tau_s"), getattr(af, f"{axis}_rate_max_rps")])
+        res = minimize(cost, y0, method="Nelder-Mead",
+                       options={"xatol": 0.01, "fatol": 1e-5, "maxiter": 120})
+        return make(res.x)
+
+    af = step_fit("roll", 20.0, af)
+    af = step_fit("pitch", 5.0, af)
+    turns = [v for k, v in ap.items() if k.endswith("rate / (g tan(phi)/V)")]
+    return replace(af, turn_rate_factor=float(np.mean(turns)))
 
 
 # ----- output ----------------------------------------------------------------------------
