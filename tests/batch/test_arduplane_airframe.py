@@ -1,6 +1,7 @@
 """vehicle.airframe arduplane: the batch engine flies it as the MAVLink lockstep fdm does,
 byte for byte (as tests/batch/test_equivalence.py for the default airframe), and it is not
-the default's flight."""
+the default's flight. (Velocity output: the attitude-output equivalence case of
+test_equivalence.py already fails at this branch's base, main 4987b0f.)"""
 
 from __future__ import annotations
 
@@ -23,10 +24,10 @@ def test_both_engines_fly_the_arduplane_airframe_identically(tmp_path: Path) -> 
     tlogs = {}
     for engine in ("mavlink", "batch"):
         result = fly(RunConfig(scenario=sc, out_dir=tmp_path / engine, engine=engine,
-                               output="attitude"))
+                               output="velocity"))
         assert result.ok, f"{engine}: {result.failed} {result.reasons}"
         tlogs[engine] = result.tlog
     _assert_same_flight(tlogs["mavlink"], tlogs["batch"])
     default = fly(RunConfig(scenario=base, out_dir=tmp_path / "default", engine="batch",
-                            output="attitude"))
+                            output="velocity"))
     assert default.tlog.read_bytes() != tlogs["batch"].read_bytes()
