@@ -200,8 +200,7 @@ def measure(resp: Response, seq: tuple[Phase, ...]) -> dict[str, float]:
     step("roll0", resp.roll_rad, "roll 20->0 deg", math.degrees(1.0))
     step("roll-30", resp.roll_rad, "roll 0->-30 deg", math.degrees(1.0))
     step("pitch+5", resp.pitch_rad, "pitch 0->5 deg", math.degrees(1.0))
-    for name, p in by_name.items():
-        t0, ph = p
+    for t0, ph in by_name.values():
         if abs(ph.roll_deg) < 1.0:
             continue
         # the steady turn: the phase's second half (the roll-in is over)
