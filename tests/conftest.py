@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import pytest
 
+import scenarios  # noqa: F401 - before any test module loads numpy (scenarios/__init__.py)
 from tests.mosquitto import MOSQUITTO, Mosquitto
 
 if TYPE_CHECKING:
