@@ -22,16 +22,18 @@ or any `arduplane` binary, built with its internal physics, ``--model plane``):
   the wall clock: what happens to all at one wall moment happens to each in the same state.
   The agents wait for that (they never arm or switch an ArduPilot vehicle;
   ``scenarios.autopilots``), then fly.
+- **One fleet clock.** The instances' clocks start apart (each boots on its own, 0.2 s of
+  wall time apart is 0.8 s at speedup 4; ArduPilot SITL's unix time moves with its boot
+  time, so it is no common clock either). The fleet clock is drone 1's: each vehicle's
+  offset to it is measured at each of its positions (drone 1's latest time moved on by the
+  wall time since, at the speedup) and smoothed over ~20 positions.
 - **The radio.** Each vehicle's GLOBAL_POSITION_INT, heard on the ground-station link, goes
-  to the agents that hear it (the scenario's topology), as fsitl's fdm relays them. The
-  instances' clocks start apart (each boots on its own; ArduPilot SITL's unix time moves
-  with its boot time, so it is no common clock either), so the sample is dated in the
-  receiver's clock: the receiver's latest time_boot_ms, moved on by the wall time since it
-  came at the speedup. (A global model, each clock's lead over speedup x wall time from its
-  least-delayed packet, was tried first: its errors between vehicles were ~150 ms, 3 m of
-  slot at 19 m/s; the receiver's own latest packet shares most of the sender's delay.)
-- **The tlog** is the ground-station link from the hand-over on: the report's times then
-  start where the formation begins to fly, and its metrics are fsitl's own.
+  to the agents that hear it (the scenario's topology), as fsitl's fdm relays them, dated in
+  the receiver's clock through the fleet clock.
+- **The tlogs.** ``flight.tlog`` is the ground-station link from the hand-over on, its
+  time_boot_ms in the fleet clock (else the report would read drones 0.8 s apart in time as
+  15 m apart in space), so the report's metrics are fsitl's own and start where the
+  formation begins to fly; ``ardupilot/raw.tlog`` holds ArduPlane's bytes as they came.
 
 The instances run at ``--speedup K`` on their synthetic clock (ArduPlane SITL has no lockstep
 with outside programs): the agents keep up on vehicle time, which is what they steer by.
@@ -75,6 +77,7 @@ GCS_STREAM_HZ = {apm.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0 / CONTROL_PERIOD_S,
                  apm.MAVLINK_MSG_ID_ATTITUDE: 10.0, apm.MAVLINK_MSG_ID_VFR_HUD: 10.0,
                  apm.MAVLINK_MSG_ID_SYS_STATUS: 1.0}
 GCS_SYSID = 255  # the ground station's sysid, as MAVProxy's
+CLOCK_SMOOTHING = 0.05  # per position: a vehicle's clock offset averaged over ~20 of them
 PREARM_CHECK_BIT = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: ArduPilot's pre-arm checks pass
 
 
@@ -100,6 +103,7 @@ class _Vehicle:
     rel_alt_m: float = 0.0
     t_ms: int = 0
     heard_wall_s: float = -math.inf  # when its latest GLOBAL_POSITION_INT came
+    offset_ms: float | None = None  # fleet clock - its clock (``_Fleet.clock``), smoothed
     streaming: bool = False  # its GLOBAL_POSITION_INT comes at the rate asked
     prearm_ok: bool = False  # SYS_STATUS says its pre-arm checks pass
 
@@ -112,6 +116,7 @@ class _Fleet:
     agent_ports: dict[int, int]
     hears: dict[int, frozenset[int]]  # receiver -> the senders it hears
     recorder: TlogRecorder | None = None
+    raw_recorder: TlogRecorder | None = None  # ArduPlane's own bytes, its own clocks
     mav: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None, GCS_SYSID, 190))
     parse: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None))
     relayed: int = 0
@@ -139,14 +144,16 @@ class _Fleet:
                 data, addr = self.sock.recvfrom(65535)
             except BlockingIOError:
                 break
-            if self.recorder is not None:
-                self.recorder.datagram(data)
+            if self.raw_recorder is not None:
+                self.raw_recorder.datagram(data)
             try:
                 msgs = self.parse.parse_buffer(data) or []
             except Exception:
                 continue
             for msg in msgs:
                 self._heard(msg, addr)
+            if self.recorder is not None:
+                self.recorder.datagram(self._in_fleet_clock(msgs))
 
     def _heard(self, msg: apm.MAVLink_message, addr: tuple[str, int]) -> None:
         v = self.vehicles.get(msg.get_srcSystem())
@@ -171,20 +178,49 @@ class _Fleet:
             v.streaming |= 0 < msg.time_boot_ms - v.t_ms <= 2e3 * CONTROL_PERIOD_S
             v.t_ms, v.rel_alt_m = msg.time_boot_ms, msg.relative_alt * 1e-3
             v.heard_wall_s = time.monotonic()
+            self._clock(v)
             self._relay(v, msg)
+
+    def _clock(self, v: _Vehicle) -> None:
+        """The fleet clock is the lowest sysid's; a vehicle's offset to it is measured at
+        each of its positions (the reference's latest time moved on by the wall time since,
+        at the speedup) and smoothed over ~1 s of them: each measurement carries two packets'
+        delivery jitter, the offset itself only drifts (module doc)."""
+        ref = self.vehicles[min(self.vehicles)]
+        if ref is v:
+            v.offset_ms = 0.0
+            return
+        if not math.isfinite(ref.heard_wall_s):
+            return
+        measured = ref.t_ms + self.speedup * (v.heard_wall_s - ref.heard_wall_s) * 1e3 - v.t_ms
+        v.offset_ms = measured if v.offset_ms is None else \
+            v.offset_ms + (measured - v.offset_ms) * CLOCK_SMOOTHING
+
+    def _in_fleet_clock(self, msgs: list[apm.MAVLink_message]) -> bytes:
+        """The datagram's messages with their time_boot_ms in the fleet clock (the tlog's)."""
+        out = []
+        for msg in msgs:
+            v = self.vehicles.get(msg.get_srcSystem())
+            if v is not None and v.offset_ms and hasattr(msg, "time_boot_ms"):
+                msg.time_boot_ms = max(0, round(msg.time_boot_ms + v.offset_ms))
+                enc = apm.MAVLink(None, srcSystem=msg.get_srcSystem(),
+                                  srcComponent=msg.get_srcComponent())
+                enc.seq = msg.get_seq()
+                out.append(bytes(msg.pack(enc)))
+            else:
+                out.append(bytes(msg.get_msgbuf()))
+        return b"".join(out)
 
     def _relay(self, sender: _Vehicle, msg: apm.MAVLink_message) -> None:
         """A neighbour's state, just heard, to each agent that hears it, dated in that agent's
-        vehicle clock: the receiver's latest time, moved on by the wall time since at the
-        speedup (module doc)."""
-        now = time.monotonic()
+        vehicle clock through the fleet clock (module doc)."""
         for sysid, heard in self.hears.items():
             if sender.sysid not in heard:
                 continue
             receiver = self.vehicles[sysid]
-            if not math.isfinite(receiver.heard_wall_s):
+            if receiver.offset_ms is None or sender.offset_ms is None:
                 continue
-            t_ms = round(receiver.t_ms + self.speedup * (now - receiver.heard_wall_s) * 1e3)
+            t_ms = round(msg.time_boot_ms + sender.offset_ms - receiver.offset_ms)
             if t_ms < 0:
                 continue
             copy = apm.MAVLink_global_position_int_message(
@@ -263,6 +299,7 @@ def fly_ardupilot(cfg: RunConfig, binary: Path, defaults: Path | None) -> RunRes
         _take_off(fleet, procs, result)
         if not result.failed:
             fleet.recorder = TlogRecorder(result.tlog)
+            fleet.raw_recorder = TlogRecorder(out / "ardupilot" / "raw.tlog")
             handover_ms = {s: v.t_ms for s, v in vehicles.items()}
             duration_s = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
             end_ms = min(handover_ms.values()) + duration_s * 1e3
@@ -280,8 +317,9 @@ def fly_ardupilot(cfg: RunConfig, binary: Path, defaults: Path | None) -> RunRes
         result.interrupted = True
     finally:
         _stop_all(procs)
-        if fleet is not None and fleet.recorder is not None:
-            fleet.recorder.close()
+        for rec in (fleet.recorder, fleet.raw_recorder) if fleet is not None else ():
+            if rec is not None:
+                rec.close()
         sock.close()
     result.wall_s = time.monotonic() - started
     if fleet is not None:
