@@ -364,7 +364,10 @@ class _VehicleBuilder:
                 (t, (msg.servo1_raw - 1500) / 500.0, (msg.servo2_raw - 1500) / 500.0,
                  (msg.servo3_raw - 1000) / 1000.0)
             )
-        elif name == "HEARTBEAT" and msg.type != MAV_TYPE_GCS:
+        elif name == "HEARTBEAT" and msg.type != MAV_TYPE_GCS \
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+            # (INVALID: not an autopilot, e.g. an agent's heartbeat, which ArduPilot routes
+            # from its companion link to the ground station's under the vehicle's sysid)
             armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             mode = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
                                     msg.system_status)
