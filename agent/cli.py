@@ -10,7 +10,9 @@ import argparse
 import os
 import sys
 
-from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, address_arg, agent_port
+from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, agent_port
+from scenarios.mqtt_auth import add_radio_key_arguments, radio_key_from_args
+from scenarios.mqtt_session import add_mqtt_arguments, auth_from_args, broker_arg
 from scenarios.signing import add_signing_arguments, key_from_args
 
 MAX_SYSID = 255
@@ -88,20 +90,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def add_radio_arguments(parser: argparse.ArgumentParser) -> None:
-    """--radio / --broker / --mqtt-prefix: also `fsitl run`'s, passed on to its agents."""
+    """--radio / --broker / --mqtt-prefix, the radio key and the broker's TLS and
+    credentials: also `fsitl run`'s, passed on to its agents."""
     parser.add_argument("--radio", choices=("fdm", "mqtt"), default="fdm",
                         help="where neighbour states come from: the fdm's simulated radio "
                              "(default) or MQTT through --broker (agents on any machine)")
-    parser.add_argument("--broker", type=address_arg, default=None, metavar="HOST:PORT",
-                        help="MQTT broker of --radio mqtt (default 127.0.0.1:1883)")
+    parser.add_argument("--broker", type=broker_arg, default=None, metavar="HOST:PORT",
+                        help="MQTT broker of --radio mqtt: HOST:PORT, mqtt://HOST[:PORT] or "
+                             "mqtts://HOST[:PORT] (TLS); default 127.0.0.1:1883")
     parser.add_argument("--mqtt-prefix", default="fsitl", metavar="PREFIX",
                         help="topic prefix of --radio mqtt (default fsitl)")
+    add_radio_key_arguments(parser)
+    add_mqtt_arguments(parser)
 
 
 def radio_arguments_error(args: argparse.Namespace) -> str | None:
     """A one-line complaint about the radio flags, or None."""
     if args.radio != "mqtt" and args.broker is not None:
         return "--broker applies to --radio mqtt only"
+    if args.radio != "mqtt" and (args.radio_key or args.radio_key_from_file):
+        return "--radio-key / --radio-key-file apply to --radio mqtt only"
     if not args.mqtt_prefix or any(c in args.mqtt_prefix for c in "#+") or \
             args.mqtt_prefix.endswith("/"):
         return f"--mqtt-prefix {args.mqtt_prefix!r}: not a topic prefix (no #, + or final /)"
@@ -157,13 +165,22 @@ def run(args: argparse.Namespace) -> int:
     if args.radio == "mqtt":
         from agent.mqtt_radio import MqttRadio, RadioError, attach
         from agent.topology import topology_for
+        from scenarios.mqtt_session import BrokerAddress, MqttSettings
+
+        try:
+            radio_key, _ = radio_key_from_args(args)  # flags, $FSITL_RADIO_KEY, signing key
+            auth = auth_from_args(args)
+        except ValueError as err:
+            print(err, file=sys.stderr)
+            return 2
 
         # Connected and subscribed before our ports are bound: `fsitl run` starts the fdm
         # once they are, so no neighbour's first state goes out before we listen for it.
         rows = topology_for(scenario, args.method)
         hears = {int(j) for s in ids for j in rows.row(s).ids}
-        radio = MqttRadio(args.broker or (DEFAULT_HOST, 1883), args.mqtt_prefix, hears,
-                          name=f"agent-host-{ids[0]}-{os.getpid()}")
+        radio = MqttRadio(MqttSettings(args.broker or BrokerAddress(), auth),
+                          args.mqtt_prefix, hears, name=f"agent-host-{ids[0]}-{os.getpid()}",
+                          key=radio_key)
         try:
             radio.start(timeout_s=RADIO_CONNECT_TIMEOUT_S)
         except RadioError as err:
@@ -183,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
         return run_agents(agents, wait_first_s=args.wait_first, radio=radio)
     finally:
         radio.close()
+        print(radio.summary_line(), file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

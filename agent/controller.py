@@ -170,6 +170,8 @@ class AgentController:
     # -- inputs -------------------------------------------------------------------------
     def clock(self, time_boot_ms: int) -> None:
         self.own.t_s = max(self.own.t_s, time_boot_ms * 1e-3)
+        # the table's clock: no neighbour sample dated beyond it (agent/neighbours.py)
+        self.neighbours.clock_s = max(self.own.t_s, 0.0)
 
     def own_position(self, time_boot_ms: int, pos_ned_m: NDArray[np.float64],
                      vel_ned_mps: NDArray[np.float64]) -> None:

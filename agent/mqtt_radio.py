@@ -26,10 +26,21 @@ broker, a second behind on a loaded machine), and giving up on it at the first t
 fly the start, the tightest moment of the article's scenario, without it. With no loss the
 flight is the fdm radio's, state for state.
 
-Interface: ``MqttRadio(broker, prefix, hears, name)`` ``.start(timeout_s)`` (connected and
-subscribed, or ``RadioError``), ``.close()``, ``.stats``; it implements
-``agent.process.HostRadio`` for ``run_agents(..., radio=...)``. ``attach(agents, radio)``
-switches agents over to it.
+Security (README, "Securing the MQTT radio"). The broker is reached as ``MqttSettings``
+say (scenarios/mqtt_session.py: TLS, credentials). With a radio key every state published
+is signed and every state heard is checked (scenarios/mqtt_auth.py): unsigned, wrongly
+tagged, replayed, dated past this host's clock by more than the agents' bound
+(``radio.ahead_s``; the tables check again by each agent's own clock), oversized,
+undecodable (NaN included) or on another vehicle's topic: dropped, counted in ``stats``, and
+never more than a counter: the radio thread only drops, whatever arrives. The counts go in
+the host's exit summary (``radio-summary {json}``, which `fsitl run` puts in run.json) and in
+each state the agents publish (``dropped``, shown by ``fsitl monitor --mqtt``). Without a key
+the radio warns once that it is unauthenticated.
+
+Interface: ``MqttRadio(broker, prefix, hears, name, key=None)`` ``.start(timeout_s)``
+(connected and subscribed, or ``RadioError``), ``.close()``, ``.stats``,
+``.summary_line()``; it implements ``agent.process.HostRadio`` for ``run_agents(...,
+radio=...)``. ``attach(agents, radio)`` switches agents over to it.
 """
 
 from __future__ import annotations
@@ -43,22 +54,25 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from agent.neighbours import LOCKSTEP_AHEAD_S, REALTIME_AHEAD_S
 from agent.process import Agent, StateNed, position_ints_to_ned
+from agent.summary import RADIO_PREFIX
 from scenarios.frames import ned_to_local
 from scenarios.links import MODE_FAILSAFE, MODE_NAMES
 from scenarios.mqtt import (
     QOS,
+    RadioDrops,
     ValidationError,
     VehicleState,
     gpi_fields,
     state_topic,
-    sysid_of_topic,
 )
-from scenarios.mqtt_session import SOCKET_OPTIONS, keep_connected
+from scenarios.mqtt_auth import CHECKS_OFF_ENV, StateCheck, StateSigner, Verdict, checks_off
+from scenarios.mqtt_session import BrokerAddress, MqttSettings, keep_connected, settings_of
 
 # A state not superseded for this long is published again: in lockstep the fleet may stand
 # at one tick, and a host that subscribed after the first copy would otherwise wait for it.
@@ -66,6 +80,9 @@ REPUBLISH_S = 0.5
 # how long a neighbour never yet heard is waited for (module doc): a host's start, not a loss
 START_WAIT_S = 30.0
 MAX_QUEUED = 10_000
+# messages paho has read but the radio thread not yet checked: a flood beyond it is dropped
+# by paho (aiomqtt's max_queued_incoming_messages) instead of growing memory
+MAX_QUEUED_INCOMING = 10_000
 
 
 class RadioError(Exception):
@@ -75,11 +92,28 @@ class RadioError(Exception):
 @dataclass
 class RadioStats:
     published: int = 0
-    received: int = 0
+    received: int = 0  # states that passed every check
     dropped: int = 0  # not published: broker away
-    bad: int = 0  # undecodable payloads, or a payload whose sysid is not its topic's
+    # heard and dropped (scenarios.mqtt_auth.Verdict):
+    oversized: int = 0
+    unsigned: int = 0
+    bad_tag: int = 0
+    invalid: int = 0  # not JSON, not a state, NaN or out-of-range fields
+    wrong_topic: int = 0  # a payload whose sysid is not its topic's
+    replayed: int = 0
+    future: int = 0
     others: int = 0  # states published by someone other than an agent (mqtt-bridge)
     connects: int = 0
+
+    @property
+    def bad(self) -> int:
+        """Payloads that were no state of their topic at all."""
+        return self.oversized + self.invalid + self.wrong_topic
+
+    def drops(self) -> RadioDrops:
+        return RadioDrops(unsigned=self.unsigned, bad_tag=self.bad_tag,
+                          replayed=self.replayed, future=self.future, invalid=self.invalid,
+                          oversized=self.oversized, wrong_topic=self.wrong_topic)
 
 
 @dataclass
@@ -123,27 +157,40 @@ class LockstepGate:
         return self._deadline_wall
 
 
-def own_state(agent: Agent) -> VehicleState | None:
-    """The agent's vehicle as a radio payload (None before its first GLOBAL_POSITION_INT)."""
+def own_state(agent: Agent, dropped: RadioDrops | None = None) -> VehicleState | None:
+    """The agent's vehicle as a radio payload (None before its first GLOBAL_POSITION_INT,
+    or when its vehicle reports what is no state, e.g. a NaN attitude); ``dropped``: the
+    radio's counts, carried along for ``fsitl monitor``."""
     gpi = agent.own_gpi
     pos = agent.own.pos_ned_m
     if gpi is None or pos is None:
         return None
     local = ned_to_local(pos)
     mode = agent.own.mode  # decoded from the heartbeat in its own encoding
-    return VehicleState.model_validate({
-        **gpi_fields(gpi.time_boot_ms, gpi.lat, gpi.lon, gpi.alt, gpi.vx, gpi.vy, gpi.vz),
-        "sysid": agent.cfg.sysid, "source": "agent",
-        "x_m": float(local[0]), "y_m": float(local[1]), "local_alt_m": float(local[2]),
-        "roll_deg": math.degrees(agent.own.roll_rad),
-        "pitch_deg": math.degrees(agent.own.pitch_rad),
-        "yaw_deg": math.degrees(agent.own.yaw_rad), "airspeed_mps": float(agent.own.airspeed_mps),
-        "mode": "UNKNOWN" if mode is None else MODE_NAMES[mode], "armed": agent.own.armed,
-        "failsafe": mode == MODE_FAILSAFE})
+    try:
+        return VehicleState.model_validate({
+            **gpi_fields(gpi.time_boot_ms, gpi.lat, gpi.lon, gpi.alt, gpi.vx, gpi.vy, gpi.vz),
+            "sysid": agent.cfg.sysid, "source": "agent",
+            "x_m": float(local[0]), "y_m": float(local[1]), "local_alt_m": float(local[2]),
+            "roll_deg": math.degrees(agent.own.roll_rad),
+            "pitch_deg": math.degrees(agent.own.pitch_rad),
+            "yaw_deg": math.degrees(agent.own.yaw_rad),
+            "airspeed_mps": float(agent.own.airspeed_mps),
+            "mode": "UNKNOWN" if mode is None else MODE_NAMES[mode], "armed": agent.own.armed,
+            "failsafe": mode == MODE_FAILSAFE, "dropped": dropped})
+    except ValidationError:
+        return None
 
 
 def attach(agents: Sequence[Agent], radio: MqttRadio) -> None:
-    """Agents hear their neighbours from ``radio`` only; in lockstep each waits as above."""
+    """Agents hear their neighbours from ``radio`` only; in lockstep each waits as above.
+    The radio's date bound is theirs (agent/neighbours.py)."""
+    if any(a.cfg.lockstep for a in agents):
+        radio.ahead_s = LOCKSTEP_AHEAD_S
+    else:
+        radio.ahead_s = REALTIME_AHEAD_S
+    if checks_off():
+        radio.ahead_s = math.inf
     for agent in agents:
         agent.external_radio = True
         if agent.cfg.lockstep:
@@ -155,8 +202,16 @@ class MqttRadio:
     """One MQTT connection per agent host: publishes its agents' states, hears their
     neighbours' (module doc)."""
 
-    def __init__(self, broker: tuple[str, int], prefix: str, hears: set[int], name: str) -> None:
-        self.broker = broker
+    def __init__(self, broker: MqttSettings | BrokerAddress | tuple[str, int], prefix: str,
+                 hears: set[int], name: str, key: bytes | None = None) -> None:
+        self.settings = settings_of(broker)
+        self.key = key
+        self._signer = StateSigner(key) if key is not None else None
+        self._check = StateCheck(key, enabled=not checks_off())
+        # this host's clock (its agents' newest own time, 0 before any) and the bound past
+        # it of a state's date (attach sets the agents'; until then nothing is refused)
+        self.clock_s = 0.0
+        self.ahead_s = math.inf
         self.prefix = prefix
         self.hears = frozenset(hears)
         self.name = name  # MQTT client id, and how log lines name this host
@@ -180,11 +235,28 @@ class MqttRadio:
     # -- host side (the agent loop's thread) ---------------------------------------------
     def start(self, timeout_s: float) -> None:
         self._thread.start()
+        if self.key is None:  # once per host process: its agents share the radio
+            print(f"{self.name}: radio: WARNING: no radio key: states are neither signed nor "
+                  "checked, so anyone who can publish on the broker can steer this formation "
+                  "(give --radio-key-file, $FSITL_RADIO_KEY or a MAVLink signing key)",
+                  file=sys.stderr, flush=True)
+        if not self._check.enabled:
+            print(f"{self.name}: radio: WARNING: ${CHECKS_OFF_ENV}=1: every "
+                  "check on heard states is OFF (a test's control run)", file=sys.stderr,
+                  flush=True)
         if not self._connected.wait(timeout_s):
             why = self._first_error or "no answer"
             self.close()
-            raise RadioError(f"MQTT broker {self.broker[0]}:{self.broker[1]} not reachable "
+            raise RadioError(f"MQTT broker {self.settings} not reachable "
                              f"within {timeout_s:g} s ({why})")
+
+    def summary_line(self) -> str:
+        """The host's radio counts as one stderr line (`fsitl run` puts them in run.json)."""
+        import json
+
+        record = {"name": self.name, "signed": self.key is not None,
+                  "checks": self._check.enabled} | asdict(self.stats)
+        return RADIO_PREFIX + json.dumps(record, sort_keys=True)
 
     def fileno(self) -> int:
         return self._wake_r.fileno()
@@ -253,11 +325,16 @@ class MqttRadio:
         now = time.monotonic()
         fresh: list[VehicleState] = []
         retry: list[Agent] = []
+        if agents:  # before any answer leaves: a neighbour's next tick needs it first
+            self.clock_s = max(self.clock_s, max(a.own.t_s for a in agents))
+        drops: RadioDrops | None = None
         for agent in agents:
             own = agent.own_gpi_fresh
             if own:
                 agent.own_gpi_fresh = False
-                state = own_state(agent)
+                if drops is None:
+                    drops = self.stats.drops()
+                state = own_state(agent, drops)
                 if state is not None:
                     fresh.append(state)
             gate = agent.gate  # (retry_pending answers only a gated agent's held tick)
@@ -306,17 +383,11 @@ class MqttRadio:
                 self.stats.dropped += 1
 
     def _hear(self, topic: str, payload: bytes) -> None:
-        try:
-            state = VehicleState.model_validate_json(payload)
-        except ValidationError:
-            self.stats.bad += 1
-            return
-        if sysid_of_topic(topic) != state.sysid:
-            self.stats.bad += 1
-            return
-        if state.source != "agent":
-            # the bridge's dashboard feed shares the topic: the radio is agent to agent
-            self.stats.others += 1
+        # the bridge's dashboard feed shares the topic (Verdict.OTHERS): the radio is agent
+        # to agent; everything else but OK is an attack or a fault, dropped and counted
+        verdict, state = self._check.check(topic, payload, self.clock_s + self.ahead_s)
+        if verdict is not Verdict.OK or state is None:
+            setattr(self.stats, verdict.value, getattr(self.stats, verdict.value) + 1)
             return
         self.stats.received += 1
         self._inbox.append(state)
@@ -330,14 +401,14 @@ class MqttRadio:
         queue: asyncio.Queue[VehicleState] = asyncio.Queue(maxsize=MAX_QUEUED)
         self._queue = queue
         self._stop = stop = asyncio.Event()
-        host, port = self.broker
+        where = str(self.settings)
 
         async def serve(client: aiomqtt.Client, connected: Callable[[], None]) -> None:
             for j in sorted(self.hears):
                 await client.subscribe(state_topic(self.prefix, j), qos=QOS)
             self.stats.connects += 1
             if self.stats.connects > 1:
-                print(f"{self.name}: radio: reconnected to {host}:{port}", file=sys.stderr,
+                print(f"{self.name}: radio: reconnected to {where}", file=sys.stderr,
                       flush=True)
             self._connected.set()
             connected()
@@ -351,15 +422,15 @@ class MqttRadio:
                 queue.get_nowait()
                 self.stats.dropped += 1
             if was_connected:
-                print(f"{self.name}: radio: broker {host}:{port}: {err}; neighbours go "
+                print(f"{self.name}: radio: broker {where}: {err}; neighbours go "
                       f"stale; retrying in {retry_s:g} s", file=sys.stderr, flush=True)
             elif self.stats.connects:
-                print(f"{self.name}: radio: broker {host}:{port} still away ({err}); "
+                print(f"{self.name}: radio: broker {where} still away ({err}); "
                       f"retrying in {retry_s:g} s", file=sys.stderr, flush=True)
 
-        await keep_connected(lambda: aiomqtt.Client(host, port, identifier=self.name,
-                                                    keepalive=5, socket_options=SOCKET_OPTIONS),
-                             serve, lost, stop)
+        await keep_connected(
+            lambda: self.settings.client(self.name, max_queued_incoming=MAX_QUEUED_INCOMING),
+            serve, lost, stop)
 
     async def _serve(self, client: object, stop: asyncio.Event) -> None:
         import aiomqtt
@@ -387,7 +458,8 @@ class MqttRadio:
                 while not queue.empty():
                     burst.append(queue.get_nowait())
                 await asyncio.gather(*(client.publish(state_topic(self.prefix, s.sysid),
-                                                      s.to_json(), qos=QOS) for s in burst))
+                                                      self._payload(s), qos=QOS)
+                                       for s in burst))
                 self.stats.published += len(burst)
 
         tasks = [asyncio.create_task(receive()), asyncio.create_task(send()),
@@ -407,6 +479,14 @@ class MqttRadio:
         now = time.monotonic()
         for sysid, (state, wall) in list(self._latest.items()):
             if now - wall >= REPUBLISH_S:
-                await client.publish(state_topic(self.prefix, sysid), state.to_json(), qos=QOS)
+                # signed again: the same bytes would be a replay to those that had them
+                await client.publish(state_topic(self.prefix, sysid), self._payload(state),
+                                     qos=QOS)
                 self._latest[sysid] = (state, now)
                 self.stats.published += 1
+
+    def _payload(self, state: VehicleState) -> bytes:
+        """The state's bytes as published: signed (a new counter each time) with a key."""
+        if self._signer is None:
+            return state.to_json()
+        return self._signer.sign(state_topic(self.prefix, state.sysid), state)

@@ -6,6 +6,14 @@ So ``fresh`` propagates every state from its sample time (the message's time_boo
 hearer's time: along a constant-turn-rate arc when the neighbour's turn rate is known from its
 last two samples, else straight, and never further than ``max_extrapolation_s``.
 
+No sample from the future: whatever the radio, a table takes no sample dated more than
+``max_ahead_s`` past its hearer's clock (``clock_s``, the agent's own simulation time, 0
+before it has one): one held, being the newest, would make every genuine sample older than
+it "out of order" until its date. It is dropped and counted (``future``). In lockstep no
+genuine state can be more than one tick ahead (a neighbour's tick k+1 needs our answer to
+tick k): ``LOCKSTEP_AHEAD_S``; running free, the hearer's clock lags a neighbour's by its
+own link and a pass: ``REALTIME_AHEAD_S`` bounds that with room.
+
 Interface: ``NeighbourTable`` with ``update(sysid, t_s, pos, vel)`` (a state older than the one
 held is ignored), ``update_many(sysids, t_s, pos, vel)`` (those updates at once) and
 ``fresh(now_s, timeout_s, allowed, max_extrapolation_s=...) -> NeighbourStates`` (states
@@ -31,10 +39,15 @@ from numpy.typing import NDArray
 
 from agent.methods import NeighbourStates
 from scenarios.kernels import clip_keep, clip_to_bound, jit
+from scenarios.links import CONTROL_PERIOD_S
 
 FloatArray = NDArray[np.float64]
 
 GRAVITY_MPS2 = 9.80665
+# how far past the hearer's clock a sample may be dated (module doc): one control period,
+# plus a millisecond for the rounding of time_boot_ms * 1e-3 sums
+LOCKSTEP_AHEAD_S = CONTROL_PERIOD_S + 1e-3
+REALTIME_AHEAD_S = 1.0
 _EPS = float(np.finfo(np.float64).eps)  # np.sinc's stand-in for 0
 
 
@@ -54,6 +67,10 @@ class NeighbourTable:
     turn_rate_window_s: float = 1.0
     # Below this ground speed the heading, hence its rate, is noise: fly straight.
     min_turn_speed_mps: float = 1.0
+    # no sample from the future (module doc): the hearer's clock, the bound, the count
+    clock_s: float = 0.0
+    max_ahead_s: float = math.inf
+    future: int = 0
     ids: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
     pos_ned_m: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -71,6 +88,9 @@ class NeighbourTable:
         """Hold the sample of ``sysid`` taken at ``t_s`` unless a newer one is held."""
         if self._host is not None:
             self._host.flush()  # the rows queued before this one come first
+        if t_s > self.clock_s + self.max_ahead_s:
+            self.future += 1
+            return
         k = self._row.get(sysid)
         if k is None:
             k = self._insert(sysid)
@@ -92,6 +112,14 @@ class NeighbourTable:
         inserted together, the rows written in one pass (an id twice: one by one)."""
         if self._host is not None:
             self._host.flush()  # the rows queued before these come first
+        ahead = t_s > self.clock_s + self.max_ahead_s
+        if ahead.any():
+            self.future += int(ahead.sum())
+            keep = ~ahead
+            sysids = [s for s, k in zip(sysids, keep.tolist(), strict=True) if k]
+            t_s, pos, vel = t_s[keep], pos[keep], vel[keep]
+            if not sysids:
+                return
         if len(set(sysids)) < len(sysids):
             for r, sysid in enumerate(sysids):
                 self.update(sysid, float(t_s[r]), pos[r], vel[r])
@@ -301,12 +329,31 @@ class HostNeighbours:
         sysid_all, ms_all, pos_all, vel_all = self._source
         rows = np.fromiter((r for _, rs in pending for r in rs), dtype=np.int64)
         t_s = ms_all[rows].astype(np.float64) * 1e-3
+        sizes = [len(rs) for _, rs in pending]
+        # no sample from the future (module doc), by each table's own clock
+        newest = np.repeat(np.array([tables[a].clock_s + tables[a].max_ahead_s
+                                     for a, _ in pending]), sizes)
+        ahead = t_s > newest
+        if ahead.any():
+            kept: list[tuple[int, Sequence[int]]] = []
+            r = 0
+            for (a, rs), n in zip(pending, sizes, strict=True):
+                drop = ahead[r:r + n]
+                tables[a].future += int(drop.sum())
+                if not drop.all():
+                    kept.append((a, [x for x, d in zip(rs, drop.tolist(), strict=True)
+                                     if not d]))
+                r += n
+            if not kept:
+                return
+            pending = kept
+            rows, t_s = rows[~ahead], t_s[~ahead]
+            sizes = [len(rs) for _, rs in pending]
         pos, vel = pos_all[rows], vel_all[rows]
         sysid = sysid_all[rows]
         if len(pending) == 1:
             tables[pending[0][0]].update_many(sysid.tolist(), t_s, pos, vel)
             return
-        sizes = [len(rs) for _, rs in pending]
         keys = np.repeat(np.array([a for a, _ in pending], dtype=np.int64), sizes) * _KEY + sysid
         at = np.minimum(np.searchsorted(self._keys, keys), max(self._keys.size - 1, 0))
         if not self._keys.size or not bool((self._keys[at] == keys).all()):

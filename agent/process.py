@@ -85,7 +85,12 @@ from agent.limits import Limits
 from agent.link import AgentLink, Received, Setpoints, StreamRow, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
-from agent.neighbours import HostNeighbours, NeighbourTable
+from agent.neighbours import (
+    LOCKSTEP_AHEAD_S,
+    REALTIME_AHEAD_S,
+    HostNeighbours,
+    NeighbourTable,
+)
 from agent.summary import summary_line
 from agent.topology import Topology, topology_for
 from agent.vector import VectorAgents
@@ -93,6 +98,7 @@ from scenarios import Scenario
 from scenarios.frames import HomeLike, geodetic_to_ned
 from scenarios.links import CONTROL_PERIOD_S, VEHICLE_COMPID
 from scenarios.modes import decode_heartbeat
+from scenarios.mqtt_auth import checks_off
 
 # Streams the agent needs at the control rate, requested like any offboard program does.
 STREAMS = (
@@ -208,6 +214,9 @@ class Agent:
         self.scenario = cfg.scenario
         self.ctl = AgentController(cfg.scenario, cfg.sysid, cfg.method, cfg.output, topology)
         self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port, cfg.signing_key)
+        if not checks_off():  # (CHECKS_OFF_ENV: a test's control run only)
+            self.ctl.neighbours.max_ahead_s = LOCKSTEP_AHEAD_S if cfg.lockstep \
+                else REALTIME_AHEAD_S
         # Radio beside the link (agent.mqtt_radio.attach): neighbours' states come from it,
         # not from the link; in lockstep the gate holds a tick until they are in.
         self.external_radio = False
@@ -488,7 +497,8 @@ class Agent:
     def summary(self) -> str:
         """The exit summary line (``agent.summary``): ticks, CPU per tick, method counters."""
         return summary_line(self.cfg.sysid, self.cfg.method, self.ctl.times,
-                            self.ctl.method.stats())
+                            self.ctl.method.stats()
+                            | {"neighbour_future": self.ctl.neighbours.future})
 
     def heartbeat_lost(self, listened_wall: float) -> bool:
         """No message of our vehicle for the timeout, up to ``listened_wall``: the last time

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 PREFIX = "agent-summary "
+RADIO_PREFIX = "radio-summary "  # an MQTT radio host's counts (agent/mqtt_radio.py)
 
 
 @dataclass
@@ -39,13 +40,14 @@ def summary_line(sysid: int, method: str, times: TickTimes, stats: dict[str, flo
     return PREFIX + json.dumps(summary_record(sysid, method, times, stats), sort_keys=True)
 
 
-def parse_summary_lines(text: str) -> list[dict[str, Any]]:
-    """The summary records in ``text`` (other lines ignored; a torn line is skipped)."""
+def parse_summary_lines(text: str, prefix: str = PREFIX) -> list[dict[str, Any]]:
+    """The summary records in ``text`` (other lines ignored; a torn line is skipped);
+    ``prefix``: the lines' (the MQTT radio's host summary has its own)."""
     out: list[dict[str, Any]] = []
     for line in text.splitlines():
-        if line.startswith(PREFIX):
+        if line.startswith(prefix):
             try:
-                record = json.loads(line[len(PREFIX):])
+                record = json.loads(line[len(prefix):])
             except json.JSONDecodeError:
                 continue
             if isinstance(record, dict):

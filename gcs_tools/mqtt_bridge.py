@@ -13,7 +13,10 @@ broker knows one will per connection, and a subscriber must see every vehicle of
 bridge go offline. The swarm summary has a connection of its own. All run on one asyncio loop
 with the UDP reader (aiomqtt, the maintained asyncio client). A connection that fails
 retries with backoff (0.5 s doubling to 5 s); meanwhile its messages are dropped and
-counted, never buffered without bound, so the MAVLink side is never held up.
+counted, never buffered without bound, so the MAVLink side is never held up. The broker is
+reached as ``--broker`` and the TLS / credentials options say (scenarios/mqtt_session.py:
+``mqtts://``, ``--mqtt-ca``, ``$FSITL_MQTT_USERNAME`` ...); the bridge subscribes to
+nothing, so nothing published on the broker reaches it.
 """
 
 from __future__ import annotations
@@ -27,9 +30,19 @@ from dataclasses import dataclass
 
 from gcs_tools.mqtt_feed import FeedCore, Outgoing
 from scenarios.datagrams import DatagramParser
-from scenarios.links import DEFAULT_HOST, GCS_PORT, address_arg, listen_arg, positive_arg
+from scenarios.links import DEFAULT_HOST, GCS_PORT, listen_arg, positive_arg
 from scenarios.mqtt import DEFAULT_PREFIX, QOS, Online, online_topic
-from scenarios.mqtt_session import SOCKET_OPTIONS, keep_connected
+from scenarios.mqtt_session import (
+    BrokerAddress,
+    MqttSettings,
+    add_mqtt_arguments,
+    auth_from_args,
+    broker_arg,
+    keep_connected,
+    settings_of,
+)
+
+Broker = MqttSettings | BrokerAddress | tuple[str, int]
 
 QUEUE_MAX = 10_000
 
@@ -46,10 +59,10 @@ class Publisher:
     """One MQTT connection: a queue of messages, reconnect with backoff, an optional
     retained presence topic with its last will."""
 
-    def __init__(self, label: str, broker: tuple[str, int], client_id: str,
+    def __init__(self, label: str, broker: Broker, client_id: str,
                  stats: BridgeStats, presence: tuple[str, int] | None) -> None:
         self.label = label
-        self.broker = broker
+        self.broker = settings_of(broker)
         self.client_id = client_id
         self.stats = stats
         self.presence = presence  # (topic, sysid)
@@ -75,7 +88,7 @@ class Publisher:
     async def run(self, stop: asyncio.Event) -> None:
         import aiomqtt
 
-        host, port = self.broker
+        where = str(self.broker)
         will = None
         if self.presence is not None:
             will = aiomqtt.Will(self.presence[0], self._online(False, "bridge lost (last will)"),
@@ -88,7 +101,7 @@ class Publisher:
             self.down = False
             connected()
             self.connections += 1
-            print(f"mqtt-bridge: {self.label}: connected to {host}:{port} (connection "
+            print(f"mqtt-bridge: {self.label}: connected to {where} (connection "
                   f"{self.connections})", flush=True)
             await self._drain(client, stop)
             if self.presence is not None:  # a clean goodbye: the will is not sent
@@ -100,12 +113,10 @@ class Publisher:
             while not self.queue.empty():  # stale by the time the broker is back
                 self.queue.get_nowait()
                 self.stats.dropped += 1
-            print(f"mqtt-bridge: {self.label}: broker {host}:{port}: {err}; retrying in "
+            print(f"mqtt-bridge: {self.label}: broker {where}: {err}; retrying in "
                   f"{retry_s:g} s", flush=True)
 
-        await keep_connected(lambda: aiomqtt.Client(host, port, identifier=self.client_id,
-                                                    will=will, keepalive=5,
-                                                    socket_options=SOCKET_OPTIONS),
+        await keep_connected(lambda: self.broker.client(self.client_id, will=will),
                              serve, lost, stop)
 
     async def _drain(self, client: object, stop: asyncio.Event) -> None:
@@ -145,7 +156,7 @@ class _UdpInbox(asyncio.DatagramProtocol):
 
 
 class Bridge:
-    def __init__(self, core: FeedCore, broker: tuple[str, int], client_tag: str,
+    def __init__(self, core: FeedCore, broker: Broker, client_tag: str,
                  stop: asyncio.Event, stats: BridgeStats | None = None) -> None:
         self.core = core
         self.broker = broker
@@ -172,7 +183,7 @@ class Bridge:
         self.publisher(item.sysid).put(item)
 
 
-async def bridge(listen: tuple[str, int], broker: tuple[str, int], core: FeedCore,
+async def bridge(listen: tuple[str, int], broker: Broker, core: FeedCore,
                  stop: asyncio.Event, stats: BridgeStats | None = None) -> BridgeStats:
     """Serve until ``stop``; then every connection says goodbye (online false) and closes."""
     b = Bridge(core, broker, f"fsitl-bridge-{listen[1]}", stop, stats)
@@ -193,8 +204,11 @@ async def bridge(listen: tuple[str, int], broker: tuple[str, int], core: FeedCor
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", type=listen_arg, default=(DEFAULT_HOST, GCS_PORT),
                         metavar="HOST:PORT", help="GCS-link UDP address to listen on")
-    parser.add_argument("--broker", type=address_arg, default=(DEFAULT_HOST, 1883),
-                        metavar="HOST:PORT", help="MQTT broker (default 127.0.0.1:1883)")
+    parser.add_argument("--broker", type=broker_arg, default=BrokerAddress(),
+                        metavar="HOST:PORT", help="MQTT broker: HOST:PORT, mqtt://HOST[:PORT] "
+                                                  "or mqtts://HOST[:PORT] (TLS); default "
+                                                  "127.0.0.1:1883")
+    add_mqtt_arguments(parser)
     parser.add_argument("--prefix", default=DEFAULT_PREFIX,
                         help=f"topic prefix (default {DEFAULT_PREFIX})")
     parser.add_argument("--rate", type=positive_arg, default=2.0, metavar="HZ",
@@ -218,6 +232,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"--prefix {args.prefix!r}: not a topic prefix (no #, + or final /)",
               file=sys.stderr)
         return 2
+    try:
+        settings = MqttSettings(args.broker, auth_from_args(args))
+    except ValueError as err:
+        print(f"mqtt-bridge: {err}", file=sys.stderr)
+        return 2
     pairs = None
     if args.scenario is not None:
         from scenarios.loader import load_or_report
@@ -233,10 +252,10 @@ def run(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        print(f"mqtt-bridge: {args.listen[0]}:{args.listen[1]} -> mqtt://{args.broker[0]}:"
-              f"{args.broker[1]}/{args.prefix}/ (state, event, swarm, online"
-              f"{', raw' if args.raw else ''}) at {args.rate:g} Hz", flush=True)
-        return await bridge(args.listen, args.broker, core, stop)
+        print(f"mqtt-bridge: {args.listen[0]}:{args.listen[1]} -> {settings}/{args.prefix}/ "
+              f"(state, event, swarm, online{', raw' if args.raw else ''}) at "
+              f"{args.rate:g} Hz", flush=True)
+        return await bridge(args.listen, settings, core, stop)
 
     try:
         stats = asyncio.run(main())

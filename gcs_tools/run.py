@@ -40,7 +40,16 @@ from scenarios.links import (
 )
 from scenarios.loader import DEFAULT_SCENARIO
 from scenarios.modes import DEFAULT_AUTOPILOT, add_autopilot_argument
-from scenarios.signing import KEY_ENV, add_signing_arguments, key_from_args
+from scenarios.mqtt_auth import RADIO_KEY_ENV, radio_key_from_args
+from scenarios.mqtt_session import (
+    PASSWORD_ENV,
+    USERNAME_ENV,
+    BrokerAddress,
+    MqttAuth,
+    auth_from_args,
+    broker_arg,
+)
+from scenarios.signing import KEY_BYTES, KEY_ENV, add_signing_arguments, key_from_args
 from scenarios.variants import effective_scenario, scenario_for_rule, write_scenario
 
 if TYPE_CHECKING:
@@ -70,9 +79,16 @@ class RunConfig:
     signing_key: bytes | None = None
     fdm_args: list[str] = field(default_factory=list)  # e.g. the --link-* faults
     radio: str = "fdm"  # fdm | mqtt (agents hear each other through `broker`)
-    broker: tuple[str, int] | None = None  # --radio mqtt's broker (None: 127.0.0.1:1883)
+    broker: BrokerAddress | None = None  # --radio mqtt's broker (None: 127.0.0.1:1883)
     mqtt_prefix: str = "fsitl"
-    mqtt_feed: tuple[str, int] | None = None  # run `fsitl mqtt-bridge` to this broker
+    mqtt_feed: BrokerAddress | None = None  # run `fsitl mqtt-bridge` to this broker
+    # TLS and credentials of both brokers; the secrets reach the children in their
+    # environment (scenarios/mqtt_session.py), like the keys
+    mqtt_auth: MqttAuth = field(default_factory=MqttAuth)
+    # --radio mqtt's state key, handed in $FSITL_RADIO_KEY; None there: a fresh random one
+    # for the run (fly), so fsitl's own runs are signed by default
+    radio_key: bytes | None = None
+    radio_key_origin: str = "none"
     engine: str = "mavlink"  # mavlink | batch (in process, lockstep, batch/engine.py)
     lockstep_timeout_s: float | None = None  # None: the fdm's default
     autopilot: str = DEFAULT_AUTOPILOT  # the fdm's --autopilot (px4 | generic)
@@ -195,15 +211,23 @@ def prepare_run_dir(cfg: RunConfig) -> Path:
     (out / "logs").mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
     write_scenario(scenario_for_method(cfg.scenario, cfg.method), scenario_path)
-    (out / "run.json").write_text(json.dumps(
-        {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
-         "speedup": cfg.speedup, "seed": cfg.scenario.seed,
-         "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
-         "engine": cfg.engine, "autopilot": cfg.autopilot}, indent=2) + "\n")
+    record = {"method": cfg.method, "output": cfg.output, "clock": cfg.clock,
+              "speedup": cfg.speedup, "seed": cfg.scenario.seed,
+              "gains": cfg.scenario.vehicle.gains, "guidance": cfg.scenario.guidance,
+              "engine": cfg.engine, "autopilot": cfg.autopilot}
+    if cfg.radio == "mqtt":  # where the key came from, never the key
+        record["radio"] = {"kind": "mqtt", "broker": str(cfg.broker or BrokerAddress()),
+                           "tls": cfg.mqtt_auth.tls or (cfg.broker is not None
+                                                        and cfg.broker.tls),
+                           "key": cfg.radio_key_origin}
+    (out / "run.json").write_text(json.dumps(record, indent=2) + "\n")
     return scenario_path
 
 
 def fly(cfg: RunConfig) -> RunResult:
+    if cfg.radio == "mqtt" and cfg.radio_key is None:
+        # secure by default: every party is ours, so a key no one else knows signs the run
+        cfg.radio_key, cfg.radio_key_origin = os.urandom(KEY_BYTES), "fresh for this run"
     if cfg.engine == "batch":
         from gcs_tools.batch_run import fly_batch
 
@@ -224,15 +248,19 @@ def fly(cfg: RunConfig) -> RunResult:
     clock_args = {"lockstep": ["--lockstep"], "realtime": [],
                   "speedup": ["--speedup", f"{cfg.speedup:g}"]}[cfg.clock]
     env = dict(os.environ)
-    env.pop(KEY_ENV, None)
+    for name in (KEY_ENV, RADIO_KEY_ENV, USERNAME_ENV, PASSWORD_ENV):
+        env.pop(name, None)
+    env |= cfg.mqtt_auth.child_env()
+    bridge_env = dict(env)  # the bridge signs nothing: no key of ours in its environment
     if cfg.signing_key is not None:
         env[KEY_ENV] = cfg.signing_key.hex()
     procs: dict[str, subprocess.Popen[bytes]] = {}
     radio_args: list[str] = []
     if cfg.radio == "mqtt":
-        host, port = cfg.broker or ("127.0.0.1", 1883)
-        radio_args = ["--radio", "mqtt", "--broker", f"{host}:{port}",
-                      "--mqtt-prefix", cfg.mqtt_prefix]
+        radio_args = ["--radio", "mqtt", "--broker", str(cfg.broker or BrokerAddress()),
+                      "--mqtt-prefix", cfg.mqtt_prefix, *cfg.mqtt_auth.child_args()]
+        if cfg.radio_key is not None:
+            env[RADIO_KEY_ENV] = cfg.radio_key.hex()
     started = time.monotonic()
     try:
         # Agents first: in lockstep the fdm's first tick marker must find them listening.
@@ -246,11 +274,11 @@ def fly(cfg: RunConfig) -> RunResult:
                 out / "logs" / f"{name}.log", env)
         ports = {base + s - 1: name for name, sysids in result.hosts.items() for s in sysids}
         if cfg.mqtt_feed is not None and feed_port is not None:
-            host, port = cfg.mqtt_feed
             procs["mqtt-bridge"] = _spawn(
                 [py, "-m", "gcs_tools", "mqtt-bridge", "--scenario", str(scenario_path),
-                 "--listen", f"127.0.0.1:{feed_port}", "--broker", f"{host}:{port}",
-                 "--prefix", cfg.mqtt_prefix], out / "logs" / "mqtt-bridge.log")
+                 "--listen", f"127.0.0.1:{feed_port}", "--broker", str(cfg.mqtt_feed),
+                 "--prefix", cfg.mqtt_prefix, *cfg.mqtt_auth.child_args()],
+                out / "logs" / "mqtt-bridge.log", bridge_env)
             ports[feed_port] = "mqtt-bridge"
         not_listening = _wait_listening(ports, procs)
         if not_listening:
@@ -397,8 +425,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from agent.cli import add_radio_arguments
 
     add_radio_arguments(parser)  # --radio mqtt: the agents' radio; the fdm's is then off
-    parser.add_argument("--mqtt", type=address_arg, default=None, metavar="HOST:PORT",
-                        help="also publish the state feed (fsitl mqtt-bridge) to this broker")
+    parser.add_argument("--mqtt", type=broker_arg, default=None, metavar="HOST:PORT",
+                        help="also publish the state feed (fsitl mqtt-bridge) to this broker "
+                             "(HOST:PORT, mqtt:// or mqtts://; TLS and credentials as for "
+                             "--broker)")
 
 
 def _link_fault_args(args: argparse.Namespace) -> list[str]:
@@ -492,6 +522,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         signing_key = key_from_args(args)
+        radio_key, radio_key_origin = radio_key_from_args(args)
+        mqtt_auth = auth_from_args(args)
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
@@ -516,7 +548,8 @@ def run(args: argparse.Namespace) -> int:
                     fdm_args=_link_fault_args(args), radio=args.radio,
                     broker=args.broker, mqtt_prefix=args.mqtt_prefix, mqtt_feed=args.mqtt,
                     engine=args.engine, lockstep_timeout_s=args.lockstep_timeout,
-                    autopilot=args.autopilot)
+                    autopilot=args.autopilot, mqtt_auth=mqtt_auth, radio_key=radio_key,
+                    radio_key_origin=radio_key_origin)
     from agent.cli import radio_arguments_error
 
     radio_error = radio_arguments_error(args)

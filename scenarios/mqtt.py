@@ -29,6 +29,7 @@ __all__ = [
     "DEFAULT_PREFIX",
     "SCHEMA_DIR",
     "Online",
+    "RadioDrops",
     "SwarmState",
     "ValidationError",
     "VehicleEvent",
@@ -79,10 +80,26 @@ class _Payload(BaseModel):
         return self.model_dump_json().encode()
 
 
+class RadioDrops(_Payload):
+    """What an agent host's MQTT radio heard and dropped, by reason (scenarios/mqtt_auth.py)."""
+
+    model_config = ConfigDict(title="fsitl radio drops (in an agent's state)")
+
+    unsigned: int = Field(ge=0)
+    bad_tag: int = Field(ge=0)
+    replayed: int = Field(ge=0)
+    future: int = Field(ge=0, description="dated too far past the receiver's clock")
+    invalid: int = Field(ge=0, description="not JSON, not a state, or NaN fields")
+    oversized: int = Field(ge=0)
+    wrong_topic: int = Field(ge=0, description="sysid not the topic's")
+
+
 class VehicleState(_Payload):
     """One vehicle's state at ``time_s``. Positions as GLOBAL_POSITION_INT carries them."""
 
-    model_config = ConfigDict(title="fsitl vehicle state (<prefix>/<sysid>/state)")
+    # allow_inf_nan: pydantic's JSON parser would take NaN / Infinity, which no vehicle is at
+    model_config = ConfigDict(title="fsitl vehicle state (<prefix>/<sysid>/state)",
+                              allow_inf_nan=False)
 
     sysid: int = Field(ge=1, le=255)
     source: Literal["agent", "bridge"] = Field(
@@ -102,7 +119,20 @@ class VehicleState(_Payload):
     mode: str = Field(description="HOLD, GUIDED, FAILSAFE, or UNKNOWN before a heartbeat")
     armed: bool
     failsafe: bool
+    dropped: RadioDrops | None = Field(
+        default=None, description="agents: what their radio dropped so far (fsitl monitor)")
+    # signed states (scenarios/mqtt_auth.py): the sender's counter, then the tag, last
+    counter: int | None = Field(
+        default=None, ge=0, lt=2**63,
+        description="signed states: the sender's counter, larger in each state it signs")
+    tag: str | None = Field(
+        default=None, pattern="^[0-9a-f]{64}$",
+        description="signed states: HMAC-SHA256 of the topic and the payload's bytes up to "
+                    "this member (scenarios/mqtt_auth.py)")
 
+    def to_json(self) -> bytes:
+        """Unsigned states carry neither counter nor tag (absent rather than null)."""
+        return self.model_dump_json(exclude_none=True).encode()
 
     def gpi_units(self) -> tuple[int, int, int, int, int, int, int]:
         """(time_boot_ms, lat 1e-7 deg, lon 1e-7 deg, alt mm, vx, vy, vz cm/s): exact, since

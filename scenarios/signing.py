@@ -18,6 +18,8 @@ Interface:
     KEY_ENV                                   # FSITL_SIGNING_KEY: hex key from `fsitl run`
     parse_key_hex(text) -> bytes, read_key_file(path) -> bytes   # ValueError naming the fault
     add_signing_arguments(parser); key_from_args(args, environ) -> bytes | None
+    add_key_arguments(parser, flag=, env=, what=, purpose=); key_from(args, flag=, ...):
+        the same for any fsitl key (the MQTT radio's: scenarios/mqtt_auth.py)
     signing_timestamp(unix_s) -> int          # the spec's 10 us units since 2015-01-01
     sign_outgoing(mav, key, link_id); refresh_timestamp(mav)
     Verdict; SignatureCheck(key, now=time.time).check(frame: bytes) -> Verdict
@@ -49,55 +51,83 @@ _MAGIC_V2: Final = 0xFD
 _IFLAG_SIGNED: Final = 0x01
 
 
-def parse_key_hex(text: str) -> bytes:
-    """A 32-byte key from 64 hex digits; ValueError naming what is wrong."""
+def parse_key_hex(text: str, what: str = "signing key") -> bytes:
+    """A 32-byte key from 64 hex digits; ValueError naming what is wrong (``what`` the key)."""
     digits = text.strip()
     try:
         key = bytes.fromhex(digits)
     except ValueError:
-        raise ValueError("signing key must be hexadecimal (64 hex digits)") from None
+        raise ValueError(f"{what} must be hexadecimal (64 hex digits)") from None
     if len(key) != KEY_BYTES:
-        raise ValueError(f"signing key must be {KEY_BYTES} bytes (64 hex digits), "
+        raise ValueError(f"{what} must be {KEY_BYTES} bytes (64 hex digits), "
                          f"got {len(key)} bytes")
     return key
 
 
-def read_key_file(path: str | Path) -> bytes:
+def read_key_file(path: str | Path, what: str = "signing key") -> bytes:
     """The key in a file: 64 hex digits (whitespace around them ignored)."""
     try:
         text = Path(path).read_text(encoding="ascii", errors="strict")
     except (OSError, UnicodeDecodeError) as err:
         why = err.strerror if isinstance(err, OSError) and err.strerror else "not ASCII text"
-        raise ValueError(f"cannot read signing key file {path}: {why}") from None
+        raise ValueError(f"cannot read {what} file {path}: {why}") from None
     try:
-        return parse_key_hex(text)
+        return parse_key_hex(text, what)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
 
 
-def _key_arg(text: str) -> bytes:
-    try:
-        return parse_key_hex(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+def add_key_arguments(parser: argparse.ArgumentParser, *, flag: str, env: str, what: str,
+                      purpose: str) -> None:
+    """``--<flag> HEX | --<flag>-file PATH`` for a 32-byte key (a bad key is argparse's
+    exit 2); the values land in ``<flag>`` and ``<flag>_from_file`` (dashes as underscores).
+    Every fsitl key (MAVLink signing, the MQTT radio's) is given this one way."""
+    dest = flag.replace("-", "_")
+
+    def key_arg(text: str) -> bytes:
+        try:
+            return parse_key_hex(text, what)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    def key_file_arg(text: str) -> bytes:
+        try:
+            return read_key_file(text, what)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(f"--{flag}", type=key_arg, default=None, metavar="HEX", dest=dest,
+                       help=f"{purpose}, 64 hex digits (32 bytes); visible to ps, "
+                            f"prefer --{flag}-file or ${env}")
+    group.add_argument(f"--{flag}-file", type=key_file_arg, default=None, metavar="PATH",
+                       dest=f"{dest}_from_file",
+                       help=f"file holding the {what} as 64 hex digits")
 
 
-def _key_file_arg(text: str) -> bytes:
-    try:
-        return read_key_file(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+def key_from(args: argparse.Namespace, *, flag: str, env: str, what: str,
+             environ: Mapping[str, str] = os.environ) -> bytes | None:
+    """The key of ``add_key_arguments``' flags, else of ``$env``, else None.
+
+    Raises ValueError for a malformed environment key (the flags are checked by argparse).
+    """
+    dest = flag.replace("-", "_")
+    key: bytes | None = getattr(args, dest, None) or getattr(args, f"{dest}_from_file", None)
+    if key is not None:
+        return key
+    text = environ.get(env)
+    if text:
+        try:
+            return parse_key_hex(text, what)
+        except ValueError as err:
+            raise ValueError(f"${env}: {err}") from None
+    return None
 
 
 def add_signing_arguments(parser: argparse.ArgumentParser) -> None:
     """--signing-key HEX | --signing-key-file PATH (a bad key is argparse's exit 2)."""
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument("--signing-key", type=_key_arg, default=None, metavar="HEX",
-                       help="MAVLink 2 signing key, 64 hex digits (32 bytes); visible to ps, "
-                            f"prefer --signing-key-file or ${KEY_ENV}")
-    group.add_argument("--signing-key-file", type=_key_file_arg, default=None, metavar="PATH",
-                       dest="signing_key_from_file",
-                       help="file holding the MAVLink 2 signing key as 64 hex digits")
+    add_key_arguments(parser, flag="signing-key", env=KEY_ENV, what="signing key",
+                      purpose="MAVLink 2 signing key")
 
 
 def key_from_args(args: argparse.Namespace,
@@ -106,17 +136,8 @@ def key_from_args(args: argparse.Namespace,
 
     Raises ValueError for a malformed environment key (the flags are checked by argparse).
     """
-    key: bytes | None = getattr(args, "signing_key", None) or getattr(
-        args, "signing_key_from_file", None)
-    if key is not None:
-        return key
-    text = environ.get(KEY_ENV)
-    if text:
-        try:
-            return parse_key_hex(text)
-        except ValueError as err:
-            raise ValueError(f"${KEY_ENV}: {err}") from None
-    return None
+    return key_from(args, flag="signing-key", env=KEY_ENV, what="signing key",
+                    environ=environ)
 
 
 def signing_timestamp(unix_s: float) -> int:
