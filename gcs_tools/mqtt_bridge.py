@@ -252,7 +252,8 @@ def run(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        print(f"mqtt-bridge: {args.listen[0]}:{args.listen[1]} -> {settings}/{args.prefix}/ "
+        url = str(settings) if settings.tls else f"mqtt://{settings}"
+        print(f"mqtt-bridge: {args.listen[0]}:{args.listen[1]} -> {url}/{args.prefix}/ "
               f"(state, event, swarm, online{', raw' if args.raw else ''}) at "
               f"{args.rate:g} Hz", flush=True)
         return await bridge(args.listen, settings, core, stop)

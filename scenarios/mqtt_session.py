@@ -93,8 +93,9 @@ class BrokerAddress:
     tls: bool = False  # mqtts://
 
     def __str__(self) -> str:
+        """``HOST:PORT``, or ``mqtts://HOST:PORT`` with TLS: what ``parse_broker`` reads."""
         host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"{'mqtts' if self.tls else 'mqtt'}://{host}:{self.port}"
+        return f"mqtts://{host}:{self.port}" if self.tls else f"{host}:{self.port}"
 
 
 def parse_broker(text: str) -> BrokerAddress:

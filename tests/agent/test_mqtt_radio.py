@@ -56,6 +56,8 @@ def test_gate_waits_longer_for_a_neighbour_never_heard_its_host_may_be_starting(
 
 
 def _gpi(sysid: int) -> mavlink.MAVLink_message:
+    """A GLOBAL_POSITION_INT of ``sysid`` at t = 12.35 s (a hearer's own one sets its clock:
+    no table takes a sample dated past it, agent/neighbours.py)."""
     mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
     msg = mavlink.MAVLink_global_position_int_message(
         12_350, 300_093_511, 1_200_441_873, 500_508, 1_000, 1_273, 1_271, -23, 4_500)
@@ -83,6 +85,9 @@ def test_a_state_through_the_broker_is_the_link_radios_state_bit_for_bit(
         radio_tx.start(10.0)
         radio_rx.start(10.0)
         attach([via_mqtt], radio_rx)
+        for hearer in (via_mqtt, via_link):
+            hearer.handle(_gpi(1))  # their own clock: 12.35 s
+        radio_rx.after_pass([via_mqtt])  # the host's clock, which the radio dates states by
         msg = _gpi(2)
         sender.handle(msg)
         via_link.handle(msg)  # the fdm radio's path: a GLOBAL_POSITION_INT of sysid 2
@@ -115,6 +120,8 @@ def test_bad_payloads_and_the_bridges_states_are_not_delivered(mosquitto: Mosqui
     try:
         radio.start(10.0)
         attach([agent], radio)
+        agent.handle(_gpi(1))
+        radio.after_pass([agent])
         good = VehicleState.model_validate_json(_state_json(3))
 
         async def send() -> None:
