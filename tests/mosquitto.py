@@ -8,6 +8,8 @@ stops it at the end of the test.
 
 from __future__ import annotations
 
+import os
+import pwd
 import shutil
 import socket
 import subprocess
@@ -94,9 +96,12 @@ class Subscriber:
     """A real MQTT subscriber on a thread of its own, reconnecting (every 50 ms) when the
     broker goes away: ``messages`` holds (wall time, topic, payload) in arrival order."""
 
-    def __init__(self, port: int, topic: str) -> None:
+    def __init__(self, port: int, topic: str, settings: object = None) -> None:
+        """``settings``: a scenarios.mqtt_session.MqttSettings (TLS, credentials) for a
+        secured broker; else plain TCP to 127.0.0.1:``port``."""
         import threading
 
+        self.settings = settings
         self.port = port
         self.topic = topic
         self.messages: list[tuple[float, str, bytes]] = []
@@ -149,7 +154,14 @@ class Subscriber:
         stop = asyncio.create_task(stopped())
         while not stop.done():
             try:
-                async with aiomqtt.Client("127.0.0.1", self.port, keepalive=5) as client:
+                if self.settings is None:
+                    client_cm = aiomqtt.Client("127.0.0.1", self.port, keepalive=5)
+                else:
+                    from scenarios.mqtt_session import MqttSettings
+
+                    assert isinstance(self.settings, MqttSettings)
+                    client_cm = self.settings.client(f"subscriber-{id(self)}")
+                async with client_cm as client:
                     await client.subscribe(self.topic)
                     self.subscriptions += 1
                     reader = asyncio.create_task(read(client))
@@ -160,3 +172,74 @@ class Subscriber:
                     reader.result()  # the MqttError of a lost broker
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.05)
+
+
+def _run(*cmd: str | Path) -> None:
+    subprocess.run([str(c) for c in cmd], check=True, capture_output=True, timeout=60)
+
+
+def make_certificates(directory: Path) -> dict[str, Path]:
+    """A test CA, a server certificate for 127.0.0.1 / localhost and a client certificate,
+    all signed by the CA (openssl; P-256 keys, quick to make)."""
+    d = directory
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    _run("openssl", "req", "-x509", *ec, "-keyout", d / "ca.key", "-out", d / "ca.crt",
+         "-days", "2", "-subj", "/CN=fsitl test CA")
+    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    for name in ("server", "client"):
+        _run("openssl", "req", *ec, "-keyout", d / f"{name}.key", "-out", d / f"{name}.csr",
+             "-subj", f"/CN=fsitl test {name}")
+        _run("openssl", "x509", "-req", "-in", d / f"{name}.csr", "-CA", d / "ca.crt",
+             "-CAkey", d / "ca.key", "-CAcreateserial", "-out", d / f"{name}.crt", "-days",
+             "2", *(["-extfile", d / "san.ext"] if name == "server" else []))
+    return {k: d / f"{k}" for k in ("ca.crt", "server.crt", "server.key", "client.crt",
+                                     "client.key")}
+
+
+def acl_text(prefix: str, agents: dict[str, list[int]], bridge: str | None = None,
+             watcher: str | None = None) -> str:
+    """The README's ACL: agent user -> the sysids it flies; each writes its own states only
+    and reads every state; the bridge writes the feed topics only; a watcher reads all."""
+    lines = []
+    for user, sysids in agents.items():
+        lines.append(f"user {user}")
+        lines += [f"topic write {prefix}/{s}/state" for s in sysids]
+        lines += [f"topic read {prefix}/+/state", ""]
+    if bridge is not None:
+        lines += [f"user {bridge}", *(f"topic write {prefix}/{t}" for t in
+                                      ("+/state", "+/event", "+/online", "swarm")), ""]
+    if watcher is not None:
+        lines += [f"user {watcher}", f"topic read {prefix}/#", ""]
+    return "\n".join(lines)
+
+
+class SecureMosquitto(Mosquitto):
+    """mosquitto as the README's locked-down broker: no anonymous clients, a password file
+    made by mosquitto_passwd, an ACL, and TLS only: ``port`` a TLS listener, ``cert_port``
+    one that also asks for a client certificate signed by the test CA (``certs``)."""
+
+    def __init__(self, directory: Path, users: dict[str, str], acl: str) -> None:
+        super().__init__(directory)
+        self.certs = make_certificates(directory)
+        self.cert_port = free_tcp_port()
+        passwd = directory / "passwd"
+        passwd.touch(mode=0o600)
+        for user, password in users.items():
+            _run("mosquitto_passwd", "-b", passwd, user, password)
+        (directory / "acl").write_text(acl)
+        tls = (f"cafile {self.certs['ca.crt']}\ncertfile {self.certs['server.crt']}\n"
+               f"keyfile {self.certs['server.key']}\n")
+        # run as us: started by root, mosquitto would become user "mosquitto", who cannot
+        # read our 0600 password and key files
+        me = pwd.getpwuid(os.geteuid()).pw_name
+        self.conf.write_text(
+            f"user {me}\nper_listener_settings false\nallow_anonymous false\n"
+            f"password_file {passwd}\nacl_file {directory / 'acl'}\npersistence false\n"
+            "set_tcp_nodelay true\nmax_packet_size 4096\n"
+            f"listener {self.port} 127.0.0.1\n{tls}"
+            f"listener {self.cert_port} 127.0.0.1\n{tls}require_certificate true\n")
+        self.address = f"mqtts://127.0.0.1:{self.port}"
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Ready once the TLS port accepts TCP connections (a TLS client is the tests')."""
+        super().start(timeout_s)
