@@ -55,6 +55,7 @@ _TAG_HEAD: Final = b',"tag":"'
 _TAG_HEX: Final = 64
 _TAG_SUFFIX_LEN: Final = len(_TAG_HEAD) + _TAG_HEX + 2  # ..."tag":"<64 hex>"}
 _HEX: Final = frozenset(b"0123456789abcdef")
+_BRIDGE: Final = b'"source":"bridge"'  # as VehicleState.to_json writes it
 
 
 def add_radio_key_arguments(parser: argparse.ArgumentParser) -> None:
@@ -152,6 +153,10 @@ class StateCheck:
             return Verdict.OVERSIZED, None
         if self.key is not None and self.enabled:
             verdict = self._tag_ok(topic, payload)
+            if verdict is Verdict.UNSIGNED and _BRIDGE in payload:
+                # the bridge's feed, unsigned by design (it holds no key): not the radio's,
+                # and not an attack to count (a forgery so marked is dropped all the same)
+                return Verdict.OTHERS, None
             if verdict is not Verdict.OK:
                 return verdict, None
         try:

@@ -78,6 +78,8 @@ def test_each_check_of_a_signed_state() -> None:
     # the bridge's feed shares the topic: not the radio's
     bridge = signer.sign(TOPIC, _state(source="bridge", time_s=10.4))
     assert check.check(TOPIC, bridge, 11.0)[0] is Verdict.OTHERS
+    feed = _state(source="bridge", time_s=10.4).to_json()  # the bridge signs nothing
+    assert check.check(TOPIC, feed, 11.0)[0] is Verdict.OTHERS
     # the control: with the checks off, the forgery passes
     off = StateCheck(KEY, enabled=False)
     assert off.check(TOPIC, _state().to_json(), 11.0)[0] is Verdict.OK
