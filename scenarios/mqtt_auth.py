@@ -24,7 +24,7 @@ publishes and each receiver drops, and counts, what fails a check:
 Interface:
     RADIO_KEY_ENV ($FSITL_RADIO_KEY); add_radio_key_arguments(parser);
     radio_key_from_args(args, environ) -> (key | None, where it came from)
-    StateSigner(key).sign(topic, state) -> bytes
+    StateSigner(key).sign(topic, state) -> bytes; tagged(key, topic, body) -> bytes
     Verdict; StateCheck(key | None).check(topic, payload, newest_s) -> (Verdict, state|None)
     CHECKS_OFF_ENV: set to 1 in a test only, it turns every check off (tests/closedloop
     test_mqtt_attacker.py proves with it that the checks are what holds the flight)
@@ -104,7 +104,12 @@ class StateSigner:
         counter = max(self._counter.get(state.sysid, 0) + 1, now_us)
         self._counter[state.sysid] = counter
         body = state.model_copy(update={"counter": counter, "tag": None}).to_json()
-        return body[:-1] + _TAG_HEAD + _tag(self._key, topic, body).hex().encode() + b'"}'
+        return tagged(self._key, topic, body)
+
+
+def tagged(key: bytes, topic: str, body: bytes) -> bytes:
+    """``body`` (a JSON object's bytes, ending ``}``) with the tag as its last member."""
+    return body[:-1] + _TAG_HEAD + _tag(key, topic, body).hex().encode() + b'"}'
 
 
 class Verdict(enum.Enum):

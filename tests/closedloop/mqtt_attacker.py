@@ -16,7 +16,8 @@ listens to their states on ``<prefix>/+/state`` and, until SIGTERM, publishes as
   counter recorded before its date is checked, every later genuine state would look replayed.
 
 --mode flood (bad input): oversized payloads, invalid JSON, NaN fields, a sysid that is not
-its topic's, and unsigned copies, on every sysid's state topic.
+its topic's, and unsigned copies, on every sysid's state topic (the malformed ones signed
+with $FSITL_ATTACK_KEY when given, so each meets the check it is for).
 
 At exit it writes what it sent, by kind, to ``--stats`` as JSON.
 """
@@ -34,10 +35,8 @@ import time
 from collections import deque
 from pathlib import Path
 
-import aiomqtt
-
 from scenarios.mqtt import VehicleState, state_topic
-from scenarios.mqtt_auth import StateCheck, StateSigner, Verdict
+from scenarios.mqtt_auth import StateCheck, StateSigner, Verdict, tagged
 from scenarios.mqtt_session import BrokerAddress, MqttSettings, parse_broker
 
 CONTROL_PERIOD_S = 0.05
@@ -53,16 +52,27 @@ def forged(state: VehicleState) -> VehicleState:
         "counter": None, "tag": None})
 
 
-def flood_payloads(state: VehicleState, prefix: str, sysids: list[int]) -> list[tuple[str, bytes]]:
+def flood_payloads(state: VehicleState, prefix: str, sysids: list[int],
+                   key: bytes | None) -> list[tuple[str, bytes]]:
+    """One of each bad input for ``state``'s sysid. With ``key`` (an insider's, or a bug of
+    a keyed sender) the malformed ones are signed, so that each reaches the check it tests
+    rather than failing at the tag."""
     s = state.sysid
-    nan = re.sub(rb'"x_m":[-0-9.eE+]+', b'"x_m":NaN', state.to_json(), count=1)
+    topic = state_topic(prefix, s)
     other = next((j for j in sysids if j != s), s % 255 + 1)
+    nan = re.sub(rb'"x_m":[-0-9.eE+]+', b'"x_m":NaN', forged(state).to_json(), count=1)
+    junk = b'{"sysid": 1, "source": "agent", "time_s": }'
+
+    def signed(t: str, body: bytes) -> bytes:
+        return tagged(key, t, body) if key is not None else body
+
     return [
-        (state_topic(prefix, s), b"{" + b" " * 3000 + b"}"),  # oversized
-        (state_topic(prefix, s), b'{"sysid": 1, "source": "agent", "time_s": '),  # not JSON
-        (state_topic(prefix, s), nan),
-        (state_topic(prefix, other), forged(state).to_json()),  # sysid not the topic's
-        (state_topic(prefix, s), forged(state).to_json()),  # unsigned
+        (topic, b"{" + b" " * 3000 + b"}"),  # oversized
+        (topic, signed(topic, junk)),  # not JSON
+        (topic, signed(topic, nan)),  # NaN field
+        (state_topic(prefix, other), signed(state_topic(prefix, other),
+                                            forged(state).to_json())),  # sysid not the topic's
+        (topic, forged(state).to_json()),  # unsigned
     ]
 
 
@@ -115,8 +125,10 @@ async def main(args: argparse.Namespace) -> dict[str, int]:
             for s in sysids:
                 state, topic = latest[s], state_topic(args.prefix, s)
                 if args.mode == "flood":
-                    for k, (t, p) in enumerate(flood_payloads(state, args.prefix, sysids)):
-                        await send(f"flood{k}", t, p)
+                    kinds = ("oversized", "not_json", "nan", "wrong_topic", "unsigned")
+                    bad = flood_payloads(state, args.prefix, sysids, key)
+                    for kind, (t, p) in zip(kinds, bad, strict=True):
+                        await send(kind, t, p)
                     continue
                 fake = forged(state)
                 await send("forged", topic, fake.to_json())

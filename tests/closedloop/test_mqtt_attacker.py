@@ -57,7 +57,7 @@ def _positions(out: Path) -> dict[tuple[int, int], tuple[int, ...]]:
             for _, msg in read_tlog(out / "flight.tlog") if msg.get_type() == "GLOBAL_POSITION_INT"}
 
 
-def _attacked(tmp: Path, name: str, broker: Mosquitto, key_file: Path, key: bytes,
+def _attacked(tmp: Path, name: str, broker: Mosquitto, key_file: Path, key: bytes | None,
               env: dict[str, str] | None = None, mode: str = "attack",
               extra: tuple[str, ...] = ("--lockstep",),
               duration_s: str = LOCKSTEP_S) -> tuple[Path, dict[str, int]]:
@@ -68,7 +68,7 @@ def _attacked(tmp: Path, name: str, broker: Mosquitto, key_file: Path, key: byte
     attacker = subprocess.Popen(
         [sys.executable, "-m", "tests.closedloop.mqtt_attacker", "--broker", broker.address,
          "--mode", mode, "--rate", ATTACK_RATE_HZ, "--stats", str(stats_path)],
-        cwd=REPO_ROOT, env={**os.environ, "FSITL_ATTACK_KEY": key.hex()},
+        cwd=REPO_ROOT, env={**os.environ, **({"FSITL_ATTACK_KEY": key.hex()} if key else {})},
         stdout=(tmp / f"{name}-attacker.out").open("wb"), stderr=subprocess.STDOUT)
     try:
         assert run.wait(timeout=900) == 0, (tmp / f"{name}.out").read_text()
@@ -135,7 +135,7 @@ def test_a_flood_of_bad_states_is_dropped_and_the_flight_keeps_real_time(
     key_file = tmp_path / "radio.key"
     key_file.write_text(key.hex())
     gcs = f"127.0.0.1:{free_udp_port()}"  # nobody's ground station but ours (nothing there)
-    out, sent = _attacked(tmp_path, "flooded", mosquitto, key_file, bytes(32), mode="flood",
+    out, sent = _attacked(tmp_path, "flooded", mosquitto, key_file, key, mode="flood",
                           extra=("--realtime", "--gcs", gcs), duration_s=f"{REALTIME_S:g}")
     print("flood:", sent, "messages:", sum(sent.values()))
     assert sum(sent.values()) > 5 * 200 * REALTIME_S
@@ -146,25 +146,15 @@ def test_a_flood_of_bad_states_is_dropped_and_the_flight_keeps_real_time(
     ratio = _realtime_ratio(out)
     print(f"realtime ratio under flood: {ratio:.3f}")
     assert ratio >= 0.95
-    modes: dict[int, set[int | None]] = {}
-    guided_from: dict[int, int] = {}
-    for _, msg in read_tlog(out / "flight.tlog"):
-        if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
-            mode = decode_heartbeat(msg.autopilot, msg.base_mode, msg.custom_mode,
-                                    msg.system_status)
-            s = msg.get_srcSystem()
-            modes.setdefault(s, set()).add(mode)
-            if mode == MODE_GUIDED:
-                guided_from.setdefault(s, len(modes[s]))
-    for s in (1, 2, 3):  # GUIDED once engaged, never a failsafe: every setpoint stream held
-        assert MODE_GUIDED in modes[s], modes
-        assert modes[s] <= {None, MODE_GUIDED, *_hold_modes()}, modes
-
-
-def _hold_modes() -> set[int]:
     from scenarios.links import MODE_HOLD
 
-    return {MODE_HOLD}  # before the agent engages GUIDED
+    modes: dict[int, set[int | None]] = {}
+    for _, msg in read_tlog(out / "flight.tlog"):
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            modes.setdefault(msg.get_srcSystem(), set()).add(decode_heartbeat(
+                msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status))
+    for s in (1, 2, 3):  # HOLD until engaged, then GUIDED: never a failsafe (streams held)
+        assert MODE_GUIDED in modes[s] and modes[s] <= {MODE_HOLD, MODE_GUIDED}, modes
 
 
 def test_run_flies_through_a_locked_down_broker(tmp_path: Path) -> None:
