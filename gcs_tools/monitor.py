@@ -12,6 +12,12 @@ Interface:
   heartbeats once a second to the vehicles heard so they keep streaming).
 - ``configure(parser)`` / ``run(args)``: rich Live view until Ctrl-C, or ``--once S``: listen
   S seconds, print the table once, exit 0.
+- ``--mqtt BROKER`` (TLS and credentials as every fsitl MQTT client: scenarios/mqtt_session.py):
+  also subscribe to the agents' radio states (``watch_radio``), which carry what each agent
+  host's radio dropped (``VehicleState.dropped``); a column shows them per vehicle: unsigned
+  / bad tag / replayed / dated ahead / bad (invalid, oversized, wrong topic). With the radio
+  key (``--radio-key-file``...) only states whose tag verifies are believed; what the monitor
+  itself dropped is in the title.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import signal
 import socket
 import sys
@@ -27,7 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.console import Console
@@ -39,6 +46,10 @@ from gcs_tools.tlog import MAV_STATE_CRITICAL, MAV_TYPE_GCS, PacketDecoder, spli
 from scenarios import frames
 from scenarios.links import DEFAULT_HOST, GCS_PORT, MODE_FAILSAFE, listen_arg
 from scenarios.modes import decode_heartbeat, mode_name
+from scenarios.mqtt import RadioDrops
+
+if TYPE_CHECKING:
+    from scenarios.mqtt_session import MqttSettings
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAX_PEERS = 64  # heartbeats go to senders of MAVLink; spoofed floods cannot grow this set
@@ -80,6 +91,9 @@ class MonitorState:
     vehicles: dict[int, VehicleView] = field(default_factory=dict)
     gcs_sysids: set[int] = field(default_factory=set)
     invalid: int = 0  # received pieces the monitor dropped (not MAVLink, absurd positions)
+    # --mqtt: each agent's radio drops, as its newest checked state says; None: not watched
+    radio: dict[int, RadioDrops] | None = None
+    radio_refused: int = 0  # radio states the monitor itself dropped (its StateCheck)
 
     def update(self, msg: Any, now_s: float) -> None:
         sysid = int(msg.get_srcSystem())
@@ -141,20 +155,31 @@ def _yes_no(value: bool | None) -> str:
 
 
 def build_table(state: MonitorState, now_s: float, r_min_m: float) -> Table:
-    table = Table(title=f"fsitl monitor: {len(state.vehicles)} vehicle(s), r_min {r_min_m:g} m, "
-                        f"{state.invalid} invalid received here")
+    title = (f"fsitl monitor: {len(state.vehicles)} vehicle(s), r_min {r_min_m:g} m, "
+             f"{state.invalid} invalid received here")
+    if state.radio is not None:
+        title += f", {state.radio_refused} radio states refused here"
+    table = Table(title=title)
     for col, justify in (("sysid", "right"), ("mode", "left"), ("armed", "left"),
                          ("failsafe", "left"), ("lat (deg)", "right"), ("lon (deg)", "right"),
                          ("alt (m)", "right"), ("V (m/s)", "right"), ("pitch (deg)", "right"),
                          ("yaw (deg)", "right"), ("nearest", "right"), ("dist (m)", "right"),
                          ("age (s)", "right"), ("refused sig/for/bad/sp", "right")):
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
+    if state.radio is not None:
+        table.add_column("radio drops uns/tag/rep/fut/bad", justify="right")
     near = state.neighbours()
     for sysid in sorted(state.vehicles):
         v = state.vehicles[sysid]
         nb = near.get(sysid)
         close = nb is not None and nb[1] < r_min_m
         dist = "-" if nb is None else f"{nb[1]:.2f}" + (" <r_min" if close else "")
+        radio: list[str] = []
+        if state.radio is not None:
+            d = state.radio.get(sysid)
+            radio = ["-" if d is None else "/".join(map(str, (
+                d.unsigned, d.bad_tag, d.replayed, d.future,
+                d.invalid + d.oversized + d.wrong_topic)))]
         table.add_row(
             str(sysid), v.mode_name, _yes_no(v.armed), _yes_no(v.failsafe),
             _fmt(v.lat_deg, ".7f"), _fmt(v.lon_deg, ".7f"), _fmt(v.alt_m, ".1f"),
@@ -162,7 +187,7 @@ def build_table(state: MonitorState, now_s: float, r_min_m: float) -> Table:
             _fmt(None if v.pitch_rad is None else math.degrees(v.pitch_rad), ".1f"),
             _fmt(None if v.yaw_rad is None else math.degrees(v.yaw_rad), ".0f"),
             "-" if nb is None else str(nb[0]), dist, f"{now_s - v.last_seen_s:.1f}",
-            "-" if v.refused is None else "/".join(map(str, v.refused)),
+            "-" if v.refused is None else "/".join(map(str, v.refused)), *radio,
             style="bold red" if close else None,
         )
     return table
@@ -213,6 +238,58 @@ def listen(
                 on_tick()
 
 
+def watch_radio(settings: MqttSettings, prefix: str, key: bytes | None, state: MonitorState,
+                stop: threading.Event) -> threading.Thread:
+    """A thread that keeps ``state.radio`` current from the agents' states on the broker
+    (reconnecting as every fsitl client does) until ``stop``."""
+    import asyncio
+
+    from scenarios.mqtt_auth import StateCheck, Verdict
+    from scenarios.mqtt_session import keep_connected
+
+    state.radio = {}
+    check = StateCheck(key)
+
+    async def main() -> None:
+        ended = asyncio.Event()
+
+        async def serve(client: Any, connected: Callable[[], None]) -> None:
+            await client.subscribe(f"{prefix}/+/state")
+            connected()
+            async for message in client.messages:
+                payload = message.payload
+                if not isinstance(payload, (bytes, bytearray)):
+                    continue
+                # no simulation clock here: any date; the tag and counter as an agent would
+                verdict, got = check.check(str(message.topic), bytes(payload), math.inf)
+                if verdict is Verdict.OK and got is not None and got.dropped is not None:
+                    assert state.radio is not None
+                    state.radio[got.sysid] = got.dropped
+                elif verdict is not Verdict.OTHERS:
+                    state.radio_refused += 1
+
+        def lost(err: Exception, retry_s: float) -> None:
+            print(f"fsitl monitor: MQTT {settings}: {err}; retrying in {retry_s:g} s",
+                  file=sys.stderr, flush=True)
+
+        async def stopper() -> None:
+            while not stop.is_set():
+                await asyncio.sleep(0.1)
+            ended.set()
+
+        task = asyncio.create_task(stopper())
+        runner = asyncio.create_task(keep_connected(
+            lambda: settings.client(f"fsitl-monitor-{os.getpid()}", max_queued_incoming=1000),
+            serve, lost, ended))
+        await asyncio.wait({task, runner}, return_when=asyncio.FIRST_COMPLETED)
+        runner.cancel()
+
+    thread = threading.Thread(target=lambda: asyncio.run(main()), name="monitor-mqtt",
+                              daemon=True)
+    thread.start()
+    return thread
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", type=listen_arg, default=(DEFAULT_HOST, GCS_PORT),
                         metavar="HOST:PORT",
@@ -221,6 +298,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="listen SECONDS, print the table once and exit")
     parser.add_argument("--r-min", type=float, default=2.0, metavar="M",
                         help="highlight pairs closer than this (default 2 m)")
+    from scenarios.mqtt_auth import add_radio_key_arguments
+    from scenarios.mqtt_session import add_mqtt_arguments, broker_arg
+
+    parser.add_argument("--mqtt", type=broker_arg, default=None, metavar="BROKER",
+                        help="also show what each agent's MQTT radio dropped, from its "
+                             "states on this broker (HOST:PORT, mqtt://, mqtts://)")
+    parser.add_argument("--mqtt-prefix", default="fsitl", metavar="PREFIX",
+                        help="topic prefix of --mqtt (default fsitl)")
+    add_radio_key_arguments(parser)
+    add_mqtt_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -235,6 +322,17 @@ def run(args: argparse.Namespace) -> int:
     state = MonitorState()
     stop = threading.Event()
     console = Console()
+    if args.mqtt is not None:
+        from scenarios.mqtt_auth import radio_key_from_args
+        from scenarios.mqtt_session import MqttSettings, auth_from_args
+
+        try:
+            radio_key, _ = radio_key_from_args(args)
+            settings = MqttSettings(args.mqtt, auth_from_args(args))
+        except ValueError as err:
+            print(f"fsitl monitor: {err}", file=sys.stderr)
+            return 2
+        watch_radio(settings, args.mqtt_prefix, radio_key, state, stop)
 
     def on_signal(_sig: int, _frame: FrameType | None) -> None:
         stop.set()

@@ -23,6 +23,7 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -59,8 +60,9 @@ def _positions(out: Path) -> dict[tuple[int, int], tuple[int, ...]]:
 
 def _attacked(tmp: Path, name: str, broker: Mosquitto, key_file: Path, key: bytes | None,
               env: dict[str, str] | None = None, mode: str = "attack",
-              extra: tuple[str, ...] = ("--lockstep",),
-              duration_s: str = LOCKSTEP_S) -> tuple[Path, dict[str, int]]:
+              extra: tuple[str, ...] = ("--lockstep",), duration_s: str = LOCKSTEP_S,
+              during: Callable[[], None] | None = None) -> tuple[Path, dict[str, int]]:
+    """A flight while the attacker runs; ``during``: what the test does meanwhile."""
     out = tmp / name
     run = _fly(out, broker.address, "--radio-key-file", str(key_file), *extra, env=env,
                duration_s=duration_s)
@@ -71,6 +73,8 @@ def _attacked(tmp: Path, name: str, broker: Mosquitto, key_file: Path, key: byte
         cwd=REPO_ROOT, env={**os.environ, **({"FSITL_ATTACK_KEY": key.hex()} if key else {})},
         stdout=(tmp / f"{name}-attacker.out").open("wb"), stderr=subprocess.STDOUT)
     try:
+        if during is not None:
+            during()
         assert run.wait(timeout=900) == 0, (tmp / f"{name}.out").read_text()
     finally:
         attacker.send_signal(signal.SIGTERM)
@@ -134,9 +138,29 @@ def test_a_flood_of_bad_states_is_dropped_and_the_flight_keeps_real_time(
     key = os.urandom(32)
     key_file = tmp_path / "radio.key"
     key_file.write_text(key.hex())
-    gcs = f"127.0.0.1:{free_udp_port()}"  # nobody's ground station but ours (nothing there)
+    gcs = f"127.0.0.1:{free_udp_port()}"  # the run's ground station: our fsitl monitor
+    shown: list[str] = []
+
+    def monitor() -> None:  # the counts, live, as a user sees them, once the flight is on
+        tlog = tmp_path / "flooded" / "flight.tlog"
+        wait_until(lambda: tlog.exists() and tlog.stat().st_size > 20_000, 120.0, "flying")
+        proc = subprocess.run(
+            [*FSITL, "monitor", "--listen", gcs, "--once", "3", "--mqtt", mosquitto.address,
+             "--radio-key-file", str(key_file)], cwd=REPO_ROOT, capture_output=True,
+            text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        shown.append(proc.stdout)
+
     out, sent = _attacked(tmp_path, "flooded", mosquitto, key_file, key, mode="flood",
-                          extra=("--realtime", "--gcs", gcs), duration_s=f"{REALTIME_S:g}")
+                          extra=("--realtime", "--gcs", gcs), duration_s=f"{REALTIME_S:g}",
+                          during=monitor)
+    print(shown[0])
+    rows = [line for line in shown[0].splitlines()
+            if line.count("│") > 2 and line.split("│")[1].strip() in ("1", "2", "3")]
+    assert len(rows) == 3, shown[0]
+    for row in rows:  # uns/tag/rep/fut/bad: the flood's unsigned and bad ones, counted
+        uns, tag, rep, fut, bad = map(int, row.split("│")[-2].strip().split("/"))
+        assert uns > 0 and bad > 0 and tag == rep == fut == 0, row
     print("flood:", sent, "messages:", sum(sent.values()))
     assert sum(sent.values()) > 5 * 200 * REALTIME_S
     drops = _drops(out)
