@@ -11,8 +11,8 @@ import os
 import sys
 
 from scenarios.links import AGENT_BASE_PORT, DEFAULT_HOST, agent_port
-from scenarios.mqtt_auth import add_radio_key_arguments, radio_key_from_args
-from scenarios.mqtt_session import add_mqtt_arguments, auth_from_args, broker_arg
+from scenarios.mqtt_auth import add_radio_client_arguments, radio_key_from_args
+from scenarios.mqtt_session import auth_from_args
 from scenarios.signing import add_signing_arguments, key_from_args
 
 MAX_SYSID = 255
@@ -95,13 +95,8 @@ def add_radio_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--radio", choices=("fdm", "mqtt"), default="fdm",
                         help="where neighbour states come from: the fdm's simulated radio "
                              "(default) or MQTT through --broker (agents on any machine)")
-    parser.add_argument("--broker", type=broker_arg, default=None, metavar="HOST:PORT",
-                        help="MQTT broker of --radio mqtt: HOST:PORT, mqtt://HOST[:PORT] or "
-                             "mqtts://HOST[:PORT] (TLS); default 127.0.0.1:1883")
-    parser.add_argument("--mqtt-prefix", default="fsitl", metavar="PREFIX",
-                        help="topic prefix of --radio mqtt (default fsitl)")
-    add_radio_key_arguments(parser)
-    add_mqtt_arguments(parser)
+    add_radio_client_arguments(parser, "--broker", "MQTT broker of --radio mqtt (default "
+                               "127.0.0.1:1883)", "--radio mqtt")
 
 
 def radio_arguments_error(args: argparse.Namespace) -> str | None:

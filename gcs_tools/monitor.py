@@ -298,16 +298,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="listen SECONDS, print the table once and exit")
     parser.add_argument("--r-min", type=float, default=2.0, metavar="M",
                         help="highlight pairs closer than this (default 2 m)")
-    from scenarios.mqtt_auth import add_radio_key_arguments
-    from scenarios.mqtt_session import add_mqtt_arguments, broker_arg
+    from scenarios.mqtt_auth import add_radio_client_arguments
 
-    parser.add_argument("--mqtt", type=broker_arg, default=None, metavar="BROKER",
-                        help="also show what each agent's MQTT radio dropped, from its "
-                             "states on this broker (HOST:PORT, mqtt://, mqtts://)")
-    parser.add_argument("--mqtt-prefix", default="fsitl", metavar="PREFIX",
-                        help="topic prefix of --mqtt (default fsitl)")
-    add_radio_key_arguments(parser)
-    add_mqtt_arguments(parser)
+    add_radio_client_arguments(parser, "--mqtt", "also show what each agent's MQTT radio "
+                               "dropped, from its states on this broker", "--mqtt")
 
 
 def run(args: argparse.Namespace) -> int:

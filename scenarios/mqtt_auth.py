@@ -64,6 +64,21 @@ def add_radio_key_arguments(parser: argparse.ArgumentParser) -> None:
                               "(default: derived from the MAVLink signing key, if any)")
 
 
+def add_radio_client_arguments(parser: argparse.ArgumentParser, flag: str, purpose: str,
+                               prefix_of: str) -> None:
+    """What every client of the radio's states takes (the agents, `fsitl run`, `fsitl
+    monitor`): the broker (``flag``), the topic prefix, the radio key, TLS and credentials."""
+    from scenarios.mqtt_session import add_mqtt_arguments, broker_arg
+
+    parser.add_argument(flag, type=broker_arg, default=None, metavar="BROKER",
+                        help=f"{purpose}: HOST:PORT, mqtt://HOST[:PORT] or "
+                             "mqtts://HOST[:PORT] (TLS)")
+    parser.add_argument("--mqtt-prefix", default="fsitl", metavar="PREFIX",
+                        help=f"topic prefix of {prefix_of} (default fsitl)")
+    add_radio_key_arguments(parser)
+    add_mqtt_arguments(parser)
+
+
 def derive_radio_key(signing_key: bytes) -> bytes:
     return hmac.new(signing_key, DERIVE_LABEL, hashlib.sha256).digest()
 

@@ -20,6 +20,14 @@ MOSQUITTO = shutil.which("mosquitto") or ("/usr/sbin/mosquitto"
                                           if Path("/usr/sbin/mosquitto").exists() else None)
 
 
+def wait_readable(fd: int, timeout_s: float = 10.0) -> None:
+    """Until ``fd`` (an MqttRadio's wake-up socket) is readable: a state was heard."""
+    import select
+
+    ready, _, _ = select.select([fd], [], [], timeout_s)
+    assert ready, "no state heard through the broker"
+
+
 def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

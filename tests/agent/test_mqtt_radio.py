@@ -4,7 +4,6 @@ mosquitto landing in the neighbour table exactly as the fdm radio's GLOBAL_POSIT
 from __future__ import annotations
 
 import asyncio
-import select
 import time
 
 import numpy as np
@@ -15,7 +14,7 @@ from agent.mqtt_radio import LockstepGate, MqttRadio, RadioError, attach, own_st
 from agent.process import Agent, AgentConfig
 from scenarios import load_scenario
 from scenarios.mqtt import VehicleState, state_topic
-from tests.mosquitto import Mosquitto, free_tcp_port
+from tests.mosquitto import Mosquitto, free_tcp_port, wait_readable
 
 
 def test_gate_waits_for_each_neighbours_tick_state_then_for_its_timeout() -> None:
@@ -68,11 +67,6 @@ def _agent(sysid: int) -> Agent:
     return Agent(AgentConfig(scenario=load_scenario("paper_three_drones"), sysid=sysid, port=0))
 
 
-def _wait_readable(fd: int, timeout_s: float = 10.0) -> None:
-    ready, _, _ = select.select([fd], [], [], timeout_s)
-    assert ready, "no state heard through the broker"
-
-
 @pytest.mark.mqtt
 def test_a_state_through_the_broker_is_the_link_radios_state_bit_for_bit(
         mosquitto: Mosquitto) -> None:
@@ -96,7 +90,7 @@ def test_a_state_through_the_broker_is_the_link_radios_state_bit_for_bit(
         state = own_state(sender)
         assert state is not None and state.sysid == 2 and state.source == "agent"
         radio_tx.publish(state)
-        _wait_readable(radio_rx.fileno())
+        wait_readable(radio_rx.fileno())
         radio_rx.deliver([via_mqtt])
         a, b = via_mqtt.neighbours, via_link.neighbours
         assert list(a.ids) == list(b.ids) == [2]

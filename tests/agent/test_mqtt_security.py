@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import math
 import os
-import select
 import subprocess
 import sys
 import time
@@ -33,7 +32,7 @@ from scenarios.mqtt import VehicleState, state_topic
 from scenarios.mqtt_auth import StateCheck, StateSigner, Verdict, derive_radio_key
 from scenarios.mqtt_session import BrokerAddress, MqttAuth, MqttSettings, parse_broker
 from tests.closedloop.proc_tools import REPO_ROOT
-from tests.mosquitto import SecureMosquitto, Subscriber, acl_text
+from tests.mosquitto import SecureMosquitto, Subscriber, acl_text, wait_readable
 
 KEY = bytes(range(32))
 TOPIC = state_topic("fsitl", 2)
@@ -244,11 +243,6 @@ def test_acl_agent_3_cannot_publish_agent_1s_state(secure_broker: SecureMosquitt
     assert topics == ["fsitl/swarm"]
 
 
-def _wait_readable(fd: int, timeout_s: float = 10.0) -> None:
-    ready, _, _ = select.select([fd], [], [], timeout_s)
-    assert ready, "no state heard through the broker"
-
-
 @pytest.mark.mqtt
 def test_radios_with_credentials_and_a_client_certificate_hear_signed_states(
         secure_broker: SecureMosquitto) -> None:
@@ -265,7 +259,7 @@ def test_radios_with_credentials_and_a_client_certificate_hear_signed_states(
         state = own_state(sender)
         assert state is not None
         tx.publish(state)
-        _wait_readable(rx.fileno())
+        wait_readable(rx.fileno())
         rx.deliver([hearer])
         assert list(hearer.neighbours.ids) == [3] and hearer.neighbours.t_s[0] == 12.35
         assert rx.stats.received == 1 and rx.stats.unsigned == rx.stats.bad_tag == 0
