@@ -496,9 +496,12 @@ class Agent:
     # -- loop ---------------------------------------------------------------------------
     def summary(self) -> str:
         """The exit summary line (``agent.summary``): ticks, CPU per tick, method counters."""
+        # neighbour samples dated past the agent's clock (agent/neighbours.py), when any: the
+        # batch engine's agents, whose radio cannot date one ahead, keep the same records
+        future = self.ctl.neighbours.future
         return summary_line(self.cfg.sysid, self.cfg.method, self.ctl.times,
                             self.ctl.method.stats()
-                            | {"neighbour_future": self.ctl.neighbours.future})
+                            | ({"neighbour_future": future} if future else {}))
 
     def heartbeat_lost(self, listened_wall: float) -> bool:
         """No message of our vehicle for the timeout, up to ``listened_wall``: the last time
