@@ -26,6 +26,7 @@ from scenarios.links import MODE_FAILSAFE, MODE_NAMES, VEHICLE_COMPID
 from scenarios.modes import decode_heartbeat
 from scenarios.mqtt import (
     SwarmState,
+    ValidationError,
     VehicleEvent,
     VehicleState,
     event_topic,
@@ -160,11 +161,20 @@ class FeedCore:
                                      "text": "failsafe on" if v.failsafe else "failsafe off"}))
 
     def state_of(self, v: VehicleView) -> VehicleState | None:
+        """None before a position, or while a field is no state's (NaN: VehicleState
+        refuses it, so a vehicle reporting one cannot put NaN on the feed)."""
         if v.gpi is None or v.local_m is None:
             return None
+        try:
+            return self._state_of(v, v.gpi, v.local_m)
+        except ValidationError:
+            return None
+
+    def _state_of(self, v: VehicleView, gpi: dict[str, object],
+                  local_m: tuple[float, float, float]) -> VehicleState:
         return VehicleState.model_validate({
-            **v.gpi, "sysid": v.sysid, "source": "bridge", "x_m": v.local_m[0],
-            "y_m": v.local_m[1], "local_alt_m": v.local_m[2], "roll_deg": v.attitude_deg[0],
+            **gpi, "sysid": v.sysid, "source": "bridge", "x_m": local_m[0],
+            "y_m": local_m[1], "local_alt_m": local_m[2], "roll_deg": v.attitude_deg[0],
             "pitch_deg": v.attitude_deg[1], "yaw_deg": v.attitude_deg[2],
             "airspeed_mps": v.airspeed_mps, "mode": v.mode, "armed": v.armed,
             "failsafe": v.failsafe})

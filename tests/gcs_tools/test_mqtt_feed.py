@@ -116,3 +116,22 @@ def test_bad_mqtt_arguments_exit_2_with_one_clear_line(args: list[str], says: st
     assert proc.returncode == 2, proc.stderr
     assert says in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_nan_field_of_a_vehicle_never_reaches_the_feed_nor_raises() -> None:
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from gcs_tools.mqtt_feed import FeedCore
+
+    mav = mavlink.MAVLink(None, srcSystem=4, srcComponent=1)
+    core = FeedCore("t", 20.0)
+    msgs = [mavlink.MAVLink_global_position_int_message(100, 300_000_000, 1_200_000_000,
+                                                        500_000, 100, 0, 0, 0, 0),
+            mavlink.MAVLink_local_position_ned_message(100, 1.0, 2.0, -3.0, 1.0, 0.0, 0.0),
+            mavlink.MAVLink_vfr_hud_message(float("nan"), 0.0, 0, 0, 0.0, 0.0)]
+    for msg in msgs:
+        decoded = mavlink.MAVLink(None).parse_buffer(bytes(msg.pack(mav)))[0]
+        core.handle(decoded)
+    out = core.flush()
+    assert not any(o.topic.endswith("/state") for o in out)  # refused, not NaN on the wire
+    assert core.state_of(core.vehicles[4]) is None
