@@ -85,7 +85,12 @@ from agent.limits import GRAVITY_MPS2, Limits
 from agent.link import AgentLink, Received, Setpoints, StreamRow, receive
 from agent.methods import get_method
 from agent.mission_client import MissionUpdate
-from agent.neighbours import HostNeighbours, NeighbourTable
+from agent.neighbours import (
+    LOCKSTEP_AHEAD_S,
+    REALTIME_AHEAD_S,
+    HostNeighbours,
+    NeighbourTable,
+)
 from agent.slew import SlewCommands
 from agent.summary import summary_line
 from agent.topology import Topology, topology_for
@@ -101,6 +106,7 @@ from scenarios.autopilots import (
 from scenarios.frames import HomeLike, geodetic_to_ned
 from scenarios.links import CONTROL_PERIOD_S, MODE_GUIDED, VEHICLE_COMPID
 from scenarios.modes import MAV_AUTOPILOT_PX4, decode_heartbeat, mode_name
+from scenarios.mqtt_auth import checks_off
 
 # Streams the agent needs at the control rate, requested like any offboard program does.
 STREAMS = (
@@ -233,6 +239,9 @@ class Agent:
         self._guided_seen = False
         self._mode_name = "?"  # the vehicle's mode by its autopilot's name (waiting_for)
         self.link = AgentLink(cfg.sysid, cfg.listen_host, cfg.port, cfg.signing_key)
+        if not checks_off():  # (CHECKS_OFF_ENV: a test's control run only)
+            self.ctl.neighbours.max_ahead_s = LOCKSTEP_AHEAD_S if cfg.lockstep \
+                else REALTIME_AHEAD_S
         # Radio beside the link (agent.mqtt_radio.attach): neighbours' states come from it,
         # not from the link; in lockstep the gate holds a tick until they are in.
         self.external_radio = False
@@ -623,8 +632,12 @@ class Agent:
     # -- loop ---------------------------------------------------------------------------
     def summary(self) -> str:
         """The exit summary line (``agent.summary``): ticks, CPU per tick, method counters."""
+        # neighbour samples dated past the agent's clock (agent/neighbours.py), when any: the
+        # batch engine's agents, whose radio cannot date one ahead, keep the same records
+        future = self.ctl.neighbours.future
         return summary_line(self.cfg.sysid, self.cfg.method, self.ctl.times,
-                            self.ctl.method.stats())
+                            self.ctl.method.stats()
+                            | ({"neighbour_future": future} if future else {}))
 
     def heartbeat_lost(self, listened_wall: float) -> bool:
         """No message of our vehicle for the timeout, up to ``listened_wall``: the last time

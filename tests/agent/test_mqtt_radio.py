@@ -4,7 +4,6 @@ mosquitto landing in the neighbour table exactly as the fdm radio's GLOBAL_POSIT
 from __future__ import annotations
 
 import asyncio
-import select
 import time
 
 import numpy as np
@@ -15,7 +14,7 @@ from agent.mqtt_radio import LockstepGate, MqttRadio, RadioError, attach, own_st
 from agent.process import Agent, AgentConfig
 from scenarios import load_scenario
 from scenarios.mqtt import VehicleState, state_topic
-from tests.mosquitto import Mosquitto, free_tcp_port
+from tests.mosquitto import Mosquitto, free_tcp_port, wait_readable
 
 
 def test_gate_waits_for_each_neighbours_tick_state_then_for_its_timeout() -> None:
@@ -56,6 +55,8 @@ def test_gate_waits_longer_for_a_neighbour_never_heard_its_host_may_be_starting(
 
 
 def _gpi(sysid: int) -> mavlink.MAVLink_message:
+    """A GLOBAL_POSITION_INT of ``sysid`` at t = 12.35 s (a hearer's own one sets its clock:
+    no table takes a sample dated past it, agent/neighbours.py)."""
     mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
     msg = mavlink.MAVLink_global_position_int_message(
         12_350, 300_093_511, 1_200_441_873, 500_508, 1_000, 1_273, 1_271, -23, 4_500)
@@ -64,11 +65,6 @@ def _gpi(sysid: int) -> mavlink.MAVLink_message:
 
 def _agent(sysid: int) -> Agent:
     return Agent(AgentConfig(scenario=load_scenario("paper_three_drones"), sysid=sysid, port=0))
-
-
-def _wait_readable(fd: int, timeout_s: float = 10.0) -> None:
-    ready, _, _ = select.select([fd], [], [], timeout_s)
-    assert ready, "no state heard through the broker"
 
 
 @pytest.mark.mqtt
@@ -83,6 +79,9 @@ def test_a_state_through_the_broker_is_the_link_radios_state_bit_for_bit(
         radio_tx.start(10.0)
         radio_rx.start(10.0)
         attach([via_mqtt], radio_rx)
+        for hearer in (via_mqtt, via_link):
+            hearer.handle(_gpi(1))  # their own clock: 12.35 s
+        radio_rx.after_pass([via_mqtt])  # the host's clock, which the radio dates states by
         msg = _gpi(2)
         sender.handle(msg)
         via_link.handle(msg)  # the fdm radio's path: a GLOBAL_POSITION_INT of sysid 2
@@ -91,7 +90,7 @@ def test_a_state_through_the_broker_is_the_link_radios_state_bit_for_bit(
         state = own_state(sender)
         assert state is not None and state.sysid == 2 and state.source == "agent"
         radio_tx.publish(state)
-        _wait_readable(radio_rx.fileno())
+        wait_readable(radio_rx.fileno())
         radio_rx.deliver([via_mqtt])
         a, b = via_mqtt.neighbours, via_link.neighbours
         assert list(a.ids) == list(b.ids) == [2]
@@ -115,6 +114,8 @@ def test_bad_payloads_and_the_bridges_states_are_not_delivered(mosquitto: Mosqui
     try:
         radio.start(10.0)
         attach([agent], radio)
+        agent.handle(_gpi(1))
+        radio.after_pass([agent])
         good = VehicleState.model_validate_json(_state_json(3))
 
         async def send() -> None:
