@@ -349,7 +349,8 @@ class Agent:
                                         fields.custom_mode, fields.system_status)
             if mode == MODE_GUIDED and not self._guided_seen:
                 self._guided_seen = True
-                ctl.restart_loops()  # handed over: the loops start from what it flies now
+                if self.profile is not None and self.profile.pilot_hands_over:
+                    ctl.restart_loops()  # handed over: the loops start from what it flies
             self._identify()
         elif kind == "ATTITUDE":
             ctl.own_attitude(fields.time_boot_ms, fields.roll, fields.pitch, fields.yaw)
@@ -429,6 +430,11 @@ class Agent:
         if now - self._last_retry_wall < RETRY_WALL_S:
             return
         self._last_retry_wall = now
+        if self.own.autopilot is None:
+            # which autopilot decides what it may be sent: a lockstep vehicle waiting for our
+            # answer sends no next heartbeat, so ask for it (its first came before we listened)
+            self.link.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                   mavlink.MAVLINK_MSG_ID_HEARTBEAT)
         for name in self._wanted_params():
             if name not in self.raw_params:
                 self.link.request_param(name)

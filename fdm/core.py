@@ -264,6 +264,10 @@ class ModeRules:
     attitude_lapse_s: float | None = None  # set: no stream failsafe (ArduPlane GUIDED)
     params: str = PARAMS_FSITL  # the parameter table's names (PARAMS_*)
     vel_sp: float | None = 1.0  # FSITL_VEL_SP's read-only value; None: no such parameter
+    # the mode the vehicles start in (in the air): HOLD; ArduPlane's GUIDED, as a pilot hands
+    # a real one over after its take-off (gcs_tools/ardupilot.py), so an agent, which never
+    # switches an ArduPilot vehicle, flies it from t = 0 as it flies fsitl's own
+    start_mode: int = MODE_HOLD
 
 
 GENERIC_RULES = ModeRules()
@@ -275,7 +279,7 @@ PX4_FW_RULES = replace(PX4_RULES, velocity=VELOCITY_REFUSED, positions=True, vel
 # after 3 s and the vehicle holds course and altitude, still GUIDED), velocity-only targets
 # ignored, ArduPlane's parameter names, no FSITL_VEL_SP
 ARDUPLANE_RULES = ModeRules(velocity=VELOCITY_IGNORED, attitude_lapse_s=3.0,
-                            params=PARAMS_ARDUPLANE, vel_sp=None)
+                            params=PARAMS_ARDUPLANE, vel_sp=None, start_mode=MODE_GUIDED)
 # fdm --autopilot NAME: the rules of each profile of scenarios.autopilots
 AUTOPILOT_RULES: Final = {"fsitl": PX4_RULES, "px4": PX4_FW_RULES,
                           "ardupilot": ARDUPLANE_RULES, "generic": GENERIC_RULES}
@@ -322,14 +326,15 @@ class FleetControl:
     goto_speed_mps: FloatArray  # NaN: cruise
 
     @classmethod
-    def create(cls, heading_rad: FloatArray, alt_m: FloatArray, cruise_mps: float) -> FleetControl:
+    def create(cls, heading_rad: FloatArray, alt_m: FloatArray, cruise_mps: float,
+               start_mode: int = MODE_HOLD) -> FleetControl:
         n = len(heading_rad)
 
         def zeros() -> IntArray:
             return np.zeros(n, dtype=np.int64)
 
         return cls(
-            mode=np.full(n, MODE_HOLD, dtype=np.int64),
+            mode=np.full(n, start_mode, dtype=np.int64),
             armed=np.ones(n, dtype=bool),
             sp_attitude=np.zeros(n, dtype=bool),
             sp_airspeed_mps=np.full(n, cruise_mps),
@@ -470,7 +475,8 @@ class FleetCore:
             frames.local_to_ned(start_local), headings, cruise, af
         )
         self.act = Actuators(np.zeros(n), np.zeros(n), self.state.throttle.copy())
-        self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise)
+        self.control = FleetControl.create(headings, start_local[:, 2].copy(), cruise,
+                                           self.rules.start_mode)
         self.targets = GuidedTargets.create(n)
         # the latest setpoint of each aircraft, replayed on entering GUIDED (ModeRules)
         self._kept: list[Setpoint | None] = [None] * n

@@ -27,6 +27,7 @@ from gcs_tools import agent_summary
 from gcs_tools.flight_arrays import PositionRecord
 from gcs_tools.relay import TlogRecorder
 from scenarios import Scenario, load_scenario
+from scenarios.autopilots import AUTO_OUTPUT, PROFILES
 from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
 from scenarios.schema import mavlink_limit_error
 
@@ -35,7 +36,12 @@ if TYPE_CHECKING:
 
 
 def fly_batch(cfg: RunConfig, scenario_path: Path) -> RunResult:
+    from dataclasses import replace
+
     from gcs_tools.run import RunResult, usable_cores
+
+    if cfg.output == AUTO_OUTPUT:  # no vehicle to ask: what its profile flies first
+        cfg = replace(cfg, output=PROFILES[cfg.autopilot].default_output)
 
     scenario = load_scenario(str(scenario_path))
     as_tlog = mavlink_limit_error(scenario.drone_ids) is None

@@ -29,8 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("gcs_tools.compare", "fly every method over seeded runs: Table 3"),
     "mqtt-bridge": ("gcs_tools.mqtt_bridge", "publish the GCS link's telemetry to MQTT"),
     "bench": ("gcs_tools.bench", "speed and memory benchmarks"),
-    "airframe-check": ("gcs_tools.airframe_check",
-                       "fly the same attitude steps through fsitl and ArduPlane SITL, compare"),
+    "airframe-check": ("gcs_tools.airframe_check", "fsitl's airframe against ArduPlane's"),
 }
 
 

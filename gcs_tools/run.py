@@ -31,7 +31,7 @@ from agent.methods import METHODS
 from gcs_tools.ports import bound_udp_ports, free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
-from scenarios.autopilots import AUTO_OUTPUT, PROFILES, add_autopilot_argument, add_output_argument
+from scenarios.autopilots import AUTO_OUTPUT, add_autopilot_argument, add_output_argument
 from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
 from scenarios.links import (
     add_link_fault_arguments,
@@ -557,8 +557,6 @@ def run(args: argparse.Namespace) -> int:
               "--realtime / --speedup", file=sys.stderr)
         return 2
     output = args.output
-    if args.engine == "batch" and output == AUTO_OUTPUT:  # no vehicle to ask: its profile's
-        output = PROFILES[args.autopilot].default_output
     binary = None
     if args.vehicles == "ardupilot":
         from gcs_tools.ardupilot import find_binary

@@ -141,6 +141,7 @@ BAD_VALUES: dict[str, tuple[list[str], list[str]]] = {
     "compare": (["--runs", "0"], ["--runs", "0"]),
     "mqtt-bridge": (["--broker", "nowhere"], ["--broker", "nowhere"]),
     "bench": (["--sizes", "three"], ["--sizes", "three"]),
+    "airframe-check": (["--ardupilot", "{tmp}/no_arduplane"], ["--ardupilot", "no_arduplane"]),
 }
 
 

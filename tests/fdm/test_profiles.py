@@ -27,7 +27,19 @@ LEVEL = (1.0, 0.0, 0.0, 0.0)
 
 
 def _core(profile: str) -> FleetCore:
-    return FleetCore(load_scenario("paper_three_drones"), rules=AUTOPILOT_RULES[profile])
+    """A fleet in HOLD (ArduPlane's start is GUIDED, handed over: taken back to LOITER, as
+    a vehicle before its hand-over, so every test starts from the same mode)."""
+    core = FleetCore(load_scenario("paper_three_drones"), rules=AUTOPILOT_RULES[profile])
+    for i in range(core.n):
+        core.set_mode(i, MODE_HOLD, "test")
+    return core
+
+
+def test_arduplane_starts_handed_over_in_guided_the_others_in_hold() -> None:
+    for profile in AUTOPILOT_RULES:
+        core = FleetCore(load_scenario("paper_three_drones"), rules=AUTOPILOT_RULES[profile])
+        want = MODE_GUIDED if profile == "ardupilot" else MODE_HOLD
+        assert core.control.mode.tolist() == [want] * core.n, profile
 
 
 def _fly(core: FleetCore, seconds: float) -> None:

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fdm import commands
 from scenarios.autopilots import ARDUPLANE_PARAMS, VEL_SP_PARAM
 from scenarios.links import MODE_GUIDED, MODE_HOLD, PARAM_NAMES
-from scenarios.modes import ENCODINGS, PLANE_GUIDED, PLANE_LOITER
+from scenarios.modes import ENCODINGS, PLANE_GUIDED
 
 from .conftest import FdmHandle, MavClient, Message, mode_of, velocity_setpoint
 
@@ -72,10 +72,11 @@ def test_heartbeat_modes_and_parameters_per_profile(fdm: Start, profile: str) ->
     hb = gcs.wait_type("HEARTBEAT", 1)
     assert hb.type == M.MAV_TYPE_FIXED_WING
     assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-    assert mode_of(hb) == MODE_HOLD
+    # ArduPlane's start handed over (GUIDED), as after a pilot's take-off; the others HOLD
+    assert mode_of(hb) == (MODE_GUIDED if profile == "ardupilot" else MODE_HOLD)
     if profile == "ardupilot":
         assert hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
-        assert hb.custom_mode == PLANE_LOITER  # fsitl's HOLD is ArduPlane's LOITER
+        assert hb.custom_mode == PLANE_GUIDED
     elif profile == "generic":
         assert (hb.autopilot, hb.custom_mode) == (M.MAV_AUTOPILOT_GENERIC, MODE_HOLD)
     else:
@@ -227,6 +228,8 @@ def test_ardupilot_guided_slew_commands(fdm: Start) -> None:
     speed = commands.MAV_CMD_GUIDED_CHANGE_SPEED
     altitude = commands.MAV_CMD_GUIDED_CHANGE_ALTITUDE
     # outside GUIDED (LOITER): FAILED, as ArduPlane answers
+    assert gcs.command(1, M.MAV_CMD_DO_SET_MODE,
+                       *ARDU.request(MODE_HOLD)).result == M.MAV_RESULT_ACCEPTED
     assert gcs.command(1, heading, 1, 90.0, 5.0).result == M.MAV_RESULT_FAILED
     assert gcs.command(1, M.MAV_CMD_DO_SET_MODE,
                        *ARDU.request(MODE_GUIDED)).result == M.MAV_RESULT_ACCEPTED
