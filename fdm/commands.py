@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fdm.airframe import GRAVITY_MPS2
@@ -38,14 +39,15 @@ from scenarios.modes import Encoding
 from scenarios.route import Route
 
 M = mavlink2
-# ArduPlane's guided-slew commands (ardupilotmega.xml; not in pymavlink's common dialect)
-MAV_CMD_GUIDED_CHANGE_SPEED = 43000
-MAV_CMD_GUIDED_CHANGE_ALTITUDE = 43001
-MAV_CMD_GUIDED_CHANGE_HEADING = 43002
+# ArduPlane's guided-slew commands (pymavlink's ardupilotmega dialect, as the agent sends them)
+MAV_CMD_GUIDED_CHANGE_SPEED = apm.MAV_CMD_GUIDED_CHANGE_SPEED
+MAV_CMD_GUIDED_CHANGE_ALTITUDE = apm.MAV_CMD_GUIDED_CHANGE_ALTITUDE
+MAV_CMD_GUIDED_CHANGE_HEADING = apm.MAV_CMD_GUIDED_CHANGE_HEADING
 GUIDED_SLEW_COMMANDS = (MAV_CMD_GUIDED_CHANGE_SPEED, MAV_CMD_GUIDED_CHANGE_ALTITUDE,
                         MAV_CMD_GUIDED_CHANGE_HEADING)
-SPEED_TYPE_AIRSPEED = 0
-HEADING_TYPE_COURSE_OVER_GROUND, HEADING_TYPE_HEADING = 0, 1
+SPEED_TYPE_AIRSPEED = apm.SPEED_TYPE_AIRSPEED
+HEADING_TYPE_COURSE_OVER_GROUND = apm.HEADING_TYPE_COURSE_OVER_GROUND
+HEADING_TYPE_HEADING = apm.HEADING_TYPE_HEADING
 MIN_HEADING_ACCEL_MPS2 = 0.05  # ArduPlane's floor on CHANGE_HEADING's param3
 _AMSL_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 _RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
