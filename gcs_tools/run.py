@@ -31,7 +31,7 @@ from agent.methods import METHODS
 from gcs_tools.ports import bound_udp_ports, free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
-from scenarios.autopilots import AUTO_OUTPUT, add_autopilot_argument, add_output_argument
+from scenarios.autopilots import AUTO_OUTPUT, PROFILES, add_autopilot_argument, add_output_argument
 from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
 from scenarios.links import (
     add_link_fault_arguments,
@@ -557,6 +557,10 @@ def run(args: argparse.Namespace) -> int:
               "--realtime / --speedup", file=sys.stderr)
         return 2
     output = args.output
+    profile = PROFILES["ardupilot" if args.vehicles == "ardupilot" else args.autopilot]
+    if output != AUTO_OUTPUT and not profile.accepts(output):
+        print(profile.refusal(output), file=sys.stderr)  # as its agents would say it, at once
+        return 2
     binary = None
     if args.vehicles == "ardupilot":
         from gcs_tools.ardupilot import find_binary
