@@ -119,6 +119,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(err, file=sys.stderr)
         return 2
+    if args.output == "guided-slew" and args.lockstep:
+        print("--output guided-slew answers no lockstep tick (its commands hold until "
+              "changed: no setpoint stream): drop --lockstep", file=sys.stderr)
+        return 2
     ids: list[int] = args.ids if args.ids is not None else [args.sysid]
     flag = "--ids" if args.ids is not None else "--id"
     if args.ids is not None and args.port is not None:

@@ -62,6 +62,8 @@ METHOD_CHOICES = tuple(METHODS)  # the agent's method table is the one list of n
 ONE_PER_PROCESS_MAX = 10
 HOSTS_PER_CORE = 2
 LISTEN_TIMEOUT_S = 60.0
+GUIDED_SLEW_LOCKSTEP = ("--output guided-slew answers no lockstep tick (its commands hold "
+                        "until changed: no setpoint stream): use --speedup K or --realtime")
 ARDUPILOT_SPEEDUP = 4.0  # --vehicles ardupilot without --speedup: what 2 cores keep in step
 
 
@@ -560,6 +562,9 @@ def run(args: argparse.Namespace) -> int:
     profile = PROFILES["ardupilot" if args.vehicles == "ardupilot" else args.autopilot]
     if output != AUTO_OUTPUT and not profile.accepts(output):
         print(profile.refusal(output), file=sys.stderr)  # as its agents would say it, at once
+        return 2
+    if output == "guided-slew" and clock == "lockstep" and args.vehicles == "fsitl":
+        print(GUIDED_SLEW_LOCKSTEP, file=sys.stderr)
         return 2
     binary = None
     if args.vehicles == "ardupilot":
