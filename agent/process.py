@@ -231,7 +231,6 @@ class Agent:
         self.profile: Profile | None = None
         self.raw_params: dict[str, float] = {}  # as the vehicle names them
         self._vel_sp_asked_wall: float | None = None
-        self._vel_sp_given_up = False
         self._waiting_since_wall: float | None = None
         self._said_waiting: str | None = None
         self.refused: str | None = None  # the output this vehicle does not fly: exit 2
@@ -475,7 +474,6 @@ class Agent:
                 asked = self._vel_sp_asked_wall
                 if asked is None or time.monotonic() - asked < VEL_SP_WAIT_S:
                     return
-                self._vel_sp_given_up = True
             profile = identify(autopilot, vel_sp)
             if profile is None:
                 return

@@ -119,8 +119,10 @@ class _Fleet:
     raw_recorder: TlogRecorder | None = None  # ArduPlane's own bytes, its own clocks
     mav: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None, GCS_SYSID, 190))
     parse: apm.MAVLink = field(default_factory=lambda: apm.MAVLink(None))
-    relayed: int = 0
     statustext: list[str] = field(default_factory=list)
+    # encoders kept, so each relayed link (sender, receiver) counts its own sequence
+    _relay_tx: dict[tuple[int, int], apm.MAVLink] = field(default_factory=dict)
+    _retime_tx: dict[tuple[int, int], apm.MAVLink] = field(default_factory=dict)
     streams_hz: dict[int, float] = field(default_factory=lambda: dict(GCS_STREAM_HZ))
     # called with every message of a vehicle (fsitl airframe-check records them)
     listener: Callable[[_Vehicle, Any], None] | None = None
@@ -203,9 +205,11 @@ class _Fleet:
             v = self.vehicles.get(msg.get_srcSystem())
             if v is not None and v.offset_ms and hasattr(msg, "time_boot_ms"):
                 msg.time_boot_ms = max(0, round(msg.time_boot_ms + v.offset_ms))
-                enc = apm.MAVLink(None, srcSystem=msg.get_srcSystem(),
-                                  srcComponent=msg.get_srcComponent())
-                enc.seq = msg.get_seq()
+                key = (msg.get_srcSystem(), msg.get_srcComponent())
+                enc = self._retime_tx.get(key)
+                if enc is None:
+                    enc = self._retime_tx[key] = apm.MAVLink(None, *key)
+                enc.seq = msg.get_seq()  # the vehicle's own sequence, as it sent the frame
                 out.append(bytes(msg.pack(enc)))
             else:
                 out.append(bytes(msg.get_msgbuf()))
@@ -226,9 +230,11 @@ class _Fleet:
             copy = apm.MAVLink_global_position_int_message(
                 t_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz,
                 msg.hdg)
-            as_sender = apm.MAVLink(None, srcSystem=sender.sysid, srcComponent=1)
-            self.sock.sendto(copy.pack(as_sender), ("127.0.0.1", self.agent_ports[sysid]))
-            self.relayed += 1
+            tx = self._relay_tx.get((sender.sysid, sysid))
+            if tx is None:
+                tx = self._relay_tx[(sender.sysid, sysid)] = apm.MAVLink(None, sender.sysid, 1)
+            self.sock.sendto(copy.pack(tx), ("127.0.0.1", self.agent_ports[sysid]))
+            tx.seq = (tx.seq + 1) % 256  # pack() does not advance it
 
 
 def _spawn_instance(binary: Path, defaults: list[Path], workdir: Path, sysid: int,
