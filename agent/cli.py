@@ -120,8 +120,9 @@ def run(args: argparse.Namespace) -> int:
         print(err, file=sys.stderr)
         return 2
     if args.output == "guided-slew" and args.lockstep:
-        print("--output guided-slew answers no lockstep tick (its commands hold until "
-              "changed: no setpoint stream): drop --lockstep", file=sys.stderr)
+        from scenarios.autopilots import GUIDED_SLEW_LOCKSTEP
+
+        print(GUIDED_SLEW_LOCKSTEP, file=sys.stderr)
         return 2
     ids: list[int] = args.ids if args.ids is not None else [args.sysid]
     flag = "--ids" if args.ids is not None else "--id"

@@ -31,7 +31,13 @@ from agent.methods import METHODS
 from gcs_tools.ports import bound_udp_ports, free_udp_block, free_udp_port
 from gcs_tools.relay import GcsRelay
 from scenarios import Scenario, ScenarioError, load_scenario
-from scenarios.autopilots import AUTO_OUTPUT, PROFILES, add_autopilot_argument, add_output_argument
+from scenarios.autopilots import (
+    AUTO_OUTPUT,
+    GUIDED_SLEW_LOCKSTEP,
+    PROFILES,
+    add_autopilot_argument,
+    add_output_argument,
+)
 from scenarios.autopilots import DEFAULT_PROFILE as DEFAULT_AUTOPILOT
 from scenarios.links import (
     add_link_fault_arguments,
@@ -62,8 +68,6 @@ METHOD_CHOICES = tuple(METHODS)  # the agent's method table is the one list of n
 ONE_PER_PROCESS_MAX = 10
 HOSTS_PER_CORE = 2
 LISTEN_TIMEOUT_S = 60.0
-GUIDED_SLEW_LOCKSTEP = ("--output guided-slew answers no lockstep tick (its commands hold "
-                        "until changed: no setpoint stream): use --speedup K or --realtime")
 ARDUPILOT_SPEEDUP = 4.0  # --vehicles ardupilot without --speedup: what 2 cores keep in step
 
 

@@ -56,6 +56,10 @@ from scenarios.modes import (
 
 OUTPUTS: Final = ("velocity", "attitude", "guided-slew")
 AUTO_OUTPUT: Final = "auto"
+# a lockstep tick is answered by a setpoint; guided-slew commands hold until changed
+GUIDED_SLEW_LOCKSTEP: Final = ("--output guided-slew answers no lockstep tick (its commands "
+                               "hold until changed: no setpoint stream): fly it with "
+                               "--speedup K or --realtime")
 VEL_SP_PARAM: Final = "FSITL_VEL_SP"  # 1 on fsitl's permissive vehicle; no real autopilot has it
 
 # fsitl's own parameter names, as the agent's controller reads them

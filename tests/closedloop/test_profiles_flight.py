@@ -50,3 +50,13 @@ def test_an_output_the_vehicle_does_not_fly_is_refused_before_the_flight(
     assert proc.stderr.strip() == ("--output velocity: a px4 vehicle does not fly velocity "
                                    "setpoints; it accepts --output attitude")
     assert not (tmp_path / "x" / "flight.tlog").exists()
+
+
+@pytest.mark.parametrize("command", [["run", "--autopilot", "ardupilot"],
+                                     ["agent", "--id", "1", "--lockstep"]])
+def test_guided_slew_is_refused_in_lockstep(tmp_path: Path, command: list[str]) -> None:
+    """Its commands hold until changed: no tick would be answered, the fleet would wait."""
+    proc = subprocess.run([*FSITL, *command, "--output", "guided-slew"],
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith("--output guided-slew answers no lockstep tick")
