@@ -75,7 +75,7 @@ from fdm.model import (
 from fdm.params import ParamSpec, ParamTable
 from fdm.radio import Radio, radio_edges
 from scenarios import Scenario, frames
-from scenarios.autopilots import ARDUPLANE_PARAMS, VEL_SP_PARAM
+from scenarios.autopilots import ARDUPLANE_PARAMS, CDEG_PER_RAD, VEL_SP_PARAM
 from scenarios.fastnp import clip, hypot
 from scenarios.kernels import clip_keep, clip_to_bound, jit, maximum
 from scenarios.links import (
@@ -110,7 +110,6 @@ _SERVO_HALF_US = np.array([500.0, 500.0, 1000.0])
 _LLA_TO_E7_E7_MM = np.array([1e7, 1e7, 1e3])  # degrees, degrees, metres -> MAVLink ints
 PERIOD_US = round(CONTROL_PERIOD_S * 1e6)
 SUBSTEPS = round(CONTROL_PERIOD_S / PHYSICS_DT_S)
-_CDEG_PER_RAD = math.radians(0.01)  # GUIDED_P's unit, as scenarios.autopilots reads it
 TECS_TIME_CONST_MAX_S = 1000.0  # served when SPD_KI is 0 (no integral)
 # Rows of the snapshot kernel's float and integer outputs (FleetTelemetry fields)
 _F_REL_ALT, _F_YAWSPEED, _F_GROUND, _F_CLIMB, _F_NAV_ROLL, _F_NAV_PITCH, _F_ASPD_ERROR, \
@@ -601,12 +600,12 @@ class FleetCore:
 
         def guided(term: str) -> ParamSpec:
             def get(_i: int) -> float:
-                return float(getattr(loops.gains.yaw, term)) / _CDEG_PER_RAD
+                return float(getattr(loops.gains.yaw, term)) / CDEG_PER_RAD
 
             def put(_i: int, value: float) -> None:
-                setattr(loops.gains.yaw, term, value * _CDEG_PER_RAD)
+                setattr(loops.gains.yaw, term, value * CDEG_PER_RAD)
 
-            return ParamSpec("GUIDED_" + term[1:].upper(), 0.0, 50.0 / _CDEG_PER_RAD, get,
+            return ParamSpec("GUIDED_" + term[1:].upper(), 0.0, 50.0 / CDEG_PER_RAD, get,
                              put)
 
         def pitch_min_get(_i: int) -> float:
@@ -743,13 +742,12 @@ class FleetCore:
             return
         tel = self.telemetry
         c.goto_active[i] = False  # a go-to ends with any mode change (reposition sets it after)
-        if mode in (MODE_HOLD, MODE_FAILSAFE, MODE_RTL):
+        # ArduPlane's GUIDED entry holds too: no target yet, course and altitude held
+        arduplane_guided = mode == MODE_GUIDED and self.rules.attitude_lapse_s is not None
+        if mode in (MODE_HOLD, MODE_FAILSAFE, MODE_RTL) or arduplane_guided:
             c.hold_heading_rad[i] = tel.yaw_rad[i]
             c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]  # local altitude, up
-        if mode == MODE_GUIDED and self.rules.attitude_lapse_s is not None:
-            # ArduPlane's GUIDED entry: no target yet, course and altitude held, slew cleared
-            c.hold_heading_rad[i] = tel.yaw_rad[i]
-            c.hold_alt_m[i] = -tel.pos_ned_m[i, 2]
+        if arduplane_guided:  # ... and the guided-slew targets of an earlier GUIDED cleared
             self.targets.clear_slew(i)
             c.sp_attitude[i] = False
         if mode == MODE_GUIDED and old in (MODE_HOLD, MODE_RTL):

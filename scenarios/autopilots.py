@@ -30,7 +30,7 @@ parameters (not a second hand-tuned table):
   level cruise).
 
 Interface:
-    OUTPUTS; PROFILES[name]; DEFAULT_PROFILE; profile_names(); VEL_SP_PARAM
+    OUTPUTS; PROFILES[name]; DEFAULT_PROFILE; profile_names(); VEL_SP_PARAM; CDEG_PER_RAD
     Profile: .name, .encoding, .outputs, .accepts(output), .params, .translate(raw),
              .pilot_hands_over, .yaw_is_rudder, .air_relative, .default_output, .refusal(output)
     identify(mav_autopilot, vel_sp) -> Profile | None   # what the agent reads of a vehicle
@@ -72,7 +72,9 @@ ARDUPLANE_PARAMS: Final = (
     "PTCH_LIM_MIN_DEG", "GUIDED_P", "GUIDED_I", "GUIDED_D", "THR_MAX",
     "THR_MIN", "TECS_TIME_CONST",
 )
-_CDEG_PER_RAD_TO_RAD: Final = math.radians(0.01)  # centidegrees of bank per rad -> rad per rad
+# ArduPlane's GUIDED_P unit, centidegrees of bank per radian, in radians per radian (the
+# fdm serves fsitl's heading gains in it, the agent reads them back with it)
+CDEG_PER_RAD: Final = math.radians(0.01)
 
 
 def _same(raw: Mapping[str, float]) -> dict[str, float]:
@@ -94,9 +96,9 @@ def _from_arduplane(raw: Mapping[str, float]) -> dict[str, float]:
         "SPD_KP": spd_kp,
         "SPD_KI": spd_kp / max(float(raw["TECS_TIME_CONST"]), 0.1),
         "SPD_KD": 0.0,
-        "YAW_KP": float(raw["GUIDED_P"]) * _CDEG_PER_RAD_TO_RAD,
-        "YAW_KI": float(raw["GUIDED_I"]) * _CDEG_PER_RAD_TO_RAD,
-        "YAW_KD": float(raw["GUIDED_D"]) * _CDEG_PER_RAD_TO_RAD,
+        "YAW_KP": float(raw["GUIDED_P"]) * CDEG_PER_RAD,
+        "YAW_KI": float(raw["GUIDED_I"]) * CDEG_PER_RAD,
+        "YAW_KD": float(raw["GUIDED_D"]) * CDEG_PER_RAD,
     }
 
 
