@@ -579,6 +579,17 @@ def run(args: argparse.Namespace) -> int:
                   "(--radio mqtt / --mqtt with ArduPlane instances are not wired)",
                   file=sys.stderr)
             return 2
+        # what fsitl's fdm and its agent hosts do, which an ArduPlane fleet does not: said,
+        # not silently dropped
+        unwired = [flag for flag, given in (
+            (f"--signing-key / --signing-key-file / ${KEY_ENV}", signing_key is not None),
+            ("--link-*", bool(_link_fault_args(args))), ("--gcs", args.gcs is not None),
+            ("--agents-per-process", args.agents_per_process is not None),
+            ("--lockstep-timeout", args.lockstep_timeout is not None)) if given]
+        if unwired:
+            print(f"--vehicles ardupilot: {', '.join(unwired)} apply to fsitl's own vehicles "
+                  "only", file=sys.stderr)
+            return 2
         if args.lockstep or args.engine == "batch":
             print("--vehicles ardupilot: ArduPlane SITL keeps its own clock (no lockstep "
                   "with outside programs): use --speedup K or --realtime", file=sys.stderr)

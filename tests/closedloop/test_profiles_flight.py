@@ -60,3 +60,15 @@ def test_guided_slew_is_refused_in_lockstep(tmp_path: Path, command: list[str]) 
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("--output guided-slew answers no lockstep tick")
+
+
+def test_ardupilot_fleet_refuses_what_only_fsitls_vehicles_do(tmp_path: Path) -> None:
+    """Link faults, GCS forwarding, signing... are fsitl's fdm's: with ArduPlane instances
+    they are refused by name, not silently dropped."""
+    proc = subprocess.run([*FSITL, "run", "--vehicles", "ardupilot", "--ardupilot",
+                           str(tmp_path / "none"), "--link-loss", "0.1", "--gcs",
+                           "127.0.0.1:14550"], capture_output=True, text=True, timeout=60,
+                          cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == ("--vehicles ardupilot: --link-*, --gcs apply to fsitl's "
+                                   "own vehicles only")
