@@ -154,10 +154,10 @@ class AgentController:
         self.params: dict[str, float] = {}
         self.limits: Limits | None = None
         self.attitude: AttitudeController | None = None
-        # a real airframe's pitch is its flight path + alpha: the companion adds what it
-        # flies (agent.attitude); fsitl's own vehicles track flight path (Profile.air_relative)
-        self.estimate_pitch_trim = False
-        # a companion closing the loops on a real autopilot flies air-relative (agent.wind)
+        # A companion closing the loops on a real airframe flies air-relative
+        # (Profile.air_relative): the guidance's velocity less the wind (agent.wind), and the
+        # pitch of the flight path plus the angle of attack flown (agent.attitude); fsitl's
+        # own vehicles track the commanded flight path in still-air terms
         self.air_relative = False
         self.wind = WindEstimate()
         self.times = TickTimes()  # CPU per tick, for the exit summary (agent.summary)
@@ -249,7 +249,7 @@ class AgentController:
 
     def _attitude_controller(self, limits: Limits) -> AttitudeController:
         ctl = AttitudeController.from_params(self.params, limits.roll_limit_rad)
-        ctl.estimate_pitch_trim = self.estimate_pitch_trim
+        ctl.estimate_pitch_trim = self.air_relative
         return ctl
 
     def engage_needed(self) -> tuple[bool, bool]:

@@ -230,6 +230,7 @@ class Agent:
         self.ctl = AgentController(cfg.scenario, cfg.sysid, cfg.method, provisional, topology)
         self.profile: Profile | None = None
         self.raw_params: dict[str, float] = {}  # as the vehicle names them
+        self._params_new = False  # raw_params changed since the controller was handed them
         self._vel_sp_asked_wall: float | None = None
         self._waiting_since_wall: float | None = None
         self._said_waiting: str | None = None
@@ -359,6 +360,7 @@ class Agent:
             name = (fields.param_id if isinstance(fields.param_id, str)
                     else fields.param_id.decode())
             self.raw_params[name.rstrip("\x00")] = float(fields.param_value)
+            self._params_new = True
             self._identify()
             if self.pending_marker_ms is not None and self.ready():
                 self._tick(self.pending_marker_ms)  # answer now rather than at the resend
@@ -486,11 +488,15 @@ class Agent:
                 print(self.refused, file=sys.stderr, flush=True)
                 return
             self.ctl.output = output
-            self.ctl.estimate_pitch_trim = self.ctl.air_relative = profile.air_relative
+            self.ctl.air_relative = profile.air_relative
             if output == "guided-slew":
                 self.slew = SlewCommands(self.cfg.sysid)
+            self._params_new = True  # those read before the profile was known
+        if not self._params_new:
+            return
         fsitl = self.profile.translate(self.raw_params)
         if fsitl is not None:
+            self._params_new = False
             for name, value in fsitl.items():
                 self.ctl.set_param(name, value)
 
