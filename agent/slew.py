@@ -43,7 +43,6 @@ class SlewCommands:
         self.sysid = sysid
         self._mav = apm.MAVLink(None, srcSystem=sysid)  # an encoder only: the link frames
         self._heading, self._speed, self._alt = _Sent(), _Sent(), _Sent()
-        self.sent = 0
 
     def _due(self, last: _Sent, value: float, step: float, t_s: float,
              wrap: bool = False) -> bool:
@@ -76,5 +75,4 @@ class SlewCommands:
                 self.sysid, VEHICLE_COMPID, apm.MAV_FRAME_GLOBAL,
                 apm.MAV_CMD_GUIDED_CHANGE_ALTITUDE, 0, 0, 0, 0, 0, 0, 0, 0, alt))
             self._alt = _Sent(alt, t_s)
-        self.sent += len(out)
         return out
