@@ -343,6 +343,9 @@ def fly(cfg: RunConfig) -> RunResult:
     for name, rc in result.returncodes.items():
         if name != "fdm" and rc not in (0, -signal.SIGTERM) and name not in result.failed:
             result.failed.append(name)
+            # its exit code said (a kill after the grace, a watchdog's 1): a failure that
+            # left no line of its own in its log is still named
+            result.reasons.setdefault(name, describe_exit(rc))
     return result
 
 
