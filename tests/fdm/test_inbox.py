@@ -107,8 +107,15 @@ def _serve_all(sim: Sim) -> None:
         sim.serve(0.0)
 
 
+OWN_LOOPBACK = "127.0.0.73"
+
+
 def _fly(autopilot: str, fleet_inbox: bool, ticks: int) -> tuple[list[Any], list[Any]]:
-    sim = Sim(SimConfig(load_scenario("swarm_50"), clock_mode="lockstep", autopilot=autopilot))
+    # the vehicles' sockets on a loopback address of this test's own: a port of 127.0.0.1
+    # may be one another test's process, just stopped in the other worker, still sends to
+    # (seen twice under -n 2: a destination of no peer of this test's)
+    sim = Sim(SimConfig(load_scenario("swarm_50"), clock_mode="lockstep", autopilot=autopilot,
+                        bind_host=OWN_LOOPBACK))
     sim.fleet_inbox = fleet_inbox
     senders = []
     try:
